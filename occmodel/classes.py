@@ -1,0 +1,69 @@
+"""The 18 Occ3D-nuScenes classes (nuScenes-lidarseg order, 17 = free) and the community palette."""
+
+from __future__ import annotations
+
+import numpy as np
+
+CLASS_NAMES: tuple[str, ...] = (
+    "others",
+    "barrier",
+    "bicycle",
+    "bus",
+    "car",
+    "construction_vehicle",
+    "motorcycle",
+    "pedestrian",
+    "traffic_cone",
+    "trailer",
+    "truck",
+    "driveable_surface",
+    "other_flat",
+    "sidewalk",
+    "terrain",
+    "manmade",
+    "vegetation",
+    "free",
+)
+NUM_CLASSES = len(CLASS_NAMES)  # 18, free included
+FREE = 17
+NUM_SEMANTIC = 17  # classes 0..16: the ones mIoU averages over
+
+# RGB, uint8. "free" is never drawn; it gets white so an accidental draw is visible.
+PALETTE = np.array(
+    [
+        (0, 0, 0),
+        (255, 120, 50),
+        (255, 192, 203),
+        (255, 255, 0),
+        (0, 150, 245),
+        (0, 255, 255),
+        (200, 180, 0),
+        (255, 0, 0),
+        (255, 240, 150),
+        (135, 60, 0),
+        (160, 32, 240),
+        (255, 0, 255),
+        (175, 0, 75),
+        (75, 0, 75),
+        (150, 240, 80),
+        (230, 230, 250),
+        (0, 175, 0),
+        (255, 255, 255),
+    ],
+    dtype=np.uint8,
+)
+
+CLASS_INDEX = {name: i for i, name in enumerate(CLASS_NAMES)}
+
+
+def class_id(name: str) -> int:
+    """Index of a class name; raises ValueError naming the valid names."""
+    try:
+        return CLASS_INDEX[name]
+    except KeyError:
+        raise ValueError(f"unknown class {name!r}; expected one of: {', '.join(CLASS_NAMES)}") from None
+
+
+def colorize(labels: np.ndarray) -> np.ndarray:
+    """uint8 labels of any shape -> RGB uint8 of shape labels.shape + (3,)."""
+    return PALETTE[np.asarray(labels, dtype=np.intp)]

@@ -1,0 +1,117 @@
+"""Occ3D-nuScenes ground truth: ``gts/<scene_name>/<sample_token>/labels.npz``.
+
+``labels.npz`` holds ``semantics``, ``mask_lidar``, ``mask_camera``, each uint8 (200,200,16), indexed
+[x, y, z] in the ego frame at the LiDAR timestamp; the masks are 0/1 and are returned as bool.
+An older release stored three files in the same folder (``semantics.npz``, ``mask_lidar.npz``,
+``mask_camera.npz``), each with a single array ``arr_0``; both layouts are read.
+``annotations.json`` (beside ``gts/``) carries the train/val split and per-sample ``gt_path``.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from occmodel.data.errors import DataError
+from occmodel.data.frame import OccupancyGT
+from occmodel.geometry import GRID_SHAPE
+
+KEYS = ("semantics", "mask_lidar", "mask_camera")
+
+
+def _check(name: str, arr: np.ndarray, shown: str) -> np.ndarray:
+    if arr.shape != GRID_SHAPE:
+        raise DataError(f"{shown}: '{name}' has shape {arr.shape}, expected {GRID_SHAPE} (Occ3D-nuScenes grid)")
+    if name == "semantics":
+        if arr.dtype.kind not in "ui" or arr.size and (arr.min() < 0 or arr.max() > 17):
+            raise DataError(f"{shown}: 'semantics' must hold class ids 0..17, found dtype {arr.dtype}")
+        return arr.astype(np.uint8, copy=False)
+    return arr.astype(bool)  # masks are stored as 0/1 uint8: index with bool, never with the raw bytes
+
+
+def load_labels(path: str | Path, shown: str | None = None) -> OccupancyGT:
+    """Read one ground-truth frame (``labels.npz`` or the folder of the three-file layout).
+
+    ``shown`` is how the path appears in error messages (relative to what the user passed)."""
+    path = Path(path)
+    shown = shown or str(path)
+    try:
+        if path.is_dir():
+            arrays = {}
+            for key in KEYS:
+                with np.load(path / f"{key}.npz") as z:
+                    arrays[key] = z["arr_0"]
+        else:
+            with np.load(path) as z:
+                missing = [k for k in KEYS if k not in z.files]
+                if missing:
+                    raise DataError(
+                        f"{shown}: missing {', '.join(missing)} (has {', '.join(z.files) or 'nothing'}); "
+                        "an Occ3D labels.npz holds semantics, mask_lidar and mask_camera"
+                    )
+                arrays = {k: z[k] for k in KEYS}
+    except DataError:
+        raise
+    except FileNotFoundError as e:
+        raise DataError(f"{shown}: not found ({Path(e.filename).name if e.filename else 'file'} missing)") from None
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+        raise DataError(f"{shown}: not a readable Occ3D labels file ({e})") from None
+    return OccupancyGT(**{k: _check(k, arrays[k], shown) for k in KEYS})
+
+
+class Occ3D:
+    """Index of an Occ3D ground-truth folder: ``root/gts/...`` and optionally ``root/annotations.json``."""
+
+    def __init__(self, root: str | Path, shown_root: str | None = None):
+        self.root = Path(root)
+        # accept the gts/ folder itself as well as its parent
+        if self.root.name == "gts" and not (self.root / "gts").is_dir():
+            self.root = self.root.parent
+        self.shown_root = shown_root if shown_root is not None else str(root)
+
+    @property
+    def gts(self) -> Path:
+        return self.root / "gts"
+
+    def exists(self) -> bool:
+        return self.gts.is_dir()
+
+    @cached_property
+    def annotations(self) -> dict | None:
+        path = self.root / "annotations.json"
+        if not path.is_file():
+            return None
+        try:
+            with open(path) as f:
+                return json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise DataError(f"{self.shown_root}/annotations.json: not valid JSON ({e})") from None
+
+    def split(self, name: str) -> list[str] | None:
+        """Scene names of ``train`` or ``val`` from annotations.json, or None without one."""
+        ann = self.annotations
+        if ann is None:
+            return None
+        key = f"{name}_split"
+        if key not in ann:
+            raise DataError(f"{self.shown_root}/annotations.json has no '{key}' (splits: train, val)")
+        return list(ann[key])
+
+    def path(self, scene_name: str, sample_token: str) -> Path | None:
+        """Where this sample's labels are, or None when it has none."""
+        folder = self.gts / scene_name / sample_token
+        if (folder / "labels.npz").is_file():
+            return folder / "labels.npz"
+        if (folder / "semantics.npz").is_file():
+            return folder
+        return None
+
+    def load(self, scene_name: str, sample_token: str) -> OccupancyGT | None:
+        p = self.path(scene_name, sample_token)
+        if p is None:
+            return None
+        return load_labels(p, shown=f"{self.shown_root}/{p.relative_to(self.root)}".lstrip("/"))

@@ -1,0 +1,150 @@
+"""Occupancy metrics in the shape of Occ3D / Sze & Kunze: per-class IoU, mIoU and completion IoU.
+
+Everything derives from ONE 18x18 confusion matrix (rows ground truth, columns prediction) summed
+over the voxels inside the evaluation mask of every frame, so a dataset-level figure is never a mean
+of per-frame figures (frames with few voxels of a class would otherwise weigh as much as full ones).
+
+- ``class_iou[c]`` (c = 0..16) = TP / (TP + FP + FN) from the matrix; NaN when the class occurs in
+  neither the prediction nor the ground truth inside the mask (it cannot be scored, and must not
+  count as 0 or 1 in the mean).
+- ``miou`` = nanmean of ``class_iou`` (free, class 17, is not averaged, as in Occ3D).
+- completion ``iou``/``precision``/``recall``/``f1``: occupied = label != 17 (free), class-agnostic.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from occmodel import geometry
+from occmodel.classes import FREE, NUM_CLASSES, NUM_SEMANTIC
+
+REGIONS = ("front", "all")
+
+
+class MetricsError(ValueError):
+    """Bad input to a metric: wrong shape, dtype range, or a frame without ground truth."""
+
+
+def _check(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    pred = np.asarray(pred)
+    gt = np.asarray(gt)
+    if pred.shape != gt.shape:
+        raise MetricsError(f"prediction has shape {pred.shape} but ground truth has {gt.shape}; they must match")
+    if mask is None:
+        mask = np.ones(gt.shape, dtype=bool)
+    mask = np.asarray(mask).astype(bool, copy=False)
+    if mask.shape != gt.shape:
+        raise MetricsError(f"mask has shape {mask.shape} but ground truth has {gt.shape}; they must match")
+    p = pred[mask].astype(np.int64, copy=False)
+    g = gt[mask].astype(np.int64, copy=False)
+    for name, v in (("prediction", p), ("ground truth", g)):
+        if v.size and (v.min() < 0 or v.max() >= NUM_CLASSES):
+            raise MetricsError(f"{name} has labels outside 0..{NUM_CLASSES - 1} (found {v.min()}..{v.max()})")
+    return g, p
+
+
+def confusion_matrix(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """18x18 int64 confusion matrix (rows gt, cols pred) of the voxels inside ``mask``."""
+    g, p = _check(pred, gt, mask)
+    return np.bincount(g * NUM_CLASSES + p, minlength=NUM_CLASSES * NUM_CLASSES).reshape(
+        NUM_CLASSES, NUM_CLASSES
+    ).astype(np.int64)
+
+
+def metrics_from_confusion(conf: np.ndarray) -> dict:
+    """All figures of the module docstring from one confusion matrix."""
+    conf = np.asarray(conf, dtype=np.int64)
+    tp = np.diag(conf).astype(np.float64)
+    fp = conf.sum(axis=0) - tp
+    fn = conf.sum(axis=1) - tp
+    denom = tp + fp + fn
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou = np.where(denom > 0, tp / np.where(denom > 0, denom, 1), np.nan)
+    class_iou = [float(v) for v in iou[:NUM_SEMANTIC]]
+    valid = [v for v in class_iou if not np.isnan(v)]
+    miou = float(np.mean(valid)) if valid else float("nan")
+
+    occ = np.arange(NUM_CLASSES) != FREE
+    c_tp = float(conf[np.ix_(occ, occ)].sum())
+    pred_occ = float(conf[:, occ].sum())
+    gt_occ = float(conf[occ, :].sum())
+    union = pred_occ + gt_occ - c_tp
+    c_iou = c_tp / union if union > 0 else float("nan")
+    precision = c_tp / pred_occ if pred_occ > 0 else float("nan")
+    recall = c_tp / gt_occ if gt_occ > 0 else float("nan")
+    f1 = (
+        2 * precision * recall / (precision + recall)
+        if pred_occ > 0 and gt_occ > 0 and (precision + recall) > 0
+        else float("nan")
+    )
+    return {
+        "miou": miou,
+        "class_iou": class_iou,
+        "iou": c_iou,
+        "precision": precision,
+        "recall": recall,
+        "f1": f1,
+        "confusion": conf.copy(),
+    }
+
+
+def frame_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> dict:
+    """Metrics of one frame (same keys as :meth:`OccMetrics.compute`)."""
+    return metrics_from_confusion(confusion_matrix(pred, gt, mask))
+
+
+class OccMetrics:
+    """Accumulates one confusion matrix over frames; ``compute()`` gives the dataset figures."""
+
+    def __init__(self) -> None:
+        self.confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), dtype=np.int64)
+        self.frames = 0
+
+    def update(self, pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> None:
+        self.confusion += confusion_matrix(pred, gt, mask)
+        self.frames += 1
+
+    def reset(self) -> None:
+        self.confusion[:] = 0
+        self.frames = 0
+
+    def compute(self) -> dict:
+        return metrics_from_confusion(self.confusion)
+
+
+@lru_cache(maxsize=1)
+def _grid_centers_flat() -> np.ndarray:
+    # 640k centres; computed once per process (the viewer calls evaluation_mask per frame)
+    return geometry.grid_centers().reshape(-1, 3).astype(np.float64)
+
+
+def front_visible(frame, min_depth: float = 0.1) -> np.ndarray:
+    """(200,200,16) bool: voxels whose centres project into CAM_FRONT.
+
+    The GT grid lives in the ego frame at the LiDAR timestamp, so the chain is the devkit's:
+    ego(lidar time) -> global -> ego(camera time) -> camera, then the pinhole model with the
+    image bounds of ``frame.image`` (one-pixel margin, as ``geometry.project_to_image``).
+    """
+    ego_lidar_to_cam = (
+        geometry.invert(frame.cam_to_ego) @ geometry.invert(frame.ego_to_global_cam) @ frame.ego_to_global_lidar
+    )
+    xyz_cam = geometry.transform_points(ego_lidar_to_cam, _grid_centers_flat())
+    proj = geometry.project_to_image(xyz_cam, frame.intrinsics, frame.image.shape[:2], min_depth=min_depth)
+    out = np.zeros(int(np.prod(geometry.GRID_SHAPE)), dtype=bool)
+    out[proj.index] = True
+    return out.reshape(geometry.GRID_SHAPE)
+
+
+def evaluation_mask(frame, region: str = "front") -> np.ndarray:
+    """(200,200,16) bool voxels to score: ``mask_camera``, and for ``region="front"`` also only
+    voxels whose centres project into CAM_FRONT (the only camera the model sees)."""
+    if region not in REGIONS:
+        raise MetricsError(f"unknown region {region!r}; expected one of: {', '.join(REGIONS)}")
+    if frame.gt is None:
+        raise MetricsError(f"frame {frame.sample_token} has no occupancy ground truth; cannot build its mask")
+    mask = np.asarray(frame.gt.mask_camera).astype(bool)
+    if region == "front":
+        mask = mask & front_visible(frame)
+    return mask

@@ -1,0 +1,1 @@
+"""One sink per backend: each turns FrameLayers into that backend's calls."""

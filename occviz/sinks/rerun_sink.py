@@ -1,0 +1,117 @@
+"""FrameLayers -> Rerun entities. The paths are documented in the README.
+
+world                          static RIGHT_HAND_Z_UP
+world/ego                      Transform3D: ego (LiDAR time) in the global frame
+world/ego/cam_front            Transform3D (camera -> ego) + Pinhole
+world/ego/cam_front/image      EncodedImage (JPEG)
+world/ego/cam_front/lidar      Points2D, LiDAR projected onto the image, coloured by depth
+world/ego/cam_front/overlay/*  EncodedImage, prediction / errors drawn over the image
+world/ego/lidar                Points3D, coloured by distance
+world/ego/occ/<layer>          VoxelGridMap per voxel layer (gt, mask_camera, mask_lidar, input, pred,
+                               levels/<k>/{generated,kept,pruned}, errors/{tp,fp,fn,wrong_class})
+bev/<name>                     EncodedImage, top-down views
+metrics/<name>                 Scalars
+summary                        TextDocument (Markdown), static
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rerun as rr
+
+from occmodel import geometry
+from occviz.layers import FrameLayers, Voxels
+
+CAMERA = "world/ego/cam_front"
+OCC = "world/ego/occ"
+
+
+def _jpeg(rgb: np.ndarray, quality: int = 85) -> rr.EncodedImage:
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg")
+
+
+def _transform(T: np.ndarray) -> rr.Transform3D:
+    w, x, y, z = geometry.matrix_to_quat(T[:3, :3])
+    return rr.Transform3D(translation=T[:3, 3], quaternion=rr.Quaternion(xyzw=[x, y, z, w]))
+
+
+def voxel_grid(v: Voxels) -> rr.VoxelGridMap:
+    # One VoxelGridMap per set: indices + one cell size + the grid's corner. Measured against
+    # Points3D and Boxes3D (README, "Why VoxelGridMap"): smaller files and faster logging.
+    return rr.VoxelGridMap(v.indices, v.size, colors=v.colors, translation=geometry.GRID_MIN)
+
+
+class RerunSink:
+    """Streams frames to one Rerun recording: spawned viewer, web viewer, or an .rrd file."""
+
+    def __init__(self, recording: rr.RecordingStream):
+        self.rec = recording
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    # --- one function per thing logged ----------------------------------------------------
+    def log_time(self, layers: FrameLayers, rank: int | None = None) -> None:
+        self.rec.set_time("frame", sequence=layers.index)
+        self.rec.set_time("timestamp", timestamp=np.datetime64(int(layers.timestamp_us), "us"))
+        if rank is not None:
+            self.rec.set_time("rank", sequence=rank)
+
+    def log_ego(self, layers: FrameLayers) -> None:
+        self.rec.log("world/ego", _transform(layers.ego_to_global))
+
+    def log_camera(self, layers: FrameLayers) -> None:
+        h, w = layers.image.shape[:2]
+        self.rec.log(CAMERA, _transform(layers.cam_to_ego))
+        self.rec.log(CAMERA, rr.Pinhole(image_from_camera=layers.intrinsics, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=2.0))
+        self.rec.log(f"{CAMERA}/image", _jpeg(layers.image))
+        self.rec.log(f"{CAMERA}/lidar", rr.Points2D(layers.lidar_2d.positions, colors=layers.lidar_2d.colors, radii=2.0))
+
+    def log_lidar(self, layers: FrameLayers) -> None:
+        self.rec.log("world/ego/lidar", rr.Points3D(layers.lidar_3d.positions, colors=layers.lidar_3d.colors, radii=0.04))
+
+    def log_voxels(self, layers: FrameLayers) -> None:
+        for name, v in layers.voxels.items():
+            self.rec.log(f"{OCC}/{name}", voxel_grid(v))
+
+    def log_images(self, layers: FrameLayers) -> None:
+        for name, img in layers.images.items():
+            path = f"{CAMERA}/{name}" if name.startswith("overlay/") else name
+            self.rec.log(path, _jpeg(img))
+
+    def log_scalars(self, layers: FrameLayers) -> None:
+        for name, value in layers.scalars.items():
+            self.rec.log(name, rr.Scalars(float(value)))
+
+    def log_frame(self, layers: FrameLayers, rank: int | None = None) -> None:
+        self.log_time(layers, rank)
+        self.log_ego(layers)
+        self.log_camera(layers)
+        self.log_lidar(layers)
+        self.log_voxels(layers)
+        self.log_images(layers)
+        self.log_scalars(layers)
+
+    def log_summary(self, markdown: str) -> None:
+        self.rec.log("summary", rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN), static=True)
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def open_recording(name: str, save: Path | None = None, web: bool = False, blueprint=None, spawn: bool = True) -> rr.RecordingStream:
+    """A recording to a file (``save``), the web viewer (``web``) or a spawned native viewer."""
+    rec = rr.RecordingStream(application_id="occviz", recording_id=name)
+    if save is not None:
+        rec.save(str(save), default_blueprint=blueprint)
+    elif web:
+        server_uri = rec.serve_grpc(default_blueprint=blueprint)
+        rr.serve_web_viewer(connect_to=server_uri, open_browser=False)
+    elif spawn:
+        rec.spawn(default_blueprint=blueprint)
+    return rec
