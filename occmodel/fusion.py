@@ -149,11 +149,10 @@ class TinyImageEncoder(torch.nn.Module):
     def __init__(self, channels: Sequence[int] = (8, 16, 32), weights: str | Path | None = None):
         super().__init__()
         self.out_channels = tuple(channels)
-        c = [3, *channels]
+        cin = [channels[0], *channels[:-1]]  # the stem (stride 2) feeds stage 0; stages halve again
         self.stem = torch.nn.Sequential(torch.nn.Conv2d(3, channels[0], 3, 2, 1), torch.nn.ReLU())
         self.stages = torch.nn.ModuleList(
-            [torch.nn.Sequential(torch.nn.Conv2d(c[i] if i else channels[0], c[i + 1], 3, 2, 1), torch.nn.ReLU())
-             for i in range(3)]
+            torch.nn.Sequential(torch.nn.Conv2d(cin[i], channels[i], 3, 2, 1), torch.nn.ReLU()) for i in range(3)
         )
         if weights is not None:
             from safetensors.torch import load_file

@@ -18,7 +18,8 @@ Semantic U-Net (MinkUNet-like, on the completed stride-1 tensor, k_l = sem_chann
   stem      SubM3(c0, k0) BN ReLU
   encoder   level l > 0: Conv3d k2 stride step_l BN ReLU, SubM3 BN ReLU
   decoder   level l = L-1 .. 1: ConvTranspose3d k2 (onto encoder level l-1's coordinates) BN ReLU,
-            cat with encoder level l-1, SubM3(2k, k) BN ReLU
+            + encoder level l-1 (add: half the weights of a concat, keeps the checkpoint < 20 MB),
+            SubM3(k, k) BN ReLU
   head      SubM1(k0, 18): logits of all 18 classes, free included, so it can overrule completion.
 """
 
@@ -30,12 +31,13 @@ import torch
 from torch import nn
 
 from occmodel.classes import NUM_CLASSES
-from occmodel.fusion import BASE_CHANNELS
+from occmodel.fusion import BASE_CHANNELS, TinyImageEncoder
 from occmodel.sparse import SparseTensor
 from occmodel.sparse import functional as spf
 from occmodel.sparse import nn as spnn
 
 LOSSES = ("cb", "ce", "focal")
+IMAGE_ENCODER_CHANNELS = (8, 16, 32)
 
 
 @dataclass
@@ -44,7 +46,7 @@ class ModelConfig:
 
     in_channels: int = BASE_CHANNELS
     enc_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
-    sem_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+    sem_channels: list[int] = field(default_factory=lambda: [32, 64, 96, 256])
     max_z_stride: int = 8
     use_se: bool = True
     loss: str = "cb"  # cb | ce | focal
@@ -74,6 +76,11 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"unknown model config keys {unknown}; this occmodel knows {sorted(known)}")
         return cls(**d)
+
+    @property
+    def input_channels(self) -> int:
+        """Channels of the fused input: 4 base features, plus the image encoder's when switched on."""
+        return self.in_channels + (sum(IMAGE_ENCODER_CHANNELS) if self.image_features else 0)
 
     def steps(self) -> list[tuple[int, int, int]]:
         """Downsampling step of each level l >= 1 (see the module docstring)."""
@@ -128,7 +135,7 @@ class CompletionUNet(nn.Module):
         c = cfg.enc_channels
         steps = cfg.steps()
         self.strides = cfg.strides()
-        self.stem = nn.Sequential(spnn.SubMConv3d(cfg.in_channels, c[0], 3), *_bn_relu(c[0]))
+        self.stem = nn.Sequential(spnn.SubMConv3d(cfg.input_channels, c[0], 3), *_bn_relu(c[0]))
         self.down = nn.ModuleList(
             nn.Sequential(spnn.Conv3d(c[l - 1], c[l], kernel_size=2, stride=steps[l - 1]), *_bn_relu(c[l]))
             for l in range(1, len(c))
@@ -186,7 +193,7 @@ class SemanticUNet(nn.Module):
                                 for l in range(len(k) - 1, 0, -1))
         self.up_post = nn.ModuleList(nn.Sequential(*_bn_relu(k[l - 1])) for l in range(len(k) - 1, 0, -1))
         self.dec = nn.ModuleList(
-            nn.Sequential(spnn.SubMConv3d(2 * k[l - 1], k[l - 1], 3), *_bn_relu(k[l - 1]))
+            nn.Sequential(spnn.SubMConv3d(k[l - 1], k[l - 1], 3), *_bn_relu(k[l - 1]))
             for l in range(len(k) - 1, 0, -1)
         )
         self.head = spnn.SubMConv3d(k[0], NUM_CLASSES, kernel_size=1, bias=True)
@@ -200,7 +207,7 @@ class SemanticUNet(nn.Module):
         y = skips[-1]
         for i, (up, post, dec) in enumerate(zip(self.up, self.up_post, self.dec)):
             skip = skips[len(skips) - 2 - i]
-            y = dec(spf.cat(post(up(y, skip)), skip))
+            y = dec(spf.add(post(up(y, skip)), skip))  # same coordinate set: a plain sum
         return self.head(y).feats
 
 
@@ -215,6 +222,11 @@ class OccupancyNet(nn.Module):
         self.cfg = cfg or ModelConfig()
         self.completion = CompletionUNet(self.cfg)
         self.semantic = SemanticUNet(self.cfg)
+        # optional 2D features (paper's ablation): a fixed, untrained encoder whose weights travel in the
+        # checkpoint so that training and inference sample the same features
+        self.image_encoder = TinyImageEncoder(IMAGE_ENCODER_CHANNELS) if self.cfg.image_features else None
+        if self.image_encoder is not None:
+            self.image_encoder.requires_grad_(False)
 
     @property
     def decoder_depth(self) -> int:

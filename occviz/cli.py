@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import functools
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 from typing import Optional
 
@@ -82,63 +79,58 @@ def scene(
     occ_root: Optional[Path] = OccRoot,
     save: Optional[Path] = typer.Option(None, "--save", help="write a .rrd recording instead of opening a viewer"),
     web: bool = typer.Option(False, "--web", help="serve the Rerun web viewer"),
-    host: str = typer.Option("127.0.0.1", "--host", help="address the web viewer binds to"),
-    port: int = typer.Option(9090, "--port", help="web viewer port"),
+    host: str = typer.Option("127.0.0.1", "--host", help="address the viewer servers bind to"),
+    port: int = typer.Option(9090, "--port", help="web viewer port (gRPC uses the next one)"),
     frames: Optional[int] = typer.Option(None, "--frames", min=1, help="log at most this many keyframes"),
+    no_model: bool = typer.Option(False, "--no-model", help="browse data and ground truth only"),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
+    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
 ):
-    """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground-truth voxels."""
-    from rich.progress import Progress
-
-    from occviz.outputs import atomic_output, check_writable
-    from occviz.record import record_scene
-    from occviz.sinks.blueprint import default_blueprint
-    from occviz.sinks.rerun_sink import RerunSink, open_recording
+    """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
+    input, decoder levels, prediction, errors and IoU."""
+    from occviz.outputs import check_writable
     from occviz.source import open_dataset
 
     if save is not None:
         check_writable(save)
     ds = open_dataset(dataroot, version, occ_root)
     rec_scene, start = ds.resolve(token)
-    blueprint = default_blueprint(with_model=False)
+    stop = None if frames is None else start + frames
+    from occviz.rerun_app import load_predictor, record_to_file, record_to_viewer, serve_web
 
-    def run(path: Optional[Path], spawn: bool):
-        rec = open_recording(rec_scene.name, save=path, blueprint=blueprint, spawn=spawn)
-        sink = RerunSink(rec)
-        n = len(ds.sample_tokens(rec_scene.token)) - start
-        with Progress(console=err, transient=True) as bar:
-            task = bar.add_task(f"{rec_scene.name}", total=min(n, frames or n))
-            stats = record_scene(ds, rec_scene.token, sink, start=start, stop=None if frames is None else start + frames,
-                                 on_frame=lambda i, total: bar.update(task, completed=i))
-        sink.close()
-        return stats
-
+    predictor = None if no_model else load_predictor(checkpoint, device)
     if save is not None:
-        with atomic_output(save) as tmp:
-            stats = run(tmp, spawn=False)
+        stats = record_to_file(ds, rec_scene.token, save, start, stop, predictor)
         out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {save}")
     elif web:
-        serve_web(run, rec_scene.name, host, port)
+        serve_web(ds, rec_scene, start, stop, host, port, predictor)
     else:
-        run(None, spawn=True)
+        from occviz.sinks.rerun_sink import has_display
+
+        if not has_display():
+            path = Path("recordings") / f"{rec_scene.name}.rrd"
+            path.parent.mkdir(exist_ok=True)
+            stats = record_to_file(ds, rec_scene.token, path, start, stop, predictor)
+            out.print(f"no display here: wrote {stats.frames} keyframes of {rec_scene.name} to {path}; "
+                      f"open it with `rerun {path}` on a machine with a screen, or use --web")
+        else:
+            record_to_viewer(ds, rec_scene.token, start, stop, predictor)
 
 
-def serve_web(run, name: str, host: str, port: int) -> None:
-    """Write the recording under recordings/, then serve it with the web viewer bound to ``host``
-    (the SDK's own web server listens on every interface; the CLI lets us bind one)."""
-    from occviz.outputs import atomic_output
+bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Viewer benchmarks.")
+app.add_typer(bench_app, name="bench")
 
-    folder = Path("recordings")
-    folder.mkdir(exist_ok=True)
-    path = folder / f"{name}.rrd"
-    with atomic_output(path) as tmp:
-        run(tmp, spawn=False)
-    rerun_bin = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
-    url = f"http://{host}:{port}/?url=rerun%2Bhttp%3A%2F%2F{host}%3A{port + 1}%2Fproxy"
-    out.print(f"serving {path} at {url} (Ctrl-C stops)")
-    try:
-        subprocess.run([rerun_bin, "--serve-web", "--bind", host, "--web-viewer-port", str(port), "--port", str(port + 1), str(path)], check=False)
-    except KeyboardInterrupt:
-        pass
+
+@bench_app.command("voxels")
+@friendly
+def bench_voxels(
+    labels: Path = typer.Argument(..., help="an Occ3D labels.npz to draw"),
+    frames: int = typer.Option(20, "--frames", min=1),
+):
+    """Compare VoxelGridMap, Points3D and Boxes3D for drawing voxels: logging time and file size."""
+    from occviz.bench import bench_voxel_logging, format_voxel_table
+
+    typer.echo(format_voxel_table(bench_voxel_logging(labels, frames)))
 
 
 def main() -> None:

@@ -71,7 +71,7 @@ class FrameLayers:
 
 # --- building blocks ---------------------------------------------------------------------------
 def colormap(values: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
-    """Scalars -> (N,3) uint8 RGB on the turbo colormap (near = red... far = blue reversed: near is warm)."""
+    """Scalars -> (N,3) uint8 RGB on the turbo colormap, reversed so that near (small) is warm."""
     t = np.clip((np.asarray(values, dtype=np.float64) - vmin) / max(vmax - vmin, 1e-9), 0, 1)
     lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1]
     return lut[(255 * (1 - t)).astype(np.uint8)]
@@ -118,3 +118,138 @@ def sensor_layers(frame: Frame) -> FrameLayers:
         layers.voxels["mask_camera"] = label_voxels(gt.semantics, gt.mask_camera)
         layers.voxels["mask_lidar"] = label_voxels(gt.semantics, gt.mask_lidar)
     return layers
+
+
+# --- model layers ------------------------------------------------------------------------------
+# Error colours: chosen apart from the class palette's dominant hues so errors read as errors.
+ERROR_COLORS = {
+    "tp": np.array([90, 200, 90], np.uint8),  # occupied in both
+    "fp": np.array([240, 40, 40], np.uint8),  # predicted occupied, free in GT
+    "fn": np.array([40, 110, 255], np.uint8),  # occupied in GT, predicted free
+    "wrong_class": np.array([255, 170, 0], np.uint8),  # occupied in both, labels differ
+}
+
+
+def error_sets(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
+    """(200,200,16) bool volumes of the geometry errors and class errors inside ``mask``.
+
+    tp/fp/fn compare occupancy (label != free); wrong_class is the subset of tp whose labels differ.
+    """
+    p, g = pred != FREE, gt != FREE
+    return {
+        "tp": p & g & mask,
+        "fp": p & ~g & mask,
+        "fn": ~p & g & mask,
+        "wrong_class": p & g & (pred != gt) & mask,
+    }
+
+
+def bev_image(labels: np.ndarray, scale: int = 2) -> np.ndarray:
+    """Top-down RGB view: the topmost non-free class of each column; ego x points up, y left."""
+    occ = labels != FREE
+    top = labels.shape[2] - 1 - np.argmax(occ[:, :, ::-1], axis=2)  # highest occupied z per column
+    cls = np.take_along_axis(labels, top[..., None], axis=2)[..., 0]
+    rgb = np.where(occ.any(axis=2)[..., None], PALETTE[cls], np.uint8(30))
+    img = rgb[::-1, ::-1]  # row 0 = far ahead (+x), column 0 = far left (+y)
+    return np.ascontiguousarray(np.repeat(np.repeat(img, scale, 0), scale, 1))
+
+
+def project_voxels(
+    image: np.ndarray, ijk: np.ndarray, colors: np.ndarray, ego_to_cam: np.ndarray, K: np.ndarray, alpha: float = 0.55, shrink: int = 4
+) -> np.ndarray:
+    """Draw voxels over a camera image, nearest surface wins (painter's order, far to near).
+
+    Rendered at 1/``shrink`` resolution for speed: each voxel becomes a square of its projected size.
+    """
+    h, w = image.shape[:2]
+    if len(ijk) == 0:
+        return image.copy()
+    xyz = geometry.transform_points(ego_to_cam, geometry.voxel_centers(ijk))
+    proj = geometry.project_to_image(xyz, K, (h, w), min_depth=0.5)
+    small = np.zeros((h // shrink, w // shrink, 3), np.uint8)
+    covered = np.zeros((h // shrink, w // shrink), np.uint8)
+    order = np.argsort(-proj.depth)
+    uv = proj.uv[order] / shrink
+    half = np.clip(K[0, 0] / shrink * geometry.VOXEL_SIZE / proj.depth[order] / 2, 0.5, 40)
+    cols = colors[proj.index[order]]
+    for (u, v), r, c in zip(uv, half, cols):
+        p0, p1 = (int(u - r), int(v - r)), (int(u + r), int(v + r))
+        cv2.rectangle(small, p0, p1, (int(c[0]), int(c[1]), int(c[2])), -1)
+        cv2.rectangle(covered, p0, p1, 1, -1)
+    big = cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
+    mask = cv2.resize(covered, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+    out = image.copy()
+    out[mask] = (alpha * big[mask] + (1 - alpha) * image[mask]).astype(np.uint8)
+    return out
+
+
+def level_voxels(coords: np.ndarray, stride, color) -> Voxels:
+    """Voxels of a decoder level: finest-grid corner indices at ``stride`` -> cells of that level."""
+    s = np.asarray(stride, dtype=np.int64)
+    idx = (np.asarray(coords, dtype=np.int64).reshape(-1, 3) // s).astype(np.int32)
+    return Voxels(idx, tuple(float(v) for v in geometry.VOXEL_SIZE * s), np.broadcast_to(np.asarray(color, np.uint8), (len(idx), 3)).copy())
+
+
+LEVEL_COLORS = {"generated": (180, 180, 180), "kept": (60, 170, 255), "pruned": (255, 90, 60)}
+
+
+def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.ndarray | None) -> dict | None:
+    """Add the model's layers (input, decoder levels, prediction, errors, BEV, overlays, metrics) to
+    ``layers``. ``mask`` is the evaluation mask (None without GT). Returns the frame's metrics or None."""
+    from occmodel.metrics import frame_metrics
+
+    fused = prediction.fused
+    layers.voxels["input"] = Voxels(np.asarray(fused.coords, np.int32).reshape(-1, 3), (geometry.VOXEL_SIZE,) * 3, np.asarray(fused.rgb, np.uint8).reshape(-1, 3))
+    for k, level in enumerate(prediction.levels):
+        kept = np.asarray(level.kept, bool)
+        layers.voxels[f"levels/{k}/generated"] = level_voxels(level.coords, level.stride, LEVEL_COLORS["generated"])
+        layers.voxels[f"levels/{k}/kept"] = level_voxels(level.coords[kept], level.stride, LEVEL_COLORS["kept"])
+        layers.voxels[f"levels/{k}/pruned"] = level_voxels(level.coords[~kept], level.stride, LEVEL_COLORS["pruned"])
+    pred = prediction.labels
+    layers.voxels["pred"] = label_voxels(pred)
+    layers.images["bev/pred"] = bev_image(pred)
+    ego_to_cam = geometry.invert(layers.cam_to_ego)
+    occ = np.argwhere(pred != FREE)
+    layers.images["overlay/pred"] = project_voxels(frame.image, occ, PALETTE[pred[pred != FREE]], ego_to_cam, frame.intrinsics)
+    if frame.gt is None or mask is None:
+        return None
+    gt = frame.gt.semantics
+    layers.images["bev/gt"] = bev_image(gt)
+    sets = error_sets(pred, gt, mask)
+    for name, vol in sets.items():
+        layers.voxels[f"errors/{name}"] = Voxels(np.argwhere(vol).astype(np.int32), (geometry.VOXEL_SIZE,) * 3, np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)).copy())
+    # one colour per voxel for the overlay: class errors drawn over the plain true positives
+    err_ijk, err_col = [], []
+    for name in ("tp", "fp", "fn", "wrong_class"):
+        vol = sets[name] if name != "tp" else sets["tp"] & ~sets["wrong_class"]
+        err_ijk.append(np.argwhere(vol))
+        err_col.append(np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)))
+    ijk = np.concatenate(err_ijk)
+    layers.images["overlay/errors"] = project_voxels(frame.image, ijk, np.concatenate(err_col), ego_to_cam, frame.intrinsics)
+    m = frame_metrics(pred, gt, mask)
+    layers.scalars.update(metric_scalars(m))
+    return m
+
+
+def metric_scalars(m: dict) -> dict[str, float]:
+    """The per-frame scalars logged under metrics/; classes scored NaN (absent from both) are left out."""
+    from occmodel.classes import CLASS_NAMES
+
+    out = {f"metrics/{k}": float(m[k]) for k in ("iou", "miou", "precision", "recall") if np.isfinite(m[k])}
+    for name, v in zip(CLASS_NAMES, m["class_iou"]):
+        if np.isfinite(v):
+            out[f"metrics/class/{name}"] = float(v)
+    return out
+
+
+def describe_frame(frame: Frame, predictor=None, region: str = "front") -> tuple[FrameLayers, dict | None]:
+    """Everything to show for one frame: sensors and GT, plus the model's layers when a predictor
+    is given. Returns the layers and the frame's metrics (None without a model or without GT)."""
+    layers = sensor_layers(frame)
+    if predictor is None:
+        return layers, None
+    from occmodel.metrics import evaluation_mask
+
+    prediction = predictor.predict(frame)
+    mask = evaluation_mask(frame, region) if frame.gt is not None else None
+    return layers, add_model_layers(layers, frame, prediction, mask)

@@ -8,7 +8,8 @@ from typing import Callable, Iterable, Protocol
 
 from occmodel.data.frame import Frame
 from occmodel.data.nuscenes import NuScenes
-from occviz.layers import FrameLayers, sensor_layers
+from occviz.layers import FrameLayers, describe_frame
+from occviz.summary import scene_summary
 
 
 class Sink(Protocol):
@@ -19,6 +20,7 @@ class Sink(Protocol):
 class RecordStats:
     frames: int = 0
     seconds: dict[str, float] = field(default_factory=lambda: {"load": 0.0, "infer": 0.0, "log": 0.0})
+    per_frame: list = field(default_factory=list)  # (index, sample token, metrics) of frames with GT
 
 
 def timed_frames(frames: Iterable[Frame], stats: RecordStats):
@@ -40,16 +42,19 @@ def record_scene(
     sink: Sink,
     start: int = 0,
     stop: int | None = None,
-    describe: Callable[[Frame], FrameLayers] = sensor_layers,
+    predictor=None,
+    region: str = "front",
     on_frame: Callable[[int, int], None] | None = None,
 ) -> RecordStats:
-    """Log every keyframe of ``scene`` from index ``start`` on. ``describe`` builds the layers
-    (sensors and GT only by default; the model-aware builder adds prediction layers)."""
+    """Log every keyframe of ``scene`` from index ``start`` (to ``stop``). With a predictor, each
+    frame also gets the model's layers and metrics, and the scene a summary document."""
     stats = RecordStats()
     total = len(ds.sample_tokens(scene)) - start
     for frame in timed_frames(ds.iter_frames(scene, start=start, stop=stop), stats):
         t0 = time.perf_counter()
-        layers = describe(frame)
+        layers, metrics = describe_frame(frame, predictor, region)
+        if metrics is not None:
+            stats.per_frame.append((frame.index, frame.sample_token, metrics))
         t1 = time.perf_counter()
         sink.log_frame(layers)
         t2 = time.perf_counter()
@@ -58,4 +63,6 @@ def record_scene(
         stats.frames += 1
         if on_frame:
             on_frame(stats.frames, total)
+    if predictor is not None and hasattr(sink, "log_summary"):
+        sink.log_summary(scene_summary(ds.scene(scene).name, stats.per_frame))
     return stats

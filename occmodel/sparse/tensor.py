@@ -136,8 +136,9 @@ class SparseTensor:
         return SparseTensor(coords, feats, stride, self.cache, self._batch_size, _trusted=True)
 
     def to_dense(self, spatial_shape) -> torch.Tensor:
-        """(B,C,X//sx,Y//sy,Z//sz) dense grid, zeros at inactive cells; spatial_shape at FINEST resolution."""
-        shape = [int(v) // s for v, s in zip(spatial_shape, self.stride)]
+        """(B,C,ceil(X/sx),ceil(Y/sy),ceil(Z/sz)) dense grid, zeros at inactive cells; spatial_shape at FINEST
+        resolution (e.g. (200,200,16)). Ceil: a coarse cell that covers the grid only in part still exists."""
+        shape = [-(-int(v) // s) for v, s in zip(spatial_shape, self.stride)]
         cells = self.coords[:, 1:] // torch.tensor(self.stride, device=self.coords.device)
         if len(self):
             bad = (cells < 0).any(1) | (cells >= torch.tensor(shape, device=cells.device)).any(1)

@@ -16,6 +16,13 @@ summary                        TextDocument (Markdown), static
 
 from __future__ import annotations
 
+import contextlib
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -23,6 +30,7 @@ import numpy as np
 import rerun as rr
 
 from occmodel import geometry
+from occmodel.data.errors import DataError
 from occviz.layers import FrameLayers, Voxels
 
 CAMERA = "world/ego/cam_front"
@@ -104,14 +112,34 @@ class RerunSink:
         self.rec.disconnect()
 
 
-def open_recording(name: str, save: Path | None = None, web: bool = False, blueprint=None, spawn: bool = True) -> rr.RecordingStream:
-    """A recording to a file (``save``), the web viewer (``web``) or a spawned native viewer."""
+def has_display() -> bool:
+    """Can a native viewer window open here? (Linux needs X11 or Wayland.)"""
+    if sys.platform != "linux":
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def rerun_executable() -> str:
+    return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+
+
+def spawn_viewer(port: int = 9876, host: str = "127.0.0.1", timeout_s: float = 20.0) -> str:
+    """Start the native viewer with its gRPC server bound to ``host`` (the SDK's own spawn listens on
+    every interface) and return the URI to stream to."""
+    subprocess.Popen([rerun_executable(), "--bind", host, "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.5):
+            return f"rerun+http://{host}:{port}/proxy"
+        time.sleep(0.2)
+    raise DataError(f"the Rerun viewer did not start on {host}:{port} within {timeout_s:.0f} s; try --save FILE.rrd")
+
+
+def open_recording(name: str, save: Path | None = None, blueprint=None, viewer_uri: str | None = None) -> rr.RecordingStream:
+    """A recording to a file (``save``) or to a running viewer (``viewer_uri``)."""
     rec = rr.RecordingStream(application_id="occviz", recording_id=name)
     if save is not None:
         rec.save(str(save), default_blueprint=blueprint)
-    elif web:
-        server_uri = rec.serve_grpc(default_blueprint=blueprint)
-        rr.serve_web_viewer(connect_to=server_uri, open_browser=False)
-    elif spawn:
-        rec.spawn(default_blueprint=blueprint)
+    elif viewer_uri is not None:
+        rec.connect_grpc(viewer_uri, default_blueprint=blueprint)
     return rec

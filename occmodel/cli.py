@@ -1,0 +1,144 @@
+"""``occmodel`` command line: train, eval, bench engine, bench model.
+
+Library errors (bad data, bad checkpoint, bad arguments) become one line on stderr and exit code 1.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="occmodel: train, evaluate and benchmark the occupancy model.")
+bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Benchmarks (engine layers, whole model).")
+app.add_typer(bench_app, name="bench")
+console = Console()
+err = Console(stderr=True)
+
+
+def _fail(e: Exception) -> None:
+    err.print(f"[red]error:[/red] {e}", highlight=False, markup=True)
+    raise typer.Exit(1)
+
+
+def _errors() -> tuple[type[BaseException], ...]:
+    from occmodel.checkpoint import CheckpointError
+    from occmodel.data.errors import DataError
+    from occmodel.metrics import MetricsError
+
+    return (DataError, CheckpointError, MetricsError, ValueError, FileNotFoundError, NotADirectoryError)
+
+
+def _data(data: Optional[Path]) -> Path:
+    if data is not None:
+        return data
+    from occmodel.data.cache import embedded_dataroot
+
+    return embedded_dataroot()
+
+
+@app.command()
+def train(
+    out: Path = typer.Option(..., "--out", help="checkpoint to write: NAME.safetensors (+ NAME.json, NAME.state.pt)"),
+    data: Optional[Path] = typer.Option(None, "--data", help="dataset root (nuScenes layout); default: the embedded synthetic set"),
+    epochs: int = typer.Option(20, "--epochs", min=1),
+    batch_size: int = typer.Option(2, "--batch-size", min=1),
+    lr: float = typer.Option(1e-4, "--lr", help="Adam learning rate (cosine-annealed to 0)"),
+    device: str = typer.Option("cpu", "--device"),
+    resume: bool = typer.Option(False, "--resume", help="continue from OUT and its .state.pt"),
+    seed: int = typer.Option(0, "--seed"),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop after the epoch that passes this"),
+    limit_frames: Optional[int] = typer.Option(None, "--limit-frames", help="use only the first N frames (quick checks)"),
+    loss: str = typer.Option("cb", "--loss", help="semantic loss: cb | ce | focal"),
+    lam: float = typer.Option(0.5, "--lambda", help="weight of the semantic loss"),
+    no_se: bool = typer.Option(False, "--no-se", help="ablation: no squeeze-excite blocks"),
+    image_features: bool = typer.Option(False, "--image-features", help="append 2D CNN features to the input"),
+) -> None:
+    """Train the occupancy network (under torchrun: DistributedDataParallel, same command)."""
+    from occmodel.network import ModelConfig
+    from occmodel.train import TrainConfig, train as run_train
+
+    try:
+        cfg = TrainConfig(
+            data=_data(data), out=out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
+            resume=resume, max_minutes=max_minutes, limit_frames=limit_frames,
+            model=ModelConfig(use_se=not no_se, loss=loss, lam=lam, image_features=image_features),
+            command=shlex.join(["occmodel", *sys.argv[1:]]),
+        )
+        summary = run_train(cfg, console)
+    except _errors() as e:
+        _fail(e)
+    console.print(f"wrote {out} ({summary['epochs_done']} epochs, {summary['duration_s'] / 60:.1f} min)")
+
+
+@app.command("eval")
+def eval_cmd(
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the bundled checkpoint"),
+    data: Optional[Path] = typer.Option(None, "--data", help="dataset root; default: the embedded synthetic set"),
+    split: str = typer.Option("val", "--split"),
+    region: str = typer.Option("front", "--region", help="front (mask_camera ∩ CAM_FRONT) | all (mask_camera)"),
+    device: str = typer.Option("cpu", "--device"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the figures (and confusion) here"),
+    limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
+) -> None:
+    """Evaluate a checkpoint: per-class IoU + mIoU, completion IoU / precision / recall / F1."""
+    from occmodel.evaluate import evaluate, tables, write_json
+
+    try:
+        res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console)
+    except _errors() as e:
+        _fail(e)
+    for t in tables(res):
+        console.print(t)
+    console.print(f"{res['frames']} frames scored, {res['skipped_no_gt']} skipped without GT; "
+                  f"median latency {res['median_latency_s'] * 1000:.0f} ms/frame")
+    if json_out:
+        write_json(res, json_out)
+        console.print(f"wrote {json_out}")
+
+
+@bench_app.command("engine")
+def bench_engine(
+    device: str = typer.Option("cpu", "--device"),
+    voxels: int = typer.Option(50_000, "--voxels"),
+    channels: int = typer.Option(32, "--channels"),
+) -> None:
+    """Per-layer sparse engine benchmark against dense torch conv3d."""
+    from occmodel.bench.engine import format_table, run_engine_bench
+
+    try:
+        rows = run_engine_bench(device=device, voxels=voxels, channels=channels)
+    except _errors() as e:
+        _fail(e)
+    console.print(format_table(rows), markup=False, highlight=False)
+
+
+@bench_app.command("model")
+def bench_model(
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the bundled checkpoint"),
+    data: Optional[Path] = typer.Option(None, "--data", help="frames to time; default: the embedded synthetic set"),
+    device: Optional[str] = typer.Option(None, "--device", help="default: cpu, and cuda when available"),
+    repeats: int = typer.Option(20, "--repeats", min=1),
+    dense: bool = typer.Option(True, "--dense/--no-dense", help="also time the dense conv3d twin (slow)"),
+) -> None:
+    """Whole-model latency / peak memory at batch 1 and 6, dense baseline, latency vs input size."""
+    from occmodel.bench.model import format_report, run_model_bench
+
+    try:
+        res = run_model_bench(_data(data), checkpoint, devices=[device] if device else None, repeats=repeats,
+                              dense=dense, console=console)
+    except _errors() as e:
+        _fail(e)
+    console.print(format_report(res), markup=False, highlight=False)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

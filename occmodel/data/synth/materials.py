@@ -1,0 +1,96 @@
+"""What things look like: camera albedo per class (with the few variants a class may take),
+LiDAR reflectivity, and texture codes the renderer understands.
+
+The colours are plausible street colours chosen to stay mutually distinct, so a pixel's colour
+tells its class (the camera/LiDAR alignment test relies on it: ``reference_colors``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from occmodel.classes import CLASS_INDEX
+
+# Texture codes (camera only; the LiDAR and the labels ignore them).
+TEX_PLAIN = 0
+TEX_FACADE = 1  # building: window grid, shop windows on the ground floor
+TEX_CABIN = 2  # vehicle cabin: glass sides, painted roof
+TEX_BUS = 3  # bus: window band along the sides
+TEX_FOLIAGE = 4  # crowns and hedges: leafy blotches
+TEX_CONE = 5  # traffic cone: white reflective band
+TEX_STRIPES = 6  # barrier: red/white stripes
+TEX_SIGNAL = 7  # traffic light head: lamps
+TEX_SIGN = 8  # sign plate: white face with a red rim
+TEX_LAMP = 9  # street-lamp head (emissive at night)
+TEX_GLASS = 10  # windscreen-like glass everywhere (truck cab front)
+
+_C = CLASS_INDEX
+
+# Base albedo (sRGB 0..255) per class: what a face of that class looks like in full daylight.
+BASE_RGB: dict[int, tuple[int, int, int]] = {
+    _C["others"]: (112, 52, 150),  # purple recycling bins, crates
+    _C["barrier"]: (240, 130, 45),  # orange plastic barriers
+    _C["bicycle"]: (205, 60, 170),  # magenta frames
+    _C["bus"]: (196, 36, 40),  # red city buses
+    _C["car"]: (38, 82, 170),  # blue-ish cars
+    _C["construction_vehicle"]: (240, 178, 0),  # construction yellow
+    _C["motorcycle"]: (28, 28, 32),  # black
+    _C["pedestrian"]: (222, 150, 118),  # tan coats / skin
+    _C["traffic_cone"]: (255, 78, 18),  # safety orange
+    _C["trailer"]: (118, 34, 66),  # maroon containers
+    _C["truck"]: (24, 132, 140),  # teal box trucks
+    _C["driveable_surface"]: (82, 82, 86),  # asphalt
+    _C["other_flat"]: (164, 102, 84),  # red pavers (islands, parking)
+    _C["sidewalk"]: (168, 164, 154),  # concrete
+    _C["terrain"]: (118, 140, 62),  # grass
+    _C["manmade"]: (222, 202, 166),  # cream facades, concrete
+    _C["vegetation"]: (44, 98, 38),  # foliage
+}
+
+# Extra colours a class legitimately shows (glass, paint, trunks...). Each stays nearest to its own class.
+VARIANT_RGB: dict[int, list[tuple[int, int, int]]] = {
+    _C["driveable_surface"]: [(222, 222, 214)],  # lane paint
+    _C["manmade"]: [(92, 108, 134), (150, 150, 156)],  # window glass, metal poles
+    _C["car"]: [(42, 50, 66)],  # car glass
+    _C["bus"]: [(42, 50, 66)],
+    _C["vegetation"]: [(92, 72, 48)],  # trunks
+    _C["traffic_cone"]: [(240, 240, 240)],
+}
+
+# LiDAR reflectivity 0..1 (intensity scales with it): paint and signs bright, vegetation low.
+REFLECTIVITY = np.array(
+    [0.30, 0.55, 0.35, 0.35, 0.35, 0.40, 0.30, 0.18, 0.60, 0.30, 0.35, 0.07, 0.14, 0.20, 0.10, 0.25, 0.09],
+    dtype=np.float32,
+)
+PAINT_REFLECTIVITY = 0.85
+SIGN_REFLECTIVITY = 1.0
+
+
+def rgb(cls: int) -> np.ndarray:
+    """Base albedo of a class as float32 RGB in 0..1."""
+    return np.asarray(BASE_RGB[cls], dtype=np.float32) / 255.0
+
+
+def variant(cls: int, i: int) -> np.ndarray:
+    return np.asarray(VARIANT_RGB[cls][i], dtype=np.float32) / 255.0
+
+
+def reference_colors() -> tuple[np.ndarray, np.ndarray]:
+    """(M,3) float32 RGB 0..255 reference colours and (M,) class ids: every class's base colour and
+    its variants. A pixel "has the colour of class c" when its nearest reference belongs to c."""
+    cols, ids = [], []
+    for c, base in BASE_RGB.items():
+        cols.append(base)
+        ids.append(c)
+        for v in VARIANT_RGB.get(c, []):
+            cols.append(v)
+            ids.append(c)
+    return np.asarray(cols, dtype=np.float32), np.asarray(ids, dtype=np.int64)
+
+
+def nearest_class(pixels_rgb: np.ndarray) -> np.ndarray:
+    """(N,3) RGB 0..255 -> (N,) class id of the nearest reference colour."""
+    ref, ids = reference_colors()
+    p = np.asarray(pixels_rgb, dtype=np.float32)
+    d = ((p[:, None, :] - ref[None, :, :]) ** 2).sum(-1)
+    return ids[np.argmin(d, axis=1)]

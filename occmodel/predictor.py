@@ -1,0 +1,92 @@
+"""Inference on one Frame: fusion -> completion U-Net -> semantic U-Net -> a labelled 200x200x16 volume,
+plus what each completion decoder level generated and kept (the viewer shows it)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from occmodel import checkpoint as ckpt
+from occmodel import geometry
+from occmodel.classes import FREE
+from occmodel.fusion import FusedInput, fuse
+from occmodel.sparse import SparseTensor
+
+
+@dataclass
+class LevelRecord:
+    """One decoder level, coarse to fine."""
+
+    stride: tuple[int, int, int]
+    coords: np.ndarray  # (M,3) int64 finest-grid index of each generated voxel's lowest corner
+    logits: np.ndarray  # (M,) float32 occupancy logits
+    kept: np.ndarray  # (M,) bool, logit > 0 (what survived pruning)
+
+
+@dataclass
+class Prediction:
+    labels: np.ndarray  # (200,200,16) uint8, 17 where nothing is predicted
+    fused: FusedInput
+    levels: list[LevelRecord]
+    timings: dict[str, float]  # seconds: fusion, completion, semantic, total
+
+
+def to_sparse(fused: list[FusedInput], device: str | torch.device = "cpu") -> SparseTensor:
+    """Batch fused inputs into one SparseTensor (batch index = position in the list)."""
+    coords = [np.concatenate([np.full((len(f), 1), b, np.int64), f.coords], 1) for b, f in enumerate(fused)]
+    c = torch.from_numpy(np.concatenate(coords, 0) if coords else np.zeros((0, 4), np.int64)).to(device)
+    x = torch.from_numpy(np.concatenate([f.feats for f in fused], 0)).to(device)
+    return SparseTensor(c, x, batch_size=len(fused))
+
+
+class Predictor:
+    """``Predictor(checkpoint=None, device="cpu").predict(frame) -> Prediction`` (None = bundled weights)."""
+
+    def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu"):
+        self.device = torch.device(device)
+        self.model, self.meta = ckpt.load(checkpoint, self.device)
+        self.decoder_depth: int = self.model.decoder_depth
+        self.strides = self.model.cfg.strides()[: self.decoder_depth][::-1]  # coarse to fine
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def _empty_levels(self) -> list[LevelRecord]:
+        z = np.zeros
+        return [LevelRecord(s, z((0, 3), np.int64), z(0, np.float32), z(0, bool)) for s in self.strides]
+
+    @torch.inference_mode()
+    def predict(self, frame) -> Prediction:
+        t0 = time.perf_counter()
+        fused = fuse(frame, self.model.image_encoder)
+        t1 = time.perf_counter()
+        labels = np.full(geometry.GRID_SHAPE, FREE, dtype=np.uint8)
+        if len(fused) == 0:
+            return Prediction(labels, fused, self._empty_levels(),
+                              {"fusion": t1 - t0, "completion": 0.0, "semantic": 0.0, "total": t1 - t0})
+        x = to_sparse([fused], self.device)
+        completed, levels = self.model.completion(x)
+        self._sync()
+        t2 = time.perf_counter()
+        if len(completed):
+            cls = self.model.semantic(completed).argmax(1)
+            c = completed.coords[:, 1:].cpu().numpy()
+            labels[c[:, 0], c[:, 1], c[:, 2]] = cls.to(torch.uint8).cpu().numpy()
+        self._sync()
+        t3 = time.perf_counter()
+        records = [
+            LevelRecord(
+                tuple(int(v) for v in lv.stride),
+                lv.tensor.coords[:, 1:].cpu().numpy().astype(np.int64),
+                lv.logits.float().cpu().numpy(),
+                lv.kept.cpu().numpy().astype(bool),
+            )
+            for lv in levels
+        ]
+        timings = {"fusion": t1 - t0, "completion": t2 - t1, "semantic": t3 - t2, "total": t3 - t0}
+        return Prediction(labels, fused, records, timings)
