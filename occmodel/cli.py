@@ -41,6 +41,18 @@ def _data(data: Optional[Path]) -> Path:
     return embedded_dataroot()
 
 
+def _channels(**given: Optional[str]) -> dict:
+    out = {}
+    for key, text in given.items():
+        if text is None:
+            continue
+        try:
+            out[key] = [int(v) for v in text.split(",")]
+        except ValueError:
+            raise ValueError(f"--{key.replace('_', '-')} must be comma-separated integers, got {text!r}") from None
+    return out
+
+
 @app.command()
 def train(
     out: Path = typer.Option(..., "--out", help="checkpoint to write: NAME.safetensors (+ NAME.json, NAME.state.pt)"),
@@ -57,6 +69,8 @@ def train(
     lam: float = typer.Option(0.5, "--lambda", help="weight of the semantic loss"),
     no_se: bool = typer.Option(False, "--no-se", help="ablation: no squeeze-excite blocks"),
     image_features: bool = typer.Option(False, "--image-features", help="append 2D CNN features to the input"),
+    enc_channels: Optional[str] = typer.Option(None, "--enc-channels", help="completion U-Net channels, e.g. 16,32,64,128"),
+    sem_channels: Optional[str] = typer.Option(None, "--sem-channels", help="semantic U-Net channels, e.g. 32,64,96,256"),
 ) -> None:
     """Train the occupancy network (under torchrun: DistributedDataParallel, same command)."""
     from occmodel.network import ModelConfig
@@ -66,7 +80,8 @@ def train(
         cfg = TrainConfig(
             data=_data(data), out=out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
             resume=resume, max_minutes=max_minutes, limit_frames=limit_frames,
-            model=ModelConfig(use_se=not no_se, loss=loss, lam=lam, image_features=image_features),
+            model=ModelConfig(use_se=not no_se, loss=loss, lam=lam, image_features=image_features,
+                              **_channels(enc_channels=enc_channels, sem_channels=sem_channels)),
             command=shlex.join(["occmodel", *sys.argv[1:]]),
         )
         summary = run_train(cfg, console)

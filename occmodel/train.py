@@ -261,7 +261,7 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
         for epoch in range(start_epoch, cfg.epochs):
             model.train()
             order = rng.permutation(len(samples))
-            sums = np.zeros(3)  # loss sum, steps
+            sums = np.zeros(3)  # total loss sum, semantic loss sum, steps
             tp = npred = ngt = 0
             for step in range(steps_per_epoch):
                 batch = [augment(samples[i], rng, cfg) for i in order[step * cfg.batch_size:(step + 1) * cfg.batch_size]]
@@ -274,7 +274,7 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
                 sched.step()
                 a, b, c = batch_iou_counts(out, t)
                 tp, npred, ngt = tp + a, npred + b, ngt + c
-                sums += [float(terms["total"]), float(terms["sem"]), 1]
+                sums += [terms["total"].item(), terms["sem"].item(), 1]
                 iou = tp / max(npred + ngt - tp, 1)
                 prog.update(task, advance=1, info=f"ep {epoch + 1}/{cfg.epochs} loss {sums[0] / sums[2]:.3f} IoU {iou:.3f}")
             stats = _all_reduce(torch.tensor([sums[0], sums[1], sums[2], tp, npred, ngt], dtype=torch.float64), d)

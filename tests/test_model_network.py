@@ -130,7 +130,7 @@ def test_loss_falls_when_overfitting_one_scan(kind):
         opt.zero_grad()
         terms["total"].backward()
         opt.step()
-        losses.append(float(terms["total"]))
+        losses.append(terms["total"].item())
     assert losses[-1] < 0.6 * losses[0]
 
 

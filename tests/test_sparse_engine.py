@@ -114,7 +114,7 @@ def test_empty_tensor_flows_through_every_layer():
     x = SparseTensor(torch.zeros((0, 4), dtype=torch.long), torch.zeros((0, 4)), batch_size=1)
     h = spnn.SubMConv3d(4, 4, 3)(x)
     h = spnn.BatchNorm(4)(h)
-    h = spnn.ReLU()(spnn.SubMConv3d(4, 4, 1)(h))
+    h = spnn.ELU()(spnn.ReLU()(spnn.SubMConv3d(4, 4, 1)(h)))
     d = spnn.Conv3d(4, 8, 2, stride=(2, 2, 1))(h)
     assert len(d) == 0 and d.stride == (2, 2, 1)
     d = spnn.SqueezeExcite(8)(d)
@@ -226,6 +226,10 @@ def test_global_pool_and_squeeze_excite_are_per_sample():
     pooled = spnn.GlobalAvgPool()(x)
     for bi in range(3):
         assert torch.allclose(pooled[bi], x.feats[x.coords[:, 0] == bi].mean(0))
+    # an explicit batch size covers trailing samples without sites: their mean is 0
+    x5 = x.replace(x.feats)
+    x5.batch_size = 5
+    assert torch.equal(spnn.GlobalAvgPool()(x5)[3:], torch.zeros(2, 4, dtype=torch.float64))
     se = spnn.SqueezeExcite(4, reduction=2).double()
     y = se(x)
     scale = se.fc(pooled)

@@ -287,7 +287,7 @@ def target_lookup(x: SparseTensor, target_coords: torch.Tensor) -> torch.Tensor:
         return torch.zeros(len(x), dtype=torch.bool, device=x.coords.device)
     s = torch.tensor(x.stride, device=t.device)
     tc = torch.cat([t[:, :1], (t[:, 1:].long() // s) * s], 1)
-    return CoordIndex(tc, x.stride).query_coords(x.coords) >= 0
+    return CoordIndex(tc, x.stride, check_duplicates=False).query_coords(x.coords) >= 0
 
 
 # --- pooling ------------------------------------------------------------------------------------

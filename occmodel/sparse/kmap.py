@@ -58,7 +58,7 @@ class CoordIndex:
     simply ``key + delta(d)`` (no bounds test, no wrap-around).
     """
 
-    def __init__(self, coords: torch.Tensor, stride, pad=(0, 0, 0)):
+    def __init__(self, coords: torch.Tensor, stride, pad=(0, 0, 0), check_duplicates: bool = True):
         dev = coords.device
         n = coords.shape[0]
         self.n = n
@@ -92,13 +92,33 @@ class CoordIndex:
             self.lut = torch.full((volume,), -1, dtype=torch.long, device=dev)
             self.lut[self.keys] = rows
             # with duplicate keys only one of the rows wins the write, so the others read back a different row
-            self.has_duplicates = bool(n) and bool((self.lut[self.keys] != rows).any())
+            self.has_duplicates = check_duplicates and bool(n) and bool((self.lut[self.keys] != rows).any())
         else:
             self.sorted_keys, self.perm = torch.sort(self.keys)
-            self.has_duplicates = n > 1 and bool((self.sorted_keys[1:] == self.sorted_keys[:-1]).any())
+            self.has_duplicates = (
+                check_duplicates and n > 1 and bool((self.sorted_keys[1:] == self.sorted_keys[:-1]).any())
+            )
 
     def _pack(self, b: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         return (b - self.b0) * self.bmult + ((cells - self.lo) * self.mult).sum(1)
+
+    def unique_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(first row of each distinct key, in key order; each row's rank among the distinct keys).
+
+        Meant for sets WITH repeated keys (e.g. parents of a downsampling); the table path needs no sort."""
+        rows = torch.arange(self.n, device=self.keys.device)
+        if self.lut is not None:
+            occ = torch.zeros(self.volume, dtype=torch.bool, device=self.keys.device)
+            occ[self.keys] = True
+            rank = occ.cumsum(0) - 1
+            inv = rank[self.keys]
+            n_uniq = int(rank[-1]) + 1 if self.volume else 0
+        else:
+            _, inv = torch.unique(self.keys, return_inverse=True)
+            n_uniq = int(inv.max()) + 1 if self.n else 0
+        first = torch.full((n_uniq,), self.n, dtype=torch.long, device=self.keys.device)
+        first.scatter_reduce_(0, inv, rows, reduce="amin")
+        return first, inv
 
     def delta(self, offset) -> int:
         """Key difference of a cell offset (valid for queries that stay inside the padded box)."""
@@ -172,14 +192,18 @@ def build_subm(index: CoordIndex, kernel: tuple[int, int, int]) -> KernelMap:
     k_vol = offs.shape[0]
     center = k_vol // 2
     pairs: list = [None] * k_vol
-    for k in range(center):
-        nb = index.query_keys(index.keys + index.delta(offs[k]))
-        out_idx = (nb >= 0).nonzero().squeeze(1)
-        if out_idx.numel() == 0:
-            continue
-        in_idx = nb[out_idx]
-        pairs[k] = (in_idx, out_idx)
-        pairs[k_vol - 1 - k] = (out_idx, in_idx)
+    if center == 0 or n == 0:
+        return KernelMap("pairs", n, n, k_vol, pairs, identity=center)
+    # all half-offsets in one lookup: (center, N) neighbour rows, -1 where absent
+    deltas = (offs[:center] * index.mult).sum(1)
+    nb = index.query_keys(index.keys[None, :] + deltas[:, None])
+    k_idx, out_idx = (nb >= 0).nonzero(as_tuple=True)  # sorted by offset, then by output row
+    in_idx = nb[k_idx, out_idx]
+    counts = torch.bincount(k_idx, minlength=center).tolist()
+    for k, i, o, c in zip(range(center), in_idx.split(counts), out_idx.split(counts), counts):
+        if c:
+            pairs[k] = (i, o)
+            pairs[k_vol - 1 - k] = (o, i)
     return KernelMap("pairs", n, n, k_vol, pairs, identity=center)
 
 
@@ -196,11 +220,7 @@ def downsample_coords(coords: torch.Tensor, in_stride, conv_stride):
     pc = torch.cat([coords[:, :1], parent], 1)
     if coords.shape[0] == 0:
         return coords.new_zeros((0, 4)), off_idx.new_zeros(0), off_idx
-    index = CoordIndex(pc, (1, 1, 1))
-    # unique keys (sorted) and each input's rank among them
-    uniq, inv = torch.unique(index.keys, return_inverse=True)
-    first = torch.full((uniq.shape[0],), coords.shape[0], dtype=torch.long, device=dev)
-    first.scatter_reduce_(0, inv, torch.arange(coords.shape[0], device=dev), reduce="amin")
+    first, inv = CoordIndex(pc, (1, 1, 1), check_duplicates=False).unique_rows()
     out_coords = pc[first]
     out_coords[:, 1:] *= s_in * st
     return out_coords, inv, off_idx

@@ -117,9 +117,9 @@ class SparseTensor:
             return self._batch_size
         return int(self.coords[:, 0].max()) + 1 if len(self) else 0
 
-    @property
-    def C(self) -> int:
-        return self.feats.shape[1]
+    @batch_size.setter
+    def batch_size(self, value: int | None) -> None:
+        self._batch_size = None if value is None else int(value)
 
     def __repr__(self) -> str:
         return f"SparseTensor(N={len(self)}, C={self.feats.shape[1]}, stride={self.stride}, device={self.device})"
@@ -134,6 +134,14 @@ class SparseTensor:
     def derive(self, coords: torch.Tensor, feats: torch.Tensor, stride) -> "SparseTensor":
         """A tensor with coordinates produced by this package (known to be valid, so not re-checked)."""
         return SparseTensor(coords, feats, stride, self.cache, self._batch_size, _trusted=True)
+
+    def to(self, device) -> "SparseTensor":
+        """The same tensor on ``device`` (a new coordinate object, hence a new cache there)."""
+        device = torch.device(device)
+        if device == self.coords.device and device == self.feats.device:
+            return self
+        return SparseTensor(self.coords.to(device), self.feats.to(device), self.stride, None, self._batch_size,
+                            _trusted=True)
 
     def to_dense(self, spatial_shape) -> torch.Tensor:
         """(B,C,ceil(X/sx),ceil(Y/sy),ceil(Z/sz)) dense grid, zeros at inactive cells; spatial_shape at FINEST

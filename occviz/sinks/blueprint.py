@@ -12,9 +12,10 @@ def _view3d(name: str, contents: list[str]) -> rrb.Spatial3DView:
     return rrb.Spatial3DView(name=name, origin="world/ego", contents=contents)
 
 
-def default_blueprint(with_model: bool, n_levels: int = 0) -> rrb.Blueprint:
+def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None = None) -> rrb.Blueprint:
     """Camera with projected LiDAR on top; below, 3D views (prediction | ground truth | errors with a
-    model, LiDAR | ground truth without), IoU over time, and the decoder levels in a tab."""
+    model, LiDAR | ground truth without), IoU over time, and the decoder levels in a tab.
+    ``timeline``: the one the time panel starts on (e.g. "rank" for a ranked failure recording)."""
     camera = rrb.Spatial2DView(
         name="CAM_FRONT", origin=CAMERA, contents=[f"{CAMERA}/image", f"{CAMERA}/lidar", f"{CAMERA}/overlay/**"]
     )
@@ -24,7 +25,7 @@ def default_blueprint(with_model: bool, n_levels: int = 0) -> rrb.Blueprint:
             _view3d("LiDAR", ["world/ego/lidar", f"{CAMERA}"]),
             _view3d("Ground truth", ["world/ego/occ/gt", f"{CAMERA}"]),
         )
-        return rrb.Blueprint(rrb.Vertical(camera, main, row_shares=[1, 1]), rrb.TimePanel(state="expanded"), collapse_panels=False)
+        return rrb.Blueprint(rrb.Vertical(camera, main, row_shares=[1, 1]), rrb.TimePanel(state="expanded", timeline=timeline), collapse_panels=False)
 
     views3d = rrb.Horizontal(
         _view3d("Prediction", ["world/ego/occ/pred", *sensors[1:]]),
@@ -43,6 +44,6 @@ def default_blueprint(with_model: bool, n_levels: int = 0) -> rrb.Blueprint:
     )
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Vertical(camera, tabs, row_shares=[2, 3]), side, column_shares=[3, 1]),
-        rrb.TimePanel(state="expanded"),
+        rrb.TimePanel(state="expanded", timeline=timeline),
         collapse_panels=False,
     )

@@ -1,0 +1,243 @@
+"""Benchmark of the sparse-convolution engine against dense torch convolutions on the full grid.
+
+Input: a LiDAR-like scene on the 200x200x16 grid (a ground height field, one voxel per column, plus
+scattered "object" voxels), batch 1. Per layer we report medians over ``repeats`` runs after warm-up of
+- ``kmap_ms``: building the kernel map from scratch (coordinate index included);
+- ``fwd_ms``: forward with the kernel map cached (inference, no autograd);
+- ``fwd_bwd_ms``: forward + backward (gradients of features and weights);
+- ``peak_mb``: peak memory of forward + backward beyond what existed before. CUDA: torch.cuda.max_memory_allocated.
+  CPU: the peak of the summed sizes of the live tensors created during the call, tracked per operator with a
+  TorchDispatchMode (operator-internal scratch buffers, e.g. of MKL-DNN convolutions, are not seen);
+- the same layer run dense (torch.nn.functional.conv3d / conv_transpose3d on the full grid), and speed-up ratios.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+import weakref
+
+import torch
+import torch.nn.functional as TF
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from occmodel.sparse import SparseTensor
+from occmodel.sparse import kmap as spk
+from occmodel.sparse import nn as spnn
+from occmodel.sparse.backend import get_backend
+from occmodel.sparse.tensor import INDEX_PAD
+
+GRID = (200, 200, 16)
+
+
+# --- input --------------------------------------------------------------------------------------
+def lidar_like_coords(voxels: int, grid=GRID, stride=(1, 1, 1), seed: int = 0) -> torch.Tensor:
+    """(N,4) unique coords, N == voxels (or the grid size if smaller): 80% on a smooth ground height
+    field (one voxel per column), the rest scattered uniformly. Coordinates in finest units at ``stride``.
+
+    Rows come in lexicographic (x, y, z) order, the order a voxeliser built on ``torch.unique`` returns;
+    a random row order costs the gathers/scatters cache misses (about 1.6x on the subm conv on CPU)."""
+    g = torch.Generator().manual_seed(seed)
+    cx, cy, cz = (n // s for n, s in zip(grid, stride))
+    total = cx * cy * cz
+    voxels = min(voxels, total)
+    n_surface = min(int(0.8 * voxels), cx * cy)
+    cols = torch.randperm(cx * cy, generator=g)[:n_surface]
+    x, y = cols // cy, cols % cy
+    xf, yf = x.double() / cx, y.double() / cy
+    h = (0.25 + 0.12 * torch.sin(6.0 * xf) + 0.1 * torch.cos(5.0 * yf + 1.0) + 0.05 * torch.sin(17.0 * xf * yf)) * cz
+    z = h.round().long().clamp(0, cz - 1)
+    keys = (x * cy + y) * cz + z
+    taken = torch.zeros(total, dtype=torch.bool)
+    taken[keys] = True
+    free = (~taken).nonzero().squeeze(1)
+    extra = free[torch.randperm(free.numel(), generator=g)[: voxels - n_surface]]
+    keys = torch.cat([keys, extra])
+    cells = torch.stack([keys // (cy * cz), (keys // cz) % cy, keys % cz], 1)
+    coords = torch.cat([torch.zeros(keys.numel(), 1, dtype=torch.long), cells * torch.tensor(stride)], 1)
+    return coords[torch.argsort(keys)]
+
+
+# --- measurement --------------------------------------------------------------------------------
+class _LiveBytes(TorchDispatchMode):
+    """Peak of the summed sizes of live tensors created by operators inside the mode."""
+
+    def __init__(self):
+        super().__init__()
+        self.live = 0
+        self.peak = 0
+        self._seen: set[int] = set()
+
+    def _release(self, ptr: int, nbytes: int) -> None:
+        self._seen.discard(ptr)
+        self.live -= nbytes
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in out if isinstance(out, (tuple, list)) else (out,):
+            if isinstance(t, torch.Tensor) and t.device.type == "cpu":
+                st = t.untyped_storage()
+                ptr, nbytes = st.data_ptr(), st.nbytes()
+                if ptr and ptr not in self._seen:  # views and in-place results share an existing storage
+                    self._seen.add(ptr)
+                    self.live += nbytes
+                    self.peak = max(self.peak, self.live)
+                    weakref.finalize(t, self._release, ptr, nbytes)
+        return out
+
+
+def _sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def _median_ms(fn, device, repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def _peak_mb(fn, device) -> float:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+        base = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        fn()
+        torch.cuda.synchronize()
+        return (torch.cuda.max_memory_allocated() - base) / 2**20
+    mode = _LiveBytes()
+    with mode:
+        fn()
+    return mode.peak / 2**20
+
+
+# --- the layers ---------------------------------------------------------------------------------
+def _cases(device, voxels: int, channels: int):
+    """One dict per layer: name, module m, input x, call(m, x), kmap (rebuilds the map from scratch, or None),
+    dense(w, b, grid) (the dense equivalent) and dense_shape (the grid it runs on)."""
+    c = channels
+    fine = lidar_like_coords(voxels).to(device)
+    coarse_in = lidar_like_coords(voxels // 2, stride=(2, 2, 2), seed=1).to(device)  # -> ~8x children
+
+    def sp(coords, stride):
+        feats = torch.randn(coords.shape[0], c, device=device)
+        return SparseTensor(coords, feats, stride)
+
+    be = get_backend()
+    subm3 = spnn.SubMConv3d(c, c, 3).to(device)
+    subm1 = spnn.SubMConv3d(c, c, 1).to(device)
+    down = spnn.Conv3d(c, c, 2, stride=2).to(device)
+    gen = spnn.GenerativeConvTranspose3d(c, c, 2, stride=2).to(device)
+    tr = spnn.ConvTranspose3d(c, c, 2, stride=2).to(device)
+    x1 = sp(fine, (1, 1, 1))
+    xg = sp(coarse_in, (2, 2, 2))
+    # the non-generative transpose goes from the downsampled scene back onto the fine scene
+    with torch.no_grad():
+        xd = down(x1)
+    xd = SparseTensor(xd.coords, torch.randn(len(xd), c, device=device), (2, 2, 2), cache=x1.cache)
+    coarse_shape = tuple(n // 2 for n in GRID)
+
+    def kmap_subm3():
+        be.build_kmap("subm", index=spk.CoordIndex(fine, (1, 1, 1), INDEX_PAD), kernel=(3, 3, 3))
+
+    return [
+        dict(name="subm 3x3x3", m=subm3, x=x1, call=lambda m, x: m(x), kmap=kmap_subm3,
+             dense=lambda w, b, d: TF.conv3d(d, w, b, padding=1), dense_shape=GRID),
+        dict(name="subm 1x1x1", m=subm1, x=x1, call=lambda m, x: m(x), kmap=None,
+             dense=lambda w, b, d: TF.conv3d(d, w, b), dense_shape=GRID),
+        dict(name="conv k2s2", m=down, x=x1, call=lambda m, x: m(x),
+             kmap=lambda: be.build_kmap("down", coords=fine, in_stride=(1, 1, 1), conv_stride=(2, 2, 2)),
+             dense=lambda w, b, d: TF.conv3d(d, w, b, stride=2), dense_shape=GRID),
+        dict(name="generative transpose k2s2", m=gen, x=xg, call=lambda m, x: m(x),
+             kmap=lambda: be.build_kmap("generative", coords=coarse_in, out_stride=(1, 1, 1), conv_stride=(2, 2, 2)),
+             dense=lambda w, b, d: TF.conv_transpose3d(d, w, b, stride=2), dense_shape=coarse_shape),
+        dict(name="transpose k2s2 (onto target)", m=tr, x=xd, call=lambda m, x: m(x, x1),
+             kmap=lambda: be.build_kmap("transpose", index=spk.CoordIndex(xd.coords, (2, 2, 2), INDEX_PAD),
+                                        target=fine, in_stride=(2, 2, 2), out_stride=(1, 1, 1),
+                                        conv_stride=(2, 2, 2)),
+             dense=lambda w, b, d: TF.conv_transpose3d(d, w, b, stride=2), dense_shape=coarse_shape),
+    ]
+
+
+def run_engine_bench(device: str = "cpu", voxels: int = 50_000, channels: int = 32, repeats: int = 20,
+                     dense_repeats: int = 3, progress: bool = True) -> list[dict]:
+    """One row per layer (see the module docstring for the columns)."""
+    if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device='cuda' requested but torch.cuda.is_available() is False; use device='cpu'")
+    torch.manual_seed(0)
+    cases = _cases(device, voxels, channels)
+    rows = []
+    from rich.progress import Progress
+
+    with Progress(disable=not progress, transient=True) as bar:
+        task = bar.add_task("engine bench", total=len(cases))
+        for case in cases:
+            bar.update(task, description=case["name"])
+            rows.append(_bench_case(case, device, repeats, dense_repeats))
+            bar.advance(task)
+    return rows
+
+
+def _bench_case(case, device, repeats, dense_repeats) -> dict:
+    m, x, call = case["m"], case["x"], case["call"]
+    with torch.no_grad():
+        y = call(m, x)  # builds and caches the kernel map
+    grad = torch.randn_like(y.feats)
+
+    def fwd():
+        with torch.no_grad():
+            call(m, x)
+
+    def fwd_bwd():
+        xr = x.replace(x.feats.detach().requires_grad_(True))
+        call(m, xr).feats.backward(grad)
+
+    row = dict(layer=case["name"], n_in=len(x), n_out=len(y), device=str(device))
+    row["kmap_ms"] = _median_ms(case["kmap"], device, repeats) if case["kmap"] else 0.0
+    row["fwd_ms"] = _median_ms(fwd, device, repeats, warmup=2)
+    row["fwd_bwd_ms"] = _median_ms(fwd_bwd, device, repeats, warmup=2)
+    m.zero_grad(set_to_none=True)
+    row["peak_mb"] = _peak_mb(fwd_bwd, device)
+
+    w, b = m.dense_weight()
+    w = w.detach()
+    cin = w.shape[1] if "transpose" not in case["name"] else w.shape[0]
+    dense = torch.randn(1, cin, *case["dense_shape"], device=device)
+
+    def dfwd():
+        with torch.no_grad():
+            case["dense"](w, b, dense)
+
+    wg = w.clone().requires_grad_(True)
+
+    def dfwd_bwd():
+        d = dense.detach().requires_grad_(True)
+        case["dense"](wg, b, d).sum().backward()
+
+    row["dense_fwd_ms"] = _median_ms(dfwd, device, dense_repeats)
+    row["dense_fwd_bwd_ms"] = _median_ms(dfwd_bwd, device, dense_repeats)
+    row["dense_peak_mb"] = _peak_mb(dfwd_bwd, device)
+    row["speedup_fwd"] = row["dense_fwd_ms"] / max(row["fwd_ms"], 1e-9)
+    row["speedup_fwd_bwd"] = row["dense_fwd_bwd_ms"] / max(row["fwd_bwd_ms"], 1e-9)
+    return row
+
+
+def format_table(rows: list[dict]) -> str:
+    """Markdown table of :func:`run_engine_bench` rows."""
+    head = ("| layer | in -> out voxels | kmap build ms | fwd ms | fwd+bwd ms | peak MB (fwd+bwd) | dense fwd ms | "
+            "dense fwd+bwd ms | dense peak MB | speed-up fwd | speed-up fwd+bwd |")
+    lines = [head, "|" + "---|" * 11]
+    for r in rows:
+        lines.append(
+            f"| {r['layer']} | {r['n_in']:,} -> {r['n_out']:,} | {r['kmap_ms']:.1f} | {r['fwd_ms']:.1f} | "
+            f"{r['fwd_bwd_ms']:.1f} | {r['peak_mb']:.0f} | {r['dense_fwd_ms']:.0f} | {r['dense_fwd_bwd_ms']:.0f} | "
+            f"{r['dense_peak_mb']:.0f} | {r['speedup_fwd']:.1f}x | {r['speedup_fwd_bwd']:.1f}x |"
+        )
+    return "\n".join(lines)

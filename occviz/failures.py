@@ -1,0 +1,223 @@
+"""Failure analysis: export scenes to recordings, and rank the frames of a split by how badly the model
+did, then record the worst ones in rank order.
+
+The ranking scores each frame on its own (``occmodel.metrics.frame_metrics`` inside the evaluation
+mask): the dataset figures sum one confusion matrix over frames, but to find *where* the model fails
+a per-frame figure is the point.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.data.errors import DataError
+from occmodel.metrics import evaluation_mask, frame_metrics
+from occviz.layers import describe_frame
+from occviz.outputs import atomic_output
+from occviz.record import RecordStats, record_scene, timed_frames
+
+err = Console(stderr=True)
+
+
+def _progress(label: str, enabled: bool = True) -> Progress:
+    return Progress(TextColumn(f"[bold]{label}"), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), console=err, transient=True, disable=not enabled)
+
+
+# --- ranking -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Criterion:
+    """What a frame is ranked by: ``miou`` or one class's IoU (``class:<name>``); lower = worse."""
+
+    text: str
+    class_id: int | None = None
+
+    @classmethod
+    def parse(cls, by: str) -> "Criterion":
+        if by == "miou":
+            return cls("miou")
+        if by.startswith("class:"):
+            name = by[len("class:"):]
+            if name in CLASS_NAMES[:NUM_SEMANTIC]:
+                return cls(by, CLASS_NAMES.index(name))
+            raise DataError(f"--by {by}: unknown class {name!r}; classes are {', '.join(CLASS_NAMES[:NUM_SEMANTIC])}")
+        raise DataError(f"--by {by}: expected miou or class:<name> (e.g. class:car)")
+
+    @property
+    def label(self) -> str:
+        return "mIoU" if self.class_id is None else f"IoU {CLASS_NAMES[self.class_id]}"
+
+    def score(self, m: dict) -> float:
+        """NaN when the frame cannot be scored (the class is in neither prediction nor GT)."""
+        return float(m["miou"] if self.class_id is None else m["class_iou"][self.class_id])
+
+
+@dataclass(frozen=True)
+class RankedFrame:
+    rank: int  # 1 = worst
+    scene: str
+    index: int  # keyframe index in its scene
+    sample_token: str
+    night: bool
+    score: float
+    miou: float
+    iou: float
+
+
+@dataclass
+class Ranking:
+    criterion: Criterion
+    split: str
+    frames: list[RankedFrame]  # every scored frame, worst first
+    skipped_no_gt: int = 0
+    unscored: int = 0  # frames with GT where the criterion is undefined (class absent)
+    seconds: float = 0.0
+
+    def worst(self, n: int) -> list[RankedFrame]:
+        return self.frames[:n]
+
+
+def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = False, region: str = "front",
+               progress: bool = True) -> Ranking:
+    """Run the model on every keyframe of ``split`` (optionally only night scenes) and rank the frames
+    worst first by ``by``. Ties keep the split's order (scene, then keyframe)."""
+    crit = Criterion.parse(by)
+    scenes = ds.split_scenes(split)
+    if night_only:
+        scenes = [s for s in scenes if ds.scene(s).is_night]
+    if not scenes:
+        raise DataError(f"split {split} of {ds.shown_root} has no {'night ' if night_only else ''}scenes to rank")
+    total = sum(len(ds.sample_tokens(s)) for s in scenes)
+    rows, skipped, unscored = [], 0, 0
+    t0 = time.perf_counter()
+    with _progress(f"rank {split}", progress) as bar:
+        task = bar.add_task("", total=total)
+        for scene in scenes:
+            bar.update(task, description=scene)
+            night = ds.scene(scene).is_night
+            for frame in ds.iter_frames(scene):
+                bar.advance(task)
+                if frame.gt is None:
+                    skipped += 1
+                    continue
+                m = frame_metrics(predictor.predict(frame).labels, frame.gt.semantics, evaluation_mask(frame, region))
+                s = crit.score(m)
+                if not np.isfinite(s):
+                    unscored += 1
+                    continue
+                rows.append((s, len(rows), frame.scene_name, frame.index, frame.sample_token, night, m))
+    rows.sort(key=lambda r: (r[0], r[1]))
+    ranked = [RankedFrame(k, sc, i, tok, night, s, float(m["miou"]), float(m["iou"]))
+              for k, (s, _, sc, i, tok, night, m) in enumerate(rows, 1)]
+    return Ranking(crit, split, ranked, skipped, unscored, time.perf_counter() - t0)
+
+
+def _pct(v: float) -> str:
+    return "—" if not np.isfinite(v) else f"{100 * v:.1f}"
+
+
+def ranking_table(ranking: Ranking, top: int) -> Table:
+    t = Table(title=f"{min(top, len(ranking.frames))} worst of {len(ranking.frames)} {ranking.split} frames by {ranking.criterion.label}")
+    for col in ("rank", "scene", "frame", "sample token", f"{ranking.criterion.label} %", "mIoU %", "IoU %", "night"):
+        t.add_column(col)
+    for r in ranking.worst(top):
+        t.add_row(str(r.rank), r.scene, str(r.index), r.sample_token, _pct(r.score), _pct(r.miou), _pct(r.iou), "yes" if r.night else "")
+    return t
+
+
+def ranking_markdown(ranking: Ranking, top: int) -> str:
+    """The recording's summary document: what was ranked, how, and the ranked frames."""
+    c = ranking.criterion.label
+    lines = [f"# {min(top, len(ranking.frames))} worst {ranking.split} frames by {c}", "",
+             f"{len(ranking.frames)} frames scored; {ranking.skipped_no_gt} without ground truth, "
+             f"{ranking.unscored} where {c} is undefined. Use the `rank` timeline.", "",
+             f"| rank | scene | frame | sample token | {c} % | mIoU % | IoU % |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r.rank} | {r.scene}{' (night)' if r.night else ''} | {r.index} | {r.sample_token} | {_pct(r.score)} | "
+              f"{_pct(r.miou)} | {_pct(r.iou)} |" for r in ranking.worst(top)]
+    return "\n".join(lines)
+
+
+# --- recordings -----------------------------------------------------------------------------------
+def _blueprint(predictor, timeline: str | None = None):
+    from occviz.sinks.blueprint import default_blueprint
+
+    return default_blueprint(with_model=predictor is not None, n_levels=predictor.decoder_depth if predictor else 0, timeline=timeline)
+
+
+def _rerun_sink(name: str, path: Path, predictor, timeline: str | None, wrap):
+    from occviz.sinks.rerun_sink import RerunSink, open_recording
+
+    sink = RerunSink(open_recording(name, save=path, blueprint=_blueprint(predictor, timeline)))
+    return wrap(sink) if wrap else sink
+
+
+def record_ranked(ds, frames: list[RankedFrame], sink, predictor, region: str = "front", on_frame=None) -> RecordStats:
+    """Log ``frames`` in rank order with all layers; each frame also on the ``rank`` timeline."""
+    stats = RecordStats()
+    loaded = (ds.frame(r.sample_token, index=r.index) for r in frames)
+    for r, frame in zip(frames, timed_frames(loaded, stats)):
+        t0 = time.perf_counter()
+        layers, metrics = describe_frame(frame, predictor, region)
+        if metrics is not None:
+            stats.per_frame.append((frame.index, frame.sample_token, metrics))
+        t1 = time.perf_counter()
+        sink.log_frame(layers, rank=r.rank)
+        stats.seconds["infer"] += t1 - t0
+        stats.seconds["log"] += time.perf_counter() - t1
+        stats.frames += 1
+        if on_frame:
+            on_frame(stats.frames, len(frames))
+    return stats
+
+
+def write_ranked(ds, ranking: Ranking, top: int, path: str | Path, predictor, region: str = "front", wrap=None,
+                 progress: bool = True) -> RecordStats:
+    """One .rrd of the ``top`` worst frames of ``ranking`` (rank timeline, summary = the ranking)."""
+    frames = ranking.worst(top)
+    if not frames:
+        raise DataError(f"no {ranking.split} frame could be scored by {ranking.criterion.label}: nothing to record")
+    path = Path(path)
+    with atomic_output(path) as tmp, _progress("record", progress) as bar:
+        sink = _rerun_sink(path.stem, tmp, predictor, "rank", wrap)
+        task = bar.add_task(path.name, total=len(frames))
+        stats = record_ranked(ds, frames, sink, predictor, region, on_frame=lambda i, n: bar.update(task, completed=i))
+        sink.log_summary(ranking_markdown(ranking, top))
+        sink.close()
+    return stats
+
+
+def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, frames: int | None = None, region: str = "front",
+                  wrap=None, progress: bool = True) -> list[tuple[str, Path, RecordStats]]:
+    """One .rrd per scene (``<out_dir>/<scene name>.rrd``, each written atomically), at most ``frames``
+    keyframes each. ``scenes``: names or tokens; empty = every scene."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DataError(f"{out_dir}: is a file; --out takes a folder")
+    records = [ds.scene(s) for s in scenes] if scenes else list(ds.scenes)
+    if not records:
+        raise DataError(f"{ds.shown_root}: no scenes to export")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    counts = {r.token: min(len(ds.sample_tokens(r.token)), frames or 10**9) for r in records}
+    written = []
+    with _progress("export", progress) as bar:
+        task = bar.add_task("", total=sum(counts.values()))
+        done = 0
+        for rec in records:
+            bar.update(task, description=rec.name)
+            path = out_dir / f"{rec.name}.rrd"
+            with atomic_output(path) as tmp:
+                sink = _rerun_sink(rec.name, tmp, predictor, None, wrap)
+                stats = record_scene(ds, rec.token, sink, stop=frames, predictor=predictor, region=region,
+                                     on_frame=lambda i, n, base=done: bar.update(task, completed=base + i))
+                sink.close()
+            done += counts[rec.token]
+            written.append((rec.name, path, stats))
+    return written

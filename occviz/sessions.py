@@ -1,0 +1,247 @@
+"""Inspection sessions: a version-controlled TOML file that says what to look at and how.
+
+    name = "demo"                      # optional (default: the file name)
+    description = "..."                # optional
+    [data]
+    source = "embedded"                # or "folder", with dataroot (and optional version, occ_root)
+    [select]                           # exactly one of scenes / samples / worst
+    scenes = ["scene-0001"]            # names or tokens, or "first" / "all"
+    samples = ["<sample token>", ...]  # these keyframes, in this order (the rank timeline)
+    frames = 10                        # at most this many keyframes per scene (scenes only)
+    worst = { split = "val", top = 8, by = "miou", night_only = true }   # by: miou | class:<name>
+    [model]
+    enabled = true
+    checkpoint = "bundled"             # or a path
+    device = "cpu"
+    region = "front"                   # evaluation region: front | all
+    [view]
+    backend = "viser"                  # or "rerun"
+    layers = ["camera", "pred", "errors"]   # layer names, or the groups "errors", "levels", "all"
+    mask_mode = "all"                  # all | camera-visible | LiDAR-visible (pred, GT, errors)
+    host = "127.0.0.1"
+    port = 8080
+    [output]
+    dir = "recordings/demo"            # Rerun recordings go here
+
+Relative paths are relative to the working directory (sessions are run from the repository root).
+With ``backend = "rerun"`` the recordings always carry the camera and LiDAR; ``layers`` picks the voxel
+layers. The file is read as data (tomllib) and validated into a ``Session``; any unknown key or bad
+value raises ``SessionError`` naming the key and the file.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.data.errors import DataError
+from occviz.sinks.filtered import MASK_MODES
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - 3.10
+    import tomli as tomllib
+
+BACKENDS = ("rerun", "viser")
+REGIONS = ("front", "all")
+SPLITS = ("train", "val")
+LAYER_GROUPS = ("all", "errors", "levels")
+LAYER_NAMES = ("camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred",
+               "errors/tp", "errors/fp", "errors/fn", "errors/wrong_class")
+_LEVEL = re.compile(r"^levels/\d+/(generated|kept|pruned)$")
+
+
+class SessionError(DataError):
+    """A session file is missing, not TOML, or has an unknown key or a bad value."""
+
+
+@dataclass(frozen=True)
+class Worst:
+    split: str = "val"
+    top: int = 8
+    by: str = "miou"
+    night_only: bool = False
+
+
+@dataclass(frozen=True)
+class Session:
+    path: str  # as the caller gave it (messages name it so)
+    name: str
+    description: str = ""
+    dataroot: Path | None = None  # None = the embedded dataset
+    version: str | None = None
+    occ_root: Path | None = None
+    scenes: tuple[str, ...] | str | None = None  # names/tokens, or "first" / "all"
+    samples: tuple[str, ...] | None = None
+    worst: Worst | None = None
+    frames: int | None = None
+    model: bool = True
+    checkpoint: Path | None = None  # None = the bundled checkpoint
+    device: str = "cpu"
+    region: str = "front"
+    backend: str = "viser"
+    layers: tuple[str, ...] | None = None  # None = the backend's default
+    mask_mode: str = "all"
+    host: str = "127.0.0.1"
+    port: int = 8080
+    out_dir: Path = field(default_factory=lambda: Path("recordings"))
+
+    def with_overrides(self, **kw: Any) -> "Session":
+        """A copy with the non-None keyword values replaced (command-line overrides), re-validated."""
+        kw = {k: v for k, v in kw.items() if v is not None}
+        top = kw.pop("top", None)
+        s = replace(self, **kw)
+        if top is not None:
+            if s.worst is None:
+                raise SessionError(f"{self.path}: --top applies to [select] worst, which this session does not use")
+            s = replace(s, worst=replace(s.worst, top=top))
+        _check(s)
+        return s
+
+
+# --- reading and validating ------------------------------------------------------------------------
+SCHEMA: dict[str, dict[str, type | tuple]] = {
+    "": {"name": str, "description": str},
+    "data": {"source": str, "dataroot": str, "version": str, "occ_root": str},
+    "select": {"scenes": (list, str), "samples": list, "frames": int, "worst": dict},
+    "select.worst": {"split": str, "top": int, "by": str, "night_only": bool},
+    "model": {"enabled": bool, "checkpoint": str, "device": str, "region": str},
+    "view": {"backend": str, "layers": list, "mask_mode": str, "host": str, "port": int},
+    "output": {"dir": str},
+}
+_TYPE_NAMES = {str: "a string", int: "an integer", bool: "true or false", list: "a list", dict: "a table"}
+
+
+def _check_keys(path: str, section: str, table: dict) -> None:
+    known = SCHEMA[section]
+    for key, value in table.items():
+        full = f"{section}.{key}" if section else key
+        if key not in known:
+            if not section and key in SCHEMA:
+                continue  # a section table
+            where = f"[{section}]" if section else "the top level"
+            raise SessionError(f"{path}: unknown key {full!r} in {where} (known: {', '.join(sorted(known))})")
+        types = known[key] if isinstance(known[key], tuple) else (known[key],)
+        ok = any(isinstance(value, t) and not (t is int and isinstance(value, bool)) for t in types)
+        if not ok:
+            want = " or ".join(_TYPE_NAMES[t] for t in types)
+            raise SessionError(f"{path}: {full} = {value!r} must be {want}")
+
+
+def _one_of(path: str, key: str, value, allowed) -> None:
+    if value not in allowed:
+        raise SessionError(f"{path}: {key} = {value!r} is not one of {', '.join(map(str, allowed))}")
+
+
+def _strings(path: str, key: str, values: list) -> tuple[str, ...]:
+    if not values or not all(isinstance(v, str) and v for v in values):
+        raise SessionError(f"{path}: {key} must be a non-empty list of non-empty strings")
+    return tuple(values)
+
+
+def parse_session(text: str, path: str = "<session>") -> Session:
+    """TOML text -> validated Session; ``path`` is how messages name the file."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SessionError(f"{path}: not valid TOML ({e})") from None
+    _check_keys(path, "", doc)
+    for section in ("data", "select", "model", "view", "output"):
+        if section in doc and not isinstance(doc[section], dict):
+            raise SessionError(f"{path}: {section} must be a table ([{section}])")
+        _check_keys(path, section, doc.get(section, {}))
+    data, select, model, view, output = (doc.get(k, {}) for k in ("data", "select", "model", "view", "output"))
+
+    kw: dict[str, Any] = {"path": path, "name": doc.get("name", Path(path).stem), "description": doc.get("description", "")}
+    source = data.get("source", "embedded")
+    _one_of(path, "data.source", source, ("embedded", "folder"))
+    if source == "folder":
+        if "dataroot" not in data:
+            raise SessionError(f"{path}: data.source = 'folder' needs data.dataroot (the nuScenes root)")
+        kw["dataroot"] = Path(data["dataroot"])
+    elif "dataroot" in data or "occ_root" in data:
+        raise SessionError(f"{path}: data.dataroot / data.occ_root need data.source = 'folder'")
+    kw["version"] = data.get("version")
+    kw["occ_root"] = Path(data["occ_root"]) if "occ_root" in data else None
+
+    chosen = [k for k in ("scenes", "samples", "worst") if k in select]
+    if len(chosen) != 1:
+        raise SessionError(f"{path}: [select] needs exactly one of scenes, samples, worst (found {', '.join(chosen) or 'none'})")
+    if "scenes" in select:
+        sc = select["scenes"]
+        if isinstance(sc, str):
+            _one_of(path, "select.scenes", sc, ("first", "all"))
+            kw["scenes"] = sc
+        else:
+            kw["scenes"] = _strings(path, "select.scenes", sc)
+    if "samples" in select:
+        kw["samples"] = _strings(path, "select.samples", select["samples"])
+    if "worst" in select:
+        _check_keys(path, "select.worst", select["worst"])
+        kw["worst"] = Worst(**select["worst"])
+    if "frames" in select:
+        kw["frames"] = select["frames"]
+
+    kw["model"] = model.get("enabled", True)
+    ck = model.get("checkpoint", "bundled")
+    kw["checkpoint"] = None if ck == "bundled" else Path(ck)
+    kw["device"] = model.get("device", "cpu")
+    kw["region"] = model.get("region", "front")
+
+    kw["backend"] = view.get("backend", "viser")
+    kw["layers"] = _strings(path, "view.layers", view["layers"]) if "layers" in view else None
+    for k in ("mask_mode", "host", "port"):
+        if k in view:
+            kw[k] = view[k]
+    if "dir" in output:
+        kw["out_dir"] = Path(output["dir"])
+    s = Session(**kw)
+    _check(s)
+    return s
+
+
+def _check(s: Session) -> None:
+    """Value rules that hold after reading and after command-line overrides."""
+    p = s.path
+    _one_of(p, "view.backend", s.backend, BACKENDS)
+    _one_of(p, "view.mask_mode", s.mask_mode, MASK_MODES)
+    _one_of(p, "model.region", s.region, REGIONS)
+    if not 0 <= s.port <= 65535:
+        raise SessionError(f"{p}: view.port = {s.port} must be 0..65535")
+    if s.frames is not None and s.frames < 1:
+        raise SessionError(f"{p}: select.frames = {s.frames} must be at least 1")
+    for layer in s.layers or ():
+        if layer not in LAYER_NAMES and layer not in LAYER_GROUPS and not _LEVEL.match(layer):
+            raise SessionError(f"{p}: view.layers has unknown layer {layer!r} (layers: {', '.join(LAYER_NAMES)}, "
+                               f"levels/<k>/generated|kept|pruned, or the groups {', '.join(LAYER_GROUPS)})")
+    if s.worst is not None:
+        w = s.worst
+        _one_of(p, "select.worst.split", w.split, SPLITS)
+        if w.top < 1:
+            raise SessionError(f"{p}: select.worst.top = {w.top} must be at least 1")
+        if not (w.by == "miou" or (w.by.startswith("class:") and w.by[6:] in CLASS_NAMES[:NUM_SEMANTIC])):
+            raise SessionError(f"{p}: select.worst.by = {w.by!r} must be miou or class:<name> (e.g. class:car)")
+        if not s.model:
+            raise SessionError(f"{p}: select.worst ranks frames by the model's IoU; it needs model.enabled = true")
+        if s.frames is not None:
+            raise SessionError(f"{p}: select.frames applies to scenes, not to worst (use worst.top)")
+    if s.backend == "viser":
+        one = (isinstance(s.scenes, tuple) and len(s.scenes) == 1) or s.scenes == "first" or (s.samples is not None and len(s.samples) == 1)
+        if not one:
+            raise SessionError(f"{p}: the viser backend shows one scene: select one scene (or 'first') or one sample, "
+                               "or use view.backend = 'rerun' to record several")
+
+
+def load_session(path: str | Path) -> Session:
+    p = Path(path)
+    if not p.is_file():
+        raise SessionError(f"{path}: session file not found")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise SessionError(f"{path}: cannot be read ({e})") from None
+    return parse_session(text, str(path))

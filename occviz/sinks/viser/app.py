@@ -1,0 +1,383 @@
+"""The Viser inspection app: one scene, frame by frame, every layer, in a browser.
+
+Threads: Viser calls GUI callbacks on its own threads; each callback only records that the view is
+out of date (``_schedule``). One render thread brings the scene up to date with the newest GUI state,
+so 200 slider moves cost one redraw per moment the renderer is free, not 200 queued redraws; a
+playback thread advances the frame slider while playing. ``show_frame``/``refresh`` render
+synchronously for tests and benchmarks.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+import traceback
+from typing import Iterable
+
+import numpy as np
+import viser
+
+from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.data.errors import DataError
+from occmodel.metrics import metrics_from_confusion
+from occviz.sinks.filtered import layer_predicate
+from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
+from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels
+
+ERROR_SETS = ("tp", "fp", "fn", "wrong_class")
+LEVEL_SETS = ("generated", "kept", "pruned")
+CAMERA_IMAGES = ("camera", "overlay/pred", "overlay/errors")
+
+
+def layer_names(decoder_depth: int | None) -> list[str]:
+    """Every layer the app can show, in panel order; ``decoder_depth`` None = no model."""
+    names = ["camera", "lidar", "gt", "mask_camera", "mask_lidar"]
+    if decoder_depth is not None:
+        names += ["input", "pred", *(f"errors/{e}" for e in ERROR_SETS)]
+        names += [f"levels/{k}/{s}" for k in range(decoder_depth) for s in LEVEL_SETS]
+    return names
+
+
+def layer_label(layer: str) -> str:
+    """The checkbox label of a layer (unique, so a client can find each checkbox by its label)."""
+    fixed = {
+        "camera": "camera (CAM_FRONT)", "lidar": "LiDAR points", "gt": "ground truth", "mask_camera": "GT camera-visible",
+        "mask_lidar": "GT LiDAR-visible", "input": "model input", "pred": "prediction", "errors/tp": "true positive",
+        "errors/fp": "false positive", "errors/fn": "false negative", "errors/wrong_class": "wrong class",
+    }
+    if layer in fixed:
+        return fixed[layer]
+    _, k, s = layer.split("/")
+    return f"level {k} {s}"
+
+
+def _pct(v: float) -> str:
+    return "—" if v is None or not np.isfinite(v) else f"{100 * v:.1f}"
+
+
+class ViserApp:
+    """``ViserApp(ds, scene, predictor).serve()`` -> URL; ``show_frame(i)``; ``stop()``.
+
+    ``ds``: an ``occmodel.data.nuscenes.NuScenes``; ``scene``: token or name; frames ``start``..``stop``
+    (exclusive) of the scene; ``predictor``: an ``occmodel.predictor.Predictor`` or None (data only).
+    """
+
+    def __init__(self, ds, scene: str, predictor=None, *, start: int = 0, stop: int | None = None, region: str = "front",
+                 host: str = "127.0.0.1", port: int = 8080, show: Iterable[str] | None = None, mask_mode: str = "all"):
+        self.ds = ds
+        self.scene = ds.scene(scene)
+        self.tokens = ds.sample_tokens(self.scene.token)
+        stop = len(self.tokens) if stop is None else min(stop, len(self.tokens))
+        if not 0 <= start < stop:
+            raise DataError(f"{self.scene.name} has {len(self.tokens)} keyframes; no frames in {start}..{stop - 1}")
+        self.indices = list(range(start, stop))
+        self.predictor = predictor
+        self.region = region
+        self.host, self.port = host, port
+        self.layers = layer_names(predictor.decoder_depth if predictor is not None else None)
+        if mask_mode not in MASK_MODES:
+            raise ValueError(f"unknown mask mode {mask_mode!r}; expected one of: {', '.join(MASK_MODES)}")
+        # Layers ticked when the page opens (names or the groups "errors", "levels"; None = a default set).
+        default = {"camera", "pred"} if predictor is not None else {"camera", "gt", "lidar"}
+        keep = layer_predicate(show) if show is not None else default.__contains__
+        self.initially_shown = {layer for layer in self.layers if keep is None or keep(layer)}
+        self.initial_mask_mode = mask_mode
+        self.server: viser.ViserServer | None = None
+        self.errors: list[str] = []  # exceptions raised while rendering (the GUI threads must not die)
+        self.last_draw_s = float("nan")  # time of the last redraw, scene messages queued (inference excluded)
+        self._cache: dict[int, ViewFrame] = {}
+        self._cache_lock = threading.RLock()
+        self._render_lock = threading.RLock()
+        self._cond = threading.Condition()
+        self._dirty = False
+        self._busy = False
+        self._stopping = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._panel_key = None
+
+    # --- frames: inference once per frame, cached while the page is open ---------------------
+    def frame(self, i: int) -> ViewFrame:
+        with self._cache_lock:
+            vf = self._cache.get(i)
+            if vf is None:
+                t0 = time.perf_counter()
+                frame = self.ds.frame(self.tokens[i], index=i)
+                vf = build_view_frame(frame, self.predictor, self.region, load_s=time.perf_counter() - t0)
+                self._cache[i] = vf
+            return vf
+
+    def cached(self) -> list[int]:
+        with self._cache_lock:
+            return sorted(self._cache)
+
+    # --- lifecycle ------------------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.server.get_port() if self.server else self.port}"
+
+    def serve(self) -> str:
+        """Start the server (binding ``host``:``port``; port 0 = any free one), build the page, draw the
+        first frame; returns the URL. Returns at once: the server runs on background threads."""
+        self.server = viser.ViserServer(host=self.host, port=self.port, label=f"occviz · {self.scene.name}", verbose=False)
+        self.server.scene.set_up_direction("+z")
+        cam = self.server.initial_camera
+        cam.position, cam.look_at, cam.up = (-18.0, 0.0, 14.0), (12.0, 0.0, 0.0), (0.0, 0.0, 1.0)
+        self.server.scene.world_axes.visible = False
+        self.nodes = LayerNodes(self.server.scene)
+        self._build_gui()
+        self.refresh()
+        for target, name in ((self._render_loop, "occviz-render"), (self._play_loop, "occviz-play")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self.url
+
+    def stop(self) -> None:
+        self._stopping.set()
+        with self._cond:
+            self._cond.notify_all()
+        for t in self._threads:
+            t.join(timeout=10)
+        self._threads.clear()
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    # --- GUI: each control next to the state it changes -----------------------------------------
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        lo, hi = self.indices[0], self.indices[-1]
+        with gui.add_folder("Frame"):
+            # A one-frame range still needs min < max for the slider; the extra value is clamped.
+            self.frame_slider = gui.add_slider("frame", min=lo, max=max(hi, lo + 1), step=1, initial_value=lo,
+                                               disabled=hi == lo)
+            self.frame_slider.on_update(lambda _: self._schedule())
+            self.play_button = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
+            self.speed = gui.add_slider("speed (frames/s)", min=0.5, max=10.0, step=0.5, initial_value=2.0)
+            self.playing = False
+
+            @self.play_button.on_click
+            def _(_) -> None:
+                self.playing = not self.playing
+                self.play_button.label = "Pause" if self.playing else "Play"
+                self.play_button.icon = viser.Icon.PLAYER_PAUSE if self.playing else viser.Icon.PLAYER_PLAY
+
+            self.info = gui.add_markdown("")
+
+        self.toggles: dict[str, viser.GuiCheckboxHandle] = {}
+        def checkbox(layer: str) -> None:
+            box = gui.add_checkbox(layer_label(layer), initial_value=layer in self.initially_shown)
+            box.on_update(lambda _: self._schedule())
+            self.toggles[layer] = box
+
+        with gui.add_folder("Layers"):
+            for layer in ("camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred"):
+                if layer in self.layers:
+                    checkbox(layer)
+            self.camera_image = gui.add_dropdown("camera image", [c for c in CAMERA_IMAGES if c == "camera" or self.predictor is not None])
+            self.camera_image.on_update(lambda _: self._schedule())
+            if self.predictor is not None:
+                with gui.add_folder("Errors"):
+                    for e in ERROR_SETS:
+                        checkbox(f"errors/{e}")
+                with gui.add_folder("Decoder levels", expand_by_default=False):
+                    for layer in self.layers:
+                        if layer.startswith("levels/"):
+                            checkbox(layer)
+
+        with gui.add_folder("Filters"):
+            self.class_filter = gui.add_dropdown("classes", CLASS_CHOICES, initial_value=ALL_CLASSES,
+                                                 hint="labelled layers: GT, masks, prediction, errors (GT or predicted class)")
+            self.class_filter.on_update(lambda _: self._schedule())
+            self.mask_mode = gui.add_dropdown("mask mode", MASK_MODES, initial_value=self.initial_mask_mode,
+                                              hint="keep prediction, GT and errors inside the camera- or LiDAR-visible mask")
+            self.mask_mode.on_update(lambda _: self._schedule())
+
+        if self.predictor is not None:
+            with gui.add_folder("IoU"):
+                self.iou_plot = gui.add_uplot(
+                    (np.zeros(1), np.zeros(1), np.zeros(1)),
+                    series=({"label": "frame"}, {"label": "mIoU %", "stroke": "#e8590c", "width": 2},
+                            {"label": "IoU %", "stroke": "#1c7ed6", "width": 2}),
+                    title="per frame (scored so far)", scales={"x": {"time": False}, "y": {"range": (0, 100)}},
+                    aspect=1.6, visible=False,
+                )
+                self.score_button = gui.add_button("score every frame", hint="run the model on every frame of the range now")
+                self.score_progress = gui.add_progress_bar(0.0, visible=False)
+
+                @self.score_button.on_click
+                def _(_) -> None:
+                    self.score_button.disabled = True
+                    t = threading.Thread(target=self._score_all, name="occviz-score", daemon=True)
+                    t.start()
+
+                self.iou_table = gui.add_markdown("")
+            with gui.add_folder("Bird's-eye view", expand_by_default=False):
+                blank = np.zeros((8, 8, 3), np.uint8)
+                self.bev = {"bev/pred": gui.add_image(blank, label="prediction"), "bev/gt": gui.add_image(blank, label="ground truth")}
+
+    # --- rendering --------------------------------------------------------------------------------
+    def _schedule(self) -> None:
+        with self._cond:
+            self._dirty = True
+            self._cond.notify_all()
+
+    def current_index(self) -> int:
+        return int(min(max(int(round(self.frame_slider.value)), self.indices[0]), self.indices[-1]))
+
+    def show_frame(self, i: int) -> float:
+        """Show keyframe ``i`` now (as if the slider moved there); returns the seconds it took."""
+        if i not in self.indices:
+            raise IndexError(f"frame {i} is outside the app's range {self.indices[0]}..{self.indices[-1]}")
+        self.frame_slider.value = i
+        return self.refresh()
+
+    def refresh(self) -> float:
+        """Bring the scene up to date with the GUI state now; returns the seconds it took."""
+        t0 = time.perf_counter()
+        with self._render_lock:
+            self._render()
+        return time.perf_counter() - t0
+
+    def wait_idle(self, timeout_s: float = 60.0) -> bool:
+        """Wait until every scheduled redraw has been done."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._dirty or self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        with self._render_lock:  # a synchronous refresh() may still be drawing
+            return True
+
+    def _render_loop(self) -> None:
+        while not self._stopping.is_set():
+            with self._cond:
+                while not self._dirty and not self._stopping.is_set():
+                    self._cond.wait()
+                if self._stopping.is_set():
+                    return
+                self._dirty = False
+                self._busy = True
+            try:
+                with self._render_lock:
+                    self._render()
+            except Exception:  # keep serving; the page shows what is wrong
+                msg = traceback.format_exc(limit=4)
+                self.errors.append(msg)
+                print(f"occviz viser: redraw failed:\n{msg}", file=sys.stderr)
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def _render(self) -> None:
+        i = self.current_index()
+        vf = self.frame(i)  # may run the model (seconds)
+        if self._dirty and self.current_index() != i:
+            return  # the slider moved on while inferring: draw the newest frame instead
+        t0 = time.perf_counter()
+        mode, cls, image = self.mask_mode.value, self.class_filter.value, self.camera_image.value
+        with self.server.atomic():  # clients apply the whole frame change at once
+            for layer in self.layers:
+                self._sync_layer(layer, i, vf, mode, cls, image)
+        self.last_draw_s = time.perf_counter() - t0
+        self._update_panels(i, vf)
+
+    def _sync_layer(self, layer: str, i: int, vf: ViewFrame, mode: str, cls: str, image: str) -> None:
+        L = vf.layers
+        if layer == "camera":
+            img = L.images.get(image, L.image) if image != "camera" else L.image
+            key, draw = (i, image), lambda scene, name: add_camera(scene, name, L, img)
+        elif layer == "lidar":
+            key, draw = (i,), lambda scene, name: add_lidar(scene, name, L)
+        elif layer not in L.voxels:
+            self.nodes.drop(layer)  # e.g. errors of a frame without ground truth
+            return
+        else:
+            labelled = layer in vf.classes
+            key = (i, mode if is_masked(layer) else None, cls if labelled else None)
+
+            def draw(scene, name, layer=layer):
+                v = select(vf, layer, mode, cls)
+                return add_voxels(scene, name, v) if len(v) else None
+
+        if self.toggles[layer].value:
+            self.nodes.show(layer, key, draw)
+        else:
+            self.nodes.hide(layer, i)
+
+    # --- panels -------------------------------------------------------------------------------------
+    def _update_panels(self, i: int, vf: ViewFrame) -> None:
+        key = (i, len(self.cached()))
+        if key == self._panel_key:
+            return
+        self._panel_key = key
+        L = vf.layers
+        lines = [f"**{L.scene_name}** · keyframe {i} of {self.indices[0]}..{self.indices[-1]}{' · night' if L.night else ''}",
+                 f"`{L.sample_token}`", ""]
+        counts = ", ".join(f"{k} {len(v)}" for k, v in L.voxels.items() if k in ("gt", "pred"))
+        lines.append(f"voxels: {counts or 'none'}; load {vf.seconds['load']:.2f} s, describe {vf.seconds['describe']:.2f} s")
+        if not vf.has_masks:
+            lines.append("no Occ3D ground truth for this frame: mask modes do not filter it")
+        self.info.content = "\n\n".join(lines)
+        if self.predictor is None:
+            return
+        self._update_iou(vf)
+        for name, handle in self.bev.items():
+            if name in L.images:
+                handle.image = L.images[name]
+
+    def _scored(self) -> list[tuple[int, dict]]:
+        with self._cache_lock:
+            return [(i, vf.metrics) for i, vf in sorted(self._cache.items()) if vf.metrics is not None]
+
+    def _update_iou(self, vf: ViewFrame) -> None:
+        scored = self._scored()
+        if scored:
+            x = np.array([i for i, _ in scored], np.float64)
+            y = [np.array([100 * np.nan_to_num(m[k], nan=0.0) for _, m in scored]) for k in ("miou", "iou")]
+            self.iou_plot.data = (x, *y)
+            self.iou_plot.visible = True
+        m = vf.metrics
+        if m is None:
+            self.iou_table.content = "No ground truth for this frame: nothing to score."
+            return
+        scene = metrics_from_confusion(sum(s["confusion"] for _, s in scored))
+        lines = [
+            f"| | frame | {len(scored)} scored frames |", "|---|---|---|",
+            *(f"| {k} | {_pct(m[k])} | {_pct(scene[k])} |" for k in ("miou", "iou", "precision", "recall")),
+            "", "| class | frame IoU % | scored frames IoU % |", "|---|---|---|",
+            *(f"| {CLASS_NAMES[c]} | {_pct(m['class_iou'][c])} | {_pct(scene['class_iou'][c])} |" for c in range(NUM_SEMANTIC)),
+        ]
+        self.iou_table.content = "\n".join(lines)
+
+    def _score_all(self) -> None:
+        try:
+            self.score_progress.visible = True
+            for n, i in enumerate(self.indices, 1):
+                if self._stopping.is_set():
+                    return
+                self.frame(i)
+                self.score_progress.value = 100.0 * n / len(self.indices)
+                self._panel_key = None
+                self._schedule()  # the plot and the scene columns now include frame i
+        except Exception:
+            self.errors.append(traceback.format_exc(limit=4))
+        finally:
+            if self.server is not None:
+                self.score_button.disabled = False
+
+    # --- playback -------------------------------------------------------------------------------------
+    def _play_loop(self) -> None:
+        while not self._stopping.wait(1.0 / max(float(self.speed.value), 0.1)):
+            if not self.playing:
+                continue
+            with self._cond:
+                busy = self._dirty or self._busy
+            if busy:
+                continue  # wait for the frame on screen before moving on (inference may be slower than playback)
+            i = self.current_index()
+            self.frame_slider.value = self.indices[0] if i >= self.indices[-1] else i + 1

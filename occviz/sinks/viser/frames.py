@@ -1,0 +1,96 @@
+"""What the Viser app keeps per keyframe, and the filters it applies before drawing.
+
+A ``ViewFrame`` is the frame's ``FrameLayers`` (built once by ``describe_frame``, so inference runs
+once per frame) plus what the filters need per voxel: whether each voxel of pred / GT / errors lies in
+the camera- and LiDAR-visible masks, and its class(es). Filtering is then an index into arrays the
+frame already has, cheap enough to run on every GUI change.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from occmodel import geometry
+from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
+from occviz.layers import FrameLayers, Voxels, describe_frame
+from occviz.sinks.filtered import MASK_MODES, is_masked
+
+ALL_CLASSES = "all classes"
+CLASS_CHOICES = (ALL_CLASSES, *CLASS_NAMES[:NUM_SEMANTIC])
+IMAGE_WIDTH = 640  # the frustum image: the 1600 px original would cost ~4 MB per frame switch
+
+
+@dataclass
+class ViewFrame:
+    layers: FrameLayers
+    metrics: dict | None  # occmodel.metrics.frame_metrics of the frame (None: no model or no GT)
+    has_masks: bool  # the frame has Occ3D visibility masks (mask modes apply)
+    visible_in: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # layer -> mode -> (N,) bool
+    classes: dict[str, np.ndarray] = field(default_factory=dict)  # layer -> (N,k) uint8 class ids (FREE = none)
+    seconds: dict[str, float] = field(default_factory=dict)  # load / describe (inference included)
+
+
+def shrink(image: np.ndarray, width: int = IMAGE_WIDTH) -> np.ndarray:
+    h, w = image.shape[:2]
+    if w <= width:
+        return image
+    return cv2.resize(image, (width, round(h * width / w)), interpolation=cv2.INTER_AREA)
+
+
+def _lookup(volume: np.ndarray, ijk: np.ndarray) -> np.ndarray:
+    return volume[ijk[:, 0], ijk[:, 1], ijk[:, 2]] if len(ijk) else np.zeros(0, volume.dtype)
+
+
+def build_view_frame(frame, predictor=None, region: str = "front", load_s: float = 0.0) -> ViewFrame:
+    """Describe ``frame`` (running the model once when given) and precompute the filter columns."""
+    t0 = time.perf_counter()
+    layers, metrics = describe_frame(frame, predictor, region)
+    describe_s = time.perf_counter() - t0
+    # Keep only what is drawn: smaller images (the cache holds every visited frame while the page is open).
+    layers.image = shrink(layers.image)
+    layers.images = {k: (shrink(v) if k.startswith("overlay/") else v) for k, v in layers.images.items()}
+    vf = ViewFrame(layers, metrics, frame.gt is not None, seconds={"load": load_s, "describe": describe_s})
+    gt = frame.gt
+    pred_dense = None
+    if "pred" in layers.voxels:
+        p = layers.voxels["pred"]
+        pred_dense = np.full(geometry.GRID_SHAPE, FREE, np.uint8)
+        if len(p):
+            pred_dense[p.indices[:, 0], p.indices[:, 1], p.indices[:, 2]] = p.labels
+    for name, v in layers.voxels.items():
+        if v.labels is not None:
+            vf.classes[name] = np.asarray(v.labels, np.uint8).reshape(-1, 1)
+        elif name.startswith("errors/") and gt is not None and pred_dense is not None:
+            # An error voxel "involves" a class when GT or the prediction says it: filtering on "car"
+            # shows the cars that were missed, the voxels wrongly called car, and class swaps with car.
+            vf.classes[name] = np.stack([_lookup(gt.semantics, v.indices), _lookup(pred_dense, v.indices)], 1).astype(np.uint8)
+        if is_masked(name) and gt is not None:
+            vf.visible_in[name] = {
+                "camera-visible": _lookup(np.asarray(gt.mask_camera, bool), v.indices),
+                "LiDAR-visible": _lookup(np.asarray(gt.mask_lidar, bool), v.indices),
+            }
+    return vf
+
+
+def select(vf: ViewFrame, name: str, mask_mode: str = "all", class_name: str = ALL_CLASSES) -> Voxels:
+    """The voxels of layer ``name`` that pass the mask mode and the class filter.
+
+    The mask mode applies to pred / GT / errors (frames without GT masks are not filtered); the class
+    filter to every layer that has classes (unlabelled layers -- input, decoder levels -- pass as is)."""
+    if mask_mode not in MASK_MODES:
+        raise ValueError(f"unknown mask mode {mask_mode!r}; expected one of: {', '.join(MASK_MODES)}")
+    if class_name not in CLASS_CHOICES:
+        raise ValueError(f"unknown class {class_name!r}; expected one of: {', '.join(CLASS_CHOICES)}")
+    v = vf.layers.voxels[name]
+    keep = np.ones(len(v), bool)
+    if mask_mode != "all" and name in vf.visible_in:
+        keep &= vf.visible_in[name][mask_mode]
+    if class_name != ALL_CLASSES and name in vf.classes:
+        keep &= (vf.classes[name] == CLASS_NAMES.index(class_name)).any(axis=1)
+    if keep.all():
+        return v
+    return Voxels(v.indices[keep], v.size, v.colors[keep], None if v.labels is None else v.labels[keep])

@@ -1,0 +1,133 @@
+"""Drawing one frame's layers into a Viser scene, keeping exactly one node per shown layer.
+
+Every layer has a fixed node name (``/occ/<layer>``, ``/lidar``, ``/cam_front``). Drawing a layer again
+under the same name makes Viser replace the node, so frame changes never accumulate nodes;
+``LayerNodes`` remembers what each node currently shows so that unchanged layers are not re-sent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Hashable
+
+import numpy as np
+
+from occmodel import geometry
+from occviz.layers import FrameLayers, Voxels
+
+# A unit cube (8 corners, 12 outward-facing triangles). Shrunk a little so neighbouring voxels keep
+# a visible seam: a solid wall of same-coloured boxes otherwise reads as one slab.
+_CORNERS = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)], np.float32)
+_FACES = np.array(
+    [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]],
+    np.uint32,
+)
+SEAM = 0.92
+
+
+def node_name(layer: str) -> str:
+    if layer == "lidar":
+        return "/lidar"
+    if layer == "camera":
+        return "/cam_front"
+    return f"/occ/{layer}"
+
+
+def box_mesh(size) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and faces of one box of edge lengths ``size`` (metres), centred on the origin."""
+    return (_CORNERS * np.asarray(size, np.float32) * SEAM).astype(np.float32), _FACES
+
+
+def add_voxels(scene, name: str, v: Voxels):
+    """One batched mesh: an instanced box per voxel."""
+    vertices, faces = box_mesh(v.size)
+    n = len(v)
+    return scene.add_batched_meshes_simple(
+        name,
+        vertices,
+        faces,
+        batched_wxyzs=np.broadcast_to(np.array([1, 0, 0, 0], np.float32), (n, 4)).copy(),
+        batched_positions=v.centers(),
+        batched_colors=np.ascontiguousarray(v.colors, np.uint8),
+        lod="off",  # 12 triangles per box: nothing to simplify
+        cast_shadow=False,
+        receive_shadow=False,
+        flat_shading=True,
+    )
+
+
+def add_lidar(scene, name: str, layers: FrameLayers):
+    return scene.add_point_cloud(name, layers.lidar_3d.positions, layers.lidar_3d.colors, point_size=0.06, point_shape="circle")
+
+
+def add_camera(scene, name: str, layers: FrameLayers, image: np.ndarray, scale: float = 2.0):
+    """The CAM_FRONT frustum at its pose in the ego frame, with ``image`` on its far plane.
+
+    nuScenes cameras are x right, y down, z forward, the convention Viser's frustums use."""
+    K = layers.intrinsics
+    # The intrinsics are for the original resolution; the shown image may be smaller.
+    h = 2.0 * K[1, 2]
+    w = 2.0 * K[0, 2]
+    fov = 2.0 * float(np.arctan2(h / 2.0, K[1, 1]))
+    T = layers.cam_to_ego
+    return scene.add_camera_frustum(
+        name, fov=fov, aspect=w / h, scale=scale, image=image, format="jpeg", jpeg_quality=80,
+        wxyz=geometry.matrix_to_quat(T[:3, :3]), position=T[:3, 3], color=(255, 200, 0),
+    )
+
+
+@dataclass
+class _Shown:
+    key: Hashable  # what the node holds: (frame index, filters) -- same key, same content
+    handle: object
+
+
+class LayerNodes:
+    """The scene nodes of the shown layers and what each holds.
+
+    ``show(layer, key, draw)`` draws the layer unless its node already holds ``key``;
+    ``hide(layer, frame_key)`` hides a node that still shows the current frame (re-showing it is then
+    free) and removes one from another frame (stale data never lingers, hidden or not)."""
+
+    def __init__(self, scene):
+        self.scene = scene
+        self._shown: dict[str, _Shown] = {}
+
+    def show(self, layer: str, key: Hashable, draw) -> bool:
+        """Make ``layer`` visible with content ``key``; ``draw(scene, node_name)`` returns a handle or
+        None (nothing to draw, e.g. an empty voxel set). Returns True when something was sent."""
+        cur = self._shown.get(layer)
+        if cur is not None and cur.key == key:
+            if cur.handle is not None:
+                cur.handle.visible = True
+            return False
+        handle = draw(self.scene, node_name(layer))
+        if handle is None:
+            self._remove(layer)
+        self._shown[layer] = _Shown(key, handle)
+        return True
+
+    def hide(self, layer: str, frame_key: Hashable) -> None:
+        cur = self._shown.get(layer)
+        if cur is None:
+            return
+        if cur.handle is not None and cur.key[0] == frame_key:
+            cur.handle.visible = False
+        else:
+            self._remove(layer)
+            del self._shown[layer]
+
+    def _remove(self, layer: str) -> None:
+        cur = self._shown.get(layer)
+        if cur is not None and cur.handle is not None:
+            cur.handle.remove()
+            cur.handle = None
+
+    def drop(self, layer: str) -> None:
+        """Forget a layer entirely (the current frame does not have it)."""
+        self._remove(layer)
+        self._shown.pop(layer, None)
+
+    def names(self) -> set[str]:
+        return {node_name(k) for k, v in self._shown.items() if v.handle is not None}

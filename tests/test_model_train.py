@@ -1,0 +1,91 @@
+"""Training end to end on a tiny synthetic dataset: checkpoints, resume, DDP (gloo, 2 processes), eval, CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from occmodel import checkpoint as ckpt
+from occmodel.cli import app
+from occmodel.network import ModelConfig
+from occmodel.train import TrainConfig, state_path, train
+
+TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
+
+
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory):
+    synth = pytest.importorskip("occmodel.data.synth")
+    out = tmp_path_factory.mktemp("synth") / "data"
+    synth.generate(out, scenes=2, frames=2, seed=3, progress=False)
+    return out
+
+
+def _cfg(data, out, **kw):
+    return TrainConfig(data=data, out=out, model=ModelConfig(**TINY), progress=False, lr=1e-3, **kw)
+
+
+def test_train_writes_checkpoint_and_resumes(tiny_data, tmp_path):
+    out = tmp_path / "m.safetensors"
+    s = train(_cfg(tiny_data, out, epochs=1, batch_size=1, command="occmodel train test"))
+    assert s["epochs_done"] == 1 and s["data"]["frames"] >= 1
+    meta = ckpt.read_config(out)
+    assert meta["training"]["command"] == "occmodel train test"
+    w = np.array(meta["class_weights"])
+    assert w.shape == (18,) and w[w > 0].mean() == pytest.approx(1.0)
+    assert state_path(out).is_file()
+    s2 = train(_cfg(tiny_data, out, epochs=2, batch_size=1, resume=True))
+    assert s2["epochs_done"] == 2 and len(s2["history"]) == 1  # only the remaining epoch ran
+    assert ckpt.read_config(out)["training"]["epochs_done"] == 2
+
+
+def test_resume_without_state_is_a_clear_error(tiny_data, tmp_path):
+    with pytest.raises(ValueError, match="no training state"):
+        train(_cfg(tiny_data, tmp_path / "none.safetensors", epochs=1, resume=True))
+
+
+def test_ddp_two_processes_gloo(tiny_data, tmp_path):
+    out = tmp_path / "ddp.safetensors"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29531",
+           "-m", "occmodel.cli", "train", "--data", str(tiny_data), "--out", str(out), "--epochs", "1",
+           "--batch-size", "1", "--lr", "1e-3", "--enc-channels", "8,16,16", "--sem-channels", "8,16,32"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["training"]["world_size"] == 2 and meta["training"]["epochs_done"] == 1
+    # the two ranks' shards together are the whole split
+    n_split = train_frames(tiny_data)
+    assert meta["training"]["data"]["frames"] + meta["training"]["data"]["skipped_sparse"] == n_split
+
+
+def train_frames(data) -> int:
+    from occmodel.data.nuscenes import NuScenes
+
+    ds = NuScenes(data)
+    return sum(len(ds.sample_tokens(s)) for s in ds.split_scenes("train"))
+
+
+def test_eval_cli_prints_tables_and_json(tiny_data, tmp_path):
+    out = tmp_path / "m.safetensors"
+    train(_cfg(tiny_data, out, epochs=1, batch_size=1))
+    js = tmp_path / "eval.json"
+    r = CliRunner().invoke(app, ["eval", "--data", str(tiny_data), "--checkpoint", str(out), "--split", "train",
+                                 "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    assert "mIoU" in r.output and "Precision" in r.output
+    res = json.loads(js.read_text())
+    assert len(res["class_iou"]) == 17 and np.array(res["confusion"]).shape == (18, 18)
+    assert res["frames"] >= 1 and res["region"] == "front"
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    r = CliRunner().invoke(app, ["eval", "--data", str(tmp_path / "missing"), "--checkpoint", str(tmp_path / "x")])
+    assert r.exit_code == 1
+    assert "Traceback" not in r.output
