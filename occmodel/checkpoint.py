@@ -102,7 +102,8 @@ def load_weights(model: OccupancyNet, path: str | Path, meta: dict | None = None
     wpath, _ = paths(path)
     meta = meta or read_config(path)
     # switches that do not change any tensor (loss kind, lambda) may differ: fine-tuning with another loss
-    shape_keys = ("in_channels", "enc_channels", "sem_channels", "max_z_stride", "use_se", "image_features")
+    shape_keys = ("in_channels", "enc_channels", "sem_channels", "max_z_stride", "use_se", "bottleneck_dilation",
+                  "image_features")
     have, want = meta["model"], model.cfg.to_dict()
     hard = config_differences({k: have.get(k) for k in shape_keys}, {k: want.get(k) for k in shape_keys})
     if hard:

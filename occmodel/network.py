@@ -8,6 +8,10 @@ Completion U-Net
                       SubM3 BN ReLU SubM3 BN ReLU SE
             step_l = (2,2,2) while the z stride stays <= max_z_stride (16 z cells: z strides 1,2,4,8),
             then (2,2,1) (anisotropic: z is not halved any more)
+  dilation  (bottleneck_dilation) add every 3x3x3 neighbour of each bottleneck site (zero features),
+            SubM3 BN ReLU: spreads features one coarse cell outwards, so completion can reach
+            structure in coarse cells the scan never hit (a generative 3x3x3 convolution; on the
+            synthetic set it lifts the share of reachable GT voxels from ~0.9 to ~1.0)
   decoder   level l = L-1 .. 1 (coarse to fine), producing stride s_{l-1}:
                       GenerativeConvTranspose3d k2 stride step_l  BN ReLU SE   (all children of every site)
                       + skip (union add) from encoder level l-1
@@ -31,6 +35,7 @@ import torch
 from torch import nn
 
 from occmodel.classes import NUM_CLASSES
+from occmodel.geometry import GRID_SHAPE
 from occmodel.fusion import BASE_CHANNELS, TinyImageEncoder
 from occmodel.sparse import SparseTensor
 from occmodel.sparse import functional as spf
@@ -46,9 +51,10 @@ class ModelConfig:
 
     in_channels: int = BASE_CHANNELS
     enc_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
-    sem_channels: list[int] = field(default_factory=lambda: [32, 64, 96, 256])
+    sem_channels: list[int] = field(default_factory=lambda: [32, 48, 96, 256])
     max_z_stride: int = 8
     use_se: bool = True
+    bottleneck_dilation: bool = True
     loss: str = "cb"  # cb | ce | focal
     lam: float = 0.5  # weight of the semantic loss
     cb_beta: float = 0.9
@@ -129,6 +135,20 @@ class NetworkOutput:
     levels: list[LevelOutput]  # coarse to fine
 
 
+def dilate(x: SparseTensor, grid=GRID_SHAPE) -> SparseTensor:
+    """``x`` plus every 3x3x3 neighbour site (at x's stride) inside the grid, with zero features."""
+    s = torch.tensor(x.stride, device=x.coords.device)
+    r = torch.arange(-1, 2, device=x.coords.device)
+    offs = torch.cartesian_prod(r, r, r) * s
+    c = (x.coords[:, None, 1:] + offs[None]).reshape(-1, 3)
+    b = x.coords[:, :1].repeat_interleave(len(offs), 0)
+    inside = ((c >= 0) & (c < torch.tensor(grid, device=c.device))).all(1)
+    new = torch.unique(torch.cat([b, c], 1)[inside], dim=0)
+    zeros = SparseTensor(new, x.feats.new_zeros((len(new), x.feats.shape[1])), x.stride, x.cache,
+                         batch_size=x.batch_size)
+    return spf.add(x, zeros)
+
+
 class CompletionUNet(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -141,6 +161,9 @@ class CompletionUNet(nn.Module):
             for l in range(1, len(c))
         )
         self.enc = nn.ModuleList(_enc_block(ch, cfg.use_se) for ch in c)
+        self.dilation = (
+            nn.Sequential(spnn.SubMConv3d(c[-1], c[-1], 3), *_bn_relu(c[-1])) if cfg.bottleneck_dilation else None
+        )
         ups, decs, clss = [], [], []
         for l in range(len(c) - 1, 0, -1):  # coarse to fine
             up = [spnn.GenerativeConvTranspose3d(c[l], c[l - 1], kernel_size=2, stride=steps[l - 1]), *_bn_relu(c[l - 1])]
@@ -163,6 +186,8 @@ class CompletionUNet(nn.Module):
             x = enc(down(x))
             skips.append(x)
         y = skips[-1]
+        if self.dilation is not None and len(y):
+            y = self.dilation(dilate(y))
         levels: list[LevelOutput] = []
         for i, (up, dec, cls) in enumerate(zip(self.up, self.dec, self.cls)):
             l = len(skips) - 1 - i  # decoding from level l to level l-1

@@ -80,16 +80,23 @@ def scene(
     save: Optional[Path] = typer.Option(None, "--save", help="write a .rrd recording instead of opening a viewer"),
     web: bool = typer.Option(False, "--web", help="serve the Rerun web viewer"),
     host: str = typer.Option("127.0.0.1", "--host", help="address the viewer servers bind to"),
-    port: int = typer.Option(9090, "--port", help="web viewer port (gRPC uses the next one)"),
+    port: Optional[int] = typer.Option(None, "--port", min=0, max=65535,
+                                       help="rerun --web: web viewer port, gRPC the next one (default 9090); viser: page port (default 8080)"),
+    backend: str = typer.Option("rerun", "--backend", help="rerun (native or web viewer, .rrd) or viser (browser app)"),
     frames: Optional[int] = typer.Option(None, "--frames", min=1, help="log at most this many keyframes"),
     no_model: bool = typer.Option(False, "--no-model", help="browse data and ground truth only"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
 ):
     """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
-    input, decoder levels, prediction, errors and IoU."""
+    input, decoder levels, prediction, errors and IoU. --backend viser serves the browser inspection app."""
     from occviz.outputs import check_writable
     from occviz.source import open_dataset
+
+    if backend not in ("rerun", "viser"):
+        raise DataError(f"--backend {backend}: expected rerun or viser")
+    if backend == "viser" and (save is not None or web):
+        raise DataError("--save and --web are Rerun options; the viser backend serves a page (use --host/--port)")
 
     if save is not None:
         check_writable(save)
@@ -99,6 +106,16 @@ def scene(
     from occviz.rerun_app import load_predictor, record_to_file, record_to_viewer, serve_web
 
     predictor = None if no_model else load_predictor(checkpoint, device)
+    if backend == "viser":
+        from occviz.sinks.viser import ViserApp
+        from occviz.sessions import serve_until_interrupted
+
+        app = ViserApp(ds, rec_scene.token, predictor, start=start, stop=stop, host=host, port=8080 if port is None else port)
+        url = app.serve()
+        out.print(f"{rec_scene.name}: keyframes {app.indices[0]}..{app.indices[-1]} at {url} (Ctrl-C stops)")
+        serve_until_interrupted(app, out)
+        return
+    port = 9090 if port is None else port
     if save is not None:
         stats = record_to_file(ds, rec_scene.token, save, start, stop, predictor)
         out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {save}")
@@ -115,6 +132,83 @@ def scene(
                       f"open it with `rerun {path}` on a machine with a screen, or use --web")
         else:
             record_to_viewer(ds, rec_scene.token, start, stop, predictor)
+
+
+@app.command()
+@friendly
+def export(
+    scenes: Optional[list[str]] = typer.Argument(None, help="scene names or tokens (default: every scene)"),
+    out_dir: Path = typer.Option(..., "--out", help="folder for the recordings (<scene>.rrd each; created if missing)"),
+    dataroot: Optional[Path] = DataRoot,
+    version: Optional[str] = Version,
+    occ_root: Optional[Path] = OccRoot,
+    frames: Optional[int] = typer.Option(None, "--frames", min=1, help="at most this many keyframes per scene"),
+    no_model: bool = typer.Option(False, "--no-model", help="data and ground truth only"),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
+    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+):
+    """Write one .rrd per scene with every layer (inference included)."""
+    from occviz.failures import export_scenes
+    from occviz.rerun_app import load_predictor
+    from occviz.source import open_dataset
+
+    ds = open_dataset(dataroot, version, occ_root)
+    predictor = None if no_model else load_predictor(checkpoint, device)
+    for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames):
+        out.print(f"wrote {stats.frames} keyframes of {name} to {path}")
+
+
+@app.command()
+@friendly
+def worst(
+    out_file: Path = typer.Option(..., "--out", help="the .rrd to write (the N worst frames in rank order)"),
+    split: str = typer.Option("val", "--split", help="train or val"),
+    top: int = typer.Option(10, "--top", min=1, help="how many of the worst frames to record"),
+    by: str = typer.Option("miou", "--by", help="miou, or class:<name> for one class's IoU (e.g. class:car)"),
+    night: bool = typer.Option(False, "--night", help="rank night scenes only"),
+    dataroot: Optional[Path] = DataRoot,
+    version: Optional[str] = Version,
+    occ_root: Optional[Path] = OccRoot,
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
+    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+):
+    """Score every frame of a split, print the ranking, record the N worst frames (rank timeline)."""
+    from occviz.failures import Criterion, rank_split, ranking_table, write_worst
+    from occviz.outputs import check_writable
+    from occviz.rerun_app import load_predictor
+    from occviz.source import open_dataset
+
+    check_writable(out_file)
+    Criterion.parse(by)  # a typo fails now, not after scoring the whole split
+    ds = open_dataset(dataroot, version, occ_root)
+    predictor = load_predictor(checkpoint, device)
+    ranking = rank_split(ds, split, predictor, by, night)
+    out.print(ranking_table(ranking, top))
+    stats = write_worst(ds, ranking, top, out_file, predictor)
+    out.print(f"wrote the {stats.frames} worst frames to {out_file} (rank timeline)")
+
+
+@app.command()
+@friendly
+def session(
+    path: Path = typer.Argument(..., help="a session file, e.g. sessions/demo.toml"),
+    dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="override the session's data source with this nuScenes root"),
+    version: Optional[str] = Version,
+    occ_root: Optional[Path] = OccRoot,
+    frames: Optional[int] = typer.Option(None, "--frames", min=1, help="override select.frames"),
+    top: Optional[int] = typer.Option(None, "--top", min=1, help="override select.worst.top"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="override output.dir"),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="override model.checkpoint"),
+    backend: Optional[str] = typer.Option(None, "--backend", help="override view.backend (rerun or viser)"),
+    host: Optional[str] = typer.Option(None, "--host", help="override view.host"),
+    port: Optional[int] = typer.Option(None, "--port", help="override view.port (0 = any free port)"),
+):
+    """Run an inspection described by a session file (sessions/*.toml)."""
+    from occviz.sessions import load_session, run_session
+
+    s = load_session(path).with_overrides(dataroot=dataroot, version=version, occ_root=occ_root, frames=frames, top=top,
+                                          out_dir=out_dir, checkpoint=checkpoint, backend=backend, host=host, port=port)
+    run_session(s, out)
 
 
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Viewer benchmarks.")

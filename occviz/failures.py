@@ -178,20 +178,39 @@ def record_ranked(ds, frames: list[RankedFrame], sink, predictor, region: str = 
     return stats
 
 
-def write_ranked(ds, ranking: Ranking, top: int, path: str | Path, predictor, region: str = "front", wrap=None,
-                 progress: bool = True) -> RecordStats:
-    """One .rrd of the ``top`` worst frames of ``ranking`` (rank timeline, summary = the ranking)."""
-    frames = ranking.worst(top)
+def write_ranked(ds, frames: list[RankedFrame], summary: str, path: str | Path, predictor, region: str = "front",
+                 wrap=None, progress: bool = True) -> RecordStats:
+    """One .rrd of ``frames`` in rank order (the ``rank`` timeline), ``summary`` as its document."""
     if not frames:
-        raise DataError(f"no {ranking.split} frame could be scored by {ranking.criterion.label}: nothing to record")
+        raise DataError(f"{path}: no frames to record")
     path = Path(path)
     with atomic_output(path) as tmp, _progress("record", progress) as bar:
         sink = _rerun_sink(path.stem, tmp, predictor, "rank", wrap)
         task = bar.add_task(path.name, total=len(frames))
         stats = record_ranked(ds, frames, sink, predictor, region, on_frame=lambda i, n: bar.update(task, completed=i))
-        sink.log_summary(ranking_markdown(ranking, top))
+        sink.log_summary(summary)
         sink.close()
     return stats
+
+
+def write_worst(ds, ranking: Ranking, top: int, path: str | Path, predictor, region: str = "front", wrap=None,
+                progress: bool = True) -> RecordStats:
+    """One .rrd of the ``top`` worst frames of ``ranking``, its summary the ranking table."""
+    if not ranking.frames:
+        raise DataError(f"no {ranking.split} frame could be scored by {ranking.criterion.label}: nothing to record")
+    return write_ranked(ds, ranking.worst(top), ranking_markdown(ranking, top), path, predictor, region, wrap, progress)
+
+
+def listed_frames(ds, sample_tokens: list[str]) -> list[RankedFrame]:
+    """Keyframes named by sample token, ranked in the order given (scores unknown: NaN)."""
+    out = []
+    for k, tok in enumerate(sample_tokens, 1):
+        scene, index = ds.resolve(tok)
+        if ds.sample_tokens(scene.token)[index] != tok:
+            raise DataError(f"{tok!r} is a scene, not a sample token; list sample tokens (occviz list shows scenes)")
+        nan = float("nan")
+        out.append(RankedFrame(k, scene.name, index, tok, scene.is_night, nan, nan, nan))
+    return out
 
 
 def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, frames: int | None = None, region: str = "front",

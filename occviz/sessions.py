@@ -245,3 +245,78 @@ def load_session(path: str | Path) -> Session:
     except (OSError, UnicodeDecodeError) as e:
         raise SessionError(f"{path}: cannot be read ({e})") from None
     return parse_session(text, str(path))
+
+
+# --- running -----------------------------------------------------------------------------------------
+def serve_until_interrupted(app, out) -> None:
+    """Block while the Viser app serves; Ctrl-C stops it."""
+    import time
+
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        out.print("stopping")
+    finally:
+        app.stop()
+
+
+def run_session(s: Session, out=None, block: bool = True):
+    """Run a session. Rerun: write its recordings under ``s.out_dir`` and return the written paths.
+    Viser: serve the page; with ``block`` until Ctrl-C, else return the running ``ViserApp``."""
+    from rich.console import Console
+
+    from occviz import failures
+    from occviz.rerun_app import load_predictor
+    from occviz.sinks.filtered import FilteredSink, layer_predicate
+    from occviz.source import open_dataset
+
+    out = out or Console()
+    ds = open_dataset(s.dataroot, s.version, s.occ_root)
+    predictor = load_predictor(s.checkpoint, s.device) if s.model else None
+
+    if s.backend == "viser":
+        from occviz.sinks.viser import ViserApp
+
+        if s.samples is not None:
+            scene, start = ds.resolve(s.samples[0])
+        else:
+            scene, start = ds.resolve(None if s.scenes == "first" else s.scenes[0])
+        stop = None if s.frames is None else start + s.frames
+        app = ViserApp(ds, scene.token, predictor, start=start, stop=stop, region=s.region, host=s.host, port=s.port,
+                       show=s.layers, mask_mode=s.mask_mode)
+        url = app.serve()
+        out.print(f"session {s.name}: {scene.name} keyframes {app.indices[0]}..{app.indices[-1]} at {url} (Ctrl-C stops)")
+        if not block:
+            return app
+        serve_until_interrupted(app, out)
+        return app
+
+    keep = layer_predicate(s.layers)
+    wrap = None
+    if keep is not None or s.mask_mode != "all":
+        def wrap(sink):
+            return FilteredSink(sink, keep, s.mask_mode, load_gt=lambda L: ds.occ.load(L.scene_name, L.sample_token))
+
+    s.out_dir.mkdir(parents=True, exist_ok=True)
+    if s.scenes is not None:
+        names = [] if s.scenes == "all" else [ds.scenes[0].name] if s.scenes == "first" else list(s.scenes)
+        written = failures.export_scenes(ds, names, s.out_dir, predictor, s.frames, s.region, wrap)
+        paths = [p for _, p, _ in written]
+    else:
+        path = s.out_dir / f"{s.name}.rrd"
+        if s.samples is not None:
+            frames = failures.listed_frames(ds, list(s.samples))
+            summary = f"# {s.name}\n\n{s.description}\n\n" + "\n".join(f"{r.rank}. {r.scene} frame {r.index} `{r.sample_token}`" for r in frames)
+            failures.write_ranked(ds, frames, summary, path, predictor, s.region, wrap)
+        else:
+            w = s.worst
+            ranking = failures.rank_split(ds, w.split, predictor, w.by, w.night_only, s.region)
+            out.print(failures.ranking_table(ranking, w.top))
+            failures.write_worst(ds, ranking, w.top, path, predictor, s.region, wrap)
+        paths = [path]
+    for p in paths:
+        out.print(f"wrote {p}")
+    if paths:
+        out.print(f"open with: rerun {' '.join(map(str, paths))}")
+    return paths

@@ -13,7 +13,7 @@ from occmodel import geometry
 from occmodel.classes import FREE
 from occmodel.data.frame import Frame
 from occmodel.losses import OccupancyLoss, Targets, class_balanced_weights
-from occmodel.network import ModelConfig, OccupancyNet
+from occmodel.network import ModelConfig, OccupancyNet, dilate
 from occmodel.predictor import Predictor
 from occmodel.sparse import SparseTensor
 from occmodel.sparse import nn as spnn
@@ -78,10 +78,24 @@ def test_generation_goes_beyond_the_input():
     # completion must be able to create voxels the scan never saw (children of coarse sites)
     net = small_net().eval()
     with torch.no_grad():
+        for cls in net.completion.cls:
+            cls.bias.fill_(5.0)  # keep everything: the generated set is then all children
         out = net(blob())
     gen = {tuple(r) for r in out.levels[-1].tensor.coords.tolist()}
     inp = {tuple(r) for r in blob().coords.tolist()}
     assert len(gen - inp) > 0
+
+
+def test_bottleneck_dilation_adds_the_neighbour_cells():
+    x = SparseTensor(torch.tensor([[0, 0, 0, 0], [0, 96, 96, 8]]), torch.ones(2, 3), stride=(8, 8, 8))
+    d = dilate(x)
+    got = {tuple(r) for r in d.coords.tolist()}
+    # the corner site has 2x2x2 in-grid neighbourhood cells, the inner one 3x3x2 (z: 0 and 8 only)
+    assert len(got) == 8 + 18
+    assert (0, 8, 8, 8) in got and (0, 104, 88, 0) in got
+    assert all(0 <= c < n for r in got for c, n in zip(r[1:], (200, 200, 16)))
+    feats = {tuple(r): f for r, f in zip(d.coords.tolist(), d.feats.tolist())}
+    assert feats[(0, 0, 0, 0)] == [1.0] * 3 and feats[(0, 8, 8, 8)] == [0.0] * 3
 
 
 def test_no_se_switch_removes_squeeze_excite():

@@ -21,6 +21,8 @@ from occmodel.data.synth.raycast import cast_windows, surface
 WIDTH, HEIGHT = 1600, 900
 NEAR = 0.05
 JPEG_QUALITY = 90
+# Daylight: a bright sky (much of nuScenes is overcast) plus a sun; levels stay in materials.LIGHT_LEVELS.
+AMBIENT, DIFFUSE = 0.78, 0.3
 _EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
@@ -88,9 +90,17 @@ def shadow_raster(ground: GroundMap, prims: Prims, sun: np.ndarray, base: np.nda
 
 
 def _ground_sample(img: np.ndarray, x: np.ndarray, y: np.ndarray, ground: GroundMap, border) -> np.ndarray:
-    mx = ((x - ground.x0) / RES - 0.5).astype(np.float32)
-    my = ((y - ground.y0) / RES - 0.5).astype(np.float32)
-    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    """Bilinear lookup of a ground-map raster at world points (N,) -> (N,) or (N,C)."""
+    n = len(x)
+    cols = 1024  # OpenCV's remap wants both sides of its maps below 32767
+    rows = max(1, -(-n // cols))
+    mx = np.full(rows * cols, -10.0, np.float32)
+    my = np.full(rows * cols, -10.0, np.float32)
+    mx[:n] = (x - ground.x0) / RES - 0.5
+    my[:n] = (y - ground.y0) / RES - 0.5
+    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    return out.reshape(rows * cols, *img.shape[2:])[:n]
 
 
 def _hash_noise(p: np.ndarray, scale: float) -> np.ndarray:
@@ -99,101 +109,83 @@ def _hash_noise(p: np.ndarray, scale: float) -> np.ndarray:
     return (np.sin(x * 1.7 + z * 2.3) * np.sin(y * 1.9 - z * 1.1 + 0.7) + 0.5 * np.sin(x * 4.1 + y * 3.7 + z * 5.3)) / 1.5
 
 
+def _mod(x: np.ndarray, m: float) -> np.ndarray:
+    """x mod m for x >= 0, via floor (numpy's float % is many times slower)."""
+    return x - np.floor(x * (1.0 / m)) * m
+
+
+def _face_coords(local: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For box hits: (u along the face, v above the base, half-length of the face along u)."""
+    on_x = np.abs(local[:, 0]) * half[:, 1] > np.abs(local[:, 1]) * half[:, 0]  # on a +-x face
+    u = np.where(on_x, local[:, 1], local[:, 0])
+    ext = np.where(on_x, half[:, 1], half[:, 0])
+    return u, local[:, 2] + half[:, 2], ext
+
+
 def _textures(prims: Prims, idx: np.ndarray, p: np.ndarray, n: np.ndarray, local: np.ndarray, night: bool):
-    """Albedo (M,3) and emission (M,3) of object hits, 0..1."""
-    alb = prims.albedo[idx].astype(np.float32).copy()
+    """Albedo (M,3) and emission (M,3) of object hits, 0..1, texture by texture."""
+    alb = prims.albedo[idx]
     emit = np.zeros_like(alb)
     tex = prims.tex[idx]
-    half = prims.half[idx]
-    glass = M.variant(M.CLASS_INDEX["manmade"], 0)
-    car_glass = M.variant(M.CLASS_INDEX["car"], 0)
-    # Face coordinates: u along the face, v height above the primitive's base.
-    side_x = np.abs(n[:, 2]) < 0.5
-    face_u = np.where(np.abs(local[:, 0]) / np.maximum(half[:, 0], 1e-6) > np.abs(local[:, 1]) / np.maximum(half[:, 1], 1e-6),
-                      local[:, 1], local[:, 0])
-    v = local[:, 2] + half[:, 2]
-    m = (tex == M.TEX_FACADE) & side_x
-    if m.any():
-        u, vv = face_u[m] + 100.0, v[m]
-        upper = (vv > 3.3) & ((vv % 3.1) > 0.9) & ((vv % 3.1) < 2.3) & ((u % 2.7) > 0.55) & ((u % 2.7) < 2.05)
-        shop = (vv > 0.35) & (vv < 2.7) & ((u % 6.5) > 0.7) & ((u % 6.5) < 5.6)
-        win = (upper | shop) & (vv < 2 * half[m, 2] - 0.5)
-        a = alb[m]
-        shade = 0.9 + 0.2 * np.sin(idx[m] * 12.9898 + np.floor(u / 2.7) * 3.1 + np.floor(vv / 3.1) * 1.7)[:, None]
-        a[win] = glass * shade[win]
-        ledge = ~win & ((vv % 3.1) < 0.18) & (vv > 3.0)
-        a[ledge] *= 0.85
-        alb[m] = a
-        if night:
-            lit = win & (np.sin(idx[m] * 7.13 + np.floor(u / 2.7) * 5.3 + np.floor(vv / 3.1) * 9.1) > 0.35)
-            e = emit[m]
-            e[lit] = np.array([1.0, 0.8, 0.5], np.float32) * 0.55
-            emit[m] = e
-    m = (tex == M.TEX_FACADE) & ~side_x
-    alb[m] *= 0.72  # flat roofs
-    m = (tex == M.TEX_CABIN) & side_x
-    if m.any():
-        top = v[m] > 2 * half[m, 2] - 0.07
-        rel = np.abs(face_u[m])
-        ext = np.where(np.abs(local[m, 0]) / np.maximum(half[m, 0], 1e-6) > np.abs(local[m, 1]) / np.maximum(half[m, 1], 1e-6),
-                       half[m, 1], half[m, 0])
-        pillar = rel > ext - 0.09
-        a = alb[m]
-        g = ~top & ~pillar & (v[m] > 0.04)
-        a[g] = car_glass
-        alb[m] = a
-    m = tex == M.TEX_BUS
-    if m.any():
-        h = 2 * half[m, 2]
-        vv = v[m]
-        front = np.abs(local[m, 0]) > half[m, 0] - 0.02
-        band = (vv > 0.38 * h) & (vv < 0.86 * h) & (((face_u[m] + 50) % 1.6) > 0.12)
-        wind = front & (vv > 0.3 * h) & (vv < 0.9 * h)
-        a = alb[m]
-        a[(band | wind) & side_x[m]] = car_glass
-        alb[m] = a
-    m = tex == M.TEX_FOLIAGE
-    if m.any():
-        f = _hash_noise(p[m], 2.2)
-        alb[m] *= (0.82 + 0.22 * f)[:, None]
-    m = tex == M.TEX_CONE
-    if m.any():
-        band = (v[m] > 0.12) & (v[m] < 0.22)
-        a = alb[m]
-        a[band] = M.variant(M.CLASS_INDEX["traffic_cone"], 0)
-        alb[m] = a
-    m = tex == M.TEX_STRIPES
-    if m.any():
-        stripe = (np.floor((local[m, 0] + local[m, 2] + 10.0) / 0.45) % 2) == 0
-        a = alb[m]
-        a[stripe & side_x[m]] = np.array([0.94, 0.94, 0.94], np.float32)
-        alb[m] = a
-    m = tex == M.TEX_SIGN
-    if m.any():
-        rim = np.maximum(np.abs(local[m, 1]), np.abs(local[m, 2])) > half[m, 1] - 0.06
-        a = alb[m]
-        a[rim] = np.array([0.75, 0.1, 0.1], np.float32)
-        alb[m] = a
-    m = tex == M.TEX_SIGNAL
-    if m.any():
-        face = np.abs(local[m, 0]) > half[m, 0] - 0.01
-        lamp_z = np.array([0.3, 0.0, -0.3])
-        cols = np.array([[1.0, 0.15, 0.1], [1.0, 0.7, 0.1], [0.2, 1.0, 0.4]], np.float32)
-        on = (idx[m] % 3)
-        for k in range(3):
-            disc = face & (np.hypot(local[m, 1], local[m, 2] - lamp_z[k]) < 0.11)
-            e = emit[m]
-            a = alb[m]
-            lit = disc & (on == k)
-            a[disc] = cols[k] * 0.25
-            e[lit] = cols[k] * (0.9 if night else 0.7)
-            alb[m], emit[m] = a, e
-    m = tex == M.TEX_LAMP
-    if m.any() and night:
-        under = n[m, 2] < -0.5
-        e = emit[m]
-        e[under] = np.array([1.0, 0.9, 0.7], np.float32) * 1.2
-        emit[m] = e
+    codes = np.unique(tex)
+    for code in codes:
+        if code == M.TEX_PLAIN:
+            continue
+        g = np.flatnonzero(tex == code)
+        a, e = alb[g], emit[g]
+        lc, nn, hf = local[g], n[g], prims.half[idx[g]].astype(np.float32)
+        side = np.abs(nn[:, 2]) < 0.5
+        u, v, ext = _face_coords(lc, hf)
+        ids = idx[g]
+        if code == M.TEX_FACADE:
+            uu = u + 100.0
+            fl = _mod(np.maximum(v, 0), 3.1)
+            col = _mod(uu, 2.7)
+            upper = (v > 3.3) & (fl > 0.9) & (fl < 2.3) & (col > 0.55) & (col < 2.05)
+            shopc = _mod(uu, 6.5)
+            shop = (v > 0.35) & (v < 2.7) & (shopc > 0.7) & (shopc < 5.6)
+            win = side & (upper | shop) & (v < 2 * hf[:, 2] - 0.5)
+            wv = np.flatnonzero(win)
+            shade = 0.97 + 0.06 * np.sin(ids[wv] * 12.9898 + np.floor(uu[wv] / 2.7) * 3.1 + np.floor(v[wv] / 3.1) * 1.7)
+            a[wv] = M.unit(M.VARIANT_RGB[M.CLASS_INDEX["manmade"]][0]) * shade[:, None]
+            a[side & ~win & (fl < 0.18) & (v > 3.0)] *= 0.85  # floor ledges
+            a[~side] *= 0.72  # flat roofs
+            if night:
+                lit = win & (np.sin(ids * 7.13 + np.floor(uu / 2.7) * 5.3 + np.floor(v / 3.1) * 9.1) > 0.35)
+                e[lit] = np.array([1.0, 0.8, 0.5], np.float32) * 0.55
+        elif code == M.TEX_CABIN:
+            glass = side & (v < 2 * hf[:, 2] - 0.07) & (np.abs(u) < ext - 0.09) & (v > 0.04)
+            is_car = prims.cls[ids] == M.CLASS_INDEX["car"]
+            a[glass & is_car] = M.variant(M.CLASS_INDEX["car"], 0)
+            # Trucks and machines: glass tinted by their paint.
+            tinted = glass & ~is_car
+            a[tinted] = a[tinted] * 0.62 + np.array([0.02, 0.03, 0.06], np.float32)
+        elif code == M.TEX_BUS:
+            h = 2 * hf[:, 2]
+            front = np.abs(lc[:, 0]) > hf[:, 0] - 0.02
+            band = (v > 0.38 * h) & (v < 0.86 * h) & (_mod(u + 50, 1.6) > 0.12)
+            wind = front & (v > 0.3 * h) & (v < 0.9 * h)
+            a[(band | wind) & side] = M.variant(M.CLASS_INDEX["car"], 0)
+        elif code == M.TEX_FOLIAGE:
+            a *= (0.92 + 0.12 * _hash_noise(p[g], 2.2))[:, None]
+        elif code == M.TEX_CONE:
+            a[(v > 0.12) & (v < 0.22)] = M.unit(M.CONE_BAND_RGB)
+        elif code == M.TEX_STRIPES:
+            stripe = (np.floor((lc[:, 0] + lc[:, 2] + 10.0) / 0.45).astype(np.int64) & 1) == 0
+            a[stripe & side] = np.array([0.94, 0.94, 0.94], np.float32)
+        elif code == M.TEX_SIGN:
+            a[np.maximum(np.abs(lc[:, 1]), np.abs(lc[:, 2])) > hf[:, 1] - 0.06] = np.array([0.75, 0.1, 0.1], np.float32)
+        elif code == M.TEX_SIGNAL:
+            face = np.abs(lc[:, 0]) > hf[:, 0] - 0.01
+            cols = np.array([[1.0, 0.15, 0.1], [1.0, 0.7, 0.1], [0.2, 1.0, 0.4]], np.float32)
+            on = ids.astype(np.int64) % 3
+            for k, zk in enumerate((0.3, 0.0, -0.3)):
+                disc = face & (np.hypot(lc[:, 1], lc[:, 2] - zk) < 0.11)
+                a[disc] = cols[k] * 0.25
+                e[disc & (on == k)] = cols[k] * (0.9 if night else 0.7)
+        elif code == M.TEX_LAMP and night:
+            e[nn[:, 2] < -0.5] = np.array([1.0, 0.9, 0.7], np.float32) * 1.2
+        alb[g], emit[g] = a, e
     return alb, emit
 
 
@@ -221,49 +213,62 @@ def render(
     idx = np.full(t.shape, -1, np.int32)
     cast_windows(prims, o, dirs, _windows(prims, o, R, K), t, idx)
 
-    color = np.empty((HEIGHT, WIDTH, 3), np.float32)
-    sky = ~np.isfinite(t)
-    gnd = ~sky & (idx < 0)
-    obj = idx >= 0
+    # From here on, flat per-pixel arrays indexed by the pixels of each kind.
+    tf, ixf, df = t.reshape(-1), idx.reshape(-1), dirs.reshape(-1, 3)
+    color = np.empty((tf.size, 3), np.float32)
+    finite = np.isfinite(tf)
+    sky = np.flatnonzero(~finite)
+    gnd = np.flatnonzero(finite & (ixf < 0))
+    obj = np.flatnonzero(ixf >= 0)
+    o32 = o.astype(np.float32)
     # Sky: bright haze at the horizon, deeper blue above (dark navy at night).
-    elev = dz[sky] / np.linalg.norm(dirs[sky], axis=1)
-    hz = np.clip(elev / 0.5, 0, 1)[:, None]
-    if night:
-        color[sky] = (np.array([22, 24, 38], np.float32) * (1 - hz) + np.array([4, 5, 12], np.float32) * hz) / 255.0
-    else:
-        color[sky] = (np.array([196, 214, 232], np.float32) * (1 - hz) + np.array([92, 142, 214], np.float32) * hz) / 255.0
+    ds = df[sky]
+    hz = np.clip(ds[:, 2] / np.sqrt((ds * ds).sum(1)) / 0.5, 0, 1)[:, None]
+    lo_c, hi_c = ((22, 24, 38), (4, 5, 12)) if night else ((196, 214, 232), (92, 142, 214))
+    color[sky] = (np.array(lo_c, np.float32) * (1 - hz) + np.array(hi_c, np.float32) * hz) / 255.0
     # Ground.
-    pg = o[None, :] + t[gnd][:, None] * dirs[gnd]
+    pg = o32 + tf[gnd, None] * df[gnd]
     gx, gy = pg[:, 0], pg[:, 1]
     border = tuple(float(v) for v in M.BASE_RGB[M.CLASS_INDEX["terrain"]])
-    alb_g = _ground_sample(ground.albedo, gx[:, None], gy[:, None], ground, border)[:, 0, :].astype(np.float32) / 255.0
+    alb_g = _ground_sample(ground.albedo, gx, gy, ground, border).astype(np.float32) * np.float32(1 / 255)
     if night:
-        light_g = _night_light(pg, np.array([0.0, 0.0, 1.0]), lamps, ego_to_world)
+        light_g = _night_light(pg, np.array([0.0, 0.0, 1.0], np.float32), lamps, ego_to_world)
     else:
-        sh = _ground_sample(shadows, gx[:, None], gy[:, None], ground, 0)[:, 0].astype(np.float32) / 255.0
-        direct = max(sun[2], 0.0)
-        light_g = (0.58 + 0.42 * direct * (1.0 - 0.75 * sh))[:, None]
+        sh = _ground_sample(shadows, gx, gy, ground, 0).astype(np.float32) * np.float32(1 / 255)
+        direct = np.float32(max(sun[2], 0.0))
+        light_g = (AMBIENT + DIFFUSE * direct * (1.0 - 0.8 * sh))[:, None].astype(np.float32)
     color[gnd] = alb_g * light_g
     # Objects.
-    if obj.any():
-        ii = idx[obj]
-        p = o[None, :] + t[obj][:, None].astype(np.float64) * dirs[obj].astype(np.float64)
+    if obj.size:
+        ii = ixf[obj]
+        p = o32 + tf[obj, None] * df[obj]
         n, local = surface(prims, ii, p)
         alb, emit = _textures(prims, ii, p, n, local, night)
         if night:
             light = _night_light(p, n, lamps, ego_to_world)
         else:
-            ndl = np.clip(n @ sun, 0.0, 1.0)
-            sky_up = 0.08 * np.clip(n[:, 2], 0, 1)
-            light = (0.58 + sky_up + 0.42 * ndl)[:, None]
+            ndl = np.clip(n @ sun.astype(np.float32), 0.0, 1.0)
+            sky_up = 0.05 * np.clip(n[:, 2], 0, 1)
+            light = (AMBIENT + sky_up + DIFFUSE * ndl)[:, None]
         color[obj] = alb * light + emit
+    color = color.reshape(HEIGHT, WIDTH, 3)
     if night:
         color *= 0.85
-        color += rng.normal(0.0, 0.012, color.shape).astype(np.float32)
-    else:
-        color += rng.normal(0.0, 0.008, color.shape).astype(np.float32)
+    dy, dx = (int(v) for v in rng.integers(0, _NOISE_PAD, 2))
+    color += _noise_tile()[dy:dy + HEIGHT, dx:dx + WIDTH] * np.float32(0.012 if night else 0.008)
     img = np.clip(color * 255.0 + 0.5, 0, 255).astype(np.uint8)
     return img, t, idx
+
+
+_NOISE_PAD = 64
+
+
+@lru_cache(maxsize=1)
+def _noise_tile() -> np.ndarray:
+    """Fixed unit Gaussian sensor noise; each frame uses a random crop of it (cheap and deterministic)."""
+    g = np.random.default_rng(12345).standard_normal((HEIGHT + _NOISE_PAD, WIDTH + _NOISE_PAD, 3), dtype=np.float32)
+    g.setflags(write=False)
+    return g
 
 
 def _night_light(p: np.ndarray, n: np.ndarray, lamps: np.ndarray, ego_to_world: np.ndarray) -> np.ndarray:

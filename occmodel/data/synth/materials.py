@@ -34,28 +34,33 @@ BASE_RGB: dict[int, tuple[int, int, int]] = {
     _C["bus"]: (196, 36, 40),  # red city buses
     _C["car"]: (38, 82, 170),  # blue-ish cars
     _C["construction_vehicle"]: (240, 178, 0),  # construction yellow
-    _C["motorcycle"]: (28, 28, 32),  # black
-    _C["pedestrian"]: (222, 150, 118),  # tan coats / skin
+    _C["motorcycle"]: (100, 30, 34),  # dark red
+    _C["pedestrian"]: (180, 140, 215),  # lavender coats
     _C["traffic_cone"]: (255, 78, 18),  # safety orange
     _C["trailer"]: (118, 34, 66),  # maroon containers
     _C["truck"]: (24, 132, 140),  # teal box trucks
-    _C["driveable_surface"]: (82, 82, 86),  # asphalt
+    _C["driveable_surface"]: (80, 80, 84),  # asphalt
     _C["other_flat"]: (164, 102, 84),  # red pavers (islands, parking)
-    _C["sidewalk"]: (168, 164, 154),  # concrete
+    _C["sidewalk"]: (176, 172, 162),  # concrete
     _C["terrain"]: (118, 140, 62),  # grass
     _C["manmade"]: (222, 202, 166),  # cream facades, concrete
     _C["vegetation"]: (44, 98, 38),  # foliage
 }
 
-# Extra colours a class legitimately shows (glass, paint, trunks...). Each stays nearest to its own class.
+# Extra colours a class legitimately shows over large areas (glass, paint, trunks), each far from
+# every other class's colours. Small details (cone bands, barrier stripes, bus glass, pole metal)
+# use colours of their own that are not references.
 VARIANT_RGB: dict[int, list[tuple[int, int, int]]] = {
     _C["driveable_surface"]: [(222, 222, 214)],  # lane paint
-    _C["manmade"]: [(92, 108, 134), (150, 150, 156)],  # window glass, metal poles
-    _C["car"]: [(42, 50, 66)],  # car glass
-    _C["bus"]: [(42, 50, 66)],
+    _C["manmade"]: [(100, 120, 152)],  # window glass
+    _C["car"]: [(30, 45, 80)],  # car glass
     _C["vegetation"]: [(92, 72, 48)],  # trunks
-    _C["traffic_cone"]: [(240, 240, 240)],
 }
+METAL_RGB = (206, 188, 158)  # light, warm-grey poles (close to the facades' hue)
+CONE_BAND_RGB = (240, 240, 240)
+# The renderer's light levels in daylight (shadowed ground ... sunlit face); references are the
+# class colours at these levels, so a pixel is judged by hue, not by how much sun it gets.
+LIGHT_LEVELS = (0.72, 0.8, 0.88, 0.96, 1.04, 1.12)
 
 # LiDAR reflectivity 0..1 (intensity scales with it): paint and signs bright, vegetation low.
 REFLECTIVITY = np.array(
@@ -75,16 +80,20 @@ def variant(cls: int, i: int) -> np.ndarray:
     return np.asarray(VARIANT_RGB[cls][i], dtype=np.float32) / 255.0
 
 
+def unit(rgb255) -> np.ndarray:
+    return np.asarray(rgb255, dtype=np.float32) / 255.0
+
+
 def reference_colors() -> tuple[np.ndarray, np.ndarray]:
     """(M,3) float32 RGB 0..255 reference colours and (M,) class ids: every class's base colour and
-    its variants. A pixel "has the colour of class c" when its nearest reference belongs to c."""
+    variants at every daylight level. A pixel "has the colour of class c" when its nearest
+    reference belongs to c."""
     cols, ids = [], []
     for c, base in BASE_RGB.items():
-        cols.append(base)
-        ids.append(c)
-        for v in VARIANT_RGB.get(c, []):
-            cols.append(v)
-            ids.append(c)
+        for col in [base] + VARIANT_RGB.get(c, []):
+            for level in LIGHT_LEVELS:
+                cols.append(np.minimum(np.asarray(col, np.float32) * level, 255.0))
+                ids.append(c)
     return np.asarray(cols, dtype=np.float32), np.asarray(ids, dtype=np.int64)
 
 

@@ -156,7 +156,7 @@ def building(rng, obj_id: int, width: float, depth: float, height: float) -> Pri
 
 def street_lamp(rng, obj_id: int, height: float) -> Prims:
     """Pole at the origin, arm reaching over the road along +y."""
-    metal = M.variant(C["manmade"], 1)
+    metal = M.unit(M.METAL_RGB)
     p = PartList()
     p.cyl(0, 0, 0.0, 0.1, height, C["manmade"], metal)
     p.box(0, 0.8, height - 0.15, 0.12, 1.6, 0.12, C["manmade"], metal)
@@ -165,7 +165,7 @@ def street_lamp(rng, obj_id: int, height: float) -> Prims:
 
 
 def traffic_sign(rng, obj_id: int) -> Prims:
-    metal = M.variant(C["manmade"], 1)
+    metal = M.unit(M.METAL_RGB)
     p = PartList()
     p.cyl(0, 0, 0.0, 0.045, 2.3, C["manmade"], metal)
     p.box(0, 0, 2.2, 0.06, 0.65, 0.65, C["manmade"], np.array([0.92, 0.92, 0.92], np.float32), M.TEX_SIGN,
@@ -175,7 +175,7 @@ def traffic_sign(rng, obj_id: int) -> Prims:
 
 def traffic_light(rng, obj_id: int) -> Prims:
     """Pole with the signal head on an arm over the road (+y)."""
-    metal = M.variant(C["manmade"], 1)
+    metal = M.unit(M.METAL_RGB)
     p = PartList()
     p.cyl(0, 0, 0.0, 0.13, 5.6, C["manmade"], metal)
     p.box(0, 2.2, 5.3, 0.15, 4.4, 0.15, C["manmade"], metal)
@@ -184,7 +184,7 @@ def traffic_light(rng, obj_id: int) -> Prims:
 
 
 def bus_shelter(rng, obj_id: int) -> Prims:
-    metal = M.variant(C["manmade"], 1)
+    metal = M.unit(M.METAL_RGB)
     p = PartList()
     p.box(0, 0.0, 2.35, 4.0, 1.8, 0.12, C["manmade"], metal)
     p.box(0, 0.8, 0.0, 4.0, 0.1, 2.35, C["manmade"], M.variant(C["manmade"], 0))

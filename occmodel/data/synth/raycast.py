@@ -94,9 +94,10 @@ def cast_windows(prims: Prims, origin: np.ndarray, dirs: np.ndarray, windows, t_
 def surface(prims: Prims, idx: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Outward unit normals (M,3) and object-frame hit coordinates (M,3) (relative to each
     primitive's centre, rotated into its own axes) for hit points p (M,3) on primitives idx (M,)."""
-    ctr = prims.center[idx]
-    yaw = prims.yaw[idx]
-    half = prims.half[idx]
+    dt = p.dtype  # the camera works in float32, the LiDAR in float64
+    ctr = prims.center[idx].astype(dt)
+    yaw = prims.yaw[idx].astype(dt)
+    half = prims.half[idx].astype(dt)
     kind = prims.kind[idx]
     c, s = np.cos(yaw), np.sin(yaw)
     rel = p - ctr
@@ -112,7 +113,7 @@ def surface(prims: Prims, idx: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, n
     if cyl.any():
         r = np.hypot(local[cyl, 0], local[cyl, 1])
         cap = np.abs(np.abs(local[cyl, 2]) - half[cyl, 2]) < 1e-3
-        nl = np.zeros((int(cyl.sum()), 3))
+        nl = np.zeros((int(cyl.sum()), 3), dt)
         nl[:, 0] = local[cyl, 0] / np.maximum(r, 1e-9)
         nl[:, 1] = local[cyl, 1] / np.maximum(r, 1e-9)
         nl[cap] = 0.0

@@ -59,7 +59,11 @@ class World:
         st = self.static
         reach = np.hypot(st.half[:, 0], st.half[:, 1])
         near = np.hypot(st.center[:, 0] - xy[0], st.center[:, 1] - xy[1]) - reach < radius
-        parts = [st.subset(near)]
+        return concat([st.subset(near), self.agent_prims_at(t, xy, radius)])
+
+    def agent_prims_at(self, t: float, xy, radius: float) -> Prims:
+        """The moving agents near ``xy`` at time t, in the world frame."""
+        parts = []
         for a in self.agents:
             x, y, h = a.pose(t)
             if np.hypot(x - xy[0], y - xy[1]) < radius + 20.0:
