@@ -63,6 +63,8 @@ def train(
     device: str = typer.Option("cpu", "--device"),
     resume: bool = typer.Option(False, "--resume", help="continue from OUT and its .state.pt"),
     seed: int = typer.Option(0, "--seed"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1,
+                                          help="torch CPU threads (1 is fastest when other jobs share the CPU)"),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="stop after the epoch that passes this"),
     limit_frames: Optional[int] = typer.Option(None, "--limit-frames", help="use only the first N frames (quick checks)"),
     loss: str = typer.Option("cb", "--loss", help="semantic loss: cb | ce | focal"),
@@ -76,6 +78,10 @@ def train(
     from occmodel.network import ModelConfig
     from occmodel.train import TrainConfig, train as run_train
 
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
     try:
         cfg = TrainConfig(
             data=_data(data), out=out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,

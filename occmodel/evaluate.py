@@ -7,7 +7,6 @@ import json
 import math
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -70,11 +69,13 @@ def _fmt(v: float) -> str:
 
 def tables(res: dict) -> list[Table]:
     """Rich tables: per-class IoU + mIoU (Table I shape) and completion figures (Table III shape)."""
+    # one row per class: 17 columns do not fit a terminal (markdown() keeps the paper's wide layout)
     t1 = Table(title=f"Semantic IoU (%) — {res['split']}, region {res['region']}, {res['frames']} frames")
-    for name in CLASS_NAMES[:NUM_SEMANTIC]:
-        t1.add_column(name, justify="right")
-    t1.add_column("mIoU", justify="right", style="bold")
-    t1.add_row(*[_fmt(v) for v in res["class_iou"]], _fmt(res["miou"]))
+    t1.add_column("class")
+    t1.add_column("IoU", justify="right")
+    for name, v in zip(CLASS_NAMES[:NUM_SEMANTIC], res["class_iou"]):
+        t1.add_row(name, _fmt(v))
+    t1.add_row("[bold]mIoU[/bold]", f"[bold]{_fmt(res['miou'])}[/bold]")
     t3 = Table(title="Completion (%)")
     for col in ("IoU", "Precision", "Recall", "F1"):
         t3.add_column(col, justify="right")

@@ -32,6 +32,7 @@ from occmodel.metrics import evaluation_mask
 from occmodel.network import ModelConfig, OccupancyNet
 from occmodel.sparse import SparseTensor
 
+LOG_EVERY = 20  # steps between progress lines when the console is not a terminal
 MIN_INPUT_VOXELS = 8  # fewer than this cannot fill BatchNorm statistics; such frames are skipped in training
 
 
@@ -276,7 +277,12 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
                 tp, npred, ngt = tp + a, npred + b, ngt + c
                 sums += [terms["total"].item(), terms["sem"].item(), 1]
                 iou = tp / max(npred + ngt - tp, 1)
-                prog.update(task, advance=1, info=f"ep {epoch + 1}/{cfg.epochs} loss {sums[0] / sums[2]:.3f} IoU {iou:.3f}")
+                info = f"ep {epoch + 1}/{cfg.epochs} loss {sums[0] / sums[2]:.3f} IoU {iou:.3f}"
+                prog.update(task, advance=1, info=info)
+                if d.main and not console.is_terminal and (step + 1) % LOG_EVERY == 0:
+                    # a log file gets no live progress bar: print a line now and then instead
+                    console.print(f"  step {step + 1}/{steps_per_epoch} {info} "
+                                  f"({time.perf_counter() - t_train:.0f} s)")
             stats = _all_reduce(torch.tensor([sums[0], sums[1], sums[2], tp, npred, ngt], dtype=torch.float64), d)
             loss = float(stats[0] / stats[2])
             iou = float(stats[3] / max(stats[4] + stats[5] - stats[3], 1))

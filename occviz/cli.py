@@ -8,6 +8,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from occmodel.data.errors import DataError
@@ -29,7 +30,7 @@ def friendly(fn):
         try:
             return fn(*args, **kwargs)
         except DataError as e:
-            err.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+            err.print(f"[red]error:[/red] {escape(str(e))}", highlight=False, soft_wrap=True)  # "[view]" is text, not markup
             raise typer.Exit(2) from None
         except KeyboardInterrupt:
             err.print("interrupted")
@@ -173,7 +174,7 @@ def worst(
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
 ):
     """Score every frame of a split, print the ranking, record the N worst frames (rank timeline)."""
-    from occviz.failures import Criterion, rank_split, ranking_table, write_worst
+    from occviz.failures import TABLE_WIDTH, Criterion, rank_split, ranking_table, write_worst
     from occviz.outputs import check_writable
     from occviz.rerun_app import load_predictor
     from occviz.source import open_dataset
@@ -183,7 +184,7 @@ def worst(
     ds = open_dataset(dataroot, version, occ_root)
     predictor = load_predictor(checkpoint, device)
     ranking = rank_split(ds, split, predictor, by, night)
-    out.print(ranking_table(ranking, top))
+    out.print(ranking_table(ranking, top), width=max(out.width, TABLE_WIDTH))
     stats = write_worst(ds, ranking, top, out_file, predictor)
     out.print(f"wrote the {stats.frames} worst frames to {out_file} (rank timeline)")
 

@@ -124,12 +124,20 @@ def _pct(v: float) -> str:
     return "—" if not np.isfinite(v) else f"{100 * v:.1f}"
 
 
+TABLE_WIDTH = 120
+
+
 def ranking_table(ranking: Ranking, top: int) -> Table:
-    t = Table(title=f"{min(top, len(ranking.frames))} worst of {len(ranking.frames)} {ranking.split} frames by {ranking.criterion.label}")
-    for col in ("rank", "scene", "frame", "sample token", f"{ranking.criterion.label} %", "mIoU %", "IoU %", "night"):
-        t.add_column(col)
+    """The ranking as a table; print it at least ``TABLE_WIDTH`` wide so sample tokens stay whole
+    (they are what one copies into ``occviz scene``)."""
+    c = ranking.criterion
+    t = Table(title=f"{min(top, len(ranking.frames))} worst of {len(ranking.frames)} {ranking.split} frames by {c.label}")
+    cols = ["rank", "scene", "frame", "sample token", f"{c.label} %", *(["mIoU %"] if c.class_id is not None else []), "IoU %", "night"]
+    for col in cols:
+        t.add_column(col, no_wrap=col == "sample token", min_width=32 if col == "sample token" else None)
     for r in ranking.worst(top):
-        t.add_row(str(r.rank), r.scene, str(r.index), r.sample_token, _pct(r.score), _pct(r.miou), _pct(r.iou), "yes" if r.night else "")
+        extra = [_pct(r.miou)] if c.class_id is not None else []
+        t.add_row(str(r.rank), r.scene, str(r.index), r.sample_token, _pct(r.score), *extra, _pct(r.iou), "yes" if r.night else "")
     return t
 
 

@@ -293,10 +293,11 @@ def run_session(s: Session, out=None, block: bool = True):
         return app
 
     keep = layer_predicate(s.layers)
-    wrap = None
-    if keep is not None or s.mask_mode != "all":
-        def wrap(sink):
-            return FilteredSink(sink, keep, s.mask_mode, load_gt=lambda L: ds.occ.load(L.scene_name, L.sample_token))
+
+    def filtered(sink):  # the session's layers and mask mode, applied to what is recorded
+        return FilteredSink(sink, keep, s.mask_mode, load_gt=lambda L: ds.occ.load(L.scene_name, L.sample_token))
+
+    wrap = filtered if keep is not None or s.mask_mode != "all" else None
 
     s.out_dir.mkdir(parents=True, exist_ok=True)
     if s.scenes is not None:
@@ -312,7 +313,7 @@ def run_session(s: Session, out=None, block: bool = True):
         else:
             w = s.worst
             ranking = failures.rank_split(ds, w.split, predictor, w.by, w.night_only, s.region)
-            out.print(failures.ranking_table(ranking, w.top))
+            out.print(failures.ranking_table(ranking, w.top), width=max(out.width, failures.TABLE_WIDTH))
             failures.write_worst(ds, ranking, w.top, path, predictor, s.region, wrap)
         paths = [path]
     for p in paths:

@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import queue
+import re
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +18,8 @@ import torch
 
 from occmodel import checkpoint as ckpt
 from occmodel.network import ModelConfig, OccupancyNet
+
+URL = re.compile(r"at (http://127\.0\.0\.1:(\d+))")
 
 # Three levels -> decoder depth 2. Occupancy biases at 0 make each decoder level keep some generated
 # voxels and prune others, so every levels/<k>/{generated,kept,pruned} set is non-empty.
@@ -41,3 +49,36 @@ def tiny_predictor(tiny_checkpoint):
 
 def occviz(*args, cwd=None, timeout=600) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "occviz.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=timeout)
+
+
+def start_session(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]:
+    """Start `occviz session ...` serving Viser; returns the process and the port it printed."""
+    env = {**os.environ, "COLUMNS": "200"}  # one line per message
+    proc = subprocess.Popen([sys.executable, "-m", "occviz.cli", "session", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env)
+    lines: queue.Queue = queue.Queue()
+    # Read on a thread: keeps the pipe drained while the server runs, and lets the wait time out.
+    threading.Thread(target=lambda: [lines.put(ln) for ln in proc.stdout], daemon=True).start()
+    seen, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            line = lines.get(timeout=0.5)
+        except queue.Empty:
+            continue
+        seen.append(line)
+        m = URL.search(line)
+        if m:
+            return proc, int(m.group(2))
+    proc.kill()
+    proc.wait()
+    raise AssertionError("occviz session printed no URL:\n" + "".join(seen))
+
+
+def stop(proc: subprocess.Popen) -> int:
+    proc.send_signal(signal.SIGINT)  # Ctrl-C, as a user stops it
+    try:
+        return proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise

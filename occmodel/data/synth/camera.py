@@ -26,16 +26,14 @@ AMBIENT, DIFFUSE = 0.78, 0.3
 _EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
-@lru_cache(maxsize=4)
-def _pixel_rays(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    """(H,W,3) float32 camera-frame rays through pixel centres, z = 1 (so t is depth)."""
-    u = (np.arange(WIDTH, dtype=np.float32) + 0.5 - cx) / fx
-    v = (np.arange(HEIGHT, dtype=np.float32) + 0.5 - cy) / fy
+def _world_rays(K: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(H,W,3) float32 world-frame rays through pixel centres, scaled so camera depth z = 1 (t is depth)."""
+    u = ((np.arange(WIDTH) + 0.5 - K[0, 2]) / K[0, 0]).astype(np.float32)
+    v = ((np.arange(HEIGHT) + 0.5 - K[1, 2]) / K[1, 1]).astype(np.float32)
+    R = R.astype(np.float32)
     d = np.empty((HEIGHT, WIDTH, 3), np.float32)
-    d[..., 0] = u[None, :]
-    d[..., 1] = v[:, None]
-    d[..., 2] = 1.0
-    d.setflags(write=False)
+    for j in range(3):  # d = u * R[:,0] + v * R[:,1] + R[:,2]
+        np.add((u * R[j, 0])[None, :], (v * R[j, 1] + R[j, 2])[:, None], out=d[..., j])
     return d
 
 
@@ -50,7 +48,7 @@ def _windows(prims: Prims, o: np.ndarray, R: np.ndarray, K: np.ndarray):
         za, zb = z[:, a], z[:, b]
         with np.errstate(divide="ignore", invalid="ignore"):
             f = (NEAR - za) / (zb - za)
-        p = pc[:, a] + f[:, None] * (pc[:, b] - pc[:, a])
+            p = pc[:, a] + f[:, None] * (pc[:, b] - pc[:, a])
         ok = ((za - NEAR) * (zb - NEAR) < 0)[:, None]
         cand.append(np.where(ok, p, np.nan)[:, None, :])
     pts = np.concatenate(cand, axis=1)  # (N,20,3)
@@ -67,8 +65,10 @@ def _windows(prims: Prims, o: np.ndarray, R: np.ndarray, K: np.ndarray):
     c1 = np.clip(np.ceil(u_hi) + 1, 0, WIDTH)
     r0 = np.clip(np.floor(v_lo) - 1, 0, HEIGHT)
     r1 = np.clip(np.ceil(v_hi) + 1, 0, HEIGHT)
-    for i in np.nonzero(valid.any(1) & (c1 > c0) & (r1 > r0))[0]:
-        yield i, (slice(int(r0[i]), int(r1[i])), slice(int(c0[i]), int(c1[i])))
+    near = np.where(valid, pts[..., 2], np.inf).min(1)  # no hit on i is closer than this depth
+    todo = np.nonzero(valid.any(1) & (c1 > c0) & (r1 > r0))[0]
+    for i in todo[np.argsort(near[todo], kind="stable")]:
+        yield i, (slice(int(r0[i]), int(r1[i])), slice(int(c0[i]), int(c1[i]))), float(near[i])
 
 
 def shadow_raster(ground: GroundMap, prims: Prims, sun: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
@@ -103,6 +103,12 @@ def _ground_sample(img: np.ndarray, x: np.ndarray, y: np.ndarray, ground: Ground
     return out.reshape(rows * cols, *img.shape[2:])[:n]
 
 
+def _unit_hash(ids: np.ndarray, salt: float) -> np.ndarray:
+    """Deterministic pseudo-random number in [0, 1) per object id."""
+    x = np.sin(ids.astype(np.float64) * 12.9898 + salt * 78.233) * 43758.5453
+    return x - np.floor(x)
+
+
 def _hash_noise(p: np.ndarray, scale: float) -> np.ndarray:
     """Smooth-ish procedural noise in [-1, 1] from 3D positions (no lookup tables)."""
     x, y, z = p[:, 0] * scale, p[:, 1] * scale, p[:, 2] * scale
@@ -127,31 +133,36 @@ def _textures(prims: Prims, idx: np.ndarray, p: np.ndarray, n: np.ndarray, local
     alb = prims.albedo[idx]
     emit = np.zeros_like(alb)
     tex = prims.tex[idx]
-    codes = np.unique(tex)
-    for code in codes:
+    half32 = prims.half.astype(np.float32)
+    for code in np.flatnonzero(np.bincount(tex, minlength=16)):
         if code == M.TEX_PLAIN:
             continue
         g = np.flatnonzero(tex == code)
         a, e = alb[g], emit[g]
-        lc, nn, hf = local[g], n[g], prims.half[idx[g]].astype(np.float32)
+        lc, nn, hf = local[g], n[g], half32[idx[g]]
         side = np.abs(nn[:, 2]) < 0.5
         u, v, ext = _face_coords(lc, hf)
-        ids = idx[g]
+        ids = prims.obj[idx[g]]  # object ids: stable from frame to frame (primitive indices are not)
         if code == M.TEX_FACADE:
+            # Per-building storey height, window pitch and width, from the object id (hashed per
+            # primitive, then looked up per pixel).
+            storey = (3.0 + 0.5 * _unit_hash(prims.obj, 1.0)).astype(np.float32)[idx[g]]
+            pitch = (2.3 + 1.0 * _unit_hash(prims.obj, 2.0)).astype(np.float32)[idx[g]]
+            wfrac = (0.45 + 0.3 * _unit_hash(prims.obj, 3.0)).astype(np.float32)[idx[g]]
             uu = u + 100.0
-            fl = _mod(np.maximum(v, 0), 3.1)
-            col = _mod(uu, 2.7)
-            upper = (v > 3.3) & (fl > 0.9) & (fl < 2.3) & (col > 0.55) & (col < 2.05)
+            fl = v - np.floor(np.maximum(v, 0) / storey) * storey
+            col = (uu - np.floor(uu / pitch) * pitch) / pitch
+            upper = (v > storey + 0.2) & (fl > 0.3 * storey) & (fl < 0.75 * storey) & (np.abs(col - 0.5) < wfrac / 2)
             shopc = _mod(uu, 6.5)
             shop = (v > 0.35) & (v < 2.7) & (shopc > 0.7) & (shopc < 5.6)
             win = side & (upper | shop) & (v < 2 * hf[:, 2] - 0.5)
             wv = np.flatnonzero(win)
-            shade = 0.97 + 0.06 * np.sin(ids[wv] * 12.9898 + np.floor(uu[wv] / 2.7) * 3.1 + np.floor(v[wv] / 3.1) * 1.7)
+            shade = 0.97 + 0.06 * np.sin(ids[wv] * 12.9898 + np.floor(uu[wv] / pitch[wv]) * 3.1 + np.floor(v[wv] / storey[wv]) * 1.7)
             a[wv] = M.unit(M.VARIANT_RGB[M.CLASS_INDEX["manmade"]][0]) * shade[:, None]
-            a[side & ~win & (fl < 0.18) & (v > 3.0)] *= 0.85  # floor ledges
+            a[side & ~win & (fl < 0.18) & (v > storey)] *= 0.85  # floor ledges
             a[~side] *= 0.72  # flat roofs
             if night:
-                lit = win & (np.sin(ids * 7.13 + np.floor(uu / 2.7) * 5.3 + np.floor(v / 3.1) * 9.1) > 0.35)
+                lit = win & (np.sin(ids * 7.13 + np.floor(uu / pitch) * 5.3 + np.floor(v / storey) * 9.1) > 0.35)
                 e[lit] = np.array([1.0, 0.8, 0.5], np.float32) * 0.55
         elif code == M.TEX_CABIN:
             glass = side & (v < 2 * hf[:, 2] - 0.07) & (np.abs(u) < ext - 0.09) & (v > 0.04)
@@ -165,7 +176,7 @@ def _textures(prims: Prims, idx: np.ndarray, p: np.ndarray, n: np.ndarray, local
             front = np.abs(lc[:, 0]) > hf[:, 0] - 0.02
             band = (v > 0.38 * h) & (v < 0.86 * h) & (_mod(u + 50, 1.6) > 0.12)
             wind = front & (v > 0.3 * h) & (v < 0.9 * h)
-            a[(band | wind) & side] = M.variant(M.CLASS_INDEX["car"], 0)
+            a[(band | wind) & side] = M.variant(M.CLASS_INDEX["bus"], 0)
         elif code == M.TEX_FOLIAGE:
             a *= (0.92 + 0.12 * _hash_noise(p[g], 2.2))[:, None]
         elif code == M.TEX_CONE:
@@ -183,6 +194,17 @@ def _textures(prims: Prims, idx: np.ndarray, p: np.ndarray, n: np.ndarray, local
                 disc = face & (np.hypot(lc[:, 1], lc[:, 2] - zk) < 0.11)
                 a[disc] = cols[k] * 0.25
                 e[disc & (on == k)] = cols[k] * (0.9 if night else 0.7)
+        elif code in (M.TEX_BODY, M.TEX_BODY_PARKED):
+            # Lamps near the corners of the front (+x) and rear (-x) faces.
+            end = np.abs(lc[:, 0]) > hf[:, 0] - 0.01
+            corner = end & (np.abs(np.abs(lc[:, 1]) - (hf[:, 1] - 0.3)) < 0.17) & (np.abs(v - 0.7 * 2 * hf[:, 2]) < 0.09)
+            front = lc[:, 0] > 0
+            head, tail = corner & front, corner & ~front
+            a[head] = np.array([0.92, 0.9, 0.8], np.float32)
+            a[tail] = np.array([0.6, 0.05, 0.05], np.float32)
+            if night and code == M.TEX_BODY:
+                e[head] = np.array([1.0, 0.95, 0.8], np.float32) * 1.5
+                e[tail] = np.array([1.0, 0.1, 0.05], np.float32) * 0.9
         elif code == M.TEX_LAMP and night:
             e[nn[:, 2] < -0.5] = np.array([1.0, 0.9, 0.7], np.float32) * 1.2
         alb[g], emit[g] = a, e
@@ -204,8 +226,7 @@ def render(
     """RGB uint8 (H,W,3), depth (H,W) float32 (inf = sky) and object index (H,W) (-1 = ground/sky)."""
     R = cam_to_world[:3, :3]
     o = cam_to_world[:3, 3]
-    d_cam = _pixel_rays(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
-    dirs = d_cam @ R.T.astype(np.float32)
+    dirs = _world_rays(K, R)
     dz = dirs[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(dz < -1e-6, np.float32(-o[2]) / dz, np.float32(np.inf)).astype(np.float32)
@@ -213,8 +234,7 @@ def render(
     idx = np.full(t.shape, -1, np.int32)
     cast_windows(prims, o, dirs, _windows(prims, o, R, K), t, idx)
 
-    # From here on, flat per-pixel arrays indexed by the pixels of each kind.
-    tf, ixf, df = t.reshape(-1), idx.reshape(-1), dirs.reshape(-1, 3)
+    tf, ixf, df, blocks, pixels = _shading_samples(t, idx, dirs)
     color = np.empty((tf.size, 3), np.float32)
     finite = np.isfinite(tf)
     sky = np.flatnonzero(~finite)
@@ -222,15 +242,15 @@ def render(
     obj = np.flatnonzero(ixf >= 0)
     o32 = o.astype(np.float32)
     # Sky: bright haze at the horizon, deeper blue above (dark navy at night).
-    ds = df[sky]
-    hz = np.clip(ds[:, 2] / np.sqrt((ds * ds).sum(1)) / 0.5, 0, 1)[:, None]
-    lo_c, hi_c = ((22, 24, 38), (4, 5, 12)) if night else ((196, 214, 232), (92, 142, 214))
-    color[sky] = (np.array(lo_c, np.float32) * (1 - hz) + np.array(hi_c, np.float32) * hz) / 255.0
+    color[sky] = _sky(df[sky], night)
     # Ground.
     pg = o32 + tf[gnd, None] * df[gnd]
     gx, gy = pg[:, 0], pg[:, 1]
     border = tuple(float(v) for v in M.BASE_RGB[M.CLASS_INDEX["terrain"]])
     alb_g = _ground_sample(ground.albedo, gx, gy, ground, border).astype(np.float32) * np.float32(1 / 255)
+    # Centimetre grain the ground raster is too coarse for (it matters only close to the camera).
+    grain = np.sin(gx * 41.3 + gy * 13.1 + np.sin(gy * 5.3) * 3.0) * np.sin(gy * 37.9 - gx * 11.7 + np.sin(gx * 4.1) * 3.0)
+    alb_g *= (1.0 + 0.025 * grain)[:, None]
     if night:
         light_g = _night_light(pg, np.array([0.0, 0.0, 1.0], np.float32), lamps, ego_to_world)
     else:
@@ -245,30 +265,109 @@ def render(
         n, local = surface(prims, ii, p)
         alb, emit = _textures(prims, ii, p, n, local, night)
         if night:
-            light = _night_light(p, n, lamps, ego_to_world)
+            alb *= _night_light(p, n, lamps, ego_to_world)
         else:
-            ndl = np.clip(n @ sun.astype(np.float32), 0.0, 1.0)
-            sky_up = 0.05 * np.clip(n[:, 2], 0, 1)
-            light = (AMBIENT + sky_up + DIFFUSE * ndl)[:, None]
-        color[obj] = alb * light + emit
-    color = color.reshape(HEIGHT, WIDTH, 3)
-    if night:
-        color *= 0.85
+            s0, s1, s2 = (np.float32(v) for v in sun)
+            ndl = np.clip(n[:, 0] * s0 + n[:, 1] * s1 + n[:, 2] * s2, 0.0, 1.0)
+            light = AMBIENT + np.float32(0.05) * np.clip(n[:, 2], 0, 1) + np.float32(DIFFUSE) * ndl
+            alb *= light[:, None]
+        alb += emit
+        color[obj] = alb
+    color = _scatter_samples(color, blocks, pixels)
     dy, dx = (int(v) for v in rng.integers(0, _NOISE_PAD, 2))
-    color += _noise_tile()[dy:dy + HEIGHT, dx:dx + WIDTH] * np.float32(0.012 if night else 0.008)
-    img = np.clip(color * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    color += _noise_tile(night)[dy:dy + HEIGHT, dx:dx + WIDTH]
+    # Scale, round and saturate to uint8 in one pass (|x| folds the odd negative noise sample back up).
+    img = cv2.convertScaleAbs(color, alpha=255.0 * (0.85 if night else 1.0))
     return img, t, idx
+
+
+def _shading_samples(t: np.ndarray, idx: np.ndarray, dirs: np.ndarray):
+    """Where to evaluate textures and light: once per 2x2 pixel block whose four pixels see the same
+    primitive (or all ground, or all sky), at the block's centre; per pixel in the other blocks, so
+    every silhouette and occlusion edge stays exact at full resolution.
+
+    Returns flat (t, primitive index, ray) per sample, then the uniform block indices and the pixel
+    indices the samples stand for, in that order.
+    """
+    h2, w2 = HEIGHT // 2, WIDTH // 2
+    kind = np.where(np.isfinite(t), idx, -2)
+    k4 = kind.reshape(h2, 2, w2, 2)
+    a = k4[:, 0, :, 0]
+    uni = (a == k4[:, 0, :, 1]) & (a == k4[:, 1, :, 0]) & (a == k4[:, 1, :, 1])
+    blocks = np.flatnonzero(uni)
+    t4 = t.reshape(h2, 2, w2, 2)
+    with np.errstate(invalid="ignore"):
+        tb = (t4[:, 0, :, 0] + t4[:, 0, :, 1] + t4[:, 1, :, 0] + t4[:, 1, :, 1]).reshape(-1)[blocks] * np.float32(0.25)
+    d4 = dirs.reshape(h2, 2, w2, 2, 3)
+    # Rays are affine in the pixel coordinates, so the mean of the four is the block-centre ray.
+    db = ((d4[:, 0, :, 0] + d4[:, 1, :, 1]) * np.float32(0.5)).reshape(-1, 3)[blocks]
+    by, bx = np.divmod(np.flatnonzero(~uni), w2)
+    rows = (2 * by)[:, None] + np.array([0, 0, 1, 1])
+    cols = (2 * bx)[:, None] + np.array([0, 1, 0, 1])
+    pixels = (rows * WIDTH + cols).reshape(-1)
+    tf = np.concatenate([tb, t.reshape(-1)[pixels]])
+    ixf = np.concatenate([a.reshape(-1)[blocks], idx.reshape(-1)[pixels]])
+    df = np.concatenate([db, dirs.reshape(-1, 3)[pixels]])
+    return tf, ixf, df, blocks, pixels
+
+
+def _scatter_samples(color: np.ndarray, blocks: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """(H,W,3) image from the per-sample colours of :func:`_shading_samples`."""
+    h2, w2 = HEIGHT // 2, WIDTH // 2
+    img = np.empty((h2, 2, w2, 2, 3), np.float32)
+    nb = len(blocks)
+    by, bx = np.divmod(blocks, w2)
+    img[by, :, bx, :] = color[:nb, None, None, :]
+    img = img.reshape(HEIGHT * WIDTH, 3)
+    img[pixels] = color[nb:]
+    return img.reshape(HEIGHT, WIDTH, 3)
 
 
 _NOISE_PAD = 64
 
 
-@lru_cache(maxsize=1)
-def _noise_tile() -> np.ndarray:
-    """Fixed unit Gaussian sensor noise; each frame uses a random crop of it (cheap and deterministic)."""
+@lru_cache(maxsize=2)
+def _noise_tile(night: bool) -> np.ndarray:
+    """Fixed Gaussian sensor noise (colour units 0..1); each frame adds a random crop of it, which
+    is cheap and deterministic."""
     g = np.random.default_rng(12345).standard_normal((HEIGHT + _NOISE_PAD, WIDTH + _NOISE_PAD, 3), dtype=np.float32)
+    g *= np.float32(0.012 if night else 0.008)
     g.setflags(write=False)
     return g
+
+
+def _sky(d: np.ndarray, night: bool) -> np.ndarray:
+    """Sky colour for world ray directions (M,3): a haze-to-blue gradient with faint clouds, and a
+    hazy skyline of far-away blocks and trees along the horizon (beyond every sensor's range)."""
+    horiz = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+    tan_e = d[:, 2] / horiz  # tangent of the elevation: all the gradient needs
+    hz = np.clip(tan_e * 2.0, 0, 1)[:, None]
+    lo_c, hi_c = ((22, 24, 38), (4, 5, 12)) if night else ((196, 214, 232), (92, 142, 214))
+    lo_c, hi_c = np.array(lo_c, np.float32) / 255, np.array(hi_c, np.float32) / 255
+    col = lo_c + hz * (hi_c - lo_c)
+    if not night:
+        # Clouds: smooth noise over the direction, only where it is strong.
+        up = np.maximum(d[:, 2], 0.05 * horiz)
+        x, y = d[:, 0] / up, d[:, 1] / up
+        c = np.sin(x * 0.9 + np.sin(y * 0.7) * 2.0) * np.sin(y * 1.1 - np.sin(x * 0.5) * 1.5)
+        cover = (np.clip(c - 0.35, 0, 1) * np.clip(tan_e * 8.0, 0, 1))[:, None]
+        col += (0.55 * cover) * (np.float32(0.97) - col)
+    # Skyline (elevations below ~3.5 degrees only): block heights step with the azimuth, trees between.
+    band = np.flatnonzero(tan_e < 0.062)
+    az = np.arctan2(d[band, 1], d[band, 0])
+    blocks = np.floor(az * 40.0)
+    hb = 0.012 + 0.035 * _unit_hash(blocks, 5.0) * (_unit_hash(blocks, 6.0) > 0.35)
+    trees = 0.012 + 0.006 * np.sin(az * 300.0) * np.sin(az * 130.0 + 1.0)
+    far = tan_e[band] < np.maximum(hb, trees)
+    sel = band[far]
+    if night:
+        col[sel] = np.array([14, 15, 24], np.float32) / 255.0
+    else:
+        tone = (hb > trees)[far][:, None]
+        block = np.array([165, 175, 190], np.float32) / 255.0
+        treec = np.array([120, 140, 130], np.float32) / 255.0
+        col[sel] = col[sel] * 0.35 + np.where(tone, block, treec) * 0.65
+    return col
 
 
 def _night_light(p: np.ndarray, n: np.ndarray, lamps: np.ndarray, ego_to_world: np.ndarray) -> np.ndarray:

@@ -46,7 +46,7 @@ class FrameSim:
 
 def make_scene(seed: int, plan: ScenePlan, frames: int) -> SceneSim:
     world = build_world(seed, plan.index, frames, plan.night)
-    rig = make_rig(np.random.default_rng([int(seed) & 0xFFFFFFFF, plan.index, 0xCA1]))
+    rig = make_rig(np.random.default_rng([int(seed), plan.index, 0xCA1]))
     shadow = None if plan.night else camera.shadow_raster(world.ground, world.static, world.sun)
     return SceneSim(plan, world, rig, shadow, seed)
 
@@ -61,16 +61,28 @@ def ego_matrix(world: World, t: float) -> np.ndarray:
     return make_transform([x, y, 0.0], yaw_quat(yaw))
 
 
+def _rng(sc: SceneSim, k: int, stream: int) -> np.random.Generator:
+    # One independent stream per sensor, so either can be recomputed alone.
+    return np.random.default_rng([int(sc.seed), sc.plan.index, k, stream])
+
+
+def sweep(sc: SceneSim, k: int) -> lidar.Sweep:
+    """The LiDAR sweep of keyframe k exactly as :func:`simulate` makes it (points and, per point,
+    the class and object it hit), without rendering the image or the labels."""
+    t_l = sc.plan.t_of(sc.plan.lidar_ts[k])
+    ego_l = ego_matrix(sc.world, t_l)
+    prims_l = sc.world.prims_at(t_l, ego_l[:2, 3], PRIM_RADIUS)
+    return lidar.scan(prims_l, sc.world.ground, ego_l @ sc.rig.lidar_to_ego, _rng(sc, k, 1))
+
+
 def simulate(sc: SceneSim, k: int) -> FrameSim:
     plan, world, rig = sc.plan, sc.world, sc.rig
-    rng = np.random.default_rng([int(sc.seed) & 0xFFFFFFFF, plan.index, k, 0xF4A])
     t_l = plan.t_of(plan.lidar_ts[k])
     t_c = plan.t_of(plan.cam_ts[k])
     ego_l = ego_matrix(world, t_l)
     ego_c = ego_matrix(world, t_c)
-    lidar_to_world = ego_l @ rig.lidar_to_ego
     prims_l = world.prims_at(t_l, ego_l[:2, 3], PRIM_RADIUS)
-    sweep = lidar.scan(prims_l, world.ground, lidar_to_world, rng)
+    sw = lidar.scan(prims_l, world.ground, ego_l @ rig.lidar_to_ego, _rng(sc, k, 1))
 
     prims_c = world.prims_at(t_c, ego_c[:2, 3], PRIM_RADIUS)
     cam_to_world = ego_c @ rig.cam_to_ego
@@ -79,10 +91,10 @@ def simulate(sc: SceneSim, k: int) -> FrameSim:
         moving = world.agent_prims_at(t_c, ego_c[:2, 3], PRIM_RADIUS)
         shadows = camera.shadow_raster(world.ground, moving, world.sun, sc.static_shadow)
     image, _, _ = camera.render(prims_c, world.ground, cam_to_world, rig.K, world.sun, shadows, world.night,
-                                world.lamps, ego_c, rng)
+                                world.lamps, ego_c, _rng(sc, k, 2))
 
     sem = labels.semantics(prims_l, world.ground, ego_l)
-    pts_ego = transform_points(rig.lidar_to_ego, sweep.points[:, :3].astype(np.float64))
+    pts_ego = transform_points(rig.lidar_to_ego, sw.points[:, :3].astype(np.float64))
     mask_lidar = labels.lidar_mask(rig.lidar_to_ego[:3, 3], pts_ego)
     cam_in_ego = invert(ego_l) @ cam_to_world
     mask_camera = labels.camera_mask(cam_in_ego[:3, 3], cam_in_ego[:3, :3], rig.K, (camera.HEIGHT, camera.WIDTH), sem)
@@ -91,9 +103,9 @@ def simulate(sc: SceneSim, k: int) -> FrameSim:
         cam_ts=plan.cam_ts[k],
         ego_to_world_lidar=ego_l,
         ego_to_world_cam=ego_c,
-        points=sweep.points,
-        point_cls=sweep.cls,
-        point_obj=sweep.obj,
+        points=sw.points,
+        point_cls=sw.cls,
+        point_obj=sw.obj,
         image=image,
         semantics=sem,
         mask_lidar=mask_lidar,

@@ -24,14 +24,14 @@ _PROGRESS: "mp.Queue | None" = None
 def npz_bytes(**arrays: np.ndarray) -> bytes:
     """np.savez_compressed, minus the wall-clock timestamps zipfile would store (determinism)."""
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=3) as zf:
         for name, arr in arrays.items():
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
             npy = io.BytesIO()
             np.lib.format.write_array(npy, np.ascontiguousarray(arr), allow_pickle=False)
-            zf.writestr(info, npy.getvalue())
+            zf.writestr(info, npy.getvalue(), compresslevel=3)
     return buf.getvalue()
 
 

@@ -12,7 +12,7 @@ from occmodel.classes import CLASS_INDEX as C
 from occmodel.data.synth import materials as M
 from occmodel.data.synth.roads import Road
 
-RES = 0.1  # metres per ground cell
+RES = 0.15  # metres per ground cell
 SHIFT = 3  # OpenCV sub-pixel bits for drawing
 PAINT = M.VARIANT_RGB[C["driveable_surface"]][0]
 
@@ -74,9 +74,12 @@ class GroundMap:
     def paint_poly(self, corners: np.ndarray) -> None:
         cv2.fillConvexPoly(self._paint, self.px(corners), 255, cv2.LINE_AA, SHIFT)
 
-    def seam(self, a, b) -> None:
-        cv2.line(self._seam, tuple(int(v) for v in self.px([a])[0]), tuple(int(v) for v in self.px([b])[0]),
-                 255, 1, cv2.LINE_AA, SHIFT)
+    def seams(self, a: np.ndarray, b: np.ndarray) -> None:
+        """Thin dark lines from each a[i] to b[i] (both (K,2))."""
+        if len(a) == 0:
+            return
+        segs = np.stack([self.px(a), self.px(b)], axis=1)
+        cv2.polylines(self._seam, list(segs), False, 255, 1, cv2.LINE_AA, SHIFT)
 
     # --- placement bookkeeping --------------------------------------------------------------
     def footprint_free(self, corners: np.ndarray, allowed: tuple[int, ...], mark: bool = True) -> bool:
@@ -101,40 +104,39 @@ class GroundMap:
 
     # --- texture ----------------------------------------------------------------------------
     def finish(self, rng: np.random.Generator) -> None:
-        """Bake albedo and reflectivity from the class map, paint and seams."""
+        """Bake albedo and reflectivity from the class map, paint and seams (whole-array ops only)."""
         h, w = self.h, self.w
         lut = np.zeros((256, 3), np.float32)
         amp_low = np.zeros(256, np.float32)
         amp_fine = np.zeros(256, np.float32)
         for c, rgb in M.BASE_RGB.items():
             lut[c] = rgb
-        amp_low[C["driveable_surface"]], amp_fine[C["driveable_surface"]] = 0.07, 0.06
-        amp_low[C["sidewalk"]], amp_fine[C["sidewalk"]] = 0.05, 0.04
-        amp_low[C["terrain"]], amp_fine[C["terrain"]] = 0.12, 0.12
-        amp_low[C["other_flat"]], amp_fine[C["other_flat"]] = 0.06, 0.06
-        fine = rng.standard_normal((h, w), dtype=np.float32)
-        low = _smooth_noise(rng, h, w, 60) + 0.5 * _smooth_noise(rng, h, w, 12)
+        for c, lo, fi in ((C["driveable_surface"], 0.07, 0.05), (C["sidewalk"], 0.05, 0.04),
+                          (C["terrain"], 0.12, 0.10), (C["other_flat"], 0.06, 0.05)):
+            amp_low[c], amp_fine[c] = lo, fi
         cls = self.cls
+        fine = rng.standard_normal((h, w), dtype=np.float32)
+        low = _smooth_noise(rng, h, w, 6.0) + 0.5 * _smooth_noise(rng, h, w, 1.2)
         shade = 1.0 + amp_low[cls] * low + amp_fine[cls] * fine
-        alb = lut[cls] * shade[..., None]
-        # Dry patches in the grass.
-        grass = cls == C["terrain"]
-        dry = np.clip(_smooth_noise(rng, h, w, 40) * 0.6, 0, 1)[grass][:, None]
-        alb[grass] = alb[grass] * (1 - dry) + np.array([150, 140, 85], np.float32) * dry
-        seam = (self._seam.astype(np.float32) / 255.0) * ((cls == C["sidewalk"]) | (cls == C["other_flat"]))
-        alb *= (1.0 - 0.18 * seam)[..., None]
-        paint = self._paint.astype(np.float32) / 255.0
+        # Dry patches in the grass, paving seams, paint: weights in 0..1 over the whole map.
+        dry = np.clip(_smooth_noise(rng, h, w, 4.0) * 0.6, 0.0, 1.0) * (cls == C["terrain"])
+        seam = self._seam.astype(np.float32) * np.float32(0.18 / 255)
+        seam *= (cls == C["sidewalk"]) | (cls == C["other_flat"])
+        paint = self._paint.astype(np.float32) * np.float32(1 / 255)
         paint *= (cls == C["driveable_surface"]) | (cls == C["other_flat"])
-        paint_rgb = np.array(PAINT, np.float32) * (1.0 + 0.04 * fine[..., None])
-        alb = alb * (1 - paint[..., None]) + paint_rgb * paint[..., None]
+        keep = shade * (1.0 - seam) * (1.0 - paint)
+        alb = lut[cls] * (keep * (1.0 - dry))[..., None]
+        alb += np.array([150, 140, 85], np.float32) * (keep * dry)[..., None]
+        alb += np.array(PAINT, np.float32) * (paint * (1.0 + 0.04 * fine))[..., None]
         self.albedo = np.clip(alb, 0, 255).astype(np.uint8)
         refl = M.REFLECTIVITY[np.minimum(cls, 16)] * (1 - paint) + M.PAINT_REFLECTIVITY * paint
         self.refl = np.clip(refl * 255, 0, 255).astype(np.uint8)
         del self._paint, self._seam
 
 
-def _smooth_noise(rng: np.random.Generator, h: int, w: int, cell: int) -> np.ndarray:
-    """Value noise with features of about ``cell`` cells, roughly unit variance."""
+def _smooth_noise(rng: np.random.Generator, h: int, w: int, metres: float) -> np.ndarray:
+    """Value noise with features of about ``metres``, roughly unit variance."""
+    cell = max(2, int(round(metres / RES)))
     small = rng.standard_normal((h // cell + 3, w // cell + 3)).astype(np.float32)
     big = cv2.resize(small, ((w // cell + 3) * cell, (h // cell + 3) * cell), interpolation=cv2.INTER_CUBIC)
     return big[cell : cell + h, cell : cell + w]
@@ -179,10 +181,10 @@ def draw_markings(gm: GroundMap, r: Road, stop_lines: bool = True) -> None:
     # Paving seams across the sidewalks every 1.2 m.
     for side in (-1, 1):
         inner, outer = r.half(side), r.half(side) + r.sidewalk
-        for s in np.arange(0.0, r.length, 1.2):
-            x0, y0, _ = r.at(s, side * inner)
-            x1, y1, _ = r.at(s, side * outer)
-            gm.seam((x0, y0), (x1, y1))
+        s = np.arange(0.0, r.length, 1.2)
+        x0, y0, _ = r.at(s, side * inner)
+        x1, y1, _ = r.at(s, side * outer)
+        gm.seams(np.stack([x0, y0], 1), np.stack([x1, y1], 1))
         for frac in (0.35, 0.7):
             pts = r.line(0.0, r.length, side * (inner + frac * r.sidewalk), 1.0)
             if len(pts) > 1:

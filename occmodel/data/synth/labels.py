@@ -22,8 +22,8 @@ from occmodel.data.synth.ground import GroundMap
 from occmodel.data.synth.primitives import BOX, CYL, Prims
 
 GROUND_K = int(np.floor((0.0 - GRID_MIN[2]) / VOXEL_SIZE))  # 2
-CAM_STRIDE = 8
-_H = VOXEL_SIZE / 2
+CAM_STRIDE = 10  # pixels; 10 px is 0.32 m at the grid's 40 m edge, under a voxel
+_H = VOXEL_SIZE / 2 - 1e-4  # a primitive merely touching a voxel's face (wheels at z = 0.2) does not enter it
 
 # Higher wins a shared voxel.
 PRIORITY = np.zeros(18, np.int64)
@@ -118,44 +118,46 @@ def traverse(origin: np.ndarray, dirs: np.ndarray, t_end: np.ndarray | None, occ
     the voxel containing t_end (if given), after its first ``occupied`` voxel (if given), or at the
     grid's edge. The origin must lie inside the grid (both sensors do). Returns (200,200,16) bool.
 
-    All rays step together, one voxel boundary per iteration, on flat per-axis arrays; finished
-    rays are dropped as they finish.
+    All rays step together, one voxel boundary per iteration; a ray's grid exit is folded into its
+    stop distance, so the loop carries no per-axis indices, and finished rays are dropped.
     """
     nx, ny, nz = GRID_SHAPE
     seen = np.zeros(nx * ny * nz, bool)
     occ = None if occupied is None else occupied.reshape(-1)
-    o = (np.asarray(origin, np.float64) - GRID_MIN) / VOXEL_SIZE
+    o = (np.asarray(origin, np.float64) - GRID_MIN) / VOXEL_SIZE  # voxel units from here on
     if np.any(o < 0) or np.any(o >= np.array(GRID_SHAPE)):
         raise ValueError("ray origin must lie inside the occupancy grid")
     d = np.asarray(dirs, np.float64).reshape(-1, 3) / VOXEL_SIZE
     n = len(d)
     v0 = np.floor(o).astype(np.int64)
     cur = np.full(n, (v0[0] * ny + v0[1]) * nz + v0[2], np.int64)
-    ci, cj, ck = (np.full(n, v0[a]) for a in range(3))
+    pos = d >= 0
     with np.errstate(divide="ignore"):
         inv = np.where(np.abs(d) > 1e-12, 1.0 / np.abs(d), np.inf)
-    pos = d >= 0
     tx, ty, tz = (np.where(pos[:, a], v0[a] + 1 - o[a], o[a] - v0[a]) * inv[:, a] for a in range(3))
     dx, dy, dz = inv[:, 0], inv[:, 1], inv[:, 2]
-    sx, sy, sz = (np.where(pos[:, a], 1, -1) for a in range(3))
-    ex, ey, ez = (np.where(pos[:, a], GRID_SHAPE[a], -1) for a in range(3))  # index that leaves the grid
-    tend = np.full(n, np.inf) if t_end is None else np.asarray(t_end, np.float64).copy()
+    gx, gy, gz = (np.where(pos[:, a], 1, -1) * st for a, st in enumerate((ny * nz, nz, 1)))  # flat steps
+    # Where the ray leaves the grid box (t along dirs, which is also t in the caller's units).
+    wall = np.where(pos, np.array(GRID_SHAPE, np.float64), 0.0)
+    with np.errstate(invalid="ignore"):
+        t_exit = np.nanmin((wall - o) * inv * np.where(pos, 1.0, -1.0), axis=1)
+    tstop = t_exit - 1e-6 if t_end is None else np.minimum(np.asarray(t_end, np.float64), t_exit - 1e-6)
     while n:
         seen[cur] = True
         ax = (tx <= ty) & (tx <= tz)
         ay = ~ax & (ty <= tz)
-        az = ~ax & ~ay
-        done = np.where(ax, tx, np.where(ay, ty, tz)) > tend
+        tnext = np.where(ax, tx, np.where(ay, ty, tz))
+        done = tnext > tstop
         if occ is not None:
             done |= occ[cur]
-        ci, cj, ck = ci + sx * ax, cj + sy * ay, ck + sz * az
-        cur = cur + (sx * ax) * (ny * nz) + (sy * ay) * nz + sz * az
-        tx, ty, tz = tx + dx * ax, ty + dy * ay, tz + dz * az
-        done |= (ci == ex) | (cj == ey) | (ck == ez)
+        az = ~ax & ~ay
+        cur = cur + np.where(ax, gx, np.where(ay, gy, gz))
+        # where(), not dx * ax: an axis-parallel ray has dx = inf, and inf * 0 is NaN.
+        tx, ty, tz = np.where(ax, tx + dx, tx), np.where(ay, ty + dy, ty), np.where(az, tz + dz, tz)
         if done.any():
             keep = ~done
-            cur, ci, cj, ck, tx, ty, tz, dx, dy, dz, sx, sy, sz, ex, ey, ez, tend = (
-                a[keep] for a in (cur, ci, cj, ck, tx, ty, tz, dx, dy, dz, sx, sy, sz, ex, ey, ez, tend)
+            cur, tx, ty, tz, dx, dy, dz, gx, gy, gz, tstop = (
+                a[keep] for a in (cur, tx, ty, tz, dx, dy, dz, gx, gy, gz, tstop)
             )
             n = len(cur)
     return seen.reshape(GRID_SHAPE)

@@ -8,9 +8,11 @@ anybody); the ego's lane only carries traffic ahead of it that is faster than th
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from occmodel.classes import CLASS_INDEX as C
+from occmodel.data.synth import materials as M
 from occmodel.data.synth import models
 from occmodel.data.synth.ground import GroundMap, draw_markings, draw_roads
 from occmodel.data.synth.primitives import Prims, concat, place
@@ -47,7 +49,9 @@ class _Builder:
         corners = _rect(x, y, yaw, size[0] + 2 * margin, size[1] + 2 * margin)
         if not self.gm.footprint_free(corners, allowed):
             return False
-        self.static.append(place(parts, x, y, yaw))
+        placed = place(parts, x, y, yaw)
+        placed.tex = np.where(placed.tex == M.TEX_BODY, M.TEX_BODY_PARKED, placed.tex).astype(np.int8)
+        self.static.append(placed)
         if tag:
             self.counts[tag] = self.counts.get(tag, 0) + 1
         return True
@@ -181,8 +185,6 @@ def _parking_lot(b: _Builder, road: Road, side: int, a: float, c: float) -> None
     poly = np.concatenate([road.line(a + 1, c - 1, side * inner, 1.0), road.line(a + 1, c - 1, side * outer, 1.0)[::-1]])
     if not gm.footprint_free(poly, (TERRAIN,), mark=False):
         return
-    import cv2
-
     cv2.fillPoly(gm.cls, [gm.px(poly)], FLAT, cv2.LINE_8, 3)
     b.counts["parking_lot"] = b.counts.get("parking_lot", 0) + 1
     for row_lat in (inner + 2.6, outer - 2.6):
@@ -483,7 +485,7 @@ def _describe(counts: dict, crossings: int, night: bool, rng) -> str:
 
 def build_world(seed: int, index: int, frames: int, night: bool) -> World:
     """Deterministic world of scene ``index`` for ``seed`` (independent of the other scenes)."""
-    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, int(index), 0x5EED])
+    rng = np.random.default_rng([int(seed), int(index), 0x5EED])
     speed = float(rng.uniform(4.0, 10.0))
     duration = (frames - 1) * KEYFRAME_DT + 0.1
     travel = speed * duration

@@ -75,10 +75,12 @@ def _windows(prims: Prims, origin: np.ndarray, R: np.ndarray):
     step = 2 * np.pi / N_AZ
     j_lo = np.ceil((a_lo + np.pi) / step - 1e-9).astype(np.int64)
     j_hi = np.floor((a_hi + np.pi) / step + 1e-9).astype(np.int64)
-    for i in np.nonzero((dmin < MAX_RANGE) & (b_hi > b_lo))[0]:
+    todo = np.nonzero((dmin < MAX_RANGE) & (b_hi > b_lo))[0]
+    for i in todo[np.argsort(dmin[todo], kind="stable")]:  # nearest first: lets hidden ones be skipped
         rows = slice(int(b_lo[i]), int(b_hi[i]))
+        near = float(dmin[i])  # range >= horizontal distance
         if full[i]:
-            yield i, (rows, slice(0, N_AZ))
+            yield i, (rows, slice(0, N_AZ)), near
             continue
         lo, hi = int(j_lo[i]), int(j_hi[i]) + 1
         if hi <= lo:
@@ -86,10 +88,10 @@ def _windows(prims: Prims, origin: np.ndarray, R: np.ndarray):
         lo_m = lo % N_AZ
         hi_m = lo_m + (hi - lo)
         if hi_m <= N_AZ:
-            yield i, (rows, slice(lo_m, hi_m))
+            yield i, (rows, slice(lo_m, hi_m)), near
         else:
-            yield i, (rows, slice(lo_m, N_AZ))
-            yield i, (rows, slice(0, hi_m - N_AZ))
+            yield i, (rows, slice(lo_m, N_AZ)), near
+            yield i, (rows, slice(0, hi_m - N_AZ)), near
 
 
 def scan(prims: Prims, ground: GroundMap, lidar_to_world: np.ndarray, rng: np.random.Generator) -> Sweep:

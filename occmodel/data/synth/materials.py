@@ -22,7 +22,9 @@ TEX_STRIPES = 6  # barrier: red/white stripes
 TEX_SIGNAL = 7  # traffic light head: lamps
 TEX_SIGN = 8  # sign plate: white face with a red rim
 TEX_LAMP = 9  # street-lamp head (emissive at night)
-TEX_GLASS = 10  # windscreen-like glass everywhere (truck cab front)
+TEX_BODY = 10  # vehicle body: head lights in front, tail lights at the back (emissive at night)
+TEX_TYRE = 11  # wheels
+TEX_BODY_PARKED = 12  # a TEX_BODY whose lamps stay off at night
 
 _C = CLASS_INDEX
 
@@ -34,16 +36,16 @@ BASE_RGB: dict[int, tuple[int, int, int]] = {
     _C["bus"]: (196, 36, 40),  # red city buses
     _C["car"]: (38, 82, 170),  # blue-ish cars
     _C["construction_vehicle"]: (240, 178, 0),  # construction yellow
-    _C["motorcycle"]: (100, 30, 34),  # dark red
+    _C["motorcycle"]: (105, 105, 25),  # olive
     _C["pedestrian"]: (180, 140, 215),  # lavender coats
     _C["traffic_cone"]: (255, 78, 18),  # safety orange
     _C["trailer"]: (118, 34, 66),  # maroon containers
     _C["truck"]: (24, 132, 140),  # teal box trucks
     _C["driveable_surface"]: (80, 80, 84),  # asphalt
     _C["other_flat"]: (164, 102, 84),  # red pavers (islands, parking)
-    _C["sidewalk"]: (176, 172, 162),  # concrete
+    _C["sidewalk"]: (156, 152, 144),  # concrete
     _C["terrain"]: (118, 140, 62),  # grass
-    _C["manmade"]: (222, 202, 166),  # cream facades, concrete
+    _C["manmade"]: (228, 200, 150),  # warm cream facades, concrete
     _C["vegetation"]: (44, 98, 38),  # foliage
 }
 
@@ -52,15 +54,19 @@ BASE_RGB: dict[int, tuple[int, int, int]] = {
 # use colours of their own that are not references.
 VARIANT_RGB: dict[int, list[tuple[int, int, int]]] = {
     _C["driveable_surface"]: [(222, 222, 214)],  # lane paint
-    _C["manmade"]: [(100, 120, 152)],  # window glass
+    _C["manmade"]: [(95, 120, 165)],  # window glass
     _C["car"]: [(30, 45, 80)],  # car glass
-    _C["vegetation"]: [(92, 72, 48)],  # trunks
+    _C["bus"]: [(52, 26, 36)],  # bus glass, tinted
+    _C["vegetation"]: [(100, 72, 40)],  # trunks
 }
-METAL_RGB = (206, 188, 158)  # light, warm-grey poles (close to the facades' hue)
+METAL_RGB = (206, 188, 158)
+TYRE_RGB = (22, 22, 24)  # light, warm-grey poles (close to the facades' hue)
 CONE_BAND_RGB = (240, 240, 240)
 # The renderer's light levels in daylight (shadowed ground ... sunlit face); references are the
 # class colours at these levels, so a pixel is judged by hue, not by how much sun it gets.
 LIGHT_LEVELS = (0.72, 0.8, 0.88, 0.96, 1.04, 1.12)
+GROUND_LIGHT_LEVELS = (0.8, 0.88, 0.96, 1.04)  # flat ground: in shadow or in the sun, nothing between
+GROUND = (_C["driveable_surface"], _C["other_flat"], _C["sidewalk"], _C["terrain"])
 
 # LiDAR reflectivity 0..1 (intensity scales with it): paint and signs bright, vegetation low.
 REFLECTIVITY = np.array(
@@ -91,7 +97,7 @@ def reference_colors() -> tuple[np.ndarray, np.ndarray]:
     cols, ids = [], []
     for c, base in BASE_RGB.items():
         for col in [base] + VARIANT_RGB.get(c, []):
-            for level in LIGHT_LEVELS:
+            for level in GROUND_LIGHT_LEVELS if c in GROUND else LIGHT_LEVELS:
                 cols.append(np.minimum(np.asarray(col, np.float32) * level, 255.0))
                 ids.append(c)
     return np.asarray(cols, dtype=np.float32), np.asarray(ids, dtype=np.int64)

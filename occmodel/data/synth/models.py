@@ -26,12 +26,20 @@ def car(rng, obj_id: int) -> tuple[Prims, tuple[float, float]]:
     height = rng.uniform(1.45, 1.7)
     body = _tint(rng, M.rgb(C["car"]))
     p = PartList()
-    clear = 0.22
-    belt = clear + 0.62
-    p.box(0, 0, clear, length, width, belt - clear, C["car"], body)
-    cab_len = length * rng.uniform(0.5, 0.58)
-    p.box(-0.06 * length, 0, belt, cab_len, width * 0.9, height - belt, C["car"], body, M.TEX_CABIN)
+    clear = 0.3
+    belt = clear + 0.6
+    p.box(0, 0, clear, length, width, belt - clear, C["car"], body, M.TEX_BODY)
+    cab_len = length * rng.uniform(0.48, 0.56)
+    p.box(-0.07 * length, 0, belt, cab_len, width * 0.86, height - belt, C["car"], body, M.TEX_CABIN)
+    _axles(p, length, width, C["car"], 0.33)
     return p.build(obj_id, M.REFLECTIVITY), (length, width)
+
+
+def _axles(p: PartList, length: float, width: float, cls: int, radius: float) -> None:
+    """Front and rear wheel pairs as one box each, poking 2 cm out of the body's sides."""
+    tyre = M.unit(M.TYRE_RGB)
+    for x in (length / 2 - 0.85, -length / 2 + 0.8):
+        p.box(x, 0, 0.2, 2 * radius, width + 0.04, 2 * radius - 0.2, cls, tyre, M.TEX_TYRE)
 
 
 def truck(rng, obj_id: int, with_box: bool = True) -> tuple[Prims, tuple[float, float]]:
@@ -43,25 +51,31 @@ def truck(rng, obj_id: int, with_box: bool = True) -> tuple[Prims, tuple[float, 
         length = rng.uniform(7.0, 9.0)
         cab = 2.3
         p.box(length / 2 - cab / 2, 0, 0.45, cab, width, 2.6, C["truck"], col, M.TEX_CABIN)
-        p.box(-cab / 2, 0, 0.9, length - cab - 0.2, width, rng.uniform(2.6, 3.0), C["truck"], col)
+        p.box(-cab / 2, 0, 0.9, length - cab - 0.2, width, rng.uniform(2.6, 3.0), C["truck"], col, M.TEX_BODY)
+        _axles(p, length, width - 0.1, C["truck"], 0.5)
     else:
         length = rng.uniform(5.8, 6.5)
         p.box(length / 2 - 1.3, 0, 0.5, 2.6, width, 2.9, C["truck"], col, M.TEX_CABIN)
         p.box(-1.3, 0, 0.5, length - 2.6, width, 0.8, C["truck"], col)
+        _axles(p, length, width - 0.1, C["truck"], 0.5)
     return p.build(obj_id, M.REFLECTIVITY), (length, width)
 
 
 def trailer(rng, obj_id: int) -> tuple[Prims, tuple[float, float]]:
     length, width = rng.uniform(11.0, 13.0), 2.5
     p = PartList()
-    p.box(0, 0, 1.1, length, width, rng.uniform(2.7, 2.9), C["trailer"], _tint(rng, M.rgb(C["trailer"])))
+    p.box(0, 0, 1.1, length, width, rng.uniform(2.7, 2.9), C["trailer"], _tint(rng, M.rgb(C["trailer"])), M.TEX_BODY)
+    tyre = M.unit(M.TYRE_RGB)
+    for x in (-length / 2 + 1.2, -length / 2 + 2.5):
+        p.box(x, 0, 0.2, 1.0, width - 0.1, 0.9, C["trailer"], tyre, M.TEX_TYRE)
     return p.build(obj_id, M.REFLECTIVITY), (length, width)
 
 
 def bus(rng, obj_id: int) -> tuple[Prims, tuple[float, float]]:
     length, width = rng.uniform(11.0, 12.2), 2.55
     p = PartList()
-    p.box(0, 0, 0.3, length, width, rng.uniform(2.9, 3.0), C["bus"], _tint(rng, M.rgb(C["bus"])), M.TEX_BUS)
+    p.box(0, 0, 0.35, length, width, rng.uniform(2.85, 2.95), C["bus"], _tint(rng, M.rgb(C["bus"])), M.TEX_BUS)
+    _axles(p, length, width - 0.1, C["bus"], 0.5)
     return p.build(obj_id, M.REFLECTIVITY), (length, width)
 
 

@@ -58,7 +58,7 @@ def night_indices(n_scenes: int) -> set[int]:
 
 
 def plan_scenes(seed: int, n_scenes: int, frames: int) -> list[ScenePlan]:
-    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0xA11])
+    rng = np.random.default_rng([int(seed), 0xA11])
     n_val = val_count(n_scenes)
     nights = night_indices(n_scenes)
     plans = []

@@ -14,11 +14,6 @@ from occmodel.data.synth.primitives import BOX, CYL, ELL, Prims
 EPS = 1e-4  # metres along the ray: ignore hits at the origin itself
 
 
-def _safe(d: np.ndarray) -> np.ndarray:
-    # Axis-parallel rays: a tiny signed component keeps the slab maths finite and exact enough.
-    return np.where(np.abs(d) < 1e-12, np.where(d < 0, -1e-12, 1e-12), d)
-
-
 def intersect(prims: Prims, i: int, o: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Ray parameter t of the first hit of primitive ``i`` for rays o + t*d (d: (...,3)); inf = miss.
 
@@ -35,7 +30,8 @@ def intersect(prims: Prims, i: int, o: np.ndarray, d: np.ndarray) -> np.ndarray:
             lx, ly = c * dx + s * dy, -s * dx + c * dy
             tmin = None
             for oa, da, h in ((ox, lx, hx), (oy, ly, hy), (oz, dz, hz)):
-                inv = 1.0 / _safe(da)
+                # 1/0 = inf keeps axis-parallel rays right: +-inf slabs, or NaN (a miss) exactly on a face.
+                inv = 1.0 / da
                 t1 = (-h - oa) * inv
                 t2 = (h - oa) * inv
                 lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
@@ -55,7 +51,7 @@ def intersect(prims: Prims, i: int, o: np.ndarray, d: np.ndarray) -> np.ndarray:
             zs = oz + ts * dz
             t = np.where((disc >= 0) & (a > 1e-12) & (ts > EPS) & (np.abs(zs) <= hz), ts, np.inf)
             for zc in (hz, -hz):
-                tc = (zc - oz) / _safe(dz)
+                tc = (zc - oz) / dz
                 px, py = ox + tc * dx, oy + tc * dy
                 ok = (tc > EPS) & (px * px + py * py <= hx * hx)
                 t = np.where(ok & (tc < t), tc, t)
@@ -73,18 +69,20 @@ def intersect(prims: Prims, i: int, o: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 
 def cast_windows(prims: Prims, origin: np.ndarray, dirs: np.ndarray, windows, t_best, id_best) -> None:
-    """For each (primitive index, window) pair, keep the nearest hit per ray in place.
+    """For each (primitive index, window, near) triple, keep the nearest hit per ray in place.
 
-    ``windows`` yields (i, slices) where ``slices`` indexes the leading axes of ``dirs``, ``t_best``
-    and ``id_best`` with basic slices (views, so updates land in the caller's arrays).
+    ``windows`` yields (i, slices, near): ``slices`` indexes the leading axes of ``dirs``, ``t_best``
+    and ``id_best`` with basic slices (views, so updates land in the caller's arrays); ``near`` is a
+    lower bound of t for any hit on primitive i. Windows should come nearest first: a primitive
+    behind everything already found in its window is then skipped without a test.
     """
     origin = origin.astype(dirs.dtype)
-    for i, sl in windows:
-        d = dirs[sl]
-        if d.size == 0:
-            continue
-        t = intersect(prims, i, origin, d)
+    for i, sl, near in windows:
         tb = t_best[sl]
+        if tb.size == 0 or near >= tb.max():
+            continue
+        d = dirs[sl]
+        t = intersect(prims, i, origin, d)
         m = t < tb
         if m.any():
             tb[m] = t[m]
@@ -95,9 +93,10 @@ def surface(prims: Prims, idx: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, n
     """Outward unit normals (M,3) and object-frame hit coordinates (M,3) (relative to each
     primitive's centre, rotated into its own axes) for hit points p (M,3) on primitives idx (M,)."""
     dt = p.dtype  # the camera works in float32, the LiDAR in float64
-    ctr = prims.center[idx].astype(dt)
-    yaw = prims.yaw[idx].astype(dt)
-    half = prims.half[idx].astype(dt)
+    # Cast the (few) primitives first, then gather per hit.
+    ctr = prims.center.astype(dt)[idx]
+    yaw = prims.yaw.astype(dt)[idx]
+    half = prims.half.astype(dt)[idx]
     kind = prims.kind[idx]
     c, s = np.cos(yaw), np.sin(yaw)
     rel = p - ctr
@@ -105,9 +104,13 @@ def surface(prims: Prims, idx: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, n
     n_local = np.zeros_like(local)
     # Box: the face whose normalised coordinate is largest.
     q = local / np.maximum(half, 1e-9)
-    ax = np.argmax(np.abs(q), axis=1)
-    rows = np.arange(len(idx))
-    n_local[rows, ax] = np.sign(q[rows, ax])
+    aq = np.abs(q)
+    on_x = (aq[:, 0] >= aq[:, 1]) & (aq[:, 0] >= aq[:, 2])
+    on_y = ~on_x & (aq[:, 1] >= aq[:, 2])
+    on_z = ~on_x & ~on_y
+    n_local[:, 0] = np.where(on_x, np.sign(q[:, 0]), 0)
+    n_local[:, 1] = np.where(on_y, np.sign(q[:, 1]), 0)
+    n_local[:, 2] = np.where(on_z, np.sign(q[:, 2]), 0)
     # Cylinder: caps when at the top/bottom, radial otherwise.
     cyl = kind == CYL
     if cyl.any():

@@ -28,6 +28,7 @@ from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxe
 ERROR_SETS = ("tp", "fp", "fn", "wrong_class")
 LEVEL_SETS = ("generated", "kept", "pruned")
 CAMERA_IMAGES = ("camera", "overlay/pred", "overlay/errors")
+METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
 
 
 def layer_names(decoder_depth: int | None) -> list[str]:
@@ -215,7 +216,7 @@ class ViserApp:
                 self.iou_table = gui.add_markdown("")
             with gui.add_folder("Bird's-eye view", expand_by_default=False):
                 blank = np.zeros((8, 8, 3), np.uint8)
-                self.bev = {"bev/pred": gui.add_image(blank, label="prediction"), "bev/gt": gui.add_image(blank, label="ground truth")}
+                self.bev = {"bev/pred": gui.add_image(blank, label="BEV prediction"), "bev/gt": gui.add_image(blank, label="BEV ground truth")}
 
     # --- rendering --------------------------------------------------------------------------------
     def _schedule(self) -> None:
@@ -348,7 +349,7 @@ class ViserApp:
         scene = metrics_from_confusion(sum(s["confusion"] for _, s in scored))
         lines = [
             f"| | frame | {len(scored)} scored frames |", "|---|---|---|",
-            *(f"| {k} | {_pct(m[k])} | {_pct(scene[k])} |" for k in ("miou", "iou", "precision", "recall")),
+            *(f"| {label} | {_pct(m[k])} | {_pct(scene[k])} |" for k, label in METRIC_LABELS.items()),
             "", "| class | frame IoU % | scored frames IoU % |", "|---|---|---|",
             *(f"| {CLASS_NAMES[c]} | {_pct(m['class_iou'][c])} | {_pct(scene['class_iou'][c])} |" for c in range(NUM_SEMANTIC)),
         ]

@@ -83,6 +83,11 @@ class ViserProbe:
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="viser-probe", daemon=True)
         self._thread.start()
+        # A browser reports its camera first; viser counts a client as connected (and runs GUI
+        # callbacks for its input) only from that message on.
+        self._send({"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (-18.0, 0.0, 14.0), "fov": 1.3,
+                    "near": 0.01, "far": 1000.0, "image_height": 720, "image_width": 1280, "look_at": (12.0, 0.0, 0.0),
+                    "up_direction": (0.0, 0.0, 1.0)})
 
     # --- receiving ---------------------------------------------------------------------------
     def _run(self) -> None:
@@ -136,6 +141,8 @@ class ViserProbe:
                         g.value = v
                     else:
                         g.props[k] = v
+                        if k == "label":
+                            g.label = v
         elif t == "GuiRemoveMessage":
             self.gui.pop(m["uuid"], None)
         elif t == "ReplayDoneMessage":
@@ -171,7 +178,13 @@ class ViserProbe:
     def set_gui_value(self, label_or_uuid: str, value: Any) -> None:
         """Change a GUI input as a browser does."""
         uuid = label_or_uuid if label_or_uuid in self.gui else self.gui_uuid(label_or_uuid)
-        self._ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}}))
+        with self._lock:  # the page shows its own edit at once; the server echoes it only to the others
+            if self.gui[uuid].type != "GuiButtonMessage":
+                self.gui[uuid].value = value
+        self._send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}})
+
+    def _send(self, message: dict) -> None:
+        self._ws.send(msgspec.msgpack.encode(message))
 
     def close(self) -> None:
         self._closed = True

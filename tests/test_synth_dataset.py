@@ -1,0 +1,283 @@
+"""The synthetic generator's output, read back from disk the way a user's reader would.
+
+One small dataset (2 scenes x 3 keyframes: a day training scene and a night validation scene) is
+generated per module run.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from occmodel import geometry as G
+from occmodel.classes import FREE, NUM_SEMANTIC
+from occmodel.data.synth import frames as F
+from occmodel.data.synth import generate, materials
+from occmodel.data.synth.plan import plan_scenes
+
+SEED, SCENES, FRAMES = 3, 2, 2
+TABLES = ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
+          "category", "attribute", "visibility", "instance", "sample_annotation", "map")
+HEX32 = re.compile(r"^[0-9a-f]{32}$")
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    return generate(tmp_path_factory.mktemp("synth") / "ds", scenes=SCENES, frames=FRAMES, seed=SEED, progress=False)
+
+
+@pytest.fixture(scope="module")
+def db(root):
+    tabs = {n: json.loads((root / "v1.0-mini" / f"{n}.json").read_text()) for n in TABLES}
+    index = {n: {r["token"]: r for r in t} for n, t in tabs.items() if n not in ("category",)}
+    ann = json.loads((root / "annotations.json").read_text())
+    return tabs, index, ann
+
+
+def _frames(db):
+    """(scene record, [(sample, lidar sample_data, camera sample_data), ...]) in time order."""
+    tabs, index, _ = db
+    sd = {}
+    for r in tabs["sample_data"]:
+        sd[(r["sample_token"], r["fileformat"])] = r
+    for scene in tabs["scene"]:
+        out, tok = [], scene["first_sample_token"]
+        while tok:
+            s = index["sample"][tok]
+            out.append((s, sd[(tok, "pcd")], sd[(tok, "jpg")]))
+            tok = s["next"]
+        yield scene, out
+
+
+# --- (d) layout ---------------------------------------------------------------------------------
+def test_every_table_file_and_record_is_well_formed(root, db):
+    tabs, index, ann = db
+    for name in ("category", "attribute", "visibility", "instance", "sample_annotation"):
+        assert tabs[name] == []
+    assert len(tabs["scene"]) == SCENES and len(tabs["sample"]) == SCENES * FRAMES
+    assert len(tabs["sample_data"]) == len(tabs["ego_pose"]) == 2 * SCENES * FRAMES
+    for name, records in tabs.items():
+        for r in records:
+            assert HEX32.match(r["token"]), (name, r["token"])
+    assert all("data" not in s for s in tabs["sample"])  # the raw table has no "data" field
+    assert [s["name"] for s in tabs["scene"]] == ["scene-0001", "scene-0002"]
+    for r in tabs["sample_data"]:
+        assert r["ego_pose_token"] in index["ego_pose"]
+        assert r["calibrated_sensor_token"] in index["calibrated_sensor"]
+        assert r["is_key_frame"] is True
+        if r["fileformat"] == "jpg":
+            assert (r["height"], r["width"]) == (900, 1600)
+            assert r["filename"].startswith("samples/CAM_FRONT/") and r["filename"].endswith(".jpg")
+        else:
+            assert r["fileformat"] == "pcd" and (r["height"], r["width"]) == (0, 0)
+            assert r["filename"].startswith("samples/LIDAR_TOP/") and r["filename"].endswith(".pcd.bin")
+        log = index["log"][index["scene"][index["sample"][r["sample_token"]]["scene_token"]]["log_token"]]
+        assert Path(r["filename"]).name.startswith(log["logfile"] + "__")
+        assert str(r["timestamp"]) in r["filename"]
+    # The devkit needs every log reachable from a map record.
+    assert sorted(t for m in tabs["map"] for t in m["log_tokens"]) == sorted(index["log"])
+
+
+def test_files_named_by_the_tables_exist_with_the_right_format(root, db):
+    tabs, _, ann = db
+    for r in tabs["sample_data"]:
+        path = root / r["filename"]
+        assert path.is_file(), r["filename"]
+        if r["fileformat"] == "pcd":
+            assert path.stat().st_size % 20 == 0 and path.stat().st_size > 20 * 10000
+            pts = np.fromfile(path, dtype=np.float32).reshape(-1, 5)
+            assert np.isfinite(pts).all()
+            assert set(np.unique(pts[:, 4]).astype(int)) <= set(range(32))
+            assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 255
+            assert np.linalg.norm(pts[:, :3], axis=1).max() <= 70.2
+        else:
+            img = cv2.imread(str(path))
+            assert img is not None and img.shape == (900, 1600, 3)
+    for scene_name, samples in ann["scene_infos"].items():
+        for info in samples.values():
+            with np.load(root / info["gt_path"]) as z:
+                assert sorted(z.files) == ["mask_camera", "mask_lidar", "semantics"]
+                for key in z.files:
+                    assert z[key].dtype == np.uint8 and z[key].shape == (200, 200, 16)
+                assert z["semantics"].max() <= FREE
+                assert set(np.unique(z["mask_lidar"])) <= {0, 1} and set(np.unique(z["mask_camera"])) <= {0, 1}
+                assert z["mask_lidar"].sum() > 10000 and z["mask_camera"].sum() > 5000
+            assert (root / info["camera_sensor"]["CAM_FRONT"]["img_path"]).is_file()
+
+
+def test_chains_timestamps_and_sensor_rig(db):
+    tabs, index, ann = db
+    for scene, frames in _frames(db):
+        assert len(frames) == scene["nbr_samples"] == FRAMES
+        assert frames[0][0]["prev"] == "" and frames[-1][0]["next"] == ""
+        assert frames[-1][0]["token"] == scene["last_sample_token"]
+        ts = [s["timestamp"] for s, _, _ in frames]
+        assert all(480_000 < b - a < 520_000 for a, b in zip(ts, ts[1:]))  # 2 Hz keyframes
+        for ch in (1, 2):
+            chain = [f[ch] for f in frames]
+            assert chain[0]["prev"] == "" and chain[-1]["next"] == ""
+            assert all(a["next"] == b["token"] and b["prev"] == a["token"] for a, b in zip(chain, chain[1:]))
+        for s, lid, cam in frames:
+            assert lid["timestamp"] == s["timestamp"]
+            assert 10_000 <= cam["timestamp"] - lid["timestamp"] <= 20_000
+            p_l, p_c = index["ego_pose"][lid["ego_pose_token"]], index["ego_pose"][cam["ego_pose_token"]]
+            assert p_l["timestamp"] == lid["timestamp"] and p_c["timestamp"] == cam["timestamp"]
+            assert np.hypot(*p_l["translation"][:2]) > 100  # global frame, like real logs
+            assert 0.0 < np.linalg.norm(np.subtract(p_c["translation"], p_l["translation"])) < 0.25  # ego moved
+    sensors = {r["token"]: r for r in tabs["sensor"]}
+    for cs in tabs["calibrated_sensor"]:
+        ch = sensors[cs["sensor_token"]]["channel"]
+        if ch == "LIDAR_TOP":
+            assert np.allclose(cs["translation"], [0.94, 0.0, 1.84], atol=0.02)
+            assert np.allclose(np.abs(cs["rotation"]), [0.7071, 0, 0, 0.7071], atol=0.01)
+            assert cs["camera_intrinsic"] == []
+            # Sensor x points to the ego's right.
+            assert np.allclose(G.quat_to_matrix(cs["rotation"]) @ [1, 0, 0], [0, -1, 0], atol=0.02)
+        else:
+            assert np.allclose(cs["translation"], [1.70, 0.016, 1.51], atol=0.02)
+            R = G.quat_to_matrix(cs["rotation"])
+            assert np.allclose(R @ [0, 0, 1], [1, 0, 0], atol=0.02) and np.allclose(R @ [1, 0, 0], [0, -1, 0], atol=0.02)
+            K = np.array(cs["camera_intrinsic"])
+            assert abs(K[0, 0] - 1266.4) < 5 and abs(K[0, 2] - 816.3) < 5 and abs(K[1, 2] - 491.5) < 5
+
+
+def test_occ3d_annotations_match_the_tables(db):
+    tabs, index, ann = db
+    assert ann["train_split"] == ["scene-0001"] and ann["val_split"] == ["scene-0002"]
+    for scene, frames in _frames(db):
+        infos = ann["scene_infos"][scene["name"]]
+        assert list(infos) == [s["token"] for s, _, _ in frames]  # ordered by time
+        for k, (s, lid, cam) in enumerate(frames):
+            info = infos[s["token"]]
+            assert info["timestamp"] == s["timestamp"]
+            assert info["gt_path"] == f"gts/{scene['name']}/{s['token']}/labels.npz"
+            assert info["prev"] == (frames[k - 1][0]["token"] if k else "EOF")
+            assert info["next"] == (frames[k + 1][0]["token"] if k + 1 < len(frames) else "EOF")
+            pose = index["ego_pose"][lid["ego_pose_token"]]
+            assert info["ego_pose"] == {"translation": pose["translation"], "rotation": pose["rotation"]}
+            c = info["camera_sensor"]["CAM_FRONT"]
+            cs = index["calibrated_sensor"][cam["calibrated_sensor_token"]]
+            assert c["img_path"] == cam["filename"] and c["intrinsics"] == cs["camera_intrinsic"]
+            assert c["extrinsic"] == {"translation": cs["translation"], "rotation": cs["rotation"]}
+            cpose = index["ego_pose"][cam["ego_pose_token"]]
+            assert c["ego_pose"] == {"translation": cpose["translation"], "rotation": cpose["rotation"]}
+
+
+def test_night_scene_is_described_and_darker(root, db):
+    tabs, _, _ = db
+    day, night = tabs["scene"]
+    assert night["description"].startswith("Night,") and not day["description"].startswith("Night")
+    means = []
+    for scene, frames in _frames(db):
+        img = cv2.imread(str(root / frames[0][2]["filename"]))
+        means.append(img.mean())
+    assert means[1] < 0.45 * means[0]
+
+
+# --- (a), (b): consistency between LiDAR, labels and image ---------------------------------------
+def _consistency(root, db):
+    tabs, index, ann = db
+    plans = plan_scenes(SEED, SCENES, FRAMES)
+    out = {}
+    for (scene, frames), plan in zip(_frames(db), plans):
+        sc = F.make_scene(SEED, plan, FRAMES)
+        label_hits = label_total = color_hits = color_total = 0
+        for k, (s, lid, cam) in enumerate(frames):
+            pts = np.fromfile(root / lid["filename"], dtype=np.float32).reshape(-1, 5)
+            sw = F.sweep(sc, k)
+            assert np.array_equal(sw.points, pts)  # the internal API reproduces the file
+            cs_l = index["calibrated_sensor"][lid["calibrated_sensor_token"]]
+            cs_c = index["calibrated_sensor"][cam["calibrated_sensor_token"]]
+            l2e = G.make_transform(cs_l["translation"], cs_l["rotation"])
+            with np.load(root / ann["scene_infos"][scene["name"]][s["token"]]["gt_path"]) as z:
+                sem = z["semantics"]
+            # (a) Nudge each return 5 cm further along its ray, into the surface it hit: a return
+            # on a voxel face then counts for the voxel behind the face, not the free one before it.
+            pe = G.transform_points(l2e, pts[:, :3])
+            ray = pe - l2e[:3, 3]
+            ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+            ijk, inside = G.points_to_voxels(pe + 0.05 * ray)
+            lab = sem[ijk[inside, 0], ijk[inside, 1], ijk[inside, 2]]
+            label_hits += int((lab == sw.cls[inside]).sum())
+            label_total += int(inside.sum())
+            # (b) The devkit chain from the tables' values, then the nearest class colour.
+            pose = lambda tok: G.make_transform(index["ego_pose"][tok]["translation"], index["ego_pose"][tok]["rotation"])
+            T = G.lidar_to_camera(l2e, pose(lid["ego_pose_token"]), pose(cam["ego_pose_token"]),
+                                  G.make_transform(cs_c["translation"], cs_c["rotation"]))
+            proj = G.project_to_image(G.transform_points(T, pts[:, :3]), np.array(cs_c["camera_intrinsic"]), (900, 1600))
+            img = cv2.cvtColor(cv2.imread(str(root / cam["filename"])), cv2.COLOR_BGR2RGB)
+            uv = np.floor(proj.uv).astype(int)
+            got = materials.nearest_class(img[uv[:, 1], uv[:, 0]])
+            color_hits += int((got == sw.cls[proj.index]).sum())
+            color_total += len(proj.index)
+        out[scene["name"]] = (label_hits / label_total, color_hits / color_total, plan.night, label_total, color_total)
+    return out
+
+
+@pytest.fixture(scope="module")
+def consistency(root, db):
+    return _consistency(root, db)
+
+
+def test_lidar_returns_land_in_voxels_of_the_class_they_hit(consistency):
+    for name, (rate, _, _, n, _) in consistency.items():
+        assert n > 20000
+        assert rate >= 0.97, f"{name}: {rate:.4f} of in-grid returns in a voxel of their class"
+
+
+def test_lidar_returns_project_onto_pixels_of_their_class_colour(consistency):
+    day = [(name, r[1], r[4]) for name, r in consistency.items() if not r[2]]
+    assert day
+    for name, rate, n in day:
+        assert n > 3000
+        assert rate >= 0.90, f"{name}: {rate:.4f} of projected returns on a pixel of their class colour"
+
+
+def test_labels_hold_the_street_classes(root, db):
+    _, _, ann = db
+    counts = np.zeros(18, np.int64)
+    for samples in ann["scene_infos"].values():
+        for info in samples.values():
+            with np.load(root / info["gt_path"]) as z:
+                counts += np.bincount(z["semantics"].reshape(-1), minlength=18)
+    present = {i for i in range(NUM_SEMANTIC) if counts[i] > 0}
+    # Ground, buildings, vegetation and cars always; most of the 17 classes in two scenes.
+    assert {4, 11, 13, 14, 15, 16} <= present
+    assert len(present) >= 12, present
+
+
+# --- (c) determinism ----------------------------------------------------------------------------
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_gives_identical_bytes_whatever_the_worker_count(root, tmp_path):
+    again = generate(tmp_path / "again", scenes=SCENES, frames=FRAMES, seed=SEED, progress=False, workers=1)
+    a, b = _tree(root), _tree(again)
+    assert sorted(a) == sorted(b)
+    assert [k for k in a if a[k] != b[k]] == []
+
+
+def test_different_seed_gives_different_data(root, tmp_path):
+    other = generate(tmp_path / "other", scenes=1, frames=1, seed=SEED + 1, progress=False)
+    a, b = _tree(root), _tree(other)
+    assert not set(a) & {k for k in b if k.startswith("samples/")}  # other timestamps, other names
+    pcd_a = next(v for k, v in sorted(a.items()) if k.endswith(".pcd.bin"))
+    pcd_b = next(v for k, v in sorted(b.items()) if k.endswith(".pcd.bin"))
+    assert pcd_a != pcd_b
+
+
+def test_refuses_a_folder_that_is_not_empty(root):
+    with pytest.raises(FileExistsError, match="not empty"):
+        generate(root, scenes=1, frames=1, seed=0, progress=False)
+
+
+@pytest.mark.parametrize("kwargs", [{"scenes": 0}, {"frames": -1}, {"seed": -2}, {"scenes": 1.5}])
+def test_rejects_bad_arguments(tmp_path, kwargs):
+    with pytest.raises(ValueError):
+        generate(tmp_path / "x", **({"scenes": 1, "frames": 1, "seed": 0, "progress": False} | kwargs))

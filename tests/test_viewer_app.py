@@ -1,0 +1,263 @@
+"""The Viser app driven without a browser: GUI handles moved from the test (and from websocket clients,
+as a browser moves them), the scene checked as a connected client receives it."""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+
+from occmodel.classes import CLASS_NAMES, FREE
+from occmodel.data.nuscenes import NuScenes
+from occviz.sinks.viser import ViserApp, layer_label
+from occviz.sinks.viser.frames import select
+from occviz.sinks.viser.probe import ViserProbe
+from occviz.sinks.viser.scene import node_name
+from viewer_support import tiny_checkpoint, tiny_predictor  # noqa: F401 (fixtures)
+
+
+@pytest.fixture(scope="module")
+def ds(small_dataset):
+    return NuScenes(small_dataset)
+
+
+@pytest.fixture(scope="module")
+def app(ds, tiny_predictor):  # noqa: F811
+    a = ViserApp(ds, ds.scenes[0].name, tiny_predictor, host="127.0.0.1", port=0)
+    a.serve()
+    yield a
+    a.stop()
+
+
+@pytest.fixture()
+def probe(app):
+    p = ViserProbe("127.0.0.1", app.server.get_port())
+    assert p.wait_for(lambda pb: pb.replayed, 20)
+    yield p
+    p.close()
+
+
+def expected_nodes(app: ViserApp) -> dict[str, int | None]:
+    """Visible node -> instance count (None for non-voxel nodes) that the GUI state asks for."""
+    i = app.current_index()
+    vf = app.frame(i)
+    out = {}
+    for layer, box in app.toggles.items():
+        if not box.value:
+            continue
+        if layer in ("camera", "lidar"):
+            out[node_name(layer)] = None
+        elif layer in vf.layers.voxels:
+            n = len(select(vf, layer, app.mask_mode.value, app.class_filter.value))
+            if n:
+                out[node_name(layer)] = n
+    return out
+
+
+def visible(probe: ViserProbe) -> dict[str, int | None]:
+    return {k: v.instances for k, v in probe.snapshot().items() if v.visible}
+
+
+def expect_scene(probe: ViserProbe, want: dict, timeout_s: float = 30.0) -> None:
+    ok = probe.wait_for(lambda pb: {k: v.instances for k, v in pb.nodes.items() if v.visible and not v.virtual} == want, timeout_s)
+    assert ok, f"client scene {visible(probe)} != expected {want}"
+
+
+def settle(app: ViserApp, probe: ViserProbe) -> None:
+    assert app.wait_idle(60)
+    app.refresh()
+    expect_scene(probe, expected_nodes(app))
+
+
+def set_toggles(app: ViserApp, on: set[str]) -> None:
+    for layer, box in app.toggles.items():
+        box.value = layer in on
+
+
+# --- serving -----------------------------------------------------------------------------------------
+def test_binds_localhost_and_serves_the_page(app):
+    assert app.server.get_host() == "127.0.0.1"
+    assert app.url == f"http://127.0.0.1:{app.server.get_port()}"
+    html = urllib.request.urlopen(app.url, timeout=10).read().decode()
+    assert "<html" in html.lower()
+
+
+def test_first_frame_shows_the_default_layers(app, probe):
+    assert app.current_index() == 0
+    nodes = visible(probe)
+    assert "/cam_front" in nodes and "/occ/pred" in nodes and "/occ/gt" not in nodes
+    assert nodes["/occ/pred"] == int((app.frame(0).layers.voxels["pred"].labels != FREE).sum()) > 0
+
+
+def test_every_layer_has_a_checkbox(app, tiny_predictor):  # noqa: F811
+    depth = tiny_predictor.decoder_depth
+    want = {"camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred", "errors/tp", "errors/fp", "errors/fn",
+            "errors/wrong_class", *(f"levels/{k}/{s}" for k in range(depth) for s in ("generated", "kept", "pruned"))}
+    assert set(app.toggles) == want
+    assert len({layer_label(x) for x in want}) == len(want)  # labels unique: a client can address each one
+
+
+# --- toggles, filters ---------------------------------------------------------------------------------
+def test_toggles_show_and_hide_each_layer(app, probe):
+    app.show_frame(0)
+    for layer in app.toggles:
+        set_toggles(app, {layer})
+        settle(app, probe)
+        name = node_name(layer)
+        if layer in ("camera", "lidar") or len(app.frame(0).layers.voxels.get(layer, [])):
+            assert name in visible(probe), layer
+        set_toggles(app, set())
+        settle(app, probe)
+        assert name not in visible(probe), f"{layer} still shown after unticking it"
+    assert app.errors == []
+
+
+def test_a_browser_click_toggles_a_layer(app, probe):
+    set_toggles(app, {"camera"})
+    settle(app, probe)
+    probe.set_gui_value(layer_label("gt"), True)  # as the page sends it
+    assert probe.wait_for(lambda pb: "/occ/gt" in pb.nodes and pb.nodes["/occ/gt"].visible, 30)
+    assert app.toggles["gt"].value is True
+    gt = app.frame(app.current_index()).layers.voxels["gt"]
+    assert probe.snapshot()["/occ/gt"].instances == len(gt)
+
+
+def test_mask_mode_keeps_pred_gt_errors_inside_the_mask(app, probe, ds):
+    app.show_frame(1)
+    set_toggles(app, {"gt", "pred", "errors/fp", "mask_camera"})
+    frame = ds.frame(ds.sample_tokens(ds.scenes[0].name)[1], index=1)
+    pred = app.frame(1).layers.voxels["pred"]
+    pred_dense = np.full(frame.gt.semantics.shape, FREE, np.uint8)
+    pred_dense[tuple(pred.indices.T)] = pred.labels
+    occ_gt = frame.gt.semantics != FREE
+    for mode, mask in (("camera-visible", frame.gt.mask_camera), ("LiDAR-visible", frame.gt.mask_lidar)):
+        app.mask_mode.value = mode
+        settle(app, probe)
+        nodes = visible(probe)
+        assert nodes["/occ/gt"] == int((occ_gt & mask).sum())
+        assert nodes["/occ/pred"] == int(((pred_dense != FREE) & mask).sum())
+        assert nodes["/occ/mask_camera"] == int((occ_gt & frame.gt.mask_camera).sum())  # masks are not cut again
+        fp = app.frame(1).layers.voxels["errors/fp"]
+        assert nodes.get("/occ/errors/fp", 0) == int(mask[tuple(fp.indices.T)].sum())
+    app.mask_mode.value = "all"
+    settle(app, probe)
+    assert visible(probe)["/occ/gt"] == int(occ_gt.sum())
+
+
+def test_class_filter_keeps_voxels_of_that_class(app, probe, ds):
+    app.show_frame(0)
+    set_toggles(app, {"gt", "pred", "errors/fn", "input"})
+    frame = ds.frame(ds.sample_tokens(ds.scenes[0].name)[0], index=0)
+    sem = frame.gt.semantics
+    counts = np.bincount(sem[sem != FREE], minlength=17)
+    cls = int(np.argmax(counts))  # the frame's most common class
+    app.class_filter.value = CLASS_NAMES[cls]
+    settle(app, probe)
+    nodes = visible(probe)
+    assert nodes["/occ/gt"] == int(counts[cls])
+    pred = app.frame(0).layers.voxels["pred"]
+    assert nodes.get("/occ/pred", 0) == int((pred.labels == cls).sum())
+    fn = app.frame(0).layers.voxels["errors/fn"]  # missed voxels: GT says cls there, prediction says free
+    assert nodes.get("/occ/errors/fn", 0) == int((sem[tuple(fn.indices.T)] == cls).sum())
+    assert nodes["/occ/input"] == len(app.frame(0).layers.voxels["input"])  # unlabelled: not filtered
+    app.class_filter.value = "all classes"
+    settle(app, probe)
+
+
+# --- frame changes -------------------------------------------------------------------------------------
+def test_fifty_frame_changes_replace_nodes_and_never_accumulate(app, probe):
+    set_toggles(app, {"camera", "lidar", "gt", "pred", "errors/tp", "errors/fp", "levels/0/kept", "levels/1/pruned"})
+    seen_counts = set()
+    order = [1, 2, 0, 2, 1] * 10
+    for i in order:
+        app.show_frame(i)
+        want = expected_nodes(app)
+        expect_scene(probe, want)
+        seen_counts.add(len(probe.nodes))
+        assert probe.snapshot()["/occ/gt"].instances == len(app.frame(i).layers.voxels["gt"])
+    assert len(seen_counts) == 1, f"node count changed across frame changes: {seen_counts}"
+    # a client connecting now is sent the current scene, not the history of 50 frames
+    with ViserProbe("127.0.0.1", app.server.get_port()) as late:
+        assert late.wait_for(lambda pb: pb.replayed, 20)
+        expect_scene(late, expected_nodes(app))
+        assert len(late.nodes) == len(probe.nodes)
+    assert app.errors == []
+
+
+def test_slider_from_the_browser_changes_frame_and_info(app, probe):
+    set_toggles(app, {"gt"})
+    app.show_frame(0)
+    probe.set_gui_value("frame", 2)
+    assert probe.wait_for(lambda pb: pb.nodes.get("/occ/gt") is not None and pb.nodes["/occ/gt"].instances == len(app.frame(2).layers.voxels["gt"]), 30)
+    assert app.current_index() == 2
+    assert app.wait_idle(30)
+    assert "keyframe 2" in app.info.content
+
+
+def test_eight_clients_and_two_hundred_rapid_slider_moves(app):
+    set_toggles(app, {"camera", "gt", "pred", "errors/fn"})
+    probes = [ViserProbe("127.0.0.1", app.server.get_port()) for _ in range(8)]
+    try:
+        assert all(p.wait_for(lambda pb: pb.replayed, 30) for p in probes)
+        rng = random.Random(0)
+        moves = [rng.choice([0, 1, 2]) for _ in range(199)] + [1]
+
+        def drive(k: int) -> None:  # four clients move the slider at once, as fast as they can send
+            for n, v in enumerate(moves):
+                if n % 4 == k:
+                    probes[k].set_gui_value("frame", v)
+
+        threads = [threading.Thread(target=drive, args=(k,)) for k in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        # The server may still be handling sent moves: wait until the slider has been still for a while.
+        last, still_since = None, None
+        while still_since is None or time.monotonic() - still_since < 2.0:
+            assert app.wait_idle(60)
+            v = app.frame_slider.value
+            if v != last:
+                last, still_since = v, time.monotonic()
+            time.sleep(0.1)
+        final = app.current_index()
+        app.refresh()
+        want = expected_nodes(app)
+        for p in probes:
+            expect_scene(p, want, timeout_s=60)
+            assert p.error is None
+            assert p.gui[p.gui_uuid("frame")].value == final
+        assert app.errors == []
+    finally:
+        for p in probes:
+            p.close()
+
+
+# --- panels, playback ----------------------------------------------------------------------------------------
+def test_iou_panel_shows_the_frame_metrics_and_the_scored_frames(app):
+    app.show_frame(1)
+    m = app.frame(1).metrics
+    assert f"| mIoU | {100 * m['miou']:.1f} |" in app.iou_table.content
+    x = list(app.iou_plot.data[0])
+    assert x == [float(i) for i in app.cached()]
+    i = x.index(1.0)
+    assert app.iou_plot.data[1][i] == pytest.approx(100 * np.nan_to_num(m["miou"]))
+
+
+def test_play_advances_frames_until_paused(app, probe):
+    app.show_frame(0)
+    app.speed.value = 10.0
+    play = probe.gui_uuid("Play")
+    probe.set_gui_value(play, True)  # a click
+    assert probe.wait_for(lambda pb: pb.gui[pb.gui_uuid("frame")].value not in (0, 0.0), 30)
+    assert probe.wait_for(lambda pb: pb.gui[play].label == "Pause", 10)
+    probe.set_gui_value(play, True)
+    assert probe.wait_for(lambda pb: pb.gui[play].label == "Play", 10)
+    assert app.wait_idle(30)
+    stopped_at = app.current_index()
+    threading.Event().wait(1.0)
+    assert app.current_index() == stopped_at

@@ -1,0 +1,91 @@
+"""Session files: the shipped ones run (with overrides that keep the run short), broken ones fail with
+one message naming the file and the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from occmodel.data.nuscenes import NuScenes
+from occviz.sessions import SessionError, load_session, parse_session
+from occviz.sinks.viser.probe import ViserProbe
+from rrdutil import Recording
+from viewer_support import occviz, start_session, stop, tiny_checkpoint  # noqa: F401 (fixture)
+
+REPO = Path(__file__).resolve().parents[1]
+DEMO = REPO / "sessions" / "demo.toml"
+REVIEW = REPO / "sessions" / "failure_review.toml"
+
+
+def test_shipped_sessions_are_valid():
+    demo, review = load_session(DEMO), load_session(REVIEW)
+    assert demo.backend == "viser" and demo.dataroot is None and demo.scenes == "first"
+    assert review.backend == "rerun" and review.worst.split == "val" and review.worst.night_only
+    assert review.out_dir == Path("recordings/failure_review")
+
+
+def test_demo_session_serves_its_layers_and_mask_mode(small_dataset, tiny_checkpoint):  # noqa: F811
+    proc, port = start_session(DEMO, "--dataroot", small_dataset, "--frames", 2, "--port", 0, "--checkpoint", tiny_checkpoint)
+    try:
+        with ViserProbe("127.0.0.1", port) as probe:
+            assert probe.wait_for(lambda pb: {"/cam_front", "/occ/pred"} <= {k for k, v in pb.nodes.items() if v.visible}, 120)
+            shown = {k for k, v in probe.snapshot().items() if v.visible}
+            assert "/occ/gt" not in shown and "/lidar" not in shown  # the session lists camera, pred, errors
+            assert probe.gui[probe.gui_uuid("mask mode")].value == "camera-visible"
+            assert probe.gui[probe.gui_uuid("frame")].props["max"] == 1  # --frames 2
+    finally:
+        assert stop(proc) == 0
+
+
+def test_failure_review_session_records_the_worst_night_frames(small_dataset, tiny_checkpoint, tmp_path):  # noqa: F811
+    r = occviz("session", REVIEW, "--dataroot", small_dataset, "--top", 1, "--out", tmp_path, "--checkpoint", tiny_checkpoint)
+    assert r.returncode == 0, r.stderr
+    path = tmp_path / "failure_review.rrd"
+    assert path.is_file() and f"rerun {path}" in r.stdout.replace("\n", "")
+    rec = Recording(path)
+    summary = rec.rows("summary", "TextDocument:text")[0][1]
+    summary = summary[0] if isinstance(summary, list) else summary
+    ds = NuScenes(small_dataset)
+    night = [s.name for s in ds.scenes if s.is_night and s.name in ds.split_scenes("val")]
+    assert night, "the small dataset should have a night val scene"
+    rows = [ln for ln in summary.splitlines() if ln.startswith("| 1 |")]
+    assert len(rows) == 1 and any(n in rows[0] for n in night) and "(night)" in rows[0]
+    assert len(rec.rows("world/ego/occ/pred", "VoxelGridMap:voxel_indices")) == 1
+
+
+BROKEN = [
+    ('[view]\ncolour = "red"\n[select]\nscenes = "first"\n', "unknown key 'view.colour' in [view]"),
+    ('speed = 3\n[select]\nscenes = "first"\n', "unknown key 'speed' in the top level"),
+    ('[view]\nmask_mode = "sometimes"\n[select]\nscenes = "first"\n', "view.mask_mode = 'sometimes' is not one of"),
+    ('[view]\nport = "80"\n[select]\nscenes = "first"\n', "view.port = '80' must be an integer"),
+    ('[view]\nlayers = ["pred", "errrors"]\n[select]\nscenes = "first"\n', "unknown layer 'errrors'"),
+    ('[select]\nscenes = "first"\nsamples = ["abc"]\n', "exactly one of scenes, samples, worst"),
+    ('[select]\nworst = { split = "val", top = 0 }\n[view]\nbackend = "rerun"\n', "select.worst.top = 0 must be at least 1"),
+    ('[select]\nworst = { split = "val", colour = 1 }\n[view]\nbackend = "rerun"\n', "unknown key 'select.worst.colour'"),
+    ('[select]\nworst = { split = "val" }\n[model]\nenabled = false\n[view]\nbackend = "rerun"\n', "needs model.enabled = true"),
+    ('[select]\nscenes = ["a", "b"]\n', "the viser backend shows one scene"),
+    ('[data]\nsource = "folder"\n[select]\nscenes = "first"\n', "needs data.dataroot"),
+    ('[select\nscenes = "first"\n', "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("text,message", BROKEN, ids=[m for _, m in BROKEN])
+def test_a_broken_session_names_the_file_and_the_problem(text, message):
+    with pytest.raises(SessionError) as e:
+        parse_session(text, "sessions/broken.toml")
+    assert str(e.value).startswith("sessions/broken.toml: ") and message in str(e.value), str(e.value)
+    assert "\n" not in str(e.value)
+
+
+def test_cli_reports_a_broken_session_in_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[view]\nbackend = "vizer"\n[select]\nscenes = "first"\n')
+    for args, message in [([bad], "view.backend = 'vizer' is not one of rerun, viser"),
+                          ([tmp_path / "missing.toml"], "session file not found"),
+                          ([REVIEW, "--frames", 3], "select.frames applies to scenes"),
+                          ([DEMO, "--top", 3], "--top applies to [select] worst")]:
+        r = occviz("session", *args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
