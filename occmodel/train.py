@@ -242,6 +242,8 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["scheduler"])
         start_epoch, elapsed_before = int(st["epoch"]), float(st.get("elapsed_s", 0.0))
+        if start_epoch >= cfg.epochs:
+            raise ValueError(f"--resume: {cfg.out} is already trained for {start_epoch} epochs; pass --epochs > {start_epoch}")
         if d.main:
             console.print(f"resumed after epoch {start_epoch} of {cfg.epochs}")
 
@@ -300,6 +302,11 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
                 "duration_s": elapsed, "history": history[-5:] if len(history) > 5 else history,
                 "final_loss": loss, "final_train_iou": iou,
             }
+            # ranks measure slightly different times: stop all of them together when any one is over the limit
+            stop = torch.tensor(int(cfg.max_minutes is not None and elapsed > cfg.max_minutes * 60
+                                    and epoch + 1 < cfg.epochs))
+            stopped_early = bool(_all_reduce(stop, d, dist.ReduceOp.MAX if d.world > 1 else None))
+            summary["stopped_early"] = stopped_early
             if d.main:
                 ckpt.save(cfg.out, model, weights, summary)
                 st = {"epoch": epoch + 1, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
@@ -312,12 +319,10 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
                               f"train IoU {iou:.3f} lr {history[-1]['lr']:.2e} elapsed {elapsed / 60:.1f} min")
             if d.world > 1:
                 dist.barrier()
-            if cfg.max_minutes is not None and elapsed > cfg.max_minutes * 60 and epoch + 1 < cfg.epochs:
-                stopped_early = True
+            if stopped_early:
                 if d.main:
                     console.print(f"stopping after epoch {epoch + 1}: --max-minutes {cfg.max_minutes} reached")
                 break
-    summary["stopped_early"] = stopped_early
     if d.world > 1 and dist.is_initialized():
         dist.destroy_process_group()
     return summary

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -226,6 +227,34 @@ def bench_voxels(
     from occviz.bench import bench_voxel_logging, format_voxel_table
 
     typer.echo(format_voxel_table(bench_voxel_logging(labels, frames)))
+
+
+@bench_app.command("scene")
+@friendly
+def bench_scene(
+    token: Optional[str] = typer.Argument(None, help="scene token or name (default: the first scene)"),
+    dataroot: Optional[Path] = DataRoot,
+    version: Optional[str] = Version,
+    occ_root: Optional[Path] = OccRoot,
+    frames: int = typer.Option(20, "--frames", min=1, help="keyframes to export"),
+    viser_frames: int = typer.Option(5, "--viser-frames", min=0, help="keyframes to switch between in Viser (0: skip)"),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
+    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    save: Optional[Path] = typer.Option(None, "--save", help="keep the exported .rrd here"),
+):
+    """A scene with inference and all layers to .rrd (time split, size per frame), then Viser's
+    frame-switch latency as the server and a connected client see it."""
+    from occviz.bench_scene import bench_export, bench_viser, format_scene_bench
+    from occviz.rerun_app import load_predictor
+    from occviz.source import open_dataset
+
+    ds = open_dataset(dataroot, version, occ_root)
+    rec, _ = ds.resolve(token)
+    predictor = load_predictor(checkpoint, device)
+    export = bench_export(ds, rec.token, predictor, frames, save)
+    viser = bench_viser(ds, rec.token, predictor, viser_frames) if viser_frames > 1 else None
+    what = f"{rec.name}, checkpoint {checkpoint or 'bundled'}, device {device}, {os.cpu_count()} CPUs"
+    typer.echo(format_scene_bench(export, viser, what))
 
 
 def main() -> None:

@@ -4,7 +4,6 @@ overlap, voxel traversal, and the ray windows the sensors use to skip work."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from occmodel.geometry import GRID_MIN, GRID_SHAPE, VOXEL_SIZE, make_transform, yaw_quat
 from occmodel.data.synth import camera, labels, lidar
@@ -160,8 +159,15 @@ def test_ground_footprints_refuse_overlap_and_wrong_surface():
     assert not gm.footprint_free(box(19.5), (14,))  # sticks out of the map
 
 
-@pytest.mark.parametrize("rgb, cls", [((80, 80, 84), 11), ((66, 66, 69), 11), ((156, 152, 144), 13),
-                                      ((128, 125, 118), 13), ((164, 144, 108), 15), ((38, 82, 170), 4),
-                                      ((27, 59, 122), 4), ((44, 98, 38), 16), ((222, 222, 214), 11)])
-def test_reference_colours_judge_hue_not_sunlight(rgb, cls):
-    assert M.nearest_class(np.array([rgb]))[0] == cls
+def test_class_colours_are_recognised_in_sun_and_shade():
+    # Every colour a class is drawn with, at every daylight level the renderer produces (faces from
+    # turned away to sunlit; ground in shadow or in sun), is nearest to its own class.
+    from occmodel.data.synth.camera import AMBIENT, DIFFUSE
+
+    face_levels = np.linspace(AMBIENT, AMBIENT + DIFFUSE + 0.05, 8)
+    ground_levels = np.array([AMBIENT + 0.05, AMBIENT + 0.08, AMBIENT + DIFFUSE * 0.55, AMBIENT + DIFFUSE * 0.88])
+    for c, base in M.BASE_RGB.items():
+        levels = ground_levels if c in M.GROUND else face_levels
+        cols = np.array([np.minimum(np.array(col, float) * lv, 255) for col in [base] + M.VARIANT_RGB.get(c, [])
+                         for lv in levels])
+        assert (M.nearest_class(cols) == c).all(), c

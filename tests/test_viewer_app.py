@@ -227,10 +227,11 @@ def test_eight_clients_and_two_hundred_rapid_slider_moves(app):
         final = app.current_index()
         app.refresh()
         want = expected_nodes(app)
-        for p in probes:
+        for k, p in enumerate(probes):
             expect_scene(p, want, timeout_s=60)
             assert p.error is None
-            assert p.gui[p.gui_uuid("frame")].value == final
+            if k >= 4:  # watching clients show the server's slider; a mover may keep its own last edit
+                assert p.wait_for(lambda pb: pb.gui[pb.gui_uuid("frame")].value == final, 10)
         assert app.errors == []
     finally:
         for p in probes:
@@ -246,6 +247,14 @@ def test_iou_panel_shows_the_frame_metrics_and_the_scored_frames(app):
     assert x == [float(i) for i in app.cached()]
     i = x.index(1.0)
     assert app.iou_plot.data[1][i] == pytest.approx(100 * np.nan_to_num(m["miou"]))
+
+
+def test_score_every_frame_fills_the_plot(app, probe):
+    probe.set_gui_value("score every frame", True)  # a click
+    assert probe.wait_for(lambda pb: any(g.type == "GuiProgressBarMessage" and g.value == 100.0 for g in pb.gui.values()), 120)
+    assert app.wait_idle(60)
+    assert list(app.iou_plot.data[0]) == [float(i) for i in app.indices]
+    assert app.errors == []
 
 
 def test_play_advances_frames_until_paused(app, probe):

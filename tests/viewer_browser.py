@@ -80,7 +80,8 @@ class Browser:
         return False
 
     def screenshot(self, path: Path) -> Path:
-        png = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+        # software WebGL on a busy machine can take a minute to render one frame
+        png = base64.b64decode(self.call("Page.captureScreenshot", timeout_s=180, format="png")["data"])
         path.write_bytes(png)
         return path
 

@@ -1,17 +1,46 @@
 """Synthetic nuScenes v1.0-mini + Occ3D-nuScenes dataset: procedural streets seen by a 32-beam
-LiDAR and CAM_FRONT, with Occ3D labels and masks made from the same geometry.
+LIDAR_TOP and CAM_FRONT, with Occ3D labels and masks made from the same geometry.
 
     from occmodel.data.synth import generate
-    root = generate("out/synth", scenes=10, frames=20, seed=0)
+    root = generate("out/synth", scenes=10, frames=20, seed=0)   # new or empty folder
+
+Layout written (exactly the real one)::
+
+    v1.0-mini/{log,scene,sample,sample_data,ego_pose,calibrated_sensor,sensor,map,...}.json
+    samples/CAM_FRONT/<logfile>__CAM_FRONT__<us>.jpg       1600x900, JPEG quality 90
+    samples/LIDAR_TOP/<logfile>__LIDAR_TOP__<us>.pcd.bin   float32 (N,5) x,y,z,intensity,ring (sensor frame)
+    gts/<scene>/<sample_token>/labels.npz                  semantics, mask_lidar, mask_camera (uint8 200x200x16)
+    annotations.json                                       Occ3D train_split / val_split / scene_infos
+
+Conventions worth knowing when reading it:
+- map.json holds one record per location with its ``log_tokens`` (the devkit indexes ``map[0]`` while
+  loading, so an empty table would not load) and ``filename: ""`` (no map raster ships);
+  category/attribute/visibility/instance/sample_annotation are empty.
+- annotations.json follows Occ3D: prev/next of a scene's first/last keyframe are ``"EOF"``, camera
+  ``img_path`` is relative to the dataset root (the same path as the sample_data filename),
+  ``timestamp`` and ``ego_pose`` are the LiDAR keyframe's.
+- Every camera sample_data has its own ego_pose 10-20 ms after the LiDAR's; each scene has its own
+  slightly different calibration. Scenes sit at global offsets of hundreds of metres.
+- Labels: the ground (z = 0) occupies layer k = 2 and takes the ground-map class at each column's
+  centre; an object labels every voxel it intersects (exactly); shared voxels go to the smaller
+  class (see labels.PRIORITY). Returns therefore land in a voxel of their class when nudged 5 cm
+  further along their ray (a return sits on the surface, i.e. on the face between a free voxel
+  and the object's); boundary voxels between two classes are the only misses.
+- Image colours: every class has its own hue (materials.BASE_RGB / VARIANT_RGB), and
+  materials.nearest_class maps a pixel back to a class independently of sun or shade.
+
+Internal API (what the tests use): ``frames.scene(seed, scenes, frames, index)`` rebuilds a scene,
+``frames.sweep(scene, k)`` its k-th LiDAR sweep with the class and object id each return hit, and
+``frames.simulate(scene, k)`` the whole keyframe as written.
 
 Modules: ``layout`` (streets, objects, traffic) over ``roads``/``ground``/``models``/``primitives``;
-``lidar`` and ``camera`` (sensors, via ``raycast``); ``labels`` (Occ3D semantics and masks);
-``plan``/``rig``/``tables`` (metadata and the JSON tables); ``frames`` (one keyframe, also the
-internal API tests use for per-point classes); ``generate`` (files, workers, progress).
+``lidar`` and ``camera`` (sensors, via ``raycast``); ``labels`` (semantics and masks);
+``plan``/``rig``/``tables`` (metadata and the JSON tables); ``frames`` (one keyframe);
+``generate`` (files, worker processes, progress).
 """
 
 from occmodel.data.synth.generate import generate
 
-GENERATOR_VERSION = 1  # bump when the output of a given seed changes
+GENERATOR_VERSION = 1  # bump when the output for a given seed changes, so caches regenerate
 
 __all__ = ["generate", "GENERATOR_VERSION"]

@@ -159,7 +159,7 @@ def _textures(prims: Prims, idx: np.ndarray, p: np.ndarray, n: np.ndarray, local
             wv = np.flatnonzero(win)
             shade = 0.97 + 0.06 * np.sin(ids[wv] * 12.9898 + np.floor(uu[wv] / pitch[wv]) * 3.1 + np.floor(v[wv] / storey[wv]) * 1.7)
             a[wv] = M.unit(M.VARIANT_RGB[M.CLASS_INDEX["manmade"]][0]) * shade[:, None]
-            a[side & ~win & (fl < 0.18) & (v > storey)] *= 0.85  # floor ledges
+            a[side & ~win & (fl < 0.18) & (v > storey)] *= 0.92  # floor ledges
             a[~side] *= 0.72  # flat roofs
             if night:
                 lit = win & (np.sin(ids * 7.13 + np.floor(uu / pitch) * 5.3 + np.floor(v / storey) * 9.1) > 0.35)

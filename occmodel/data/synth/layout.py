@@ -115,7 +115,6 @@ def _cross_roads(rng, main: Road, travel: float) -> list[Road]:
         main_hw = max(main.half(1), main.half(-1)) + main.sidewalk
         main.crossings.append((sc, cross_hw))
         cross.crossings.append((s_on_cross, main_hw))
-        cross.tags = {"tee": tee}
         out.append(cross)
     return out
 
@@ -181,7 +180,6 @@ def _parking_lot(b: _Builder, road: Road, side: int, a: float, c: float) -> None
     edge = road.half(side) + road.sidewalk
     depth = rng.uniform(15.5, 18.0)
     inner, outer = edge + 0.5, edge + 0.5 + depth
-    s = np.arange(a + 1.0, c - 1.0, 1.0)
     poly = np.concatenate([road.line(a + 1, c - 1, side * inner, 1.0), road.line(a + 1, c - 1, side * outer, 1.0)[::-1]])
     if not gm.footprint_free(poly, (TERRAIN,), mark=False):
         return
@@ -197,7 +195,6 @@ def _parking_lot(b: _Builder, road: Road, side: int, a: float, c: float) -> None
                 yaw = hd + np.pi / 2 * rng.choice([-1, 1])
                 parts, size = models.car(rng, b.new_id())
                 b.put(parts, px, py, yaw, size, (FLAT,), 0.1, "car")
-    del s
 
 
 def _construction_zone(b: _Builder, road: Road, lo: float, hi: float) -> bool:
@@ -263,14 +260,13 @@ def _furniture(b: _Builder, road: Road, side: int, a: float, c: float) -> None:
         px, py, hd = road.at(s, side * (half + sw - 0.5))
         if r < 0.35:
             parts, size = models.others(rng, b.new_id())
-            size = (size[0], size[1])
             b.put(parts, px, py, hd, size, (SIDEWALK,), 0.05, "others")
         elif r < 0.55:
-            px, py, hd = road.at(s, side * (half + 0.42))
+            px, py, hd = road.at(s, side * (half + 0.7))
             parts, size = models.bicycle(rng, b.new_id(), rider=False)
             b.put(parts, px, py, hd, size, (SIDEWALK,), 0.05, "bicycle")
         elif r < 0.65:
-            px, py, hd = road.at(s, side * (half + 0.4))
+            px, py, hd = road.at(s, side * (half + 0.55))
             b.put(models.traffic_sign(rng, b.new_id()), px, py, hd, (0.2, 0.7), (SIDEWALK,), 0.05, "sign")
         elif r < 0.8 and sw > 2.4:
             px, py, hd = road.at(s, side * (half + sw * rng.uniform(0.4, 0.6)))
@@ -330,8 +326,12 @@ def _semi(b: _Builder, rng) -> tuple[Prims, float]:
     return concat([tractor, trail]), total
 
 
-def _vehicle(b: _Builder, rng, allow_big: bool = True) -> tuple[Prims, float, str]:
+def _vehicle(b: _Builder, rng, allow_big: bool = True, kind: str | None = None) -> tuple[Prims, float, str]:
     r = rng.random()
+    if kind == "bus":
+        r = 0.9
+    elif kind == "semi":
+        r = 0.95
     oid = b.new_id()
     if r < 0.76 or not allow_big:
         if r < 0.06:
@@ -364,8 +364,20 @@ def _traffic(b: _Builder, main: Road, speed: float, travel: float, duration: flo
             else:
                 v = rng.uniform(5.0, 12.0)
                 s, s_end = EGO_S0 - 70.0, EGO_S0 + travel + 90.0 + v * duration
+            # The outer oncoming lane brings a bus and a semi-trailer past the ego during the scene:
+            # the first vehicle placed beyond each target arc length is made one.
+            forced = []
+            if direction == -1 and lane == main.lanes - 1:
+                for frac, kind in ((0.35, "semi"), (0.75, "bus")):
+                    tm = frac * duration
+                    forced.append([EGO_S0 + speed * tm + rng.uniform(15.0, 35.0) + v * tm, kind])
             while s < s_end:
-                parts, length, tag = _vehicle(b, rng, allow_big=not ego_lane or rng.random() < 0.5)
+                kind = None
+                for f in forced:
+                    if f[1] and s >= f[0] - 20.0:
+                        kind, f[1] = f[1], None
+                        break
+                parts, length, tag = _vehicle(b, rng, allow_big=not ego_lane or rng.random() < 0.5, kind=kind)
                 s += length / 2
                 b.move(parts, main, lat, s, v, direction, tag)
                 s += length / 2 + rng.uniform(7.0, 45.0)
@@ -427,6 +439,43 @@ def _bus_stop(b: _Builder, main: Road, lo: float, hi: float) -> bool:
             b.put(parts, px, py, rng.uniform(-np.pi, np.pi), size, (SIDEWALK,), 0.05, "pedestrian")
         return True
     return False
+
+
+def _in_view_extras(b: _Builder, main: Road, lo: float, hi: float) -> None:
+    """Small classes a street scene should show, placed where the ego passes: a few parked bicycles
+    and motorcycles on the sidewalk, and a paved plaza (other_flat) with bins beside it."""
+    rng = b.rng
+    want = {"bicycle": int(rng.integers(2, 5)), "motorcycle": int(rng.integers(1, 3))}
+    for _ in range(60):
+        if not any(want.values()):
+            break
+        kind = "bicycle" if want["bicycle"] else "motorcycle"
+        side = int(rng.choice([-1, 1]))
+        s = rng.uniform(lo, hi)
+        if main.near_crossing(s, 8.0):
+            continue
+        px, py, hd = main.at(s, side * (main.half(side) + 0.7))
+        oid = b.new_id()
+        parts, size = models.bicycle(rng, oid, rider=False) if kind == "bicycle" else models.motorcycle(rng, oid, rider=False)
+        if b.put(parts, px, py, hd, size, (SIDEWALK,), 0.05, kind):
+            want[kind] -= 1
+    for _ in range(30):
+        side = int(rng.choice([-1, 1]))
+        s0, length, depth = rng.uniform(lo, hi), rng.uniform(8.0, 14.0), rng.uniform(5.0, 9.0)
+        edge = main.half(side) + main.sidewalk
+        if main.near_crossing(s0 + length / 2, length / 2 + 6.0):
+            continue
+        poly = np.concatenate([main.line(s0, s0 + length, side * (edge - 0.05), 1.0),
+                               main.line(s0, s0 + length, side * (edge + depth), 1.0)[::-1]])
+        if not b.gm.footprint_free(poly, (TERRAIN, SIDEWALK), mark=False):
+            continue
+        cv2.fillPoly(b.gm.cls, [b.gm.px(poly)], FLAT, cv2.LINE_8, 3)
+        b.counts["plaza"] = 1
+        for _ in range(rng.integers(1, 4)):
+            px, py, hd = main.at(s0 + rng.uniform(1.0, length - 1.0), side * (edge + rng.uniform(1.0, depth - 1.0)))
+            parts, size = models.others(rng, b.new_id())
+            b.put(parts, px, py, hd, size, (FLAT,), 0.1, "others")
+        break
 
 
 def _roadside(b: _Builder, road: Road, lo: float, hi: float, main: bool) -> None:
@@ -500,6 +549,7 @@ def build_world(seed: int, index: int, frames: int, night: bool) -> World:
     _construction_zone(b, main, EGO_S0 + 8.0, EGO_S0 + travel + 25.0)
     _bus_stop(b, main, EGO_S0 + 10.0, EGO_S0 + travel + 40.0)
     _signals(b, main)
+    _in_view_extras(b, main, EGO_S0 - 5.0, EGO_S0 + travel + 30.0)
     for cr in crosses:
         _waiting(b, cr)
     _roadside(b, main, lo, hi, main=True)

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from occmodel.classes import CLASS_INDEX as C
 from occmodel.data.synth.ground import GroundMap
 from occmodel.data.synth.primitives import BOX, Prims
 from occmodel.data.synth.raycast import cast_windows, surface
@@ -141,6 +140,3 @@ def scan(prims: Prims, ground: GroundMap, lidar_to_world: np.ndarray, rng: np.ra
         dirs_sensor=d_s[keep],
         range_true=t[keep],
     )
-
-
-GROUND_CLASSES = (C["driveable_surface"], C["other_flat"], C["sidewalk"], C["terrain"])

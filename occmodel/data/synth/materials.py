@@ -43,9 +43,9 @@ BASE_RGB: dict[int, tuple[int, int, int]] = {
     _C["truck"]: (24, 132, 140),  # teal box trucks
     _C["driveable_surface"]: (80, 80, 84),  # asphalt
     _C["other_flat"]: (164, 102, 84),  # red pavers (islands, parking)
-    _C["sidewalk"]: (156, 152, 144),  # concrete
+    _C["sidewalk"]: (172, 156, 136),  # warm concrete paving
     _C["terrain"]: (118, 140, 62),  # grass
-    _C["manmade"]: (228, 200, 150),  # warm cream facades, concrete
+    _C["manmade"]: (236, 198, 140),  # warm cream facades, concrete
     _C["vegetation"]: (44, 98, 38),  # foliage
 }
 
@@ -53,14 +53,23 @@ BASE_RGB: dict[int, tuple[int, int, int]] = {
 # every other class's colours. Small details (cone bands, barrier stripes, bus glass, pole metal)
 # use colours of their own that are not references.
 VARIANT_RGB: dict[int, list[tuple[int, int, int]]] = {
-    _C["driveable_surface"]: [(222, 222, 214)],  # lane paint
+    _C["driveable_surface"]: [(222, 222, 214), (150, 150, 148)],  # lane paint, and paint edges half over asphalt
     _C["manmade"]: [(95, 120, 165)],  # window glass
     _C["car"]: [(30, 45, 80)],  # car glass
     _C["bus"]: [(52, 26, 36)],  # bus glass, tinted
     _C["vegetation"]: [(100, 72, 40)],  # trunks
 }
-METAL_RGB = (206, 188, 158)
-TYRE_RGB = (22, 22, 24)  # light, warm-grey poles (close to the facades' hue)
+METAL_RGB = (226, 196, 146)  # painted poles: the facade hue, a little darker
+WHEELED = (_C["car"], _C["truck"], _C["bus"])  # a trailer's tinted tyres would sit on the bus glass
+
+
+def tyre_rgb(cls: int) -> tuple[int, int, int]:
+    """Tyres: near-black, tinted by the vehicle class's colour."""
+    return tuple(int(round(8 + 0.3 * v)) for v in BASE_RGB[cls])
+
+
+for _c in WHEELED:
+    VARIANT_RGB.setdefault(_c, []).append(tyre_rgb(_c))  # light, warm-grey poles (close to the facades' hue)
 CONE_BAND_RGB = (240, 240, 240)
 # The renderer's light levels in daylight (shadowed ground ... sunlit face); references are the
 # class colours at these levels, so a pixel is judged by hue, not by how much sun it gets.

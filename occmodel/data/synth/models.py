@@ -36,8 +36,9 @@ def car(rng, obj_id: int) -> tuple[Prims, tuple[float, float]]:
 
 
 def _axles(p: PartList, length: float, width: float, cls: int, radius: float) -> None:
-    """Front and rear wheel pairs as one box each, poking 2 cm out of the body's sides."""
-    tyre = M.unit(M.TYRE_RGB)
+    """Front and rear wheel pairs as one box each, poking 2 cm out of the body's sides. Tyres are
+    near-black with a hint of the class colour (materials.tyre_rgb), so they still read as it."""
+    tyre = M.unit(M.tyre_rgb(cls))
     for x in (length / 2 - 0.85, -length / 2 + 0.8):
         p.box(x, 0, 0.2, 2 * radius, width + 0.04, 2 * radius - 0.2, cls, tyre, M.TEX_TYRE)
 
@@ -65,7 +66,7 @@ def trailer(rng, obj_id: int) -> tuple[Prims, tuple[float, float]]:
     length, width = rng.uniform(11.0, 13.0), 2.5
     p = PartList()
     p.box(0, 0, 1.1, length, width, rng.uniform(2.7, 2.9), C["trailer"], _tint(rng, M.rgb(C["trailer"])), M.TEX_BODY)
-    tyre = M.unit(M.TYRE_RGB)
+    tyre = M.unit(M.tyre_rgb(C["truck"]))
     for x in (-length / 2 + 1.2, -length / 2 + 2.5):
         p.box(x, 0, 0.2, 1.0, width - 0.1, 0.9, C["trailer"], tyre, M.TEX_TYRE)
     return p.build(obj_id, M.REFLECTIVITY), (length, width)

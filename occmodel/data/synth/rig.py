@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from occmodel.geometry import make_transform, matrix_to_quat, quat_to_matrix
+from occmodel.geometry import make_transform, matrix_to_quat
 
 LIDAR_T = np.array([0.943713, 0.0, 1.84023])
 CAM_T = np.array([1.70079, 0.015946, 1.51096])
@@ -59,10 +59,3 @@ def make_rig(rng: np.random.Generator) -> Rig:
     f = FX + rng.uniform(-3, 3)
     K = ((f, 0.0, CX + rng.uniform(-2, 2)), (0.0, f, CY + rng.uniform(-2, 2)), (0.0, 0.0, 1.0))
     return Rig(tuple(float(v) for v in lt), lr, tuple(float(v) for v in ct), cr, K)
-
-
-def yaw_of(R: np.ndarray) -> float:
-    return float(np.arctan2(R[1, 0], R[0, 0]))
-
-
-__all__ = ["Rig", "make_rig", "quat_to_matrix", "yaw_of"]

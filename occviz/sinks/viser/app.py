@@ -121,6 +121,8 @@ class ViserApp:
         """Start the server (binding ``host``:``port``; port 0 = any free one), build the page, draw the
         first frame; returns the URL. Returns at once: the server runs on background threads."""
         self.server = viser.ViserServer(host=self.host, port=self.port, label=f"occviz · {self.scene.name}", verbose=False)
+        if self.port and self.server.get_port() != self.port:  # viser moves on to the next free port by itself
+            print(f"occviz viser: port {self.port} is in use; serving on {self.server.get_port()}", file=sys.stderr)
         self.server.scene.set_up_direction("+z")
         cam = self.server.initial_camera
         cam.position, cam.look_at, cam.up = (-18.0, 0.0, 14.0), (12.0, 0.0, 0.0), (0.0, 0.0, 1.0)

@@ -1,0 +1,103 @@
+"""Benchmark of the viewer on one scene with the model: the .rrd export (time split, size) and the Viser
+app's frame-switch latency, as a server and as a connected client see it."""
+
+from __future__ import annotations
+
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+BUDGET_S = 60.0  # the target: a 20-frame scene with inference and all layers to .rrd on 2 cores
+
+
+def bench_export(ds, scene: str, predictor, frames: int, out: Path | None = None) -> dict:
+    """Record ``frames`` keyframes with every layer to an .rrd; wall time, split, size per frame."""
+    from occviz.rerun_app import record_to_file
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(out) if out is not None else Path(tmp) / "bench.rrd"
+        t0 = time.perf_counter()
+        stats = record_to_file(ds, ds.scene(scene).token, path, 0, frames, predictor)
+        wall = time.perf_counter() - t0
+        size = os.path.getsize(path)
+    n = max(stats.frames, 1)
+    return {"frames": stats.frames, "wall_s": wall, "seconds": dict(stats.seconds), "bytes_per_frame": size / n,
+            "within_budget": wall <= BUDGET_S}
+
+
+def _client_latency(app, probe, i: int) -> tuple[float, float]:
+    """Switch to frame ``i``; (server seconds until every scene message is queued, seconds until the
+    client has received the last node the frame changes)."""
+    from occviz.sinks.viser.frames import select
+    from occviz.sinks.viser.scene import node_name
+
+    t0 = time.perf_counter()
+    server_s = app.show_frame(i)
+    vf = app.frame(i)
+    # voxel layers that are on and non-empty must arrive re-created (their content changes per frame)
+    want = [node_name(k) for k, box in app.toggles.items()
+            if box.value and (k in ("camera", "lidar") or (k in vf.layers.voxels and len(select(vf, k, app.mask_mode.value, app.class_filter.value))))]
+
+    def arrived(pb) -> bool:
+        return all(n in pb.nodes and pb.nodes[n].created >= t0 for n in want)
+
+    if not probe.wait_for(arrived, 60):
+        raise RuntimeError(f"frame {i} did not reach the client within 60 s")
+    last = max(probe.nodes[n].created for n in want)
+    return server_s, last - t0
+
+
+def bench_viser(ds, scene: str, predictor, frames: int = 5, rounds: int = 4) -> dict:
+    """Frame switches in the Viser app on ``frames`` keyframes: the first visit (load + inference +
+    draw), then switches between cached frames with the default layers and with every layer on."""
+    from occviz.sinks.viser import ViserApp
+    from occviz.sinks.viser.probe import ViserProbe
+
+    app = ViserApp(ds, scene, predictor, stop=frames, host="127.0.0.1", port=0)
+    app.serve()
+    res: dict = {"frames": len(app.indices)}
+    try:
+        with ViserProbe("127.0.0.1", app.server.get_port()) as probe:
+            probe.wait_for(lambda pb: pb.replayed, 30)
+            cold = [_client_latency(app, probe, i)[1] for i in app.indices[1:]]
+            res["first_visit_s"] = statistics.median(cold) if cold else float("nan")
+            for setting in ("default layers", "all layers"):
+                if setting == "all layers":
+                    for box in app.toggles.values():
+                        box.value = True
+                    app.wait_idle(120)
+                server, client = [], []
+                order = [i for _ in range(rounds) for i in app.indices]
+                for i in order[1:]:
+                    s, c = _client_latency(app, probe, i)
+                    server.append(s)
+                    client.append(c)
+                vf = app.frame(app.indices[0])
+                res[setting] = {"server_ms": 1000 * statistics.median(server), "client_ms": 1000 * statistics.median(client),
+                                "client_max_ms": 1000 * max(client), "switches": len(client),
+                                "voxels": sum(len(v) for k, v in vf.layers.voxels.items() if app.toggles[k].value)}
+            res["bytes_received"] = probe.bytes_received
+    finally:
+        app.stop()
+    return res
+
+
+def format_scene_bench(export: dict, viser: dict | None, what: str) -> str:
+    s = export["seconds"]
+    lines = [
+        f"Scene benchmark: {what}", "",
+        "| .rrd export | value |", "|---|---|",
+        f"| keyframes | {export['frames']} |",
+        f"| wall time | {export['wall_s']:.1f} s ({'within' if export['within_budget'] else 'OVER'} the {BUDGET_S:.0f} s budget) |",
+        f"| load | {s['load']:.1f} s |", f"| inference + layers | {s['infer']:.1f} s |", f"| logging | {s['log']:.1f} s |",
+        f"| .rrd size per frame | {export['bytes_per_frame'] / 1e6:.2f} MB |",
+    ]
+    if viser:
+        lines += ["", "| Viser frame switch | server (median) | client (median) | client (max) | voxels drawn |", "|---|---|---|---|---|"]
+        lines.append(f"| first visit (load + inference + draw) | | {viser['first_visit_s']:.2f} s | | |")
+        for k in ("default layers", "all layers"):
+            v = viser[k]
+            lines.append(f"| cached frame, {k} | {v['server_ms']:.0f} ms | {v['client_ms']:.0f} ms | {v['client_max_ms']:.0f} ms | {v['voxels']} |")
+    return "\n".join(lines)
