@@ -16,7 +16,7 @@ from rich.console import Console
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="occmodel: train, evaluate and benchmark the occupancy model.")
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Benchmarks (engine layers, whole model).")
 app.add_typer(bench_app, name="bench")
-console = Console()
+console = Console(soft_wrap=True)  # log lines stay whole when written to a file
 err = Console(stderr=True)
 
 

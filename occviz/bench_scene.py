@@ -12,19 +12,48 @@ from pathlib import Path
 BUDGET_S = 60.0  # the target: a 20-frame scene with inference and all layers to .rrd on 2 cores
 
 
+class TimedPredictor:
+    """The predictor, with the time spent in ``predict`` added up (to split model time from the
+    time spent turning its output into layers)."""
+
+    def __init__(self, predictor):
+        self.predictor, self.seconds, self.calls = predictor, 0.0, 0
+        self.decoder_depth = predictor.decoder_depth
+
+    def predict(self, frame):
+        t0 = time.perf_counter()
+        try:
+            return self.predictor.predict(frame)
+        finally:
+            self.seconds += time.perf_counter() - t0
+            self.calls += 1
+
+
+def load_average() -> float | None:
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return None
+
+
 def bench_export(ds, scene: str, predictor, frames: int, out: Path | None = None) -> dict:
     """Record ``frames`` keyframes with every layer to an .rrd; wall time, split, size per frame."""
     from occviz.rerun_app import record_to_file
 
+    timed = TimedPredictor(predictor)
+    load_before = load_average()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(out) if out is not None else Path(tmp) / "bench.rrd"
         t0 = time.perf_counter()
-        stats = record_to_file(ds, ds.scene(scene).token, path, 0, frames, predictor)
+        stats = record_to_file(ds, ds.scene(scene).token, path, 0, frames, timed)
         wall = time.perf_counter() - t0
         size = os.path.getsize(path)
     n = max(stats.frames, 1)
-    return {"frames": stats.frames, "wall_s": wall, "seconds": dict(stats.seconds), "bytes_per_frame": size / n,
-            "within_budget": wall <= BUDGET_S}
+    seconds = dict(stats.seconds)
+    seconds["model"] = timed.seconds
+    seconds["layers"] = seconds["infer"] - timed.seconds  # errors, BEV, overlays, metrics, voxel sets
+    return {"frames": stats.frames, "wall_s": wall, "seconds": seconds, "bytes_per_frame": size / n,
+            "within_budget": wall <= BUDGET_S, "load_average": (load_before, load_average())}
 
 
 def _client_latency(app, probe, i: int) -> tuple[float, float]:
@@ -91,9 +120,14 @@ def format_scene_bench(export: dict, viser: dict | None, what: str) -> str:
         "| .rrd export | value |", "|---|---|",
         f"| keyframes | {export['frames']} |",
         f"| wall time | {export['wall_s']:.1f} s ({'within' if export['within_budget'] else 'OVER'} the {BUDGET_S:.0f} s budget) |",
-        f"| load | {s['load']:.1f} s |", f"| inference + layers | {s['infer']:.1f} s |", f"| logging | {s['log']:.1f} s |",
+        f"| load (files) | {s['load']:.1f} s |", f"| model inference (Predictor.predict) | {s['model']:.1f} s |",
+        f"| layers from the prediction (errors, BEV, overlays, metrics) | {s['layers']:.1f} s |",
+        f"| logging to Rerun | {s['log']:.1f} s |",
         f"| .rrd size per frame | {export['bytes_per_frame'] / 1e6:.2f} MB |",
     ]
+    la = export.get("load_average")
+    if la and la[0] is not None:
+        lines.append(f"| 1-min load average before / after | {la[0]:.2f} / {la[1]:.2f} (on {os.cpu_count()} CPUs) |")
     if viser:
         lines += ["", "| Viser frame switch | server (median) | client (median) | client (max) | voxels drawn |", "|---|---|---|---|---|"]
         lines.append(f"| first visit (load + inference + draw) | | {viser['first_visit_s']:.2f} s | | |")

@@ -55,3 +55,14 @@ def test_collate_batches_targets_inside_the_region():
     assert t.occupied.shape == (6, 4)  # the 3 car voxels lie inside the region, in both samples
     assert t.labels.shape == (2, 200, 200, 16) and t.region_dense.dtype.is_floating_point is False
     assert sorted(set(t.occupied[:, 0].tolist())) == [0, 1]
+
+
+def test_frames_without_gt_are_not_training_samples():
+    from occmodel.data.frame import Frame
+    from occmodel.train import prepare
+
+    f = Frame(sample_token="t", scene_token="s", scene_name="x", index=0, timestamp=0,
+              image=np.zeros((900, 1600, 3), np.uint8), intrinsics=np.eye(3), cam_to_ego=np.eye(4),
+              lidar_to_ego=np.eye(4), ego_to_global_cam=np.eye(4), ego_to_global_lidar=np.eye(4),
+              points=np.zeros((0, 5), np.float32), gt=None)
+    assert prepare(f) is None

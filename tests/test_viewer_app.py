@@ -17,7 +17,7 @@ from occviz.sinks.viser import ViserApp, layer_label
 from occviz.sinks.viser.frames import select
 from occviz.sinks.viser.probe import ViserProbe
 from occviz.sinks.viser.scene import node_name
-from viewer_support import tiny_checkpoint, tiny_predictor  # noqa: F401 (fixtures)
+from viewer_support import occviz, start_serving, stop, tiny_checkpoint, tiny_predictor  # noqa: F401 (fixtures)
 
 
 @pytest.fixture(scope="module")
@@ -270,3 +270,22 @@ def test_play_advances_frames_until_paused(app, probe):
     stopped_at = app.current_index()
     threading.Event().wait(1.0)
     assert app.current_index() == stopped_at
+
+
+# --- the command line ---------------------------------------------------------------------------------------
+def test_scene_command_serves_viser_and_stops_on_ctrl_c(small_dataset):
+    proc, port = start_serving("scene", "--backend", "viser", "--dataroot", small_dataset, "--no-model", "--frames", 2, "--port", 0)
+    try:
+        with ViserProbe("127.0.0.1", port) as probe:
+            # without a model: camera, LiDAR and ground truth, over the two keyframes asked for
+            assert probe.wait_for(lambda pb: {"/cam_front", "/lidar", "/occ/gt"} <= {k for k, v in pb.nodes.items() if v.visible}, 120)
+            assert probe.gui[probe.gui_uuid("frame")].props["max"] == 1
+    finally:
+        assert stop(proc) == 0
+
+
+def test_scene_command_rejects_rerun_options_for_viser(small_dataset, tmp_path):
+    r = occviz("scene", "--backend", "viser", "--dataroot", small_dataset, "--no-model", "--save", tmp_path / "x.rrd")
+    assert r.returncode == 2 and "Rerun options" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = occviz("scene", "--backend", "vizer", "--dataroot", small_dataset, "--no-model")
+    assert r.returncode == 2 and "expected rerun or viser" in r.stderr, r.stderr

@@ -196,3 +196,16 @@ def test_worst_and_export_bad_input_is_one_line(small_dataset, tiny_checkpoint, 
         assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not (tmp_path / "w.rrd").exists()
+
+
+def test_bench_scene_reports_the_time_split_and_switch_latency(small_dataset, tiny_checkpoint):  # noqa: F811
+    r = occviz("bench", "scene", "--dataroot", small_dataset, "--frames", 2, "--viser-frames", 2, "--checkpoint", tiny_checkpoint)
+    assert r.returncode == 0, r.stderr
+    figures = {ln.split("|")[1].strip(): ln.split("|")[2].strip() for ln in r.stdout.splitlines() if ln.count("|") >= 3}
+    assert figures["keyframes"] == "2"
+    split = [float(figures[k].split()[0]) for k in ("load (files)", "model inference (Predictor.predict)",
+                                                     "layers from the prediction (errors, BEV, overlays, metrics)", "logging to Rerun")]
+    wall = float(figures["wall time"].split()[0])
+    assert all(v >= 0 for v in split) and sum(split) <= wall + 0.1
+    assert float(figures[".rrd size per frame"].split()[0]) > 0
+    assert figures["cached frame, all layers"].endswith("ms")

@@ -53,8 +53,13 @@ def occviz(*args, cwd=None, timeout=600) -> subprocess.CompletedProcess:
 
 def start_session(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]:
     """Start `occviz session ...` serving Viser; returns the process and the port it printed."""
+    return start_serving("session", *args, timeout_s=timeout_s)
+
+
+def start_serving(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]:
+    """Start an `occviz ...` command that serves Viser; returns the process and the port it printed."""
     env = {**os.environ, "COLUMNS": "200"}  # one line per message
-    proc = subprocess.Popen([sys.executable, "-m", "occviz.cli", "session", *map(str, args)], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "occviz.cli", *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env=env)
     lines: queue.Queue = queue.Queue()
     # Read on a thread: keeps the pipe drained while the server runs, and lets the wait time out.
@@ -71,7 +76,7 @@ def start_session(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]
             return proc, int(m.group(2))
     proc.kill()
     proc.wait()
-    raise AssertionError("occviz session printed no URL:\n" + "".join(seen))
+    raise AssertionError(f"occviz {args[0]} printed no URL:\n" + "".join(seen))
 
 
 def stop(proc: subprocess.Popen) -> int:

@@ -166,7 +166,7 @@ def _textures(prims: Prims, idx: np.ndarray, p: np.ndarray, n: np.ndarray, local
                 e[lit] = np.array([1.0, 0.8, 0.5], np.float32) * 0.55
         elif code == M.TEX_CABIN:
             glass = side & (v < 2 * hf[:, 2] - 0.07) & (np.abs(u) < ext - 0.09) & (v > 0.04)
-            is_car = prims.cls[ids] == M.CLASS_INDEX["car"]
+            is_car = prims.cls[idx[g]] == M.CLASS_INDEX["car"]
             a[glass & is_car] = M.variant(M.CLASS_INDEX["car"], 0)
             # Trucks and machines: glass tinted by their paint.
             tinted = glass & ~is_car
@@ -223,7 +223,10 @@ def render(
     ego_to_world: np.ndarray,
     rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """RGB uint8 (H,W,3), depth (H,W) float32 (inf = sky) and object index (H,W) (-1 = ground/sky)."""
+    """RGB uint8 (H,W,3), depth (H,W) float32 (inf = sky) and object index (H,W) (-1 = ground/sky).
+
+    ``shadows``: by day the ground-map shadow raster (shadow_raster), at night the lamp light
+    on the ground (lamp_raster)."""
     R = cam_to_world[:3, :3]
     o = cam_to_world[:3, 3]
     dirs = _world_rays(K, R)
@@ -252,7 +255,11 @@ def render(
     grain = np.sin(gx * 41.3 + gy * 13.1 + np.sin(gy * 5.3) * 3.0) * np.sin(gy * 37.9 - gx * 11.7 + np.sin(gx * 4.1) * 3.0)
     alb_g *= (1.0 + 0.025 * grain)[:, None]
     if night:
-        light_g = _night_light(pg, np.array([0.0, 0.0, 1.0], np.float32), lamps, ego_to_world)
+        # Ground at night: baked lamp pools (``shadows`` holds camera.lamp_raster then) + headlights.
+        lamp = _ground_sample(shadows, gx, gy, ground, 0.0)
+        up = np.broadcast_to(np.array([0.0, 0.0, 1.0], np.float32), pg.shape)
+        head = _headlights(pg, up, ego_to_world)
+        light_g = 0.02 + LAMP_RGB * lamp[:, None] + np.array([0.95, 0.95, 1.0], np.float32) * head[:, None]
     else:
         sh = _ground_sample(shadows, gx, gy, ground, 0).astype(np.float32) * np.float32(1 / 255)
         direct = np.float32(max(sun[2], 0.0))
@@ -314,13 +321,14 @@ def _shading_samples(t: np.ndarray, idx: np.ndarray, dirs: np.ndarray):
 def _scatter_samples(color: np.ndarray, blocks: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     """(H,W,3) image from the per-sample colours of :func:`_shading_samples`."""
     h2, w2 = HEIGHT // 2, WIDTH // 2
-    img = np.empty((h2, 2, w2, 2, 3), np.float32)
     nb = len(blocks)
-    by, bx = np.divmod(blocks, w2)
-    img[by, :, bx, :] = color[:nb, None, None, :]
-    img = img.reshape(HEIGHT * WIDTH, 3)
-    img[pixels] = color[nb:]
-    return img.reshape(HEIGHT, WIDTH, 3)
+    half = np.zeros((h2 * w2, 3), np.float32)
+    half[blocks] = color[:nb]
+    # Nearest-neighbour 2x upsampling copies each block colour to its four pixels.
+    img = cv2.resize(half.reshape(h2, w2, 3), (WIDTH, HEIGHT), interpolation=cv2.INTER_NEAREST)
+    flat = img.reshape(HEIGHT * WIDTH, 3)
+    flat[pixels] = color[nb:]
+    return img
 
 
 _NOISE_PAD = 64
@@ -370,28 +378,57 @@ def _sky(d: np.ndarray, night: bool) -> np.ndarray:
     return col
 
 
-def _night_light(p: np.ndarray, n: np.ndarray, lamps: np.ndarray, ego_to_world: np.ndarray) -> np.ndarray:
-    """(M,3) light at night: a little moonlight, warm street lamps (inverse square) and the ego's headlights."""
-    n = np.broadcast_to(n, p.shape)
-    light = np.full((len(p), 3), 0.035, np.float32)
-    lamp_col = np.array([1.0, 0.82, 0.55], np.float32)
-    near = lamps[np.hypot(lamps[:, 0] - p[:, 0].mean(), lamps[:, 1] - p[:, 1].mean()) < 90.0] if len(lamps) else lamps
-    for L in near:
-        v = L[None, :] - p
-        d2 = (v * v).sum(1)
-        ndl = np.clip((n * v).sum(1) / np.sqrt(d2), 0.0, 1.0)
-        light += (lamp_col[None, :] * (ndl * 28.0 / (d2 + 4.0))[:, None]).astype(np.float32)
-    # Headlights: two forward spots from the bumper, cosine-power falloff.
-    fwd = ego_to_world[:3, 0]
+LAMP_RGB = np.array([1.0, 0.82, 0.55], np.float32)
+LAMP_POWER = 14.0  # inverse-square pools: bright under the lamp, dark a few metres away
+LAMP_REACH = 30.0  # metres; beyond it a lamp adds less than the moonlight
+
+
+def lamp_raster(ground: GroundMap, lamps: np.ndarray) -> np.ndarray:
+    """float32 (h,w) irradiance of the street lamps on the ground, baked once per scene (lamps
+    don't move), sampled per pixel like the albedo."""
+    out = np.zeros((ground.h, ground.w), np.float32)
+    r = int(np.ceil(LAMP_REACH / RES))
+    for L in lamps:
+        c0 = int(np.floor((L[0] - ground.x0) / RES))
+        r0 = int(np.floor((L[1] - ground.y0) / RES))
+        rs, cs = slice(max(r0 - r, 0), min(r0 + r, ground.h)), slice(max(c0 - r, 0), min(c0 + r, ground.w))
+        if rs.stop <= rs.start or cs.stop <= cs.start:
+            continue
+        y = ground.y0 + (np.arange(rs.start, rs.stop, dtype=np.float32) + 0.5) * RES - L[1]
+        x = ground.x0 + (np.arange(cs.start, cs.stop, dtype=np.float32) + 0.5) * RES - L[0]
+        d2 = x[None, :] ** 2 + y[:, None] ** 2 + np.float32(L[2] ** 2)
+        out[rs, cs] += LAMP_POWER * (np.float32(L[2]) / np.sqrt(d2)) / (d2 + 2.0)  # cos(incidence) / d^2
+    return out
+
+
+def _headlights(p: np.ndarray, n: np.ndarray, ego_to_world: np.ndarray) -> np.ndarray:
+    """(M,) white light of the ego's two headlights: forward spots from the bumper."""
+    fwd = ego_to_world[:3, 0].astype(np.float32)
+    out = np.zeros(len(p), np.float32)
     for side in (-0.7, 0.7):
-        src = ego_to_world[:3, :3] @ np.array([3.8, side, 0.7]) + ego_to_world[:3, 3]
+        src = (ego_to_world[:3, :3] @ np.array([3.8, side, 0.7]) + ego_to_world[:3, 3]).astype(np.float32)
         v = p - src
         d2 = (v * v).sum(1)
-        dist = np.sqrt(d2)
-        cosang = (v @ fwd) / np.maximum(dist, 1e-6)
-        spot = np.clip((cosang - 0.82) / 0.18, 0, 1) ** 2
-        ndl = np.clip(-(n * v).sum(1) / np.maximum(dist, 1e-6), 0, 1)
-        light += (np.array([0.95, 0.95, 1.0], np.float32)[None, :] * (spot * ndl * 60.0 / (d2 + 9.0))[:, None]).astype(np.float32)
+        inv = 1.0 / np.maximum(np.sqrt(d2), 1e-6)
+        spot = np.clip(((v @ fwd) * inv - 0.82) / 0.18, 0, 1) ** 2
+        ndl = np.clip(-(n * v).sum(1) * inv, 0, 1)
+        out += spot * ndl * 60.0 / (d2 + 9.0)
+    return out
+
+
+def _night_light(p: np.ndarray, n: np.ndarray, lamps: np.ndarray, ego_to_world: np.ndarray) -> np.ndarray:
+    """(M,3) light on object hits at night: a little moonlight, the street lamps within reach of
+    each hit (inverse square), the ego's headlights."""
+    light = np.full((len(p), 3), 0.02, np.float32)
+    for L in lamps.astype(np.float32):
+        near = np.flatnonzero((np.abs(p[:, 0] - L[0]) < LAMP_REACH) & (np.abs(p[:, 1] - L[1]) < LAMP_REACH))
+        if near.size == 0:
+            continue
+        v = L - p[near]
+        d2 = (v * v).sum(1)
+        ndl = np.clip((n[near] * v).sum(1) / np.sqrt(d2), 0.0, 1.0)
+        light[near] += LAMP_RGB * (ndl * LAMP_POWER / (d2 + 2.0))[:, None]
+    light += np.array([0.95, 0.95, 1.0], np.float32) * _headlights(p, n, ego_to_world)[:, None]
     return light
 
 

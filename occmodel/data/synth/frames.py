@@ -25,7 +25,7 @@ class SceneSim:
     plan: ScenePlan
     world: World
     rig: Rig
-    static_shadow: np.ndarray | None
+    static_shadow: np.ndarray  # day: shadows of the static objects; night: lamp light on the ground
     seed: int
 
 
@@ -47,7 +47,10 @@ class FrameSim:
 def make_scene(seed: int, plan: ScenePlan, frames: int) -> SceneSim:
     world = build_world(seed, plan.index, frames, plan.night)
     rig = make_rig(np.random.default_rng([int(seed), plan.index, 0xCA1]))
-    shadow = None if plan.night else camera.shadow_raster(world.ground, world.static, world.sun)
+    if plan.night:
+        shadow = camera.lamp_raster(world.ground, world.lamps)  # what lights the ground at night
+    else:
+        shadow = camera.shadow_raster(world.ground, world.static, world.sun)
     return SceneSim(plan, world, rig, shadow, seed)
 
 
@@ -86,8 +89,9 @@ def simulate(sc: SceneSim, k: int) -> FrameSim:
 
     prims_c = world.prims_at(t_c, ego_c[:2, 3], PRIM_RADIUS)
     cam_to_world = ego_c @ rig.cam_to_ego
-    shadows = None
-    if not world.night:
+    if world.night:
+        shadows = sc.static_shadow
+    else:
         moving = world.agent_prims_at(t_c, ego_c[:2, 3], PRIM_RADIUS)
         shadows = camera.shadow_raster(world.ground, moving, world.sun, sc.static_shadow)
     image, _, _ = camera.render(prims_c, world.ground, cam_to_world, rig.K, world.sun, shadows, world.night,

@@ -151,15 +151,22 @@ def traverse(origin: np.ndarray, dirs: np.ndarray, t_end: np.ndarray | None, occ
         if occ is not None:
             done |= occ[cur]
         az = ~ax & ~ay
-        cur = cur + np.where(ax, gx, np.where(ay, gy, gz))
+        # A finished ray stays parked on its last voxel (re-marking it is harmless) until enough
+        # have finished to make dropping them worth the copies.
+        cur = cur + np.where(ax, gx, np.where(ay, gy, gz)) * ~done
         # where(), not dx * ax: an axis-parallel ray has dx = inf, and inf * 0 is NaN.
         tx, ty, tz = np.where(ax, tx + dx, tx), np.where(ay, ty + dy, ty), np.where(az, tz + dz, tz)
-        if done.any():
+        n_done = int(np.count_nonzero(done))
+        if n_done == 0:
+            continue
+        if 4 * n_done >= n or n < 4096:
             keep = ~done
             cur, tx, ty, tz, dx, dy, dz, gx, gy, gz, tstop = (
                 a[keep] for a in (cur, tx, ty, tz, dx, dy, dz, gx, gy, gz, tstop)
             )
             n = len(cur)
+        else:
+            tstop[done] = -np.inf  # parked: done on every later step
     return seen.reshape(GRID_SHAPE)
 
 

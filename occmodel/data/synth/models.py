@@ -108,13 +108,21 @@ def motorcycle(rng, obj_id: int, rider: bool) -> tuple[Prims, tuple[float, float
 
 
 def bicycle(rng, obj_id: int, rider: bool) -> tuple[Prims, tuple[float, float]]:
+    """Two wheels (thin discs as boxes), the frame, saddle and handlebar; a rider on top if asked."""
     col = _tint(rng, M.rgb(C["bicycle"]))
+    b = C["bicycle"]
     p = PartList()
-    p.box(0, 0, 0.2, 1.7, 0.12, 0.7, C["bicycle"], col)
-    p.box(0.55, 0, 0.9, 0.12, 0.55, 0.12, C["bicycle"], col)
+    for x in (0.55, -0.55):
+        p.box(x, 0, 0.0, 0.64, 0.06, 0.64, b, col)
+    p.box(0.0, 0, 0.45, 1.0, 0.07, 0.1, b, col)  # down tube / chain stay
+    p.box(0.05, 0, 0.72, 0.8, 0.06, 0.07, b, col)  # top tube
+    p.box(-0.3, 0, 0.45, 0.08, 0.08, 0.42, b, col)  # seat tube
+    p.box(-0.3, 0, 0.87, 0.26, 0.14, 0.06, b, col)  # saddle
+    p.box(0.45, 0, 0.45, 0.07, 0.07, 0.55, b, col)  # head tube
+    p.box(0.45, 0, 0.98, 0.08, 0.6, 0.06, b, col)  # handlebar
     if rider:
-        p.box(-0.1, 0, 0.95, 0.4, 0.42, 0.65, C["bicycle"], col)
-        p.ell(0.0, 0, 1.72, 0.12, 0.13, C["bicycle"], col)
+        p.box(-0.1, 0, 0.95, 0.4, 0.42, 0.65, b, col)
+        p.ell(0.0, 0, 1.72, 0.12, 0.13, b, col)
     return p.build(obj_id, M.REFLECTIVITY), (1.75, 0.6)
 
 

@@ -89,6 +89,7 @@ class ViserApp:
         self.last_draw_s = float("nan")  # time of the last redraw, scene messages queued (inference excluded)
         self._cache: dict[int, ViewFrame] = {}
         self._cache_lock = threading.RLock()
+        self._frame_locks: dict[int, threading.Lock] = {}
         self._render_lock = threading.RLock()
         self._cond = threading.Condition()
         self._dirty = False
@@ -99,12 +100,21 @@ class ViserApp:
 
     # --- frames: inference once per frame, cached while the page is open ---------------------
     def frame(self, i: int) -> ViewFrame:
+        """Frame ``i`` described (inference included) on first use, then from the cache."""
         with self._cache_lock:
-            vf = self._cache.get(i)
-            if vf is None:
-                t0 = time.perf_counter()
-                frame = self.ds.frame(self.tokens[i], index=i)
-                vf = build_view_frame(frame, self.predictor, self.region, load_s=time.perf_counter() - t0)
+            if i in self._cache:
+                return self._cache[i]
+            lock = self._frame_locks.setdefault(i, threading.Lock())
+        # Computed under the frame's own lock: two threads never run the model on one frame, and the
+        # panels (which read the cache) do not wait for inference of another frame.
+        with lock:
+            with self._cache_lock:
+                if i in self._cache:
+                    return self._cache[i]
+            t0 = time.perf_counter()
+            frame = self.ds.frame(self.tokens[i], index=i)
+            vf = build_view_frame(frame, self.predictor, self.region, load_s=time.perf_counter() - t0)
+            with self._cache_lock:
                 self._cache[i] = vf
             return vf
 
