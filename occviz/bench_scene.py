@@ -99,7 +99,9 @@ def bench_viser(ds, scene: str, predictor, frames: int = 5, rounds: int = 4) -> 
                     app.wait_idle(120)
                 server, client = [], []
                 order = [i for _ in range(rounds) for i in app.indices]
-                for i in order[1:]:
+                for i in order:
+                    if i == app.current_index():
+                        continue  # not a switch: nothing is sent
                     s, c = _client_latency(app, probe, i)
                     server.append(s)
                     client.append(c)

@@ -63,7 +63,7 @@ def synth(
     out_dir: Path = typer.Option(..., "--out", help="folder to write the dataset into"),
     scenes: int = typer.Option(10, "--scenes", min=1),
     frames: int = typer.Option(20, "--frames", min=1),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
 ):
     """Generate a synthetic dataset in the nuScenes + Occ3D layout."""
     from occmodel.data.synth import generate

@@ -229,6 +229,8 @@ def _check(s: Session) -> None:
             raise SessionError(f"{p}: select.worst ranks frames by the model's IoU; it needs model.enabled = true")
         if s.frames is not None:
             raise SessionError(f"{p}: select.frames applies to scenes, not to worst (use worst.top)")
+    if s.samples is not None and s.frames is not None and s.backend == "rerun":
+        raise SessionError(f"{p}: select.frames does not apply to a list of samples recorded with rerun (each sample is one frame)")
     if s.backend == "viser":
         one = (isinstance(s.scenes, tuple) and len(s.scenes) == 1) or s.scenes == "first" or (s.samples is not None and len(s.samples) == 1)
         if not one:

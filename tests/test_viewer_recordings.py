@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import rerun.chunk as rrc
 
 from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
 from occmodel.data.nuscenes import NuScenes
 from occmodel.metrics import evaluation_mask, frame_metrics
 from occviz.failures import Criterion
 from rrdutil import Recording
-from viewer_support import occviz, tiny_checkpoint, tiny_predictor  # noqa: F401 (fixtures)
+from viewer_support import occviz, rank_rows, tiny_checkpoint, tiny_predictor  # noqa: F401 (fixtures)
 
 FRAMES = 2  # keyframes exported per scene: enough for "one row per frame", cheap on 2 cores
 BASE = ["world/ego", "world/ego/cam_front", "world/ego/cam_front/image", "world/ego/cam_front/lidar", "world/ego/lidar",
@@ -132,19 +131,6 @@ def test_metric_scalars_equal_occmodel_metrics(exported, expected):
 
 
 # --- worst -----------------------------------------------------------------------------------------
-def rank_rows(path, entity: str, comp: str) -> list[tuple[int, object]]:
-    """[(rank, value)] of one component, read from the rank timeline."""
-    rows = []
-    for chunk in rrc.RrdReader(str(path)).stream():
-        if chunk.entity_path.lstrip("/") != entity:
-            continue
-        rb = chunk.to_record_batch()
-        if "rank" not in rb.schema.names or comp not in rb.schema.names:
-            continue
-        rows += [(r, v) for r, v in zip(rb.column("rank").to_pylist(), rb.column(comp).to_pylist()) if v is not None]
-    return sorted(rows, key=lambda rv: rv[0])
-
-
 def test_worst_records_the_lowest_miou_frames_in_rank_order(small_dataset, tiny_checkpoint, tiny_predictor, tmp_path):  # noqa: F811
     ds = NuScenes(small_dataset)
     val = [(name, i, tok) for name in ds.split_scenes("val") for i, tok in enumerate(ds.sample_tokens(name))]

@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 
 from occmodel.data.nuscenes import NuScenes
-from occviz.sessions import SessionError, load_session, parse_session
+from occviz.sessions import SessionError, load_session, parse_session, run_session
 from occviz.sinks.viser.probe import ViserProbe
 from rrdutil import Recording
-from viewer_support import occviz, start_session, stop, tiny_checkpoint  # noqa: F401 (fixture)
+from viewer_support import occviz, rank_rows, start_session, stop, tiny_checkpoint  # noqa: F401 (fixture)
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "sessions" / "demo.toml"
@@ -67,6 +67,7 @@ BROKEN = [
     ('[select]\nscenes = ["a", "b"]\n', "the viser backend shows one scene"),
     ('[data]\nsource = "folder"\n[select]\nscenes = "first"\n', "needs data.dataroot"),
     ('[select\nscenes = "first"\n', "not valid TOML"),
+    ('[select]\nsamples = ["a", "b"]\nframes = 2\n[view]\nbackend = "rerun"\n', "select.frames does not apply"),
 ]
 
 
@@ -89,3 +90,33 @@ def test_cli_reports_a_broken_session_in_one_line(tmp_path):
         assert r.returncode == 2, (args, r.stderr)
         assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_samples_session_records_those_frames_with_its_layers_and_mask(small_dataset, tmp_path):
+    ds = NuScenes(small_dataset)
+    tokens = [ds.sample_tokens(ds.scenes[1].token)[2], ds.sample_tokens(ds.scenes[0].token)[0]]
+    text = f"""
+name = "picked"
+[data]
+source = "folder"
+dataroot = "{small_dataset}"
+[select]
+samples = {tokens!r}
+[model]
+enabled = false
+[view]
+backend = "rerun"
+layers = ["gt"]
+mask_mode = "camera-visible"
+[output]
+dir = "{tmp_path}"
+""".replace("'", '"')
+    paths = run_session(parse_session(text, "picked.toml"))
+    assert paths == [tmp_path / "picked.rrd"]
+    rows = rank_rows(paths[0], "world/ego/occ/gt", "VoxelGridMap:voxel_indices")
+    assert [r for r, _ in rows] == [1, 2]  # in the order listed
+    for (_, ijk), tok in zip(rows, tokens):
+        scene, index = ds.resolve(tok)
+        gt = ds.frame(tok, index=index).gt
+        assert len(ijk) == int(((gt.semantics != 17) & gt.mask_camera).sum())
+    assert "world/ego/occ/mask_lidar" not in Recording(paths[0]).paths  # not among the session's layers

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun.chunk as rrc
 import torch
 
 from occmodel import checkpoint as ckpt
@@ -87,3 +88,16 @@ def stop(proc: subprocess.Popen) -> int:
         proc.kill()
         proc.wait()
         raise
+
+
+def rank_rows(path, entity: str, comp: str) -> list[tuple[int, object]]:
+    """[(rank, value)] of one component, read from the rank timeline."""
+    rows = []
+    for chunk in rrc.RrdReader(str(path)).stream():
+        if chunk.entity_path.lstrip("/") != entity:
+            continue
+        rb = chunk.to_record_batch()
+        if "rank" not in rb.schema.names or comp not in rb.schema.names:
+            continue
+        rows += [(r, v) for r, v in zip(rb.column("rank").to_pylist(), rb.column(comp).to_pylist()) if v is not None]
+    return sorted(rows, key=lambda rv: rv[0])

@@ -63,6 +63,8 @@ class DenseTwin(nn.Module):
         self.stem = nn.Sequential(*_cbr(cfg.input_channels, c[0]))
         self.down = nn.ModuleList(nn.Sequential(*_cbr(c[l - 1], c[l], stride=steps[l - 1])) for l in range(1, len(c)))
         self.enc = nn.ModuleList(nn.Sequential(*_cbr(ch, ch), *_cbr(ch, ch), *se(ch)) for ch in c)
+        # on a dense grid every neighbour cell exists already: the dilation is just its conv
+        self.dilation = nn.Sequential(*_cbr(c[-1], c[-1])) if cfg.bottleneck_dilation else nn.Identity()
         self.up = nn.ModuleList(nn.Sequential(*_cbr(c[l], c[l - 1], stride=steps[l - 1], transpose=True), *se(c[l - 1]))
                                 for l in range(len(c) - 1, 0, -1))
         self.dec = nn.ModuleList(nn.Sequential(*_cbr(c[l - 1], c[l - 1])) for l in range(len(c) - 1, 0, -1))
@@ -81,7 +83,7 @@ class DenseTwin(nn.Module):
         for down, enc in zip(self.down, self.enc[1:]):
             x = enc(down(x))
             skips.append(x)
-        y = skips[-1]
+        y = self.dilation(skips[-1])
         for i, (up, dec, cls) in enumerate(zip(self.up, self.dec, self.cls)):
             y = dec(up(y) + skips[len(skips) - 2 - i])
             y = y * (cls(y) > 0)

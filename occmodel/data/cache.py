@@ -13,6 +13,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from occmodel.data.errors import OutputExistsError
 from occmodel.data.synth import GENERATOR_VERSION, generate
 
 DEFAULT_SCENES = 10
@@ -40,7 +41,7 @@ def embedded_dataroot(progress: bool = True) -> Path:
     if is_complete(root):
         return root
     if root.exists() and any(root.iterdir()):
-        raise FileExistsError(
+        raise OutputExistsError(
             f"{root} exists but does not hold a complete synthetic dataset; delete it (or point "
             "OCCVIZ_DATA_DIR elsewhere) to have it regenerated"
         )

@@ -25,7 +25,7 @@ class SceneSim:
     plan: ScenePlan
     world: World
     rig: Rig
-    static_shadow: np.ndarray  # day: shadows of the static objects; night: lamp light on the ground
+    ground_light: np.ndarray  # day: shadows of the static objects; night: lamp light on the ground
     seed: int
 
 
@@ -90,10 +90,10 @@ def simulate(sc: SceneSim, k: int) -> FrameSim:
     prims_c = world.prims_at(t_c, ego_c[:2, 3], PRIM_RADIUS)
     cam_to_world = ego_c @ rig.cam_to_ego
     if world.night:
-        shadows = sc.static_shadow
+        shadows = sc.ground_light
     else:
         moving = world.agent_prims_at(t_c, ego_c[:2, 3], PRIM_RADIUS)
-        shadows = camera.shadow_raster(world.ground, moving, world.sun, sc.static_shadow)
+        shadows = camera.shadow_raster(world.ground, moving, world.sun, sc.ground_light)
     image, _, _ = camera.render(prims_c, world.ground, cam_to_world, rig.K, world.sun, shadows, world.night,
                                 world.lamps, ego_c, _rng(sc, k, 2))
 

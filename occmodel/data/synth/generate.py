@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from occmodel.data.errors import OutputExistsError
+
 from occmodel.data.synth import camera, frames, tables
 from occmodel.data.synth.plan import ScenePlan, plan_scenes
 
@@ -68,9 +70,9 @@ def _check_args(out_dir, scenes, frames_, seed) -> Path:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
-        raise NotADirectoryError(f"{out_dir} exists and is not a folder; pass a new or empty folder")
+        raise OutputExistsError(f"{out_dir} exists and is not a folder; pass a new or empty folder")
     if out.is_dir() and any(out.iterdir()):
-        raise FileExistsError(f"{out_dir} is not empty; pass a new or empty folder (or delete this one)")
+        raise OutputExistsError(f"{out_dir} is not empty; pass a new or empty folder (or delete this one)")
     return out
 
 
