@@ -9,7 +9,7 @@ import tempfile
 import time
 from pathlib import Path
 
-BUDGET_S = 60.0  # the target: a 20-frame scene with inference and all layers to .rrd on 2 cores
+BUDGET_S, BUDGET_FRAMES = 60.0, 20  # the target: a 20-frame scene with inference and all layers to .rrd on 2 cores
 
 
 class TimedPredictor:
@@ -53,7 +53,7 @@ def bench_export(ds, scene: str, predictor, frames: int, out: Path | None = None
     seconds["model"] = timed.seconds
     seconds["layers"] = seconds["infer"] - timed.seconds  # errors, BEV, overlays, metrics, voxel sets
     return {"frames": stats.frames, "wall_s": wall, "seconds": seconds, "bytes_per_frame": size / n,
-            "within_budget": wall <= BUDGET_S, "load_average": (load_before, load_average())}
+            "within_budget": wall / n <= BUDGET_S / BUDGET_FRAMES, "load_average": (load_before, load_average())}
 
 
 def _client_latency(app, probe, i: int) -> tuple[float, float]:
@@ -121,7 +121,8 @@ def format_scene_bench(export: dict, viser: dict | None, what: str) -> str:
         f"Scene benchmark: {what}", "",
         "| .rrd export | value |", "|---|---|",
         f"| keyframes | {export['frames']} |",
-        f"| wall time | {export['wall_s']:.1f} s ({'within' if export['within_budget'] else 'OVER'} the {BUDGET_S:.0f} s budget) |",
+        f"| wall time | {export['wall_s']:.1f} s, {export['wall_s'] / max(export['frames'], 1):.2f} s per frame "
+        f"(budget {BUDGET_S:.0f} s per {BUDGET_FRAMES} frames: {'met' if export['within_budget'] else 'NOT met'}) |",
         f"| load (files) | {s['load']:.1f} s |", f"| model inference (Predictor.predict) | {s['model']:.1f} s |",
         f"| layers from the prediction (errors, BEV, overlays, metrics) | {s['layers']:.1f} s |",
         f"| logging to Rerun | {s['log']:.1f} s |",

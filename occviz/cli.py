@@ -175,7 +175,7 @@ def worst(
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
 ):
     """Score every frame of a split, print the ranking, record the N worst frames (rank timeline)."""
-    from occviz.failures import TABLE_WIDTH, Criterion, rank_split, ranking_table, write_worst
+    from occviz.failures import Criterion, rank_split, ranking_table, write_worst
     from occviz.outputs import check_writable
     from occviz.rerun_app import load_predictor
     from occviz.source import open_dataset
@@ -185,7 +185,7 @@ def worst(
     ds = open_dataset(dataroot, version, occ_root)
     predictor = load_predictor(checkpoint, device)
     ranking = rank_split(ds, split, predictor, by, night)
-    out.print(ranking_table(ranking, top), width=max(out.width, TABLE_WIDTH))
+    out.print(ranking_table(ranking, top))
     stats = write_worst(ds, ranking, top, out_file, predictor)
     out.print(f"wrote the {stats.frames} worst frames to {out_file} (rank timeline)")
 
@@ -241,19 +241,25 @@ def bench_scene(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
     save: Optional[Path] = typer.Option(None, "--save", help="keep the exported .rrd here"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch intra-op threads (default: torch's choice)"),
 ):
     """A scene with inference and all layers to .rrd (time split, size per frame), then Viser's
     frame-switch latency as the server and a connected client see it."""
+    import torch
+
     from occviz.bench_scene import bench_export, bench_viser, format_scene_bench
     from occviz.rerun_app import load_predictor
     from occviz.source import open_dataset
+
+    if threads is not None:
+        torch.set_num_threads(threads)
 
     ds = open_dataset(dataroot, version, occ_root)
     rec, _ = ds.resolve(token)
     predictor = load_predictor(checkpoint, device)
     export = bench_export(ds, rec.token, predictor, frames, save)
     viser = bench_viser(ds, rec.token, predictor, viser_frames) if viser_frames > 1 else None
-    what = f"{rec.name}, checkpoint {checkpoint or 'bundled'}, device {device}, {os.cpu_count()} CPUs"
+    what = f"{rec.name}, checkpoint {checkpoint or 'bundled'}, device {device}, {os.cpu_count()} CPUs, {torch.get_num_threads()} torch threads"
     typer.echo(format_scene_bench(export, viser, what))
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from rich import box
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -124,20 +125,19 @@ def _pct(v: float) -> str:
     return "—" if not np.isfinite(v) else f"{100 * v:.1f}"
 
 
-TABLE_WIDTH = 120
-
-
 def ranking_table(ranking: Ranking, top: int) -> Table:
-    """The ranking as a table; print it at least ``TABLE_WIDTH`` wide so sample tokens stay whole
-    (they are what one copies into ``occviz scene``)."""
+    """The ranking as a table that fits 80 columns with whole sample tokens (what one copies into
+    ``occviz scene``): no vertical rules, night scenes marked with * after the name."""
     c = ranking.criterion
-    t = Table(title=f"{min(top, len(ranking.frames))} worst of {len(ranking.frames)} {ranking.split} frames by {c.label}")
-    cols = ["rank", "scene", "frame", "sample token", f"{c.label} %", *(["mIoU %"] if c.class_id is not None else []), "IoU %", "night"]
+    night = any(r.night for r in ranking.worst(top))
+    t = Table(title=f"{min(top, len(ranking.frames))} worst of {len(ranking.frames)} {ranking.split} frames by {c.label}",
+              caption="* night scene" if night else None, box=box.SIMPLE_HEAD)
+    cols = ["rank", "scene", "frame", "sample token", f"{c.label} %", *(["mIoU %"] if c.class_id is not None else []), "IoU %"]
     for col in cols:
-        t.add_column(col, no_wrap=col == "sample token", min_width=32 if col == "sample token" else None)
+        t.add_column(col, no_wrap=col in ("sample token", "scene"), min_width=32 if col == "sample token" else None)
     for r in ranking.worst(top):
         extra = [_pct(r.miou)] if c.class_id is not None else []
-        t.add_row(str(r.rank), r.scene, str(r.index), r.sample_token, _pct(r.score), *extra, _pct(r.iou), "yes" if r.night else "")
+        t.add_row(str(r.rank), r.scene + ("*" if r.night else ""), str(r.index), r.sample_token, _pct(r.score), *extra, _pct(r.iou))
     return t
 
 

@@ -14,10 +14,16 @@ out = Console()
 
 
 def load_predictor(checkpoint: Optional[Path], device: str):
-    """The model the viewer runs on the fly: a checkpoint file or the bundled default."""
+    """The model the viewer runs on the fly: a checkpoint file or the bundled default. A bad
+    checkpoint is bad input (one line from the CLI), not a crash."""
+    from occmodel.checkpoint import CheckpointError
+    from occmodel.data.errors import DataError
     from occmodel.predictor import Predictor
 
-    return Predictor(checkpoint, device=device)
+    try:
+        return Predictor(checkpoint, device=device)
+    except CheckpointError as e:
+        raise DataError(str(e)) from None
 
 
 def _blueprint(predictor):

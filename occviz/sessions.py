@@ -315,7 +315,7 @@ def run_session(s: Session, out=None, block: bool = True):
         else:
             w = s.worst
             ranking = failures.rank_split(ds, w.split, predictor, w.by, w.night_only, s.region)
-            out.print(failures.ranking_table(ranking, w.top), width=max(out.width, failures.TABLE_WIDTH))
+            out.print(failures.ranking_table(ranking, w.top))
             failures.write_worst(ds, ranking, w.top, path, predictor, s.region, wrap)
         paths = [path]
     for p in paths:

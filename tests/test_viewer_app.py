@@ -17,7 +17,7 @@ from occviz.sinks.viser import ViserApp, layer_label
 from occviz.sinks.viser.frames import select
 from occviz.sinks.viser.probe import ViserProbe
 from occviz.sinks.viser.scene import node_name
-from viewer_support import occviz, start_serving, stop, tiny_checkpoint, tiny_predictor  # noqa: F401 (fixtures)
+from viewer_support import occviz, start_serving, stop, tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
 
 
 @pytest.fixture(scope="module")
@@ -27,10 +27,11 @@ def ds(small_dataset):
 
 @pytest.fixture(scope="module")
 def app(ds, tiny_predictor):  # noqa: F811
-    a = ViserApp(ds, ds.scenes[0].name, tiny_predictor, host="127.0.0.1", port=0)
-    a.serve()
-    yield a
-    a.stop()
+    with torch_threads(1):  # the app infers on its own threads; the setting is per process
+        a = ViserApp(ds, ds.scenes[0].name, tiny_predictor, host="127.0.0.1", port=0)
+        a.serve()
+        yield a
+        a.stop()
 
 
 @pytest.fixture()

@@ -11,7 +11,7 @@ from occmodel.data.nuscenes import NuScenes
 from occmodel.metrics import evaluation_mask, frame_metrics
 from occviz.failures import Criterion
 from rrdutil import Recording
-from viewer_support import occviz, rank_rows, tiny_checkpoint, tiny_predictor  # noqa: F401 (fixtures)
+from viewer_support import occviz, rank_rows, tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
 
 FRAMES = 2  # keyframes exported per scene: enough for "one row per frame", cheap on 2 cores
 BASE = ["world/ego", "world/ego/cam_front", "world/ego/cam_front/image", "world/ego/cam_front/lidar", "world/ego/lidar",
@@ -49,7 +49,8 @@ def expected(small_dataset, tiny_predictor):  # noqa: F811
     for s in ds.scenes:
         for i, tok in enumerate(ds.sample_tokens(s.token)[:FRAMES]):
             frame = ds.frame(tok, index=i)
-            pred = tiny_predictor.predict(frame)
+            with torch_threads(1):
+                pred = tiny_predictor.predict(frame)
             mask = evaluation_mask(frame)
             out[(s.name, i)] = (frame, pred, mask, frame_metrics(pred.labels, frame.gt.semantics, mask))
     return ds, out
@@ -131,13 +132,16 @@ def test_metric_scalars_equal_occmodel_metrics(exported, expected):
 
 
 # --- worst -----------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_worst_records_the_lowest_miou_frames_in_rank_order(small_dataset, tiny_checkpoint, tiny_predictor, tmp_path):  # noqa: F811
     ds = NuScenes(small_dataset)
     val = [(name, i, tok) for name in ds.split_scenes("val") for i, tok in enumerate(ds.sample_tokens(name))]
     scores = []
     for name, i, tok in val:
         f = ds.frame(tok, index=i)
-        scores.append(frame_metrics(tiny_predictor.predict(f).labels, f.gt.semantics, evaluation_mask(f))["miou"])
+        with torch_threads(1):
+            labels = tiny_predictor.predict(f).labels
+        scores.append(frame_metrics(labels, f.gt.semantics, evaluation_mask(f))["miou"])
     top = 2
     out = tmp_path / "worst.rrd"
     r = occviz("worst", "--dataroot", small_dataset, "--split", "val", "--top", top, "--out", out, "--checkpoint", tiny_checkpoint)
@@ -151,7 +155,7 @@ def test_worst_records_the_lowest_miou_frames_in_rank_order(small_dataset, tiny_
     # the printed ranking names the worst frame's sample token first
     worst_tok = val[int(np.argmin(scores))][2]
     lines = [ln for ln in r.stdout.splitlines() if worst_tok in ln]
-    assert lines and lines[0].split("│")[1].strip() == "1", r.stdout
+    assert lines and lines[0].split()[0] == "1", r.stdout
     summary = Recording(out).rows("summary", "TextDocument:text")[0][1]
     summary = summary[0] if isinstance(summary, list) else summary
     assert worst_tok in summary and "rank" in summary
@@ -175,6 +179,7 @@ def test_worst_and_export_bad_input_is_one_line(small_dataset, tiny_checkpoint, 
         (["worst", "--dataroot", small_dataset, "--split", "test", "--out", tmp_path / "w.rrd", "--checkpoint", tiny_checkpoint], "unknown split"),
         (["export", "--dataroot", small_dataset, "--out", a_file, "--no-model"], "is a file"),
         (["export", "scene-9999", "--dataroot", small_dataset, "--out", tmp_path / "e", "--no-model"], "not a scene token"),
+        (["export", "--dataroot", small_dataset, "--out", tmp_path / "e", "--checkpoint", tmp_path / "nope.safetensors"], "not found"),
     ]
     for args, message in cases:
         r = occviz(*args)
@@ -184,6 +189,7 @@ def test_worst_and_export_bad_input_is_one_line(small_dataset, tiny_checkpoint, 
     assert not (tmp_path / "w.rrd").exists()
 
 
+@pytest.mark.slow
 def test_bench_scene_reports_the_time_split_and_switch_latency(small_dataset, tiny_checkpoint):  # noqa: F811
     r = occviz("bench", "scene", "--dataroot", small_dataset, "--frames", 2, "--viser-frames", 2, "--checkpoint", tiny_checkpoint)
     assert r.returncode == 0, r.stderr

@@ -25,6 +25,7 @@ def test_shipped_sessions_are_valid():
     assert review.out_dir == Path("recordings/failure_review")
 
 
+@pytest.mark.slow
 def test_demo_session_serves_its_layers_and_mask_mode(small_dataset, tiny_checkpoint):  # noqa: F811
     proc, port = start_session(DEMO, "--dataroot", small_dataset, "--frames", 2, "--port", 0, "--checkpoint", tiny_checkpoint)
     try:
@@ -38,6 +39,7 @@ def test_demo_session_serves_its_layers_and_mask_mode(small_dataset, tiny_checkp
         assert stop(proc) == 0
 
 
+@pytest.mark.slow
 def test_failure_review_session_records_the_worst_night_frames(small_dataset, tiny_checkpoint, tmp_path):  # noqa: F811
     r = occviz("session", REVIEW, "--dataroot", small_dataset, "--top", 1, "--out", tmp_path, "--checkpoint", tiny_checkpoint)
     assert r.returncode == 0, r.stderr

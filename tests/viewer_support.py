@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import re
@@ -19,6 +20,21 @@ import torch
 
 from occmodel import checkpoint as ckpt
 from occmodel.network import ModelConfig, OccupancyNet
+
+# One torch thread for the model in these tests: on a shared 2-core machine two intra-op threads run
+# the sparse network ~100x slower whenever another process holds a core (BENCHMARKS.md, viewer section).
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "200"}  # COLUMNS: one line per message
+
+
+@contextlib.contextmanager
+def torch_threads(n: int = 1):
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
 
 URL = re.compile(r"at (http://127\.0\.0\.1:(\d+))")
 
@@ -49,7 +65,8 @@ def tiny_predictor(tiny_checkpoint):
 
 
 def occviz(*args, cwd=None, timeout=600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "occviz.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "occviz.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd,
+                          timeout=timeout, env=ENV)
 
 
 def start_session(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]:
@@ -59,9 +76,8 @@ def start_session(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]
 
 def start_serving(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]:
     """Start an `occviz ...` command that serves Viser; returns the process and the port it printed."""
-    env = {**os.environ, "COLUMNS": "200"}  # one line per message
     proc = subprocess.Popen([sys.executable, "-m", "occviz.cli", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, env=env)
+                            stderr=subprocess.STDOUT, text=True, env=ENV)
     lines: queue.Queue = queue.Queue()
     # Read on a thread: keeps the pipe drained while the server runs, and lets the wait time out.
     threading.Thread(target=lambda: [lines.put(ln) for ln in proc.stdout], daemon=True).start()

@@ -179,6 +179,7 @@ class ViserApp:
             self.info = gui.add_markdown("")
 
         self.toggles: dict[str, viser.GuiCheckboxHandle] = {}
+
         def checkbox(layer: str) -> None:
             box = gui.add_checkbox(layer_label(layer), initial_value=layer in self.initially_shown)
             box.on_update(lambda _: self._schedule())
