@@ -120,20 +120,24 @@ def _grid_centers_flat() -> np.ndarray:
     return geometry.grid_centers().reshape(-1, 3).astype(np.float64)
 
 
-def front_visible(frame, min_depth: float = 0.1) -> np.ndarray:
+def front_visible(frame, min_depth: float = 0.1, within: np.ndarray | None = None) -> np.ndarray:
     """(200,200,16) bool: voxels whose centres project into CAM_FRONT.
 
     The GT grid lives in the ego frame at the LiDAR timestamp, so the chain is the devkit's:
     ego(lidar time) -> global -> ego(camera time) -> camera, then the pinhole model with the
     image bounds of ``frame.image`` (one-pixel margin, as ``geometry.project_to_image``).
+    ``within`` (bool volume) limits the test to those voxels: the viewer asks per frame, and
+    projecting only the camera-visible voxels is several times cheaper than all 640k centres.
     """
     ego_lidar_to_cam = (
         geometry.invert(frame.cam_to_ego) @ geometry.invert(frame.ego_to_global_cam) @ frame.ego_to_global_lidar
     )
-    xyz_cam = geometry.transform_points(ego_lidar_to_cam, _grid_centers_flat())
+    centers = _grid_centers_flat()
+    rows = np.flatnonzero(within) if within is not None else np.arange(len(centers))
+    xyz_cam = geometry.transform_points(ego_lidar_to_cam, centers[rows])
     proj = geometry.project_to_image(xyz_cam, frame.intrinsics, frame.image.shape[:2], min_depth=min_depth)
     out = np.zeros(int(np.prod(geometry.GRID_SHAPE)), dtype=bool)
-    out[proj.index] = True
+    out[rows[proj.index]] = True
     return out.reshape(geometry.GRID_SHAPE)
 
 
@@ -146,5 +150,5 @@ def evaluation_mask(frame, region: str = "front") -> np.ndarray:
         raise MetricsError(f"frame {frame.sample_token} has no occupancy ground truth; cannot build its mask")
     mask = np.asarray(frame.gt.mask_camera).astype(bool)
     if region == "front":
-        mask = mask & front_visible(frame)
+        mask = front_visible(frame, within=mask)
     return mask

@@ -155,3 +155,16 @@ def test_evaluation_mask_requires_gt():
         evaluation_mask(_frame(with_gt=False))
     with pytest.raises(MetricsError, match="unknown region"):
         evaluation_mask(_frame(), region="back")
+
+
+def test_front_region_within_the_camera_mask_equals_the_full_projection(small_dataset):
+    """evaluation_mask projects only the mask_camera voxels; that must equal projecting the whole grid."""
+    from occmodel.data.nuscenes import NuScenes
+    from occmodel.metrics import evaluation_mask, front_visible
+
+    ds = NuScenes(small_dataset)
+    f = ds.frame(ds.sample_tokens(ds.scenes[0].name)[0])
+    full = front_visible(f)
+    assert full.any() and (~full).any()
+    np.testing.assert_array_equal(evaluation_mask(f, "front"), full & f.gt.mask_camera)
+    np.testing.assert_array_equal(evaluation_mask(f, "all"), f.gt.mask_camera)
