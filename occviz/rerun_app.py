@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import subprocess
 from pathlib import Path
 from typing import Optional
@@ -15,11 +16,23 @@ out = Console()
 
 def load_predictor(checkpoint: Optional[Path], device: str):
     """The model the viewer runs on the fly: a checkpoint file or the bundled default. A bad
-    checkpoint is bad input (one line from the CLI), not a crash."""
+    checkpoint is bad input (one line from the CLI), not a crash.
+
+    On the CPU the viewer runs torch on one thread (``OCCVIZ_TORCH_THREADS`` overrides): measured
+    here, one frame took 0.12-0.2 s on one thread but 10-30 s on two while another process held
+    a core (the sparse layers' many small ops spin-wait on each other), and the viewer always
+    shares the machine with its own logging and rendering."""
+    import torch
+
     from occmodel.checkpoint import CheckpointError
     from occmodel.data.errors import DataError
     from occmodel.predictor import Predictor
 
+    if device == "cpu":
+        threads = os.environ.get("OCCVIZ_TORCH_THREADS", "1")
+        if not threads.isdigit() or int(threads) < 1:
+            raise DataError(f"OCCVIZ_TORCH_THREADS={threads!r}: expected a whole number >= 1")
+        torch.set_num_threads(int(threads))
     try:
         return Predictor(checkpoint, device=device)
     except CheckpointError as e:

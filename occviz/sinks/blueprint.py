@@ -7,18 +7,26 @@ import rerun.blueprint as rrb
 CAMERA = "world/ego/cam_front"
 
 
+# Every 3D view starts from this eye (ego frame: x forward, z up), behind and above the car looking
+# at the region ahead that CAM_FRONT sees, so prediction, ground truth and errors line up side by side.
+EYE = rrb.EyeControls3D(position=[-14.0, 10.0, 22.0], look_target=[16.0, 0.0, 0.0], eye_up=[0.0, 0.0, 1.0])
+
+
 def _view3d(name: str, contents: list[str]) -> rrb.Spatial3DView:
-    # Origin at the ego: the views follow the car, and every 3D view starts from the same eye.
-    return rrb.Spatial3DView(name=name, origin="world/ego", contents=contents)
+    # Origin at the ego: the views follow the car.
+    return rrb.Spatial3DView(name=name, origin="world/ego", contents=contents, eye_controls=EYE)
+
+
+def _camera(name: str, layers: list[str]) -> rrb.Spatial2DView:
+    return rrb.Spatial2DView(name=name, origin=CAMERA, contents=[f"{CAMERA}/{layer}" for layer in layers])
 
 
 def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None = None) -> rrb.Blueprint:
     """Camera with projected LiDAR on top; below, 3D views (prediction | ground truth | errors with a
     model, LiDAR | ground truth without), IoU over time, and the decoder levels in a tab.
     ``timeline``: the one the time panel starts on (e.g. "rank" for a ranked failure recording)."""
-    camera = rrb.Spatial2DView(
-        name="CAM_FRONT", origin=CAMERA, contents=[f"{CAMERA}/image", f"{CAMERA}/lidar", f"{CAMERA}/overlay/**"]
-    )
+    timeline = timeline or "frame"
+    camera = _camera("CAM_FRONT + LiDAR", ["image", "lidar"])
     sensors = ["world/ego/lidar", "world/ego/cam_front"]
     if not with_model:
         main = rrb.Horizontal(
@@ -35,6 +43,7 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
     levels = [
         _view3d(f"Level {k}", [f"world/ego/occ/levels/{k}/kept", f"world/ego/occ/levels/{k}/pruned"]) for k in range(n_levels)
     ]
+    cameras = rrb.Tabs(camera, _camera("Prediction on image", ["overlay/pred"]), _camera("Errors on image", ["overlay/errors"]), name="Camera")
     inputs = _view3d("Fused input", ["world/ego/occ/input", "world/ego/lidar", *sensors[1:]])
     tabs = rrb.Tabs(views3d, inputs, *levels, name="3D")
     side = rrb.Vertical(
@@ -43,7 +52,7 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
         rrb.TextDocumentView(name="Summary", origin="summary"),
     )
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(camera, tabs, row_shares=[2, 3]), side, column_shares=[3, 1]),
+        rrb.Horizontal(rrb.Vertical(cameras, tabs, row_shares=[2, 3]), side, column_shares=[3, 1]),
         rrb.TimePanel(state="expanded", timeline=timeline),
         collapse_panels=False,
     )
