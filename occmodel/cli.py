@@ -56,7 +56,7 @@ def _channels(**given: Optional[str]) -> dict:
 @app.command()
 def train(
     out: Path = typer.Option(..., "--out", help="checkpoint to write: NAME.safetensors (+ NAME.json, NAME.state.pt)"),
-    data: Optional[Path] = typer.Option(None, "--data", help="dataset root (nuScenes layout); default: the embedded synthetic set"),
+    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root (nuScenes layout); default: the embedded synthetic set"),
     epochs: int = typer.Option(20, "--epochs", min=1),
     batch_size: int = typer.Option(2, "--batch-size", min=1),
     lr: float = typer.Option(1e-4, "--lr", help="Adam learning rate (cosine-annealed to 0)"),
@@ -99,7 +99,7 @@ def train(
 @app.command("eval")
 def eval_cmd(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the bundled checkpoint"),
-    data: Optional[Path] = typer.Option(None, "--data", help="dataset root; default: the embedded synthetic set"),
+    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root; default: the embedded synthetic set"),
     split: str = typer.Option("val", "--split"),
     region: str = typer.Option("front", "--region", help="front (mask_camera ∩ CAM_FRONT) | all (mask_camera)"),
     device: str = typer.Option("cpu", "--device"),
@@ -141,7 +141,7 @@ def bench_engine(
 @bench_app.command("model")
 def bench_model(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the bundled checkpoint"),
-    data: Optional[Path] = typer.Option(None, "--data", help="frames to time; default: the embedded synthetic set"),
+    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to time; default: the embedded synthetic set"),
     device: Optional[str] = typer.Option(None, "--device", help="default: cpu, and cuda when available"),
     repeats: int = typer.Option(20, "--repeats", min=1),
     dense: bool = typer.Option(True, "--dense/--no-dense", help="also time the dense conv3d twin (slow)"),
