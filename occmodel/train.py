@@ -293,7 +293,7 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
                             "train_iou": iou, "lr": sched.get_last_lr()[0], "elapsed_s": elapsed})
             summary = {
                 "command": cfg.command,
-                "data": {"dataroot": str(cfg.data), "split": cfg.split, "frames": n_frames,
+                "data": {"dataroot": _shown_dataroot(cfg.data), "split": cfg.split, "frames": n_frames,
                          "skipped_no_gt": no_gt, "skipped_sparse": sparse, "class_counts": [int(v) for v in counts]},
                 "epochs": cfg.epochs, "epochs_done": epoch + 1, "steps_per_epoch": steps_per_epoch,
                 "batch_size": cfg.batch_size, "world_size": d.world, "lr": cfg.lr, "seed": cfg.seed,
@@ -326,3 +326,15 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
     if d.world > 1 and dist.is_initialized():
         dist.destroy_process_group()
     return summary
+
+
+def _shown_dataroot(data) -> str:
+    """How the training data is named in the checkpoint: never a path of one machine's cache."""
+    from occmodel.data.cache import default_dataroot
+
+    try:
+        if Path(data).resolve() == default_dataroot().resolve():
+            return f"embedded:{default_dataroot().name}"
+    except OSError:
+        pass
+    return str(data)
