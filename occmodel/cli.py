@@ -12,6 +12,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="occmodel: train, evaluate and benchmark the occupancy model.")
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Benchmarks (engine layers, whole model).")
@@ -21,8 +22,10 @@ err = Console(stderr=True)
 
 
 def _fail(e: Exception) -> None:
-    err.print(f"[red]error:[/red] {e}", highlight=False, markup=True)
-    raise typer.Exit(1)
+    # one line whatever the terminal width (soft_wrap), the message printed as text, not markup;
+    # exit 2 like occviz: bad input, not a crash
+    err.print(f"[red]error:[/red] {escape(str(e))}", highlight=False, markup=True, soft_wrap=True)
+    raise typer.Exit(2)
 
 
 def _errors() -> tuple[type[BaseException], ...]:
@@ -135,7 +138,7 @@ def bench_engine(
         rows = run_engine_bench(device=device, voxels=voxels, channels=channels)
     except _errors() as e:
         _fail(e)
-    console.print(format_table(rows), markup=False, highlight=False)
+    console.print(format_table(rows), markup=False, highlight=False, soft_wrap=True)
 
 
 @bench_app.command("model")
@@ -154,7 +157,7 @@ def bench_model(
                               dense=dense, console=console)
     except _errors() as e:
         _fail(e)
-    console.print(format_report(res), markup=False, highlight=False)
+    console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
 
 
 def main() -> None:

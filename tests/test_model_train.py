@@ -87,5 +87,6 @@ def test_eval_cli_prints_tables_and_json(tiny_data, tmp_path):
 
 def test_cli_errors_are_one_line(tmp_path):
     r = CliRunner().invoke(app, ["eval", "--data", str(tmp_path / "missing"), "--checkpoint", str(tmp_path / "x")])
-    assert r.exit_code == 1
+    assert r.exit_code == 2
     assert "Traceback" not in r.output
+    assert len(r.output.strip().splitlines()) == 1, r.output
