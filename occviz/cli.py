@@ -131,7 +131,7 @@ def scene(
             path.parent.mkdir(exist_ok=True)
             stats = record_to_file(ds, rec_scene.token, path, start, stop, predictor)
             out.print(f"no display here: wrote {stats.frames} keyframes of {rec_scene.name} to {path}; "
-                      f"open it with `rerun {path}` on a machine with a screen, or use --web")
+                      f"open it with `rerun {path}` on a machine with a screen, or use --web", soft_wrap=True)
         else:
             record_to_viewer(ds, rec_scene.token, start, stop, predictor)
 

@@ -11,7 +11,7 @@ from typing import Optional
 from rich.console import Console
 
 err = Console(stderr=True)
-out = Console()
+out = Console(soft_wrap=True)  # URLs and paths stay whole, copyable
 
 
 def load_predictor(checkpoint: Optional[Path], device: str):
