@@ -157,30 +157,46 @@ def bev_image(labels: np.ndarray, scale: int = 2) -> np.ndarray:
 def project_voxels(
     image: np.ndarray, ijk: np.ndarray, colors: np.ndarray, ego_to_cam: np.ndarray, K: np.ndarray, alpha: float = 0.55, shrink: int = 4
 ) -> np.ndarray:
-    """Draw voxels over a camera image, nearest surface wins (painter's order, far to near).
+    """Draw voxels over a camera image; where voxels overlap, the nearest one wins (a z-buffer).
 
-    Rendered at 1/``shrink`` resolution for speed: each voxel becomes a square of its projected size.
+    Rendered at 1/``shrink`` resolution for speed: each voxel becomes a square of its projected size
+    around its projected centre, then the picture is scaled back and alpha-blended over the image.
     """
     h, w = image.shape[:2]
+    out = image.copy()
     if len(ijk) == 0:
-        return image.copy()
+        return out
     xyz = geometry.transform_points(ego_to_cam, geometry.voxel_centers(ijk))
     proj = geometry.project_to_image(xyz, K, (h, w), min_depth=0.5)
-    small = np.zeros((h // shrink, w // shrink, 3), np.uint8)
-    covered = np.zeros((h // shrink, w // shrink), np.uint8)
-    order = np.argsort(-proj.depth)
-    uv = proj.uv[order] / shrink
-    half = np.clip(K[0, 0] / shrink * geometry.VOXEL_SIZE / proj.depth[order] / 2, 0.5, 40)
-    cols = colors[proj.index[order]]
-    for (u, v), r, c in zip(uv, half, cols):
-        p0, p1 = (int(u - r), int(v - r)), (int(u + r), int(v + r))
-        cv2.rectangle(small, p0, p1, (int(c[0]), int(c[1]), int(c[2])), -1)
-        cv2.rectangle(covered, p0, p1, 1, -1)
-    big = cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
-    mask = cv2.resize(covered, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
-    out = image.copy()
-    out[mask] = (alpha * big[mask] + (1 - alpha) * image[mask]).astype(np.uint8)
-    return out
+    if len(proj.index) == 0:
+        return out
+    hs, ws = h // shrink, w // shrink
+    uv = proj.uv / shrink
+    half = np.clip(K[0, 0] / shrink * geometry.VOXEL_SIZE / proj.depth / 2, 0.5, 40)
+    lo = np.floor(uv - half[:, None]).astype(np.int64)  # (M,2) first covered column/row
+    side = np.floor(uv + half[:, None]).astype(np.int64).max(axis=1) - lo.max(axis=1) + 1
+    # Expand every voxel to the pixels of its square, one group per square size (few distinct sizes).
+    pix, vox = [], []
+    for s in np.unique(side):
+        members = np.flatnonzero(side == s)
+        dy, dx = np.divmod(np.arange(s * s), s)
+        px = lo[members, 0:1] + dx[None, :]
+        py = lo[members, 1:2] + dy[None, :]
+        inside = (px >= 0) & (px < ws) & (py >= 0) & (py < hs)
+        pix.append((py * ws + px)[inside])
+        vox.append(np.broadcast_to(members[:, None], px.shape)[inside])
+    pix, vox = np.concatenate(pix), np.concatenate(vox)
+    order = np.lexsort((proj.depth[vox], pix))  # by pixel, nearest first
+    first = np.unique(pix[order], return_index=True)[1]
+    winner_pix, winner_vox = pix[order][first], vox[order][first]
+    small = np.zeros((hs * ws, 3), np.uint8)
+    covered = np.zeros(hs * ws, np.uint8)
+    small[winner_pix] = colors[proj.index[winner_vox]]
+    covered[winner_pix] = 1
+    big = cv2.resize(small.reshape(hs, ws, 3), (w, h), interpolation=cv2.INTER_NEAREST)
+    mask = cv2.resize(covered.reshape(hs, ws), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+    blended = cv2.addWeighted(big, alpha, image, 1 - alpha, 0)  # uint8 arithmetic on whole images: fast
+    return np.where(mask[:, :, None], blended, image)
 
 
 def level_voxels(coords: np.ndarray, stride, color) -> Voxels:
