@@ -18,7 +18,7 @@ os.environ.setdefault("RERUN_STRICT", "0")
 @pytest.fixture(scope="session")
 def real_labels_path() -> Path:
     if not REAL_LABELS.is_file():
-        pytest.skip(f"the real Occ3D frame is not here (expected ../shared/data/occ3d-real/labels.npz beside the repository)")
+        pytest.skip("the real Occ3D frame is not here (expected ../shared/data/occ3d-real/labels.npz beside the repository)")
     return REAL_LABELS
 
 

@@ -24,12 +24,10 @@ def test_dense_twin_has_the_same_layers_and_output_grid():
     assert y.shape == (1, 18, 200, 200, 16)
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    synth = pytest.importorskip("occmodel.data.synth")
-    out = tmp_path_factory.mktemp("synth_bench") / "data"
-    synth.generate(out, scenes=2, frames=1, seed=5, progress=False)
-    return out
+@pytest.fixture()
+def tiny_data(small_dataset):
+    """The suite's shared small synthetic dataset (tests/conftest.py), generated once per session."""
+    return small_dataset
 
 
 def test_model_bench_reports_every_figure(tiny_data, tmp_path):

@@ -19,12 +19,10 @@ from occmodel.train import TrainConfig, state_path, train
 TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
 
 
-@pytest.fixture(scope="session")
-def tiny_data(tmp_path_factory):
-    synth = pytest.importorskip("occmodel.data.synth")
-    out = tmp_path_factory.mktemp("synth") / "data"
-    synth.generate(out, scenes=2, frames=2, seed=3, progress=False)
-    return out
+@pytest.fixture()
+def tiny_data(small_dataset):
+    """The suite's shared small synthetic dataset (tests/conftest.py), generated once per session."""
+    return small_dataset
 
 
 def _cfg(data, out, **kw):

@@ -72,8 +72,12 @@ class _SparseConv(nn.Module):
         if self.bias is not None:
             nn.init.uniform_(self.bias, -bound, bound)
 
-    def _dense_bias(self):
-        return None if self.bias is None else self.bias.detach().clone()
+    def _dense(self, first: int, second: int):
+        """The stored (K, Cin, Cout) weight as a dense 5-D kernel: channel axes ``first``, ``second``
+        of (kx, ky, kz, Cin, Cout) lead (4, 3 for conv3d's Cout,Cin; 3, 4 for conv_transpose3d's)."""
+        w = self.weight.detach().reshape(*self.kernel_size, self.in_channels, self.out_channels)
+        bias = None if self.bias is None else self.bias.detach().clone()
+        return w.permute(first, second, 0, 1, 2).contiguous(), bias
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, bias={self.bias is not None}"
@@ -93,8 +97,7 @@ class SubMConv3d(_SparseConv):
 
     def dense_weight(self):
         """(weight (Cout,Cin,kx,ky,kz), bias) for F.conv3d(..., padding=(kx//2, ky//2, kz//2))."""
-        w = self.weight.detach().reshape(*self.kernel_size, self.in_channels, self.out_channels)
-        return w.permute(4, 3, 0, 1, 2).contiguous(), self._dense_bias()
+        return self._dense(4, 3)
 
 
 class Conv3d(_SparseConv):
@@ -110,8 +113,7 @@ class Conv3d(_SparseConv):
 
     def dense_weight(self):
         """(weight (Cout,Cin,kx,ky,kz), bias) for F.conv3d(..., stride=self.stride)."""
-        w = self.weight.detach().reshape(*self.kernel_size, self.in_channels, self.out_channels)
-        return w.permute(4, 3, 0, 1, 2).contiguous(), self._dense_bias()
+        return self._dense(4, 3)
 
 
 class _Transpose(_SparseConv):
@@ -123,8 +125,7 @@ class _Transpose(_SparseConv):
 
     def dense_weight(self):
         """(weight (Cin,Cout,kx,ky,kz), bias) for F.conv_transpose3d(..., stride=self.stride)."""
-        w = self.weight.detach().reshape(*self.kernel_size, self.in_channels, self.out_channels)
-        return w.permute(3, 4, 0, 1, 2).contiguous(), self._dense_bias()
+        return self._dense(3, 4)
 
 
 class GenerativeConvTranspose3d(_Transpose):
