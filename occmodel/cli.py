@@ -1,4 +1,4 @@
-"""``occmodel`` command line: train, eval, bench engine, bench model.
+"""``occmodel`` command line: train, eval, predict, bench engine, bench model, bench scoring.
 
 Library errors (bad data, bad checkpoint, bad arguments) become one line on stderr and exit code 1.
 """
@@ -102,6 +102,9 @@ def train(
 @app.command("eval")
 def eval_cmd(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the bundled checkpoint"),
+    pred: Optional[Path] = typer.Option(None, "--pred", help="score a folder of predictions instead of running a model "
+                                        "(<dir>/<sample_token>.npz or <dir>/<scene>/<sample_token>/labels.npz)"),
+    allow_missing: bool = typer.Option(False, "--allow-missing", help="with --pred: score the keyframes that have a prediction"),
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root; default: the embedded synthetic set"),
     split: str = typer.Option("val", "--split"),
     region: str = typer.Option("front", "--region", help="front (mask_camera ∩ CAM_FRONT) | all (mask_camera)"),
@@ -109,20 +112,47 @@ def eval_cmd(
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the figures (and confusion) here"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
 ) -> None:
-    """Evaluate a checkpoint: per-class IoU + mIoU, completion IoU / precision / recall / F1."""
-    from occmodel.evaluate import evaluate, tables, write_json
+    """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1."""
+    from occmodel.evaluate import evaluate, report_lines, tables, write_json
 
     try:
-        res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console)
+        if pred is not None and checkpoint is not None:
+            raise ValueError("--pred and --checkpoint: give one (a folder of predictions, or a model to run)")
+        res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console, pred=pred,
+                       allow_missing=allow_missing)
     except _errors() as e:
         _fail(e)
     for t in tables(res):
         console.print(t)
-    console.print(f"{res['frames']} frames scored, {res['skipped_no_gt']} skipped without GT; "
-                  f"median latency {res['median_latency_s'] * 1000:.0f} ms/frame")
+    for line in report_lines(res):
+        console.print(line)
     if json_out:
         write_json(res, json_out)
         console.print(f"wrote {json_out}")
+
+
+@app.command("predict")
+def predict_cmd(
+    out: Path = typer.Option(..., "--out", help="folder to write the predictions into (created; resumed if present)"),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the bundled checkpoint"),
+    fmt: str = typer.Option("occ3d", "--format", help="occ3d (<out>/<sample_token>.npz) | per-scene (<out>/<scene>/<sample_token>/labels.npz)"),
+    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root; default: the embedded synthetic set"),
+    split: str = typer.Option("val", "--split"),
+    device: str = typer.Option("cpu", "--device"),
+    limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
+) -> None:
+    """Write the model's prediction for every keyframe of a split: one file each, atomic, resumable."""
+    from occmodel.data.nuscenes import NuScenes
+    from occmodel.sources import load_model
+    from occmodel.write_predictions import write_split
+
+    try:
+        ds = NuScenes(_data(data))
+        stats = write_split(ds, load_model(checkpoint, device), split, out, fmt, limit, console=console)
+    except _errors() as e:
+        _fail(e)
+    console.print(f"wrote {stats.written} predictions to {out} ({stats.layout} layout), "
+                  f"{stats.skipped_existing} already there, in {stats.seconds:.1f} s")
 
 
 @bench_app.command("engine")

@@ -7,6 +7,7 @@ import json
 import math
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +16,33 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.data.errors import DataError
 from occmodel.metrics import OccMetrics, evaluation_mask
+from occmodel.predictions import DirectorySource
 from occmodel.predictor import Predictor
+from occmodel.sources import ModelSource
+
+
+def split_tokens(ds, split: str, limit: int | None = None) -> list[str]:
+    tokens = [t for scene in ds.split_scenes(split) for t in ds.sample_tokens(scene)]
+    return tokens[:limit] if limit else tokens
+
+
+def _known_tokens(ds) -> set[str]:
+    return {t for s in ds.scenes for t in ds.sample_tokens(s.token)}
+
+
+def check_coverage(ds, pred_dir, tokens: list[str], split: str, allow_missing: bool) -> tuple[list[str], list[str]]:
+    """(tokens of ``split`` with no prediction, tokens in the folder the dataset does not know).
+    Missing predictions are an error unless ``allow_missing``: a score over part of a split is not
+    the split's score."""
+    missing = [t for t in tokens if t not in pred_dir]
+    known = _known_tokens(ds)
+    unknown = sorted(t for t in pred_dir.files if t not in known)
+    if missing and not allow_missing:
+        raise DataError(f"{pred_dir.shown}: {len(missing)} of {len(tokens)} {split} keyframes have no prediction "
+                        f"(first: {missing[0]}); write them, or pass --allow-missing to score the {len(tokens) - len(missing)} present")
+    return missing, unknown
 
 
 def evaluate(
@@ -28,39 +54,78 @@ def evaluate(
     limit: int | None = None,
     progress: bool = True,
     console: Console | None = None,
+    pred: str | Path | None = None,
+    allow_missing: bool = False,
+    source=None,
 ) -> dict:
-    """Run the Predictor over ``split`` of the dataset at ``data`` and score it; returns the metrics
-    dict of ``OccMetrics.compute()`` plus frames, skipped_no_gt, split, region and latency figures."""
+    """Score ``split`` of the dataset at ``data``: the predictions of a checkpoint (run here), or of a
+    prediction folder ``pred`` (either layout, see ``occmodel.predictions``). Returns the metrics dict
+    of ``OccMetrics.compute()`` plus frames, skipped_no_gt, missing, unknown_tokens, split, region,
+    source and timing figures."""
     from occmodel.data.nuscenes import NuScenes
 
-    ds = NuScenes(data)
-    predictor = Predictor(checkpoint, device)
-    tokens = [t for scene in ds.split_scenes(split) for t in ds.sample_tokens(scene)]
-    if limit:
-        tokens = tokens[:limit]
+    ds = data if isinstance(data, NuScenes) else NuScenes(data)
+    if source is None:
+        source = DirectorySource(pred) if pred is not None else ModelSource(Predictor(checkpoint, device), checkpoint)
+    tokens = split_tokens(ds, split, limit)
+    missing, unknown = [], []
+    if source.kind == "directory":
+        missing, unknown = check_coverage(ds, source.dir, tokens, split, allow_missing)
+        absent = set(missing)
+        tokens = [t for t in tokens if t not in absent]
     acc, skipped, latency = OccMetrics(), 0, []
+    seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}
     with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=not progress) as prog:
         task = prog.add_task("eval", total=len(tokens))
         for tok in tokens:
-            frame = ds.frame(tok)
+            t0 = time.perf_counter()
+            frame = ds.frame(tok, with_image=source.needs_image)
+            t1 = time.perf_counter()
+            seconds["read"] += t1 - t0
             prog.advance(task)
             if frame.gt is None:
                 skipped += 1
                 continue
-            pred = predictor.predict(frame)
-            latency.append(pred.timings["total"])
-            acc.update(pred.labels, frame.gt.semantics, evaluation_mask(frame, region))
+            p = source.predict(frame)
+            t2 = time.perf_counter()
+            seconds["predict"] += t2 - t1
+            latency.append(p.timings["total"])
+            acc.update(p.labels, frame.gt.semantics, evaluation_mask(frame, region))
+            seconds["score"] += time.perf_counter() - t2
     res = acc.compute()
     res.update(
         frames=acc.frames,
         skipped_no_gt=skipped,
+        missing=len(missing),
+        unknown_tokens=len(unknown),
         split=split,
         region=region,
-        checkpoint=str(checkpoint) if checkpoint else "bundled default",
+        source=source.kind,
+        checkpoint=(str(checkpoint) if checkpoint else "bundled default") if source.kind == "model" else None,
+        pred=source.dir.shown if source.kind == "directory" else None,
+        layout=source.dir.layout if source.kind == "directory" else None,
         median_latency_s=float(np.median(latency)) if latency else float("nan"),
+        seconds=seconds,
     )
+    if unknown:
+        res["unknown_examples"] = unknown[:5]
     return res
+
+
+def report_lines(res: dict) -> list[str]:
+    """The lines printed under the tables: what was scored, what was missing or unknown."""
+    lines = []
+    if res["source"] == "directory":
+        lines.append(f"{res['pred']}: {res['layout']} layout")
+    lines.append(f"{res['frames']} frames scored, {res['skipped_no_gt']} skipped without GT, "
+                 f"{res['missing']} without a prediction")
+    if res.get("unknown_tokens"):
+        lines.append(f"{res['pred']}: {res['unknown_tokens']} predictions for sample tokens the dataset does not know "
+                     f"(ignored; e.g. {', '.join(res['unknown_examples'])})")
+    if res["source"] == "model":
+        lines.append(f"median latency {res['median_latency_s'] * 1000:.0f} ms/frame")
+    return lines
 
 
 def _fmt(v: float) -> str:
