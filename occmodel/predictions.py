@@ -204,7 +204,7 @@ class DirectorySource:
 
     @property
     def description(self) -> str:
-        return f"predictions from {self.dir.shown} ({self.dir.layout} layout, {len(self.dir)} files; no decoder levels)"
+        return f"predictions from {self.dir.shown} ({self.dir.layout} layout, {len(self.dir)} files)"
 
     def predict(self, frame):
         from occmodel.predictor import Prediction

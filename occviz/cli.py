@@ -21,6 +21,9 @@ out = Console()
 DataRoot = typer.Option(None, "--dataroot", help="nuScenes root (default: the embedded synthetic dataset)")
 Version = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-mini (detected when only one is present)")
 OccRoot = typer.Option(None, "--occ-root", help="folder holding Occ3D's gts/ (default: the dataroot)")
+Pred = typer.Option(None, "--pred", help="predictions from a folder instead of the model: <dir>/<sample_token>.npz or "
+                    "<dir>/<scene>/<sample_token>/labels.npz; twice to compare A and B")
+PredName = typer.Option(None, "--pred-name", help="a label for each --pred folder, in order (default: the folder name)")
 
 
 def friendly(fn):
@@ -38,6 +41,14 @@ def friendly(fn):
             raise typer.Exit(130) from None
 
     return wrapper
+
+
+def announce(sources) -> None:
+    """Say which layout each prediction folder was found in (people check they gave the right one)."""
+    for src in sources or []:
+        if src.kind == "directory":
+            label = "" if src.name == Path(src.dir.shown).name else f" (labelled {src.name})"
+            err.print(f"{src.dir.describe()}{label}", highlight=False, soft_wrap=True, markup=False)
 
 
 @app.command("list")
@@ -89,6 +100,8 @@ def scene(
     no_model: bool = typer.Option(False, "--no-model", help="browse data and ground truth only"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    pred: Optional[list[Path]] = Pred,
+    pred_name: Optional[list[str]] = PredName,
 ):
     """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
     input, decoder levels, prediction, errors and IoU. --backend viser serves the browser inspection app."""
@@ -105,9 +118,11 @@ def scene(
     ds = open_dataset(dataroot, version, occ_root)
     rec_scene, start = ds.resolve(token)
     stop = None if frames is None else start + frames
-    from occviz.rerun_app import load_predictor, record_to_file, record_to_viewer, serve_web
+    from occviz.rerun_app import record_to_file, record_to_viewer, serve_web
+    from occviz.sources import open_sources
 
-    predictor = None if no_model else load_predictor(checkpoint, device)
+    predictor = open_sources(no_model, checkpoint, device, pred, pred_name) or None
+    announce(predictor)
     if backend == "viser":
         from occviz.sinks.viser import ViserApp
         from occviz.sessions import serve_until_interrupted
@@ -148,14 +163,17 @@ def export(
     no_model: bool = typer.Option(False, "--no-model", help="data and ground truth only"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    pred: Optional[list[Path]] = Pred,
+    pred_name: Optional[list[str]] = PredName,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
     from occviz.failures import export_scenes
-    from occviz.rerun_app import load_predictor
     from occviz.source import open_dataset
+    from occviz.sources import open_sources
 
     ds = open_dataset(dataroot, version, occ_root)
-    predictor = None if no_model else load_predictor(checkpoint, device)
+    predictor = open_sources(no_model, checkpoint, device, pred, pred_name) or None
+    announce(predictor)
     for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames):
         out.print(f"wrote {stats.frames} keyframes of {name} to {path}")
 
@@ -173,17 +191,21 @@ def worst(
     occ_root: Optional[Path] = OccRoot,
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    pred: Optional[list[Path]] = Pred,
+    pred_name: Optional[list[str]] = PredName,
 ):
-    """Score every frame of a split, print the ranking, record the N worst frames (rank timeline)."""
+    """Score every frame of a split, print the ranking, record the N worst frames (rank timeline).
+    With two --pred folders the frames are ranked by A and recorded with the comparison."""
     from occviz.failures import Criterion, rank_split, ranking_table, write_worst
     from occviz.outputs import check_writable
-    from occviz.rerun_app import load_predictor
     from occviz.source import open_dataset
+    from occviz.sources import open_sources
 
     check_writable(out_file)
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split
     ds = open_dataset(dataroot, version, occ_root)
-    predictor = load_predictor(checkpoint, device)
+    predictor = open_sources(False, checkpoint, device, pred, pred_name)
+    announce(predictor)
     ranking = rank_split(ds, split, predictor, by, night)
     out.print(ranking_table(ranking, top))
     stats = write_worst(ds, ranking, top, out_file, predictor)
@@ -201,6 +223,7 @@ def session(
     top: Optional[int] = typer.Option(None, "--top", min=1, help="override select.worst.top"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="override output.dir"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="override model.checkpoint"),
+    pred: Optional[list[Path]] = typer.Option(None, "--pred", help="override model.pred (prediction folders; twice to compare)"),
     backend: Optional[str] = typer.Option(None, "--backend", help="override view.backend (rerun or viser)"),
     host: Optional[str] = typer.Option(None, "--host", help="override view.host"),
     port: Optional[int] = typer.Option(None, "--port", help="override view.port (0 = any free port)"),
@@ -209,7 +232,8 @@ def session(
     from occviz.sessions import load_session, run_session
 
     s = load_session(path).with_overrides(dataroot=dataroot, version=version, occ_root=occ_root, frames=frames, top=top,
-                                          out_dir=out_dir, checkpoint=checkpoint, backend=backend, host=host, port=port)
+                                          out_dir=out_dir, checkpoint=checkpoint, backend=backend, host=host, port=port,
+                                          pred=tuple(pred) if pred else None)
     run_session(s, out)
 
 

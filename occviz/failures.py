@@ -21,9 +21,8 @@ from rich.table import Table
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import evaluation_mask, frame_metrics
-from occviz.layers import describe_frame
-from occviz.outputs import atomic_output
-from occviz.record import RecordStats, record_scene, timed_frames
+from occviz.layers import source_list
+from occviz.pipeline import Item, RecordStats, check_coverage, frames as read_frames, needs_image, run, scene_items, summarise, write_recording
 
 err = Console(stderr=True)
 
@@ -88,15 +87,18 @@ class Ranking:
 
 def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = False, region: str = "front",
                progress: bool = True) -> Ranking:
-    """Run the model on every keyframe of ``split`` (optionally only night scenes) and rank the frames
-    worst first by ``by``. Ties keep the split's order (scene, then keyframe)."""
+    """Score every keyframe of ``split`` (optionally only night scenes) with the (first) prediction
+    source and rank the frames worst first by ``by``. Ties keep the split's order (scene, then keyframe)."""
     crit = Criterion.parse(by)
+    source = source_list(predictor)[0]
     scenes = ds.split_scenes(split)
     if night_only:
         scenes = [s for s in scenes if ds.scene(s).is_night]
     if not scenes:
         raise DataError(f"split {split} of {ds.shown_root} has no {'night ' if night_only else ''}scenes to rank")
-    total = sum(len(ds.sample_tokens(s)) for s in scenes)
+    items = {s: scene_items(ds, s) for s in scenes}
+    check_coverage(source, [it for its in items.values() for it in its], f"the {split} split")
+    total = sum(len(v) for v in items.values())
     rows, skipped, unscored = [], 0, 0
     t0 = time.perf_counter()
     with _progress(f"rank {split}", progress) as bar:
@@ -104,12 +106,12 @@ def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = F
         for scene in scenes:
             bar.update(task, description=scene)
             night = ds.scene(scene).is_night
-            for frame in ds.iter_frames(scene):
+            for _, frame in read_frames(ds, items[scene], with_image=needs_image(source)):
                 bar.advance(task)
                 if frame.gt is None:
                     skipped += 1
                     continue
-                m = frame_metrics(predictor.predict(frame).labels, frame.gt.semantics, evaluation_mask(frame, region))
+                m = frame_metrics(source.predict(frame).labels, frame.gt.semantics, evaluation_mask(frame, region))
                 s = crit.score(m)
                 if not np.isfinite(s):
                     unscored += 1
@@ -153,37 +155,16 @@ def ranking_markdown(ranking: Ranking, top: int) -> str:
     return "\n".join(lines)
 
 
-# --- recordings -----------------------------------------------------------------------------------
-def _blueprint(predictor, timeline: str | None = None):
-    from occviz.sinks.blueprint import default_blueprint
-
-    return default_blueprint(with_model=predictor is not None, n_levels=predictor.decoder_depth if predictor else 0, timeline=timeline)
-
-
-def _rerun_sink(name: str, path: Path, predictor, timeline: str | None, wrap):
-    from occviz.sinks.rerun_sink import RerunSink, open_recording
-
-    sink = RerunSink(open_recording(name, save=path, blueprint=_blueprint(predictor, timeline)))
-    return wrap(sink) if wrap else sink
+# --- recordings: the pipeline (occviz.pipeline) over ranked frames and over scenes ---------------
+def ranked_items(frames: list[RankedFrame]) -> list[Item]:
+    return [Item(r.sample_token, r.index, r.rank) for r in frames]
 
 
 def record_ranked(ds, frames: list[RankedFrame], sink, predictor, region: str = "front", on_frame=None) -> RecordStats:
     """Log ``frames`` in rank order with all layers; each frame also on the ``rank`` timeline."""
-    stats = RecordStats()
-    loaded = (ds.frame(r.sample_token, index=r.index) for r in frames)
-    for r, frame in zip(frames, timed_frames(loaded, stats)):
-        t0 = time.perf_counter()
-        layers, metrics = describe_frame(frame, predictor, region)
-        if metrics is not None:
-            stats.per_frame.append((frame.index, frame.sample_token, metrics))
-        t1 = time.perf_counter()
-        sink.log_frame(layers, rank=r.rank)
-        stats.seconds["infer"] += t1 - t0
-        stats.seconds["log"] += time.perf_counter() - t1
-        stats.frames += 1
-        if on_frame:
-            on_frame(stats.frames, len(frames))
-    return stats
+    items = ranked_items(frames)
+    check_coverage(predictor, items, "the ranked frames")
+    return run(ds, items, sink, predictor, region, on_frame)
 
 
 def write_ranked(ds, frames: list[RankedFrame], summary: str, path: str | Path, predictor, region: str = "front",
@@ -192,13 +173,10 @@ def write_ranked(ds, frames: list[RankedFrame], summary: str, path: str | Path, 
     if not frames:
         raise DataError(f"{path}: no frames to record")
     path = Path(path)
-    with atomic_output(path) as tmp, _progress("record", progress) as bar:
-        sink = _rerun_sink(path.stem, tmp, predictor, "rank", wrap)
+    with _progress("record", progress) as bar:
         task = bar.add_task(path.name, total=len(frames))
-        stats = record_ranked(ds, frames, sink, predictor, region, on_frame=lambda i, n: bar.update(task, completed=i))
-        sink.log_summary(summary)
-        sink.close()
-    return stats
+        return write_recording(ds, ranked_items(frames), path, predictor, region, name=path.stem, summary=summary,
+                               timeline="rank", wrap=wrap, on_frame=lambda i, n: bar.update(task, completed=i))
 
 
 def write_worst(ds, ranking: Ranking, top: int, path: str | Path, predictor, region: str = "front", wrap=None,
@@ -231,20 +209,20 @@ def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, fr
     records = [ds.scene(s) for s in scenes] if scenes else list(ds.scenes)
     if not records:
         raise DataError(f"{ds.shown_root}: no scenes to export")
+    plan = [(rec, scene_items(ds, rec.token, 0, frames)) for rec in records]
+    for rec, items in plan:  # every folder covers every frame, or nothing is written
+        check_coverage(predictor, items, rec.name)
     out_dir.mkdir(parents=True, exist_ok=True)
-    counts = {r.token: min(len(ds.sample_tokens(r.token)), frames or 10**9) for r in records}
     written = []
     with _progress("export", progress) as bar:
-        task = bar.add_task("", total=sum(counts.values()))
+        task = bar.add_task("", total=sum(len(items) for _, items in plan))
         done = 0
-        for rec in records:
+        for rec, items in plan:
             bar.update(task, description=rec.name)
             path = out_dir / f"{rec.name}.rrd"
-            with atomic_output(path) as tmp:
-                sink = _rerun_sink(rec.name, tmp, predictor, None, wrap)
-                stats = record_scene(ds, rec.token, sink, stop=frames, predictor=predictor, region=region,
-                                     on_frame=lambda i, n, base=done: bar.update(task, completed=base + i))
-                sink.close()
-            done += counts[rec.token]
+            summary = (lambda st, name=rec.name: summarise(name, predictor, st)) if predictor else None
+            stats = write_recording(ds, items, path, predictor, region, name=rec.name, summary=summary, wrap=wrap,
+                                    on_frame=lambda i, n, base=done: bar.update(task, completed=base + i))
+            done += len(items)
             written.append((rec.name, path, stats))
     return written

@@ -1,13 +1,25 @@
 """A viewer-neutral description of one keyframe: named voxel sets, images, points and scalars.
 
-Built from a Frame (and, when a model ran, its Prediction and metrics); each sink (Rerun, Viser)
-turns it into its own calls. Layer names are the entity-path suffixes the Rerun sink logs under
-``world/ego/occ/`` and ``world/ego/cam_front/``, so the two backends show the same things by the same names.
+Built from a Frame (and, when prediction sources are given, their Predictions and metrics); each sink
+(Rerun, Viser) turns it into its own calls. Layer names are the entity-path suffixes the Rerun sink logs
+under ``world/ego/occ/`` and ``world/ego/cam_front/``, so the two backends show the same things by the
+same names. This module is also the one place that names layers (the vocabulary below: what exists,
+what a mask mode cuts, how a layer is labelled, how a session's layer list selects): the Rerun sink,
+the Viser sink, sessions and the mask filter all read it, so a new layer is added here once.
+
+With two sources (a comparison), the first drives the usual names (``pred``, ``errors/fp``,
+``bev/pred``, ``metrics/miou`` ...); the second's are the same names with ``models/<name>/`` after
+the first component (``models/b/pred``, ``bev/models/b/pred``, ``metrics/models/b/miou``), and the
+``compare/*`` sets say, inside the evaluation mask, where one is right and the other wrong.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+import dataclasses
+import re
+from typing import Callable, Iterable
 
 import cv2
 import numpy as np
@@ -67,6 +79,125 @@ class FrameLayers:
     images: dict[str, np.ndarray] = field(default_factory=dict)  # "bev/gt", "overlay/pred", ...
     scalars: dict[str, float] = field(default_factory=dict)  # "metrics/iou", ...
     night: bool = False
+    models: list[str] = field(default_factory=list)  # source names, in order (first = the unprefixed layers)
+    metrics: list = field(default_factory=list)  # frame metrics per source (None without GT)
+
+
+# --- the layer vocabulary ----------------------------------------------------------------------
+ERROR_SETS = ("tp", "fp", "fn", "wrong_class")
+LEVEL_SETS = ("generated", "kept", "pruned")
+COMPARE_SETS = ("a_right_b_wrong", "b_right_a_wrong", "both_wrong")
+DATA_LAYERS = ("camera", "lidar", "gt", "mask_camera", "mask_lidar")
+MODEL_LAYERS = ("input", "pred", *(f"errors/{e}" for e in ERROR_SETS))
+LAYER_NAMES = (*DATA_LAYERS, *MODEL_LAYERS)  # fixed names; levels/<k>/<set> and compare/<set> besides
+LAYER_GROUPS = ("all", "errors", "levels", "compare")
+MASK_MODES = ("all", "camera-visible", "LiDAR-visible")
+CAMERA_IMAGES = ("camera", "overlay/pred", "overlay/errors")
+_LEVEL = re.compile(r"^levels/\d+/(generated|kept|pruned)$")
+LABELS = {
+    "camera": "camera (CAM_FRONT)", "lidar": "LiDAR points", "gt": "ground truth", "mask_camera": "GT camera-visible",
+    "mask_lidar": "GT LiDAR-visible", "input": "model input", "pred": "prediction", "errors/tp": "true positive",
+    "errors/fp": "false positive", "errors/fn": "false negative", "errors/wrong_class": "wrong class",
+    "compare/a_right_b_wrong": "A right, B wrong", "compare/b_right_a_wrong": "B right, A wrong",
+    "compare/both_wrong": "both wrong",
+}
+
+
+def layer_names(decoder_depth: int | None, has_input: bool = True, compare: bool = False) -> list[str]:
+    """Every layer a view can show, in panel order; ``decoder_depth`` None = no model."""
+    names = list(DATA_LAYERS)
+    if decoder_depth is not None:
+        names += [n for n in MODEL_LAYERS if has_input or n != "input"]
+        names += [f"levels/{k}/{s}" for k in range(decoder_depth) for s in LEVEL_SETS]
+        if compare:
+            names += [f"compare/{c}" for c in COMPARE_SETS]
+    return names
+
+
+def known_layer(name: str) -> bool:
+    """A name a session may list: a fixed layer, a decoder level set, a comparison set or a group."""
+    return name in LAYER_NAMES or name in LAYER_GROUPS or bool(_LEVEL.match(name)) or name in (f"compare/{c}" for c in COMPARE_SETS)
+
+
+def layer_label(layer: str) -> str:
+    """The checkbox label of a layer (unique, so a client can find each checkbox by its label)."""
+    if layer in LABELS:
+        return LABELS[layer]
+    _, k, s = layer.split("/")
+    return f"level {k} {s}"
+
+
+def is_masked(name: str) -> bool:
+    """Layers a mask mode applies to: pred, GT, errors and comparisons (of every model). The mask
+    layers already are "GT inside a mask", and the model's input and decoder levels are not scored."""
+    base = unprefixed(name)
+    return base in ("pred", "gt") or base.startswith(("errors/", "compare/"))
+
+
+def model_key(name: str) -> str:
+    """A source's name as an entity-path component: names come from users and folders, not code."""
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") or "model"
+
+
+def prefixed(layer: str, model: str | None) -> str:
+    """``pred`` of the second model -> ``models/<model>/pred``; ``bev/pred`` -> ``bev/models/<model>/pred``."""
+    if model is None:
+        return layer
+    head, _, rest = layer.partition("/")
+    if head in ("bev", "overlay", "metrics") and rest:
+        return f"{head}/models/{model}/{rest}"
+    return f"models/{model}/{layer}"
+
+
+def unprefixed(layer: str) -> str:
+    parts = layer.split("/")
+    if parts[0] == "models" and len(parts) > 2:
+        return "/".join(parts[2:])
+    if len(parts) > 3 and parts[1] == "models":
+        return "/".join([parts[0], *parts[3:]])
+    return layer
+
+
+def layer_predicate(names: Iterable[str] | None) -> Callable[[str], bool] | None:
+    """Layer selection -> predicate. Names are layer names ("gt", "errors/fp", "levels/0/kept") or the
+    groups "errors", "levels", "compare", "all"; None or "all" keeps everything. A selection applies to
+    every model's layers alike (``pred`` keeps ``models/b/pred`` too)."""
+    if names is None:
+        return None
+    names = set(names)
+    if "all" in names:
+        return None
+
+    def keep(layer: str) -> bool:
+        base = unprefixed(layer)
+        return base in names or base.split("/")[0] in names
+
+    return keep
+
+
+def in_mask(v: "Voxels", mask: np.ndarray) -> "Voxels":
+    """The voxels of ``v`` (finest grid) whose cell is True in the (200,200,16) ``mask``."""
+    keep = mask[v.indices[:, 0], v.indices[:, 1], v.indices[:, 2]] if len(v) else np.zeros(0, bool)
+    return Voxels(v.indices[keep], v.size, v.colors[keep], None if v.labels is None else v.labels[keep])
+
+
+def mode_mask(gt, mask_mode: str) -> np.ndarray | None:
+    """The (200,200,16) visibility mask of a mask mode (None for "all" or without GT)."""
+    if mask_mode not in MASK_MODES:
+        raise ValueError(f"unknown mask mode {mask_mode!r}; expected one of: {', '.join(MASK_MODES)}")
+    if mask_mode == "all" or gt is None:
+        return None
+    return np.asarray(gt.mask_camera if mask_mode == "camera-visible" else gt.mask_lidar, bool)
+
+
+def filter_layers(layers: "FrameLayers", keep: Callable[[str], bool] | None, mask_mode: str = "all", gt=None) -> "FrameLayers":
+    """A copy of ``layers`` with only the voxel layers ``keep`` accepts, and pred / GT / errors /
+    comparisons cut to the mask of ``mask_mode`` (``gt``: the frame's OccupancyGT; None = not cut)."""
+    voxels = {k: v for k, v in layers.voxels.items() if keep is None or keep(k)}
+    mask = mode_mask(gt, mask_mode)
+    if mask is not None:
+        voxels = {k: (in_mask(v, mask) if is_masked(k) else v) for k, v in voxels.items()}
+    return dataclasses.replace(layers, voxels=voxels)
 
 
 # --- building blocks ---------------------------------------------------------------------------
@@ -209,31 +340,36 @@ def level_voxels(coords: np.ndarray, stride, color) -> Voxels:
 LEVEL_COLORS = {"generated": (180, 180, 180), "kept": (60, 170, 255), "pruned": (255, 90, 60)}
 
 
-def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.ndarray | None) -> dict | None:
-    """Add the model's layers (input, decoder levels, prediction, errors, BEV, overlays, metrics) to
-    ``layers``. ``mask`` is the evaluation mask (None without GT). Returns the frame's metrics or None."""
+def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.ndarray | None, model: str | None = None) -> dict | None:
+    """Add one source's layers (input and decoder levels when it has them, prediction, errors, BEV,
+    overlays, metrics) to ``layers``, named for ``model`` (None: the unprefixed names). ``mask`` is the
+    evaluation mask (None without GT). Returns the frame's metrics or None."""
     from occmodel.metrics import frame_metrics
 
+    def key(layer: str) -> str:
+        return prefixed(layer, model)
+
     fused = prediction.fused
-    layers.voxels["input"] = Voxels(np.asarray(fused.coords, np.int32).reshape(-1, 3), (geometry.VOXEL_SIZE,) * 3, np.asarray(fused.rgb, np.uint8).reshape(-1, 3))
+    if fused is not None:  # a prediction folder holds labels only: no input, no levels
+        layers.voxels[key("input")] = Voxels(np.asarray(fused.coords, np.int32).reshape(-1, 3), (geometry.VOXEL_SIZE,) * 3, np.asarray(fused.rgb, np.uint8).reshape(-1, 3))
     for k, level in enumerate(prediction.levels):
         kept = np.asarray(level.kept, bool)
-        layers.voxels[f"levels/{k}/generated"] = level_voxels(level.coords, level.stride, LEVEL_COLORS["generated"])
-        layers.voxels[f"levels/{k}/kept"] = level_voxels(level.coords[kept], level.stride, LEVEL_COLORS["kept"])
-        layers.voxels[f"levels/{k}/pruned"] = level_voxels(level.coords[~kept], level.stride, LEVEL_COLORS["pruned"])
+        layers.voxels[key(f"levels/{k}/generated")] = level_voxels(level.coords, level.stride, LEVEL_COLORS["generated"])
+        layers.voxels[key(f"levels/{k}/kept")] = level_voxels(level.coords[kept], level.stride, LEVEL_COLORS["kept"])
+        layers.voxels[key(f"levels/{k}/pruned")] = level_voxels(level.coords[~kept], level.stride, LEVEL_COLORS["pruned"])
     pred = prediction.labels
-    layers.voxels["pred"] = label_voxels(pred)
-    layers.images["bev/pred"] = bev_image(pred)
+    layers.voxels[key("pred")] = label_voxels(pred)
+    layers.images[key("bev/pred")] = bev_image(pred)
     ego_to_cam = geometry.invert(layers.cam_to_ego)
     occ = np.argwhere(pred != FREE)
-    layers.images["overlay/pred"] = project_voxels(frame.image, occ, PALETTE[pred[pred != FREE]], ego_to_cam, frame.intrinsics)
+    layers.images[key("overlay/pred")] = project_voxels(frame.image, occ, PALETTE[pred[pred != FREE]], ego_to_cam, frame.intrinsics)
     if frame.gt is None or mask is None:
         return None
     gt = frame.gt.semantics
     layers.images["bev/gt"] = bev_image(gt)
     sets = error_sets(pred, gt, mask)
     for name, vol in sets.items():
-        layers.voxels[f"errors/{name}"] = Voxels(np.argwhere(vol).astype(np.int32), (geometry.VOXEL_SIZE,) * 3, np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)).copy())
+        layers.voxels[key(f"errors/{name}")] = Voxels(np.argwhere(vol).astype(np.int32), (geometry.VOXEL_SIZE,) * 3, np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)).copy())
     # one colour per voxel for the overlay: class errors drawn over the plain true positives
     err_ijk, err_col = [], []
     for name in ("tp", "fp", "fn", "wrong_class"):
@@ -241,10 +377,30 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
         err_ijk.append(np.argwhere(vol))
         err_col.append(np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)))
     ijk = np.concatenate(err_ijk)
-    layers.images["overlay/errors"] = project_voxels(frame.image, ijk, np.concatenate(err_col), ego_to_cam, frame.intrinsics)
+    layers.images[key("overlay/errors")] = project_voxels(frame.image, ijk, np.concatenate(err_col), ego_to_cam, frame.intrinsics)
     m = frame_metrics(pred, gt, mask)
-    layers.scalars.update(metric_scalars(m))
+    layers.scalars.update({key(k): v for k, v in metric_scalars(m).items()})
     return m
+
+
+# Comparison colours: green where A alone is right, magenta where B alone is, dark red where neither is.
+COMPARE_COLORS = {
+    "a_right_b_wrong": np.array([40, 200, 120], np.uint8),
+    "b_right_a_wrong": np.array([200, 60, 220], np.uint8),
+    "both_wrong": np.array([150, 20, 20], np.uint8),
+}
+
+
+def compare_sets(pred_a: np.ndarray, pred_b: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
+    """(200,200,16) bool volumes inside ``mask``: a voxel is "right" when its label equals GT's (free included)."""
+    a, b = (pred_a == gt) & mask, (pred_b == gt) & mask
+    return {"a_right_b_wrong": a & ~b, "b_right_a_wrong": b & ~a, "both_wrong": mask & ~a & ~b}
+
+
+def add_compare_layers(layers: FrameLayers, pred_a: np.ndarray, pred_b: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> None:
+    for name, vol in compare_sets(pred_a, pred_b, gt, mask).items():
+        layers.voxels[f"compare/{name}"] = Voxels(np.argwhere(vol).astype(np.int32), (geometry.VOXEL_SIZE,) * 3,
+                                                  np.broadcast_to(COMPARE_COLORS[name], (int(vol.sum()), 3)).copy())
 
 
 def metric_scalars(m: dict) -> dict[str, float]:
@@ -258,14 +414,45 @@ def metric_scalars(m: dict) -> dict[str, float]:
     return out
 
 
-def describe_frame(frame: Frame, predictor=None, region: str = "front") -> tuple[FrameLayers, dict | None]:
-    """Everything to show for one frame: sensors and GT, plus the model's layers when a predictor
-    is given. Returns the layers and the frame's metrics (None without a model or without GT)."""
+def source_list(sources) -> list:
+    """None, one source, a bare Predictor, or a list of them -> a list of sources."""
+    from occmodel.sources import as_source
+
+    if sources is None:
+        return []
+    if not isinstance(sources, (list, tuple)):
+        sources = [sources]
+    return [as_source(s) for s in sources]
+
+
+def model_keys(sources: list) -> list[str | None]:
+    """How each source's layers are named: the first unprefixed, the others by their (path-safe) names."""
+    keys: list[str | None] = [None]
+    for s in sources[1:]:
+        k = model_key(s.name)
+        while k in keys:
+            k += "_"
+        keys.append(k)
+    return keys[: len(sources)]
+
+
+def describe_frame(frame: Frame, sources=None, region: str = "front") -> tuple[FrameLayers, dict | None]:
+    """Everything to show for one frame: sensors and GT, plus each prediction source's layers (and,
+    for two, the comparison sets). Returns the layers and the first source's frame metrics (None
+    without a source or without GT); ``layers.metrics`` holds every source's."""
     layers = sensor_layers(frame)
-    if predictor is None:
+    sources = source_list(sources)
+    if not sources:
         return layers, None
     from occmodel.metrics import evaluation_mask
 
-    prediction = predictor.predict(frame)
     mask = evaluation_mask(frame, region) if frame.gt is not None else None
-    return layers, add_model_layers(layers, frame, prediction, mask)
+    labels = []
+    for src, key in zip(sources, model_keys(sources)):
+        prediction = src.predict(frame)
+        layers.models.append(src.name)
+        layers.metrics.append(add_model_layers(layers, frame, prediction, mask, key))
+        labels.append(prediction.labels)
+    if len(labels) == 2 and mask is not None:
+        add_compare_layers(layers, labels[0], labels[1], frame.gt.semantics, mask)
+    return layers, layers.metrics[0]

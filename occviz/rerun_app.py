@@ -3,79 +3,55 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import subprocess
 from pathlib import Path
 from typing import Optional
 
 from rich.console import Console
 
+from occviz.sources import load_predictor  # noqa: F401 (kept importable from here)
+
 err = Console(stderr=True)
 out = Console(soft_wrap=True)  # URLs and paths stay whole, copyable
 
 
-def load_predictor(checkpoint: Optional[Path], device: str):
-    """The model the viewer runs on the fly: a checkpoint file or the bundled default. A bad
-    checkpoint is bad input (one line from the CLI), not a crash.
-
-    On the CPU the viewer runs torch on one thread (``OCCVIZ_TORCH_THREADS`` overrides): measured
-    here, one frame took 0.12-0.2 s on one thread but 10-30 s on two while another process held
-    a core (the sparse layers' many small ops spin-wait on each other), and the viewer always
-    shares the machine with its own logging and rendering."""
-    import torch
-
-    from occmodel.checkpoint import CheckpointError
-    from occmodel.data.errors import DataError
-    from occmodel.predictor import Predictor
-
-    if device == "cpu":
-        threads = os.environ.get("OCCVIZ_TORCH_THREADS", "1")
-        if not threads.isdigit() or int(threads) < 1:
-            raise DataError(f"OCCVIZ_TORCH_THREADS={threads!r}: expected a whole number >= 1")
-        torch.set_num_threads(int(threads))
-    try:
-        return Predictor(checkpoint, device=device)
-    except CheckpointError as e:
-        raise DataError(str(e)) from None
-
-
-def _blueprint(predictor):
-    from occviz.sinks.blueprint import default_blueprint
-
-    return default_blueprint(with_model=predictor is not None, n_levels=predictor.decoder_depth if predictor is not None else 0)
-
-
-def _record(ds, scene_token: str, rec, start: int, stop: Optional[int], predictor=None):
+def _progress_run(ds, scene_token: str, start: int, stop: Optional[int], record):
+    """Run ``record(items, on_frame)`` under a progress bar named after the scene."""
     from rich.progress import Progress
 
-    from occviz.record import record_scene
-    from occviz.sinks.rerun_sink import RerunSink
+    from occviz.pipeline import scene_items
 
-    sink = RerunSink(rec)
-    n = len(ds.sample_tokens(scene_token))
-    n = (min(stop, n) if stop else n) - start
+    items = scene_items(ds, scene_token, start, stop)
     with Progress(console=err, transient=True) as bar:
-        task = bar.add_task(ds.scene(scene_token).name, total=n)
-        stats = record_scene(ds, scene_token, sink, start=start, stop=stop, predictor=predictor,
-                             on_frame=lambda i, total: bar.update(task, completed=i))
-    sink.close()
-    return stats
+        task = bar.add_task(ds.scene(scene_token).name, total=len(items))
+        return record(items, lambda i, total: bar.update(task, completed=i))
 
 
 def record_to_file(ds, scene_token: str, path: Path, start: int = 0, stop: Optional[int] = None, predictor=None):
-    from occviz.outputs import atomic_output
-    from occviz.sinks.rerun_sink import open_recording
+    from occviz.pipeline import summarise, write_recording
 
-    with atomic_output(path) as tmp:
-        rec = open_recording(ds.scene(scene_token).name, save=tmp, blueprint=_blueprint(predictor))
-        return _record(ds, scene_token, rec, start, stop, predictor)
+    name = ds.scene(scene_token).name
+    summary = (lambda stats: summarise(name, predictor, stats)) if predictor else None
+    return _progress_run(ds, scene_token, start, stop, lambda items, on_frame: write_recording(
+        ds, items, path, predictor, name=name, summary=summary, on_frame=on_frame))
 
 
 def record_to_viewer(ds, scene_token: str, start: int = 0, stop: Optional[int] = None, predictor=None):
-    from occviz.sinks.rerun_sink import open_recording, spawn_viewer
+    from occviz.pipeline import blueprint_for, check_coverage, run, summarise
+    from occviz.sinks.rerun_sink import RerunSink, open_recording, spawn_viewer
 
-    rec = open_recording(ds.scene(scene_token).name, viewer_uri=spawn_viewer(), blueprint=_blueprint(predictor))
-    return _record(ds, scene_token, rec, start, stop, predictor)
+    name = ds.scene(scene_token).name
+
+    def record(items, on_frame):
+        check_coverage(predictor, items, name)
+        sink = RerunSink(open_recording(name, viewer_uri=spawn_viewer(), blueprint=blueprint_for(predictor)))
+        stats = run(ds, items, sink, predictor, on_frame=on_frame)
+        if predictor:
+            sink.log_summary(summarise(name, predictor, stats))
+        sink.close()
+        return stats
+
+    return _progress_run(ds, scene_token, start, stop, record)
 
 
 def serve_web(ds, rec_scene, start: int, stop: Optional[int], host: str, port: int, predictor=None) -> None:

@@ -12,6 +12,9 @@
     [model]
     enabled = true
     checkpoint = "bundled"             # or a path
+    pred = "predictions/val"           # or a folder of predictions instead of the model (either layout,
+                                       # see README); a list of two compares them: ["a", "b"]
+    pred_names = ["mine", "theirs"]    # optional labels of the pred folders
     device = "cpu"
     region = "front"                   # evaluation region: front | all
     [view]
@@ -31,7 +34,6 @@ value raises ``SessionError`` naming the key and the file.
 
 from __future__ import annotations
 
-import re
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -39,7 +41,7 @@ from typing import Any
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
-from occviz.sinks.filtered import MASK_MODES
+from occviz.layers import LAYER_GROUPS, LAYER_NAMES, MASK_MODES, known_layer
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -49,10 +51,6 @@ else:  # pragma: no cover - 3.10
 BACKENDS = ("rerun", "viser")
 REGIONS = ("front", "all")
 SPLITS = ("train", "val")
-LAYER_GROUPS = ("all", "errors", "levels")
-LAYER_NAMES = ("camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred",
-               "errors/tp", "errors/fp", "errors/fn", "errors/wrong_class")
-_LEVEL = re.compile(r"^levels/\d+/(generated|kept|pruned)$")
 
 
 class SessionError(DataError):
@@ -81,6 +79,8 @@ class Session:
     frames: int | None = None
     model: bool = True
     checkpoint: Path | None = None  # None = the bundled checkpoint
+    pred: tuple[Path, ...] | None = None  # prediction folders instead of the model (two: a comparison)
+    pred_names: tuple[str, ...] | None = None
     device: str = "cpu"
     region: str = "front"
     backend: str = "viser"
@@ -93,6 +93,10 @@ class Session:
     def with_overrides(self, **kw: Any) -> "Session":
         """A copy with the non-None keyword values replaced (command-line overrides), re-validated."""
         kw = {k: v for k, v in kw.items() if v is not None}
+        if "checkpoint" in kw and "pred" not in kw:
+            kw["pred"], kw["pred_names"] = None, None  # --checkpoint asks for a model, not the session's folders
+        if "pred" in kw and "checkpoint" not in kw:
+            kw["checkpoint"] = None
         top = kw.pop("top", None)
         s = replace(self, **kw)
         if top is not None:
@@ -109,7 +113,7 @@ SCHEMA: dict[str, dict[str, type | tuple]] = {
     "data": {"source": str, "dataroot": str, "version": str, "occ_root": str},
     "select": {"scenes": (list, str), "samples": list, "frames": int, "worst": dict},
     "select.worst": {"split": str, "top": int, "by": str, "night_only": bool},
-    "model": {"enabled": bool, "checkpoint": str, "device": str, "region": str},
+    "model": {"enabled": bool, "checkpoint": str, "pred": (str, list), "pred_names": list, "device": str, "region": str},
     "view": {"backend": str, "layers": list, "mask_mode": str, "host": str, "port": int},
     "output": {"dir": str},
 }
@@ -189,6 +193,13 @@ def parse_session(text: str, path: str = "<session>") -> Session:
     kw["model"] = model.get("enabled", True)
     ck = model.get("checkpoint", "bundled")
     kw["checkpoint"] = None if ck == "bundled" else Path(ck)
+    if "pred" in model:
+        if "checkpoint" in model:
+            raise SessionError(f"{path}: model.pred and model.checkpoint: give one (folders of predictions, or a model to run)")
+        preds = [model["pred"]] if isinstance(model["pred"], str) else model["pred"]
+        kw["pred"] = tuple(Path(p) for p in _strings(path, "model.pred", preds))
+    if "pred_names" in model:
+        kw["pred_names"] = _strings(path, "model.pred_names", model["pred_names"])
     kw["device"] = model.get("device", "cpu")
     kw["region"] = model.get("region", "front")
 
@@ -215,9 +226,16 @@ def _check(s: Session) -> None:
     if s.frames is not None and s.frames < 1:
         raise SessionError(f"{p}: select.frames = {s.frames} must be at least 1")
     for layer in s.layers or ():
-        if layer not in LAYER_NAMES and layer not in LAYER_GROUPS and not _LEVEL.match(layer):
+        if not known_layer(layer):
             raise SessionError(f"{p}: view.layers has unknown layer {layer!r} (layers: {', '.join(LAYER_NAMES)}, "
-                               f"levels/<k>/generated|kept|pruned, or the groups {', '.join(LAYER_GROUPS)})")
+                               f"levels/<k>/generated|kept|pruned, compare/<set>, or the groups {', '.join(LAYER_GROUPS)})")
+    if s.pred is not None:
+        if not s.model:
+            raise SessionError(f"{p}: model.pred needs model.enabled = true (predictions are the model's layers)")
+        if len(s.pred) > 2:
+            raise SessionError(f"{p}: model.pred lists {len(s.pred)} folders; compare at most two")
+    if s.pred_names is not None and len(s.pred_names) > len(s.pred or ()):
+        raise SessionError(f"{p}: model.pred_names has {len(s.pred_names)} names for {len(s.pred or ())} model.pred folders")
     if s.worst is not None:
         w = s.worst
         _one_of(p, "select.worst.split", w.split, SPLITS)
@@ -269,13 +287,17 @@ def run_session(s: Session, out=None, block: bool = True):
     from rich.console import Console
 
     from occviz import failures
-    from occviz.rerun_app import load_predictor
-    from occviz.sinks.filtered import FilteredSink, layer_predicate
+    from occviz.layers import layer_predicate
+    from occviz.sinks.filtered import FilteredSink
     from occviz.source import open_dataset
+    from occviz.sources import open_sources
 
     out = out or Console()
     ds = open_dataset(s.dataroot, s.version, s.occ_root)
-    predictor = load_predictor(s.checkpoint, s.device) if s.model else None
+    predictor = open_sources(not s.model, s.checkpoint if s.pred is None else None, s.device, s.pred or (), s.pred_names or ()) or None
+    for src in predictor or []:
+        if src.kind == "directory":
+            out.print(f"{src.name}: {src.dir.describe()}")
 
     if s.backend == "viser":
         from occviz.sinks.viser import ViserApp

@@ -21,10 +21,13 @@ def _camera(name: str, layers: list[str]) -> rrb.Spatial2DView:
     return rrb.Spatial2DView(name=name, origin=CAMERA, contents=[f"{CAMERA}/{layer}" for layer in layers])
 
 
-def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None = None) -> rrb.Blueprint:
+def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None = None, has_input: bool = True,
+                      compare: str | None = None) -> rrb.Blueprint:
     """Camera with projected LiDAR on top; below, 3D views (prediction | ground truth | errors with a
     model, LiDAR | ground truth without), IoU over time, and the decoder levels in a tab.
-    ``timeline``: the one the time panel starts on (e.g. "rank" for a ranked failure recording)."""
+    ``timeline``: the one the time panel starts on (e.g. "rank" for a ranked failure recording).
+    ``has_input``: the source has a fused input (a prediction folder has not); ``compare``: the second
+    source's layer key (its layers under models/<key>/), adding a comparison tab."""
     timeline = timeline or "frame"
     camera = _camera("CAM_FRONT + LiDAR", ["image", "lidar"])
     sensors = ["world/ego/lidar", "world/ego/cam_front"]
@@ -44,10 +47,23 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
         _view3d(f"Level {k}", [f"world/ego/occ/levels/{k}/kept", f"world/ego/occ/levels/{k}/pruned"]) for k in range(n_levels)
     ]
     cameras = rrb.Tabs(camera, _camera("Prediction on image", ["overlay/pred"]), _camera("Errors on image", ["overlay/errors"]), name="Camera")
-    inputs = _view3d("Fused input", ["world/ego/occ/input", "world/ego/lidar", *sensors[1:]])
-    tabs = rrb.Tabs(views3d, inputs, *levels, name="3D")
+    inputs = [_view3d("Fused input", ["world/ego/occ/input", "world/ego/lidar", *sensors[1:]])] if has_input else []
+    series = ["metrics/iou", "metrics/miou", "metrics/precision", "metrics/recall"]
+    compared = []
+    if compare is not None:
+        b = f"world/ego/occ/models/{compare}"
+        compared = [rrb.Horizontal(
+            _view3d("Comparison", ["world/ego/occ/compare/**", *sensors[1:]]),
+            _view3d(f"Prediction {compare}", [f"{b}/pred", *sensors[1:]]),
+            _view3d(f"Errors {compare}", [f"{b}/errors/**", *sensors[1:]]),
+            name="Compare",
+        )]
+        series += [f"metrics/models/{compare}/iou", f"metrics/models/{compare}/miou"]
+        cameras = rrb.Tabs(camera, _camera("Prediction on image", ["overlay/pred"]), _camera("Errors on image", ["overlay/errors"]),
+                           _camera(f"Errors {compare} on image", [f"overlay/models/{compare}/errors"]), name="Camera")
+    tabs = rrb.Tabs(views3d, *compared, *inputs, *levels, name="3D")
     side = rrb.Vertical(
-        rrb.TimeSeriesView(name="IoU", origin="metrics", contents=["metrics/iou", "metrics/miou", "metrics/precision", "metrics/recall"]),
+        rrb.TimeSeriesView(name="IoU", origin="metrics", contents=series),
         rrb.Horizontal(rrb.Spatial2DView(name="BEV prediction", origin="bev/pred"), rrb.Spatial2DView(name="BEV ground truth", origin="bev/gt")),
         rrb.TextDocumentView(name="Summary", origin="summary"),
     )

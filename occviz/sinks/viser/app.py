@@ -21,36 +21,14 @@ import viser
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import metrics_from_confusion
-from occviz.sinks.filtered import layer_predicate
+from occviz.layers import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, LEVEL_SETS, layer_label, layer_names, layer_predicate,
+                           model_keys, prefixed, source_list)
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
 from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels
 
-ERROR_SETS = ("tp", "fp", "fn", "wrong_class")
-LEVEL_SETS = ("generated", "kept", "pruned")
-CAMERA_IMAGES = ("camera", "overlay/pred", "overlay/errors")
+__all__ = ["ViserApp", "layer_label", "layer_names"]
 METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
-
-
-def layer_names(decoder_depth: int | None) -> list[str]:
-    """Every layer the app can show, in panel order; ``decoder_depth`` None = no model."""
-    names = ["camera", "lidar", "gt", "mask_camera", "mask_lidar"]
-    if decoder_depth is not None:
-        names += ["input", "pred", *(f"errors/{e}" for e in ERROR_SETS)]
-        names += [f"levels/{k}/{s}" for k in range(decoder_depth) for s in LEVEL_SETS]
-    return names
-
-
-def layer_label(layer: str) -> str:
-    """The checkbox label of a layer (unique, so a client can find each checkbox by its label)."""
-    fixed = {
-        "camera": "camera (CAM_FRONT)", "lidar": "LiDAR points", "gt": "ground truth", "mask_camera": "GT camera-visible",
-        "mask_lidar": "GT LiDAR-visible", "input": "model input", "pred": "prediction", "errors/tp": "true positive",
-        "errors/fp": "false positive", "errors/fn": "false negative", "errors/wrong_class": "wrong class",
-    }
-    if layer in fixed:
-        return fixed[layer]
-    _, k, s = layer.split("/")
-    return f"level {k} {s}"
+MODEL_LAYERS = ("input", "pred")  # with errors/* and levels/*: the layers the model selector switches
 
 
 def _pct(v: float) -> str:
@@ -61,7 +39,8 @@ class ViserApp:
     """``ViserApp(ds, scene, predictor).serve()`` -> URL; ``show_frame(i)``; ``stop()``.
 
     ``ds``: an ``occmodel.data.nuscenes.NuScenes``; ``scene``: token or name; frames ``start``..``stop``
-    (exclusive) of the scene; ``predictor``: an ``occmodel.predictor.Predictor`` or None (data only).
+    (exclusive) of the scene; ``predictor``: a prediction source (``occmodel.sources``), a Predictor,
+    a list of two sources (a comparison: a model selector and the compare/* layers), or None (data only).
     """
 
     def __init__(self, ds, scene: str, predictor=None, *, start: int = 0, stop: int | None = None, region: str = "front",
@@ -73,10 +52,14 @@ class ViserApp:
         if not 0 <= start < stop:
             raise DataError(f"{self.scene.name} has {len(self.tokens)} keyframes; no frames in {start}..{stop - 1}")
         self.indices = list(range(start, stop))
-        self.predictor = predictor
+        self.sources = source_list(predictor)
+        self.predictor = self.sources[0] if self.sources else None
+        self.model_keys = model_keys(self.sources)
         self.region = region
         self.host, self.port = host, port
-        self.layers = layer_names(predictor.decoder_depth if predictor is not None else None)
+        first = self.predictor
+        self.layers = layer_names(first.decoder_depth if first is not None else None, has_input=first is not None and first.kind == "model",
+                                  compare=len(self.sources) == 2)
         if mask_mode not in MASK_MODES:
             raise ValueError(f"unknown mask mode {mask_mode!r}; expected one of: {', '.join(MASK_MODES)}")
         # Layers ticked when the page opens (names or the groups "errors", "levels"; None = a default set).
@@ -113,7 +96,10 @@ class ViserApp:
                     return self._cache[i]
             t0 = time.perf_counter()
             frame = self.ds.frame(self.tokens[i], index=i)
-            vf = build_view_frame(frame, self.predictor, self.region, load_s=time.perf_counter() - t0)
+            for src in self.sources:  # a folder without this frame: say so on the page, not a traceback
+                if src.kind == "directory" and self.tokens[i] not in src.dir:
+                    raise DataError(f"{src.dir.shown}: no prediction for keyframe {i} ({self.tokens[i]})")
+            vf = build_view_frame(frame, self.sources, self.region, load_s=time.perf_counter() - t0)
             with self._cache_lock:
                 self._cache[i] = vf
             return vf
@@ -191,10 +177,21 @@ class ViserApp:
                     checkbox(layer)
             self.camera_image = gui.add_dropdown("camera image", [c for c in CAMERA_IMAGES if c == "camera" or self.predictor is not None])
             self.camera_image.on_update(lambda _: self._schedule())
+            self.model_choice = None
+            if len(self.sources) > 1:
+                # which model drives prediction, errors, overlays, BEV and the IoU panel
+                self.model_choice = gui.add_dropdown("model", [s.name for s in self.sources], initial_value=self.sources[0].name,
+                                                     hint="the model whose prediction, errors, BEV and IoU are shown")
+                self.model_choice.on_update(lambda _: self._model_changed())
             if self.predictor is not None:
                 with gui.add_folder("Errors"):
                     for e in ERROR_SETS:
                         checkbox(f"errors/{e}")
+                if len(self.sources) == 2:
+                    names = [s.name for s in self.sources]
+                    with gui.add_folder(f"Compare A = {names[0]}, B = {names[1]}"):
+                        for c in COMPARE_SETS:
+                            checkbox(f"compare/{c}")
                 with gui.add_folder("Decoder levels", expand_by_default=False):
                     for layer in self.layers:
                         if layer.startswith("levels/"):
@@ -230,6 +227,30 @@ class ViserApp:
             with gui.add_folder("Bird's-eye view", expand_by_default=False):
                 blank = np.zeros((8, 8, 3), np.uint8)
                 self.bev = {"bev/pred": gui.add_image(blank, label="BEV prediction"), "bev/gt": gui.add_image(blank, label="BEV ground truth")}
+
+    # --- the model selector ---------------------------------------------------------------------------
+    def model_index(self) -> int:
+        if self.model_choice is None:
+            return 0
+        return [s.name for s in self.sources].index(self.model_choice.value)
+
+    def key(self, layer: str) -> str:
+        """The FrameLayers name of ``layer`` for the selected model (``pred`` -> ``models/b/pred``)."""
+        base = layer.split("/")[0]
+        if layer == "bev/gt":
+            return layer
+        if base in MODEL_LAYERS or base in ("errors", "levels", "overlay", "bev"):
+            return prefixed(layer, self.model_keys[self.model_index()])
+        return layer
+
+    def metrics_of(self, vf: ViewFrame) -> dict | None:
+        ms = vf.layers.metrics
+        k = self.model_index()
+        return ms[k] if k < len(ms) else vf.metrics
+
+    def _model_changed(self) -> None:
+        self._panel_key = None
+        self._schedule()
 
     # --- rendering --------------------------------------------------------------------------------
     def _schedule(self) -> None:
@@ -303,19 +324,21 @@ class ViserApp:
     def _sync_layer(self, layer: str, i: int, vf: ViewFrame, mode: str, cls: str, image: str) -> None:
         L = vf.layers
         if layer == "camera":
-            img = L.images.get(image, L.image) if image != "camera" else L.image
-            key, draw = (i, image), lambda scene, name: add_camera(scene, name, L, img)
+            wanted = self.key(image) if image != "camera" else image
+            img = L.images.get(wanted, L.image) if image != "camera" else L.image
+            key, draw = (i, wanted), lambda scene, name: add_camera(scene, name, L, img)
         elif layer == "lidar":
             key, draw = (i,), lambda scene, name: add_lidar(scene, name, L)
-        elif layer not in L.voxels:
+        elif self.key(layer) not in L.voxels:
             self.nodes.drop(layer)  # e.g. errors of a frame without ground truth
             return
         else:
-            labelled = layer in vf.classes
-            key = (i, mode if is_masked(layer) else None, cls if labelled else None)
+            src = self.key(layer)
+            labelled = src in vf.classes
+            key = (i, src, mode if is_masked(src) else None, cls if labelled else None)
 
-            def draw(scene, name, layer=layer):
-                v = select(vf, layer, mode, cls)
+            def draw(scene, name, src=src):
+                v = select(vf, src, mode, cls)
                 return add_voxels(scene, name, v) if len(v) else None
 
         if self.toggles[layer].value:
@@ -325,7 +348,7 @@ class ViserApp:
 
     # --- panels -------------------------------------------------------------------------------------
     def _update_panels(self, i: int, vf: ViewFrame) -> None:
-        key = (i, len(self.cached()))
+        key = (i, len(self.cached()), self.model_index())
         if key == self._panel_key:
             return
         self._panel_key = key
@@ -341,12 +364,13 @@ class ViserApp:
             return
         self._update_iou(vf)
         for name, handle in self.bev.items():
-            if name in L.images:
-                handle.image = L.images[name]
+            if self.key(name) in L.images:
+                handle.image = L.images[self.key(name)]
 
     def _scored(self) -> list[tuple[int, dict]]:
         with self._cache_lock:
-            return [(i, vf.metrics) for i, vf in sorted(self._cache.items()) if vf.metrics is not None]
+            scored = [(i, self.metrics_of(vf)) for i, vf in sorted(self._cache.items())]
+        return [(i, m) for i, m in scored if m is not None]
 
     def _update_iou(self, vf: ViewFrame) -> None:
         scored = self._scored()
@@ -355,7 +379,7 @@ class ViserApp:
             y = [np.array([100 * np.nan_to_num(m[k], nan=0.0) for _, m in scored]) for k in ("miou", "iou")]
             self.iou_plot.data = (x, *y)
             self.iou_plot.visible = True
-        m = vf.metrics
+        m = self.metrics_of(vf)
         if m is None:
             self.iou_table.content = "No ground truth for this frame: nothing to score."
             return

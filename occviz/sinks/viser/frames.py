@@ -16,8 +16,7 @@ import numpy as np
 
 from occmodel import geometry
 from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
-from occviz.layers import FrameLayers, Voxels, describe_frame
-from occviz.sinks.filtered import MASK_MODES, is_masked
+from occviz.layers import MASK_MODES, FrameLayers, Voxels, describe_frame, is_masked, prefixed
 
 ALL_CLASSES = "all classes"
 CLASS_CHOICES = (ALL_CLASSES, *CLASS_NAMES[:NUM_SEMANTIC])
@@ -27,7 +26,7 @@ IMAGE_WIDTH = 640  # the frustum image: the 1600 px original would cost ~4 MB pe
 @dataclass
 class ViewFrame:
     layers: FrameLayers
-    metrics: dict | None  # occmodel.metrics.frame_metrics of the frame (None: no model or no GT)
+    metrics: dict | None  # occmodel.metrics.frame_metrics of the frame, first source (None: no model or no GT)
     has_masks: bool  # the frame has Occ3D visibility masks (mask modes apply)
     visible_in: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # layer -> mode -> (N,) bool
     classes: dict[str, np.ndarray] = field(default_factory=dict)  # layer -> (N,k) uint8 class ids (FREE = none)
@@ -45,8 +44,21 @@ def _lookup(volume: np.ndarray, ijk: np.ndarray) -> np.ndarray:
     return volume[ijk[:, 0], ijk[:, 1], ijk[:, 2]] if len(ijk) else np.zeros(0, volume.dtype)
 
 
+def _dense(v: Voxels) -> np.ndarray:
+    out = np.full(geometry.GRID_SHAPE, FREE, np.uint8)
+    if len(v):
+        out[v.indices[:, 0], v.indices[:, 1], v.indices[:, 2]] = v.labels
+    return out
+
+
+def _model_of(name: str) -> str | None:
+    parts = name.split("/")
+    return parts[1] if parts[0] == "models" and len(parts) > 2 else None
+
+
 def build_view_frame(frame, predictor=None, region: str = "front", load_s: float = 0.0) -> ViewFrame:
-    """Describe ``frame`` (running the model once when given) and precompute the filter columns."""
+    """Describe ``frame`` with the prediction sources (``predictor``: one, a list, or None; each runs
+    once) and precompute the filter columns."""
     t0 = time.perf_counter()
     layers, metrics = describe_frame(frame, predictor, region)
     describe_s = time.perf_counter() - t0
@@ -55,19 +67,19 @@ def build_view_frame(frame, predictor=None, region: str = "front", load_s: float
     layers.images = {k: (shrink(v) if k.startswith("overlay/") else v) for k, v in layers.images.items()}
     vf = ViewFrame(layers, metrics, frame.gt is not None, seconds={"load": load_s, "describe": describe_s})
     gt = frame.gt
-    pred_dense = None
-    if "pred" in layers.voxels:
-        p = layers.voxels["pred"]
-        pred_dense = np.full(geometry.GRID_SHAPE, FREE, np.uint8)
-        if len(p):
-            pred_dense[p.indices[:, 0], p.indices[:, 1], p.indices[:, 2]] = p.labels
+    dense = {k: _dense(v) for k, v in layers.voxels.items() if k.split("/")[-1] == "pred" and v.labels is not None}
     for name, v in layers.voxels.items():
+        pred_key = prefixed("pred", _model_of(name))
         if v.labels is not None:
             vf.classes[name] = np.asarray(v.labels, np.uint8).reshape(-1, 1)
-        elif name.startswith("errors/") and gt is not None and pred_dense is not None:
+        elif gt is not None and "/errors/" in f"/{name}" and pred_key in dense:
             # An error voxel "involves" a class when GT or the prediction says it: filtering on "car"
             # shows the cars that were missed, the voxels wrongly called car, and class swaps with car.
-            vf.classes[name] = np.stack([_lookup(gt.semantics, v.indices), _lookup(pred_dense, v.indices)], 1).astype(np.uint8)
+            vf.classes[name] = np.stack([_lookup(gt.semantics, v.indices), _lookup(dense[pred_key], v.indices)], 1).astype(np.uint8)
+        elif gt is not None and name.startswith("compare/"):
+            # a comparison voxel involves the class GT or either model says
+            cols = [_lookup(gt.semantics, v.indices)] + [_lookup(d, v.indices) for d in dense.values()]
+            vf.classes[name] = np.stack(cols, 1).astype(np.uint8)
         if is_masked(name) and gt is not None:
             vf.visible_in[name] = {
                 "camera-visible": _lookup(np.asarray(gt.mask_camera, bool), v.indices),

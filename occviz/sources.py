@@ -1,0 +1,62 @@
+"""The viewer's prediction sources from command-line or session choices: no model, the bundled model,
+a checkpoint, or one or two prediction folders (a comparison). Bad choices are bad input (DataError)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional, Sequence
+
+from occmodel.data.errors import DataError
+
+
+def set_cpu_threads(device: str) -> None:
+    """On the CPU the viewer runs torch on one thread (``OCCVIZ_TORCH_THREADS`` overrides): measured
+    here, one frame took 0.12-0.2 s on one thread but 10-30 s on two while another process held
+    a core (the sparse layers' many small ops spin-wait on each other), and the viewer always
+    shares the machine with its own logging and rendering."""
+    import torch
+
+    if device == "cpu":
+        threads = os.environ.get("OCCVIZ_TORCH_THREADS", "1")
+        if not threads.isdigit() or int(threads) < 1:
+            raise DataError(f"OCCVIZ_TORCH_THREADS={threads!r}: expected a whole number >= 1")
+        torch.set_num_threads(int(threads))
+
+
+def load_predictor(checkpoint: Optional[Path], device: str):
+    """The model the viewer runs on the fly (a checkpoint file or the bundled default) as a source.
+    A bad checkpoint is bad input (one line from the CLI), not a crash."""
+    from occmodel.checkpoint import CheckpointError
+    from occmodel.sources import load_model
+
+    set_cpu_threads(device)
+    try:
+        return load_model(checkpoint, device)
+    except CheckpointError as e:
+        raise DataError(str(e)) from None
+
+
+def open_sources(no_model: bool = False, checkpoint: Optional[Path] = None, device: str = "cpu",
+                 preds: Sequence[Path] = (), pred_names: Sequence[str] = ()) -> list:
+    """[] (no model), [the model], or one source per prediction folder (at most two: A and B)."""
+    from occmodel.predictions import DirectorySource
+
+    preds, pred_names = list(preds or ()), list(pred_names or ())
+    if not preds:
+        if pred_names:
+            raise DataError("--pred-name labels a --pred folder; give --pred DIR")
+        return [] if no_model else [load_predictor(checkpoint, device)]
+    if no_model:
+        raise DataError("--no-model and --pred: choose one (data only, or predictions from a folder)")
+    if checkpoint is not None:
+        raise DataError("--checkpoint and --pred: choose one (a model to run, or folders of predictions)")
+    if len(preds) > 2:
+        raise DataError(f"--pred given {len(preds)} times: compare at most two folders (A and B)")
+    if len(pred_names) > len(preds):
+        raise DataError(f"--pred-name given {len(pred_names)} times for {len(preds)} --pred folders")
+    names = pred_names + [None] * (len(preds) - len(pred_names))
+    sources = [DirectorySource(p, n) for p, n in zip(preds, names)]
+    if len(sources) == 2 and sources[0].name == sources[1].name:
+        sources[0].name, sources[1].name = f"{sources[0].name} (A)", f"{sources[1].name} (B)"
+    return sources
