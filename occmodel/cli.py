@@ -190,6 +190,23 @@ def bench_model(
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
 
 
+@bench_app.command("scoring")
+def bench_scoring(
+    frames: int = typer.Option(6019, "--frames", min=1, help="keyframes to score (6019 = Occ3D-nuScenes val)"),
+    fmt: str = typer.Option("occ3d", "--format", help="prediction layout: occ3d | per-scene"),
+    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="source frames; default: the embedded synthetic set"),
+    tmp: Optional[Path] = typer.Option(None, "--tmp", help="where to build the bench dataset (default: the system temp folder)"),
+) -> None:
+    """Score a generated prediction folder at val size: the time beyond reading the ground truth."""
+    from occmodel.bench.scoring import format_report, run_scoring_bench
+
+    try:
+        res = run_scoring_bench(data, frames, fmt, tmp, console=console)
+    except _errors() as e:
+        _fail(e)
+    console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
+
+
 def main() -> None:
     app()
 

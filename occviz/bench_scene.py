@@ -19,6 +19,9 @@ class TimedPredictor:
     def __init__(self, predictor):
         self.predictor, self.seconds, self.calls = predictor, 0.0, 0
         self.decoder_depth = predictor.decoder_depth
+        # the same kind of source as the one timed (occmodel.sources), so the same layers are drawn
+        for attr, default in (("kind", "model"), ("name", "model"), ("needs_image", True), ("description", "the model")):
+            setattr(self, attr, getattr(predictor, attr, default))
 
     def predict(self, frame):
         t0 = time.perf_counter()
