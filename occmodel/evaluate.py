@@ -19,8 +19,6 @@ from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import OccMetrics, evaluation_mask
 from occmodel.predictions import DirectorySource
-from occmodel.predictor import Predictor
-from occmodel.sources import ModelSource
 
 
 def split_tokens(ds, split: str, limit: int | None = None) -> list[str]:
@@ -66,7 +64,9 @@ def evaluate(
 
     ds = data if isinstance(data, NuScenes) else NuScenes(data)
     if source is None:
-        source = DirectorySource(pred) if pred is not None else ModelSource(Predictor(checkpoint, device), checkpoint)
+        from occmodel.sources import load_model  # torch is imported only when a model runs
+
+        source = DirectorySource(pred) if pred is not None else load_model(checkpoint, device)
     tokens = split_tokens(ds, split, limit)
     missing, unknown = [], []
     if source.kind == "directory":

@@ -189,6 +189,17 @@ def write_prediction(path: Path, labels: np.ndarray) -> None:
 
 
 # --- a directory as a prediction source ----------------------------------------------------------
+@dataclass
+class FilePrediction:
+    """What ``occmodel.predictor.Prediction`` holds, for a file: labels only. Its own small type so
+    that scoring a folder never imports torch (seconds on a busy machine)."""
+
+    labels: np.ndarray
+    fused: None = None
+    levels: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+
+
 class DirectorySource:
     """A prediction directory behind the same ``predict(frame) -> Prediction`` call as the model.
 
@@ -206,9 +217,8 @@ class DirectorySource:
     def description(self) -> str:
         return f"predictions from {self.dir.shown} ({self.dir.layout} layout, {len(self.dir)} files)"
 
-    def predict(self, frame):
-        from occmodel.predictor import Prediction
-
+    def predict(self, frame) -> FilePrediction:
         t0 = time.perf_counter()
         labels = self.dir.load(frame.sample_token)
-        return Prediction(labels, None, [], {"read": time.perf_counter() - t0, "total": time.perf_counter() - t0})
+        dt = time.perf_counter() - t0
+        return FilePrediction(labels, timings={"read": dt, "total": dt})

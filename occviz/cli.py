@@ -118,37 +118,15 @@ def scene(
     ds = open_dataset(dataroot, version, occ_root)
     rec_scene, start = ds.resolve(token)
     stop = None if frames is None else start + frames
-    from occviz.rerun_app import record_to_file, record_to_viewer, serve_web
+    from occviz.show import serve_viser, show_rerun
     from occviz.sources import open_sources
 
-    predictor = open_sources(no_model, checkpoint, device, pred, pred_name) or None
-    announce(predictor)
+    sources = open_sources(no_model, checkpoint, device, pred, pred_name) or None
+    announce(sources)
     if backend == "viser":
-        from occviz.sinks.viser import ViserApp
-        from occviz.sessions import serve_until_interrupted
-
-        app = ViserApp(ds, rec_scene.token, predictor, start=start, stop=stop, host=host, port=8080 if port is None else port)
-        url = app.serve()
-        out.print(f"{rec_scene.name}: keyframes {app.indices[0]}..{app.indices[-1]} at {url} (Ctrl-C stops)")
-        serve_until_interrupted(app, out)
-        return
-    port = 9090 if port is None else port
-    if save is not None:
-        stats = record_to_file(ds, rec_scene.token, save, start, stop, predictor)
-        out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {save}")
-    elif web:
-        serve_web(ds, rec_scene, start, stop, host, port, predictor)
+        serve_viser(ds, rec_scene, start, stop, sources, out, host=host, port=8080 if port is None else port)
     else:
-        from occviz.sinks.rerun_sink import has_display
-
-        if not has_display():
-            path = Path("recordings") / f"{rec_scene.name}.rrd"
-            path.parent.mkdir(exist_ok=True)
-            stats = record_to_file(ds, rec_scene.token, path, start, stop, predictor)
-            out.print(f"no display here: wrote {stats.frames} keyframes of {rec_scene.name} to {path}; "
-                      f"open it with `rerun {path}` on a machine with a screen, or use --web", soft_wrap=True)
-        else:
-            record_to_viewer(ds, rec_scene.token, start, stop, predictor)
+        show_rerun(ds, rec_scene, start, stop, sources, out, save=save, web=web, host=host, port=9090 if port is None else port)
 
 
 @app.command()

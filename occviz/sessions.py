@@ -268,19 +268,6 @@ def load_session(path: str | Path) -> Session:
 
 
 # --- running -----------------------------------------------------------------------------------------
-def serve_until_interrupted(app, out) -> None:
-    """Block while the Viser app serves; Ctrl-C stops it."""
-    import time
-
-    try:
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        out.print("stopping")
-    finally:
-        app.stop()
-
-
 def run_session(s: Session, out=None, block: bool = True):
     """Run a session. Rerun: write its recordings under ``s.out_dir`` and return the written paths.
     Viser: serve the page; with ``block`` until Ctrl-C, else return the running ``ViserApp``."""
@@ -300,21 +287,15 @@ def run_session(s: Session, out=None, block: bool = True):
             out.print(f"{src.name}: {src.dir.describe()}")
 
     if s.backend == "viser":
-        from occviz.sinks.viser import ViserApp
+        from occviz.show import serve_viser
 
         if s.samples is not None:
             scene, start = ds.resolve(s.samples[0])
         else:
             scene, start = ds.resolve(None if s.scenes == "first" else s.scenes[0])
         stop = None if s.frames is None else start + s.frames
-        app = ViserApp(ds, scene.token, predictor, start=start, stop=stop, region=s.region, host=s.host, port=s.port,
-                       show=s.layers, mask_mode=s.mask_mode)
-        url = app.serve()
-        out.print(f"session {s.name}: {scene.name} keyframes {app.indices[0]}..{app.indices[-1]} at {url} (Ctrl-C stops)")
-        if not block:
-            return app
-        serve_until_interrupted(app, out)
-        return app
+        return serve_viser(ds, scene, start, stop, predictor, out, region=s.region, host=s.host, port=s.port,
+                           layers=s.layers, mask_mode=s.mask_mode, label=f"session {s.name}: ", block=block)
 
     keep = layer_predicate(s.layers)
 

@@ -38,7 +38,15 @@ def _read(root: Path, version: str, name: str) -> list[dict]:
         return json.load(f)
 
 
-def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str = "occ3d") -> tuple[Path, Path]:
+def _bar(label: str, console, total: int):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    prog = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console,
+                    disable=console is None, transient=True)
+    return prog, prog.add_task(label, total=total)
+
+
+def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str = "occ3d", console=None) -> tuple[Path, Path]:
     """Write the bench dataset under ``out`` from the NuScenes ``src``; returns (dataroot, prediction folder)."""
     from occmodel.predictions import prediction_path, write_prediction
 
@@ -65,28 +73,30 @@ def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str 
         path = out / "pred-src" / f"{k}.npz"
         write_prediction(path, sem)
         pred_files.append(path)
+    gt_files = {tok: src.occ.path(scene, tok) for scene, tok in sources}
     scenes, samples, sample_data = [], [], []
     log_token = tabs["log"][0]["token"]
-    n_scenes = (frames + per_scene - 1) // per_scene
-    for j in range(n_scenes):
-        idx = list(range(j * per_scene, min(frames, (j + 1) * per_scene)))
-        name, scene_tok = f"bench-{j:04d}", _token("scene", j)
-        toks = [_token("sample", i) for i in idx]
-        scenes.append({"token": scene_tok, "name": name, "description": "", "nbr_samples": len(idx),
-                       "first_sample_token": toks[0], "last_sample_token": toks[-1], "log_token": log_token})
-        for n, (i, tok) in enumerate(zip(idx, toks)):
-            src_scene, src_tok = sources[i % len(sources)]
-            samples.append({"token": tok, "timestamp": keyframes[src_tok][LIDAR]["timestamp"], "scene_token": scene_tok,
-                            "prev": toks[n - 1] if n else "", "next": toks[n + 1] if n + 1 < len(toks) else ""})
-            for ch in (CAMERA, LIDAR):
-                sd = dict(keyframes[src_tok][ch], token=_token("sd", i, ch), sample_token=tok, prev="", next="")
-                sample_data.append(sd)
-            gt = root / "gts" / name / tok / "labels.npz"
-            gt.parent.mkdir(parents=True)
-            os.link(src.occ.path(src_scene, src_tok), gt)
-            target = prediction_path(preds, layout, name, tok)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            os.link(pred_files[i % len(pred_files)], target)
+    prog, task = _bar("build bench dataset", console, frames)
+    with prog:
+        for j in range(0, frames, per_scene):
+            idx = list(range(j, min(frames, j + per_scene)))
+            name, scene_tok = f"bench-{j // per_scene:04d}", _token("scene", j)
+            toks = [_token("sample", i) for i in idx]
+            scenes.append({"token": scene_tok, "name": name, "description": "", "nbr_samples": len(idx),
+                           "first_sample_token": toks[0], "last_sample_token": toks[-1], "log_token": log_token})
+            for n, (i, tok) in enumerate(zip(idx, toks)):
+                src_tok = sources[i % len(sources)][1]
+                samples.append({"token": tok, "timestamp": keyframes[src_tok][LIDAR]["timestamp"], "scene_token": scene_tok,
+                                "prev": toks[n - 1] if n else "", "next": toks[n + 1] if n + 1 < len(toks) else ""})
+                for ch in (CAMERA, LIDAR):
+                    sample_data.append(dict(keyframes[src_tok][ch], token=_token("sd", i, ch), sample_token=tok, prev="", next=""))
+                gt = root / "gts" / name / tok / "labels.npz"
+                gt.parent.mkdir(parents=True)
+                os.link(gt_files[src_tok], gt)
+                target = prediction_path(preds, layout, name, tok)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                os.link(pred_files[i % len(pred_files)], target)
+            prog.update(task, completed=idx[-1] + 1)
     tabs.update(scene=scenes, sample=samples, sample_data=sample_data)
     for name, rows in tabs.items():
         with open(root / version / f"{name}.json", "w") as f:
@@ -108,13 +118,16 @@ def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: 
     src = NuScenes(src_root)
     with tempfile.TemporaryDirectory(dir=keep) as tmp:
         t0 = time.perf_counter()
-        root, preds = build_dataset(src, Path(tmp), frames, layout=layout)
+        root, preds = build_dataset(src, Path(tmp), frames, layout=layout, console=console)
         build_s = time.perf_counter() - t0
         ds = NuScenes(root)
         tokens = split_tokens(ds, "val")
+        prog, task = _bar("baseline: read the frames", console, len(tokens))
         t0 = time.perf_counter()
-        for tok in tokens:  # the baseline: reading what scoring reads, ground truth included
-            ds.frame(tok, with_image=False)
+        with prog:
+            for tok in tokens:  # the baseline: reading what scoring reads, ground truth included
+                ds.frame(tok, with_image=False)
+                prog.advance(task)
         read_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         res = evaluate(NuScenes(root), pred=preds, progress=console is not None, console=console)
