@@ -43,12 +43,19 @@ def friendly(fn):
     return wrapper
 
 
-def announce(sources) -> None:
-    """Say which layout each prediction folder was found in (people check they gave the right one)."""
+def announce(sources, ds) -> None:
+    """Say which layout each prediction folder was found in (people check they gave the right one),
+    and how many of its files name sample tokens this dataset does not know (another split or dataset)."""
+    from occviz.sources import unknown_tokens
+
     for src in sources or []:
         if src.kind == "directory":
             label = "" if src.name == Path(src.dir.shown).name else f" (labelled {src.name})"
             err.print(f"{src.dir.describe()}{label}", highlight=False, soft_wrap=True, markup=False)
+            unknown = unknown_tokens(src, ds)
+            if unknown:
+                err.print(f"{src.dir.shown}: {len(unknown)} predictions for sample tokens {ds.shown_root} does not know "
+                          f"(ignored; e.g. {unknown[0]})", highlight=False, soft_wrap=True, markup=False)
 
 
 @app.command("list")
@@ -122,7 +129,7 @@ def scene(
     from occviz.sources import open_sources
 
     sources = open_sources(no_model, checkpoint, device, pred, pred_name) or None
-    announce(sources)
+    announce(sources, ds)
     if backend == "viser":
         serve_viser(ds, rec_scene, start, stop, sources, out, host=host, port=8080 if port is None else port)
     else:
@@ -151,7 +158,7 @@ def export(
 
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name) or None
-    announce(predictor)
+    announce(predictor, ds)
     for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames):
         out.print(f"wrote {stats.frames} keyframes of {name} to {path}")
 
@@ -183,7 +190,7 @@ def worst(
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(False, checkpoint, device, pred, pred_name)
-    announce(predictor)
+    announce(predictor, ds)
     ranking = rank_split(ds, split, predictor, by, night)
     out.print(ranking_table(ranking, top))
     stats = write_worst(ds, ranking, top, out_file, predictor)

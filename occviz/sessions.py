@@ -277,14 +277,15 @@ def run_session(s: Session, out=None, block: bool = True):
     from occviz.layers import layer_predicate
     from occviz.sinks.filtered import FilteredSink
     from occviz.source import open_dataset
-    from occviz.sources import open_sources
+    from occviz.sources import open_sources, unknown_tokens
 
     out = out or Console()
     ds = open_dataset(s.dataroot, s.version, s.occ_root)
     predictor = open_sources(not s.model, s.checkpoint if s.pred is None else None, s.device, s.pred or (), s.pred_names or ()) or None
     for src in predictor or []:
         if src.kind == "directory":
-            out.print(f"{src.name}: {src.dir.describe()}")
+            unknown = unknown_tokens(src, ds)
+            out.print(f"{src.dir.describe()}" + (f"; {len(unknown)} sample tokens the dataset does not know (ignored)" if unknown else ""))
 
     if s.backend == "viser":
         from occviz.show import serve_viser

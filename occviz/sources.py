@@ -60,3 +60,9 @@ def open_sources(no_model: bool = False, checkpoint: Optional[Path] = None, devi
     if len(sources) == 2 and sources[0].name == sources[1].name:
         sources[0].name, sources[1].name = f"{sources[0].name} (A)", f"{sources[1].name} (B)"
     return sources
+
+
+def unknown_tokens(source, ds) -> list[str]:
+    """Sample tokens a prediction folder holds that the dataset ``ds`` has no keyframe for."""
+    known = {t for s in ds.scenes for t in ds.sample_tokens(s.token)}
+    return sorted(t for t in source.dir.files if t not in known)

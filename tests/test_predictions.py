@@ -145,3 +145,13 @@ def test_tokens_the_dataset_does_not_know_are_reported(ds, val_tokens, small_dat
     r = _eval_pred(tmp_path / "p", small_dataset)
     assert r.returncode == 0, r.stderr
     assert "1 predictions for sample tokens the dataset does not know" in r.stdout and "0" * 32 in r.stdout
+
+
+def test_the_scoring_bench_builds_a_dataset_of_the_size_asked_and_scores_it(small_dataset, tmp_path):
+    from occmodel.bench.scoring import format_report, run_scoring_bench
+
+    res = run_scoring_bench(small_dataset, frames=45, tmp_root=tmp_path)
+    assert res["frames"] == 45  # 45 keyframes in 2 scenes, every one with GT and a prediction
+    assert 0.0 < res["miou"] < 1.0  # 10 % relabelled: imperfect, far from nothing
+    assert "scoring 45 keyframes" in format_report(res)
+    assert not list(tmp_path.iterdir())  # the bench dataset is removed

@@ -203,3 +203,14 @@ def test_viser_model_selector_switches_prediction_and_iou(ds, dirs, erased):
         assert app.errors == []
     finally:
         app.stop()
+
+
+def test_tokens_the_dataset_does_not_know_are_reported(small_dataset, frames, tmp_path):
+    folder = tmp_path / "p"
+    folder.mkdir()
+    for f in frames:
+        np.savez(folder / f"{f.sample_token}.npz", semantics=f.gt.semantics)
+    np.savez(folder / f"{'f' * 32}.npz", semantics=frames[0].gt.semantics)
+    r = occviz("scene", VAL, "--dataroot", small_dataset, "--pred", folder, "--save", tmp_path / "x.rrd")
+    assert r.returncode == 0, r.stderr
+    assert "1 predictions for sample tokens" in r.stderr and "f" * 32 in r.stderr

@@ -106,7 +106,7 @@ def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str 
     return root, preds
 
 
-def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: str = "occ3d", keep: Path | None = None,
+def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: str = "occ3d", tmp_root: Path | None = None,
                       console=None) -> dict:
     from occmodel.data.nuscenes import NuScenes
     from occmodel.evaluate import evaluate, split_tokens
@@ -116,7 +116,7 @@ def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: 
 
         src_root = embedded_dataroot()
     src = NuScenes(src_root)
-    with tempfile.TemporaryDirectory(dir=keep) as tmp:
+    with tempfile.TemporaryDirectory(dir=tmp_root) as tmp:
         t0 = time.perf_counter()
         root, preds = build_dataset(src, Path(tmp), frames, layout=layout, console=console)
         build_s = time.perf_counter() - t0
