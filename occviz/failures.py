@@ -184,7 +184,14 @@ def write_worst(ds, ranking: Ranking, top: int, path: str | Path, predictor, reg
     """One .rrd of the ``top`` worst frames of ``ranking``, its summary the ranking table."""
     if not ranking.frames:
         raise DataError(f"no {ranking.split} frame could be scored by {ranking.criterion.label}: nothing to record")
-    return write_ranked(ds, ranking.worst(top), ranking_markdown(ranking, top), path, predictor, region, wrap, progress)
+    from occviz.summary import source_lines
+
+    notes = source_lines(source_list(predictor))
+    summary = ranking_markdown(ranking, top)
+    if notes:  # what was ranked: which model or folder (a folder has no decoder levels)
+        head, _, rest = summary.partition("\n\n")
+        summary = "\n\n".join([head, "\n".join(notes), rest])
+    return write_ranked(ds, ranking.worst(top), summary, path, predictor, region, wrap, progress)
 
 
 def listed_frames(ds, sample_tokens: list[str]) -> list[RankedFrame]:

@@ -22,8 +22,10 @@ def serve_viser(ds, scene, start: int, stop: int | None, sources, out, *, region
                 port: int = 8080, layers=None, mask_mode: str = "all", label: str | None = None, block: bool = True):
     """Serve the Viser page for ``scene`` (a SceneRecord) frames start..stop; with ``block`` until Ctrl-C.
     Returns the ViserApp."""
+    from occviz.pipeline import check_coverage, scene_items
     from occviz.sinks.viser import ViserApp
 
+    check_coverage(sources, scene_items(ds, scene.token, start, stop), scene.name)  # before serving, not on the page
     app = ViserApp(ds, scene.token, sources, start=start, stop=stop, region=region, host=host, port=port,
                    show=layers, mask_mode=mask_mode)
     url = app.serve()

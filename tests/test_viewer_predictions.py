@@ -129,6 +129,7 @@ def test_worst_ranks_by_the_folder(small_dataset, ds, frames, tmp_path):
     ranks = rank_rows(out, "metrics/miou", "Scalars:scalars")
     assert ranks[0] == (1, [0.0]) and ranks[1] == (2, [1.0])
     assert bad in r.stdout  # the printed ranking names it
+    assert "no decoder levels" in summary_of(Recording(out))
 
 
 def test_export_refuses_a_folder_missing_frames_and_writes_nothing(small_dataset, dirs, tmp_path):
