@@ -46,7 +46,7 @@ def friendly(fn):
 def announce(sources, ds) -> None:
     """Say which layout each prediction folder was found in (people check they gave the right one),
     and how many of its files name sample tokens this dataset does not know (another split or dataset)."""
-    from occviz.sources import unknown_tokens
+    from occviz.pred_sources import unknown_tokens
 
     for src in sources or []:
         if src.kind == "directory":
@@ -126,7 +126,7 @@ def scene(
     rec_scene, start = ds.resolve(token)
     stop = None if frames is None else start + frames
     from occviz.show import serve_viser, show_rerun
-    from occviz.sources import open_sources
+    from occviz.pred_sources import open_sources
 
     sources = open_sources(no_model, checkpoint, device, pred, pred_name) or None
     announce(sources, ds)
@@ -154,7 +154,7 @@ def export(
     """Write one .rrd per scene with every layer (inference included)."""
     from occviz.failures import export_scenes
     from occviz.source import open_dataset
-    from occviz.sources import open_sources
+    from occviz.pred_sources import open_sources
 
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name) or None
@@ -184,7 +184,7 @@ def worst(
     from occviz.failures import Criterion, rank_split, ranking_table, write_worst
     from occviz.outputs import check_writable
     from occviz.source import open_dataset
-    from occviz.sources import open_sources
+    from occviz.pred_sources import open_sources
 
     check_writable(out_file)
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split

@@ -9,7 +9,7 @@ from typing import Optional
 
 from rich.console import Console
 
-from occviz.sources import load_predictor  # noqa: F401 (kept importable from here)
+from occviz.pred_sources import load_predictor  # noqa: F401 (kept importable from here)
 
 err = Console(stderr=True)
 out = Console(soft_wrap=True)  # URLs and paths stay whole, copyable

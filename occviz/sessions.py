@@ -277,7 +277,7 @@ def run_session(s: Session, out=None, block: bool = True):
     from occviz.layers import layer_predicate
     from occviz.sinks.filtered import FilteredSink
     from occviz.source import open_dataset
-    from occviz.sources import open_sources, unknown_tokens
+    from occviz.pred_sources import open_sources, unknown_tokens
 
     out = out or Console()
     ds = open_dataset(s.dataroot, s.version, s.occ_root)
