@@ -154,7 +154,8 @@ class PredictionDir:
         return read_prediction(path, self.relative(path))
 
     def describe(self) -> str:
-        return f"{self.shown}: {len(self)} predictions, {self.layout} layout"
+        skipped = f"; {len(self.skipped)} entries ignored (not plain sample tokens)" if self.skipped else ""
+        return f"{self.shown}: {len(self)} predictions, {self.layout} layout{skipped}"
 
 
 # --- writing -------------------------------------------------------------------------------------
