@@ -3,11 +3,13 @@ shape of the paper's Table I (per-class IoU + mIoU) and Table III (IoU, precisio
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +19,7 @@ from rich.table import Table
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
-from occmodel.metrics import OccMetrics, evaluation_mask
+from occmodel.metrics import OccMetrics, confusion_matrix, evaluation_mask
 from occmodel.predictions import DirectorySource
 
 
@@ -74,25 +76,43 @@ def evaluate(
         absent = set(missing)
         tokens = [t for t in tokens if t not in absent]
     acc, skipped, latency = OccMetrics(), 0, []
-    seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}
-    with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, disable=not progress) as prog:
-        task = prog.add_task("eval", total=len(tokens))
-        for tok in tokens:
-            t0 = time.perf_counter()
-            frame = ds.frame(tok, with_image=source.needs_image)
-            t1 = time.perf_counter()
-            seconds["read"] += t1 - t0
-            prog.advance(task)
-            if frame.gt is None:
-                skipped += 1
-                continue
-            p = source.predict(frame)
-            t2 = time.perf_counter()
-            seconds["predict"] += t2 - t1
-            latency.append(p.timings["total"])
-            acc.update(p.labels, frame.gt.semantics, evaluation_mask(frame, region))
-            seconds["score"] += time.perf_counter() - t2
+    seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}  # summed over workers
+
+    def score(tok: str):
+        """One keyframe -> (its confusion matrix or None without GT, prediction latency, timings)."""
+        t0 = time.perf_counter()
+        frame = ds.frame(tok, with_image=source.needs_image)
+        t1 = time.perf_counter()
+        if frame.gt is None:
+            return None, 0.0, (t1 - t0, 0.0, 0.0)
+        p = source.predict(frame)
+        t2 = time.perf_counter()
+        conf = confusion_matrix(p.labels, frame.gt.semantics, evaluation_mask(frame, region))
+        return conf, p.timings["total"], (t1 - t0, t2 - t1, time.perf_counter() - t2)
+
+    # A folder is scored on two threads: reading (zlib), projecting and counting release the GIL, and
+    # the integer confusion sums the same in any order. A model runs on one (torch has its own threads).
+    workers = min(2, os.cpu_count() or 1) if source.kind == "directory" else 1
+    pool = ThreadPoolExecutor(workers) if workers > 1 else None
+    try:
+        with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=console, disable=not progress) as prog:
+            task = prog.add_task("eval", total=len(tokens))
+            head = [score(tokens[0])] if tokens else []  # the first alone: the reader's tables load once
+            rest = pool.map(score, tokens[1:]) if pool else map(score, tokens[1:])
+            for conf, lat, dt in itertools.chain(head, rest):
+                prog.advance(task)
+                for k, v in zip(seconds, dt):
+                    seconds[k] += v
+                if conf is None:
+                    skipped += 1
+                    continue
+                latency.append(lat)
+                acc.confusion += conf
+                acc.frames += 1
+    finally:
+        if pool:  # a bad file stops the run now: queued frames are dropped, not scored first
+            pool.shutdown(wait=True, cancel_futures=True)
     res = acc.compute()
     res.update(
         frames=acc.frames,

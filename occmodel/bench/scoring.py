@@ -9,8 +9,10 @@ with 10 % of its voxels relabelled, written once per source frame and hard-linke
 (each file is still opened and decompressed on every read). Then it measures, in the same run:
 
 1. the baseline: reading every keyframe as ``occmodel eval`` does (tables, LiDAR, ground truth);
-2. ``occmodel.evaluate.evaluate(pred=...)``: the whole scoring, split into that same reading, the
-   prediction files, and the mask + confusion.
+2. ``occmodel.evaluate.evaluate(pred=...)``: the whole scoring, wall time (it scores on two threads),
+   with the thread time spent reading frames, reading prediction files, and on mask + confusion.
+
+The target is met when (2) minus (1) is at most 2 minutes (scaled for other ``--frames``).
 """
 
 from __future__ import annotations
@@ -135,7 +137,7 @@ def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: 
     sec = res["seconds"]
     return {"frames": res["frames"], "layout": layout, "build_s": build_s, "gt_read_s": read_s, "eval_s": eval_s,
             "eval_read_s": sec["read"], "pred_read_s": sec["predict"], "mask_confusion_s": sec["score"],
-            "scoring_s": eval_s - sec["read"], "miou": res["miou"], "cpus": os.cpu_count(),
+            "scoring_s": eval_s - read_s, "miou": res["miou"], "cpus": os.cpu_count(),
             "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
 
 
@@ -146,11 +148,11 @@ def format_report(r: dict) -> str:
         f"load average {r['load_average']:.1f}" if r["load_average"] is not None else "",
         f"  baseline, reading the frames (tables, LiDAR, ground truth): {r['gt_read_s']:.1f} s "
         f"({1000 * r['gt_read_s'] / r['frames']:.1f} ms/frame)",
-        f"  occmodel eval --pred, total:                               {r['eval_s']:.1f} s",
-        f"    of which reading the frames (as the baseline):           {r['eval_read_s']:.1f} s",
+        f"  occmodel eval --pred, wall:                                {r['eval_s']:.1f} s (2 threads; thread time below)",
+        f"    reading the frames:                                      {r['eval_read_s']:.1f} s",
         f"    reading + checking the prediction files:                 {r['pred_read_s']:.1f} s",
         f"    evaluation mask + confusion:                             {r['mask_confusion_s']:.1f} s",
-        f"  scoring beyond reading the ground truth:                   {r['scoring_s']:.1f} s "
+        f"  eval wall minus the baseline:                              {r['scoring_s']:.1f} s "
         f"(target <= {budget:.0f} s: {'met' if r['scoring_s'] <= budget else 'NOT met'})",
         f"  (building the bench dataset took {r['build_s']:.1f} s; mIoU of the 10 %-relabelled predictions "
         f"{100 * r['miou']:.1f} %)",
