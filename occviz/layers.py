@@ -134,6 +134,14 @@ def is_masked(name: str) -> bool:
     return base in ("pred", "gt") or base.startswith(("errors/", "compare/"))
 
 
+def is_model_layer(name: str) -> bool:
+    """Layers each prediction source has its own of (what a model selector switches): input, pred,
+    errors, decoder levels, its camera overlays, its BEV and its metrics. GT, masks, sensors and the
+    comparison sets are shared."""
+    head = name.split("/")[0]
+    return name != "bev/gt" and (name in ("input", "pred") or head in ("errors", "levels", "overlay", "bev", "metrics"))
+
+
 def model_key(name: str) -> str:
     """A source's name as an entity-path component: names come from users and folders, not code."""
     return re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") or "model"

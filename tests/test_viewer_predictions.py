@@ -215,3 +215,16 @@ def test_tokens_the_dataset_does_not_know_are_reported(small_dataset, frames, tm
     r = occviz("scene", VAL, "--dataroot", small_dataset, "--pred", folder, "--save", tmp_path / "x.rrd")
     assert r.returncode == 0, r.stderr
     assert "1 predictions for sample tokens" in r.stderr and "f" * 32 in r.stderr
+
+
+def test_the_layer_vocabulary_treats_the_second_model_like_the_first():
+    from occviz.layers import is_masked, is_model_layer, known_layer, layer_predicate, prefixed
+
+    assert prefixed("pred", "b") == "models/b/pred" and prefixed("bev/pred", "b") == "bev/models/b/pred"
+    assert prefixed("metrics/class/car", "b") == "metrics/models/b/class/car" and prefixed("pred", None) == "pred"
+    keep = layer_predicate(["pred", "compare"])
+    assert keep("pred") and keep("models/b/pred") and keep("compare/both_wrong")
+    assert not keep("errors/fp") and not keep("models/b/errors/fp") and not keep("gt")
+    assert is_masked("models/b/errors/fn") and is_masked("compare/a_right_b_wrong") and not is_masked("levels/0/kept")
+    assert is_model_layer("overlay/errors") and not is_model_layer("bev/gt") and not is_model_layer("compare/both_wrong")
+    assert known_layer("compare/both_wrong") and known_layer("compare") and not known_layer("compare/sometimes")

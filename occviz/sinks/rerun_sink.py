@@ -8,10 +8,14 @@ world/ego/cam_front/lidar      Points2D, LiDAR projected onto the image, coloure
 world/ego/cam_front/overlay/*  EncodedImage, prediction / errors drawn over the image
 world/ego/lidar                Points3D, coloured by distance
 world/ego/occ/<layer>          VoxelGridMap per voxel layer (gt, mask_camera, mask_lidar, input, pred,
-                               levels/<k>/{generated,kept,pruned}, errors/{tp,fp,fn,wrong_class})
+                               levels/<k>/{generated,kept,pruned}, errors/{tp,fp,fn,wrong_class},
+                               compare/*, and models/<B>/... for a compared second model)
 bev/<name>                     EncodedImage, top-down views
 metrics/<name>                 Scalars
 summary                        TextDocument (Markdown), static
+
+Layer names (occviz.layers) map to paths one to one: voxel layers under world/ego/occ/, images named
+overlay/* under world/ego/cam_front/, everything else (bev/*, metrics/*) at the root.
 """
 
 from __future__ import annotations

@@ -21,14 +21,13 @@ import viser
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import metrics_from_confusion
-from occviz.layers import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, LEVEL_SETS, layer_label, layer_names, layer_predicate,
-                           model_keys, prefixed, source_list)
+from occviz.layers import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, LEVEL_SETS, is_model_layer, layer_label, layer_names,
+                           layer_predicate, model_keys, prefixed, source_list)
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
 from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels
 
 __all__ = ["ViserApp", "layer_label", "layer_names"]
 METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
-MODEL_LAYERS = ("input", "pred")  # with errors/* and levels/*: the layers the model selector switches
 
 
 def _pct(v: float) -> str:
@@ -236,12 +235,7 @@ class ViserApp:
 
     def key(self, layer: str) -> str:
         """The FrameLayers name of ``layer`` for the selected model (``pred`` -> ``models/b/pred``)."""
-        base = layer.split("/")[0]
-        if layer == "bev/gt":
-            return layer
-        if base in MODEL_LAYERS or base in ("errors", "levels", "overlay", "bev"):
-            return prefixed(layer, self.model_keys[self.model_index()])
-        return layer
+        return prefixed(layer, self.model_keys[self.model_index()]) if is_model_layer(layer) else layer
 
     def metrics_of(self, vf: ViewFrame) -> dict | None:
         ms = vf.layers.metrics
