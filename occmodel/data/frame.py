@@ -1,4 +1,9 @@
-"""The typed keyframe every consumer (viewer, training, evaluation, export) works on."""
+"""The typed keyframe every consumer (viewer, training, evaluation, export) works on.
+
+Matrices are 4x4 float64 "a_to_b": they map homogeneous points from frame a into frame b.
+Timestamps are microseconds. ``Frame`` is built by :class:`occmodel.data.nuscenes.NuScenes`; tests
+and tools may build one by hand with the CAM_FRONT keywords (``image=``, ``intrinsics=``, ...).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from occmodel import geometry
+
+# nuScenes' camera order (the devkit's and Occ3D's): front, then clockwise-ish as the rig is listed.
+CAMERAS: tuple[str, ...] = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+FRONT = "CAM_FRONT"
 
 
 @dataclass
@@ -29,19 +38,85 @@ class OccupancyGT:
         return self.semantics != 17
 
 
-@dataclass
-class Frame:
-    """One nuScenes keyframe with CAM_FRONT, LIDAR_TOP and (when present) Occ3D ground truth.
+@dataclass(eq=False)
+class CameraView:
+    """One camera of a keyframe.
 
-    Frames and what they mean (4x4 float64 "a_to_b" matrices map points from a into b):
-    - ``image``: (H,W,3) uint8 RGB of CAM_FRONT; ``intrinsics``: (3,3) float64 K.
-    - ``cam_to_ego``, ``lidar_to_ego``: sensor extrinsics (calibrated_sensor).
-    - ``ego_to_global_cam``, ``ego_to_global_lidar``: ego poses at the camera's and the LiDAR's
-      timestamps (ego_pose of each sample_data).
+    - ``channel``: e.g. ``CAM_FRONT_LEFT``.
+    - ``image``: (H,W,3) uint8 RGB. When the frame was read with ``with_image=False`` it is a
+      read-only all-zero array of the right shape (no JPEG decoded).
+    - ``intrinsics``: (3,3) float64 K.
+    - ``cam_to_ego``: camera -> ego (calibrated_sensor).
+    - ``ego_to_global``: ego pose at this camera's own timestamp (cameras fire in sequence, so
+      each camera has its own pose).
+    - ``timestamp``: µs; ``path``: the image file relative to the dataroot.
+    """
+
+    channel: str
+    image: np.ndarray
+    intrinsics: np.ndarray
+    cam_to_ego: np.ndarray
+    ego_to_global: np.ndarray
+    timestamp: int = 0
+    path: str = ""
+
+    @property
+    def image_hw(self) -> tuple[int, int]:
+        return int(self.image.shape[0]), int(self.image.shape[1])
+
+
+@dataclass(eq=False)
+class Sweep:
+    """One LiDAR sweep before a keyframe, from sample_data's ``prev`` chain.
+
+    - ``points``: (N,5) float32 x, y, z (sensor frame, metres), intensity, ring; non-finite rows
+      dropped (``dropped_points`` counts them).
+    - ``lidar_to_ego``, ``ego_to_global``: extrinsic and ego pose at the sweep's timestamp.
+    - ``timestamp``: µs; ``path``: relative to the dataroot (``sweeps/LIDAR_TOP/...``, or
+      ``samples/LIDAR_TOP/...`` when the chain passes an earlier keyframe, as in nuScenes);
+      ``is_key_frame``: the sample_data flag.
+    """
+
+    points: np.ndarray
+    lidar_to_ego: np.ndarray
+    ego_to_global: np.ndarray
+    timestamp: int
+    path: str = ""
+    is_key_frame: bool = False
+    dropped_points: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class MultiSweep:
+    """Several sweeps motion-compensated into the keyframe's ego frame (at the LiDAR timestamp).
+
+    - ``xyz``: (M,3) float64 ego-frame points; ``intensity``, ``ring``: (M,) float32;
+    - ``time_lag``: (M,) float64 seconds, keyframe time minus the point's sweep time (0 for the
+      keyframe, > 0 for earlier sweeps), as the devkit's ``from_file_multisweep`` defines it;
+    - ``sweep``: (M,) int16, 0 for the keyframe, k for the k-th sweep before it.
+    """
+
+    xyz: np.ndarray
+    intensity: np.ndarray
+    ring: np.ndarray
+    time_lag: np.ndarray
+    sweep: np.ndarray
+
+
+@dataclass(init=False, eq=False)
+class Frame:
+    """One nuScenes keyframe: its cameras, LIDAR_TOP, poses and (when present) Occ3D ground truth.
+
+    - ``cameras``: {channel: CameraView} in :data:`CAMERAS` order, holding the cameras the dataset
+      has; CAM_FRONT is always there.
+    - ``image``, ``intrinsics``, ``cam_to_ego``, ``ego_to_global_cam``, ``image_path``: CAM_FRONT's
+      (views of ``cameras["CAM_FRONT"]``; assigning to them updates that camera).
+    - ``lidar_to_ego``: LiDAR extrinsic; ``ego_to_global_lidar``: ego pose at the LiDAR timestamp.
     - ``points``: (N,5) float32 x, y, z (LiDAR sensor frame, metres), intensity, ring index,
       as stored in ``.pcd.bin``; non-finite rows already dropped (``dropped_points`` counts them).
+    - ``sweeps``: earlier LiDAR sweeps, newest first, when read with ``sweeps=N`` (else empty).
     - ``gt``: Occ3D labels in the ego frame at the LiDAR timestamp, or None.
-    - ``timestamp``: microseconds (LiDAR sample_data of the keyframe).
+    - ``timestamp``: µs (LiDAR sample_data of the keyframe).
     """
 
     sample_token: str
@@ -49,31 +124,148 @@ class Frame:
     scene_name: str
     index: int  # position of this keyframe in its scene, 0-based
     timestamp: int
-    image: np.ndarray
-    intrinsics: np.ndarray
-    cam_to_ego: np.ndarray
+    cameras: dict[str, CameraView]
     lidar_to_ego: np.ndarray
-    ego_to_global_cam: np.ndarray
     ego_to_global_lidar: np.ndarray
     points: np.ndarray
-    gt: OccupancyGT | None = None
-    dropped_points: int = 0
-    image_path: str = ""
-    lidar_path: str = ""
-    meta: dict = field(default_factory=dict)
+    gt: OccupancyGT | None
+    dropped_points: int
+    lidar_path: str
+    sweeps: list[Sweep]
+    meta: dict
+
+    def __init__(
+        self,
+        sample_token: str,
+        scene_token: str,
+        scene_name: str,
+        index: int,
+        timestamp: int,
+        lidar_to_ego: np.ndarray,
+        ego_to_global_lidar: np.ndarray,
+        points: np.ndarray,
+        cameras: dict[str, CameraView] | None = None,
+        gt: OccupancyGT | None = None,
+        dropped_points: int = 0,
+        lidar_path: str = "",
+        sweeps: list[Sweep] | None = None,
+        meta: dict | None = None,
+        *,
+        image: np.ndarray | None = None,
+        intrinsics: np.ndarray | None = None,
+        cam_to_ego: np.ndarray | None = None,
+        ego_to_global_cam: np.ndarray | None = None,
+        image_path: str = "",
+    ):
+        legacy = (image, intrinsics, cam_to_ego, ego_to_global_cam)
+        if cameras is None:
+            if any(a is None for a in legacy):
+                raise TypeError("Frame needs cameras=, or image=, intrinsics=, cam_to_ego= and ego_to_global_cam= for CAM_FRONT")
+            cam_ts = int((meta or {}).get("camera_timestamp", timestamp))
+            cameras = {FRONT: CameraView(FRONT, image, intrinsics, cam_to_ego, ego_to_global_cam, cam_ts, image_path)}
+        elif any(a is not None for a in legacy) or image_path:
+            raise TypeError("Frame takes either cameras= or the CAM_FRONT keywords, not both")
+        if FRONT not in cameras:
+            raise TypeError(f"Frame needs a {FRONT} camera (has {', '.join(cameras) or 'none'})")
+        self.sample_token, self.scene_token, self.scene_name = sample_token, scene_token, scene_name
+        self.index, self.timestamp = index, timestamp
+        self.cameras = cameras
+        self.lidar_to_ego, self.ego_to_global_lidar = lidar_to_ego, ego_to_global_lidar
+        self.points, self.gt, self.dropped_points, self.lidar_path = points, gt, dropped_points, lidar_path
+        self.sweeps = list(sweeps or [])
+        self.meta = dict(meta or {})
+        self.meta.setdefault("sweeps_requested", len(self.sweeps))
+
+    # --- CAM_FRONT, as every consumer before the six-camera reader knew it ------------------
+    @property
+    def front(self) -> CameraView:
+        return self.cameras[FRONT]
+
+    @property
+    def image(self) -> np.ndarray:
+        return self.front.image
+
+    @image.setter
+    def image(self, value: np.ndarray) -> None:
+        self.front.image = value
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return self.front.intrinsics
+
+    @intrinsics.setter
+    def intrinsics(self, value: np.ndarray) -> None:
+        self.front.intrinsics = value
+
+    @property
+    def cam_to_ego(self) -> np.ndarray:
+        return self.front.cam_to_ego
+
+    @cam_to_ego.setter
+    def cam_to_ego(self, value: np.ndarray) -> None:
+        self.front.cam_to_ego = value
+
+    @property
+    def ego_to_global_cam(self) -> np.ndarray:
+        return self.front.ego_to_global
+
+    @ego_to_global_cam.setter
+    def ego_to_global_cam(self, value: np.ndarray) -> None:
+        self.front.ego_to_global = value
+
+    @property
+    def image_path(self) -> str:
+        return self.front.path
+
+    # --- geometry ---------------------------------------------------------------------------
+    def lidar_to_camera(self, channel: str = FRONT) -> np.ndarray:
+        """4x4 LiDAR sensor -> ``channel``'s camera frame, by the devkit's chain through the global
+        frame (ego at LiDAR time -> global -> ego at that camera's time)."""
+        cam = self._camera(channel)
+        return geometry.lidar_to_camera(self.lidar_to_ego, self.ego_to_global_lidar, cam.ego_to_global, cam.cam_to_ego)
 
     @property
     def lidar_to_cam(self) -> np.ndarray:
-        """4x4 LiDAR sensor -> camera, by the devkit's chain through the global frame."""
-        return geometry.lidar_to_camera(
-            self.lidar_to_ego, self.ego_to_global_lidar, self.ego_to_global_cam, self.cam_to_ego
-        )
+        """4x4 LiDAR sensor -> CAM_FRONT."""
+        return self.lidar_to_camera(FRONT)
 
     def points_ego(self) -> np.ndarray:
         """(N,3) float64 LiDAR points in the ego frame at the LiDAR timestamp."""
         return geometry.transform_points(self.lidar_to_ego, self.points[:, :3])
 
-    def project_lidar(self, min_depth: float = 1.0) -> geometry.Projection:
-        """LiDAR points projected into CAM_FRONT (devkit chain, depth > min_depth, inside image)."""
-        xyz_cam = geometry.transform_points(self.lidar_to_cam, self.points[:, :3])
-        return geometry.project_to_image(xyz_cam, self.intrinsics, self.image.shape[:2], min_depth)
+    def project_lidar(self, min_depth: float = 1.0, channel: str = FRONT) -> geometry.Projection:
+        """LiDAR points projected into ``channel`` (devkit chain, depth > min_depth, inside the
+        image with the devkit's one-pixel margin)."""
+        cam = self._camera(channel)
+        xyz_cam = geometry.transform_points(self.lidar_to_camera(channel), self.points[:, :3])
+        return geometry.project_to_image(xyz_cam, cam.intrinsics, cam.image_hw, min_depth)
+
+    def multisweep(self, n: int) -> MultiSweep:
+        """The keyframe plus its ``n - 1`` previous sweeps, each moved into the keyframe's ego
+        frame through the global frame (sweep sensor -> ego at sweep time -> global -> ego at the
+        keyframe's LiDAR time), with each point's time lag. The frame must have been read with
+        ``sweeps >= n - 1``; near the start of a scene the chain may hold fewer, and then all it
+        holds are used (``len(frame.sweeps)`` says how many).
+        """
+        if n < 1:
+            raise ValueError("multisweep needs n >= 1 (the keyframe itself)")
+        if n - 1 > self.meta.get("sweeps_requested", 0):
+            raise ValueError(f"frame was read with sweeps={self.meta.get('sweeps_requested', 0)}; read it with sweeps={n - 1}")
+        global_to_key = geometry.invert(self.ego_to_global_lidar)
+        parts = [(self.points, self.lidar_to_ego, 0.0)]
+        for s in self.sweeps[: n - 1]:
+            parts.append((s.points, global_to_key @ s.ego_to_global @ s.lidar_to_ego, (self.timestamp - s.timestamp) * 1e-6))
+        xyz = [geometry.transform_points(T, p[:, :3]) for p, T, _ in parts]
+        lag = [np.full(len(p), dt) for p, _, dt in parts]
+        idx = [np.full(len(p), k, np.int16) for k, (p, _, _) in enumerate(parts)]
+        pts = np.concatenate([p for p, _, _ in parts])
+        return MultiSweep(
+            xyz=np.concatenate(xyz), intensity=pts[:, 3].copy(), ring=pts[:, 4].copy(),
+            time_lag=np.concatenate(lag), sweep=np.concatenate(idx),
+        )
+
+    def _camera(self, channel: str) -> CameraView:
+        try:
+            return self.cameras[channel]
+        except KeyError:
+            raise KeyError(f"frame has no {channel} (has {', '.join(self.cameras)})") from None

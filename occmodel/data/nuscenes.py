@@ -1,34 +1,38 @@
 """nuScenes tables (v1.0-mini, v1.0-trainval) read straight from ``<dataroot>/<version>/*.json``.
 
 Only the tables this tool needs are read: scene, sample, sample_data, calibrated_sensor, sensor,
-ego_pose, log. They are loaded on first use, and from sample_data only the keyframes of CAM_FRONT and
-LIDAR_TOP are kept (trainval's sample_data has millions of rows: sweeps are dropped while indexing).
-The raw ``sample`` table has no ``data`` field: sample -> keyframe sample_data per channel is built here,
+ego_pose. :mod:`occmodel.data.index` turns them into a compact index on first use (cached for large
+tables), keeping each keyframe's six cameras and LIDAR_TOP and every LIDAR_TOP sweep. The raw
+``sample`` table has no ``data`` field: sample -> keyframe sample_data per channel is built there,
 the channel coming from calibrated_sensor -> sensor. Quaternions are (w, x, y, z); timestamps are µs.
+
+Data is parsed as data: a sample_data filename that is absolute or climbs out with ``..`` is
+refused, so nothing outside the dataroot is ever read.
 """
 
 from __future__ import annotations
 
 import difflib
-import json
 import os
+import re
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
 import cv2
 import numpy as np
 
 from occmodel.data.errors import DataError
-from occmodel.data.frame import Frame
+from occmodel.data.frame import CAMERAS, CameraView, Frame, Sweep
+from occmodel.data.index import CHANNELS, DANGLING, LIDAR, LIDAR_COL, NO_ROW, TableIndex, open_index
 from occmodel.data.occ3d import Occ3D
 from occmodel.geometry import make_transform
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
 CAMERA = "CAM_FRONT"
-LIDAR = "LIDAR_TOP"
 POINT_DIMS = 5  # x, y, z, intensity, ring (float32)
+DEFAULT_HW = (900, 1600)  # nuScenes' camera size, for rows that do not say theirs
 
 # The devkit's v1.0-mini split (nuscenes/utils/splits.py), used when no annotations.json is present.
 MINI_SPLITS = {
@@ -64,11 +68,18 @@ def detect_version(dataroot: Path, shown: str) -> str:
 
 
 def read_pcd_bin(path: Path, shown: str) -> tuple[np.ndarray, int]:
-    """``.pcd.bin`` -> ((N,5) float32 finite points, number of non-finite rows dropped)."""
+    """``.pcd.bin`` -> ((N,5) float32 finite points, number of non-finite rows dropped).
+
+    An empty file is refused: an empty scan cannot be fused, scored or drawn honestly, and a
+    nuScenes sweep always holds tens of thousands of points, so 0 bytes means a broken copy."""
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
         raise DataError(f"{shown}: LiDAR file not found") from None
+    except IsADirectoryError:
+        raise DataError(f"{shown}: is a folder, not a LiDAR .pcd.bin") from None
+    if not raw:
+        raise DataError(f"{shown}: the LiDAR scan is empty (0 bytes); the file is damaged or was not copied completely")
     row = 4 * POINT_DIMS
     if len(raw) % row:
         raise DataError(
@@ -79,22 +90,33 @@ def read_pcd_bin(path: Path, shown: str) -> tuple[np.ndarray, int]:
     return np.ascontiguousarray(pts[finite]), int((~finite).sum())
 
 
-def read_image(path: Path, shown: str) -> np.ndarray:
+def read_image(path: Path, shown: str, expect_wh: tuple[int, int] | None = None) -> np.ndarray:
+    """JPEG -> (H,W,3) uint8 RGB. ``expect_wh``: the size sample_data gives for it (the calibration
+    is for that size, so an image of another size would be projected wrongly)."""
     if not path.is_file():
         raise DataError(f"{shown}: camera image not found")
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise DataError(f"{shown}: not a readable image")
+    if expect_wh and all(expect_wh) and (bgr.shape[1], bgr.shape[0]) != tuple(expect_wh):
+        w, h = expect_wh
+        raise DataError(
+            f"{shown}: image is {bgr.shape[1]}x{bgr.shape[0]} but sample_data says {w}x{h}, the size its "
+            "calibration is for; use the original images (resized ones would be projected wrongly)"
+        )
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
 class NuScenes:
-    """Lazy reader of one nuScenes version plus its Occ3D ground truth.
+    """Reader of one nuScenes version plus its Occ3D ground truth.
 
     ``occ_root``: folder holding Occ3D's ``gts/`` (and ``annotations.json``); defaults to the dataroot.
+    ``cache``: keep the table index in the user cache (True), never (False), or when the tables are
+    large (None, the default; see :mod:`occmodel.data.index`).
     """
 
-    def __init__(self, dataroot: str | Path, version: str | None = None, occ_root: str | Path | None = None):
+    def __init__(self, dataroot: str | Path, version: str | None = None, occ_root: str | Path | None = None,
+                 cache: bool | None = None):
         self.shown_root = str(dataroot)
         self.dataroot = Path(dataroot)
         if not self.dataroot.is_dir():
@@ -106,73 +128,42 @@ class NuScenes:
             raise DataError(f"{self._shown(self.version)}: table folder not found; is {self.shown_root} the nuScenes root?")
         occ = occ_root if occ_root is not None else self.dataroot
         self.occ = Occ3D(occ, shown_root=str(occ))
+        self._cache = cache
 
     # --- tables -----------------------------------------------------------------------------
     def _shown(self, rel: str | Path) -> str:
         return os.path.join(self.shown_root, str(rel))
 
-    def _table(self, name: str) -> list[dict]:
-        path = self.dataroot / self.version / f"{name}.json"
-        shown = self._shown(Path(self.version) / f"{name}.json")
-        try:
-            with open(path) as f:
-                rows = json.load(f)
-        except FileNotFoundError:
-            raise DataError(f"{shown}: table missing; a nuScenes {self.version} folder holds {name}.json") from None
-        except (OSError, json.JSONDecodeError) as e:
-            raise DataError(f"{shown}: not valid JSON ({e})") from None
-        if not isinstance(rows, list):
-            raise DataError(f"{shown}: expected a JSON list of records")
-        return rows
-
-    @staticmethod
-    def _by_token(rows: list[dict]) -> dict[str, dict]:
-        return {r["token"]: r for r in rows}
+    def _table_shown(self, table: str) -> str:
+        return self._shown(Path(self.version) / f"{table}.json")
 
     @cached_property
-    def _scenes(self) -> list[dict]:
-        return self._table("scene")
+    def index(self) -> TableIndex:
+        return open_index(self.dataroot / self.version, self._shown(self.version), self._cache)
 
     @cached_property
-    def _samples(self) -> dict[str, dict]:
-        return self._by_token(self._table("sample"))
-
-    @cached_property
-    def _calibrated(self) -> dict[str, dict]:
-        return self._by_token(self._table("calibrated_sensor"))
-
-    @cached_property
-    def _ego_poses(self) -> dict[str, dict]:
-        return self._by_token(self._table("ego_pose"))
-
-    @cached_property
-    def _keyframe_data(self) -> dict[str, dict[str, dict]]:
-        """sample token -> {channel: keyframe sample_data record}, for CAM_FRONT and LIDAR_TOP only."""
-        sensors = {r["token"]: r["channel"] for r in self._table("sensor")}
-        channel_of = {tok: sensors.get(cs["sensor_token"]) for tok, cs in self._calibrated.items()}
-        index: dict[str, dict[str, dict]] = {}
-        for sd in self._table("sample_data"):
-            if not sd.get("is_key_frame", False):
-                continue
-            ch = channel_of.get(sd["calibrated_sensor_token"])
-            if ch in (CAMERA, LIDAR):
-                index.setdefault(sd["sample_token"], {})[ch] = sd
-        return index
+    def _sample_pos(self) -> dict[str, int]:
+        return {t: i for i, t in enumerate(self.index.meta["samples"])}
 
     # --- scenes and tokens ------------------------------------------------------------------
     @cached_property
     def scenes(self) -> list[SceneRecord]:
-        return [
-            SceneRecord(s["token"], s["name"], s.get("description", ""), int(s["nbr_samples"]), s["first_sample_token"], s.get("log_token", ""))
-            for s in self._scenes
-        ]
+        return [SceneRecord(t, n, d, int(k), f, log) for t, n, d, k, f, log in self.index.meta["scenes"]]
+
+    @cached_property
+    def _scene_pos(self) -> dict[str, int]:
+        pos = {}
+        for i, s in enumerate(self.scenes):
+            pos.setdefault(s.name, i)
+            pos[s.token] = i
+        return pos
 
     def scene(self, token_or_name: str) -> SceneRecord:
         """A scene by token or name."""
-        for s in self.scenes:
-            if token_or_name in (s.token, s.name):
-                return s
-        raise self._unknown(token_or_name)
+        i = self._scene_pos.get(token_or_name)
+        if i is None:
+            raise self._unknown(token_or_name)
+        return self.scenes[i]
 
     def _unknown(self, token: str) -> DataError:
         names = [s.name for s in self.scenes]
@@ -182,30 +173,46 @@ class NuScenes:
             f"{token!r} is not a scene token, scene name or sample token of {self.shown_root} ({self.version}){hint} (occviz list shows them)"
         )
 
+    def _scene_of_sample(self, i: int) -> SceneRecord:
+        k = int(self.index.sample_scene[i])
+        if k < 0:
+            raise DataError(f"{self._table_shown('sample')}: sample {self.index.meta['samples'][i]}'s scene_token is not in scene.json")
+        return self.scenes[k]
+
     def resolve(self, token: str | None) -> tuple[SceneRecord, int]:
         """Scene token, scene name or sample token -> (scene, index of the first keyframe to show).
         None means the first scene."""
         if token is None:
             if not self.scenes:
-                raise DataError(f"{self._shown(Path(self.version) / 'scene.json')}: no scenes")
+                raise DataError(f"{self._table_shown('scene')}: no scenes")
             return self.scenes[0], 0
-        for s in self.scenes:
-            if token in (s.token, s.name):
-                return s, 0
-        sample = self._samples.get(token)
-        if sample is None:
+        if token in self._scene_pos:
+            return self.scene(token), 0
+        i = self._sample_pos.get(token)
+        if i is None:
             raise self._unknown(token)
-        scene = next(s for s in self.scenes if s.token == sample["scene_token"])
-        return scene, self.sample_tokens(scene.token).index(token)
+        scene = self._scene_of_sample(i)
+        tokens = self.sample_tokens(scene.token)
+        if token not in tokens:
+            raise DataError(f"sample {token} names {scene.name} as its scene, but that scene's next chain in {self._table_shown('sample')} does not reach it")
+        return scene, tokens.index(token)
 
     def sample_tokens(self, scene: str) -> list[str]:
         """Keyframe sample tokens of a scene (token or name), in time order."""
         rec = self.scene(scene)
-        tokens, tok = [], rec.first_sample_token
-        while tok:
-            tokens.append(tok)
-            tok = self._samples[tok]["next"]
-        return tokens
+        k = self._scene_pos[rec.token]
+        problem = self.index.meta["scene_problems"][k]
+        if problem:
+            where = self._table_shown("sample")
+            kind = problem[0]
+            if kind == "first":
+                raise DataError(f"{self._table_shown('scene')}: {rec.name}'s first_sample_token {problem[1]} is not in sample.json")
+            if kind == "dangling":
+                raise DataError(f"{where}: sample {problem[1]} of {rec.name} has next {problem[2]}, which is not a sample token")
+            raise DataError(f"{where}: the next chain of {rec.name} loops: sample {problem[1]} leads back to {problem[2]} after {problem[3]} samples")
+        lo, hi = self.index.scene_chain_offsets[k], self.index.scene_chain_offsets[k + 1]
+        samples = self.index.meta["samples"]
+        return [samples[i] for i in self.index.scene_chain[lo:hi]]
 
     def split_scenes(self, split: str) -> list[str]:
         """Scene names of ``train`` or ``val``: annotations.json's, else v1.0-mini's devkit split."""
@@ -220,38 +227,110 @@ class NuScenes:
         return [n for n in listed if n in names]
 
     def has_gt(self, sample_token: str) -> bool:
-        sample = self._samples[sample_token]
-        scene = next(s for s in self.scenes if s.token == sample["scene_token"])
-        return self.occ.path(scene.name, sample_token) is not None
+        i = self._sample_pos.get(sample_token)
+        if i is None:
+            raise self._unknown(sample_token)
+        return self.occ.path(self._scene_of_sample(i).name, sample_token) is not None
+
+    # --- sample_data rows -------------------------------------------------------------------
+    def _file(self, row: int) -> tuple[Path, str]:
+        """(path, shown) of a sample_data row's file, refusing names that would leave the dataroot."""
+        name = self.index.sd_filename[row]
+        parts = re.split(r"[\\/]", name)
+        bad = None
+        if not name:
+            bad = "is empty"
+        elif os.path.isabs(name) or name.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", name):
+            bad = "is absolute"
+        elif ".." in parts:
+            bad = "contains '..'"
+        if bad:
+            raise DataError(
+                f"{self._table_shown('sample_data')}: row {self.index.sd_token[row]} has filename {name!r}, which {bad}; "
+                "nuScenes filenames are relative to the dataroot, and nothing outside it is read"
+            )
+        return self.dataroot / name, self._shown(name)
+
+    def _pose(self, row: int) -> np.ndarray:
+        p = self.index.sd_pose[row]
+        if np.isnan(p).any():
+            raise DataError(f"{self._table_shown('sample_data')}: row {self.index.sd_token[row]}'s ego_pose_token is not in ego_pose.json")
+        return make_transform(p[:3], p[3:])
+
+    def _extrinsic(self, row: int) -> np.ndarray:
+        c = self.index.calib_pose[self.index.sd_calib[row]]
+        return make_transform(c[:3], c[3:])
+
+    def _camera(self, row: int, channel: str, with_image: bool) -> CameraView:
+        K = self.index.calib_K[self.index.sd_calib[row]]
+        if np.isnan(K).any():
+            tok = self.index.meta["calib_tokens"][self.index.sd_calib[row]]
+            raise DataError(f"{self._table_shown('calibrated_sensor')}: row {tok} ({channel}) has no 3x3 camera_intrinsic")
+        path, shown = self._file(row)
+        w, h = (int(v) for v in self.index.sd_wh[row])
+        if with_image:
+            image = read_image(path, shown, (w, h))
+        else:  # callers that only need geometry skip the JPEG decode; the shape stays right, no memory used
+            hw = (h, w) if w > 0 and h > 0 else DEFAULT_HW
+            image = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (*hw, 3))
+        return CameraView(channel, image, np.array(K), self._extrinsic(row), self._pose(row),
+                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row])
+
+    def _sweep_rows(self, lidar_row: int, n: int) -> list[int]:
+        rows, seen, row = [], {lidar_row}, lidar_row
+        while len(rows) < n:
+            prev = int(self.index.sd_prev[row])
+            if prev == NO_ROW:
+                break
+            if prev == DANGLING:
+                missing = self.index.meta["dangling_prev"][str(row)]
+                raise DataError(f"{self._table_shown('sample_data')}: row {self.index.sd_token[row]} has prev {missing}, which is not a LIDAR_TOP sample_data token")
+            if prev in seen:
+                raise DataError(f"{self._table_shown('sample_data')}: the LIDAR_TOP prev chain loops at row {self.index.sd_token[prev]}")
+            seen.add(prev)
+            rows.append(prev)
+            row = prev
+        return rows
+
+    def _keyframe_rows(self, sample_token: str) -> tuple[int, SceneRecord, np.ndarray]:
+        i = self._sample_pos.get(sample_token)
+        if i is None:
+            raise self._unknown(sample_token)
+        scene = self._scene_of_sample(i)
+        rows = self.index.sample_sd[i]
+        for ch in (CAMERA, LIDAR):
+            if rows[CHANNELS.index(ch)] == NO_ROW:
+                raise DataError(f"sample {sample_token} of {scene.name} has no {ch} keyframe in {self._table_shown('sample_data')}")
+        return i, scene, rows
+
+    def sweeps(self, sample_token: str, n: int) -> list[Sweep]:
+        """Up to ``n`` LiDAR sweeps before this keyframe, newest first (sample_data's prev chain)."""
+        _, _, rows = self._keyframe_rows(sample_token)
+        out = []
+        for r in self._sweep_rows(int(rows[LIDAR_COL]), n):
+            path, shown = self._file(r)
+            pts, dropped = read_pcd_bin(path, shown)
+            out.append(Sweep(pts, self._extrinsic(r), self._pose(r), int(self.index.sd_timestamp[r]),
+                             self.index.sd_filename[r], bool(self.index.sd_key[r]), dropped))
+        return out
 
     # --- frames -----------------------------------------------------------------------------
-    def _extrinsic(self, sd: dict) -> np.ndarray:
-        cs = self._calibrated[sd["calibrated_sensor_token"]]
-        return make_transform(cs["translation"], cs["rotation"])
+    def frame(self, sample_token: str, with_image: bool = True, index: int | None = None, sweeps: int = 0,
+              cameras: Iterable[str] | None = None) -> Frame:
+        """Read one keyframe: its cameras, LIDAR_TOP, poses, calibration and Occ3D ground truth.
 
-    def _ego_pose(self, sd: dict) -> np.ndarray:
-        pose = self._ego_poses[sd["ego_pose_token"]]
-        return make_transform(pose["translation"], pose["rotation"])
-
-    def frame(self, sample_token: str, with_image: bool = True, index: int | None = None) -> Frame:
-        """Read one keyframe: CAM_FRONT, LIDAR_TOP, poses, calibration and Occ3D ground truth."""
-        sample = self._samples.get(sample_token)
-        if sample is None:
-            raise self._unknown(sample_token)
-        scene = next(s for s in self.scenes if s.token == sample["scene_token"])
-        data = self._keyframe_data.get(sample_token, {})
-        for ch in (CAMERA, LIDAR):
-            if ch not in data:
-                raise DataError(f"sample {sample_token} of {scene.name} has no {ch} keyframe in {self._shown(self.version)}/sample_data.json")
-        cam, lidar = data[CAMERA], data[LIDAR]
-        K = np.asarray(self._calibrated[cam["calibrated_sensor_token"]]["camera_intrinsic"], dtype=np.float64)
-        if K.shape != (3, 3):
-            raise DataError(f"{CAMERA} calibration of sample {sample_token} has no 3x3 camera_intrinsic")
-        points, dropped = read_pcd_bin(self.dataroot / lidar["filename"], self._shown(lidar["filename"]))
-        if with_image:
-            image = read_image(self.dataroot / cam["filename"], self._shown(cam["filename"]))
-        else:  # callers that only need geometry skip the JPEG decode; the shape stays right
-            image = np.zeros((int(cam.get("height") or 900), int(cam.get("width") or 1600), 3), np.uint8)
+        ``cameras``: the channels to read (default: every camera the dataset has for it; CAM_FRONT
+        is always read). ``sweeps``: how many earlier LiDAR sweeps to read into ``Frame.sweeps``."""
+        _, scene, rows = self._keyframe_rows(sample_token)
+        wanted = set(CAMERAS if cameras is None else cameras) | {CAMERA}
+        unknown = wanted - set(CAMERAS)
+        if unknown:
+            raise DataError(f"unknown camera {', '.join(sorted(unknown))}; nuScenes has {', '.join(CAMERAS)}")
+        lidar = int(rows[LIDAR_COL])
+        path, shown = self._file(lidar)
+        points, dropped = read_pcd_bin(path, shown)
+        views = {ch: self._camera(int(rows[c]), ch, with_image)
+                 for c, ch in enumerate(CAMERAS) if ch in wanted and rows[c] != NO_ROW}
         if index is None:
             index = self.sample_tokens(scene.token).index(sample_token)
         return Frame(
@@ -259,26 +338,24 @@ class NuScenes:
             scene_token=scene.token,
             scene_name=scene.name,
             index=index,
-            timestamp=int(lidar["timestamp"]),
-            image=image,
-            intrinsics=K,
-            cam_to_ego=self._extrinsic(cam),
+            timestamp=int(self.index.sd_timestamp[lidar]),
+            cameras=views,
             lidar_to_ego=self._extrinsic(lidar),
-            ego_to_global_cam=self._ego_pose(cam),
-            ego_to_global_lidar=self._ego_pose(lidar),
+            ego_to_global_lidar=self._pose(lidar),
             points=points,
             gt=self.occ.load(scene.name, sample_token),
             dropped_points=dropped,
-            image_path=cam["filename"],
-            lidar_path=lidar["filename"],
-            meta={"night": scene.is_night, "camera_timestamp": int(cam["timestamp"])},
+            lidar_path=self.index.sd_filename[lidar],
+            sweeps=self.sweeps(sample_token, sweeps) if sweeps > 0 else [],
+            meta={"night": scene.is_night, "camera_timestamp": views[CAMERA].timestamp, "sweeps_requested": sweeps},
         )
 
-    def iter_frames(self, scene: str, start: int = 0, with_image: bool = True, stop: int | None = None) -> Iterator[Frame]:
+    def iter_frames(self, scene: str, start: int = 0, with_image: bool = True, stop: int | None = None,
+                    sweeps: int = 0, cameras: Iterable[str] | None = None) -> Iterator[Frame]:
         """The one loop that walks a scene's keyframes (viewer, training, evaluation, export all use it)."""
         tokens = self.sample_tokens(scene)
         for i in range(start, len(tokens) if stop is None else min(stop, len(tokens))):
-            yield self.frame(tokens[i], with_image=with_image, index=i)
+            yield self.frame(tokens[i], with_image=with_image, index=i, sweeps=sweeps, cameras=cameras)
 
     def iter_split(self, split: str, with_image: bool = True) -> Iterator[Frame]:
         for name in self.split_scenes(split):

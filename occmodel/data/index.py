@@ -1,0 +1,336 @@
+"""A compact index of the nuScenes rows this tool uses, built once and cached.
+
+What it holds: the scenes and their keyframe chains (``sample.next``, checked for loops and
+dangling tokens), each keyframe's sample_data row per channel (six cameras and LIDAR_TOP), every
+LIDAR_TOP row (the sweeps' ``prev`` chains), the ego pose of each kept row and all calibrations.
+Camera sweeps, radars and the other 2M sample_data rows of trainval are dropped while indexing.
+
+Cache: ``$XDG_CACHE_HOME/occviz/index/<hash of the table folder>.idx`` (``~/.cache`` without
+XDG_CACHE_HOME). Its header records each table file's size and mtime; a cache whose tables differ
+is rebuilt. The body carries a SHA-256 digest, so a truncated or garbled file is rebuilt too, never
+read. Writes go to a temporary file renamed into place. Small tables (v1.0-mini, the synthetic
+data) are indexed in memory each time: that takes milliseconds and leaves no files behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from occmodel.data.errors import DataError
+from occmodel.data.frame import CAMERAS
+from occmodel.data.rows import iter_rows
+
+LIDAR = "LIDAR_TOP"
+CHANNELS: tuple[str, ...] = CAMERAS + (LIDAR,)
+LIDAR_COL = len(CAMERAS)
+TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")
+FORMAT = 1
+MAGIC = b"OCCVIDX\x01"
+AUTO_CACHE_BYTES = 16 << 20  # below this, indexing takes well under a second: no cache file
+NO_ROW, DANGLING = -1, -2  # sd_prev values besides a row number
+
+
+def cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "occviz" / "index"
+
+
+class Strings:
+    """Many strings in two arrays (UTF-8 bytes + offsets): a few bytes of overhead each, not ~60."""
+
+    def __init__(self, blob: np.ndarray, offsets: np.ndarray):
+        self.blob, self.offsets = blob, offsets
+
+    @classmethod
+    def of(cls, items: list[str]) -> "Strings":
+        enc = [s.encode() for s in items]
+        offsets = np.zeros(len(enc) + 1, np.int64)
+        np.cumsum([len(b) for b in enc], out=offsets[1:])
+        return cls(np.frombuffer(b"".join(enc), np.uint8), offsets)
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def __getitem__(self, i: int) -> str:
+        return self.blob[self.offsets[i] : self.offsets[i + 1]].tobytes().decode()
+
+
+@dataclass
+class TableIndex:
+    """Everything :class:`occmodel.data.nuscenes.NuScenes` reads from the tables.
+
+    Row references are int32 positions (-1: none). ``meta`` is small JSON-able data: the scenes,
+    sample tokens, calibrations' channels, and problems found while linking (reported when used).
+    """
+
+    meta: dict
+    sample_scene: np.ndarray  # (S,) int32 scene position of each sample, -1 unknown scene_token
+    sample_sd: np.ndarray  # (S, 7) int32 keyframe sample_data row per CHANNELS column
+    scene_chain: np.ndarray  # (sum of chain lengths,) int32 sample positions, scene after scene
+    scene_chain_offsets: np.ndarray  # (scenes + 1,) int64
+    sd_token: Strings
+    sd_filename: Strings
+    sd_timestamp: np.ndarray  # (R,) int64 µs
+    sd_calib: np.ndarray  # (R,) int32 calibrated_sensor position
+    sd_pose: np.ndarray  # (R, 7) float64 translation + quaternion (w,x,y,z); NaN: pose not found
+    sd_prev: np.ndarray  # (R,) int32 previous row of the same sensor, NO_ROW or DANGLING
+    sd_key: np.ndarray  # (R,) bool is_key_frame
+    sd_wh: np.ndarray  # (R, 2) int32 width, height (0 for LiDAR)
+    calib_pose: np.ndarray  # (C, 7) float64
+    calib_K: np.ndarray  # (C, 3, 3) float64, NaN where camera_intrinsic is not 3x3
+
+    ARRAYS = ("sample_scene", "sample_sd", "scene_chain", "scene_chain_offsets", "sd_timestamp", "sd_calib",
+              "sd_pose", "sd_prev", "sd_key", "sd_wh", "calib_pose", "calib_K")
+    STRINGS = ("sd_token", "sd_filename")
+
+    def parts(self) -> dict[str, np.ndarray]:
+        out = {k: getattr(self, k) for k in self.ARRAYS}
+        for k in self.STRINGS:
+            s = getattr(self, k)
+            out[k + ".blob"], out[k + ".offsets"] = s.blob, s.offsets
+        return out
+
+    @classmethod
+    def from_parts(cls, meta: dict, parts: dict[str, np.ndarray]) -> "TableIndex":
+        strings = {k: Strings(parts[k + ".blob"], parts[k + ".offsets"]) for k in cls.STRINGS}
+        return cls(meta=meta, **{k: parts[k] for k in cls.ARRAYS}, **strings)
+
+
+# --- building ---------------------------------------------------------------------------------
+def _poses(rows, shown: str, table: str) -> np.ndarray:
+    """translation (3) + rotation (4) of each row -> (N,7); a malformed row is named."""
+    try:
+        out = np.array([[*r.translation, *r.rotation] for r in rows], np.float64).reshape(-1, 7)
+        if len(out) == len(rows):
+            return out
+    except ValueError:
+        pass
+    bad = next(r for r in rows if len(r.translation) != 3 or len(r.rotation) != 4)
+    raise DataError(f"{shown}/{table}.json: row {bad.token} needs a 3-number 'translation' and a 4-number 'rotation' (w, x, y, z)")
+
+
+class _Progress:
+    def __init__(self, enabled: bool, shown: str):
+        self.enabled, self.t0 = enabled, time.perf_counter()
+        if enabled:
+            print(f"indexing the tables of {shown} (first use; cached for next time) ...", file=sys.stderr, flush=True)
+
+    def step(self, what: str) -> None:
+        if self.enabled:
+            print(f"  {what} ({time.perf_counter() - self.t0:.1f} s)", file=sys.stderr, flush=True)
+
+
+def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableIndex:
+    """Read the six tables and link what the reader needs. ``shown``: the table folder as the
+    user should see it in messages."""
+    say = _Progress(progress, shown)
+
+    def rows(table: str) -> list:
+        return [r for chunk in iter_rows(table_dir / f"{table}.json", f"{shown}/{table}.json", table) for r in chunk]
+
+    sensors = {r.token: r.channel for r in rows("sensor")}
+    calib = rows("calibrated_sensor")
+    calib_pos = {c.token: i for i, c in enumerate(calib)}
+    calib_col = {}  # calibrated_sensor token -> CHANNELS column (other sensors dropped)
+    for c in calib:
+        ch = sensors.get(c.sensor_token)
+        if ch in CHANNELS:
+            calib_col[c.token] = CHANNELS.index(ch)
+    calib_pose = _poses(calib, shown, "calibrated_sensor")
+    calib_K = np.full((len(calib), 3, 3), np.nan)
+    for i, c in enumerate(calib):
+        if len(c.camera_intrinsic) == 3 and all(len(r) == 3 for r in c.camera_intrinsic):
+            calib_K[i] = c.camera_intrinsic
+    say.step(f"{len(calib)} calibrations")
+
+    scenes = rows("scene")
+    scene_pos = {s.token: i for i, s in enumerate(scenes)}
+    samples = rows("sample")
+    sample_pos = {s.token: i for i, s in enumerate(samples)}
+    sample_scene = np.array([scene_pos.get(s.scene_token, -1) for s in samples], np.int32)
+    chains, problems = [], []
+    for sc in scenes:  # walk every scene's keyframes once, here, so a loop cannot hang a reader
+        chain, seen, tok, problem = [], set(), sc.first_sample_token, None
+        while tok:
+            i = sample_pos.get(tok)
+            if i is None:
+                problem = ["first", tok] if not chain else ["dangling", samples[chain[-1]].token, tok]
+                break
+            if i in seen:
+                problem = ["loop", samples[chain[-1]].token, tok, len(chain)]
+                break
+            seen.add(i)
+            chain.append(i)
+            tok = samples[i].next
+        chains.append(chain)
+        problems.append(problem)
+    offsets = np.zeros(len(scenes) + 1, np.int64)
+    np.cumsum([len(c) for c in chains], out=offsets[1:])
+    scene_chain = np.array([i for c in chains for i in c], np.int32)
+    say.step(f"{len(scenes)} scenes, {len(samples)} samples")
+
+    kept, n_rows = [], 0  # every LIDAR_TOP row (sweeps included) and the camera keyframes
+    for chunk in iter_rows(table_dir / "sample_data.json", f"{shown}/sample_data.json", "sample_data"):
+        n_rows += len(chunk)
+        for r in chunk:
+            col = calib_col.get(r.calibrated_sensor_token)
+            if col is not None and (col == LIDAR_COL or r.is_key_frame):
+                kept.append((col, r))
+    del chunk
+    say.step(f"{n_rows} sample_data rows, {len(kept)} kept")
+    row_of = {r.token: i for i, (_, r) in enumerate(kept)}
+    sample_sd = np.full((len(samples), len(CHANNELS)), NO_ROW, np.int32)
+    sd_prev = np.full(len(kept), NO_ROW, np.int32)
+    dangling_prev = {}
+    for i, (col, r) in enumerate(kept):
+        if r.is_key_frame:
+            s = sample_pos.get(r.sample_token)
+            if s is not None:
+                sample_sd[s, col] = i
+        if col == LIDAR_COL and r.prev:
+            j = row_of.get(r.prev)
+            if j is None:
+                sd_prev[i] = DANGLING
+                dangling_prev[str(i)] = r.prev
+            else:
+                sd_prev[i] = j
+    want = {}
+    for i, (_, r) in enumerate(kept):
+        want.setdefault(r.ego_pose_token, []).append(i)
+    del row_of
+    sd_pose = np.full((len(kept), 7), np.nan)
+    for chunk in iter_rows(table_dir / "ego_pose.json", f"{shown}/ego_pose.json", "ego_pose"):
+        hit = [p for p in chunk if p.token in want]
+        if hit:
+            vals = _poses(hit, shown, "ego_pose")
+            for p, v in zip(hit, vals):
+                sd_pose[want[p.token]] = v
+    say.step("ego poses")
+    krows = [r for _, r in kept]
+    index = TableIndex(
+        meta={
+            "scenes": [[s.token, s.name, s.description, s.nbr_samples, s.first_sample_token, s.log_token] for s in scenes],
+            "scene_problems": problems,
+            "samples": [s.token for s in samples],
+            "calib_tokens": [c.token for c in calib],
+            "calib_channels": [sensors.get(c.sensor_token, "") for c in calib],
+            "dangling_prev": dangling_prev,
+        },
+        sample_scene=sample_scene,
+        sample_sd=sample_sd,
+        scene_chain=scene_chain,
+        scene_chain_offsets=offsets,
+        sd_token=Strings.of([r.token for r in krows]),
+        sd_filename=Strings.of([r.filename for r in krows]),
+        sd_timestamp=np.array([r.timestamp for r in krows], np.int64),
+        sd_calib=np.array([calib_pos[r.calibrated_sensor_token] for r in krows], np.int32),
+        sd_pose=sd_pose,
+        sd_prev=sd_prev,
+        sd_key=np.array([r.is_key_frame for r in krows], bool),
+        sd_wh=np.array([(r.width, r.height) for r in krows], np.int32).reshape(-1, 2),
+        calib_pose=calib_pose,
+        calib_K=calib_K,
+    )
+    return index
+
+
+# --- the cache --------------------------------------------------------------------------------
+def table_stats(table_dir: Path) -> dict[str, list[int] | None]:
+    out = {}
+    for t in TABLES:
+        try:
+            st = os.stat(table_dir / f"{t}.json")
+            out[t] = [st.st_size, st.st_mtime_ns]
+        except OSError:
+            out[t] = None
+    return out
+
+
+def cache_path(table_dir: Path) -> Path:
+    key = hashlib.sha256(str(table_dir.resolve()).encode()).hexdigest()[:24]
+    return cache_dir() / f"{key}.idx"
+
+
+def save(path: Path, index: TableIndex, stats: dict, table_dir: Path) -> None:
+    """Write the index atomically: a temporary file in the same folder, renamed into place."""
+    arrays, body, offset = [], [], 0
+    for name, arr in index.parts().items():
+        arr = np.ascontiguousarray(arr)
+        pad = (-offset) % 64
+        body.append(b"\0" * pad)
+        offset += pad
+        arrays.append([name, arr.dtype.str, list(arr.shape), offset, arr.nbytes])
+        body.append(arr.tobytes())
+        offset += arr.nbytes
+    blob = b"".join(body)
+    header = json.dumps({
+        "format": FORMAT, "tables": stats, "table_dir": str(table_dir.resolve()),
+        "digest": hashlib.sha256(blob).hexdigest(), "arrays": arrays, "meta": index.meta,
+    }).encode()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(MAGIC + len(header).to_bytes(8, "little") + header + blob)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def load(path: Path, stats: dict, table_dir: Path) -> TableIndex | None:
+    """The cached index, or None when it is absent, for other tables, or damaged in any way."""
+    try:
+        raw = path.read_bytes()
+    except OSError:
+        return None
+    try:
+        if raw[:8] != MAGIC:
+            return None
+        n = int.from_bytes(raw[8:16], "little")
+        header = json.loads(raw[16 : 16 + n])
+        if header.get("format") != FORMAT or header.get("tables") != stats or header.get("table_dir") != str(table_dir.resolve()):
+            return None
+        body = memoryview(raw)[16 + n :]
+        if hashlib.sha256(body).hexdigest() != header["digest"]:
+            return None
+        parts = {}
+        for name, dtype, shape, offset, nbytes in header["arrays"]:
+            if offset + nbytes > len(body):
+                return None
+            parts[name] = np.frombuffer(body[offset : offset + nbytes], dtype=np.dtype(dtype)).reshape(shape)
+        return TableIndex.from_parts(header["meta"], parts)
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        return None
+
+
+def open_index(table_dir: Path, shown: str, cache: bool | None = None) -> TableIndex:
+    """The index of ``table_dir``: from the cache when it matches the tables, else built (and
+    cached when ``cache`` is True, or None and the tables are large)."""
+    stats = table_stats(table_dir)
+    size = sum(s[0] for s in stats.values() if s)
+    use = cache if cache is not None else size >= AUTO_CACHE_BYTES
+    path = cache_path(table_dir) if use else None
+    if path is not None:
+        index = load(path, stats, table_dir)
+        if index is not None:
+            return index
+    index = build_index(table_dir, shown, progress=size >= AUTO_CACHE_BYTES)
+    if path is not None and table_stats(table_dir) == stats:  # tables changed meanwhile: do not cache
+        try:
+            save(path, index, stats, table_dir)
+        except OSError:
+            pass  # a read-only cache folder only costs the next open its speed
+    return index

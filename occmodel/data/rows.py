@@ -1,0 +1,162 @@
+"""nuScenes table files -> typed rows, read in chunks so a 1 GB table never sits in memory twice.
+
+Each table is a JSON list of flat objects. Only the fields this tool reads are declared below;
+msgspec decodes straight into these small structs and skips every other field, which is what
+makes trainval-size tables (2.6M sample_data and ego_pose rows) fit in a few seconds and a
+fraction of the memory ``json.load`` needs.
+
+Chunking: the file is read in blocks; each block is cut after its last ``}`` and the piece is
+decoded as its own JSON array. A cut that fell inside a string or a nested object leaves a piece
+that is not valid JSON (an unterminated string or object), so it cannot be decoded into wrong rows;
+on any failure the whole file is decoded in one go, which either succeeds (the cut was the only
+problem) or gives the precise error: not UTF-8, not a list, or a row missing a field, named by the
+row's token.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Iterator, TypeVar
+
+import msgspec
+
+from occmodel.data.errors import DataError
+
+CHUNK_BYTES = 32 << 20
+
+
+class SceneRow(msgspec.Struct, gc=False):
+    token: str
+    name: str
+    nbr_samples: int
+    first_sample_token: str
+    description: str = ""
+    log_token: str = ""
+
+
+class SampleRow(msgspec.Struct, gc=False):
+    token: str
+    scene_token: str
+    next: str
+
+
+class SampleDataRow(msgspec.Struct, gc=False):
+    token: str
+    sample_token: str
+    ego_pose_token: str
+    calibrated_sensor_token: str
+    timestamp: int
+    is_key_frame: bool
+    filename: str
+    prev: str
+    width: int
+    height: int
+
+
+class CalibratedSensorRow(msgspec.Struct, gc=False):
+    token: str
+    sensor_token: str
+    translation: list[float]
+    rotation: list[float]
+    camera_intrinsic: list[list[float]]
+
+
+class EgoPoseRow(msgspec.Struct, gc=False):
+    token: str
+    translation: list[float]
+    rotation: list[float]
+
+
+class SensorRow(msgspec.Struct, gc=False):
+    token: str
+    channel: str
+
+
+ROW_TYPES: dict[str, type] = {
+    "scene": SceneRow,
+    "sample": SampleRow,
+    "sample_data": SampleDataRow,
+    "calibrated_sensor": CalibratedSensorRow,
+    "ego_pose": EgoPoseRow,
+    "sensor": SensorRow,
+}
+T = TypeVar("T")
+
+
+def iter_rows(path: Path, shown: str, table: str, chunk_bytes: int = CHUNK_BYTES) -> Iterator[list]:
+    """Yield the rows of ``table`` (a name of :data:`ROW_TYPES`) in file order, a chunk at a time."""
+    row_type = ROW_TYPES[table]
+    decoder = msgspec.json.Decoder(list[row_type])
+    done = 0
+    try:
+        f = open(path, "rb")
+    except FileNotFoundError:
+        raise DataError(f"{shown}: table missing; a nuScenes version folder holds {table}.json") from None
+    except OSError as e:
+        raise DataError(f"{shown}: cannot be read ({e.strerror})") from None
+    with f:
+        first, rest = True, b""
+        while True:
+            block = f.read(chunk_bytes)
+            buf = rest + block
+            if not block:
+                if not first and buf.strip() == b"]":
+                    return
+                break  # an empty list, or not the end of a list: the whole-file decode says which
+            cut = buf.rfind(b"}")
+            if cut < 0:
+                rest = buf
+                continue
+            piece, rest = buf[: cut + 1].lstrip(), buf[cut + 1 :]
+            lead = b"[" if first else b","
+            if not piece.startswith(lead):
+                break
+            try:
+                rows = decoder.decode(b"[" + piece[1:] + b"]")
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                break
+            first = False
+            done += len(rows)
+            yield rows
+    # The chunked path could not go on: decode the whole file, which is right or says what is wrong.
+    rows = decode_whole(path, shown, table)
+    yield rows[done:]
+
+
+def decode_whole(path: Path, shown: str, table: str) -> list:
+    raw = path.read_bytes()
+    try:
+        return msgspec.json.decode(raw, type=list[ROW_TYPES[table]])
+    except msgspec.ValidationError as e:
+        raise DataError(_explain(raw, shown, table, str(e))) from None
+    except msgspec.DecodeError as e:
+        try:
+            raw.decode("utf-8")
+        except UnicodeDecodeError as u:
+            raise DataError(
+                f"{shown}: not UTF-8 text (byte 0x{raw[u.start]:02x} at offset {u.start}); nuScenes tables are UTF-8 JSON"
+            ) from None
+        raise DataError(f"{shown}: not valid JSON ({e})") from None
+
+
+def _explain(raw: bytes, shown: str, table: str, msg: str) -> str:
+    """A msgspec validation message -> one line naming the table, the field and the row's token."""
+    m = re.search(r"at `\$\[(\d+)\](?:\.(\w+))?", msg)
+    if m is None:  # the top level is not a list
+        return f"{shown}: expected a JSON list of {table} records ({msg})"
+    i = int(m.group(1))
+    try:
+        row = msgspec.json.decode(raw)[i]
+    except Exception:  # noqa: BLE001 - only for naming the row
+        row = None
+    token = row.get("token") if isinstance(row, dict) else None
+    who = f"row {token}" if isinstance(token, str) else f"row {i} (0-based)"
+    missing = re.search(r"missing required field `(\w+)`", msg)
+    if missing:
+        need = ", ".join(f.name for f in msgspec.structs.fields(ROW_TYPES[table]) if f.required)
+        return f"{shown}: {who} has no '{missing.group(1)}' (every {table} row needs {need})"
+    if not isinstance(row, dict):
+        return f"{shown}: {who} is not a JSON object"
+    field = m.group(2) or "?"
+    return f"{shown}: {who}: '{field}' is wrong ({msg.split(' - at ')[0]})"
