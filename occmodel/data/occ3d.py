@@ -26,10 +26,22 @@ KEYS = ("semantics", "mask_lidar", "mask_camera")
 def _check(name: str, arr: np.ndarray, shown: str) -> np.ndarray:
     if arr.shape != GRID_SHAPE:
         raise DataError(f"{shown}: '{name}' has shape {arr.shape}, expected {GRID_SHAPE} (Occ3D-nuScenes grid)")
+    if arr.dtype.kind not in "uib":
+        raise DataError(f"{shown}: '{name}' has dtype {arr.dtype}; Occ3D stores it as uint8")
     if name == "semantics":
-        if arr.dtype.kind not in "ui" or arr.size and (arr.min() < 0 or arr.max() > 17):
-            raise DataError(f"{shown}: 'semantics' must hold class ids 0..17, found dtype {arr.dtype}")
+        bad = (arr < 0) | (arr > 17)
+        if bad.any():
+            vals = np.unique(arr[bad])
+            listed = ", ".join(str(int(v)) for v in vals[:5]) + (" ..." if len(vals) > 5 else "")
+            raise DataError(
+                f"{shown}: 'semantics' holds {listed} in {int(bad.sum())} voxels; Occ3D-nuScenes class ids are 0..17 (17 = free)"
+            )
         return arr.astype(np.uint8, copy=False)
+    bad = (arr != 0) & (arr != 1)
+    if bad.any():
+        vals = np.unique(arr[bad])
+        listed = ", ".join(str(int(v)) for v in vals[:5]) + (" ..." if len(vals) > 5 else "")
+        raise DataError(f"{shown}: '{name}' holds {listed} in {int(bad.sum())} voxels; a visibility mask holds only 0 and 1")
     return arr.astype(bool)  # masks are stored as 0/1 uint8: index with bool, never with the raw bytes
 
 
@@ -39,6 +51,8 @@ def load_labels(path: str | Path, shown: str | None = None) -> OccupancyGT:
     ``shown`` is how the path appears in error messages (relative to what the user passed)."""
     path = Path(path)
     shown = shown or str(path)
+    if path.is_file() and path.stat().st_size == 0:
+        raise DataError(f"{shown}: empty file (0 bytes); an Occ3D labels.npz holds semantics, mask_lidar and mask_camera")
     try:
         if path.is_dir():
             arrays = {}
@@ -58,7 +72,7 @@ def load_labels(path: str | Path, shown: str | None = None) -> OccupancyGT:
         raise
     except FileNotFoundError as e:
         raise DataError(f"{shown}: not found ({Path(e.filename).name if e.filename else 'file'} missing)") from None
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise DataError(f"{shown}: not a readable Occ3D labels file ({e})") from None
     return OccupancyGT(**{k: _check(k, arrays[k], shown) for k in KEYS})
 
