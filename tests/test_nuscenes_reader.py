@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -132,3 +133,121 @@ def test_splits_come_from_annotations(small_dataset):
     assert ds.split_scenes("train") == [n for n in ann["train_split"] if n in {s.name for s in ds.scenes}]
     with pytest.raises(DataError, match="unknown split"):
         ds.split_scenes("test")
+
+
+# --- six cameras on the real keyframe -------------------------------------------------------
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes-real"
+# The nuScenes devkit's map_pointcloud_to_image counts on this keyframe (REAL/SOURCE.md).
+DEVKIT_COUNTS = {"CAM_FRONT": 3053, "CAM_FRONT_RIGHT": 3076, "CAM_FRONT_LEFT": 3696,
+                 "CAM_BACK": 4820, "CAM_BACK_LEFT": 4089, "CAM_BACK_RIGHT": 3369}
+
+
+@pytest.fixture(scope="module")
+def real_frame():
+    if not (REAL / "v1.0-mini").is_dir():
+        pytest.skip("the real nuScenes keyframe is not here (expected ../shared/data/nuscenes-real beside the repository)")
+    ds = NuScenes(REAL)
+    return ds.frame(ds.sample_tokens("scene-0061")[0])
+
+
+def test_real_keyframe_projects_into_each_camera_as_the_devkit_does(real_frame):
+    assert list(real_frame.cameras) == list(DEVKIT_COUNTS)  # nuScenes' camera order
+    got = {ch: len(real_frame.project_lidar(channel=ch).index) for ch in real_frame.cameras}
+    assert got == DEVKIT_COUNTS
+
+
+def test_real_cameras_have_their_own_timestamps_poses_and_lenses(real_frame):
+    cams = real_frame.cameras
+    assert len({c.timestamp for c in cams.values()}) == 6
+    assert all(c.image.shape == (900, 1600, 3) and c.image.dtype == np.uint8 for c in cams.values())
+    assert all(c.path.startswith(f"samples/{ch}/") for ch, c in cams.items())
+    # CAM_BACK has the wide lens (SOURCE.md / issue 8: 809 px against ~1,260 px)
+    assert 780 < cams["CAM_BACK"].intrinsics[0, 0] < 840 and cams["CAM_FRONT"].intrinsics[0, 0] > 1200
+    # the CAM_FRONT views keep their old meaning
+    assert real_frame.image is cams["CAM_FRONT"].image and real_frame.ego_to_global_cam is cams["CAM_FRONT"].ego_to_global
+    assert not np.allclose(cams["CAM_BACK_LEFT"].ego_to_global, cams["CAM_FRONT_LEFT"].ego_to_global)
+
+
+def test_cameras_can_be_limited_and_images_skipped(small_dataset):
+    ds = NuScenes(small_dataset)
+    f = ds.frame(ds.sample_tokens(ds.scenes[0].name)[0], with_image=False, cameras=[])
+    assert list(f.cameras) == ["CAM_FRONT"] and f.image.shape == (900, 1600, 3) and not f.image.any()
+    with pytest.raises(DataError, match="unknown camera"):
+        ds.frame(f.sample_token, cameras=["CAM_TOP"])
+
+
+# --- sweeps on a hand-built dataset ---------------------------------------------------------
+def _write_sweep_dataset(root: Path) -> dict:
+    """One keyframe whose LiDAR has two earlier sweeps; the ego drives and turns between them.
+    Every scan sees the same static world points, so compensated sweeps must land on each other."""
+    from occmodel import geometry as G
+
+    tok = lambda s: (s * 32)[:32]  # noqa: E731
+    lidar_to_ego = G.make_transform([0.94, 0.0, 1.84], G.yaw_quat(-np.pi / 2))
+    cam_q = [0.5, -0.5, 0.5, -0.5]
+    world = np.array([[30.0, 5.0, 1.0], [12.0, -8.0, 0.5], [-15.0, 3.0, 2.0]])
+    ts = {"k": 1_000_000_000, "s1": 999_950_000, "s2": 999_900_000}
+    ego = {"k": G.make_transform([100.0, 50.0, 0.0], G.yaw_quat(0.30)),
+           "s1": G.make_transform([99.4, 49.8, 0.0], G.yaw_quat(0.28)),
+           "s2": G.make_transform([98.8, 49.6, 0.0], G.yaw_quat(0.26))}
+    files = {"k": "samples/LIDAR_TOP/k.pcd.bin", "s1": "sweeps/LIDAR_TOP/s1.pcd.bin", "s2": "sweeps/LIDAR_TOP/s2.pcd.bin"}
+    for k, T in ego.items():
+        pts = G.transform_points(G.invert(lidar_to_ego) @ G.invert(T), world)
+        out = np.concatenate([pts, np.full((3, 1), 7.0), np.arange(3)[:, None]], 1).astype(np.float32)
+        (root / files[k]).parent.mkdir(parents=True, exist_ok=True)
+        out.tofile(root / files[k])
+    (root / "samples/CAM_FRONT").mkdir(parents=True)
+    import cv2
+    cv2.imwrite(str(root / "samples/CAM_FRONT/c.jpg"), np.zeros((9, 16, 3), np.uint8))
+
+    def pose_row(name, T):
+        return {"token": tok(name), "timestamp": 0, "translation": T[:3, 3].tolist(),
+                "rotation": G.matrix_to_quat(T[:3, :3]).tolist()}
+
+    def sd(name, key, calib, file, prev, w=0, h=0, t=0):
+        return {"token": tok(name), "sample_token": tok("S"), "ego_pose_token": tok(name), "calibrated_sensor_token": tok(calib),
+                "timestamp": t, "fileformat": "pcd", "is_key_frame": key, "height": h, "width": w, "filename": file,
+                "prev": prev, "next": ""}
+
+    tables = {
+        "sensor": [{"token": tok("L"), "channel": "LIDAR_TOP", "modality": "lidar"},
+                   {"token": tok("C"), "channel": "CAM_FRONT", "modality": "camera"}],
+        "calibrated_sensor": [
+            {"token": tok("l"), "sensor_token": tok("L"), "translation": lidar_to_ego[:3, 3].tolist(),
+             "rotation": G.matrix_to_quat(lidar_to_ego[:3, :3]).tolist(), "camera_intrinsic": []},
+            {"token": tok("c"), "sensor_token": tok("C"), "translation": [1.7, 0, 1.5], "rotation": cam_q,
+             "camera_intrinsic": [[12.0, 0, 8], [0, 12.0, 4.5], [0, 0, 1]]}],
+        "scene": [{"token": tok("Z"), "log_token": "", "nbr_samples": 1, "first_sample_token": tok("S"),
+                   "last_sample_token": tok("S"), "name": "scene-0001", "description": "sweeps"}],
+        "sample": [{"token": tok("S"), "timestamp": ts["k"], "prev": "", "next": "", "scene_token": tok("Z")}],
+        "sample_data": [sd("k", True, "l", files["k"], tok("1"), t=ts["k"]),
+                        sd("1", False, "l", files["s1"], tok("2"), t=ts["s1"]),
+                        sd("2", False, "l", files["s2"], "", t=ts["s2"]),
+                        sd("c", True, "c", "samples/CAM_FRONT/c.jpg", "", 16, 9, ts["k"] + 10_000)],
+        "ego_pose": [pose_row("k", ego["k"]), pose_row("1", ego["s1"]), pose_row("2", ego["s2"]), pose_row("c", ego["k"])],
+    }
+    (root / "v1.0-mini").mkdir(parents=True)
+    for name, rows in tables.items():
+        (root / "v1.0-mini" / f"{name}.json").write_text(json.dumps(rows))
+    return {"world_in_key_ego": G.transform_points(G.invert(ego["k"]), world), "ts": ts, "token": tok("S")}
+
+
+def test_sweeps_are_read_newest_first_and_compensated_into_the_keyframe_ego(tmp_path):
+    truth = _write_sweep_dataset(tmp_path)
+    ds = NuScenes(tmp_path)
+    f = ds.frame(truth["token"], sweeps=5)
+    assert [s.path for s in f.sweeps] == ["sweeps/LIDAR_TOP/s1.pcd.bin", "sweeps/LIDAR_TOP/s2.pcd.bin"]
+    assert [s.timestamp for s in f.sweeps] == [truth["ts"]["s1"], truth["ts"]["s2"]]
+    assert ds.frame(truth["token"]).sweeps == []  # not read unless asked
+    ms = f.multisweep(3)
+    assert len(ms.xyz) == 9
+    for k in range(3):  # each scan's static points land on the world points seen from the keyframe ego
+        np.testing.assert_allclose(ms.xyz[ms.sweep == k], truth["world_in_key_ego"], atol=1e-4)
+    np.testing.assert_allclose(np.unique(ms.time_lag), [0.0, 0.05, 0.1])
+    np.testing.assert_allclose(ms.time_lag[ms.sweep == 2], 0.1)
+    assert (ms.intensity == 7.0).all()
+    # without compensation the earlier sweeps would be off by the ego motion (~0.6 m, 1.1 degrees)
+    raw = f.sweeps[1].points[:, :3] @ f.lidar_to_ego[:3, :3].T + f.lidar_to_ego[:3, 3]
+    assert np.abs(raw - truth["world_in_key_ego"]).max() > 0.5
+    with pytest.raises(ValueError, match="sweeps=4"):
+        ds.frame(truth["token"], sweeps=2).multisweep(5)
