@@ -263,6 +263,19 @@ def bench_scene(
     typer.echo(format_scene_bench(export, viser, what))
 
 
+@bench_app.command("tables")
+@friendly
+def bench_tables(
+    scale: float = typer.Option(1.0, "--scale", min=0.001, help="fraction of v1.0-trainval's size (1.0: 850 scenes, 2.67M sample_data rows)"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="write (or reuse) the generated tables here and keep them (default: a temporary folder)"),
+):
+    """Tables of trainval's size: bare json.load vs the reader's first open (index built) and
+    second open (index cached), each in its own process (wall time and peak RSS)."""
+    from occviz.bench_tables import bench_tables as run, format_tables_bench
+
+    typer.echo(format_tables_bench(run(scale, out_dir, progress=lambda m: err.print(m, highlight=False))))
+
+
 def main() -> None:
     app()
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from occmodel.data.errors import DataError
 from occmodel.data.frame import CAMERAS
-from occmodel.data.rows import iter_rows
+from occmodel.data.rows import iter_rows, raw_strings
 
 LIDAR = "LIDAR_TOP"
 CHANNELS: tuple[str, ...] = CAMERAS + (LIDAR,)
@@ -178,36 +178,50 @@ def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableInd
     scene_chain = np.array([i for c in chains for i in c], np.int32)
     say.step(f"{len(scenes)} scenes, {len(samples)} samples")
 
-    kept, n_rows = [], 0  # every LIDAR_TOP row (sweeps included) and the camera keyframes
-    for chunk in iter_rows(table_dir / "sample_data.json", f"{shown}/sample_data.json", "sample_data"):
+    # every LIDAR_TOP row (the sweeps' chains) and the camera keyframes; the rest is dropped here
+    sd_shown = f"{shown}/sample_data.json"
+    cols: dict[str, list] = {k: [] for k in ("col", "token", "sample_token", "ego_pose_token", "filename", "prev",
+                                             "timestamp", "key", "calib", "wh")}
+    n_rows = 0
+    for chunk in iter_rows(table_dir / "sample_data.json", sd_shown, "sample_data"):
         n_rows += len(chunk)
+        sel, sel_col = [], []
         for r in chunk:
             col = calib_col.get(r.calibrated_sensor_token)
             if col is not None and (col == LIDAR_COL or r.is_key_frame):
-                kept.append((col, r))
-    del chunk
-    say.step(f"{n_rows} sample_data rows, {len(kept)} kept")
-    row_of = {r.token: i for i, (_, r) in enumerate(kept)}
+                sel.append(r)
+                sel_col.append(col)
+        for k in ("token", "sample_token", "ego_pose_token", "filename", "prev"):
+            cols[k] += raw_strings(sel, k, sd_shown)
+        cols["col"] += sel_col
+        cols["timestamp"] += [r.timestamp for r in sel]
+        cols["key"] += [r.is_key_frame for r in sel]
+        cols["calib"] += [calib_pos[r.calibrated_sensor_token] for r in sel]
+        cols["wh"] += [(r.width, r.height) for r in sel]
+        del sel, chunk
+    n_kept = len(cols["col"])
+    say.step(f"{n_rows} sample_data rows, {n_kept} kept")
+    row_of = {t: i for i, t in enumerate(cols["token"])}
     sample_sd = np.full((len(samples), len(CHANNELS)), NO_ROW, np.int32)
-    sd_prev = np.full(len(kept), NO_ROW, np.int32)
+    sd_prev = np.full(n_kept, NO_ROW, np.int32)
     dangling_prev = {}
-    for i, (col, r) in enumerate(kept):
-        if r.is_key_frame:
-            s = sample_pos.get(r.sample_token)
+    for i, (col, key, stok, prev) in enumerate(zip(cols["col"], cols["key"], cols["sample_token"], cols["prev"])):
+        if key:
+            s = sample_pos.get(stok)
             if s is not None:
                 sample_sd[s, col] = i
-        if col == LIDAR_COL and r.prev:
-            j = row_of.get(r.prev)
+        if col == LIDAR_COL and prev:
+            j = row_of.get(prev)
             if j is None:
                 sd_prev[i] = DANGLING
-                dangling_prev[str(i)] = r.prev
+                dangling_prev[str(i)] = prev
             else:
                 sd_prev[i] = j
-    want = {}
-    for i, (_, r) in enumerate(kept):
-        want.setdefault(r.ego_pose_token, []).append(i)
     del row_of
-    sd_pose = np.full((len(kept), 7), np.nan)
+    want: dict[str, list[int]] = {}
+    for i, t in enumerate(cols["ego_pose_token"]):
+        want.setdefault(t, []).append(i)
+    sd_pose = np.full((n_kept, 7), np.nan)
     for chunk in iter_rows(table_dir / "ego_pose.json", f"{shown}/ego_pose.json", "ego_pose"):
         hit = [p for p in chunk if p.token in want]
         if hit:
@@ -215,7 +229,6 @@ def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableInd
             for p, v in zip(hit, vals):
                 sd_pose[want[p.token]] = v
     say.step("ego poses")
-    krows = [r for _, r in kept]
     index = TableIndex(
         meta={
             "scenes": [[s.token, s.name, s.description, s.nbr_samples, s.first_sample_token, s.log_token] for s in scenes],
@@ -229,14 +242,14 @@ def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableInd
         sample_sd=sample_sd,
         scene_chain=scene_chain,
         scene_chain_offsets=offsets,
-        sd_token=Strings.of([r.token for r in krows]),
-        sd_filename=Strings.of([r.filename for r in krows]),
-        sd_timestamp=np.array([r.timestamp for r in krows], np.int64),
-        sd_calib=np.array([calib_pos[r.calibrated_sensor_token] for r in krows], np.int32),
+        sd_token=Strings.of(cols["token"]),
+        sd_filename=Strings.of(cols["filename"]),
+        sd_timestamp=np.array(cols["timestamp"], np.int64),
+        sd_calib=np.array(cols["calib"], np.int32),
         sd_pose=sd_pose,
         sd_prev=sd_prev,
-        sd_key=np.array([r.is_key_frame for r in krows], bool),
-        sd_wh=np.array([(r.width, r.height) for r in krows], np.int32).reshape(-1, 2),
+        sd_key=np.array(cols["key"], bool),
+        sd_wh=np.array(cols["wh"], np.int32).reshape(-1, 2),
         calib_pose=calib_pose,
         calib_K=calib_K,
     )

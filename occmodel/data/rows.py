@@ -42,30 +42,38 @@ class SampleRow(msgspec.Struct, gc=False):
 
 
 class SampleDataRow(msgspec.Struct, gc=False):
-    token: str
-    sample_token: str
-    ego_pose_token: str
+    """Most of trainval's 2.6M rows are radar and camera sweeps the index drops: their strings stay
+    raw JSON (no str objects made) until :func:`raw_strings` decodes the kept rows' in one go."""
+
+    token: msgspec.Raw
+    sample_token: msgspec.Raw
+    ego_pose_token: msgspec.Raw
     calibrated_sensor_token: str
     timestamp: int
     is_key_frame: bool
-    filename: str
-    prev: str
+    filename: msgspec.Raw
+    prev: msgspec.Raw
     width: int
     height: int
+
+
+# Fixed-length tuples: msgspec checks the lengths, and they decode twice as fast as lists.
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
 
 
 class CalibratedSensorRow(msgspec.Struct, gc=False):
     token: str
     sensor_token: str
-    translation: list[float]
-    rotation: list[float]
+    translation: Vec3
+    rotation: Quat
     camera_intrinsic: list[list[float]]
 
 
 class EgoPoseRow(msgspec.Struct, gc=False):
     token: str
-    translation: list[float]
-    rotation: list[float]
+    translation: Vec3
+    rotation: Quat
 
 
 class SensorRow(msgspec.Struct, gc=False):
@@ -84,8 +92,12 @@ ROW_TYPES: dict[str, type] = {
 T = TypeVar("T")
 
 
+_SPACE = re.compile(rb"\s*")
+
+
 def iter_rows(path: Path, shown: str, table: str, chunk_bytes: int = CHUNK_BYTES) -> Iterator[list]:
-    """Yield the rows of ``table`` (a name of :data:`ROW_TYPES`) in file order, a chunk at a time."""
+    """Yield the rows of ``table`` (a name of :data:`ROW_TYPES`) in file order, a chunk at a time.
+    Raw fields of a chunk's rows point into that chunk: decode what you keep before the next one."""
     row_type = ROW_TYPES[table]
     decoder = msgspec.json.Decoder(list[row_type])
     done = 0
@@ -96,32 +108,55 @@ def iter_rows(path: Path, shown: str, table: str, chunk_bytes: int = CHUNK_BYTES
     except OSError as e:
         raise DataError(f"{shown}: cannot be read ({e.strerror})") from None
     with f:
-        first, rest = True, b""
+        lead, rest = ord("["), b""
         while True:
             block = f.read(chunk_bytes)
-            buf = rest + block
             if not block:
-                if not first and buf.strip() == b"]":
+                if lead == ord(",") and rest.strip() == b"]":
                     return
                 break  # an empty list, or not the end of a list: the whole-file decode says which
+            buf = bytearray(rest)
+            buf += block
             cut = buf.rfind(b"}")
             if cut < 0:
-                rest = buf
+                rest = bytes(buf)
                 continue
-            piece, rest = buf[: cut + 1].lstrip(), buf[cut + 1 :]
-            lead = b"[" if first else b","
-            if not piece.startswith(lead):
+            start = _SPACE.match(buf).end()
+            if buf[start] != lead:
                 break
+            # Decode buf[start:cut+2] in place as "[" + rows + "]": the lead char ("[" or the
+            # comma before this chunk's first row) becomes "[", the char after the cut "]".
+            rest = bytes(buf[cut + 1 :])
+            buf[start] = ord("[")
+            if cut + 1 < len(buf):
+                buf[cut + 1] = ord("]")
+            else:
+                buf.append(ord("]"))
             try:
-                rows = decoder.decode(b"[" + piece[1:] + b"]")
+                rows = decoder.decode(memoryview(buf)[start : cut + 2])
             except (msgspec.DecodeError, msgspec.ValidationError):
                 break
-            first = False
+            lead = ord(",")
             done += len(rows)
             yield rows
+            del rows
     # The chunked path could not go on: decode the whole file, which is right or says what is wrong.
     rows = decode_whole(path, shown, table)
     yield rows[done:]
+
+
+def raw_strings(rows: list, field: str, shown: str) -> list[str]:
+    """The ``field`` of each row (a msgspec.Raw holding a JSON string) as str, in one decode."""
+    try:
+        return msgspec.json.decode(b"[" + b",".join(getattr(r, field) for r in rows) + b"]", type=list[str])
+    except (msgspec.ValidationError, msgspec.DecodeError):
+        for r in rows:
+            try:
+                msgspec.json.decode(getattr(r, field), type=str)
+            except (msgspec.ValidationError, msgspec.DecodeError):
+                token = bytes(r.token).decode("utf-8", "replace") if field != "token" else "?"
+                raise DataError(f"{shown}: row {token}: '{field}' is not a string") from None
+        raise
 
 
 def decode_whole(path: Path, shown: str, table: str) -> list:
