@@ -357,6 +357,7 @@ class NuScenes:
         for i in range(start, len(tokens) if stop is None else min(stop, len(tokens))):
             yield self.frame(tokens[i], with_image=with_image, index=i, sweeps=sweeps, cameras=cameras)
 
-    def iter_split(self, split: str, with_image: bool = True) -> Iterator[Frame]:
+    def iter_split(self, split: str, with_image: bool = True, sweeps: int = 0,
+                   cameras: Iterable[str] | None = None) -> Iterator[Frame]:
         for name in self.split_scenes(split):
-            yield from self.iter_frames(name, with_image=with_image)
+            yield from self.iter_frames(name, with_image=with_image, sweeps=sweeps, cameras=cameras)
