@@ -2,7 +2,7 @@
 
 The generator writes the six tables the reader uses with trainval's shape (scale 1.0): 850 scenes
 of 20 s, a keyframe every 0.5 s (34k samples), LIDAR_TOP at 20 Hz, six cameras at 12 Hz and five
-radars at 13 Hz in sample_data (2.67M rows, one ego_pose each), about 1.6 GB of JSON, a row per
+radars at 13 Hz in sample_data (2.67M rows, one ego_pose each), about 1.9 GB of JSON, a row per
 line. No sensor files are written: only the tables are timed.
 
 Each measurement runs in a fresh child process, so its wall time and peak RSS are its own:
@@ -119,8 +119,8 @@ def generate_tables(out: Path, scale: float = 1.0, seed: int = 0, progress=print
 
 
 def _encode_items(rows: list[dict]) -> bytes:
-    """The items of a JSON list (no brackets), one row per line. Compact rows give 1.6 GB at scale
-    1.0, the size the issue measured for trainval (the devkit's key-per-line layout would be 2.2 GB)."""
+    """The items of a JSON list (no brackets), one row per line. Compact rows give 1.9 GB at scale
+    1.0, a little over the 1.5 GB the issue measured for trainval (key-per-line would be 2.6 GB)."""
     import msgspec
 
     enc = msgspec.json.Encoder()

@@ -209,3 +209,17 @@ def test_mask_values_other_than_0_and_1_are_refused(tmp_path):
         load_labels(_labels(tmp_path, mask_camera=mask))
     assert "mask_camera" in str(e.value) and "2" in str(e.value)
     assert load_labels(_labels(tmp_path)).mask_lidar.all()  # 0/1 masks still read
+
+
+@pytest.mark.parametrize("table, key, value", [("ego_pose", "translation", [1.0, 2.0]), ("ego_pose", "rotation", "north"),
+                                               ("calibrated_sensor", "rotation", [1.0, 0.0, 0.0]),
+                                               ("sample_data", "filename", 7), ("sample_data", "timestamp", "noon")])
+def test_a_field_of_the_wrong_shape_names_table_key_and_token(tables_only, table, key, value):
+    rows = load(tables_only, table)
+    victim = next(r for r in rows if "LIDAR" in r.get("filename", "LIDAR_TOP"))  # a row the reader keeps
+    victim[key] = value
+    dump(tables_only, table, rows)
+    with pytest.raises(DataError) as e:
+        NuScenes(tables_only).scenes
+    msg = str(e.value)
+    assert f"{table}.json" in msg and f"'{key}'" in msg and victim["token"] in msg

@@ -14,6 +14,7 @@ data) are indexed in memory each time: that takes milliseconds and leaves no fil
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
@@ -27,7 +28,7 @@ import numpy as np
 
 from occmodel.data.errors import DataError
 from occmodel.data.frame import CAMERAS
-from occmodel.data.rows import iter_rows, raw_strings
+from occmodel.data.rows import iter_rows, raw_poses, raw_strings
 
 LIDAR = "LIDAR_TOP"
 CHANNELS: tuple[str, ...] = CAMERAS + (LIDAR,)
@@ -132,6 +133,18 @@ class _Progress:
 def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableIndex:
     """Read the six tables and link what the reader needs. ``shown``: the table folder as the
     user should see it in messages."""
+    # Millions of short-lived objects, none in a cycle: the cyclic collector would only rescan the
+    # growing lists again and again.
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _build(table_dir, shown, progress)
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def _build(table_dir: Path, shown: str, progress: bool) -> TableIndex:
     say = _Progress(progress, shown)
 
     def rows(table: str) -> list:
@@ -225,7 +238,7 @@ def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableInd
     for chunk in iter_rows(table_dir / "ego_pose.json", f"{shown}/ego_pose.json", "ego_pose"):
         hit = [p for p in chunk if p.token in want]
         if hit:
-            vals = _poses(hit, shown, "ego_pose")
+            vals = raw_poses(hit, f"{shown}/ego_pose.json")
             for p, v in zip(hit, vals):
                 sd_pose[want[p.token]] = v
     say.step("ego poses")

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Iterator, TypeVar
 
 import msgspec
+import numpy as np
 
 from occmodel.data.errors import DataError
 
@@ -71,9 +72,11 @@ class CalibratedSensorRow(msgspec.Struct, gc=False):
 
 
 class EgoPoseRow(msgspec.Struct, gc=False):
+    """As for sample_data, most poses belong to dropped rows: :func:`raw_poses` decodes the kept."""
+
     token: str
-    translation: Vec3
-    rotation: Quat
+    translation: msgspec.Raw
+    rotation: msgspec.Raw
 
 
 class SensorRow(msgspec.Struct, gc=False):
@@ -157,6 +160,23 @@ def raw_strings(rows: list, field: str, shown: str) -> list[str]:
                 token = bytes(r.token).decode("utf-8", "replace") if field != "token" else "?"
                 raise DataError(f"{shown}: row {token}: '{field}' is not a string") from None
         raise
+
+
+def raw_poses(rows: list, shown: str) -> np.ndarray:
+    """(N,7) translation + rotation of ego_pose rows whose fields are still raw JSON."""
+    out = []
+    for field, typ in (("translation", Vec3), ("rotation", Quat)):
+        try:
+            vals = msgspec.json.decode(b"[" + b",".join(getattr(r, field) for r in rows) + b"]", type=list[typ])
+        except (msgspec.ValidationError, msgspec.DecodeError):
+            for r in rows:
+                try:
+                    msgspec.json.decode(getattr(r, field), type=typ)
+                except (msgspec.ValidationError, msgspec.DecodeError) as e:
+                    raise DataError(f"{shown}: row {r.token}: '{field}' is wrong ({str(e).split(' - at ')[0]})") from None
+            raise
+        out.append(np.array(vals, np.float64).reshape(-1, len(typ.__args__)))
+    return np.concatenate(out, axis=1)
 
 
 def decode_whole(path: Path, shown: str, table: str) -> list:
