@@ -146,7 +146,8 @@ else:
             if r >= 0:
                 ds._pose(int(r)); ds._extrinsic(int(r)); ds.index.sd_filename[int(r)]
 wall = time.perf_counter() - t0
-print(json.dumps({"wall_s": wall, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+u = resource.getrusage(resource.RUSAGE_SELF)
+print(json.dumps({"wall_s": wall, "cpu_s": u.ru_utime + u.ru_stime, "peak_rss_mb": u.ru_maxrss / 1024}))
 """
 
 
@@ -187,7 +188,8 @@ def bench_tables(scale: float = 1.0, out: Path | None = None, keep: bool = False
 
 def format_tables_bench(r: dict) -> str:
     lines = [f"tables: scale {r['scale']}, {r['table_bytes'] / 1e9:.2f} GB of JSON; scene {r['scene']}",
-             f"{'':24s} {'wall (s)':>9s} {'peak RSS (MB)':>14s}"]
+             f"{'':24s} {'wall (s)':>9s} {'CPU (s)':>8s} {'peak RSS (MB)':>14s}"]
     for label, m in r["results"].items():
-        lines.append(f"{label:24s} {m['wall_s']:9.2f} {m['peak_rss_mb']:14.0f}")
+        lines.append(f"{label:24s} {m['wall_s']:9.2f} {m['cpu_s']:8.2f} {m['peak_rss_mb']:14.0f}")
+    lines.append("CPU: user + system seconds of that process; on a busy machine wall time grows, CPU time much less")
     return "\n".join(lines)
