@@ -120,17 +120,18 @@ def _poses(rows, shown: str, table: str) -> np.ndarray:
 
 
 class _Progress:
-    def __init__(self, enabled: bool, shown: str):
+    def __init__(self, enabled: bool, shown: str, cached: bool):
         self.enabled, self.t0 = enabled, time.perf_counter()
         if enabled:
-            print(f"indexing the tables of {shown} (first use; cached for next time) ...", file=sys.stderr, flush=True)
+            note = " (first use; cached for next time)" if cached else ""
+            print(f"indexing the tables of {shown}{note} ...", file=sys.stderr, flush=True)
 
     def step(self, what: str) -> None:
         if self.enabled:
             print(f"  {what} ({time.perf_counter() - self.t0:.1f} s)", file=sys.stderr, flush=True)
 
 
-def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableIndex:
+def build_index(table_dir: Path, shown: str, progress: bool = False, cached: bool = False) -> TableIndex:
     """Read the six tables and link what the reader needs. ``shown``: the table folder as the
     user should see it in messages."""
     # Millions of short-lived objects, none in a cycle: the cyclic collector would only rescan the
@@ -138,14 +139,13 @@ def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableInd
     was_enabled = gc.isenabled()
     gc.disable()
     try:
-        return _build(table_dir, shown, progress)
+        return _build(table_dir, shown, _Progress(progress, shown, cached))
     finally:
         if was_enabled:
             gc.enable()
 
 
-def _build(table_dir: Path, shown: str, progress: bool) -> TableIndex:
-    say = _Progress(progress, shown)
+def _build(table_dir: Path, shown: str, say: _Progress) -> TableIndex:
 
     def rows(table: str) -> list:
         return [r for chunk in iter_rows(table_dir / f"{table}.json", f"{shown}/{table}.json", table) for r in chunk]
@@ -353,7 +353,7 @@ def open_index(table_dir: Path, shown: str, cache: bool | None = None) -> TableI
         index = load(path, stats, table_dir)
         if index is not None:
             return index
-    index = build_index(table_dir, shown, progress=size >= AUTO_CACHE_BYTES)
+    index = build_index(table_dir, shown, progress=size >= AUTO_CACHE_BYTES, cached=path is not None)
     if path is not None and table_stats(table_dir) == stats:  # tables changed meanwhile: do not cache
         try:
             save(path, index, stats, table_dir)
