@@ -181,6 +181,8 @@ def raw_poses(rows: list, shown: str) -> np.ndarray:
 
 def decode_whole(path: Path, shown: str, table: str) -> list:
     raw = path.read_bytes()
+    if not raw.strip():
+        raise DataError(f"{shown}: empty file; a nuScenes table is a JSON list of {table} records")
     try:
         return msgspec.json.decode(raw, type=list[ROW_TYPES[table]])
     except msgspec.ValidationError as e:
