@@ -251,3 +251,25 @@ def test_sweeps_are_read_newest_first_and_compensated_into_the_keyframe_ego(tmp_
     assert np.abs(raw - truth["world_in_key_ego"]).max() > 0.5
     with pytest.raises(ValueError, match="sweeps=4"):
         ds.frame(truth["token"], sweeps=2).multisweep(5)
+
+
+def test_other_cameras_decode_on_first_use_and_refuse_a_wrong_size_there(tmp_path):
+    import cv2
+
+    if not (REAL / "v1.0-mini").is_dir():
+        pytest.skip("the real nuScenes keyframe is not here (expected ../shared/data/nuscenes-real beside the repository)")
+    root = tmp_path / "real"
+    shutil.copytree(REAL, root)
+    for p in root.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    ds = NuScenes(root)
+    f = ds.frame(ds.sample_tokens("scene-0061")[0])
+    back = f.cameras["CAM_BACK"]
+    np.testing.assert_array_equal(back.image, cv2.imread(str(root / back.path))[:, :, ::-1])
+    path = root / f.cameras["CAM_BACK_LEFT"].path
+    cv2.imwrite(str(path), cv2.resize(cv2.imread(str(path)), (800, 450)))
+    g = ds.frame(f.sample_token)  # the frame reads: CAM_BACK_LEFT is not decoded yet
+    assert len(g.project_lidar(channel="CAM_BACK_LEFT").index) == DEVKIT_COUNTS["CAM_BACK_LEFT"]
+    with pytest.raises(DataError) as e:
+        g.cameras["CAM_BACK_LEFT"].image
+    assert "800x450" in str(e.value) and "1600x900" in str(e.value)

@@ -7,7 +7,8 @@ and tools may build one by hand with the CAM_FRONT keywords (``image=``, ``intri
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -38,13 +39,15 @@ class OccupancyGT:
         return self.semantics != 17
 
 
-@dataclass(eq=False)
 class CameraView:
     """One camera of a keyframe.
 
     - ``channel``: e.g. ``CAM_FRONT_LEFT``.
-    - ``image``: (H,W,3) uint8 RGB. When the frame was read with ``with_image=False`` it is a
-      read-only all-zero array of the right shape (no JPEG decoded).
+    - ``image``: (H,W,3) uint8 RGB. The reader decodes CAM_FRONT at once and the other cameras on
+      first access (most consumers never look at them), so a broken image of those cameras raises
+      its DataError there. Read with ``with_image=False`` it is a read-only all-zero array of the
+      right shape (no JPEG decoded).
+    - ``image_hw``: (H, W), known without decoding.
     - ``intrinsics``: (3,3) float64 K.
     - ``cam_to_ego``: camera -> ego (calibrated_sensor).
     - ``ego_to_global``: ego pose at this camera's own timestamp (cameras fire in sequence, so
@@ -52,17 +55,37 @@ class CameraView:
     - ``timestamp``: µs; ``path``: the image file relative to the dataroot.
     """
 
-    channel: str
-    image: np.ndarray
-    intrinsics: np.ndarray
-    cam_to_ego: np.ndarray
-    ego_to_global: np.ndarray
-    timestamp: int = 0
-    path: str = ""
+    def __init__(self, channel: str, image: np.ndarray | Callable[[], np.ndarray], intrinsics: np.ndarray,
+                 cam_to_ego: np.ndarray, ego_to_global: np.ndarray, timestamp: int = 0, path: str = "",
+                 image_hw: tuple[int, int] | None = None):
+        self.channel, self.intrinsics, self.cam_to_ego, self.ego_to_global = channel, intrinsics, cam_to_ego, ego_to_global
+        self.timestamp, self.path = timestamp, path
+        self._image: np.ndarray | None = None
+        self._load: Callable[[], np.ndarray] | None = None
+        if callable(image):
+            if image_hw is None:
+                raise TypeError("a lazily read image needs image_hw")
+            self._load, self._hw = image, (int(image_hw[0]), int(image_hw[1]))
+        else:
+            self.image = image
+
+    @property
+    def image(self) -> np.ndarray:
+        if self._image is None:
+            self.image = self._load()
+        return self._image
+
+    @image.setter
+    def image(self, value: np.ndarray) -> None:
+        self._image, self._load = value, None
+        self._hw = (int(value.shape[0]), int(value.shape[1]))
 
     @property
     def image_hw(self) -> tuple[int, int]:
-        return int(self.image.shape[0]), int(self.image.shape[1])
+        return self._hw
+
+    def __repr__(self) -> str:
+        return f"CameraView({self.channel}, {self._hw[1]}x{self._hw[0]}, t={self.timestamp}, {self.path!r})"
 
 
 @dataclass(eq=False)

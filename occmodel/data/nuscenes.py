@@ -13,6 +13,7 @@ refused, so nothing outside the dataroot is ever read.
 from __future__ import annotations
 
 import difflib
+import functools
 import os
 import re
 from dataclasses import dataclass
@@ -261,20 +262,24 @@ class NuScenes:
         c = self.index.calib_pose[self.index.sd_calib[row]]
         return make_transform(c[:3], c[3:])
 
-    def _camera(self, row: int, channel: str, with_image: bool) -> CameraView:
+    def _camera(self, row: int, channel: str, with_image: bool, lazy: bool = False) -> CameraView:
         K = self.index.calib_K[self.index.sd_calib[row]]
         if np.isnan(K).any():
             tok = self.index.meta["calib_tokens"][self.index.sd_calib[row]]
             raise DataError(f"{self._table_shown('calibrated_sensor')}: row {tok} ({channel}) has no 3x3 camera_intrinsic")
         path, shown = self._file(row)
         w, h = (int(v) for v in self.index.sd_wh[row])
-        if with_image:
+        hw = (h, w) if w > 0 and h > 0 else None
+        if not with_image:  # callers that only need geometry skip the JPEG decode; the shape stays right, no memory used
+            image = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (*(hw or DEFAULT_HW), 3))
+        elif lazy and hw is not None:
+            if not path.is_file():  # a missing file is said at once; decoding waits for first use
+                raise DataError(f"{shown}: camera image not found")
+            image = functools.partial(read_image, path, shown, (w, h))  # picklable, unlike a lambda
+        else:
             image = read_image(path, shown, (w, h))
-        else:  # callers that only need geometry skip the JPEG decode; the shape stays right, no memory used
-            hw = (h, w) if w > 0 and h > 0 else DEFAULT_HW
-            image = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (*hw, 3))
         return CameraView(channel, image, np.array(K), self._extrinsic(row), self._pose(row),
-                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row])
+                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw)
 
     def _sweep_rows(self, lidar_row: int, n: int) -> list[int]:
         rows, seen, row = [], {lidar_row}, lidar_row
@@ -320,7 +325,7 @@ class NuScenes:
         """Read one keyframe: its cameras, LIDAR_TOP, poses, calibration and Occ3D ground truth.
 
         ``cameras``: the channels to read (default: every camera the dataset has for it; CAM_FRONT
-        is always read). ``sweeps``: how many earlier LiDAR sweeps to read into ``Frame.sweeps``."""
+        is always read). Images other than CAM_FRONT's are decoded when first used. ``sweeps``: how many earlier LiDAR sweeps to read into ``Frame.sweeps``."""
         _, scene, rows = self._keyframe_rows(sample_token)
         wanted = set(CAMERAS if cameras is None else cameras) | {CAMERA}
         unknown = wanted - set(CAMERAS)
@@ -329,7 +334,7 @@ class NuScenes:
         lidar = int(rows[LIDAR_COL])
         path, shown = self._file(lidar)
         points, dropped = read_pcd_bin(path, shown)
-        views = {ch: self._camera(int(rows[c]), ch, with_image)
+        views = {ch: self._camera(int(rows[c]), ch, with_image, lazy=ch != CAMERA)
                  for c, ch in enumerate(CAMERAS) if ch in wanted and rows[c] != NO_ROW}
         if index is None:
             index = self.sample_tokens(scene.token).index(sample_token)
