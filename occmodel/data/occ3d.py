@@ -9,11 +9,11 @@ An older release stored three files in the same folder (``semantics.npz``, ``mas
 
 from __future__ import annotations
 
-import json
 import zipfile
 from functools import cached_property
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from occmodel.data.errors import DataError
@@ -21,6 +21,11 @@ from occmodel.data.frame import OccupancyGT
 from occmodel.geometry import GRID_SHAPE
 
 KEYS = ("semantics", "mask_lidar", "mask_camera")
+
+
+class _Splits(msgspec.Struct):
+    train_split: list[str] | None = None
+    val_split: list[str] | None = None
 
 
 def _check(name: str, arr: np.ndarray, shown: str) -> np.ndarray:
@@ -95,25 +100,31 @@ class Occ3D:
         return self.gts.is_dir()
 
     @cached_property
-    def annotations(self) -> dict | None:
+    def splits(self) -> dict[str, list[str]] | None:
+        """{"train": [...], "val": [...]} from annotations.json, or None without one. Only the two
+        split lists are decoded: trainval's ``scene_infos`` (hundreds of MB) is skipped unread."""
         path = self.root / "annotations.json"
         if not path.is_file():
             return None
+        shown = f"{self.shown_root}/annotations.json"
         try:
-            with open(path) as f:
-                return json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
-            raise DataError(f"{self.shown_root}/annotations.json: not valid JSON ({e})") from None
+            ann = msgspec.json.decode(path.read_bytes(), type=_Splits)
+        except OSError as e:
+            raise DataError(f"{shown}: cannot be read ({e.strerror})") from None
+        except msgspec.ValidationError as e:
+            raise DataError(f"{shown}: not an Occ3D annotations file ({e})") from None
+        except msgspec.DecodeError as e:
+            raise DataError(f"{shown}: not valid JSON ({e})") from None
+        return {k: v for k, v in (("train", ann.train_split), ("val", ann.val_split)) if v is not None}
 
     def split(self, name: str) -> list[str] | None:
         """Scene names of ``train`` or ``val`` from annotations.json, or None without one."""
-        ann = self.annotations
-        if ann is None:
+        splits = self.splits
+        if splits is None:
             return None
-        key = f"{name}_split"
-        if key not in ann:
-            raise DataError(f"{self.shown_root}/annotations.json has no '{key}' (splits: train, val)")
-        return list(ann[key])
+        if name not in splits:
+            raise DataError(f"{self.shown_root}/annotations.json has no '{name}_split' (splits: train, val)")
+        return list(splits[name])
 
     def path(self, scene_name: str, sample_token: str) -> Path | None:
         """Where this sample's labels are, or None when it has none."""
