@@ -149,6 +149,10 @@ def predict_cmd(
     try:
         ds = NuScenes(_data(data))
         stats = write_split(ds, load_model(checkpoint, device), split, out, fmt, limit, console=console)
+    except KeyboardInterrupt:
+        # every file already there is whole (written under a temporary name, then renamed)
+        err.print("interrupted; the predictions written so far are complete: run the same command to resume", soft_wrap=True)
+        raise typer.Exit(130) from None
     except _errors() as e:
         _fail(e)
     console.print(f"wrote {stats.written} predictions to {out} ({stats.layout} layout), "
