@@ -228,3 +228,19 @@ def test_the_layer_vocabulary_treats_the_second_model_like_the_first():
     assert is_masked("models/b/errors/fn") and is_masked("compare/a_right_b_wrong") and not is_masked("levels/0/kept")
     assert is_model_layer("overlay/errors") and not is_model_layer("bev/gt") and not is_model_layer("compare/both_wrong")
     assert known_layer("compare/both_wrong") and known_layer("compare") and not known_layer("compare/sometimes")
+
+
+def test_occviz_scene_serves_a_comparison_in_viser(small_dataset, dirs):
+    from occviz.sinks.viser.probe import ViserProbe
+    from viewer_support import start_serving, stop
+
+    a, b = dirs
+    proc, port = start_serving("scene", VAL, "--dataroot", small_dataset, "--backend", "viser", "--port", 0,
+                               "--pred", a, "--pred", b, "--pred-name", "perfect", "--pred-name", "erased")
+    try:
+        with ViserProbe("127.0.0.1", port) as probe:
+            assert probe.wait_for(lambda pb: pb.replayed and "/occ/pred" in pb.nodes, 60)
+            probe.gui_uuid("model")  # the selector is on the page
+            probe.gui_uuid("A right, B wrong")  # and the comparison layers
+    finally:
+        assert stop(proc) == 0
