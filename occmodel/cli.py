@@ -144,9 +144,10 @@ def predict_cmd(
     """Write the model's prediction for every keyframe of a split: one file each, atomic, resumable."""
     from occmodel.data.nuscenes import NuScenes
     from occmodel.sources import load_model
-    from occmodel.write_predictions import write_split
+    from occmodel.write_predictions import check_out, write_split
 
     try:
+        check_out(out, fmt)  # before loading a model: a wrong --out fails at once
         ds = NuScenes(_data(data))
         stats = write_split(ds, load_model(checkpoint, device), split, out, fmt, limit, console=console)
     except KeyboardInterrupt:

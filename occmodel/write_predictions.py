@@ -26,7 +26,9 @@ class WriteStats:
     layout: str = ""
 
 
-def _check_out(out: Path, layout: str, shown: str) -> None:
+def check_out(out: Path, layout: str, shown: str | None = None) -> None:
+    """``out`` can take predictions in ``layout``: new, empty, or already holding that layout (resume)."""
+    shown = shown or str(out)
     if layout not in LAYOUTS:
         raise DataError(f"--format {layout}: expected one of {', '.join(LAYOUTS)}")
     if out.exists() and not out.is_dir():
@@ -50,7 +52,7 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
     from occmodel.evaluate import split_tokens
 
     out = Path(out)
-    _check_out(out, layout, str(out))
+    check_out(out, layout)
     tokens = split_tokens(ds, split, limit)
     if not tokens:
         raise DataError(f"split {split} of {ds.shown_root} has no keyframes")

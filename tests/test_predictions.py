@@ -155,3 +155,14 @@ def test_the_scoring_bench_builds_a_dataset_of_the_size_asked_and_scores_it(smal
     assert 0.0 < res["miou"] < 1.0  # 10 % relabelled: imperfect, far from nothing
     assert "scoring 45 keyframes" in format_report(res)
     assert not list(tmp_path.iterdir())  # the bench dataset is removed
+
+
+def test_predict_refuses_an_out_that_is_a_file_or_holds_something_else(small_dataset, tmp_path):
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "notes.txt").write_text("x")
+    for out, fmt, what in ((tmp_path / "file", "occ3d", "is a file"), (tmp_path / "junk", "occ3d", "holds no predictions"),
+                           (tmp_path / "new", "bev", "expected one of occ3d, per-scene")):
+        r = occmodel("predict", "--data", small_dataset, "--out", out, "--format", fmt)
+        assert r.returncode == 2 and what in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (tmp_path / "new").exists() and sorted(p.name for p in (tmp_path / "junk").iterdir()) == ["notes.txt"]
