@@ -33,7 +33,8 @@ def check_out(out: Path, layout: str, shown: str | None = None) -> None:
         raise DataError(f"--format {layout}: expected one of {', '.join(LAYOUTS)}")
     if out.exists() and not out.is_dir():
         raise DataError(f"{shown}: is a file; --out takes a folder")
-    if out.is_dir() and any(out.iterdir()):
+    # hidden entries (a .partial left by a killed run) do not make a folder "not empty"
+    if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
         try:
             found = detect_layout(out, shown)
         except DataError:
