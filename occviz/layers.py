@@ -15,10 +15,9 @@ the first component (``models/b/pred``, ``bev/models/b/pred``, ``metrics/models/
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import dataclasses
 import re
+from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
 import cv2
@@ -123,8 +122,10 @@ def layer_label(layer: str) -> str:
     """The checkbox label of a layer (unique, so a client can find each checkbox by its label)."""
     if layer in LABELS:
         return LABELS[layer]
-    _, k, s = layer.split("/")
-    return f"level {k} {s}"
+    if _LEVEL.match(layer):
+        _, k, s = layer.split("/")
+        return f"level {k} {s}"
+    return layer  # a layer added without a label still gets a unique one
 
 
 def is_masked(name: str) -> bool:
