@@ -1,17 +1,15 @@
 """Checkpoints: weights as ``NAME.safetensors`` + ``NAME.json`` beside it (grid, classes, class weights,
-architecture, training command and data summary). Both are written atomically (temp file + os.replace)."""
+architecture, training command and data summary). Both are written through ``occmodel.atomic``."""
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
-from occmodel import geometry
+from occmodel import atomic, geometry
 from occmodel.classes import CLASS_NAMES
 from occmodel.network import ModelConfig, OccupancyNet
 
@@ -31,24 +29,9 @@ def paths(path: str | Path) -> tuple[Path, Path]:
     return p.with_name(p.name + ".safetensors"), p.with_name(p.name + ".json")
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def _atomic_write(path: Path, write) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644 & ~_umask())  # mkstemp makes 0600; a checkpoint is package data others read
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic.write_with(path, lambda tmp: write(str(tmp)))
 
 
 def grid_info() -> dict:
@@ -82,15 +65,24 @@ def read_config(path: str | Path) -> dict:
     if not cpath.is_file():
         raise CheckpointError(f"checkpoint config {cpath} not found (expected beside {wpath.name})")
     try:
-        meta = json.loads(cpath.read_text())
-    except json.JSONDecodeError as e:
+        meta = json.loads(cpath.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint config {cpath} is not valid JSON ({e})") from None
+    except OSError as e:
+        raise CheckpointError(f"checkpoint config {cpath} cannot be read ({e.strerror or e})") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{cpath} is not an occmodel checkpoint config (a JSON {type(meta).__name__}, "
+                              "expected an object with format, grid, classes and model)")
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{cpath} is not an occmodel checkpoint config (format {meta.get('format')!r})")
     if meta.get("grid") != grid_info():
         raise CheckpointError(f"{cpath} was trained on grid {meta.get('grid')}, this occmodel uses {grid_info()}")
     if meta.get("classes") != list(CLASS_NAMES):
         raise CheckpointError(f"{cpath} has classes {meta.get('classes')}, expected the 18 Occ3D classes")
+    if not isinstance(meta.get("model"), dict):
+        raise CheckpointError(f"{cpath} has no model architecture (key 'model' is "
+                              f"{'missing' if 'model' not in meta else type(meta['model']).__name__}); "
+                              "write checkpoints with occmodel train")
     return meta
 
 

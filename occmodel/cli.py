@@ -1,6 +1,6 @@
 """``occmodel`` command line: train, eval, bench engine, bench model.
 
-Library errors (bad data, bad checkpoint, bad arguments) become one line on stderr and exit code 1.
+Library errors (bad data, bad checkpoint, bad arguments) become one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -113,6 +113,10 @@ def eval_cmd(
     from occmodel.evaluate import evaluate, tables, write_json
 
     try:
+        if json_out:  # before the work, not after scoring the whole split
+            from occmodel.atomic import check_writable
+
+            check_writable(json_out, f"--json {json_out}", create_parent=True)
         res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console)
     except _errors() as e:
         _fail(e)
@@ -121,7 +125,10 @@ def eval_cmd(
     console.print(f"{res['frames']} frames scored, {res['skipped_no_gt']} skipped without GT; "
                   f"median latency {res['median_latency_s'] * 1000:.0f} ms/frame")
     if json_out:
-        write_json(res, json_out)
+        try:
+            write_json(res, json_out)
+        except _errors() as e:
+            _fail(e)
         console.print(f"wrote {json_out}")
 
 
@@ -161,6 +168,9 @@ def bench_model(
 
 
 def main() -> None:
+    from occmodel.terminate import install
+
+    install()  # SIGTERM unwinds like Ctrl-C: temporary files are removed, children stopped
     app()
 
 

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from occmodel import atomic
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.metrics import OccMetrics, evaluation_mask
 from occmodel.predictor import Predictor
@@ -111,8 +110,4 @@ def to_json(res: dict) -> dict:
 def write_json(res: dict, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(to_json(res), f, indent=2)
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600
-    os.replace(tmp, path)
+    atomic.write_text(path, json.dumps(to_json(res), indent=2))

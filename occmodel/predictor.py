@@ -13,6 +13,7 @@ import torch
 from occmodel import checkpoint as ckpt
 from occmodel import geometry
 from occmodel.classes import FREE
+from occmodel.device import check_device
 from occmodel.fusion import FusedInput, fuse
 from occmodel.sparse import SparseTensor
 
@@ -47,7 +48,7 @@ class Predictor:
     """``Predictor(checkpoint=None, device="cpu").predict(frame) -> Prediction`` (None = bundled weights)."""
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu"):
-        self.device = torch.device(device)
+        self.device = check_device(device)  # "cuda" without CUDA: one line listing what the machine has
         self.model, self.meta = ckpt.load(checkpoint, self.device)
         self.decoder_depth: int = self.model.decoder_depth
         self.strides = self.model.cfg.strides()[: self.decoder_depth][::-1]  # coarse to fine

@@ -24,8 +24,11 @@ import torch.distributed as dist
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from occmodel import atomic
 from occmodel import checkpoint as ckpt
 from occmodel.classes import FREE, NUM_CLASSES
+from occmodel.data.errors import DataError
+from occmodel.device import check_device
 from occmodel.fusion import fuse
 from occmodel.losses import OccupancyLoss, Targets, batch_iou_counts, class_balanced_weights
 from occmodel.metrics import evaluation_mask
@@ -147,11 +150,11 @@ class Dist:
 
 
 def init_distributed(device: str) -> tuple[Dist, torch.device]:
+    dev = check_device(device)  # before any work: "cuda" without CUDA is one line, not a late traceback
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
-        return Dist(), torch.device(device)
+        return Dist(), dev
     d = Dist(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
-    dev = torch.device(device)
     if dev.type == "cuda":
         dev = torch.device("cuda", d.local_rank)
         torch.cuda.set_device(dev)
@@ -169,6 +172,37 @@ def _all_reduce(t: torch.Tensor, d: Dist, op=None) -> torch.Tensor:
 def state_path(out: Path) -> Path:
     w, _ = ckpt.paths(out)
     return w.with_name(w.name.removesuffix(".safetensors") + ".state.pt")
+
+
+def check_outputs(out: Path) -> None:
+    """Every file training writes (weights, JSON, state) can be written: checked before the first
+    frame is read, not found out after the first epoch."""
+    out = Path(out)
+    if out.is_dir():
+        raise DataError(f"--out {out}: is a folder; give a checkpoint file name such as {out / 'model.safetensors'}")
+    for p in (*ckpt.paths(out), state_path(out)):
+        if p.is_dir():
+            raise DataError(f"--out {out}: {p} is a folder in the way of the checkpoint; choose another name")
+        atomic.check_writable(p, f"--out {out}", create_parent=True)
+
+
+STATE_KEYS = ("epoch", "optimizer", "scheduler")
+
+
+def load_state(path: Path) -> dict:
+    """The ``--resume`` state, loaded weights-only (a pickle that wants to run code is refused, never
+    run); a corrupt, truncated or foreign file raises DataError naming it."""
+    hint = "delete it to train from scratch, or resume from another checkpoint"
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError... depending on the damage
+        why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if "weights_only" in str(e) or "Unsupported global" in str(e):
+            why = "it holds Python objects, not only tensors and numbers; loading it could run code"
+        raise DataError(f"--resume: training state {path} cannot be read ({why[:200]}); {hint}") from None
+    if not isinstance(st, dict) or any(k not in st for k in STATE_KEYS):
+        raise DataError(f"--resume: {path} is not an occmodel training state (expected keys {', '.join(STATE_KEYS)}); {hint}")
+    return st
 
 
 def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console) -> tuple[list[Sample], int, int]:
@@ -206,6 +240,8 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
     """Train and write ``cfg.out`` (+ .json, .state.pt) after every epoch; returns a summary dict."""
     console = console or Console()
     d, device = init_distributed(cfg.device)
+    if d.main:
+        check_outputs(cfg.out)
     t_start = time.perf_counter()
     torch.manual_seed(cfg.seed)  # same initial weights on every rank (DDP also broadcasts them)
     model = OccupancyNet(cfg.model).to(device)
@@ -238,10 +274,14 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
         if not sp.is_file():
             raise ValueError(f"--resume: no training state {sp} beside {cfg.out}; train without --resume first")
         ckpt.load_weights(model, cfg.out)
-        st = torch.load(sp, map_location="cpu", weights_only=True)
-        opt.load_state_dict(st["optimizer"])
-        sched.load_state_dict(st["scheduler"])
-        start_epoch, elapsed_before = int(st["epoch"]), float(st.get("elapsed_s", 0.0))
+        st = load_state(sp)
+        try:
+            opt.load_state_dict(st["optimizer"])
+            sched.load_state_dict(st["scheduler"])
+            start_epoch, elapsed_before = int(st["epoch"]), float(st.get("elapsed_s", 0.0))
+        except (ValueError, KeyError, TypeError, RuntimeError) as e:
+            raise DataError(f"--resume: training state {sp} does not fit this model and optimizer ({e}); "
+                            "delete it to train from scratch") from None
         if start_epoch >= cfg.epochs:
             raise ValueError(f"--resume: {cfg.out} is already trained for {start_epoch} epochs; pass --epochs > {start_epoch}")
         if d.main:
@@ -311,10 +351,7 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
                 ckpt.save(cfg.out, model, weights, summary)
                 st = {"epoch": epoch + 1, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                       "elapsed_s": elapsed}
-                sp = state_path(cfg.out)
-                tmp = sp.with_name("." + sp.name + ".tmp")
-                torch.save(st, tmp)
-                os.replace(tmp, sp)
+                atomic.write_with(state_path(cfg.out), lambda tmp: torch.save(st, tmp))
                 console.print(f"epoch {epoch + 1}/{cfg.epochs}: loss {loss:.4f} (semantic {history[-1]['sem_loss']:.4f}) "
                               f"train IoU {iou:.3f} lr {history[-1]['lr']:.2e} elapsed {elapsed / 60:.1f} min")
             if d.world > 1:

@@ -105,7 +105,7 @@ def scene(
     ds = open_dataset(dataroot, version, occ_root)
     rec_scene, start = ds.resolve(token)
     stop = None if frames is None else start + frames
-    from occviz.rerun_app import load_predictor, record_to_file, record_to_viewer, serve_web
+    from occviz.rerun_app import load_predictor, record_to_file, record_to_viewer, recording_path, serve_web
 
     predictor = None if no_model else load_predictor(checkpoint, device)
     if backend == "viser":
@@ -120,17 +120,16 @@ def scene(
     port = 9090 if port is None else port
     if save is not None:
         stats = record_to_file(ds, rec_scene.token, save, start, stop, predictor)
-        out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {save}")
+        out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {save}{stats.note}")
     elif web:
         serve_web(ds, rec_scene, start, stop, host, port, predictor)
     else:
         from occviz.sinks.rerun_sink import has_display
 
         if not has_display():
-            path = Path("recordings") / f"{rec_scene.name}.rrd"
-            path.parent.mkdir(exist_ok=True)
+            path = recording_path(ds, rec_scene)
             stats = record_to_file(ds, rec_scene.token, path, start, stop, predictor)
-            out.print(f"no display here: wrote {stats.frames} keyframes of {rec_scene.name} to {path}; "
+            out.print(f"no display here: wrote {stats.frames} keyframes of {rec_scene.name} to {path}{stats.note}; "
                       f"open it with `rerun {path}` on a machine with a screen, or use --web", soft_wrap=True)
         else:
             record_to_viewer(ds, rec_scene.token, start, stop, predictor)
@@ -157,7 +156,7 @@ def export(
     ds = open_dataset(dataroot, version, occ_root)
     predictor = None if no_model else load_predictor(checkpoint, device)
     for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames):
-        out.print(f"wrote {stats.frames} keyframes of {name} to {path}")
+        out.print(f"wrote {stats.frames} keyframes of {name} to {path}{stats.note}")
 
 
 @app.command()
@@ -252,7 +251,9 @@ def bench_scene(
     from occviz.source import open_dataset
 
     if threads is not None:
-        torch.set_num_threads(threads)
+        from occmodel.threads import set_threads
+
+        set_threads(threads)  # explicit: the viewer's default of one thread must not override it
 
     ds = open_dataset(dataroot, version, occ_root)
     rec, _ = ds.resolve(token)
@@ -264,6 +265,9 @@ def bench_scene(
 
 
 def main() -> None:
+    from occmodel.terminate import install
+
+    install()  # SIGTERM unwinds like Ctrl-C: no .partial file left, no child left serving
     app()
 
 

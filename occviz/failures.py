@@ -22,7 +22,8 @@ from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import evaluation_mask, frame_metrics
 from occviz.layers import describe_frame
-from occviz.outputs import atomic_output
+from occviz.outputs import atomic_output, ensure_dir
+from occviz.safe_paths import output_file
 from occviz.record import RecordStats, record_scene, timed_frames
 
 err = Console(stderr=True)
@@ -231,7 +232,9 @@ def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, fr
     records = [ds.scene(s) for s in scenes] if scenes else list(ds.scenes)
     if not records:
         raise DataError(f"{ds.shown_root}: no scenes to export")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out_dir)  # a read-only parent or folder: one line now, before any work
+    # scene names come from scene.json: never trusted as paths (all checked before the first is written)
+    targets = {r.token: output_file(out_dir, r.name, source=f"{ds.version}/scene.json scene {r.token}") for r in records}
     counts = {r.token: min(len(ds.sample_tokens(r.token)), frames or 10**9) for r in records}
     written = []
     with _progress("export", progress) as bar:
@@ -239,7 +242,7 @@ def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, fr
         done = 0
         for rec in records:
             bar.update(task, description=rec.name)
-            path = out_dir / f"{rec.name}.rrd"
+            path = targets[rec.token]
             with atomic_output(path) as tmp:
                 sink = _rerun_sink(rec.name, tmp, predictor, None, wrap)
                 stats = record_scene(ds, rec.token, sink, stop=frames, predictor=predictor, region=region,

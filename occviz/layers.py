@@ -67,6 +67,7 @@ class FrameLayers:
     images: dict[str, np.ndarray] = field(default_factory=dict)  # "bev/gt", "overlay/pred", ...
     scalars: dict[str, float] = field(default_factory=dict)  # "metrics/iou", ...
     night: bool = False
+    dropped_points: int = 0  # non-finite LiDAR rows the reader dropped (shown when not 0)
 
 
 # --- building blocks ---------------------------------------------------------------------------
@@ -109,6 +110,7 @@ def sensor_layers(frame: Frame) -> FrameLayers:
         lidar_2d=Points(proj.uv.astype(np.float32), colormap(proj.depth, 1.0, 50.0)),
         lidar_3d=Points(xyz.astype(np.float32), colormap(dist, 0.0, 50.0)),
         night=bool(frame.meta.get("night", False)),
+        dropped_points=int(getattr(frame, "dropped_points", 0)),
     )
     if frame.gt is not None:
         gt = frame.gt

@@ -21,6 +21,13 @@ class RecordStats:
     frames: int = 0
     seconds: dict[str, float] = field(default_factory=lambda: {"load": 0.0, "infer": 0.0, "log": 0.0})
     per_frame: list = field(default_factory=list)  # (index, sample token, metrics) of frames with GT
+    dropped_points: int = 0  # non-finite LiDAR points the reader dropped, over all frames
+
+    @property
+    def note(self) -> str:
+        from occviz.summary import dropped_note
+
+        return dropped_note(self.dropped_points)
 
 
 def timed_frames(frames: Iterable[Frame], stats: RecordStats):
@@ -61,6 +68,7 @@ def record_scene(
         stats.seconds["infer"] += t1 - t0
         stats.seconds["log"] += t2 - t1
         stats.frames += 1
+        stats.dropped_points += layers.dropped_points
         if on_frame:
             on_frame(stats.frames, total)
     if predictor is not None and hasattr(sink, "log_summary"):

@@ -301,13 +301,16 @@ def run_session(s: Session, out=None, block: bool = True):
 
     wrap = filtered if keep is not None or s.mask_mode != "all" else None
 
-    s.out_dir.mkdir(parents=True, exist_ok=True)
+    from occviz.outputs import ensure_dir
+    from occviz.safe_paths import output_file
+
+    ensure_dir(s.out_dir, f"{s.path}: output.dir {s.out_dir}")  # a file or read-only folder: one line
     if s.scenes is not None:
         names = [] if s.scenes == "all" else [ds.scenes[0].name] if s.scenes == "first" else list(s.scenes)
         written = failures.export_scenes(ds, names, s.out_dir, predictor, s.frames, s.region, wrap)
         paths = [p for _, p, _ in written]
     else:
-        path = s.out_dir / f"{s.name}.rrd"
+        path = output_file(s.out_dir, s.name, source=f"{s.path}: session name")
         if s.samples is not None:
             frames = failures.listed_frames(ds, list(s.samples))
             summary = f"# {s.name}\n\n{s.description}\n\n" + "\n".join(f"{r.rank}. {r.scene} frame {r.index} `{r.sample_token}`" for r in frames)

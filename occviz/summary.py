@@ -12,6 +12,13 @@ def _fmt(v: float) -> str:
     return "—" if not np.isfinite(v) else f"{100 * v:.1f}"
 
 
+def dropped_note(dropped_points: int) -> str:
+    """What to add to a log line when the reader dropped non-finite LiDAR points ("" when none)."""
+    if not dropped_points:
+        return ""
+    return f"; {dropped_points} non-finite LiDAR point{'s' if dropped_points != 1 else ''} dropped"
+
+
 def scene_summary(scene_name: str, per_frame: list[tuple[int, str, dict]], worst: int = 5) -> str:
     """Markdown: the scene's class IoU table and the ``worst`` frames by mIoU.
 

@@ -120,13 +120,26 @@ def has_display() -> bool:
 
 
 def rerun_executable() -> str:
+    """The viewer binary itself. The ``rerun`` on PATH is a Python wrapper that runs the binary as
+    its own child: stopping the wrapper left the binary serving, so we run the binary directly."""
+    if os.environ.get("RERUN_CLI_PATH"):
+        return os.environ["RERUN_CLI_PATH"]
+    with contextlib.suppress(ImportError):
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).with_name("rerun.exe" if sys.platform.startswith("win") else "rerun")
+        if binary.is_file():
+            return str(binary)
     return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
 
 
 def spawn_viewer(port: int = 9876, host: str = "127.0.0.1", timeout_s: float = 20.0) -> str:
     """Start the native viewer with its gRPC server bound to ``host`` (the SDK's own spawn listens on
     every interface) and return the URI to stream to."""
-    subprocess.Popen([rerun_executable(), "--bind", host, "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    from occviz import children
+
+    # our child, not a detached one: it ends with occviz (the caller waits for the window to close)
+    children.spawn([rerun_executable(), "--bind", host, "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.5):

@@ -7,7 +7,6 @@ files can be written once all frames are done (in any order) and still be byte-i
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -145,11 +144,10 @@ def annotations(seed: int, plans: list[ScenePlan], rigs: list[Rig], poses: list[
 
 def atomic_write(path: Path, data: bytes) -> None:
     """Write to a temporary name in the same folder, then rename into place."""
+    from occmodel.atomic import write_bytes
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    write_bytes(path, data)
 
 
 def write_tables(out: Path, tables: dict[str, list], ann: dict) -> None:

@@ -334,6 +334,8 @@ class ViserApp:
                  f"`{L.sample_token}`", ""]
         counts = ", ".join(f"{k} {len(v)}" for k, v in L.voxels.items() if k in ("gt", "pred"))
         lines.append(f"voxels: {counts or 'none'}; load {vf.seconds['load']:.2f} s, describe {vf.seconds['describe']:.2f} s")
+        if L.dropped_points:
+            lines.append(f"{L.dropped_points} non-finite LiDAR points dropped by the reader")
         if not vf.has_masks:
             lines.append("no Occ3D ground truth for this frame: mask modes do not filter it")
         self.info.content = "\n\n".join(lines)
