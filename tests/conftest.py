@@ -11,8 +11,8 @@ REPO = Path(__file__).resolve().parents[1]
 REAL_LABELS = REPO.parent / "shared" / "data" / "occ3d-real" / "labels.npz"
 REAL_TOKEN = "29796060110c4163b07f06eff4af0753"
 
-# Headless everywhere: no viewer windows, no usage data.
-os.environ.setdefault("RERUN_STRICT", "0")
+# Strict: a bad Rerun logging call raises (the product logs nothing Rerun would reject).
+os.environ["RERUN_STRICT"] = "1"  # a bad logging call fails the test instead of a warning
 
 
 @pytest.fixture(scope="session")
