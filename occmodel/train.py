@@ -15,6 +15,8 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -193,13 +195,20 @@ def load_state(path: Path) -> dict:
     """The ``--resume`` state, loaded weights-only (a pickle that wants to run code is refused, never
     run); a corrupt, truncated or foreign file raises DataError naming it."""
     hint = "delete it to train from scratch, or resume from another checkpoint"
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; anything else is never unpickled
+        raise DataError(f"--resume: training state {path} cannot be read (not a state file occmodel train writes: "
+                        f"damaged, truncated, or a plain pickle, which is not loaded since it could run code); {hint}")
     try:
-        st = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about pickle protocols on stderr: the one line below says it
+            warnings.simplefilter("ignore")
+            st = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError... depending on the damage
-        why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        if "weights_only" in str(e) or "Unsupported global" in str(e):
-            why = "it holds Python objects, not only tensors and numbers; loading it could run code"
-        raise DataError(f"--resume: training state {path} cannot be read ({why[:200]}); {hint}") from None
+        text = str(e)
+        if "Unsupported global" in text:
+            why = "it refers to Python code, not only tensors and numbers; it is not loaded since that could run code"
+        else:
+            why = next((ln.strip() for ln in text.splitlines() if ln.strip()), type(e).__name__)[:200]
+        raise DataError(f"--resume: training state {path} cannot be read ({why}); {hint}") from None
     if not isinstance(st, dict) or any(k not in st for k in STATE_KEYS):
         raise DataError(f"--resume: {path} is not an occmodel training state (expected keys {', '.join(STATE_KEYS)}); {hint}")
     return st
