@@ -1,13 +1,20 @@
-"""The bundled checkpoint: packaged, small, loadable by default, and it has actually learned the task."""
+"""The bundled checkpoint: packaged, small, loadable by default, and it scores what the README says."""
 
 from __future__ import annotations
+
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from occmodel import checkpoint as ckpt
-from occmodel.metrics import evaluation_mask, frame_metrics
+from occmodel.data import synth  # the project's own module: a broken import must fail, never skip
+from occmodel.metrics import OccMetrics, evaluation_mask, frame_metrics
 from occmodel.predictor import Predictor
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+FREE = 17  # Occ3D's free label (README, "Conventions")
 
 
 def test_bundled_files_are_small_and_describe_their_training():
@@ -26,9 +33,66 @@ def test_default_predictor_loads_the_bundled_weights():
     assert p.meta["model"] == ckpt.read_config(ckpt.BUNDLED)["model"]
 
 
+def published() -> tuple[float, float]:
+    """The README's val figures: completion IoU and mIoU, in %."""
+    m = re.search(r"completion IoU ([\d.]+) %, mIoU ([\d.]+) %", README.read_text(encoding="utf-8"))
+    assert m, "the README no longer states the bundled model's val IoU / mIoU"
+    return float(m.group(1)), float(m.group(2))
+
+
+class ByHand:
+    """IoU and mIoU counted voxel by voxel with numpy, independently of occmodel.metrics:
+    completion IoU = |pred occupied & gt occupied| / |pred occupied | gt occupied| inside the mask,
+    class IoU = |pred c & gt c| / |pred c | gt c| summed over frames, mIoU = mean over classes seen."""
+
+    def __init__(self):
+        self.inter = self.union = 0
+        self.c_inter = np.zeros(17, np.int64)
+        self.c_union = np.zeros(17, np.int64)
+
+    def add(self, pred, gt, mask):
+        p, g = pred[mask], gt[mask]
+        po, go = p != FREE, g != FREE
+        self.inter += int((po & go).sum())
+        self.union += int((po | go).sum())
+        for c in range(17):
+            self.c_inter[c] += int(((p == c) & (g == c)).sum())
+            self.c_union[c] += int(((p == c) | (g == c)).sum())
+
+    def iou(self):
+        return self.inter / self.union
+
+    def miou(self):
+        seen = self.c_union > 0
+        return float(np.mean(self.c_inter[seen] / self.c_union[seen]))
+
+
+@pytest.mark.slow
+def test_bundled_model_scores_the_readme_figures_on_val():
+    from occmodel.data.cache import embedded_dataroot
+    from occmodel.data.nuscenes import NuScenes
+
+    ds = NuScenes(embedded_dataroot(progress=False))
+    p = Predictor()
+    hand, acc = ByHand(), OccMetrics()
+    for tok in [t for s in ds.split_scenes("val") for t in ds.sample_tokens(s)]:
+        frame = ds.frame(tok)
+        if frame.gt is None:
+            continue
+        pred = p.predict(frame).labels
+        mask = evaluation_mask(frame, "front")
+        hand.add(pred, frame.gt.semantics, mask)
+        acc.update(pred, frame.gt.semantics, mask)
+    iou, miou = published()
+    # the published figures are rounded to 0.1 %; allow a little more for float order across thread counts
+    assert abs(100 * hand.iou() - iou) <= 0.3, f"completion IoU {100 * hand.iou():.2f} %, README says {iou} %"
+    assert abs(100 * hand.miou() - miou) <= 0.3, f"mIoU {100 * hand.miou():.2f} %, README says {miou} %"
+    res = acc.compute()  # what `occmodel eval` prints agrees with the count by hand
+    assert res["iou"] == pytest.approx(hand.iou(), abs=1e-12) and res["miou"] == pytest.approx(hand.miou(), abs=1e-12)
+
+
 @pytest.fixture(scope="module")
 def unseen_scene(tmp_path_factory):
-    synth = pytest.importorskip("occmodel.data.synth")
     from occmodel.data.nuscenes import NuScenes
 
     root = synth.generate(tmp_path_factory.mktemp("unseen") / "d", scenes=1, frames=2, seed=97, progress=False)
@@ -37,12 +101,15 @@ def unseen_scene(tmp_path_factory):
 
 
 def test_bundled_model_completes_an_unseen_scene(unseen_scene):
-    # a scene from a seed the training never saw: a learned model completes well above chance
+    # a scene from a seed the training never saw; scored by hand and by occmodel.metrics alike
     p = Predictor()
-    ious = []
+    hand = ByHand()
     for frame in unseen_scene:
         pred = p.predict(frame)
-        m = frame_metrics(pred.labels, frame.gt.semantics, evaluation_mask(frame))
-        ious.append(m["iou"])
-        assert pred.timings["total"] < 5.0
-    assert np.mean(ious) > 0.5
+        mask = evaluation_mask(frame)
+        one = ByHand()
+        one.add(pred.labels, frame.gt.semantics, mask)
+        hand.add(pred.labels, frame.gt.semantics, mask)
+        assert frame_metrics(pred.labels, frame.gt.semantics, mask)["iou"] == pytest.approx(one.iou(), abs=1e-12)
+    # within 10 points of the README's val figure: a different seed, the same kind of scene
+    assert 100 * hand.iou() >= published()[0] - 10, f"completion IoU {100 * hand.iou():.1f} % on an unseen scene"

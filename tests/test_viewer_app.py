@@ -17,6 +17,7 @@ from occviz.sinks.viser import ViserApp, layer_label
 from occviz.sinks.viser.frames import select
 from occviz.sinks.viser.probe import ViserProbe
 from occviz.sinks.viser.scene import node_name
+from netutil import own_non_loopback_ipv4, refused
 from viewer_support import occviz, start_serving, stop, tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
 
 
@@ -28,7 +29,7 @@ def ds(small_dataset):
 @pytest.fixture(scope="module")
 def app(ds, tiny_predictor):  # noqa: F811
     with torch_threads(1):  # the app infers on its own threads; the setting is per process
-        a = ViserApp(ds, ds.scenes[0].name, tiny_predictor, host="127.0.0.1", port=0)
+        a = ViserApp(ds, ds.scenes[0].name, tiny_predictor, port=0)  # the default host: what a user gets
         a.serve()
         yield a
         a.stop()
@@ -80,11 +81,14 @@ def set_toggles(app: ViserApp, on: set[str]) -> None:
 
 
 # --- serving -----------------------------------------------------------------------------------------
-def test_binds_localhost_and_serves_the_page(app):
-    assert app.server.get_host() == "127.0.0.1"
-    assert app.url == f"http://127.0.0.1:{app.server.get_port()}"
-    html = urllib.request.urlopen(app.url, timeout=10).read().decode()
+def test_serves_the_page_on_loopback_and_nowhere_else(app):
+    port = app.server.get_port()
+    html = urllib.request.urlopen(f"http://127.0.0.1:{port}", timeout=10).read().decode()
     assert "<html" in html.lower()
+    ip = own_non_loopback_ipv4()
+    if ip is None:
+        pytest.skip("this machine has no non-loopback IPv4 address to try")
+    assert refused(ip, port), f"the page answers on {ip}:{port}; it should be reachable on 127.0.0.1 only"
 
 
 def test_first_frame_shows_the_default_layers(app, probe):
