@@ -51,14 +51,15 @@ def _first_existing(path: Path) -> Path:
     return p
 
 
-def check_writable(path: str | Path, shown: str | None = None, create_parent: bool = False) -> None:
+def check_writable(path: str | Path, shown: str | None = None, create_parent: bool = False, example: str = "scene.rrd") -> None:
     """Raise DataError (one line naming ``shown``) unless a file can be written at ``path``.
-    With ``create_parent`` a missing parent folder is fine as long as it can be created."""
+    With ``create_parent`` a missing parent folder is fine as long as it can be created;
+    ``example`` is the file name suggested when ``path`` is a folder."""
     path = Path(path)
     shown = shown or str(path)
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
-        raise DataError(f"{shown}: is a folder; give a file name such as {shown.rstrip('/')}/{path.name or 'out'}.rrd")
+        raise DataError(f"{shown}: is a folder; give a file name such as {str(path).rstrip('/')}/{example}")
     if not parent.is_dir():
         base = _first_existing(parent)
         if base.exists() and not base.is_dir():

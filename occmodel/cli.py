@@ -116,7 +116,7 @@ def eval_cmd(
         if json_out:  # before the work, not after scoring the whole split
             from occmodel.atomic import check_writable
 
-            check_writable(json_out, f"--json {json_out}", create_parent=True)
+            check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
         res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console)
     except _errors() as e:
         _fail(e)
