@@ -232,9 +232,9 @@ def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, fr
     records = [ds.scene(s) for s in scenes] if scenes else list(ds.scenes)
     if not records:
         raise DataError(f"{ds.shown_root}: no scenes to export")
-    ensure_dir(out_dir)  # a read-only parent or folder: one line now, before any work
     # scene names come from scene.json: never trusted as paths (all checked before the first is written)
     targets = {r.token: output_file(out_dir, r.name, source=f"{ds.version}/scene.json scene {r.token}") for r in records}
+    ensure_dir(out_dir)  # a read-only parent or folder: one line now, before any work
     counts = {r.token: min(len(ds.sample_tokens(r.token)), frames or 10**9) for r in records}
     written = []
     with _progress("export", progress) as bar:
