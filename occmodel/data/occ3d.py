@@ -9,11 +9,11 @@ An older release stored three files in the same folder (``semantics.npz``, ``mas
 
 from __future__ import annotations
 
-import json
 import zipfile
 from functools import cached_property
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from occmodel.data.errors import DataError
@@ -23,13 +23,30 @@ from occmodel.geometry import GRID_SHAPE
 KEYS = ("semantics", "mask_lidar", "mask_camera")
 
 
+class _Splits(msgspec.Struct):
+    train_split: list[str] | None = None
+    val_split: list[str] | None = None
+
+
 def _check(name: str, arr: np.ndarray, shown: str) -> np.ndarray:
     if arr.shape != GRID_SHAPE:
         raise DataError(f"{shown}: '{name}' has shape {arr.shape}, expected {GRID_SHAPE} (Occ3D-nuScenes grid)")
+    if arr.dtype.kind not in "uib":
+        raise DataError(f"{shown}: '{name}' has dtype {arr.dtype}; Occ3D stores it as uint8")
     if name == "semantics":
-        if arr.dtype.kind not in "ui" or arr.size and (arr.min() < 0 or arr.max() > 17):
-            raise DataError(f"{shown}: 'semantics' must hold class ids 0..17, found dtype {arr.dtype}")
+        bad = (arr < 0) | (arr > 17)
+        if bad.any():
+            vals = np.unique(arr[bad])
+            listed = ", ".join(str(int(v)) for v in vals[:5]) + (" ..." if len(vals) > 5 else "")
+            raise DataError(
+                f"{shown}: 'semantics' holds {listed} in {int(bad.sum())} voxels; Occ3D-nuScenes class ids are 0..17 (17 = free)"
+            )
         return arr.astype(np.uint8, copy=False)
+    bad = (arr != 0) & (arr != 1)
+    if bad.any():
+        vals = np.unique(arr[bad])
+        listed = ", ".join(str(int(v)) for v in vals[:5]) + (" ..." if len(vals) > 5 else "")
+        raise DataError(f"{shown}: '{name}' holds {listed} in {int(bad.sum())} voxels; a visibility mask holds only 0 and 1")
     return arr.astype(bool)  # masks are stored as 0/1 uint8: index with bool, never with the raw bytes
 
 
@@ -39,6 +56,8 @@ def load_labels(path: str | Path, shown: str | None = None) -> OccupancyGT:
     ``shown`` is how the path appears in error messages (relative to what the user passed)."""
     path = Path(path)
     shown = shown or str(path)
+    if path.is_file() and path.stat().st_size == 0:
+        raise DataError(f"{shown}: empty file (0 bytes); an Occ3D labels.npz holds semantics, mask_lidar and mask_camera")
     try:
         if path.is_dir():
             arrays = {}
@@ -58,7 +77,7 @@ def load_labels(path: str | Path, shown: str | None = None) -> OccupancyGT:
         raise
     except FileNotFoundError as e:
         raise DataError(f"{shown}: not found ({Path(e.filename).name if e.filename else 'file'} missing)") from None
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise DataError(f"{shown}: not a readable Occ3D labels file ({e})") from None
     return OccupancyGT(**{k: _check(k, arrays[k], shown) for k in KEYS})
 
@@ -81,25 +100,31 @@ class Occ3D:
         return self.gts.is_dir()
 
     @cached_property
-    def annotations(self) -> dict | None:
+    def splits(self) -> dict[str, list[str]] | None:
+        """{"train": [...], "val": [...]} from annotations.json, or None without one. Only the two
+        split lists are decoded: trainval's ``scene_infos`` (hundreds of MB) is skipped unread."""
         path = self.root / "annotations.json"
         if not path.is_file():
             return None
+        shown = f"{self.shown_root}/annotations.json"
         try:
-            with open(path) as f:
-                return json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
-            raise DataError(f"{self.shown_root}/annotations.json: not valid JSON ({e})") from None
+            ann = msgspec.json.decode(path.read_bytes(), type=_Splits)
+        except OSError as e:
+            raise DataError(f"{shown}: cannot be read ({e.strerror})") from None
+        except msgspec.ValidationError as e:
+            raise DataError(f"{shown}: not an Occ3D annotations file ({e})") from None
+        except msgspec.DecodeError as e:
+            raise DataError(f"{shown}: not valid JSON ({e})") from None
+        return {k: v for k, v in (("train", ann.train_split), ("val", ann.val_split)) if v is not None}
 
     def split(self, name: str) -> list[str] | None:
         """Scene names of ``train`` or ``val`` from annotations.json, or None without one."""
-        ann = self.annotations
-        if ann is None:
+        splits = self.splits
+        if splits is None:
             return None
-        key = f"{name}_split"
-        if key not in ann:
-            raise DataError(f"{self.shown_root}/annotations.json has no '{key}' (splits: train, val)")
-        return list(ann[key])
+        if name not in splits:
+            raise DataError(f"{self.shown_root}/annotations.json has no '{name}_split' (splits: train, val)")
+        return list(splits[name])
 
     def path(self, scene_name: str, sample_token: str) -> Path | None:
         """Where this sample's labels are, or None when it has none."""
