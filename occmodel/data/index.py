@@ -19,7 +19,6 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -303,17 +302,9 @@ def save(path: Path, index: TableIndex, stats: dict, table_dir: Path) -> None:
         "digest": hashlib.sha256(blob).hexdigest(), "arrays": arrays, "meta": index.meta,
     }).encode()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(MAGIC + len(header).to_bytes(8, "little") + header + blob)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    from occmodel.atomic import write_bytes
+
+    write_bytes(path, MAGIC + len(header).to_bytes(8, "little") + header + blob)
 
 
 def load(path: Path, stats: dict, table_dir: Path) -> TableIndex | None:
@@ -357,6 +348,6 @@ def open_index(table_dir: Path, shown: str, cache: bool | None = None) -> TableI
     if path is not None and table_stats(table_dir) == stats:  # tables changed meanwhile: do not cache
         try:
             save(path, index, stats, table_dir)
-        except OSError:
+        except (OSError, DataError):  # DataError: occmodel.atomic could not create the temporary file
             pass  # a read-only cache folder only costs the next open its speed
     return index
