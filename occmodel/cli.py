@@ -1,6 +1,6 @@
 """``occmodel`` command line: train, eval, predict, bench engine, bench model, bench scoring.
 
-Library errors (bad data, bad checkpoint, bad arguments) become one line on stderr and exit code 1.
+Library errors (bad data, bad checkpoint, bad arguments) become one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -118,6 +118,10 @@ def eval_cmd(
     try:
         if pred is not None and checkpoint is not None:
             raise ValueError("--pred and --checkpoint: give one (a folder of predictions, or a model to run)")
+        if json_out:  # before the work, not after scoring the whole split
+            from occmodel.atomic import check_writable
+
+            check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
         res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console, pred=pred,
                        allow_missing=allow_missing)
     except _errors() as e:
@@ -127,7 +131,10 @@ def eval_cmd(
     for line in report_lines(res):
         console.print(line)
     if json_out:
-        write_json(res, json_out)
+        try:
+            write_json(res, json_out)
+        except _errors() as e:
+            _fail(e)
         console.print(f"wrote {json_out}")
 
 
@@ -213,6 +220,9 @@ def bench_scoring(
 
 
 def main() -> None:
+    from occmodel.terminate import install
+
+    install()  # SIGTERM unwinds like Ctrl-C: temporary files are removed, children stopped
     app()
 
 

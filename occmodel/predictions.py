@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 import time
 import zipfile
 from dataclasses import dataclass, field
@@ -170,23 +169,13 @@ def prediction_path(root: Path, layout: str, scene_name: str, token: str) -> Pat
 
 
 def write_prediction(path: Path, labels: np.ndarray) -> None:
-    """Write ``semantics`` atomically: a temporary file beside ``path``, renamed when complete."""
+    """Write ``semantics`` atomically (``occmodel.atomic``: a temporary name, renamed when complete)."""
+    from occmodel import atomic
+
     labels = check_labels(np.asarray(labels), str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, semantics=labels)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic.atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, semantics=labels)
 
 
 # --- a directory as a prediction source ----------------------------------------------------------

@@ -14,6 +14,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from occmodel.atomic import ensure_dir
 from occmodel.data.errors import DataError
 from occmodel.predictions import LAYOUTS, detect_layout, prediction_path, write_prediction
 
@@ -60,7 +61,7 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
     wanted = set(tokens)
     stats = WriteStats(layout=layout)
     t0 = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out, f"--out {out}")  # a read-only folder: one line now, before the model runs
     with Progress(TextColumn(f"[bold]predict {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=not progress) as prog:
         task = prog.add_task("predict", total=len(tokens))

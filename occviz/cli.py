@@ -160,7 +160,7 @@ def export(
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name) or None
     announce(predictor, ds)
     for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames):
-        out.print(f"wrote {stats.frames} keyframes of {name} to {path}")
+        out.print(f"wrote {stats.frames} keyframes of {name} to {path}{stats.note}")
 
 
 @app.command()
@@ -261,7 +261,9 @@ def bench_scene(
     from occviz.source import open_dataset
 
     if threads is not None:
-        torch.set_num_threads(threads)
+        from occmodel.threads import set_threads
+
+        set_threads(threads)  # explicit: the viewer's default of one thread must not override it
 
     ds = open_dataset(dataroot, version, occ_root)
     rec, _ = ds.resolve(token)
@@ -286,6 +288,9 @@ def bench_tables(
 
 
 def main() -> None:
+    from occmodel.terminate import install
+
+    install()  # SIGTERM unwinds like Ctrl-C: no .partial file left, no child left serving
     app()
 
 

@@ -22,7 +22,9 @@ from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import evaluation_mask, frame_metrics
 from occviz.layers import source_list
+from occviz.outputs import ensure_dir
 from occviz.pipeline import Item, RecordStats, check_coverage, frames as read_frames, needs_image, run, scene_items, summarise, write_recording
+from occviz.safe_paths import output_file
 
 err = Console(stderr=True)
 
@@ -216,17 +218,19 @@ def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, fr
     records = [ds.scene(s) for s in scenes] if scenes else list(ds.scenes)
     if not records:
         raise DataError(f"{ds.shown_root}: no scenes to export")
+    # scene names come from scene.json: never trusted as paths (all checked before the first is written)
+    targets = {r.token: output_file(out_dir, r.name, source=f"{ds.version}/scene.json scene {r.token}") for r in records}
     plan = [(rec, scene_items(ds, rec.token, 0, frames)) for rec in records]
     for rec, items in plan:  # every folder covers every frame, or nothing is written
         check_coverage(predictor, items, rec.name)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out_dir)  # a read-only parent or folder: one line now, before any work
     written = []
     with _progress("export", progress) as bar:
         task = bar.add_task("", total=sum(len(items) for _, items in plan))
         done = 0
         for rec, items in plan:
             bar.update(task, description=rec.name)
-            path = out_dir / f"{rec.name}.rrd"
+            path = targets[rec.token]
             summary = (lambda st, name=rec.name: summarise(name, predictor, st)) if predictor else None
             stats = write_recording(ds, items, path, predictor, region, name=rec.name, summary=summary, wrap=wrap,
                                     on_frame=lambda i, n, base=done: bar.update(task, completed=base + i))

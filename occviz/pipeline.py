@@ -40,6 +40,13 @@ class RecordStats:
     seconds: dict[str, float] = field(default_factory=lambda: {"load": 0.0, "infer": 0.0, "log": 0.0})
     per_frame: list = field(default_factory=list)  # (index, sample token, metrics) of frames with GT, first source
     per_model: list = field(default_factory=list)  # the same per source, in source order
+    dropped_points: int = 0  # non-finite LiDAR points the reader dropped, over all frames
+
+    @property
+    def note(self) -> str:
+        from occviz.summary import dropped_note
+
+        return dropped_note(self.dropped_points)
 
 
 def scene_items(ds, scene: str, start: int = 0, stop: int | None = None) -> list[Item]:
@@ -90,6 +97,7 @@ def run(ds, items: list[Item], sink: Sink, sources=None, region: str = "front",
         stats.seconds["infer"] += t1 - t0
         stats.seconds["log"] += time.perf_counter() - t1
         stats.frames += 1
+        stats.dropped_points += layers.dropped_points
         if on_frame:
             on_frame(stats.frames, len(items))
     stats.per_frame = stats.per_model[0] if stats.per_model else []

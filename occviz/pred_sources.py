@@ -15,18 +15,18 @@ def set_cpu_threads(device: str) -> None:
     here, one frame took 0.12-0.2 s on one thread but 10-30 s on two while another process held
     a core (the sparse layers' many small ops spin-wait on each other), and the viewer always
     shares the machine with its own logging and rendering."""
-    import torch
-
     if device == "cpu":
         threads = os.environ.get("OCCVIZ_TORCH_THREADS", "1")
         if not threads.isdigit() or int(threads) < 1:
             raise DataError(f"OCCVIZ_TORCH_THREADS={threads!r}: expected a whole number >= 1")
-        torch.set_num_threads(int(threads))
+        from occmodel.threads import default_threads
+
+        default_threads(int(threads))  # a default: an explicit --threads N stays in force
 
 
 def load_predictor(checkpoint: Optional[Path], device: str):
     """The model the viewer runs on the fly (a checkpoint file or the bundled default) as a source.
-    A bad checkpoint is bad input (one line from the CLI), not a crash."""
+    A bad checkpoint or a device this machine lacks is bad input (one line from the CLI), not a crash."""
     from occmodel.checkpoint import CheckpointError
     from occmodel.sources import load_model
 

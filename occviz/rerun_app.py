@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import subprocess
 from pathlib import Path
 from typing import Optional
 
@@ -40,6 +39,8 @@ def record_to_viewer(ds, scene_token: str, start: int = 0, stop: Optional[int] =
     from occviz.pipeline import blueprint_for, check_coverage, run, summarise
     from occviz.sinks.rerun_sink import RerunSink, open_recording, spawn_viewer
 
+    from occviz import children
+
     name = ds.scene(scene_token).name
 
     def record(items, on_frame):
@@ -51,18 +52,39 @@ def record_to_viewer(ds, scene_token: str, start: int = 0, stop: Optional[int] =
         sink.close()
         return stats
 
-    return _progress_run(ds, scene_token, start, stop, record)
+    stats = _progress_run(ds, scene_token, start, stop, record)
+    out.print("the viewer is open; close its window (or Ctrl-C) to end")
+    with contextlib.suppress(KeyboardInterrupt):
+        for proc in children.live():  # the viewer is our child: it ends with us, so we wait for it
+            children.wait(proc)
+    return stats
+
+
+def recording_path(ds, rec_scene) -> Path:
+    """``recordings/<scene name>.rrd`` in the working directory (the name checked as a file name)."""
+    from occviz.outputs import ensure_dir
+    from occviz.safe_paths import output_file
+
+    folder = ensure_dir(Path("recordings"), "recordings/ (in the working directory; or use --save FILE)")
+    return output_file(folder, rec_scene.name, source=f"{ds.version}/scene.json scene {rec_scene.token}")
 
 
 def serve_web(ds, rec_scene, start: int, stop: Optional[int], host: str, port: int, predictor=None) -> None:
     """Write the recording under recordings/, then serve it with the web viewer bound to ``host``
     (the SDK's own web server listens on every interface; the rerun CLI lets us bind one)."""
+    from occmodel.data.errors import DataError
+    from occviz import children, ports
     from occviz.sinks.rerun_sink import rerun_executable
 
-    path = Path("recordings") / f"{rec_scene.name}.rrd"
-    path.parent.mkdir(exist_ok=True)
+    ports.require_free(host, port, f"--port {port}")  # before the recording is made, not after
+    ports.require_free(host, port + 1, f"--port {port} + 1 (Rerun's gRPC port)")
+    path = recording_path(ds, rec_scene)
     record_to_file(ds, rec_scene.token, path, start, stop, predictor)
     url = f"http://{host}:{port}/?url=rerun%2Bhttp%3A%2F%2F{host}%3A{port + 1}%2Fproxy"
+    proc = children.spawn([rerun_executable(), "--serve-web", "--bind", host, "--web-viewer-port", str(port), "--port", str(port + 1), str(path)])
+    ports.wait_listening(proc, host, [port, port + 1], "rerun --serve-web")
     out.print(f"serving {path} at {url} (Ctrl-C stops)")
     with contextlib.suppress(KeyboardInterrupt):
-        subprocess.run([rerun_executable(), "--serve-web", "--bind", host, "--web-viewer-port", str(port), "--port", str(port + 1), str(path)], check=False)
+        code = children.wait(proc)
+        if code != 0:
+            raise DataError(f"rerun --serve-web stopped with exit code {code}")

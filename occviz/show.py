@@ -39,19 +39,18 @@ def show_rerun(ds, scene, start: int, stop: int | None, sources, out, *, save: P
                host: str = "127.0.0.1", port: int = 9090) -> None:
     """Record ``scene`` to ``save``, to the web viewer (``web``), or to the native viewer; without a
     screen, to recordings/<scene>.rrd, saying so."""
-    from occviz.rerun_app import record_to_file, record_to_viewer, serve_web
+    from occviz.rerun_app import record_to_file, record_to_viewer, recording_path, serve_web
     from occviz.sinks.rerun_sink import has_display
 
     if save is not None:
         stats = record_to_file(ds, scene.token, save, start, stop, sources)
-        out.print(f"wrote {stats.frames} keyframes of {scene.name} to {save}")
+        out.print(f"wrote {stats.frames} keyframes of {scene.name} to {save}{stats.note}")
     elif web:
         serve_web(ds, scene, start, stop, host, port, sources)
     elif not has_display():
-        path = Path("recordings") / f"{scene.name}.rrd"
-        path.parent.mkdir(exist_ok=True)
+        path = recording_path(ds, scene)
         stats = record_to_file(ds, scene.token, path, start, stop, sources)
-        out.print(f"no display here: wrote {stats.frames} keyframes of {scene.name} to {path}; "
+        out.print(f"no display here: wrote {stats.frames} keyframes of {scene.name} to {path}{stats.note}; "
                   f"open it with `rerun {path}` on a machine with a screen, or use --web", soft_wrap=True)
     else:
         record_to_viewer(ds, scene.token, start, stop, sources)

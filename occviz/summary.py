@@ -13,6 +13,13 @@ def _fmt(v: float) -> str:
     return "—" if not np.isfinite(v) else f"{100 * v:.1f}"
 
 
+def dropped_note(dropped_points: int) -> str:
+    """What to add to a log line when the reader dropped non-finite LiDAR points ("" when none)."""
+    if not dropped_points:
+        return ""
+    return f"; {dropped_points} non-finite LiDAR point{'s' if dropped_points != 1 else ''} dropped"
+
+
 def _diff(a: float, b: float) -> str:
     return "—" if not (np.isfinite(a) and np.isfinite(b)) else f"{100 * (b - a):+.1f}"
 
