@@ -14,6 +14,8 @@ from typing import Protocol
 
 from occmodel.predictions import DirectorySource
 
+__all__ = ["DirectorySource", "ModelSource", "PredictionSource", "as_source", "load_model"]
+
 
 class PredictionSource(Protocol):
     kind: str  # "model" | "directory"

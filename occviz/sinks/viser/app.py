@@ -21,7 +21,7 @@ import viser
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import metrics_from_confusion
-from occviz.layers import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, LEVEL_SETS, is_model_layer, layer_label, layer_names,
+from occviz.layers import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, is_model_layer, layer_label, layer_names,
                            layer_predicate, model_keys, prefixed, source_list)
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
 from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels
