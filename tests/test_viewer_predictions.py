@@ -12,7 +12,7 @@ from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
 from occmodel.metrics import evaluation_mask
 from rrdutil import Recording
-from viewer_support import occviz, rank_rows
+from viewer_support import occviz, rank_rows, tiny_checkpoint  # noqa: F401 (fixture)
 
 VAL = "scene-0002"  # the small dataset's val scene (annotations.json of the synthetic generator)
 
@@ -244,3 +244,26 @@ def test_occviz_scene_serves_a_comparison_in_viser(small_dataset, dirs):
             probe.gui_uuid("A right, B wrong")  # and the comparison layers
     finally:
         assert stop(proc) == 0
+
+
+def test_a_folder_written_by_predict_records_what_the_checkpoint_records(small_dataset, tiny_checkpoint, tmp_path):  # noqa: F811
+    import subprocess
+    import sys
+
+    from viewer_support import ENV
+
+    out = tmp_path / "pred"
+    r = subprocess.run([sys.executable, "-m", "occmodel.cli", "predict", "--checkpoint", str(tiny_checkpoint), "--data",
+                        str(small_dataset), "--out", str(out), "--format", "per-scene"], capture_output=True, text=True, env=ENV)
+    assert r.returncode == 0, r.stderr
+    recs = {}
+    for how, args in (("model", ["--checkpoint", tiny_checkpoint]), ("folder", ["--pred", out])):
+        path = tmp_path / f"{how}.rrd"
+        r = occviz("scene", VAL, "--dataroot", small_dataset, *args, "--save", path)
+        assert r.returncode == 0, r.stderr
+        recs[how] = Recording(path)
+    shared = [p for p in recs["model"].paths if p.startswith(("world/ego/occ/pred", "world/ego/occ/errors/", "metrics/", "bev/"))]
+    assert len(shared) > 8
+    for p in shared:
+        comp = "VoxelGridMap:voxel_indices" if p.startswith("world/") else "Scalars:scalars" if p.startswith("metrics/") else "EncodedImage:blob"
+        assert recs["folder"].rows(p, comp) == recs["model"].rows(p, comp), p
