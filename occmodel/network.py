@@ -137,16 +137,7 @@ class NetworkOutput:
 
 def dilate(x: SparseTensor, grid=GRID_SHAPE) -> SparseTensor:
     """``x`` plus every 3x3x3 neighbour site (at x's stride) inside the grid, with zero features."""
-    s = torch.tensor(x.stride, device=x.coords.device)
-    r = torch.arange(-1, 2, device=x.coords.device)
-    offs = torch.cartesian_prod(r, r, r) * s
-    c = (x.coords[:, None, 1:] + offs[None]).reshape(-1, 3)
-    b = x.coords[:, :1].repeat_interleave(len(offs), 0)
-    inside = ((c >= 0) & (c < torch.tensor(grid, device=c.device))).all(1)
-    new = torch.unique(torch.cat([b, c], 1)[inside], dim=0)
-    zeros = SparseTensor(new, x.feats.new_zeros((len(new), x.feats.shape[1])), x.stride, x.cache,
-                         batch_size=x.batch_size)
-    return spf.add(x, zeros)
+    return spf.dilate(x, bounds=grid)
 
 
 class CompletionUNet(nn.Module):

@@ -35,6 +35,11 @@ class Prediction:
     timings: dict[str, float]  # seconds: fusion, completion, semantic, total
 
 
+def _host(t: torch.Tensor) -> np.ndarray:
+    """A tensor as a numpy array: one device -> host copy (none on CPU)."""
+    return t.numpy() if t.device.type == "cpu" else t.cpu().numpy()
+
+
 def to_sparse(fused: list[FusedInput], device: str | torch.device = "cpu") -> SparseTensor:
     """Batch fused inputs into one SparseTensor (batch index = position in the list)."""
     coords = [np.concatenate([np.full((len(f), 1), b, np.int64), f.coords], 1) for b, f in enumerate(fused)]
@@ -75,16 +80,17 @@ class Predictor:
         t2 = time.perf_counter()
         if len(completed):
             cls = self.model.semantic(completed).argmax(1)
-            c = completed.coords[:, 1:].cpu().numpy()
-            labels[c[:, 0], c[:, 1], c[:, 2]] = cls.to(torch.uint8).cpu().numpy()
+            c = _host(completed.coords)
+            labels[c[:, 1], c[:, 2], c[:, 3]] = _host(cls)
         self._sync()
         t3 = time.perf_counter()
+        # one device -> host copy per array; slicing and casting happen in numpy
         records = [
             LevelRecord(
                 tuple(int(v) for v in lv.stride),
-                lv.tensor.coords[:, 1:].cpu().numpy().astype(np.int64),
-                lv.logits.float().cpu().numpy(),
-                lv.kept.cpu().numpy().astype(bool),
+                _host(lv.tensor.coords)[:, 1:].astype(np.int64),
+                _host(lv.logits).astype(np.float32, copy=False),
+                _host(lv.kept).astype(bool, copy=False),
             )
             for lv in levels
         ]

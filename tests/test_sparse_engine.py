@@ -102,11 +102,12 @@ def test_results_do_not_depend_on_thread_count():
         two = run()
     finally:
         torch.set_num_threads(prev)
-    # features and feature gradients: bitwise equal. Weight gradients are one BLAS reduction over the
-    # pairs whose split may follow the thread count, so they are compared to rounding only.
+    # features and feature gradients: bitwise equal. Weight gradients are one BLAS reduction over all
+    # rows (gathered columns^T @ output gradient) whose split may follow the thread count, so they are
+    # compared to fp32 rounding of such a sum only (relative to the gradient's scale).
     assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
     for a, b in zip(one[2:], two[2:]):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(a.abs().max()))
 
 
 # --- edge cases ---------------------------------------------------------------------------------

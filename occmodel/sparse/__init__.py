@@ -4,11 +4,12 @@
     from occmodel.sparse import nn as spnn, functional as spf
 
 Layers (``nn``) call functions (``functional``) that reach kernels only through ``backend``
-(kernel-map building + gather/matmul/scatter), so a faster backend can be swapped in.
+(typed kernel-map builders + differentiable kernels), so a faster backend can be swapped in:
+``with use_backend(ReferenceBackend()): ...``.
 """
 
 from . import functional, nn
-from .backend import Backend, TorchBackend, get_backend, set_backend
+from .backend import Backend, ReferenceBackend, TableBackend, TableSettings, get_backend, set_backend, use_backend
 from .tensor import CoordinateCache, SparseTensor
 
 __all__ = [
@@ -17,7 +18,10 @@ __all__ = [
     "nn",
     "functional",
     "Backend",
-    "TorchBackend",
+    "TableBackend",
+    "TableSettings",
+    "ReferenceBackend",
     "get_backend",
     "set_backend",
+    "use_backend",
 ]

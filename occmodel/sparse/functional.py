@@ -1,24 +1,28 @@
-"""Functions on sparse tensors: the convolution autograd Function, conversions, unions, pooling.
+"""Functions on sparse tensors: convolutions, conversions, unions, pooling.
+
+Layering (as in torchsparse): ``nn`` modules call these functions; these handle coordinates, the
+kernel-map cache and biases, and reach arithmetic only through the backend
+(:mod:`occmodel.sparse.backend`: typed kernel-map builders + differentiable kernels).
 
 Weights of every convolution are stored (K, Cin, Cout), K running over kernel offsets with x slowest
 and z fastest (:func:`occmodel.sparse.kmap.kernel_offsets`); the modules in ``nn`` convert them to the
 layout of torch.nn.functional.conv3d / conv_transpose3d with ``dense_weight()``.
 
 Determinism: inside one kernel offset every output row receives at most one input row (and every input
-row feeds at most one output row), so each ``index_add_`` writes distinct rows and the offsets are
-accumulated in a fixed order; results do not depend on the thread count (see tests).
+row feeds at most one output row), so no write lands twice on a row and the offsets are accumulated in
+a fixed order; results do not depend on the thread count (see tests).
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as TF
 
 from .backend import get_backend
-from .kmap import CoordIndex, KernelMap, as_stride
+from .kmap import CoordIndex, as_stride, building, dilate_coords, union
 from .tensor import INDEX_PAD, SparseTensor
 
 __all__ = [
-    "sparse_conv",
     "subm_conv3d",
     "conv3d",
     "generative_conv_transpose3d",
@@ -26,6 +30,7 @@ __all__ = [
     "from_dense",
     "add",
     "cat",
+    "dilate",
     "broadcast_mul",
     "global_avg_pool",
     "prune",
@@ -33,74 +38,14 @@ __all__ = [
 ]
 
 
-# --- the kernel ---------------------------------------------------------------------------------
-def _conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
-    ident = kmap.identity
-    if ident is not None:
-        out = feats @ weight[ident]
-    else:
-        out = feats.new_zeros((kmap.n_out, weight.shape[2]))
-    for k, p in enumerate(kmap.pairs):
-        if p is None or k == ident:
-            continue
-        in_idx, out_idx = p
-        out.index_add_(0, out_idx, feats.index_select(0, in_idx) @ weight[k])
-    return out
-
-
-class _SparseConvFn(torch.autograd.Function):
-    """gather -> matmul -> scatter-add per kernel offset. Saves only feats and weight (the gathered
-    rows are recomputed in backward, which keeps memory at O(N*C) instead of O(pairs*C))."""
-
-    @staticmethod
-    def forward(ctx, feats, weight, kmap):
-        ctx.save_for_backward(feats, weight)
-        ctx.kmap = kmap
-        return _conv_forward(feats, weight, kmap)
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        feats, weight = ctx.saved_tensors
-        kmap: KernelMap = ctx.kmap
-        need_f, need_w = ctx.needs_input_grad[:2]
-        grad_out = grad_out.contiguous()
-        ident = kmap.identity
-        gf = gw = None
-        if need_f:
-            gf = grad_out @ weight[ident].T if ident is not None else feats.new_zeros(feats.shape)
-        if need_w:
-            gw = torch.zeros_like(weight)
-            if ident is not None:
-                gw[ident] = feats.T @ grad_out
-        for k, p in enumerate(kmap.pairs):
-            if p is None or k == ident:
-                continue
-            in_idx, out_idx = p
-            g = grad_out.index_select(0, out_idx)
-            if need_f:
-                gf.index_add_(0, in_idx, g @ weight[k].T)
-            if need_w:
-                gw[k] = feats.index_select(0, in_idx).T @ g
-        return gf, gw, None
-
-
-def sparse_conv(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
-    """(n_in,Cin) x (K,Cin,Cout) over a kernel map -> (n_out,Cout)."""
-    if weight.dim() != 3 or weight.shape[0] != kmap.kernel_volume or weight.shape[1] != feats.shape[1]:
-        raise ValueError(
-            f"weight must be (K={kmap.kernel_volume}, Cin={feats.shape[1]}, Cout), got {tuple(weight.shape)}"
-        )
-    if kmap.kind == "children":
-        # each output has exactly one parent: one matmul makes all K children of every input
-        k_vol, cin, cout = weight.shape
-        w = weight.permute(1, 0, 2).reshape(cin, k_vol * cout)
-        return (feats @ w).reshape(-1, cout)
-    return _SparseConvFn.apply(feats, weight, kmap)
-
-
 # --- convolutions on SparseTensors --------------------------------------------------------------
 def _add_bias(out: torch.Tensor, bias):
     return out if bias is None else out + bias
+
+
+def _check_weight(x: SparseTensor, weight: torch.Tensor, k_vol: int) -> None:
+    if weight.dim() != 3 or weight.shape[0] != k_vol or weight.shape[1] != x.feats.shape[1]:
+        raise ValueError(f"weight must be (K={k_vol}, Cin={x.feats.shape[1]}, Cout), got {tuple(weight.shape)}")
 
 
 def subm_conv3d(x: SparseTensor, weight, bias=None, kernel_size=3) -> SparseTensor:
@@ -108,31 +53,43 @@ def subm_conv3d(x: SparseTensor, weight, bias=None, kernel_size=3) -> SparseTens
     kernel = as_stride(kernel_size, "kernel_size")
     if any(k % 2 == 0 for k in kernel):
         raise ValueError(f"submanifold kernels must be odd on every axis, got {kernel}")
-    n = len(x)
-    if kernel == (1, 1, 1):
-        kmap = KernelMap("pairs", n, n, 1, [None], identity=0)
-    else:
-        cache = x.cache
-        pad = tuple(max(p, k // 2) for p, k in zip(INDEX_PAD, kernel))
-        kmap = cache.get(
-            "subm",
-            (cache.key_of(x.coords), x.stride, kernel),
-            lambda: get_backend().build_kmap("subm", index=cache.index(x.coords, x.stride, pad), kernel=kernel)[1],
-        )
-    return x.replace(_add_bias(get_backend().conv(x.feats, weight, kmap, n), bias))
+    _check_weight(x, weight, kernel[0] * kernel[1] * kernel[2])
+    if kernel == (1, 1, 1):  # no neighbours: one matmul
+        return x.replace(_add_bias(x.feats @ weight[0], bias))
+    be, cache = get_backend(), x.cache
+    pad = tuple(max(p, k // 2) for p, k in zip(INDEX_PAD, kernel))
+    kmap = cache.get(
+        "subm",
+        (cache.key_of(x.coords), x.stride, kernel),
+        lambda: be.subm_map(cache.index(x.coords, x.stride, pad), kernel),
+    )
+    return x.replace(_add_bias(be.subm_conv(x.feats, weight, kmap), bias))
 
 
 def conv3d(x: SparseTensor, weight, bias=None, stride=2) -> SparseTensor:
-    """Strided conv with kernel == stride (non-overlapping): output site floor(c / S) * S, S = x.stride * stride."""
+    """Strided conv with kernel == stride (non-overlapping): output site floor(c / S) * S, S = x.stride * stride.
+
+    The map is also cached as the map of the transposed conv from the output back onto ``x``'s sites."""
     st = as_stride(stride)
-    cache = x.cache
-    out_coords, kmap = cache.get(
-        "down",
-        (cache.key_of(x.coords), x.stride, st),
-        lambda: get_backend().build_kmap("down", coords=x.coords, in_stride=x.stride, conv_stride=st),
-    )
-    out = _add_bias(get_backend().conv(x.feats, weight, kmap, kmap.n_out), bias)
-    return x.derive(out_coords, out, tuple(a * b for a, b in zip(x.stride, st)))
+    _check_weight(x, weight, st[0] * st[1] * st[2])
+    be, cache = get_backend(), x.cache
+    key = (cache.key_of(x.coords), x.stride, st)
+
+    def build():
+        out_coords, kmap = be.down_map(x.coords, x.stride, st, INDEX_PAD)
+        out_stride = _coarser(x.stride, st)
+        cache.put("transpose", (cache.key_of(out_coords), cache.key_of(x.coords), out_stride, st), kmap)
+        if kmap.coarse_index is not None:  # the next submanifold conv's index, found on the way
+            cache.put("index", (cache.key_of(out_coords), out_stride, INDEX_PAD), kmap.coarse_index)
+        return out_coords, kmap
+
+    out_coords, kmap = cache.get("down", key, build)
+    out = _add_bias(be.down_conv(x.feats, weight, kmap), bias)
+    return x.derive(out_coords, out, _coarser(x.stride, st))
+
+
+def _coarser(in_stride, st) -> tuple[int, int, int]:
+    return tuple(a * b for a, b in zip(in_stride, st))
 
 
 def _finer_stride(in_stride, st) -> tuple[int, int, int]:
@@ -147,21 +104,24 @@ def generative_conv_transpose3d(x: SparseTensor, weight, bias=None, stride=2) ->
     Output row i*K + k is child k (offset order x slowest) of input row i."""
     st = as_stride(stride)
     out_stride = _finer_stride(x.stride, st)
-    cache = x.cache
+    _check_weight(x, weight, st[0] * st[1] * st[2])
+    be, cache = get_backend(), x.cache
     out_coords, kmap = cache.get(
         "generative",
         (cache.key_of(x.coords), x.stride, st),
-        lambda: get_backend().build_kmap("generative", coords=x.coords, out_stride=out_stride, conv_stride=st),
+        lambda: be.generative_map(x.coords, out_stride, st),
     )
-    out = _add_bias(get_backend().conv(x.feats, weight, kmap, kmap.n_out), bias)
+    out = _add_bias(be.up_conv(x.feats, weight, kmap), bias)
     return x.derive(out_coords, out, out_stride)
 
 
 def conv_transpose3d(x: SparseTensor, target, weight, bias=None, stride=2) -> SparseTensor:
     """Transposed conv (kernel == stride) onto an existing finer coordinate set ``target``
-    (SparseTensor or (M,4) coords at stride x.stride / stride); targets without a parent get 0 (+ bias)."""
+    (SparseTensor or (M,4) coords at stride x.stride / stride); targets without a parent get 0 (+ bias).
+    When ``x``'s sites came from downsampling ``target``'s, that cached map is reused."""
     st = as_stride(stride)
     out_stride = _finer_stride(x.stride, st)
+    _check_weight(x, weight, st[0] * st[1] * st[2])
     if isinstance(target, SparseTensor):
         if target.stride != out_stride:
             raise ValueError(f"target has stride {target.stride} but this layer outputs stride {out_stride}")
@@ -171,22 +131,17 @@ def conv_transpose3d(x: SparseTensor, target, weight, bias=None, stride=2) -> Sp
         if tcoords.dim() != 2 or tcoords.shape[1] != 4 or tcoords.dtype != torch.long:
             raise ValueError(f"target coords must be (M,4) torch.long, got {tuple(tcoords.shape)} {tcoords.dtype}")
         s = torch.tensor(out_stride, device=tcoords.device)
-        if tcoords.shape[0] and bool((tcoords[:, 1:] % s != 0).any()):
+        with building():
+            bad = tcoords.shape[0] and bool((tcoords[:, 1:] % s != 0).any())
+        if bad:
             raise ValueError(f"target coords must be multiples of the output stride {out_stride}")
-    cache = x.cache
+    be, cache = get_backend(), x.cache
     kmap = cache.get(
         "transpose",
         (cache.key_of(x.coords), cache.key_of(tcoords), x.stride, st),
-        lambda: get_backend().build_kmap(
-            "transpose",
-            index=cache.index(x.coords, x.stride),
-            target=tcoords,
-            in_stride=x.stride,
-            out_stride=out_stride,
-            conv_stride=st,
-        )[1],
+        lambda: be.transpose_map(cache.index(x.coords, x.stride), tcoords, x.stride, out_stride, st),
     )
-    out = _add_bias(get_backend().conv(x.feats, weight, kmap, kmap.n_out), bias)
+    out = _add_bias(be.up_conv(x.feats, weight, kmap), bias)
     return x.derive(tcoords, out, out_stride)
 
 
@@ -228,24 +183,38 @@ def add(a: SparseTensor, b: SparseTensor) -> SparseTensor:
     cache = a.cache
 
     def build():
-        rows = cache.index(a.coords, a.stride).query_coords(b.coords)
-        new = rows < 0
-        n_new = int(new.sum())
-        if n_new == 0:
-            return a.coords, rows
-        idx_b = rows.clone()
-        idx_b[new] = len(a) + torch.arange(n_new, device=rows.device)
-        return torch.cat([a.coords, b.coords[new]]), idx_b
+        coords, idx_b, index = union(a.coords, b.coords, a.stride, INDEX_PAD)
+        if index is not None:  # the next submanifold conv on the union needs exactly this index
+            cache.put("index", (cache.key_of(coords), a.stride, INDEX_PAD), index)
+        return coords, idx_b
 
     coords, idx_b = cache.get("union", (cache.key_of(a.coords), cache.key_of(b.coords), a.stride), build)
     base = a.feats
     if coords.shape[0] > len(a):
-        base = torch.cat([base, base.new_zeros((coords.shape[0] - len(a), base.shape[1]))])
-    out = base.index_add(0, idx_b, b.feats.to(base.dtype))
+        base = TF.pad(base, (0, 0, 0, coords.shape[0] - len(a)))
+    out = base.index_add(0, idx_b, b.feats if b.feats.dtype == base.dtype else b.feats.to(base.dtype))
     if coords is a.coords:
         return a.replace(out)
     bs = a._batch_size if a._batch_size is not None else b._batch_size
     return SparseTensor(coords, out, a.stride, cache, bs, _trusted=True)
+
+
+def dilate(x: SparseTensor, bounds=None) -> SparseTensor:
+    """``x`` plus every 3x3x3 neighbour site (at x's stride) with zero features; ``bounds`` (X,Y,Z) in
+    finest-grid units keeps the new sites inside [0, bounds). x's rows come first, in x's order."""
+    cache = x.cache
+
+    def build():
+        coords, index = dilate_coords(x.coords, x.stride, bounds, INDEX_PAD)
+        if index is not None:  # the dilated set's own submanifold conv needs exactly this index
+            cache.put("index", (cache.key_of(coords), x.stride, INDEX_PAD), index)
+        return coords, coords.shape[0] - len(x)
+
+    coords, n_new = cache.get("dilate", (cache.key_of(x.coords), x.stride, None if bounds is None else tuple(bounds)), build)
+    if n_new == 0:
+        return x.replace(x.feats)
+    feats = torch.cat([x.feats, x.feats.new_zeros((n_new, x.feats.shape[1]))])
+    return x.derive(coords, feats, x.stride)
 
 
 def cat(a: SparseTensor, b: SparseTensor) -> SparseTensor:
@@ -261,7 +230,9 @@ def cat(a: SparseTensor, b: SparseTensor) -> SparseTensor:
         (cache.key_of(a.coords), cache.key_of(b.coords), a.stride),
         lambda: cache.index(b.coords, b.stride).query_coords(a.coords),
     )
-    if len(a) and bool((rows < 0).any()):
+    with building():
+        differ = len(a) and bool((rows < 0).any())
+    if differ:
         raise ValueError("cat: coordinate sets differ; use add() for a union")
     return a.replace(torch.cat([a.feats, b.feats.index_select(0, rows)], 1))
 
@@ -271,10 +242,12 @@ def prune(x: SparseTensor, keep: torch.Tensor) -> SparseTensor:
     keep = torch.as_tensor(keep, device=x.coords.device)
     if keep.dtype != torch.bool or keep.shape != (len(x),):
         raise ValueError(f"keep must be a bool tensor of shape ({len(x)},), got {keep.dtype} {tuple(keep.shape)}")
-    if bool(keep.all()):
-        return x.replace(x.feats)
-    idx = keep.nonzero().squeeze(1)
-    return x.derive(x.coords.index_select(0, idx), x.feats.index_select(0, idx), x.stride)
+    with building():  # the number of kept rows sizes the new coordinate set: a host read
+        if bool(keep.all()):
+            return x.replace(x.feats)
+        idx = keep.nonzero().squeeze(1)
+        coords = x.coords.index_select(0, idx)
+    return x.derive(coords, x.feats.index_select(0, idx), x.stride)
 
 
 def target_lookup(x: SparseTensor, target_coords: torch.Tensor) -> torch.Tensor:
@@ -285,9 +258,10 @@ def target_lookup(x: SparseTensor, target_coords: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"target_coords must be (M,4) [batch, x, y, z], got shape {tuple(t.shape)}")
     if len(x) == 0 or t.shape[0] == 0:
         return torch.zeros(len(x), dtype=torch.bool, device=x.coords.device)
-    s = torch.tensor(x.stride, device=t.device)
-    tc = torch.cat([t[:, :1], (t[:, 1:].long() // s) * s], 1)
-    return CoordIndex(tc, x.stride, check_duplicates=False).query_coords(x.coords) >= 0
+    with building():
+        s = torch.tensor(x.stride, device=t.device)
+        tc = torch.cat([t[:, :1], (t[:, 1:].long() // s) * s], 1)
+        return CoordIndex(tc, x.stride, check_duplicates=False).query_coords(x.coords) >= 0
 
 
 # --- pooling ------------------------------------------------------------------------------------
@@ -295,13 +269,24 @@ def global_avg_pool(x: SparseTensor) -> torch.Tensor:
     """(B,C) per-sample mean of the features (0 for a sample without sites)."""
     b = x.coords[:, 0]
     bs = x.batch_size
-    sums = x.feats.new_zeros((bs, x.feats.shape[1])).index_add(0, b, x.feats)
-    counts = torch.bincount(b, minlength=bs).clamp_(min=1).to(x.feats.dtype)
-    return sums / counts[:, None]
+    cache = x.cache
+
+    if bs == 1:  # one sample: a plain mean (the site count is known on the host)
+        return x.feats.mean(0, keepdim=True) if len(x) else x.feats.new_zeros((1, x.feats.shape[1]))
+
+    def inverse_counts():  # once per coordinate set: 1 / sites per sample (1 for an empty sample)
+        with building():
+            return 1.0 / torch.bincount(b, minlength=bs).clamp_(min=1).to(torch.float64)[:, None]
+
+    inv = cache.get("inverse_counts", (cache.key_of(x.coords), bs), inverse_counts)
+    sums = x.feats.new_zeros((bs, x.feats.shape[1])).index_add_(0, b, x.feats)
+    return sums * inv.to(sums.dtype)
 
 
 def broadcast_mul(x: SparseTensor, s: torch.Tensor) -> SparseTensor:
     """Multiply each site's features by its sample's row of ``s`` (B,C)."""
     if s.dim() != 2 or s.shape[1] != x.feats.shape[1]:
         raise ValueError(f"broadcast_mul: expected (B,{x.feats.shape[1]}) scales, got {tuple(s.shape)}")
+    if s.shape[0] == 1:  # one sample: a broadcast
+        return x.replace(x.feats * s)
     return x.replace(x.feats * s.index_select(0, x.coords[:, 0]))

@@ -1,9 +1,23 @@
-"""Coordinate indexing and kernel maps.
+"""Coordinate indexing and typed kernel maps.
 
-A *kernel map* lists, per kernel offset, the pairs (input row, output row) that the offset connects.
-For every convolution in this package an offset connects each input to at most one output and each
-output to at most one input, so the scatter of one offset never writes a row twice: that is what makes
-the convolution deterministic with any number of threads.
+A kernel map is an *output-stationary neighbour table*: ``table[o, k]`` is the input row that kernel
+offset k brings to output row o, or -1 where there is none. Two kinds cover every layer here:
+
+- :class:`SubmMap` (submanifold conv, output rows = input rows): ``table`` (N, K). It is symmetric,
+  ``table[table[o, k], K-1-k] == o``, so the backward pass runs the same gather-GEMM on the same table
+  with flipped, transposed weights: no scatter.
+- :class:`StridedMap` (kernel == stride: downsampling, and the transposed convs that undo it): every
+  fine row has at most one coarse parent. ``children`` (n_coarse, K) is the table of the downsampling
+  (fine row of child k, -1 if absent) and ``slot`` (n_fine,) is ``parent * K + k`` (-1: no parent).
+  A downsampling reads ``children``; the transposed conv back onto the same fine set reads ``slot``
+  (one GEMM + one row pick), so both directions share one cached map.
+
+An offset connects each input to at most one output and each output to at most one input, so no
+write ever lands twice on a row: the convolutions are deterministic with any number of threads.
+
+Everything that derives coordinates or maps runs inside :func:`building`: the only place where the
+engine reads values back to the host (the size of a new coordinate set). The layers' arithmetic
+outside it is free of host syncs (tests count them).
 
 Coordinates are looked up through :class:`CoordIndex`, which packs (batch, cell) into one int64 key
 inside the (padded) bounding box of a coordinate set and then either
@@ -15,6 +29,8 @@ The choice is made by bounding-box volume (:func:`use_lut`).
 from __future__ import annotations
 
 import itertools
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -24,6 +40,41 @@ LUT_MAX_ENTRIES = 1 << 25
 # ... and a table much bigger than the set itself wastes time on the fill, so sort then too.
 LUT_MAX_PER_POINT = 64
 KEY_LIMIT = 1 << 62
+
+
+_STATE = threading.local()
+_CUDA = None
+
+
+def _cuda_available() -> bool:
+    global _CUDA
+    if _CUDA is None:
+        _CUDA = torch.cuda.is_available()
+    return _CUDA
+
+
+@contextmanager
+def building():
+    """Mark coordinate / kernel-map work (re-entrant). Host syncs are expected in here only: new
+    coordinate sets have data-dependent sizes. On CUDA ``torch.cuda.set_sync_debug_mode`` is suspended
+    inside, so that a sync anywhere else in a forward pass is reported."""
+    depth = getattr(_STATE, "depth", 0)
+    _STATE.depth = depth + 1
+    mode = 0
+    if depth == 0 and _cuda_available():
+        mode = torch.cuda.get_sync_debug_mode()
+        if mode:
+            torch.cuda.set_sync_debug_mode(0)
+    try:
+        yield
+    finally:
+        _STATE.depth = depth
+        if mode:
+            torch.cuda.set_sync_debug_mode(mode)
+
+
+def is_building() -> bool:
+    return getattr(_STATE, "depth", 0) > 0
 
 
 def use_lut(volume: int, n: int) -> bool:
@@ -41,13 +92,29 @@ def as_stride(stride, name: str = "stride") -> tuple[int, int, int]:
     return stride
 
 
-def kernel_offsets(kernel: tuple[int, int, int], centered: bool, device) -> torch.Tensor:
-    """(K,3) long offsets, x slowest and z fastest (the row-major order of a dense (kx,ky,kz) kernel).
+_CONST: dict = {}
 
-    ``centered``: offsets run -r..r (odd submanifold kernels); otherwise 0..k-1 (strided kernels).
-    """
+
+def const(values: tuple, device) -> torch.Tensor:
+    """A small constant long tensor, made once per device (saves an upload and a few dispatches per use)."""
+    key = (values, str(device))
+    t = _CONST.get(key)
+    if t is None:
+        t = _CONST[key] = torch.tensor(values, dtype=torch.long, device=device)
+    return t
+
+
+def kernel_offset_list(kernel: tuple[int, int, int], centered: bool) -> list[tuple[int, int, int]]:
+    """Offsets, x slowest and z fastest (the row-major order of a dense (kx,ky,kz) kernel).
+
+    ``centered``: offsets run -r..r (odd submanifold kernels); otherwise 0..k-1 (strided kernels)."""
     ranges = [range(-(k // 2), k // 2 + 1) if centered else range(k) for k in kernel]
-    return torch.tensor(list(itertools.product(*ranges)), dtype=torch.long, device=device).reshape(-1, 3)
+    return list(itertools.product(*ranges))
+
+
+def kernel_offsets(kernel: tuple[int, int, int], centered: bool, device) -> torch.Tensor:
+    """(K,3) long offsets in :func:`kernel_offset_list` order."""
+    return const(tuple(kernel_offset_list(kernel, centered)), device).reshape(-1, 3)
 
 
 class CoordIndex:
@@ -55,74 +122,108 @@ class CoordIndex:
 
     Cells are ``coords[:, 1:] // stride``. The bounding box is padded by ``pad`` cells per axis so that
     a neighbour ``cell + d`` with ``|d| <= pad`` of a member is still inside the box; its key is then
-    simply ``key + delta(d)`` (no bounds test, no wrap-around).
+    simply ``key + delta(d)`` (no bounds test, no wrap-around). Building it reads the box back to the
+    host once (one small copy).
     """
 
-    def __init__(self, coords: torch.Tensor, stride, pad=(0, 0, 0), check_duplicates: bool = True):
+    def __init__(self, coords: torch.Tensor, stride, pad=(0, 0, 0), check_duplicates: bool = True, _parts=None,
+                 _fill: bool = True):
         dev = coords.device
         n = coords.shape[0]
         self.n = n
-        self.stride_t = torch.tensor(stride, dtype=torch.long, device=dev)
-        pad_t = torch.tensor(pad, dtype=torch.long, device=dev)
-        cells = coords[:, 1:] // self.stride_t
-        b = coords[:, 0]
+        stride = tuple(stride)
+        self.stride4 = None if stride == (1, 1, 1) else const((1, *stride), dev)
+        if _parts is not None:  # (keys, lut, lo4, hi4) of a set found by another index (see unique_rows)
+            self.keys, self.lut, lo, hi = _parts
+            self._box(lo, hi)
+            self._check = False
+            return
+        bc = self._cells(coords)
         if n == 0:
-            lo = -pad_t
-            hi = pad_t.clone()
-            b0, nb = 0, 1
+            lo, hi = [0, 0, 0, 0], [0, 0, 0, 0]
         else:
-            lo = cells.min(0).values - pad_t
-            hi = cells.max(0).values + pad_t
-            b0 = int(b.min())
-            nb = int(b.max()) - b0 + 1
-        ext = (hi - lo + 1).tolist()
-        volume = nb * ext[0] * ext[1] * ext[2]
+            mn, mx = torch.aminmax(bc, dim=0)
+            box = torch.cat([mn, mx]).tolist()
+            lo, hi = box[:4], box[4:]
+        lo = [lo[0]] + [v - p for v, p in zip(lo[1:], pad)]
+        hi = [hi[0]] + [v + p for v, p in zip(hi[1:], pad)]
+        self._box(lo, hi)
+        self.keys = self._pack(bc)
+        self.lut = None
+        self._check = check_duplicates
+        if not _fill:  # keys and box only (the caller fills a table of its own)
+            return
+        if use_lut(self.volume, n):
+            self.lut = torch.full((self.volume,), -1, dtype=torch.long, device=dev)
+            self.lut[self.keys] = torch.arange(n, dtype=torch.long, device=dev)
+        else:
+            self.sorted_keys, self.perm = torch.sort(self.keys)
+
+    @property
+    def has_duplicates(self) -> bool:
+        """Whether two rows share a cell (checked on first use, and only if the index was built to check)."""
+        if not self._check:
+            return False
+        self._check = False
+        with building():
+            if self.lut is not None:
+                # with duplicate keys only one of the rows wins the write, so the others read back a different row
+                rows = torch.arange(self.n, dtype=torch.long, device=self.keys.device)
+                self._dup = bool(self.n) and bool((self.lut[self.keys] != rows).any())
+            else:
+                self._dup = self.n > 1 and bool((self.sorted_keys[1:] == self.sorted_keys[:-1]).any())
+        return self._dup
+
+    def _box(self, lo: list, hi: list) -> None:
+        ext = [h - l + 1 for l, h in zip(lo, hi)]
+        volume = ext[0] * ext[1] * ext[2] * ext[3]
         if volume >= KEY_LIMIT:
             raise ValueError(
                 f"coordinates span a box of {volume} cells, too large to index; keep coordinates within +-2^19 per axis"
             )
-        self.lo, self.hi, self.b0, self.nb = lo, hi, b0, nb
-        self.mult = torch.tensor([ext[1] * ext[2], ext[2], 1], dtype=torch.long, device=dev)
-        self.bmult = ext[0] * ext[1] * ext[2]
+        self.lo4, self.hi4 = lo, hi
+        self.mult4 = [ext[1] * ext[2] * ext[3], ext[2] * ext[3], ext[3], 1]
         self.volume = volume
-        self.keys = self._pack(b, cells)
-        rows = torch.arange(n, dtype=torch.long, device=dev)
-        self.lut = None
-        if use_lut(volume, n):
-            self.lut = torch.full((volume,), -1, dtype=torch.long, device=dev)
-            self.lut[self.keys] = rows
-            # with duplicate keys only one of the rows wins the write, so the others read back a different row
-            self.has_duplicates = check_duplicates and bool(n) and bool((self.lut[self.keys] != rows).any())
-        else:
-            self.sorted_keys, self.perm = torch.sort(self.keys)
-            self.has_duplicates = (
-                check_duplicates and n > 1 and bool((self.sorted_keys[1:] == self.sorted_keys[:-1]).any())
-            )
+        self._base = sum(l * m for l, m in zip(lo, self.mult4))
 
-    def _pack(self, b: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        return (b - self.b0) * self.bmult + ((cells - self.lo) * self.mult).sum(1)
+    def _cells(self, coords: torch.Tensor) -> torch.Tensor:
+        """(M,4) [batch, cell x, y, z]."""
+        return coords if self.stride4 is None else coords.div(self.stride4, rounding_mode="floor")
 
-    def unique_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(first row of each distinct key, in key order; each row's rank among the distinct keys).
-
-        Meant for sets WITH repeated keys (e.g. parents of a downsampling); the table path needs no sort."""
-        rows = torch.arange(self.n, device=self.keys.device)
-        if self.lut is not None:
-            occ = torch.zeros(self.volume, dtype=torch.bool, device=self.keys.device)
-            occ[self.keys] = True
-            rank = occ.cumsum(0) - 1
-            inv = rank[self.keys]
-            n_uniq = int(rank[-1]) + 1 if self.volume else 0
-        else:
-            _, inv = torch.unique(self.keys, return_inverse=True)
-            n_uniq = int(inv.max()) + 1 if self.n else 0
-        first = torch.full((n_uniq,), self.n, dtype=torch.long, device=self.keys.device)
-        first.scatter_reduce_(0, inv, rows, reduce="amin")
-        return first, inv
+    def _pack(self, bc: torch.Tensor) -> torch.Tensor:
+        return (bc * const(tuple(self.mult4), bc.device)).sum(1) - self._base
 
     def delta(self, offset) -> int:
         """Key difference of a cell offset (valid for queries that stay inside the padded box)."""
-        return int((torch.as_tensor(offset, dtype=torch.long, device=self.mult.device) * self.mult).sum())
+        return offset[0] * self.mult4[1] + offset[1] * self.mult4[2] + offset[2]
+
+    def unique_rows(self) -> tuple[torch.Tensor, torch.Tensor, "torch.Tensor | None"]:
+        """(first row of each distinct key, in key order; each row's rank among the distinct keys;
+        on the table path, the lookup table of the distinct set over this index's box, else None;
+        :meth:`distinct_index` turns it into the distinct set's index).
+
+        Meant for sets WITH repeated keys (e.g. parents of a downsampling); the table path needs no sort."""
+        dev = self.keys.device
+        rows = torch.arange(self.n, device=dev)
+        uniq_lut = None
+        if self.lut is not None:
+            occ = torch.zeros(self.volume, dtype=torch.long, device=dev)
+            occ[self.keys] = 1
+            rank = occ.cumsum(0).sub_(1)
+            inv = rank[self.keys]
+            n_uniq = int(rank[-1]) + 1 if self.volume else 0
+            uniq_lut = rank.masked_fill_(occ == 0, -1)
+        else:
+            _, inv = torch.unique(self.keys, return_inverse=True)
+            n_uniq = int(inv.max()) + 1 if self.n else 0
+        first = torch.full((n_uniq,), self.n, dtype=torch.long, device=dev)
+        first.scatter_reduce_(0, inv, rows, reduce="amin")
+        return first, inv, uniq_lut
+
+    def distinct_index(self, coords: torch.Tensor, stride, first: torch.Tensor, lut: torch.Tensor) -> "CoordIndex":
+        """The index of the distinct set ``coords`` (= rows ``first`` of this set, at ``stride`` whose cells are
+        this index's cells) from :meth:`unique_rows`'s table, in this index's box: no new lookup table."""
+        return CoordIndex(coords, stride, _parts=(self.keys.index_select(0, first), lut, self.lo4, self.hi4))
 
     def query_keys(self, keys: torch.Tensor) -> torch.Tensor:
         """Rows of in-box keys, -1 where absent."""
@@ -132,139 +233,237 @@ class CoordIndex:
             return torch.full_like(keys, -1)
         pos = torch.searchsorted(self.sorted_keys, keys).clamp_(max=self.n - 1)
         found = self.sorted_keys[pos] == keys
-        return torch.where(found, self.perm[pos], torch.full_like(pos, -1))
+        return torch.where(found, self.perm[pos], -1)
+
+    def query_cells(self, bc: torch.Tensor) -> torch.Tensor:
+        """Rows of arbitrary (M,4) [batch, cell] queries, -1 where absent (out-of-box queries included)."""
+        lo, hi = const(tuple(self.lo4), bc.device), const(tuple(self.hi4), bc.device)
+        inside = ((bc >= lo) & (bc <= hi)).all(1)
+        # clamped into the box, an outside query reads some row that `inside` then discards (no host sync)
+        return torch.where(inside, self.query_keys(self._pack(torch.maximum(torch.minimum(bc, hi), lo))), -1)
 
     def query(self, b: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        """Rows of arbitrary (batch, cell) queries, -1 where absent (out-of-box queries included)."""
-        inside = ((cells >= self.lo) & (cells <= self.hi)).all(1) & (b >= self.b0) & (b < self.b0 + self.nb)
-        out = torch.full((b.shape[0],), -1, dtype=torch.long, device=b.device)
-        sel = inside.nonzero().squeeze(1)
-        if sel.numel():
-            out[sel] = self.query_keys(self._pack(b[sel], cells[sel]))
-        return out
+        """Rows of (batch (M,), cells (M,3)) queries, -1 where absent."""
+        return self.query_cells(torch.cat([b[:, None], cells], 1))
 
     def query_coords(self, coords: torch.Tensor) -> torch.Tensor:
         """Rows of (M,4) finest-grid coordinates (must be multiples of the index's stride)."""
-        return self.query(coords[:, 0], coords[:, 1:] // self.stride_t)
+        return self.query_cells(self._cells(coords))
 
 
-@dataclass
-class KernelMap:
-    """What a convolution needs besides features and weights.
+def union(a: torch.Tensor, b: torch.Tensor, stride, pad) -> tuple[torch.Tensor, torch.Tensor, CoordIndex | None]:
+    """Union of two coordinate sets (each without duplicates): (coords = a's rows, then b's rows that a
+    lacks, in b's order; the union row of each b row; the union's index padded by ``pad``, or None).
 
-    kind "pairs": ``pairs[k]`` is ``(in_idx, out_idx)`` for kernel offset k, or None when the offset
-    connects nothing; ``identity`` is an offset whose pairs are (i, i) for every row (the centre of a
-    submanifold kernel), computed as one plain matmul.
-    kind "children": generative transposed conv; output row ``i * K + k`` is child k of input row i.
-    """
+    On the table path one lookup table over both sets' box gives all three (b's rows are written
+    first, then a's overwrite the shared cells); otherwise b is looked up in an index of a."""
+    na = a.shape[0]
+    both = CoordIndex(torch.cat([a, b]), stride, pad, check_duplicates=False, _fill=False)
+    if not use_lut(both.volume, both.n):
+        rows = CoordIndex(a, stride, pad, check_duplicates=False).query_coords(b)
+        new = (rows < 0).nonzero().squeeze(1)
+        if new.numel() == 0:
+            return a, rows, None
+        rows = rows.index_put((new,), na + torch.arange(new.numel(), device=a.device))
+        return torch.cat([a, b.index_select(0, new)]), rows, None
+    dev = a.device
+    ka, kb = both.keys[:na], both.keys[na:]
+    lut = torch.full((both.volume,), -1, dtype=torch.long, device=dev)
+    lut[kb] = torch.arange(na, na + kb.shape[0], device=dev)
+    lut[ka] = torch.arange(na, device=dev)
+    new = (lut[kb] >= na).nonzero().squeeze(1)
+    n_new = new.numel()
+    if n_new:
+        kb_new = kb.index_select(0, new)
+        lut[kb_new] = torch.arange(na, na + n_new, device=dev)
+        coords = torch.cat([a, b.index_select(0, new)])
+        keys = torch.cat([ka, kb_new])
+    else:
+        coords, keys = a, ka
+    return coords, lut[kb], CoordIndex(coords, stride, _parts=(keys, lut, both.lo4, both.hi4))
 
-    kind: str
-    n_in: int
-    n_out: int
-    kernel_volume: int
-    pairs: list = field(default_factory=list)
-    identity: int | None = None
+
+def dilate_coords(coords: torch.Tensor, stride, bounds, pad) -> tuple[torch.Tensor, CoordIndex | None]:
+    """``coords`` plus every 3x3x3 neighbour site (at ``stride``) that it lacks, the new sites in key
+    order (batch, x, y, z), inside [0, bounds) when ``bounds`` (finest units) is given; and on the
+    table path the result's index padded by ``pad`` (None otherwise)."""
+    with building():
+        dev = coords.device
+        n = coords.shape[0]
+        offs = tuple((0, i * stride[0], j * stride[1], k * stride[2]) for i, j, k in kernel_offset_list((3, 3, 3), True))
+        cand = (coords[:, None, :] + const(offs, dev)).reshape(-1, 4)
+        if bounds is not None:
+            c = cand[:, 1:]
+            cand = cand[((c >= 0) & (c < const(tuple(bounds), dev))).all(1)]
+        both = CoordIndex(torch.cat([coords, cand]), stride, pad, check_duplicates=False, _fill=False)
+        if not use_lut(both.volume, both.n):
+            first, _, _ = CoordIndex(cand, stride, check_duplicates=False).unique_rows()
+            cand = cand.index_select(0, first)
+            new = cand[CoordIndex(coords, stride, check_duplicates=False).query_coords(cand) < 0]
+            return torch.cat([coords, new]), None
+        ka = both.keys[:n]
+        occ = torch.zeros(both.volume, dtype=torch.bool, device=dev)
+        occ[both.keys[n:]] = True
+        occ[ka] = False
+        new_keys = occ.nonzero().squeeze(1)  # sorted: key order
+        m = new_keys.shape[0]
+        lut = torch.full((both.volume,), -1, dtype=torch.long, device=dev)
+        lut[ka] = torch.arange(n, device=dev)
+        lut[new_keys] = torch.arange(n, n + m, device=dev)
+        ext = tuple(h - l + 1 for l, h in zip(both.lo4, both.hi4))
+        # unpack keys: digit i of key in the mixed radix ext is cell_i - lo_i
+        cells = new_keys[:, None].div(const(tuple(both.mult4), dev), rounding_mode="floor") % const(ext, dev)
+        new = cells.add_(const(tuple(both.lo4), dev)).mul_(const((1, *stride), dev))
+        out = torch.cat([coords, new])
+        return out, CoordIndex(out, stride, _parts=(torch.cat([ka, new_keys]), lut, both.lo4, both.hi4))
+
+
+@dataclass(eq=False)
+class SubmMap:
+    """Submanifold kernel map: ``table`` (N, K) long, input row of offset k for output row o, -1 if none.
+    Output rows are the input rows; ``center`` is the identity offset (``table[:, center] == arange``)."""
+
+    table: torch.Tensor
+    kernel: tuple[int, int, int]
+    plans: dict = field(default_factory=dict, repr=False)  # per-backend execution plans (see backend)
+
+    @property
+    def n_in(self) -> int:
+        return self.table.shape[0]
+
+    n_out = n_in
+
+    @property
+    def kernel_volume(self) -> int:
+        return self.table.shape[1]
+
+    @property
+    def center(self) -> int:
+        return self.kernel_volume // 2
 
     @property
     def num_pairs(self) -> int:
-        if self.kind == "children":
-            return self.n_out
-        n = sum(int(p[0].numel()) for p in self.pairs if p is not None)
-        return n + (self.n_in if self.identity is not None else 0)
+        with building():
+            return int((self.table >= 0).sum())
 
 
-def _split_by_offset(off_idx: torch.Tensor, in_idx: torch.Tensor, out_idx: torch.Tensor, k_vol: int) -> list:
-    """Group pairs by offset index with one stable sort (keeps the pair order within each offset)."""
-    order = torch.argsort(off_idx, stable=True)
-    counts = torch.bincount(off_idx, minlength=k_vol).tolist()
-    ins = in_idx[order].split(counts)
-    outs = out_idx[order].split(counts)
-    return [(i, o) if c else None for i, o, c in zip(ins, outs, counts)]
+@dataclass(eq=False)
+class StridedMap:
+    """Kernel map of a kernel == stride conv between a fine and a coarse coordinate set.
+
+    ``children`` (n_coarse, K): fine row of child k of coarse row p, -1 if absent.
+    ``slot`` (n_fine,): ``p * K + k`` of the fine row's parent p, -1 if it has none (transpose targets).
+    ``generative``: every child of every coarse row exists and fine row i*K+k is child k of row i
+    (then ``children`` and ``slot`` are the identity, and a backend may skip them)."""
+
+    children: torch.Tensor
+    slot: torch.Tensor
+    generative: bool = False
+    complete: bool = False  # every fine row has a parent (downsampling, generative)
+    plans: dict = field(default_factory=dict, repr=False)
+    coarse_index: "CoordIndex | None" = field(default=None, repr=False)
+
+    @property
+    def n_coarse(self) -> int:
+        return self.children.shape[0]
+
+    @property
+    def n_fine(self) -> int:
+        return self.slot.shape[0]
+
+    @property
+    def kernel_volume(self) -> int:
+        return self.children.shape[1]
+
+    @property
+    def num_pairs(self) -> int:
+        with building():
+            return int((self.slot >= 0).sum())
 
 
-def build_subm(index: CoordIndex, kernel: tuple[int, int, int]) -> KernelMap:
-    """Submanifold kernel map: output row o reads input row j where cell_j = cell_o + d (d centred).
-
-    Only half of the offsets are looked up: the pairs of -d are those of d with roles swapped.
-    """
-    n = index.n
-    offs = kernel_offsets(kernel, centered=True, device=index.keys.device)
-    k_vol = offs.shape[0]
-    center = k_vol // 2
-    pairs: list = [None] * k_vol
-    if center == 0 or n == 0:
-        return KernelMap("pairs", n, n, k_vol, pairs, identity=center)
-    # all half-offsets in one lookup: (center, N) neighbour rows, -1 where absent
-    deltas = (offs[:center] * index.mult).sum(1)
-    nb = index.query_keys(index.keys[None, :] + deltas[:, None])
-    k_idx, out_idx = (nb >= 0).nonzero(as_tuple=True)  # sorted by offset, then by output row
-    in_idx = nb[k_idx, out_idx]
-    counts = torch.bincount(k_idx, minlength=center).tolist()
-    for k, i, o, c in zip(range(center), in_idx.split(counts), out_idx.split(counts), counts):
-        if c:
-            pairs[k] = (i, o)
-            pairs[k_vol - 1 - k] = (o, i)
-    return KernelMap("pairs", n, n, k_vol, pairs, identity=center)
+def build_subm(index: CoordIndex, kernel: tuple[int, int, int]) -> SubmMap:
+    """Submanifold table: output row o reads input row j where cell_j = cell_o + d (d centred), found
+    for all K offsets in one lookup. No host sync (the index is built already)."""
+    offs = kernel_offset_list(kernel, centered=True)
+    dev = index.keys.device
+    if index.n == 0:
+        return SubmMap(torch.zeros((0, len(offs)), dtype=torch.long, device=dev), kernel)
+    deltas = torch.tensor([index.delta(d) for d in offs], dtype=torch.long, device=dev)
+    return SubmMap(index.query_keys(index.keys[:, None] + deltas), kernel)
 
 
-def downsample_coords(coords: torch.Tensor, in_stride, conv_stride):
+def _children_table(slot: torch.Tensor, n_coarse: int, k_vol: int) -> torch.Tensor:
+    """Invert ``slot`` (fine row -> p*K+k or -1) into the (n_coarse, K) children table without a host sync
+    (rows without a parent write into one spare entry past the end)."""
+    total = n_coarse * k_vol
+    table = torch.full((total + 1,), -1, dtype=torch.long, device=slot.device)
+    rows = torch.arange(slot.shape[0], device=slot.device)
+    table.index_put_((torch.where(slot >= 0, slot, total),), rows)
+    return table[:total].view(n_coarse, k_vol)
+
+
+def downsample_coords(coords: torch.Tensor, in_stride, conv_stride, pad=None):
     """Output coords floor(c / S) * S with S = in_stride * conv_stride, plus per input its output row
-    and its offset index inside the (non-overlapping) kernel. Output rows are sorted by key."""
+    and its offset index inside the (non-overlapping) kernel. Output rows are sorted by key.
+    With ``pad``, also the output set's lookup index padded by ``pad`` (None on the sort path)."""
     dev = coords.device
-    s_in = torch.tensor(in_stride, dtype=torch.long, device=dev)
-    st = torch.tensor(conv_stride, dtype=torch.long, device=dev)
-    cells = coords[:, 1:] // s_in
-    parent = cells // st
-    local = cells - parent * st
-    off_idx = (local * torch.tensor([conv_stride[1] * conv_stride[2], conv_stride[2], 1], device=dev)).sum(1)
-    pc = torch.cat([coords[:, :1], parent], 1)
-    if coords.shape[0] == 0:
-        return coords.new_zeros((0, 4)), off_idx.new_zeros(0), off_idx
-    first, inv = CoordIndex(pc, (1, 1, 1), check_duplicates=False).unique_rows()
-    out_coords = pc[first]
-    out_coords[:, 1:] *= s_in * st
-    return out_coords, inv, off_idx
-
-
-def build_down(coords: torch.Tensor, in_stride, conv_stride):
-    """(out_coords, KernelMap) of a kernel == stride convolution."""
-    out_coords, inv, off_idx = downsample_coords(coords, in_stride, conv_stride)
-    k_vol = conv_stride[0] * conv_stride[1] * conv_stride[2]
     n = coords.shape[0]
-    pairs = _split_by_offset(off_idx, torch.arange(n, device=coords.device), inv, k_vol) if n else [None] * k_vol
-    return out_coords, KernelMap("pairs", n, out_coords.shape[0], k_vol, pairs)
+    big = tuple(a * b for a, b in zip(in_stride, conv_stride))
+    if n == 0:
+        return coords.new_zeros((0, 4)), coords.new_zeros(0), coords.new_zeros(0), None
+    # parent (batch, coarse cell) and the child's local offset inside its parent, (kx, ky, kz) row-major
+    parent = coords.div(const((1, *big), dev), rounding_mode="floor")
+    local = (coords - parent * const((1, *big), dev)).div(const((1, *in_stride), dev), rounding_mode="floor")
+    off_idx = (local * const((0, conv_stride[1] * conv_stride[2], conv_stride[2], 1), dev)).sum(1)
+    pidx = CoordIndex(parent, (1, 1, 1), pad or (0, 0, 0), check_duplicates=False)
+    first, inv, uniq_lut = pidx.unique_rows()
+    out_coords = coords.index_select(0, first).div_(const((1, *big), dev), rounding_mode="floor").mul_(
+        const((1, *big), dev))
+    out_index = None
+    if pad is not None and uniq_lut is not None:
+        out_index = pidx.distinct_index(out_coords, big, first, uniq_lut)
+    return out_coords, inv, off_idx, out_index
+
+
+def build_down(coords: torch.Tensor, in_stride, conv_stride, pad=None) -> tuple[torch.Tensor, StridedMap]:
+    """(coarse coords, map) of a kernel == stride downsampling; fine = ``coords``. With ``pad`` the map
+    carries the coarse set's lookup index (``coarse_index``), a by-product of finding the coarse set."""
+    with building():
+        out_coords, inv, off_idx, out_index = downsample_coords(coords, in_stride, conv_stride, pad)
+        k_vol = conv_stride[0] * conv_stride[1] * conv_stride[2]
+        slot = inv * k_vol + off_idx
+        kmap = StridedMap(_children_table(slot, out_coords.shape[0], k_vol), slot, complete=True)
+        kmap.coarse_index = out_index
+        return out_coords, kmap
 
 
 def children_coords(coords: torch.Tensor, out_stride, conv_stride) -> torch.Tensor:
     """(N*K,4) children of every input site, row i*K+k = child k (offset order of kernel_offsets)."""
-    offs = kernel_offsets(conv_stride, centered=False, device=coords.device)
-    offs = offs * torch.tensor(out_stride, dtype=torch.long, device=coords.device)
-    k_vol = offs.shape[0]
-    ch = coords[:, None, :].expand(-1, k_vol, -1).clone()
-    ch[:, :, 1:] += offs[None]
-    return ch.reshape(-1, 4)
+    offs = [(0, i * out_stride[0], j * out_stride[1], k * out_stride[2])
+            for i, j, k in kernel_offset_list(conv_stride, centered=False)]
+    return (coords[:, None, :] + const(tuple(offs), coords.device)).reshape(-1, 4)
 
 
-def build_generative(coords: torch.Tensor, out_stride, conv_stride):
-    out = children_coords(coords, out_stride, conv_stride)
-    k_vol = conv_stride[0] * conv_stride[1] * conv_stride[2]
-    return out, KernelMap("children", coords.shape[0], out.shape[0], k_vol)
+def build_generative(coords: torch.Tensor, out_stride, conv_stride) -> tuple[torch.Tensor, StridedMap]:
+    """(all children coords, map): coarse = ``coords``, fine row i*K+k = child k of row i."""
+    with building():
+        out = children_coords(coords, out_stride, conv_stride)
+        k_vol = conv_stride[0] * conv_stride[1] * conv_stride[2]
+        rows = torch.arange(out.shape[0], device=coords.device)
+        return out, StridedMap(rows.view(coords.shape[0], k_vol), rows, generative=True, complete=True)
 
 
-def build_transpose(index: CoordIndex, target: torch.Tensor, in_stride, out_stride, conv_stride) -> KernelMap:
-    """Non-generative transposed conv onto ``target`` (M,4) at ``out_stride``: each target site reads
-    its parent floor(t / in_stride) (if present) through offset (t - parent) / out_stride."""
-    dev = target.device
-    s_in = torch.tensor(in_stride, dtype=torch.long, device=dev)
-    s_out = torch.tensor(out_stride, dtype=torch.long, device=dev)
-    k_vol = conv_stride[0] * conv_stride[1] * conv_stride[2]
-    m = target.shape[0]
-    if m == 0:
-        return KernelMap("pairs", index.n, 0, k_vol, [None] * k_vol)
-    pcell = target[:, 1:] // s_in
-    local = (target[:, 1:] - pcell * s_in) // s_out
-    off_idx = (local * torch.tensor([conv_stride[1] * conv_stride[2], conv_stride[2], 1], device=dev)).sum(1)
-    parent = index.query(target[:, 0], pcell)
-    out_idx = (parent >= 0).nonzero().squeeze(1)
-    pairs = _split_by_offset(off_idx[out_idx], parent[out_idx], out_idx, k_vol)
-    return KernelMap("pairs", index.n, m, k_vol, pairs)
+def build_transpose(index: CoordIndex, target: torch.Tensor, in_stride, out_stride, conv_stride) -> StridedMap:
+    """Transposed conv (kernel == stride) from the coarse set of ``index`` onto ``target`` (M,4) at
+    ``out_stride``: each target reads its parent floor(t / in_stride) (if present) through offset
+    (t - parent) / out_stride. (When ``target`` is the fine side of a cached downsampling, the layers
+    reuse that map instead of calling this.)"""
+    with building():
+        dev = target.device
+        k_vol = conv_stride[0] * conv_stride[1] * conv_stride[2]
+        pcell = target.div(const((1, *in_stride), dev), rounding_mode="floor")  # [batch, parent cell]
+        local = (target - pcell * const((1, *in_stride), dev)).div(const((1, *out_stride), dev), rounding_mode="floor")
+        off_idx = (local * const((0, conv_stride[1] * conv_stride[2], conv_stride[2], 1), dev)).sum(1)
+        parent = index.query_cells(pcell)
+        slot = torch.where(parent >= 0, parent * k_vol + off_idx, -1)
+        return StridedMap(_children_table(slot, index.n, k_vol), slot)

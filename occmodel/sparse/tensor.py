@@ -15,7 +15,7 @@ from typing import Callable
 
 import torch
 
-from .kmap import CoordIndex, as_stride
+from .kmap import CoordIndex, as_stride, building
 
 # Neighbour lookups of kernels up to 3 per axis stay inside a box padded by 1 cell.
 INDEX_PAD = (1, 1, 1)
@@ -44,10 +44,15 @@ class CoordinateCache:
         full = (kind,) + key
         hit = self._entries.get(full)
         if hit is None:
-            hit = build()
+            with building():
+                hit = build()
             self._entries[full] = hit
             self.builds[kind] += 1
         return hit
+
+    def put(self, kind: str, key: tuple, value) -> None:
+        """Register an entry built elsewhere (a downsampling map doubles as its transposed conv's)."""
+        self._entries.setdefault((kind,) + key, value)
 
     def index(self, coords: torch.Tensor, stride, pad=INDEX_PAD) -> CoordIndex:
         """The lookup index of a coordinate set (built at most once)."""
@@ -92,16 +97,17 @@ class SparseTensor:
             )
         if feats.device != coords.device:
             raise ValueError(f"coords are on {coords.device} but feats on {feats.device}; move both to one device")
-        if coords.shape[0]:
-            if bool((coords[:, 0] < 0).any()):
-                raise ValueError("batch indices (coords[:, 0]) must be >= 0")
-            s = torch.tensor(self.stride, device=coords.device)
-            if bool((coords[:, 1:] % s != 0).any()):
-                raise ValueError(f"coords must be multiples of the tensor stride {self.stride} on every axis")
-        self.coords, self.feats = coords, feats
-        # The index doubles as the duplicate check and is reused by the first submanifold conv.
-        if self.cache.index(coords, self.stride).has_duplicates:
-            raise ValueError("coords contain duplicate rows; merge them first (e.g. torch.unique + index_add on feats)")
+        with building():  # validation reads coordinates back to the host, like any coordinate work
+            if coords.shape[0]:
+                if bool((coords[:, 0] < 0).any()):
+                    raise ValueError("batch indices (coords[:, 0]) must be >= 0")
+                s = torch.tensor(self.stride, device=coords.device)
+                if bool((coords[:, 1:] % s != 0).any()):
+                    raise ValueError(f"coords must be multiples of the tensor stride {self.stride} on every axis")
+            self.coords, self.feats = coords, feats
+            # The index doubles as the duplicate check and is reused by the first submanifold conv.
+            if self.cache.index(coords, self.stride).has_duplicates:
+                raise ValueError("coords contain duplicate rows; merge them first (e.g. torch.unique + index_add on feats)")
 
     # --- shape ---------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -115,7 +121,8 @@ class SparseTensor:
     def batch_size(self) -> int:
         if self._batch_size is not None:
             return self._batch_size
-        return int(self.coords[:, 0].max()) + 1 if len(self) else 0
+        with building():
+            return int(self.coords[:, 0].max()) + 1 if len(self) else 0
 
     @batch_size.setter
     def batch_size(self, value: int | None) -> None:

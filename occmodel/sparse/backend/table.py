@@ -1,0 +1,307 @@
+"""The default backend: gather + GEMM over the output-stationary neighbour tables.
+
+For a table (R, K) the offsets that at least ``fill`` of the R output rows use are gathered side by
+side ("im2col": (rows, Kd * Cin)) and multiplied by the stacked weights (Kd * Cin, Cout) in one GEMM
+per chunk of rows; a missing neighbour reads an appended zero row. The remaining, sparsely filled
+offsets run as pairs: gather, matmul, ``index_add_`` into the output (each offset writes distinct
+rows). Why both: a GEMM over an offset that few rows use multiplies mostly zeros, a pair list per
+offset costs a handful of dispatches and a scatter. Small maps (under ``split_rows`` rows) go into
+one GEMM whole: there the cost is dispatch overhead, not arithmetic.
+
+Backward passes reuse the same two primitives, no scatter of their own:
+- submanifold: the table is symmetric, so the input gradient is the same gather-GEMM with flipped,
+  transposed weights; weight gradient = gathered columns^T @ output gradient, chunk by chunk;
+- kernel == stride maps: every fine row has one parent, so "coarse -> fine" is one GEMM against all K
+  weights side by side followed by one row pick (``slot``), and "fine -> coarse" is a gather-GEMM over
+  the ``children`` table. Downsampling uses the second forward and the first backward; its transposed
+  conv the other way round; the generative conv is the pick with every child present (a reshape).
+
+The plan of a map (which offsets go into the GEMM, the padded gather index, the pair lists) is built
+once per map and backend settings and cached on the map; on CPU it reads the per-offset counts back
+to the host once (inside kernel-map building). The CUDA settings use every offset in one GEMM, so a
+CUDA plan needs no host read at all.
+
+bf16: ``TableSettings(dtype=torch.bfloat16)``, or ``torch.autocast(device, dtype=torch.bfloat16)``
+around the forward, runs gathers and GEMMs in bf16 (fp32 accumulation inside each GEMM) and returns
+the input's dtype.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as TF
+
+from .. import kmap as _km
+from . import MapBuilders
+
+
+@dataclass(frozen=True)
+class TableSettings:
+    """fill: an offset used by at least this share of a map's output rows goes into the GEMM;
+    split_rows: maps with fewer output rows put every non-empty offset into the GEMM;
+    chunk_bytes: size of the gathered columns per GEMM (rows x offsets x Cin); 0 = all rows in one GEMM;
+    drop_empty: leave out offsets that no row uses (costs one host read of the counts per map);
+    dtype: compute dtype of gathers and GEMMs (None: the input's; torch.bfloat16 for bf16)."""
+
+    fill: float = 0.5
+    split_rows: int = 16384
+    chunk_bytes: int = 1 << 23
+    drop_empty: bool = True
+    dtype: torch.dtype | None = None
+
+
+# Measured on 2 CPU cores (BENCHMARKS.md, "Sparse engine"): a GEMM over 4 MB of gathered columns
+# runs ~2x faster than one over 50k rows at once (cache); half-filled offsets are where GEMM and pairs
+# cost about the same; below ~16k rows per map the pairs' extra dispatches cost more than they save.
+CPU_SETTINGS = TableSettings()
+# GPUs: launches dominate at these sizes, so one GEMM over all K offsets and no host read.
+CUDA_SETTINGS = TableSettings(fill=0.0, split_rows=1 << 62, chunk_bytes=0, drop_empty=False)
+
+
+@dataclass(eq=False)
+class _Plan:
+    rows: int  # output rows of the table
+    src: int  # rows of the tensor the table indexes (its zero pad row is number ``src``)
+    k_vol: int
+    dense_ks: torch.Tensor | None  # offsets in the GEMM, None = all K in order
+    kd: int
+    index: torch.Tensor | None  # (rows * kd,) padded gather index, row-major
+    chunk_bytes: int
+    pairs: list  # [(k, in_rows, out_rows)] of the sparsely filled offsets
+
+    def chunks(self, row_bytes: int):
+        """[(start, end, gather index of rows start..end)] for columns of ``row_bytes`` per offset and row."""
+        step = self.rows if self.chunk_bytes <= 0 else max(1, self.chunk_bytes // max(1, self.kd * row_bytes))
+        if step >= self.rows:
+            return [(0, self.rows, self.index)]
+        return [(s, min(self.rows, s + step), self.index[s * self.kd:min(self.rows, s + step) * self.kd])
+                for s in range(0, self.rows, step)]
+
+
+def _make_plan(table: torch.Tensor, src: int, st: TableSettings) -> _Plan:
+    rows, k_vol = table.shape
+    with _km.building():
+        if rows == 0:
+            return _Plan(0, src, k_vol, None, 0, None, st.chunk_bytes, [])
+        split = rows >= st.split_rows and st.fill > 0
+        present = table >= 0
+        if st.drop_empty or split:
+            counts = present.sum(0).tolist()
+            dense = [k for k, c in enumerate(counts) if c and (not split or c >= st.fill * rows)]
+            sparse = [k for k, c in enumerate(counts) if c and split and c < st.fill * rows]
+        else:
+            dense, sparse = list(range(k_vol)), []
+        pairs = []
+        if sparse:  # all sparse offsets at once: (offset, row) pairs sorted by offset, then row
+            sub = table.index_select(1, _km.const(tuple(sparse), table.device)).T
+            ks, out_rows = (sub >= 0).nonzero(as_tuple=True)
+            counts = [counts[k] for k in sparse]
+            for k, i, o in zip(sparse, sub[ks, out_rows].split(counts), out_rows.split(counts)):
+                pairs.append((k, i, o))
+        kd = len(dense)
+        dense_ks = index = None
+        if kd:
+            index = torch.where(present, table, src)
+            if dense != list(range(k_vol)):
+                dense_ks = _km.const(tuple(dense), table.device)
+                index = index.index_select(1, dense_ks)
+            index = index.reshape(-1)
+        return _Plan(rows, src, k_vol, dense_ks, kd, index, st.chunk_bytes, pairs)
+
+
+def _stacked(w: torch.Tensor, plan: _Plan) -> torch.Tensor:
+    """(Kd * Cin, Cout) weights of the GEMM's offsets."""
+    if plan.dense_ks is not None:
+        w = w.index_select(0, plan.dense_ks)
+    return w.reshape(-1, w.shape[2])
+
+
+def _gather_gemm(x: torch.Tensor, plan: _Plan, w: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    """out[r] = sum_k x[table[r, k]] @ w[k]  ((rows, Cout); missing neighbours add nothing)."""
+    cin, cout = x.shape[1], w.shape[2]
+    if plan.kd:
+        xp = TF.pad(x, (0, 0, 0, 1))
+        wd = _stacked(w, plan)
+        chunks = plan.chunks(cin * x.element_size())
+        if len(chunks) == 1:
+            out = xp.index_select(0, plan.index).view(plan.rows, plan.kd * cin).mm(wd)
+            if out.dtype != out_dtype:
+                out = out.to(out_dtype)
+        else:
+            out = torch.empty((plan.rows, cout), dtype=x.dtype, device=x.device)
+            for s, e, idx in chunks:
+                torch.mm(xp.index_select(0, idx).view(e - s, plan.kd * cin), wd, out=out[s:e])
+            if out.dtype != out_dtype:
+                out = out.to(out_dtype)
+    else:
+        out = torch.zeros((plan.rows, cout), dtype=out_dtype, device=x.device)
+    for k, i, o in plan.pairs:
+        out.index_add_(0, o, _as(x.index_select(0, i).mm(w[k]), out_dtype))
+    return out
+
+
+def _corr(plan: _Plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    """(K, Cu, Cv) with [k] = sum_r u[table[r, k]]^T v[r]: the weight gradient of a gather-GEMM."""
+    cu, cv = u.shape[1], v.shape[1]
+    g = torch.zeros((plan.k_vol, cu, cv), dtype=out_dtype, device=u.device)
+    if plan.kd:
+        up = TF.pad(u, (0, 0, 0, 1))
+        acc = None
+        for s, e, idx in plan.chunks(cu * u.element_size()):
+            part = up.index_select(0, idx).view(e - s, plan.kd * cu).T.mm(v[s:e])
+            acc = part if acc is None else acc.add_(part)
+        acc = _as(acc.view(plan.kd, cu, cv), out_dtype)
+        if plan.dense_ks is None:
+            g = acc
+        else:
+            g.index_copy_(0, plan.dense_ks, acc)
+    for k, i, o in plan.pairs:
+        g[k] = _as(u.index_select(0, i).T.mm(v.index_select(0, o)), out_dtype)
+    return g
+
+
+def _pick(x: torch.Tensor, w: torch.Tensor, slot: torch.Tensor | None, complete: bool,
+          out_dtype: torch.dtype) -> torch.Tensor:
+    """out[i] = x[p] @ w[k] for slot[i] = p * K + k (zero where slot[i] = -1): one GEMM against all K
+    weights side by side, then one row pick. ``slot`` None: every child, in order (a reshape)."""
+    k_vol, cin, cout = w.shape
+    y = x.mm(w.permute(1, 0, 2).reshape(cin, k_vol * cout)).view(-1, cout)
+    if slot is not None:
+        if not complete:
+            y = TF.pad(y, (0, 0, 0, 1))
+        y = y.index_select(0, slot)
+    return y if y.dtype == out_dtype else y.to(out_dtype)
+
+
+class _SubmFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, feats, weight, plan, cdt):
+        ctx.save_for_backward(feats, weight)
+        ctx.plan, ctx.cdt = plan, cdt
+        return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        feats, weight = ctx.saved_tensors
+        plan, cdt = ctx.plan, ctx.cdt
+        g = g.contiguous()
+        gc = _as(g, cdt)
+        gf = gw = None
+        if ctx.needs_input_grad[0]:
+            # symmetric table: input j receives from output o through k exactly when o = table[j, K-1-k]
+            gf = _gather_gemm(gc, plan, _as(weight, cdt).flip(0).transpose(1, 2), feats.dtype)
+        if ctx.needs_input_grad[1]:
+            gw = _corr(plan, _as(feats, cdt), gc, weight.dtype)
+        return gf, gw, None, None
+
+
+class _DownFn(torch.autograd.Function):
+    """fine -> coarse over the children table."""
+
+    @staticmethod
+    def forward(ctx, feats, weight, plan, slot, cdt):
+        ctx.save_for_backward(feats, weight)
+        ctx.plan, ctx.slot, ctx.cdt = plan, slot, cdt
+        return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        feats, weight = ctx.saved_tensors
+        gc = _as(g.contiguous(), ctx.cdt)
+        gf = gw = None
+        if ctx.needs_input_grad[0]:
+            gf = _pick(gc, _as(weight, ctx.cdt).transpose(1, 2), ctx.slot, True, feats.dtype)
+        if ctx.needs_input_grad[1]:
+            gw = _corr(ctx.plan, _as(feats, ctx.cdt), gc, weight.dtype)
+        return gf, gw, None, None, None
+
+
+class _UpFn(torch.autograd.Function):
+    """coarse -> fine through the slots (the transposed conv onto an existing fine set)."""
+
+    @staticmethod
+    def forward(ctx, feats, weight, plan, slot, cdt):
+        ctx.save_for_backward(feats, weight)
+        ctx.plan, ctx.cdt = plan, cdt
+        return _pick(_as(feats, cdt), _as(weight, cdt), slot, False, feats.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        feats, weight = ctx.saved_tensors
+        gc = _as(g.contiguous(), ctx.cdt)
+        gf = gw = None
+        if ctx.needs_input_grad[0]:
+            gf = _gather_gemm(gc, ctx.plan, _as(weight, ctx.cdt).transpose(1, 2), feats.dtype)
+        if ctx.needs_input_grad[1]:
+            gw = _corr(ctx.plan, gc, _as(feats, ctx.cdt), weight.dtype).transpose(1, 2)
+        return gf, gw, None, None, None
+
+
+def _as(x: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
+    return x if x.dtype == dt else x.to(dt)
+
+
+def _needs_grad(*ts) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in ts)
+
+
+class TableBackend(MapBuilders):
+    """Gather-GEMM over neighbour tables; ``cpu`` / ``cuda`` settings apply by the features' device."""
+
+    name = "table"
+
+    def __init__(self, cpu: TableSettings = CPU_SETTINGS, cuda: TableSettings = CUDA_SETTINGS):
+        self.cpu, self.cuda = cpu, cuda
+
+    def settings(self, device: torch.device) -> TableSettings:
+        return self.cuda if device.type == "cuda" else self.cpu
+
+    def _dtype(self, feats: torch.Tensor, st: TableSettings) -> torch.dtype:
+        dev = feats.device.type
+        if torch.is_autocast_enabled(dev):
+            return torch.get_autocast_dtype(dev)
+        return st.dtype or feats.dtype
+
+    def _plan(self, kmap, table: torch.Tensor, src: int, st: TableSettings) -> _Plan:
+        key = (self.name, st)
+        plan = kmap.plans.get(key)
+        if plan is None:
+            plan = kmap.plans[key] = _make_plan(table, src, st)
+        return plan
+
+    def subm_conv(self, feats, weight, kmap: _km.SubmMap):
+        st = self.settings(feats.device)
+        plan = self._plan(kmap, kmap.table, kmap.n_in, st)
+        cdt = self._dtype(feats, st)
+        with torch.autocast(feats.device.type, enabled=False):
+            if _needs_grad(feats, weight):
+                return _SubmFn.apply(feats, weight, plan, cdt)
+            return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+
+    def down_conv(self, feats, weight, kmap: _km.StridedMap):
+        st = self.settings(feats.device)
+        plan = self._plan(kmap, kmap.children, kmap.n_fine, st)
+        cdt = self._dtype(feats, st)
+        with torch.autocast(feats.device.type, enabled=False):
+            if _needs_grad(feats, weight):
+                return _DownFn.apply(feats, weight, plan, kmap.slot, cdt)
+            return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+
+    def up_conv(self, feats, weight, kmap: _km.StridedMap):
+        st = self.settings(feats.device)
+        cdt = self._dtype(feats, st)
+        with torch.autocast(feats.device.type, enabled=False):
+            if kmap.generative:
+                # the children fast path: plain autograd ops (the reshape has a cheap backward)
+                return _pick(_as(feats, cdt), _as(weight, cdt), None, True, feats.dtype)
+            key = (self.name, st, "slot")
+            slot = kmap.plans.get(key)
+            if slot is None:  # missing parents read the zero row appended after the n_coarse * K rows
+                slot = kmap.plans[key] = torch.where(kmap.slot >= 0, kmap.slot, kmap.n_coarse * kmap.kernel_volume)
+            if _needs_grad(feats, weight):
+                plan = self._plan(kmap, kmap.children, kmap.n_fine, st)
+                return _UpFn.apply(feats, weight, plan, slot, cdt)
+            return _pick(_as(feats, cdt), _as(weight, cdt), slot, False, feats.dtype)
+
