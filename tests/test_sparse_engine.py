@@ -10,6 +10,13 @@ from occmodel.sparse import SparseTensor
 from occmodel.sparse import functional as spf
 from occmodel.sparse import kmap as spk
 from occmodel.sparse import nn as spnn
+from occmodel.sparse.backend import ReferenceBackend, TableBackend, TableSettings, use_backend
+
+GRAD_BACKENDS = {
+    "reference": ReferenceBackend(),
+    "table": TableBackend(),
+    "table-split": TableBackend(cpu=TableSettings(fill=0.5, split_rows=0, chunk_bytes=64)),
+}
 
 
 def random_tensor(n_cells=60, channels=3, batch=2, shape=(8, 8, 4), stride=(1, 1, 1), seed=0, dtype=torch.float64):
@@ -39,21 +46,28 @@ def key_set(coords):
     ],
     ids=["subm3", "subm1", "down221", "generative"],
 )
-def test_gradcheck_conv_functions(op, stride, k_vol):
+@pytest.mark.parametrize("backend", list(GRAD_BACKENDS))
+def test_gradcheck_conv_functions(op, stride, k_vol, backend):
     x = random_tensor(40, 3, stride=stride, seed=3)
     f = x.feats.clone().requires_grad_(True)
     w = torch.randn(k_vol, 3, 2, dtype=torch.float64, requires_grad=True)
     b = torch.randn(2, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda f, w, b: op(x.replace(f), w, b).feats, (f, w, b))
+    with use_backend(GRAD_BACKENDS[backend]):
+        assert torch.autograd.gradcheck(lambda f, w, b: op(x.replace(f), w, b).feats, (f, w, b))
 
 
-def test_gradcheck_transpose_onto_target():
+@pytest.mark.parametrize("backend", list(GRAD_BACKENDS))
+@pytest.mark.parametrize("onto_source", [False, True], ids=["pruned-coarse", "cached-down-map"])
+def test_gradcheck_transpose_onto_target(backend, onto_source):
     fine = random_tensor(50, 3, seed=4)
     coarse = spnn.Conv3d(3, 3, 2, stride=2).double()(fine)
-    coarse = spf.prune(coarse, torch.arange(len(coarse)) % 2 == 0)
+    if not onto_source:  # some fine sites lose their parent: a map of its own, built from the targets
+        coarse = spf.prune(coarse, torch.arange(len(coarse)) % 2 == 0)
     w = torch.randn(8, 3, 2, dtype=torch.float64, requires_grad=True)
     f = coarse.feats.detach().clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda f, w: spf.conv_transpose3d(coarse.replace(f), fine, w).feats, (f, w))
+    with use_backend(GRAD_BACKENDS[backend]):
+        assert torch.autograd.gradcheck(lambda f, w: spf.conv_transpose3d(coarse.replace(f), fine, w).feats, (f, w))
+    assert fine.cache.builds["transpose"] == (0 if onto_source else 1)  # the downsampling's map is reused
 
 
 def test_prune_and_union_add_gradients():

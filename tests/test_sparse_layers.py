@@ -1,5 +1,7 @@
 """Every sparse conv layer equals its dense torch counterpart (float64), read at the layer's output sites,
-and produces exactly the coordinate set that the dense arithmetic implies."""
+and produces exactly the coordinate set that the dense arithmetic implies, on every backend: the
+reference per-offset loop, the table backend with its CPU settings, with every map split into GEMM
+offsets + pairs in many small chunks, and with the CUDA settings (one GEMM over all offsets)."""
 
 from __future__ import annotations
 
@@ -10,6 +12,22 @@ import torch.nn.functional as TF
 from occmodel.sparse import SparseTensor
 from occmodel.sparse import functional as spf
 from occmodel.sparse import nn as spnn
+from occmodel.sparse.backend import CUDA_SETTINGS, ReferenceBackend, TableBackend, TableSettings, use_backend
+
+# split_rows=0 and a tiny chunk: every map runs half-filled offsets as pairs, the rest in many GEMM chunks
+SPLIT = TableSettings(fill=0.5, split_rows=0, chunk_bytes=256)
+BACKENDS = {
+    "reference": ReferenceBackend(),
+    "table-cpu": TableBackend(),
+    "table-split": TableBackend(cpu=SPLIT),
+    "table-cuda-settings": TableBackend(cpu=CUDA_SETTINGS),
+}
+
+
+@pytest.fixture(params=list(BACKENDS), autouse=True)
+def backend(request):
+    with use_backend(BACKENDS[request.param]) as be:
+        yield be
 
 SHAPE = (16, 16, 8)  # finest grid; divisible by every stride used below
 

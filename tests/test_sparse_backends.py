@@ -1,0 +1,134 @@
+"""The table backend against the reference per-offset loop on a LiDAR-like scene large enough to split
+its maps into GEMM offsets + pairs in many chunks; bf16 against dense conv3d; the backend seam; and the
+bundled checkpoint predicting the same on both backends."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as TF
+
+from occmodel.bench.engine import lidar_like_coords
+from occmodel.sparse import SparseTensor
+from occmodel.sparse import nn as spnn
+from occmodel.sparse.backend import (
+    CPU_SETTINGS,
+    ReferenceBackend,
+    TableBackend,
+    TableSettings,
+    get_backend,
+    use_backend,
+)
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes-real"
+
+
+def _run_all_layers(coords, feats):
+    """Forward + backward through every conv kind; returns outputs and all gradients (float64)."""
+    torch.manual_seed(0)
+    subm, down = spnn.SubMConv3d(8, 8, 3).double(), spnn.Conv3d(8, 8, 2, stride=2).double()
+    gen, tr = spnn.GenerativeConvTranspose3d(8, 8, 2, stride=2).double(), spnn.ConvTranspose3d(8, 8, 2, stride=2).double()
+    f = feats.clone().requires_grad_(True)
+    x = SparseTensor(coords, f)
+    h = subm(x)
+    d = down(h)
+    t = tr(d, h)  # back onto h's sites through the cached downsampling map
+    g = gen(d)
+    loss = (h.feats.square().sum() + d.feats.sin().sum() + (t.feats * h.feats).sum() + g.feats.square().sum())
+    loss.backward()
+    outs = [h.feats, d.feats, t.feats, g.feats]
+    grads = [f.grad] + [p.grad for m in (subm, down, gen, tr) for p in m.parameters()]
+    return [o.detach() for o in outs], grads
+
+
+def test_table_backend_equals_reference_loop_on_a_lidar_scene():
+    coords = lidar_like_coords(20_000)  # > CPU split_rows: half-filled offsets run as pairs, GEMM in chunks
+    assert len(coords) >= CPU_SETTINGS.split_rows
+    feats = torch.randn(len(coords), 8, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    with use_backend(ReferenceBackend()):
+        ref_out, ref_grad = _run_all_layers(coords, feats)
+    small_chunks = TableBackend(cpu=TableSettings(chunk_bytes=1 << 16))
+    for be in (TableBackend(), small_chunks):
+        with use_backend(be):
+            out, grad = _run_all_layers(coords, feats)
+        for a, b in zip(out + grad, ref_out + ref_grad):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_the_split_plan_really_uses_pairs_and_chunks():
+    coords = lidar_like_coords(50_000)  # the benchmark's scene: a dense ground surface
+    x = SparseTensor(coords, torch.randn(len(coords), 8))
+    spnn.SubMConv3d(8, 8, 3)(x)
+    kmap = next(v for k, v in x.cache._entries.items() if k[0] == "subm")
+    plan = next(iter(kmap.plans.values()))
+    assert 1 < plan.kd < 27 and plan.pairs  # both halves in use
+    assert len(plan.chunks(8 * 4)) > 1
+    filled = (kmap.table >= 0).float().mean(0)  # the GEMM offsets are exactly the densely filled ones
+    dense = set(range(27)) if plan.dense_ks is None else set(plan.dense_ks.tolist())
+    assert dense == {k for k in range(27) if filled[k] >= CPU_SETTINGS.fill}
+
+
+@pytest.mark.parametrize("how", ["settings", "autocast"])
+def test_bf16_matches_dense_conv_to_bf16_precision(how):
+    g = torch.Generator().manual_seed(2)
+    mask = torch.rand((1, 16, 16, 8), generator=g) < 0.3
+    dense = torch.randn((1, 16, 16, 16, 8), generator=g, dtype=torch.float64) * mask[:, None]
+    idx = mask.nonzero()
+    x = SparseTensor(idx, dense.permute(0, 2, 3, 4, 1)[mask].float())
+    m = spnn.SubMConv3d(16, 16, 3)
+    w, _ = m.dense_weight()
+    ref = TF.conv3d(dense, w.double(), padding=1)[idx[:, 0], :, idx[:, 1], idx[:, 2], idx[:, 3]]
+    if how == "settings":
+        with use_backend(TableBackend(cpu=TableSettings(dtype=torch.bfloat16))):
+            y = m(x).feats.detach()
+    else:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = m(x).feats.detach()
+    assert y.dtype == torch.float32  # bf16 inside, the caller's dtype outside
+    rel = float((y.double() - ref).norm() / ref.norm())
+    assert 1e-5 < rel < 2e-2  # bf16 really was used (fp32 would be ~1e-7), and to bf16 precision
+
+
+def test_use_backend_restores_the_previous_backend_on_error():
+    before = get_backend()
+    with pytest.raises(RuntimeError):
+        with use_backend(ReferenceBackend()) as be:
+            assert get_backend() is be
+            raise RuntimeError("boom")
+    assert get_backend() is before
+
+
+@pytest.fixture(scope="module")
+def frame(small_dataset_module):
+    from occmodel.data.nuscenes import NuScenes
+
+    root = REAL if REAL.is_dir() else small_dataset_module
+    ds = NuScenes(root)
+    return ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
+
+
+@pytest.fixture(scope="module")
+def small_dataset_module(tmp_path_factory):
+    if REAL.is_dir():
+        return None
+    from occmodel.data.synth import generate
+
+    return generate(tmp_path_factory.mktemp("synth") / "d", scenes=1, frames=1, seed=3, progress=False)
+
+
+def test_bundled_checkpoint_predicts_the_same_on_both_backends(frame):
+    from occmodel.predictor import Predictor
+
+    p = Predictor()
+    with use_backend(ReferenceBackend()):
+        ref = p.predict(frame)
+    new = p.predict(frame)
+    assert (ref.labels != 17).sum() > 100  # a real prediction, not an empty grid
+    assert np.array_equal(new.labels, ref.labels)
+    assert len(new.levels) == len(ref.levels)
+    for a, b in zip(new.levels, ref.levels):
+        assert np.array_equal(a.coords, b.coords) and np.array_equal(a.kept, b.kept)
+        np.testing.assert_allclose(a.logits, b.logits, rtol=1e-4, atol=1e-4)
