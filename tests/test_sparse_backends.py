@@ -68,7 +68,9 @@ def test_the_split_plan_really_uses_pairs_and_chunks():
     assert len(plan.chunks(8 * 4)) > 1
     filled = (kmap.table >= 0).float().mean(0)  # the GEMM offsets are exactly the densely filled ones
     dense = set(range(27)) if plan.dense_ks is None else set(plan.dense_ks.tolist())
-    assert dense == {k for k in range(27) if filled[k] >= CPU_SETTINGS.fill}
+    assert plan.identity == 13 and 13 not in dense  # the centre is one plain matmul, not a gathered column
+    assert dense | {13} == {k for k in range(27) if filled[k] >= CPU_SETTINGS.fill}
+    assert {k for k, _, _ in plan.pairs} == {k for k in range(27) if 0 < filled[k] < CPU_SETTINGS.fill}
 
 
 @pytest.mark.parametrize("how", ["settings", "autocast"])

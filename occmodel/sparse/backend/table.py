@@ -40,21 +40,22 @@ from . import MapBuilders
 @dataclass(frozen=True)
 class TableSettings:
     """fill: an offset used by at least this share of a map's output rows goes into the GEMM;
-    split_rows: maps with fewer output rows put every non-empty offset into the GEMM;
-    chunk_bytes: size of the gathered columns per GEMM (rows x offsets x Cin); 0 = all rows in one GEMM;
+    split_rows: maps with fewer output rows put every non-empty offset into one GEMM, in one chunk;
+    chunk_bytes: size of the gathered columns per GEMM (rows x offsets x Cin) on larger maps; 0 = one GEMM;
     drop_empty: leave out offsets that no row uses (costs one host read of the counts per map);
     dtype: compute dtype of gathers and GEMMs (None: the input's; torch.bfloat16 for bf16)."""
 
     fill: float = 0.5
     split_rows: int = 16384
-    chunk_bytes: int = 1 << 23
+    chunk_bytes: int = 1 << 21
     drop_empty: bool = True
     dtype: torch.dtype | None = None
 
 
-# Measured on 2 CPU cores (BENCHMARKS.md, "Sparse engine"): a GEMM over 4 MB of gathered columns
-# runs ~2x faster than one over 50k rows at once (cache); half-filled offsets are where GEMM and pairs
-# cost about the same; below ~16k rows per map the pairs' extra dispatches cost more than they save.
+# Measured on the 2-core machine (BENCHMARKS.md, "Sparse engine"): 2 MB of gathered columns per GEMM
+# stay in cache (larger chunks were up to 2x slower: fresh memory per chunk); half-filled offsets are
+# where GEMM and pairs cost about the same; below ~16k rows per map dispatches cost more than the
+# flops that pairs and chunks save (the bundled network's maps on a real frame are all smaller).
 CPU_SETTINGS = TableSettings()
 # GPUs: launches dominate at these sizes, so one GEMM over all K offsets and no host read.
 CUDA_SETTINGS = TableSettings(fill=0.0, split_rows=1 << 62, chunk_bytes=0, drop_empty=False)
@@ -70,6 +71,7 @@ class _Plan:
     index: torch.Tensor | None  # (rows * kd,) padded gather index, row-major
     chunk_bytes: int
     pairs: list  # [(k, in_rows, out_rows)] of the sparsely filled offsets
+    identity: int | None = None  # offset computed as one plain matmul (its column is arange)
 
     def chunks(self, row_bytes: int):
         """[(start, end, gather index of rows start..end)] for columns of ``row_bytes`` per offset and row."""
@@ -80,12 +82,14 @@ class _Plan:
                 for s in range(0, self.rows, step)]
 
 
-def _make_plan(table: torch.Tensor, src: int, st: TableSettings) -> _Plan:
+def _make_plan(table: torch.Tensor, src: int, st: TableSettings, identity: int | None = None) -> _Plan:
+    """``identity``: an offset whose column is ``arange`` (the submanifold centre): on split maps it is
+    one plain matmul instead of a gathered column."""
     rows, k_vol = table.shape
     with _km.building():
         if rows == 0:
             return _Plan(0, src, k_vol, None, 0, None, st.chunk_bytes, [])
-        split = rows >= st.split_rows and st.fill > 0
+        split = rows >= st.split_rows
         present = table >= 0
         if st.drop_empty or split:
             counts = present.sum(0).tolist()
@@ -93,6 +97,9 @@ def _make_plan(table: torch.Tensor, src: int, st: TableSettings) -> _Plan:
             sparse = [k for k, c in enumerate(counts) if c and split and c < st.fill * rows]
         else:
             dense, sparse = list(range(k_vol)), []
+        ident = identity if split and identity in dense else None
+        if ident is not None:
+            dense.remove(ident)
         pairs = []
         if sparse:  # all sparse offsets at once: (offset, row) pairs sorted by offset, then row
             sub = table.index_select(1, _km.const(tuple(sparse), table.device)).T
@@ -108,7 +115,19 @@ def _make_plan(table: torch.Tensor, src: int, st: TableSettings) -> _Plan:
                 dense_ks = _km.const(tuple(dense), table.device)
                 index = index.index_select(1, dense_ks)
             index = index.reshape(-1)
-        return _Plan(rows, src, k_vol, dense_ks, kd, index, st.chunk_bytes, pairs)
+        return _Plan(rows, src, k_vol, dense_ks, kd, index, st.chunk_bytes if split else 0, pairs, ident)
+
+
+_ZERO_ROWS: dict = {}
+
+
+def _padded(x: torch.Tensor) -> torch.Tensor:
+    """``x`` with one zero row appended (what missing neighbours read); a copy, no fill of the whole."""
+    key = (x.shape[1], x.dtype, str(x.device))
+    z = _ZERO_ROWS.get(key)
+    if z is None:
+        z = _ZERO_ROWS[key] = torch.zeros((1, x.shape[1]), dtype=x.dtype, device=x.device)
+    return torch.cat([x, z])
 
 
 def _stacked(w: torch.Tensor, plan: _Plan) -> torch.Tensor:
@@ -121,22 +140,24 @@ def _stacked(w: torch.Tensor, plan: _Plan) -> torch.Tensor:
 def _gather_gemm(x: torch.Tensor, plan: _Plan, w: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
     """out[r] = sum_k x[table[r, k]] @ w[k]  ((rows, Cout); missing neighbours add nothing)."""
     cin, cout = x.shape[1], w.shape[2]
+    out = None if plan.identity is None else x.mm(w[plan.identity])
     if plan.kd:
-        xp = TF.pad(x, (0, 0, 0, 1))
+        xp = _padded(x)
         wd = _stacked(w, plan)
         chunks = plan.chunks(cin * x.element_size())
-        if len(chunks) == 1:
+        if len(chunks) == 1 and out is None:
             out = xp.index_select(0, plan.index).view(plan.rows, plan.kd * cin).mm(wd)
-            if out.dtype != out_dtype:
-                out = out.to(out_dtype)
         else:
-            out = torch.empty((plan.rows, cout), dtype=x.dtype, device=x.device)
-            for s, e, idx in chunks:
-                torch.mm(xp.index_select(0, idx).view(e - s, plan.kd * cin), wd, out=out[s:e])
-            if out.dtype != out_dtype:
-                out = out.to(out_dtype)
-    else:
+            if out is None:
+                out = torch.empty((plan.rows, cout), dtype=x.dtype, device=x.device)
+                for s, e, idx in chunks:
+                    torch.mm(xp.index_select(0, idx).view(e - s, plan.kd * cin), wd, out=out[s:e])
+            else:
+                for s, e, idx in chunks:
+                    out[s:e].addmm_(xp.index_select(0, idx).view(e - s, plan.kd * cin), wd)
+    elif out is None:
         out = torch.zeros((plan.rows, cout), dtype=out_dtype, device=x.device)
+    out = _as(out, out_dtype)
     for k, i, o in plan.pairs:
         out.index_add_(0, o, _as(x.index_select(0, i).mm(w[k]), out_dtype))
     return out
@@ -147,7 +168,7 @@ def _corr(plan: _Plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype)
     cu, cv = u.shape[1], v.shape[1]
     g = torch.zeros((plan.k_vol, cu, cv), dtype=out_dtype, device=u.device)
     if plan.kd:
-        up = TF.pad(u, (0, 0, 0, 1))
+        up = _padded(u)
         acc = None
         for s, e, idx in plan.chunks(cu * u.element_size()):
             part = up.index_select(0, idx).view(e - s, plan.kd * cu).T.mm(v[s:e])
@@ -159,6 +180,8 @@ def _corr(plan: _Plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype)
             g.index_copy_(0, plan.dense_ks, acc)
     for k, i, o in plan.pairs:
         g[k] = _as(u.index_select(0, i).T.mm(v.index_select(0, o)), out_dtype)
+    if plan.identity is not None:
+        g[plan.identity] = _as(u.T.mm(v), out_dtype)
     return g
 
 
@@ -264,16 +287,16 @@ class TableBackend(MapBuilders):
             return torch.get_autocast_dtype(dev)
         return st.dtype or feats.dtype
 
-    def _plan(self, kmap, table: torch.Tensor, src: int, st: TableSettings) -> _Plan:
+    def _plan(self, kmap, table: torch.Tensor, src: int, st: TableSettings, identity: int | None = None) -> _Plan:
         key = (self.name, st)
         plan = kmap.plans.get(key)
         if plan is None:
-            plan = kmap.plans[key] = _make_plan(table, src, st)
+            plan = kmap.plans[key] = _make_plan(table, src, st, identity)
         return plan
 
     def subm_conv(self, feats, weight, kmap: _km.SubmMap):
         st = self.settings(feats.device)
-        plan = self._plan(kmap, kmap.table, kmap.n_in, st)
+        plan = self._plan(kmap, kmap.table, kmap.n_in, st, kmap.center)
         cdt = self._dtype(feats, st)
         with torch.autocast(feats.device.type, enabled=False):
             if _needs_grad(feats, weight):
