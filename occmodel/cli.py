@@ -125,20 +125,31 @@ def eval_cmd(
         console.print(f"wrote {json_out}")
 
 
+def _threads(threads: Optional[int]) -> None:
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
 @bench_app.command("engine")
 def bench_engine(
     device: str = typer.Option("cpu", "--device"),
-    voxels: int = typer.Option(50_000, "--voxels"),
-    channels: int = typer.Option(32, "--channels"),
+    voxels: int = typer.Option(50_000, "--voxels", min=1),
+    channels: int = typer.Option(32, "--channels", min=1),
+    repeats: int = typer.Option(20, "--repeats", min=1),
+    growth: bool = typer.Option(True, "--growth/--no-growth", help="also the subm 3x3x3 sweep 10k..200k voxels"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads (default: torch's)"),
 ) -> None:
-    """Per-layer sparse engine benchmark against dense torch conv3d."""
+    """Per-layer sparse engine benchmark against the old per-offset loop and dense torch conv3d."""
     from occmodel.bench.engine import format_table, run_engine_bench
 
+    _threads(threads)
     try:
-        rows = run_engine_bench(device=device, voxels=voxels, channels=channels)
+        res = run_engine_bench(device=device, voxels=voxels, channels=channels, repeats=repeats, growth=growth)
     except _errors() as e:
         _fail(e)
-    console.print(format_table(rows), markup=False, highlight=False, soft_wrap=True)
+    console.print(format_table(res), markup=False, highlight=False, soft_wrap=True)
 
 
 @bench_app.command("model")
@@ -147,17 +158,35 @@ def bench_model(
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to time; default: the embedded synthetic set"),
     device: Optional[str] = typer.Option(None, "--device", help="default: cpu, and cuda when available"),
     repeats: int = typer.Option(20, "--repeats", min=1),
+    frames: int = typer.Option(6, "--frames", min=1, help="frames of the split to use (batch 6 repeats them)"),
     dense: bool = typer.Option(True, "--dense/--no-dense", help="also time the dense conv3d twin (slow)"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads (default: torch's)"),
 ) -> None:
-    """Whole-model latency / peak memory at batch 1 and 6, dense baseline, latency vs input size."""
+    """Whole-model latency / peak memory: front-only and 360-degree input, old loop and dense baselines."""
     from occmodel.bench.model import format_report, run_model_bench
 
+    _threads(threads)
     try:
         res = run_model_bench(_data(data), checkpoint, devices=[device] if device else None, repeats=repeats,
-                              dense=dense, console=console)
+                              dense=dense, frames=frames, console=console)
     except _errors() as e:
         _fail(e)
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
+
+
+@bench_app.command("gpu")
+def bench_gpu(
+    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to time; default: the embedded synthetic set"),
+    repeats: int = typer.Option(50, "--repeats", min=1),
+) -> None:
+    """The GPU check (one GPU, < 10 min): the engine tests on CUDA, then `bench model --device cuda`."""
+    from occmodel.bench.gpu import run_gpu_check
+
+    try:
+        code = run_gpu_check(_data(data), repeats, console)
+    except _errors() as e:
+        _fail(e)
+    raise typer.Exit(code)
 
 
 def main() -> None:

@@ -65,11 +65,16 @@ class Predictor:
         z = np.zeros
         return [LevelRecord(s, z((0, 3), np.int64), z(0, np.float32), z(0, bool)) for s in self.strides]
 
-    @torch.inference_mode()
     def predict(self, frame) -> Prediction:
         t0 = time.perf_counter()
         fused = fuse(frame, self.model.image_encoder)
+        return self.predict_fused(fused, fusion_s=time.perf_counter() - t0)
+
+    @torch.inference_mode()
+    def predict_fused(self, fused: FusedInput, fusion_s: float = 0.0) -> Prediction:
+        """The network on an already fused input (``fusion_s``: the time its fusion took, for the timings)."""
         t1 = time.perf_counter()
+        t0 = t1 - fusion_s
         labels = np.full(geometry.GRID_SHAPE, FREE, dtype=np.uint8)
         if len(fused) == 0:
             return Prediction(labels, fused, self._empty_levels(),

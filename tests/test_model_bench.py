@@ -1,4 +1,5 @@
-"""The model benchmark runs end to end and its dense twin mirrors the sparse layer list."""
+"""The benchmarks run end to end (engine and model), their dense twin mirrors the sparse layer list, the
+360-degree input holds every in-grid LiDAR point, and the growth fit is a least-squares line."""
 
 from __future__ import annotations
 
@@ -7,7 +8,10 @@ import pytest
 import torch
 
 from occmodel import checkpoint as ckpt
-from occmodel.bench.model import DenseTwin, format_report, run_model_bench
+from occmodel import geometry
+from occmodel.bench.engine import _fit, format_table, run_engine_bench
+from occmodel.bench.model import DenseTwin, format_report, fuse_all_points, run_model_bench
+from occmodel.fusion import fuse
 from occmodel.network import ModelConfig, OccupancyNet
 
 TINY = dict(enc_channels=[4, 8, 8], sem_channels=[4, 8, 8])
@@ -37,6 +41,41 @@ def test_model_bench_reports_every_figure(tiny_data, tmp_path):
     res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=2, dense=False, frames=2)
     r = res["results"][0]
     assert r["batch1"]["total"] > 0 and r["batch1"]["peak_mb"] >= 0 and r["batch6"]["per_frame_ms"] > 0
+    assert r["batch1"]["old_total"] > 0 and r["all360"]["old_network"] > 0  # the old loop, same run
+    assert r["all360"]["voxels"] > r["input_voxels"][0] and r["all360"]["fps"] > 0
     assert len(r["sizes"]) == 5 and r["sizes"][0]["voxels"] < r["sizes"][-1]["voxels"]
     text = format_report(res)
-    assert "| cpu | 1 |" in text and "| cpu | 6 |" in text
+    assert "| cpu | front | 1 |" in text and "| cpu | 360 | 1 |" in text and "| cpu | front | 6 |" in text
+    assert text.startswith("Machine: ") and f"torch {torch.__version__}" in text and "Targets (cpu" in text
+
+
+def test_360_input_holds_every_in_grid_lidar_point(tiny_data):
+    from occmodel.data.nuscenes import NuScenes
+
+    ds = NuScenes(tiny_data)
+    frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
+    front, full = fuse(frame), fuse_all_points(frame)
+    ijk, inside = geometry.points_to_voxels(geometry.transform_points(frame.lidar_to_ego, frame.points[:, :3]))
+    assert full.n_points_in_image == int(inside.sum())
+    assert {tuple(c) for c in full.coords} == {tuple(c) for c in ijk[inside]}
+    assert {tuple(c) for c in front.coords} <= {tuple(c) for c in full.coords} and len(full) > len(front)
+
+
+def test_growth_fit_recovers_a_line_and_scores_scatter():
+    line = [{"voxels": v, "ms": 2.0 + 3.0 * v / 1e4} for v in (10_000, 50_000, 200_000)]
+    f = _fit(line, "ms")
+    assert abs(f["slope_ms_per_10k"] - 3.0) < 1e-9 and abs(f["intercept_ms"] - 2.0) < 1e-9 and abs(f["r2"] - 1) < 1e-12
+    # a V shape has no linear trend: the slope is 0 and R^2 is 0
+    v = [{"voxels": 1e4, "ms": 5.0}, {"voxels": 2e4, "ms": 1.0}, {"voxels": 3e4, "ms": 5.0}]
+    assert abs(_fit(v, "ms")["slope_ms_per_10k"]) < 1e-12 and abs(_fit(v, "ms")["r2"]) < 1e-12
+
+
+def test_engine_bench_reports_old_loop_dense_and_growth():
+    res = run_engine_bench(voxels=3000, channels=8, repeats=1, dense_repeats=1, progress=False,
+                           growth_sizes=(2000, 4000))
+    names = [r["layer"] for r in res["rows"]]
+    assert names[0] == "subm 3x3x3" and names[-1] == "subm 3x3x3 bf16"
+    assert all(r["old_fwd_ms"] > 0 and r["dense_fwd_ms"] > 0 for r in res["rows"][:-1])
+    assert len(res["growth"]["points"]) == 2
+    text = format_table(res)
+    assert text.startswith("Machine: ") and "old loop" in text and "Growth fit" in text

@@ -1,10 +1,12 @@
-"""Benchmark of the sparse-convolution engine against dense torch convolutions on the full grid.
+"""Benchmark of the sparse-convolution engine against its old per-offset loop and dense torch convolutions.
 
 Input: a LiDAR-like scene on the 200x200x16 grid (a ground height field, one voxel per column, plus
 scattered "object" voxels), batch 1. Per layer we report medians over ``repeats`` runs after warm-up of
 - ``kmap_ms``: building the kernel map from scratch (coordinate index included);
-- ``fwd_ms``: forward with the kernel map cached (inference, no autograd);
+- ``fwd_ms``: forward with the kernel map cached (inference, no autograd), default (table) backend;
 - ``fwd_bwd_ms``: forward + backward (gradients of features and weights);
+- ``old_fwd_ms`` / ``old_fwd_bwd_ms``: the same with the reference backend (the engine's original
+  per-offset gather / matmul / index_add loop), in the same run on the same map;
 - ``peak_mb``: peak memory of forward + backward beyond what existed before. CUDA: torch.cuda.max_memory_allocated.
   CPU: the peak of the summed sizes of the live tensors created during the call, tracked per operator with a
   TorchDispatchMode (operator-internal scratch buffers, e.g. of MKL-DNN convolutions, are not seen);
@@ -24,8 +26,15 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from occmodel.sparse import SparseTensor
 from occmodel.sparse import kmap as spk
 from occmodel.sparse import nn as spnn
-from occmodel.sparse.backend import get_backend
+from occmodel.sparse.backend import ReferenceBackend, TableBackend, TableSettings, get_backend, use_backend
 from occmodel.sparse.tensor import INDEX_PAD
+
+from .machine import describe, machine
+
+# targets of issue 11 (2 CPU threads): the subm 3x3x3 32->32 forward at 50k voxels
+SUBM_TARGET_MS = 12.0
+SUBM_TARGET_SPEEDUP = 2.0
+GROWTH_SIZES = (10_000, 25_000, 50_000, 100_000, 150_000, 200_000)
 
 GRID = (200, 200, 16)
 
@@ -145,7 +154,7 @@ def _cases(device, voxels: int, channels: int):
     coarse_shape = tuple(n // 2 for n in GRID)
 
     def kmap_subm3():
-        be.build_kmap("subm", index=spk.CoordIndex(fine, (1, 1, 1), INDEX_PAD), kernel=(3, 3, 3))
+        be.subm_map(spk.CoordIndex(fine, (1, 1, 1), INDEX_PAD), (3, 3, 3))
 
     return [
         dict(name="subm 3x3x3", m=subm3, x=x1, call=lambda m, x: m(x), kmap=kmap_subm3,
@@ -153,36 +162,94 @@ def _cases(device, voxels: int, channels: int):
         dict(name="subm 1x1x1", m=subm1, x=x1, call=lambda m, x: m(x), kmap=None,
              dense=lambda w, b, d: TF.conv3d(d, w, b), dense_shape=GRID),
         dict(name="conv k2s2", m=down, x=x1, call=lambda m, x: m(x),
-             kmap=lambda: be.build_kmap("down", coords=fine, in_stride=(1, 1, 1), conv_stride=(2, 2, 2)),
+             kmap=lambda: be.down_map(fine, (1, 1, 1), (2, 2, 2)),
              dense=lambda w, b, d: TF.conv3d(d, w, b, stride=2), dense_shape=GRID),
         dict(name="generative transpose k2s2", m=gen, x=xg, call=lambda m, x: m(x),
-             kmap=lambda: be.build_kmap("generative", coords=coarse_in, out_stride=(1, 1, 1), conv_stride=(2, 2, 2)),
+             kmap=lambda: be.generative_map(coarse_in, (1, 1, 1), (2, 2, 2)),
              dense=lambda w, b, d: TF.conv_transpose3d(d, w, b, stride=2), dense_shape=coarse_shape),
         dict(name="transpose k2s2 (onto target)", m=tr, x=xd, call=lambda m, x: m(x, x1),
-             kmap=lambda: be.build_kmap("transpose", index=spk.CoordIndex(xd.coords, (2, 2, 2), INDEX_PAD),
-                                        target=fine, in_stride=(2, 2, 2), out_stride=(1, 1, 1),
-                                        conv_stride=(2, 2, 2)),
+             kmap=lambda: be.transpose_map(spk.CoordIndex(xd.coords, (2, 2, 2), INDEX_PAD), fine, (2, 2, 2),
+                                           (1, 1, 1), (2, 2, 2)),
              dense=lambda w, b, d: TF.conv_transpose3d(d, w, b, stride=2), dense_shape=coarse_shape),
     ]
 
 
 def run_engine_bench(device: str = "cpu", voxels: int = 50_000, channels: int = 32, repeats: int = 20,
-                     dense_repeats: int = 3, progress: bool = True) -> list[dict]:
-    """One row per layer (see the module docstring for the columns)."""
+                     dense_repeats: int = 3, progress: bool = True, growth: bool = True,
+                     growth_sizes=GROWTH_SIZES) -> dict:
+    """{"machine", "rows": one per layer (module docstring), "growth": subm fwd against voxels + fit}."""
     if torch.device(device).type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device='cuda' requested but torch.cuda.is_available() is False; use device='cpu'")
     torch.manual_seed(0)
+    out = {"machine": machine(), "device": str(device), "voxels": voxels, "channels": channels}
     cases = _cases(device, voxels, channels)
     rows = []
     from rich.progress import Progress
 
     with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task("engine bench", total=len(cases))
+        task = bar.add_task("engine bench", total=len(cases) + 2)
         for case in cases:
             bar.update(task, description=case["name"])
             rows.append(_bench_case(case, device, repeats, dense_repeats))
             bar.advance(task)
-    return rows
+        bar.update(task, description="subm 3x3x3 bf16")
+        rows.append(_bench_bf16(cases[0], device, repeats))
+        bar.advance(task)
+        out["rows"] = rows
+        if growth:
+            bar.update(task, description="growth 10k-200k")
+            out["growth"] = growth_sweep(device, channels, max(3, repeats // 2), growth_sizes)
+        bar.advance(task)
+    return out
+
+
+def _fwd_fn(m, x, call):
+    def fwd():
+        with torch.no_grad():
+            call(m, x)
+
+    return fwd
+
+
+def _bench_bf16(case, device, repeats) -> dict:
+    m, x, call = case["m"], case["x"], case["call"]
+    with use_backend(TableBackend(cpu=TableSettings(dtype=torch.bfloat16), cuda=TableSettings(
+            fill=0.0, split_rows=1 << 62, chunk_bytes=0, drop_empty=False, dtype=torch.bfloat16))):
+        fwd = _fwd_fn(m, x, call)
+        fwd()
+        ms = _median_ms(fwd, device, repeats, warmup=2)
+    return dict(layer=case["name"] + " bf16", n_in=len(x), n_out=len(x), device=str(device), fwd_ms=ms)
+
+
+def growth_sweep(device, channels: int = 32, repeats: int = 10, sizes=GROWTH_SIZES) -> dict:
+    """SubM 3x3x3 forward (cached map) at each size, default and reference backend; least-squares line
+    ms = a + b * voxels per backend: slope b (ms per 10k voxels) and R^2."""
+    m = spnn.SubMConv3d(channels, channels, 3).to(device)
+    points = []
+    for n in sizes:
+        coords = lidar_like_coords(n).to(device)
+        x = SparseTensor(coords, torch.randn(len(coords), channels, device=device))
+        fwd = _fwd_fn(m, x, lambda m, x: m(x))
+        fwd()
+        row = {"voxels": len(coords), "ms": _median_ms(fwd, device, repeats, warmup=1)}
+        with use_backend(ReferenceBackend()):
+            fwd()
+            row["old_ms"] = _median_ms(fwd, device, repeats, warmup=1)
+        points.append(row)
+    return {"points": points, "fit": _fit(points, "ms"), "old_fit": _fit(points, "old_ms")}
+
+
+def _fit(points, key) -> dict:
+    xs = [p["voxels"] / 1e4 for p in points]
+    ys = [p[key] for p in points]
+    n = len(xs)
+    mx, my = sum(xs) / n, sum(ys) / n
+    sxx = sum((x - mx) ** 2 for x in xs)
+    slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sxx if sxx else 0.0
+    intercept = my - slope * mx
+    ss_res = sum((y - intercept - slope * x) ** 2 for x, y in zip(xs, ys))
+    ss_tot = sum((y - my) ** 2 for y in ys)
+    return {"slope_ms_per_10k": slope, "intercept_ms": intercept, "r2": 1 - ss_res / ss_tot if ss_tot else 1.0}
 
 
 def _bench_case(case, device, repeats, dense_repeats) -> dict:
@@ -205,6 +272,11 @@ def _bench_case(case, device, repeats, dense_repeats) -> dict:
     row["fwd_bwd_ms"] = _median_ms(fwd_bwd, device, repeats, warmup=2)
     m.zero_grad(set_to_none=True)
     row["peak_mb"] = _peak_mb(fwd_bwd, device)
+    with use_backend(ReferenceBackend()):  # the old per-offset loop on the same (cached) map
+        row["old_fwd_ms"] = _median_ms(fwd, device, repeats, warmup=2)
+        row["old_fwd_bwd_ms"] = _median_ms(fwd_bwd, device, repeats, warmup=2)
+    m.zero_grad(set_to_none=True)
+    row["speedup_old_fwd"] = row["old_fwd_ms"] / max(row["fwd_ms"], 1e-9)
 
     w, b = m.dense_weight()
     w = w.detach()
@@ -229,15 +301,38 @@ def _bench_case(case, device, repeats, dense_repeats) -> dict:
     return row
 
 
-def format_table(rows: list[dict]) -> str:
-    """Markdown table of :func:`run_engine_bench` rows."""
-    head = ("| layer | in -> out voxels | kmap build ms | fwd ms | fwd+bwd ms | peak MB (fwd+bwd) | dense fwd ms | "
-            "dense fwd+bwd ms | dense peak MB | speed-up fwd | speed-up fwd+bwd |")
-    lines = [head, "|" + "---|" * 11]
+def format_table(res: dict) -> str:
+    """Markdown tables of a :func:`run_engine_bench` result, the machine first and the targets last."""
+    rows = res["rows"]
+    lines = [describe(res["machine"]), f"Device: {res['device']}; {res['channels']} -> {res['channels']} channels, float32 "
+             "unless marked; medians; old loop = reference backend (the original per-offset loop), same run.", ""]
+    head = ("| layer | in -> out voxels | kmap build ms | fwd ms | old loop fwd ms | vs old loop | fwd+bwd ms | "
+            "old loop fwd+bwd ms | peak MB (fwd+bwd) | dense fwd ms | dense fwd+bwd ms | dense peak MB | vs dense fwd |")
+    lines += [head, "|" + "---|" * 13]
     for r in rows:
+        if "old_fwd_ms" not in r:  # the bf16 row: forward only
+            lines.append(f"| {r['layer']} | {r['n_in']:,} -> {r['n_out']:,} | | {r['fwd_ms']:.1f} | | | | | | | | | |")
+            continue
         lines.append(
             f"| {r['layer']} | {r['n_in']:,} -> {r['n_out']:,} | {r['kmap_ms']:.1f} | {r['fwd_ms']:.1f} | "
-            f"{r['fwd_bwd_ms']:.1f} | {r['peak_mb']:.0f} | {r['dense_fwd_ms']:.0f} | {r['dense_fwd_bwd_ms']:.0f} | "
-            f"{r['dense_peak_mb']:.0f} | {r['speedup_fwd']:.1f}x | {r['speedup_fwd_bwd']:.1f}x |"
+            f"{r['old_fwd_ms']:.1f} | {r['speedup_old_fwd']:.1f}x | {r['fwd_bwd_ms']:.1f} | {r['old_fwd_bwd_ms']:.1f} | "
+            f"{r['peak_mb']:.0f} | {r['dense_fwd_ms']:.0f} | {r['dense_fwd_bwd_ms']:.0f} | {r['dense_peak_mb']:.0f} | "
+            f"{r['speedup_fwd']:.1f}x |"
         )
+    g = res.get("growth")
+    if g:
+        lines += ["", "| subm 3x3x3 voxels | fwd ms | old loop fwd ms |", "|---:|---:|---:|"]
+        lines += [f"| {p['voxels']:,} | {p['ms']:.1f} | {p['old_ms']:.1f} |" for p in g["points"]]
+        f, o = g["fit"], g["old_fit"]
+        lines += ["", f"Growth fit (least squares, ms = a + b * voxels/10k): engine slope {f['slope_ms_per_10k']:.2f} ms per "
+                      f"10k voxels, intercept {f['intercept_ms']:.1f} ms, R^2 {f['r2']:.3f}; old loop slope "
+                      f"{o['slope_ms_per_10k']:.2f} ms per 10k, R^2 {o['r2']:.3f}."]
+    subm = next((r for r in rows if r["layer"] == "subm 3x3x3"), None)
+    if subm is not None and res["voxels"] == 50_000 and res["channels"] == 32:
+        ok_ms = subm["fwd_ms"] <= SUBM_TARGET_MS
+        ok_x = subm["speedup_old_fwd"] >= SUBM_TARGET_SPEEDUP
+        lines += ["", f"Target subm 3x3x3 32->32 at 50k voxels, fp32 forward <= {SUBM_TARGET_MS:.0f} ms "
+                      f"(at 2 threads): {subm['fwd_ms']:.1f} ms, {'met' if ok_ms else 'NOT met'}; >= "
+                      f"{SUBM_TARGET_SPEEDUP:.0f}x the old loop: {subm['speedup_old_fwd']:.1f}x, "
+                      f"{'met' if ok_x else 'NOT met'} ({res['machine']['threads']} threads in this run)."]
     return "\n".join(lines)

@@ -1,6 +1,8 @@
 """Whole-model benchmark: per-frame latency and peak memory of the sparse network at batch 1 and 6,
-against a dense twin (the same layer list with torch conv3d / conv_transpose3d on the full grid),
-and latency against input size.
+front-only (the LiDAR points inside CAM_FRONT, what the bundled model is trained on) and 360-degree
+(the same network fed every in-grid LiDAR point of the frame: a cost figure until the six-camera fusion
+exists), against the engine's old per-offset loop (reference backend) and a dense twin (the same layer
+list with torch conv3d / conv_transpose3d on the full grid) in the same run, and latency against input size.
 
 - latency: median of ``repeats`` runs after one warm-up; batch 1 includes fusion (``Predictor.predict``,
   split into its fusion / completion / semantic timings); batch 6 times the network on 6 fused frames
@@ -16,10 +18,8 @@ and latency against input size.
 
 from __future__ import annotations
 
-import platform
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,10 +27,41 @@ from torch import nn
 
 from occmodel import geometry
 from occmodel.bench.engine import _median_ms, _peak_mb, _sync
+from occmodel.bench.machine import describe, machine
 from occmodel.classes import NUM_CLASSES
-from occmodel.fusion import FusedInput, fuse
+from occmodel.fusion import FusedInput, bilinear_sample, fuse, normalise_features, voxel_mean
 from occmodel.network import ModelConfig
 from occmodel.predictor import Predictor, to_sparse
+from occmodel.sparse.backend import ReferenceBackend, use_backend
+
+# targets of issue 11, batch 1 per frame
+FRONT_CPU_MS = 50.0  # 2 CPU cores
+ALL_CPU_MS = 150.0
+ALL_CUDA_FPS = 100.0  # one H100
+ALL_CUDA_PEAK_MB = 600.0
+
+
+def fuse_all_points(frame, image_features=None) -> FusedInput:
+    """Every LiDAR point of the frame that falls into the grid, voxelised like :func:`occmodel.fusion.fuse`:
+    points seen by CAM_FRONT carry its colour, the others a neutral grey (normalised RGB 0) and their
+    intensity; image-feature channels are 0. The 360-degree input's cost, not a trained fusion."""
+    extra = sum(image_features.out_channels) if image_features is not None else 0
+    if frame.points is None or len(frame.points) == 0:
+        return FusedInput.empty(4 + extra)
+    pts = frame.points
+    rgb = np.tile(np.asarray([0.485, 0.456, 0.406], np.float32) * 255.0, (len(pts), 1))  # normalises to 0
+    if frame.image is not None and frame.image.size:
+        proj = frame.project_lidar()
+        if len(proj.index):
+            rgb[proj.index] = bilinear_sample(frame.image, proj.uv)
+    xyz = geometry.transform_points(frame.lidar_to_ego, pts[:, :3])
+    ijk, inside = geometry.points_to_voxels(xyz)
+    feats = normalise_features(rgb, pts[:, 3])
+    if extra:
+        feats = np.concatenate([feats, np.zeros((len(pts), extra), np.float32)], axis=1)
+    coords, means = voxel_mean(ijk[inside], np.concatenate([feats, rgb], axis=1)[inside])
+    colour = np.clip(np.rint(means[:, -3:]), 0, 255).astype(np.uint8)
+    return FusedInput(coords, means[:, :-3].copy(), colour, int(inside.sum()))
 
 
 # --- dense twin ---------------------------------------------------------------------------------
@@ -121,18 +152,51 @@ def _safe(fn):
         return f"failed: {str(e).splitlines()[0][:80]}"
 
 
-def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense: bool, dense_repeats: int = 3) -> dict:
+def _cuda_peak_total_mb(fn, device) -> float | None:
+    """CUDA only: the whole peak of allocated memory during ``fn`` (weights included), in MB."""
+    if torch.device(device).type != "cuda":
+        return None
+    torch.cuda.synchronize()
+    torch.cuda.reset_peak_memory_stats()
+    fn()
+    torch.cuda.synchronize()
+    return torch.cuda.max_memory_allocated() / 2**20
+
+
+def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense: bool, dense_repeats: int = 3,
+                 old_repeats: int | None = None) -> dict:
     model = pred.model
+    old_repeats = old_repeats or max(3, repeats // 4)
     fused = [fuse(f, model.image_encoder) for f in frames]
     res: dict = {"device": device, "input_voxels": [len(f) for f in fused]}
 
-    # batch 1, end to end (fusion included)
+    # batch 1, end to end (fusion included), front-only; then the same with the old per-offset loop
     def one():
         return pred.predict(frames[0])
 
     one()
     parts = [one().timings for _ in range(repeats)]
     res["batch1"] = {k: statistics.median(p[k] for p in parts) * 1e3 for k in parts[0]}
+    with use_backend(ReferenceBackend()):
+        one()
+        res["batch1"]["old_total"] = statistics.median(one().timings["total"] for _ in range(old_repeats)) * 1e3
+
+    # batch 1, 360 degrees: every in-grid LiDAR point of the same frame
+    t0 = time.perf_counter()
+    f360 = fuse_all_points(frames[0], model.image_encoder)
+    fusion_ms = (time.perf_counter() - t0) * 1e3
+
+    def all360():
+        return pred.predict_fused(f360)
+
+    all360()
+    parts = [all360().timings for _ in range(repeats)]
+    net = statistics.median(p["total"] for p in parts) * 1e3
+    res["all360"] = {"voxels": len(f360), "fusion": fusion_ms, "network": net, "total": fusion_ms + net,
+                     "fps": 1e3 / max(fusion_ms + net, 1e-9), "network_fps": 1e3 / max(net, 1e-9)}
+    with use_backend(ReferenceBackend()):
+        all360()
+        res["all360"]["old_network"] = statistics.median(all360().timings["total"] for _ in range(old_repeats)) * 1e3
 
     @torch.inference_mode()
     def net_on(batch):
@@ -142,6 +206,8 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
         return out
 
     res["batch1"]["peak_mb"] = _peak_mb(lambda: net_on(fused[:1]), device)
+    res["all360"]["peak_mb"] = _peak_mb(lambda: net_on([f360]), device)
+    res["all360"]["peak_total_mb"] = _cuda_peak_total_mb(lambda: net_on([f360]), device)
     six = (fused * 6)[:6]
     res["batch6"] = {"per_frame_ms": _median_ms(lambda: net_on(six), device, repeats) / 6,
                      "peak_mb": _peak_mb(lambda: net_on(six), device)}
@@ -166,25 +232,14 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
     return res
 
 
-def machine() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {"cpu": cpu, "threads": torch.get_num_threads(), "torch": torch.__version__, "python": platform.python_version()}
-    if torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(0)
-    return info
-
-
 def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dense: bool = True, frames: int = 6,
                     console=None) -> dict:
     """Benchmark the checkpoint on ``frames`` frames of ``data`` on each device (default cpu [+ cuda])."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
+    for dev in devices:
+        if torch.device(dev).type == "cuda" and not torch.cuda.is_available():
+            raise ValueError("--device cuda requested but torch.cuda.is_available() is False (no GPU, or a CPU-only "
+                             "torch build); use --device cpu")
     fr = _frames(data, frames)
     out = {"machine": machine(), "checkpoint": str(checkpoint) if checkpoint else "bundled default", "results": []}
     for dev in devices:
@@ -201,21 +256,38 @@ def _v(x, fmt="{:.0f}"):
 
 
 def format_report(res: dict) -> str:
-    """Markdown tables of a ``run_model_bench`` result."""
-    m = res["machine"]
-    lines = [f"Machine: {m['cpu']}, {m['threads']} torch threads, torch {m['torch']}" + (f", {m['gpu']}" if "gpu" in m else ""), ""]
-    lines += ["| device | batch | sparse ms/frame | sparse peak MB | dense ms/frame | dense peak MB |",
-              "|---|---:|---:|---:|---:|---:|"]
+    """Markdown tables of a ``run_model_bench`` result, the machine first and the targets last."""
+    lines = [describe(res["machine"]), f"Checkpoint: {res['checkpoint']}. Old loop = the reference backend (the "
+             "engine's original per-offset loop), same run.", ""]
+    lines += ["| device | input | batch | voxels in | sparse ms/frame | old loop ms/frame | sparse peak MB | "
+              "dense ms/frame | dense peak MB |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["results"]:
         d = r.get("dense", {})
-        b1, b6 = r["batch1"], r["batch6"]
+        b1, b6, a = r["batch1"], r["batch6"], r["all360"]
         d1, d6 = d.get("batch1", {}), d.get("batch6", {})
-        lines.append(f"| {r['device']} | 1 | {_v(b1['total'])} (fusion {_v(b1['fusion'])}, completion {_v(b1['completion'])}, "
-                     f"semantic {_v(b1['semantic'])}) | {_v(b1['peak_mb'])} | {_v(d1.get('per_frame_ms', '-'))} | {_v(d1.get('peak_mb', '-'))} |")
-        lines.append(f"| {r['device']} | 6 | {_v(b6['per_frame_ms'])} (network only) | {_v(b6['peak_mb'])} | "
+        lines.append(f"| {r['device']} | front | 1 | {r['input_voxels'][0]} | {_v(b1['total'])} (fusion {_v(b1['fusion'])}, "
+                     f"completion {_v(b1['completion'])}, semantic {_v(b1['semantic'])}) | {_v(b1['old_total'])} | "
+                     f"{_v(b1['peak_mb'])} | {_v(d1.get('per_frame_ms', '-'))} | {_v(d1.get('peak_mb', '-'))} |")
+        lines.append(f"| {r['device']} | 360 | 1 | {a['voxels']} | {_v(a['total'])} (fusion {_v(a['fusion'])}, network "
+                     f"{_v(a['network'])}; {_v(a['fps'], '{:.1f}')} FPS) | {_v(a['old_network'])} (network) | "
+                     f"{_v(a['peak_mb'])}" + (f" ({_v(a['peak_total_mb'])} with weights)" if a.get("peak_total_mb") else "")
+                     + " | | |")
+        lines.append(f"| {r['device']} | front | 6 | | {_v(b6['per_frame_ms'])} (network only) | | {_v(b6['peak_mb'])} | "
                      f"{_v(d6.get('per_frame_ms', '-'))} | {_v(d6.get('peak_mb', '-'))} |")
-    lines += ["", "| device | input voxels | network ms |", "|---|---:|---:|"]
+    lines += ["", "| device | input voxels (front, subsampled) | network ms |", "|---|---:|---:|"]
     for r in res["results"]:
         for s in r["sizes"]:
             lines.append(f"| {r['device']} | {s['voxels']} | {_v(s['ms'])} |")
+    lines.append("")
+    for r in res["results"]:
+        b1, a = r["batch1"], r["all360"]
+        if r["device"] == "cpu":
+            lines.append(f"Targets (cpu, batch 1, {res['machine']['threads']} threads): front <= {FRONT_CPU_MS:.0f} ms: "
+                         f"{b1['total']:.0f} ms, {'met' if b1['total'] <= FRONT_CPU_MS else 'NOT met'}; 360 <= "
+                         f"{ALL_CPU_MS:.0f} ms: {a['total']:.0f} ms, {'met' if a['total'] <= ALL_CPU_MS else 'NOT met'}.")
+        else:
+            peak = a.get("peak_total_mb") or a["peak_mb"]
+            lines.append(f"Targets ({r['device']}, batch 1, 360; set for an H100): >= {ALL_CUDA_FPS:.0f} FPS: "
+                         f"{a['fps']:.0f} FPS, {'met' if a['fps'] >= ALL_CUDA_FPS else 'NOT met'}; peak <= "
+                         f"{ALL_CUDA_PEAK_MB:.0f} MB: {peak:.0f} MB, {'met' if peak <= ALL_CUDA_PEAK_MB else 'NOT met'}.")
     return "\n".join(lines)
