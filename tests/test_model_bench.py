@@ -79,3 +79,17 @@ def test_engine_bench_reports_old_loop_dense_and_growth():
     assert len(res["growth"]["points"]) == 2
     text = format_table(res)
     assert text.startswith("Machine: ") and "old loop" in text and "Growth fit" in text
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+@pytest.mark.parametrize("args", [["bench", "gpu"], ["bench", "model", "--device", "cuda", "--no-dense"],
+                                  ["bench", "engine", "--device", "cuda"]])
+def test_cuda_commands_without_a_gpu_fail_with_one_line(args, tiny_data):
+    from typer.testing import CliRunner
+
+    from occmodel.cli import app
+
+    r = CliRunner().invoke(app, args + (["--data", str(tiny_data)] if args[1] != "engine" else []))
+    assert r.exit_code == 2, r.output
+    assert "Traceback" not in r.output and "cuda" in r.output.lower()
+    assert len([ln for ln in r.output.splitlines() if ln.strip()]) == 1

@@ -89,7 +89,13 @@ def test_prune_and_union_add_gradients():
 
 
 # --- determinism --------------------------------------------------------------------------------
-def test_results_do_not_depend_on_thread_count():
+@pytest.mark.parametrize("backend", ["table", "table-split"])
+def test_results_do_not_depend_on_thread_count(backend):
+    with use_backend(GRAD_BACKENDS[backend]):
+        _thread_count_check()
+
+
+def _thread_count_check():
     x = random_tensor(3000, 16, batch=2, shape=(32, 32, 8), seed=7, dtype=torch.float32)
     torch.manual_seed(0)
     layers = [spnn.SubMConv3d(16, 16, 3), spnn.Conv3d(16, 16, 2, 2), spnn.GenerativeConvTranspose3d(16, 16, 2, 2)]
