@@ -45,8 +45,8 @@ def _run_all_layers(coords, feats):
 
 
 def test_table_backend_equals_reference_loop_on_a_lidar_scene():
-    coords = lidar_like_coords(20_000)  # > CPU split_rows: half-filled offsets run as pairs, GEMM in chunks
-    assert len(coords) >= CPU_SETTINGS.split_rows
+    coords = lidar_like_coords(40_000)  # big enough to split: half-filled offsets run as pairs, GEMM in chunks
+    assert len(coords) * 8 >= CPU_SETTINGS.split_elems
     feats = torch.randn(len(coords), 8, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     with use_backend(ReferenceBackend()):
         ref_out, ref_grad = _run_all_layers(coords, feats)

@@ -14,8 +14,8 @@ from occmodel.sparse import functional as spf
 from occmodel.sparse import nn as spnn
 from occmodel.sparse.backend import CUDA_SETTINGS, ReferenceBackend, TableBackend, TableSettings, use_backend
 
-# split_rows=0 and a tiny chunk: every map runs half-filled offsets as pairs, the rest in many GEMM chunks
-SPLIT = TableSettings(fill=0.5, split_rows=0, chunk_bytes=256)
+# split_elems=0 and a tiny chunk: every map runs half-filled offsets as pairs, the rest in many GEMM chunks
+SPLIT = TableSettings(fill=0.5, split_elems=0, chunk_bytes=256)
 BACKENDS = {
     "reference": ReferenceBackend(),
     "table-cpu": TableBackend(),

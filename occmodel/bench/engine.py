@@ -214,7 +214,7 @@ def _fwd_fn(m, x, call):
 def _bench_bf16(case, device, repeats) -> dict:
     m, x, call = case["m"], case["x"], case["call"]
     with use_backend(TableBackend(cpu=TableSettings(dtype=torch.bfloat16), cuda=TableSettings(
-            fill=0.0, split_rows=1 << 62, chunk_bytes=0, drop_empty=False, dtype=torch.bfloat16))):
+            fill=0.0, split_elems=1 << 62, chunk_bytes=0, drop_empty=False, dtype=torch.bfloat16))):
         fwd = _fwd_fn(m, x, call)
         fwd()
         ms = _median_ms(fwd, device, repeats, warmup=2)

@@ -5,8 +5,8 @@ side ("im2col": (rows, Kd * Cin)) and multiplied by the stacked weights (Kd * Ci
 per chunk of rows; a missing neighbour reads an appended zero row. The remaining, sparsely filled
 offsets run as pairs: gather, matmul, ``index_add_`` into the output (each offset writes distinct
 rows). Why both: a GEMM over an offset that few rows use multiplies mostly zeros, a pair list per
-offset costs a handful of dispatches and a scatter. Small maps (under ``split_rows`` rows) go into
-one GEMM whole: there the cost is dispatch overhead, not arithmetic.
+offset costs a handful of dispatches and a scatter. Small maps (rows x input channels under
+``split_elems``) go into one GEMM whole: there the cost is dispatch overhead, not arithmetic.
 
 Backward passes reuse the same two primitives, no scatter of their own:
 - submanifold: the table is symmetric, so the input gradient is the same gather-GEMM with flipped,
@@ -40,13 +40,14 @@ from . import MapBuilders
 @dataclass(frozen=True)
 class TableSettings:
     """fill: an offset used by at least this share of a map's output rows goes into the GEMM;
-    split_rows: maps with fewer output rows put every non-empty offset into one GEMM, in one chunk;
+    split_elems: maps whose output rows x input channels stay below this put every non-empty offset
+        into one GEMM, in one chunk; larger ones are split (GEMM offsets + pairs) and chunked;
     chunk_bytes: size of the gathered columns per GEMM (rows x offsets x Cin) on larger maps; 0 = one GEMM;
     drop_empty: leave out offsets that no row uses (costs one host read of the counts per map);
     dtype: compute dtype of gathers and GEMMs (None: the input's; torch.bfloat16 for bf16)."""
 
     fill: float = 0.5
-    split_rows: int = 16384
+    split_elems: int = 1 << 18
     chunk_bytes: int = 1 << 21
     drop_empty: bool = True
     dtype: torch.dtype | None = None
@@ -54,11 +55,11 @@ class TableSettings:
 
 # Measured on the 2-core machine (BENCHMARKS.md, "Sparse engine"): 2 MB of gathered columns per GEMM
 # stay in cache (larger chunks were up to 2x slower: fresh memory per chunk); half-filled offsets are
-# where GEMM and pairs cost about the same; below ~16k rows per map dispatches cost more than the
-# flops that pairs and chunks save (the bundled network's maps on a real frame are all smaller).
+# where GEMM and pairs cost about the same; below ~8k rows x 32 channels per map dispatches cost more
+# than the flops that pairs and chunks save (the bundled network's maps on a real frame are all smaller).
 CPU_SETTINGS = TableSettings()
 # GPUs: launches dominate at these sizes, so one GEMM over all K offsets and no host read.
-CUDA_SETTINGS = TableSettings(fill=0.0, split_rows=1 << 62, chunk_bytes=0, drop_empty=False)
+CUDA_SETTINGS = TableSettings(fill=0.0, split_elems=1 << 62, chunk_bytes=0, drop_empty=False)
 
 
 @dataclass(eq=False)
@@ -82,14 +83,14 @@ class _Plan:
                 for s in range(0, self.rows, step)]
 
 
-def _make_plan(table: torch.Tensor, src: int, st: TableSettings, identity: int | None = None) -> _Plan:
-    """``identity``: an offset whose column is ``arange`` (the submanifold centre): on split maps it is
-    one plain matmul instead of a gathered column."""
+def _make_plan(table: torch.Tensor, src: int, st: TableSettings, split: bool, identity: int | None = None) -> _Plan:
+    """``split``: GEMM for the densely filled offsets, pairs for the rest, in chunks (else one GEMM over
+    every non-empty offset). ``identity``: an offset whose column is ``arange`` (the submanifold centre):
+    on split maps it is one plain matmul instead of a gathered column."""
     rows, k_vol = table.shape
     with _km.building():
         if rows == 0:
             return _Plan(0, src, k_vol, None, 0, None, st.chunk_bytes, [])
-        split = rows >= st.split_rows
         present = table >= 0
         if st.drop_empty or split:
             counts = present.sum(0).tolist()
@@ -287,16 +288,18 @@ class TableBackend(MapBuilders):
             return torch.get_autocast_dtype(dev)
         return st.dtype or feats.dtype
 
-    def _plan(self, kmap, table: torch.Tensor, src: int, st: TableSettings, identity: int | None = None) -> _Plan:
-        key = (self.name, st)
+    def _plan(self, kmap, table: torch.Tensor, src: int, st: TableSettings, channels: int,
+              identity: int | None = None) -> _Plan:
+        split = table.shape[0] * channels >= st.split_elems
+        key = (self.name, st, split)
         plan = kmap.plans.get(key)
         if plan is None:
-            plan = kmap.plans[key] = _make_plan(table, src, st, identity)
+            plan = kmap.plans[key] = _make_plan(table, src, st, split, identity)
         return plan
 
     def subm_conv(self, feats, weight, kmap: _km.SubmMap):
         st = self.settings(feats.device)
-        plan = self._plan(kmap, kmap.table, kmap.n_in, st, kmap.center)
+        plan = self._plan(kmap, kmap.table, kmap.n_in, st, feats.shape[1], kmap.center)
         cdt = self._dtype(feats, st)
         with torch.autocast(feats.device.type, enabled=False):
             if _needs_grad(feats, weight):
@@ -305,7 +308,7 @@ class TableBackend(MapBuilders):
 
     def down_conv(self, feats, weight, kmap: _km.StridedMap):
         st = self.settings(feats.device)
-        plan = self._plan(kmap, kmap.children, kmap.n_fine, st)
+        plan = self._plan(kmap, kmap.children, kmap.n_fine, st, feats.shape[1])
         cdt = self._dtype(feats, st)
         with torch.autocast(feats.device.type, enabled=False):
             if _needs_grad(feats, weight):
@@ -324,7 +327,7 @@ class TableBackend(MapBuilders):
             if slot is None:  # missing parents read the zero row appended after the n_coarse * K rows
                 slot = kmap.plans[key] = torch.where(kmap.slot >= 0, kmap.slot, kmap.n_coarse * kmap.kernel_volume)
             if _needs_grad(feats, weight):
-                plan = self._plan(kmap, kmap.children, kmap.n_fine, st)
+                plan = self._plan(kmap, kmap.children, kmap.n_fine, st, weight.shape[2])
                 return _UpFn.apply(feats, weight, plan, slot, cdt)
             return _pick(_as(feats, cdt), _as(weight, cdt), slot, False, feats.dtype)
 
