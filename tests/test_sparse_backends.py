@@ -29,8 +29,9 @@ REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscene
 def _run_all_layers(coords, feats):
     """Forward + backward through every conv kind; returns outputs and all gradients (float64)."""
     torch.manual_seed(0)
-    subm, down = spnn.SubMConv3d(8, 8, 3).double(), spnn.Conv3d(8, 8, 2, stride=2).double()
-    gen, tr = spnn.GenerativeConvTranspose3d(8, 8, 2, stride=2).double(), spnn.ConvTranspose3d(8, 8, 2, stride=2).double()
+    c = feats.shape[1]
+    subm, down = spnn.SubMConv3d(c, c, 3).double(), spnn.Conv3d(c, c, 2, stride=2).double()
+    gen, tr = spnn.GenerativeConvTranspose3d(c, c, 2, stride=2).double(), spnn.ConvTranspose3d(c, c, 2, stride=2).double()
     f = feats.clone().requires_grad_(True)
     x = SparseTensor(coords, f)
     h = subm(x)
@@ -45,9 +46,9 @@ def _run_all_layers(coords, feats):
 
 
 def test_table_backend_equals_reference_loop_on_a_lidar_scene():
-    coords = lidar_like_coords(40_000)  # big enough to split: half-filled offsets run as pairs, GEMM in chunks
-    assert len(coords) * 8 >= CPU_SETTINGS.split_elems
-    feats = torch.randn(len(coords), 8, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    coords = lidar_like_coords(40_000)  # big enough to split: sparsely filled offsets run as pairs, GEMM in chunks
+    assert len(coords) * 32 >= CPU_SETTINGS.split_elems and len(coords) * 32 * 32 > 2 * CPU_SETTINGS.pair_macs
+    feats = torch.randn(len(coords), 32, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     with use_backend(ReferenceBackend()):
         ref_out, ref_grad = _run_all_layers(coords, feats)
     small_chunks = TableBackend(cpu=TableSettings(chunk_bytes=1 << 16))
@@ -60,17 +61,17 @@ def test_table_backend_equals_reference_loop_on_a_lidar_scene():
 
 def test_the_split_plan_really_uses_pairs_and_chunks():
     coords = lidar_like_coords(50_000)  # the benchmark's scene: a dense ground surface
-    x = SparseTensor(coords, torch.randn(len(coords), 8))
-    spnn.SubMConv3d(8, 8, 3)(x)
+    x = SparseTensor(coords, torch.randn(len(coords), 32))
+    spnn.SubMConv3d(32, 32, 3)(x)
     kmap = next(v for k, v in x.cache._entries.items() if k[0] == "subm")
-    plan = next(iter(kmap.plans.values()))
-    assert 1 < plan.kd < 27 and plan.pairs  # both halves in use
-    assert len(plan.chunks(8 * 4)) > 1
+    plan = next(v for k, v in kmap.plans.items() if k != "counts")
+    assert 1 < plan.kd < 27 and plan.pairs is not None  # both halves in use
+    assert len(plan.chunks(32 * 4)) > 1
     filled = (kmap.table >= 0).float().mean(0)  # the GEMM offsets are exactly the densely filled ones
     dense = set(range(27)) if plan.dense_ks is None else set(plan.dense_ks.tolist())
     assert plan.identity == 13 and 13 not in dense  # the centre is one plain matmul, not a gathered column
     assert dense | {13} == {k for k in range(27) if filled[k] >= CPU_SETTINGS.fill}
-    assert {k for k, _, _ in plan.pairs} == {k for k in range(27) if 0 < filled[k] < CPU_SETTINGS.fill}
+    assert set(plan.pairs.ks.tolist()) == {k for k in range(27) if 0 < filled[k] < CPU_SETTINGS.fill}
 
 
 @pytest.mark.parametrize("how", ["settings", "autocast"])

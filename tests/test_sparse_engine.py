@@ -15,7 +15,7 @@ from occmodel.sparse.backend import ReferenceBackend, TableBackend, TableSetting
 GRAD_BACKENDS = {
     "reference": ReferenceBackend(),
     "table": TableBackend(),
-    "table-split": TableBackend(cpu=TableSettings(fill=0.5, split_elems=0, chunk_bytes=64)),
+    "table-split": TableBackend(cpu=TableSettings(fill=0.5, pair_macs=0, split_elems=0, chunk_bytes=64)),
 }
 
 

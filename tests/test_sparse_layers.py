@@ -15,7 +15,7 @@ from occmodel.sparse import nn as spnn
 from occmodel.sparse.backend import CUDA_SETTINGS, ReferenceBackend, TableBackend, TableSettings, use_backend
 
 # split_elems=0 and a tiny chunk: every map runs half-filled offsets as pairs, the rest in many GEMM chunks
-SPLIT = TableSettings(fill=0.5, split_elems=0, chunk_bytes=256)
+SPLIT = TableSettings(fill=0.5, pair_macs=0, split_elems=0, chunk_bytes=256)
 BACKENDS = {
     "reference": ReferenceBackend(),
     "table-cpu": TableBackend(),

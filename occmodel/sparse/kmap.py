@@ -4,8 +4,9 @@ A kernel map is an *output-stationary neighbour table*: ``table[o, k]`` is the i
 offset k brings to output row o, or -1 where there is none. Two kinds cover every layer here:
 
 - :class:`SubmMap` (submanifold conv, output rows = input rows): ``table`` (N, K). It is symmetric,
-  ``table[table[o, k], K-1-k] == o``, so the backward pass runs the same gather-GEMM on the same table
-  with flipped, transposed weights: no scatter.
+  ``table[table[o, k], K-1-k] == o``, so the backward pass runs the forward's own kernel on the same
+  table with flipped, transposed weights: no scatter of its own (where the forward runs sparsely filled
+  offsets as pairs with ``index_add_``, so does the backward, on the mirrored offsets).
 - :class:`StridedMap` (kernel == stride: downsampling, and the transposed convs that undo it): every
   fine row has at most one coarse parent. ``children`` (n_coarse, K) is the table of the downsampling
   (fine row of child k, -1 if absent) and ``slot`` (n_fine,) is ``parent * K + k`` (-1: no parent).

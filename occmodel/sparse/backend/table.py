@@ -8,7 +8,8 @@ rows). Why both: a GEMM over an offset that few rows use multiplies mostly zeros
 offset costs a handful of dispatches and a scatter. Small maps (rows x input channels under
 ``split_elems``) go into one GEMM whole: there the cost is dispatch overhead, not arithmetic.
 
-Backward passes reuse the same two primitives, no scatter of their own:
+Backward passes reuse the same two primitives, no scatter beyond the pairs' (the old loop scattered
+every offset in both passes):
 - submanifold: the table is symmetric, so the input gradient is the same gather-GEMM with flipped,
   transposed weights; weight gradient = gathered columns^T @ output gradient, chunk by chunk;
 - kernel == stride maps: every fine row has one parent, so "coarse -> fine" is one GEMM against all K
@@ -40,13 +41,17 @@ from . import MapBuilders
 @dataclass(frozen=True)
 class TableSettings:
     """fill: an offset used by at least this share of a map's output rows goes into the GEMM;
-    split_elems: maps whose output rows x input channels stay below this put every non-empty offset
-        into one GEMM, in one chunk; larger ones are split (GEMM offsets + pairs) and chunked;
-    chunk_bytes: size of the gathered columns per GEMM (rows x offsets x Cin) on larger maps; 0 = one GEMM;
+    pair_macs: ... and so does a less filled offset whose empty rows would cost the GEMM fewer than
+        this many multiply-adds (rows without a neighbour x Cin x Cout): not worth the pairs' dispatches;
+        the other offsets run as pairs, all of them in one batched matmul;
+    split_elems: maps with output rows x input channels beyond this are chunked (and the submanifold
+        centre is a plain matmul); smaller ones run as one GEMM;
+    chunk_bytes: size of the gathered columns per GEMM chunk (rows x offsets x Cin); 0 = one GEMM;
     drop_empty: leave out offsets that no row uses (costs one host read of the counts per map);
     dtype: compute dtype of gathers and GEMMs (None: the input's; torch.bfloat16 for bf16)."""
 
     fill: float = 0.5
+    pair_macs: int = 1 << 23
     split_elems: int = 1 << 18
     chunk_bytes: int = 1 << 21
     drop_empty: bool = True
@@ -59,7 +64,7 @@ class TableSettings:
 # than the flops that pairs and chunks save (the bundled network's maps on a real frame are all smaller).
 CPU_SETTINGS = TableSettings()
 # GPUs: launches dominate at these sizes, so one GEMM over all K offsets and no host read.
-CUDA_SETTINGS = TableSettings(fill=0.0, split_elems=1 << 62, chunk_bytes=0, drop_empty=False)
+CUDA_SETTINGS = TableSettings(fill=0.0, pair_macs=1 << 62, split_elems=1 << 62, chunk_bytes=0, drop_empty=False)
 
 
 @dataclass(eq=False)
@@ -71,7 +76,7 @@ class _Plan:
     kd: int
     index: torch.Tensor | None  # (rows * kd,) padded gather index, row-major
     chunk_bytes: int
-    pairs: list  # [(k, in_rows, out_rows)] of the sparsely filled offsets
+    pairs: "_Pairs | None"  # the sparsely filled offsets
     identity: int | None = None  # offset computed as one plain matmul (its column is arange)
 
     def chunks(self, row_bytes: int):
@@ -83,35 +88,59 @@ class _Plan:
                 for s in range(0, self.rows, step)]
 
 
-def _make_plan(table: torch.Tensor, src: int, st: TableSettings, split: bool, identity: int | None = None) -> _Plan:
-    """``split``: GEMM for the densely filled offsets, pairs for the rest, in chunks (else one GEMM over
-    every non-empty offset). ``identity``: an offset whose column is ``arange`` (the submanifold centre):
-    on split maps it is one plain matmul instead of a gathered column."""
+@dataclass(eq=False)
+class _Pairs:
+    """The pairs of S sparsely filled offsets, padded to the longest one: (S * longest,) gather rows
+    (padding reads the zero row) and output rows (padding adds that zero to row 0, which leaves it as it
+    is), so that all S run as one gather, one batched matmul and one ``index_add_``."""
+
+    ks: torch.Tensor  # (S,) offsets
+    longest: int
+    src: torch.Tensor  # (S * longest,) rows of the gathered tensor, its zero row where padded
+    dst: torch.Tensor  # (S * longest,) output rows, 0 where padded
+
+
+def _group_pairs(table: torch.Tensor, src: int, sparse: list, counts: list) -> _Pairs:
+    dev = table.device
+    s, longest = len(sparse), max(counts)
+    sub = table.index_select(1, _km.const(tuple(sparse), dev)).T  # (S, rows)
+    ks, out_rows = (sub >= 0).nonzero(as_tuple=True)  # sorted by offset, then row
+    starts = [0]
+    for c in counts[:-1]:
+        starts.append(starts[-1] + c)
+    # position of each pair inside its offset's padded block
+    pos = torch.arange(ks.shape[0], device=dev) - _km.const(tuple(starts), dev)[ks] + ks * longest
+    src_rows = torch.full((s * longest,), src, dtype=torch.long, device=dev).index_put_((pos,), sub[ks, out_rows])
+    dst_rows = torch.zeros((s * longest,), dtype=torch.long, device=dev).index_put_((pos,), out_rows)
+    return _Pairs(_km.const(tuple(sparse), dev), longest, src_rows, dst_rows)
+
+
+def _split(counts: list | None, rows: int, k_vol: int, macs: int, st: TableSettings) -> tuple[tuple, tuple]:
+    """(GEMM offsets, pair offsets) for a map with these per-offset counts and Cin x Cout = ``macs``."""
+    if counts is None:
+        return tuple(range(k_vol)), ()
+    dense = tuple(k for k, c in enumerate(counts) if c and (c >= st.fill * rows or (rows - c) * macs < st.pair_macs))
+    sparse = tuple(k for k, c in enumerate(counts) if c and k not in dense)
+    return dense, sparse
+
+
+def _make_plan(table: torch.Tensor, src: int, st: TableSettings, dense: tuple, sparse: tuple, counts, split: bool,
+               identity: int | None = None) -> _Plan:
+    """GEMM over the ``dense`` offsets, batched pairs for the ``sparse`` ones; ``split``: chunk the GEMM,
+    and ``identity`` (an offset whose column is ``arange``, the submanifold centre) is a plain matmul."""
     rows, k_vol = table.shape
     with _km.building():
         if rows == 0:
-            return _Plan(0, src, k_vol, None, 0, None, st.chunk_bytes, [])
-        present = table >= 0
-        if st.drop_empty or split:
-            counts = present.sum(0).tolist()
-            dense = [k for k, c in enumerate(counts) if c and (not split or c >= st.fill * rows)]
-            sparse = [k for k, c in enumerate(counts) if c and split and c < st.fill * rows]
-        else:
-            dense, sparse = list(range(k_vol)), []
+            return _Plan(0, src, k_vol, None, 0, None, st.chunk_bytes, None)
+        dense = list(dense)
         ident = identity if split and identity in dense else None
         if ident is not None:
             dense.remove(ident)
-        pairs = []
-        if sparse:  # all sparse offsets at once: (offset, row) pairs sorted by offset, then row
-            sub = table.index_select(1, _km.const(tuple(sparse), table.device)).T
-            ks, out_rows = (sub >= 0).nonzero(as_tuple=True)
-            counts = [counts[k] for k in sparse]
-            for k, i, o in zip(sparse, sub[ks, out_rows].split(counts), out_rows.split(counts)):
-                pairs.append((k, i, o))
+        pairs = _group_pairs(table, src, list(sparse), [counts[k] for k in sparse]) if sparse else None
         kd = len(dense)
         dense_ks = index = None
         if kd:
-            index = torch.where(present, table, src)
+            index = torch.where(table >= 0, table, src)
             if dense != list(range(k_vol)):
                 dense_ks = _km.const(tuple(dense), table.device)
                 index = index.index_select(1, dense_ks)
@@ -159,8 +188,11 @@ def _gather_gemm(x: torch.Tensor, plan: _Plan, w: torch.Tensor, out_dtype: torch
     elif out is None:
         out = torch.zeros((plan.rows, cout), dtype=out_dtype, device=x.device)
     out = _as(out, out_dtype)
-    for k, i, o in plan.pairs:
-        out.index_add_(0, o, _as(x.index_select(0, i).mm(w[k]), out_dtype))
+    pr = plan.pairs
+    if pr is not None:
+        xs = (xp if plan.kd else _padded(x)).index_select(0, pr.src).view(-1, pr.longest, cin)
+        y = torch.bmm(xs, w.index_select(0, pr.ks)).view(-1, cout)
+        out.index_add_(0, pr.dst, _as(y, out_dtype))
     return out
 
 
@@ -179,8 +211,11 @@ def _corr(plan: _Plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype)
             g = acc
         else:
             g.index_copy_(0, plan.dense_ks, acc)
-    for k, i, o in plan.pairs:
-        g[k] = _as(u.index_select(0, i).T.mm(v.index_select(0, o)), out_dtype)
+    pr = plan.pairs
+    if pr is not None:
+        us = _padded(u).index_select(0, pr.src).view(-1, pr.longest, cu)  # padding gathers zero rows
+        vs = v.index_select(0, pr.dst).view(-1, pr.longest, cv)
+        g.index_copy_(0, pr.ks, _as(torch.bmm(us.transpose(1, 2), vs), out_dtype))
     if plan.identity is not None:
         g[plan.identity] = _as(u.T.mm(v), out_dtype)
     return g
@@ -288,18 +323,26 @@ class TableBackend(MapBuilders):
             return torch.get_autocast_dtype(dev)
         return st.dtype or feats.dtype
 
-    def _plan(self, kmap, table: torch.Tensor, src: int, st: TableSettings, channels: int,
+    def _plan(self, kmap, table: torch.Tensor, src: int, st: TableSettings, cin: int, cout: int,
               identity: int | None = None) -> _Plan:
-        split = table.shape[0] * channels >= st.split_elems
-        key = (self.name, st, split)
+        rows, k_vol = table.shape
+        counts = None
+        if st.drop_empty or st.fill > 0:  # per-offset counts: one host read per map, shared by all settings
+            counts = kmap.plans.get("counts")
+            if counts is None:
+                with _km.building():
+                    counts = kmap.plans["counts"] = (table >= 0).sum(0).tolist()
+        dense, sparse = _split(counts, rows, k_vol, cin * cout, st)
+        split = rows * cin >= st.split_elems
+        key = (self.name, st, dense, split)
         plan = kmap.plans.get(key)
         if plan is None:
-            plan = kmap.plans[key] = _make_plan(table, src, st, split, identity)
+            plan = kmap.plans[key] = _make_plan(table, src, st, dense, sparse, counts, split, identity)
         return plan
 
     def subm_conv(self, feats, weight, kmap: _km.SubmMap):
         st = self.settings(feats.device)
-        plan = self._plan(kmap, kmap.table, kmap.n_in, st, feats.shape[1], kmap.center)
+        plan = self._plan(kmap, kmap.table, kmap.n_in, st, feats.shape[1], weight.shape[2], kmap.center)
         cdt = self._dtype(feats, st)
         with torch.autocast(feats.device.type, enabled=False):
             if _needs_grad(feats, weight):
@@ -308,7 +351,7 @@ class TableBackend(MapBuilders):
 
     def down_conv(self, feats, weight, kmap: _km.StridedMap):
         st = self.settings(feats.device)
-        plan = self._plan(kmap, kmap.children, kmap.n_fine, st, feats.shape[1])
+        plan = self._plan(kmap, kmap.children, kmap.n_fine, st, feats.shape[1], weight.shape[2])
         cdt = self._dtype(feats, st)
         with torch.autocast(feats.device.type, enabled=False):
             if _needs_grad(feats, weight):
@@ -327,7 +370,7 @@ class TableBackend(MapBuilders):
             if slot is None:  # missing parents read the zero row appended after the n_coarse * K rows
                 slot = kmap.plans[key] = torch.where(kmap.slot >= 0, kmap.slot, kmap.n_coarse * kmap.kernel_volume)
             if _needs_grad(feats, weight):
-                plan = self._plan(kmap, kmap.children, kmap.n_fine, st, weight.shape[2])
+                plan = self._plan(kmap, kmap.children, kmap.n_fine, st, weight.shape[2], weight.shape[1])
                 return _UpFn.apply(feats, weight, plan, slot, cdt)
             return _pick(_as(feats, cdt), _as(weight, cdt), slot, False, feats.dtype)
 
