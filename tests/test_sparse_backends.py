@@ -65,13 +65,14 @@ def test_the_split_plan_really_uses_pairs_and_chunks():
     spnn.SubMConv3d(32, 32, 3)(x)
     kmap = next(v for k, v in x.cache._entries.items() if k[0] == "subm")
     plan = next(v for k, v in kmap.plans.items() if k != "counts")
-    assert 1 < plan.kd < 27 and plan.pairs is not None  # both halves in use
+    assert 1 < plan.kd < 27 and plan.pairs  # both halves in use
     assert len(plan.chunks(32 * 4)) > 1
     filled = (kmap.table >= 0).float().mean(0)  # the GEMM offsets are exactly the densely filled ones
     dense = set(range(27)) if plan.dense_ks is None else set(plan.dense_ks.tolist())
     assert plan.identity == 13 and 13 not in dense  # the centre is one plain matmul, not a gathered column
     assert dense | {13} == {k for k in range(27) if filled[k] >= CPU_SETTINGS.fill}
-    assert set(plan.pairs.ks.tolist()) == {k for k in range(27) if 0 < filled[k] < CPU_SETTINGS.fill}
+    paired = [k for pr in plan.pairs for k in pr.ks.tolist()]
+    assert sorted(paired) == sorted({k for k in range(27) if 0 < filled[k] < CPU_SETTINGS.fill})
 
 
 @pytest.mark.parametrize("how", ["settings", "autocast"])

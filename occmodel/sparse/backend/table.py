@@ -76,7 +76,7 @@ class _Plan:
     kd: int
     index: torch.Tensor | None  # (rows * kd,) padded gather index, row-major
     chunk_bytes: int
-    pairs: "_Pairs | None"  # the sparsely filled offsets
+    pairs: list  # [_Pairs]: the sparsely filled offsets, in groups of similar length
     identity: int | None = None  # offset computed as one plain matmul (its column is arange)
 
     def chunks(self, row_bytes: int):
@@ -90,9 +90,9 @@ class _Plan:
 
 @dataclass(eq=False)
 class _Pairs:
-    """The pairs of S sparsely filled offsets, padded to the longest one: (S * longest,) gather rows
-    (padding reads the zero row) and output rows (padding adds that zero to row 0, which leaves it as it
-    is), so that all S run as one gather, one batched matmul and one ``index_add_``."""
+    """The pairs of S sparsely filled offsets of similar length, padded to the longest one: (S * longest,)
+    gather rows (padding reads the zero row) and output rows (padding adds that zero to row 0, which
+    leaves it as it is), so that all S run as one gather, one batched matmul and one ``index_add_``."""
 
     ks: torch.Tensor  # (S,) offsets
     longest: int
@@ -131,12 +131,19 @@ def _make_plan(table: torch.Tensor, src: int, st: TableSettings, dense: tuple, s
     rows, k_vol = table.shape
     with _km.building():
         if rows == 0:
-            return _Plan(0, src, k_vol, None, 0, None, st.chunk_bytes, None)
+            return _Plan(0, src, k_vol, None, 0, None, st.chunk_bytes, [])
         dense = list(dense)
         ident = identity if split and identity in dense else None
         if ident is not None:
             dense.remove(ident)
-        pairs = _group_pairs(table, src, list(sparse), [counts[k] for k in sparse]) if sparse else None
+        # groups whose shortest offset has at least half the pairs of its longest: padding at most doubles
+        groups: list = []
+        for k in sorted(sparse, key=lambda k: -counts[k]):
+            if groups and counts[k] * 2 >= counts[groups[-1][0]]:
+                groups[-1].append(k)
+            else:
+                groups.append([k])
+        pairs = [_group_pairs(table, src, sorted(g), [counts[k] for k in sorted(g)]) for g in groups]
         kd = len(dense)
         dense_ks = index = None
         if kd:
@@ -188,11 +195,12 @@ def _gather_gemm(x: torch.Tensor, plan: _Plan, w: torch.Tensor, out_dtype: torch
     elif out is None:
         out = torch.zeros((plan.rows, cout), dtype=out_dtype, device=x.device)
     out = _as(out, out_dtype)
-    pr = plan.pairs
-    if pr is not None:
-        xs = (xp if plan.kd else _padded(x)).index_select(0, pr.src).view(-1, pr.longest, cin)
-        y = torch.bmm(xs, w.index_select(0, pr.ks)).view(-1, cout)
-        out.index_add_(0, pr.dst, _as(y, out_dtype))
+    if plan.pairs:
+        xp = xp if plan.kd else _padded(x)
+        for pr in plan.pairs:
+            xs = xp.index_select(0, pr.src).view(-1, pr.longest, cin)
+            y = torch.bmm(xs, w.index_select(0, pr.ks)).view(-1, cout)
+            out.index_add_(0, pr.dst, _as(y, out_dtype))
     return out
 
 
@@ -211,11 +219,12 @@ def _corr(plan: _Plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype)
             g = acc
         else:
             g.index_copy_(0, plan.dense_ks, acc)
-    pr = plan.pairs
-    if pr is not None:
-        us = _padded(u).index_select(0, pr.src).view(-1, pr.longest, cu)  # padding gathers zero rows
-        vs = v.index_select(0, pr.dst).view(-1, pr.longest, cv)
-        g.index_copy_(0, pr.ks, _as(torch.bmm(us.transpose(1, 2), vs), out_dtype))
+    if plan.pairs:
+        up = _padded(u)
+        for pr in plan.pairs:
+            us = up.index_select(0, pr.src).view(-1, pr.longest, cu)  # padding gathers zero rows
+            vs = v.index_select(0, pr.dst).view(-1, pr.longest, cv)
+            g.index_copy_(0, pr.ks, _as(torch.bmm(us.transpose(1, 2), vs), out_dtype))
     if plan.identity is not None:
         g[plan.identity] = _as(u.T.mm(v), out_dtype)
     return g
