@@ -96,11 +96,13 @@ class _Pairs:
 
     ks: torch.Tensor  # (S,) offsets
     longest: int
-    src: torch.Tensor  # (S * longest,) rows of the gathered tensor, its zero row where padded
-    dst: torch.Tensor  # (S * longest,) output rows, 0 where padded
+    # [(src, dst, length)]: pieces of `length` pairs per offset (large maps: a few MB per piece; fresh
+    # allocations beyond that cost page faults), src/dst (S * length,) rows of the gathered tensor (its
+    # zero row where padded) and output rows (0 where padded)
+    pieces: list
 
 
-def _group_pairs(table: torch.Tensor, src: int, sparse: list, counts: list) -> _Pairs:
+def _group_pairs(table: torch.Tensor, src: int, sparse: list, counts: list, piece_bytes: int, row_bytes: int) -> _Pairs:
     dev = table.device
     s, longest = len(sparse), max(counts)
     sub = table.index_select(1, _km.const(tuple(sparse), dev)).T  # (S, rows)
@@ -112,7 +114,14 @@ def _group_pairs(table: torch.Tensor, src: int, sparse: list, counts: list) -> _
     pos = torch.arange(ks.shape[0], device=dev) - _km.const(tuple(starts), dev)[ks] + ks * longest
     src_rows = torch.full((s * longest,), src, dtype=torch.long, device=dev).index_put_((pos,), sub[ks, out_rows])
     dst_rows = torch.zeros((s * longest,), dtype=torch.long, device=dev).index_put_((pos,), out_rows)
-    return _Pairs(_km.const(tuple(sparse), dev), longest, src_rows, dst_rows)
+    step = longest if piece_bytes <= 0 else max(1, piece_bytes // (s * row_bytes))
+    if step >= longest:
+        pieces = [(src_rows, dst_rows, longest)]
+    else:
+        sv, dv = src_rows.view(s, longest), dst_rows.view(s, longest)
+        pieces = [(sv[:, a:a + step].reshape(-1), dv[:, a:a + step].reshape(-1), min(step, longest - a))
+                  for a in range(0, longest, step)]
+    return _Pairs(_km.const(tuple(sparse), dev), longest, pieces)
 
 
 def _split(counts: list | None, rows: int, k_vol: int, macs: int, st: TableSettings) -> tuple[tuple, tuple]:
@@ -125,7 +134,7 @@ def _split(counts: list | None, rows: int, k_vol: int, macs: int, st: TableSetti
 
 
 def _make_plan(table: torch.Tensor, src: int, st: TableSettings, dense: tuple, sparse: tuple, counts, split: bool,
-               identity: int | None = None) -> _Plan:
+               identity: int | None = None, row_bytes: int = 128) -> _Plan:
     """GEMM over the ``dense`` offsets, batched pairs for the ``sparse`` ones; ``split``: chunk the GEMM,
     and ``identity`` (an offset whose column is ``arange``, the submanifold centre) is a plain matmul."""
     rows, k_vol = table.shape
@@ -143,7 +152,8 @@ def _make_plan(table: torch.Tensor, src: int, st: TableSettings, dense: tuple, s
                 groups[-1].append(k)
             else:
                 groups.append([k])
-        pairs = [_group_pairs(table, src, sorted(g), [counts[k] for k in sorted(g)]) for g in groups]
+        piece = st.chunk_bytes if split else 0
+        pairs = [_group_pairs(table, src, sorted(g), [counts[k] for k in sorted(g)], piece, row_bytes) for g in groups]
         kd = len(dense)
         dense_ks = index = None
         if kd:
@@ -198,9 +208,10 @@ def _gather_gemm(x: torch.Tensor, plan: _Plan, w: torch.Tensor, out_dtype: torch
     if plan.pairs:
         xp = xp if plan.kd else _padded(x)
         for pr in plan.pairs:
-            xs = xp.index_select(0, pr.src).view(-1, pr.longest, cin)
-            y = torch.bmm(xs, w.index_select(0, pr.ks)).view(-1, cout)
-            out.index_add_(0, pr.dst, _as(y, out_dtype))
+            wk = w.index_select(0, pr.ks)
+            for src, dst, length in pr.pieces:
+                y = torch.bmm(xp.index_select(0, src).view(-1, length, cin), wk).view(-1, cout)
+                out.index_add_(0, dst, _as(y, out_dtype))
     return out
 
 
@@ -222,9 +233,12 @@ def _corr(plan: _Plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype)
     if plan.pairs:
         up = _padded(u)
         for pr in plan.pairs:
-            us = up.index_select(0, pr.src).view(-1, pr.longest, cu)  # padding gathers zero rows
-            vs = v.index_select(0, pr.dst).view(-1, pr.longest, cv)
-            g.index_copy_(0, pr.ks, _as(torch.bmm(us.transpose(1, 2), vs), out_dtype))
+            acc = None
+            for src, dst, length in pr.pieces:
+                us = up.index_select(0, src).view(-1, length, cu)  # padding gathers zero rows
+                part = torch.bmm(us.transpose(1, 2), v.index_select(0, dst).view(-1, length, cv))
+                acc = part if acc is None else acc.add_(part)
+            g.index_copy_(0, pr.ks, _as(acc, out_dtype))
     if plan.identity is not None:
         g[plan.identity] = _as(u.T.mm(v), out_dtype)
     return g
@@ -346,7 +360,8 @@ class TableBackend(MapBuilders):
         key = (self.name, st, dense, split)
         plan = kmap.plans.get(key)
         if plan is None:
-            plan = kmap.plans[key] = _make_plan(table, src, st, dense, sparse, counts, split, identity)
+            plan = kmap.plans[key] = _make_plan(table, src, st, dense, sparse, counts, split, identity,
+                                                4 * max(cin, cout))
         return plan
 
     def subm_conv(self, feats, weight, kmap: _km.SubmMap):
