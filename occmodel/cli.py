@@ -56,6 +56,18 @@ def _channels(**given: Optional[str]) -> dict:
     return out
 
 
+def _cameras(text: str) -> list[str]:
+    from occmodel.fusion import CHANNELS
+
+    if text.strip().lower() == "all":
+        return list(CHANNELS)
+    names = [t.strip().upper() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in CHANNELS]
+    if bad or not names:
+        raise typer.BadParameter(f"unknown camera {', '.join(bad) or text!r}; expected 'all' or names from {', '.join(CHANNELS)}")
+    return names
+
+
 @app.command()
 def train(
     out: Path = typer.Option(..., "--out", help="checkpoint to write: NAME.safetensors (+ NAME.json, NAME.state.pt)"),
@@ -76,6 +88,9 @@ def train(
     image_features: bool = typer.Option(False, "--image-features", help="append 2D CNN features to the input"),
     enc_channels: Optional[str] = typer.Option(None, "--enc-channels", help="completion U-Net channels, e.g. 16,32,64,128"),
     sem_channels: Optional[str] = typer.Option(None, "--sem-channels", help="semantic U-Net channels, e.g. 32,64,96,256"),
+    cameras: str = typer.Option("CAM_FRONT", "--cameras",
+                                help="cameras that paint the LiDAR: CAM_FRONT (the paper's input) or a comma list, or 'all' for the six"),
+    sweeps: int = typer.Option(1, "--sweeps", min=1, help="LiDAR sweeps per input: the keyframe and its previous N-1"),
 ) -> None:
     """Train the occupancy network (under torchrun: DistributedDataParallel, same command)."""
     from occmodel.network import ModelConfig
@@ -89,8 +104,9 @@ def train(
         cfg = TrainConfig(
             data=_data(data), out=out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
             resume=resume, max_minutes=max_minutes, limit_frames=limit_frames,
-            model=ModelConfig(use_se=not no_se, loss=loss, lam=lam, image_features=image_features,
-                              **_channels(enc_channels=enc_channels, sem_channels=sem_channels)),
+            model=ModelConfig.for_input(_cameras(cameras), sweeps, use_se=not no_se, loss=loss, lam=lam,
+                                        image_features=image_features,
+                                        **_channels(enc_channels=enc_channels, sem_channels=sem_channels)),
             command=shlex.join(["occmodel", *sys.argv[1:]]),
         )
         summary = run_train(cfg, console)

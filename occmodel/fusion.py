@@ -120,26 +120,117 @@ def voxel_mean(ijk: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndar
     return coords, (sums / counts[:, None]).astype(np.float32)
 
 
-def fuse(frame, image_features: ImageFeatureExtractor | None = None) -> FusedInput:
-    """Paint the frame's LiDAR sweep with CAM_FRONT and voxelise it (see the module docstring)."""
+CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+FRONT_ONLY = ("CAM_FRONT",)
+
+
+def input_channels(cameras: Sequence[str] = FRONT_ONLY, sweeps: int = 1) -> int:
+    """Base feature channels of a fusion setting (image-encoder channels come on top).
+
+    Front-only (the paper): R, G, B, intensity; points outside CAM_FRONT are dropped.
+    Several cameras: + a "painted" flag (1 when a camera coloured the point, 0 when none saw it), because
+    every in-grid point is kept. Several sweeps: + the point's time lag behind the keyframe in seconds.
+    """
+    return BASE_CHANNELS + (0 if tuple(cameras) == FRONT_ONLY else 1) + (1 if sweeps > 1 else 0)
+
+
+@dataclass(frozen=True)
+class CameraChoice:
+    """For each of M points: the camera that paints it (index into the cameras, -1 = none) and where."""
+
+    camera: np.ndarray  # (M,) int64
+    uv: np.ndarray  # (M,2) float64 pixel position in that camera (undefined where camera == -1)
+
+
+def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth: float = 1.0) -> CameraChoice:
+    """Project ego-frame points (keyframe LiDAR time) into every camera with the devkit chain (each
+    camera at its own ego pose) and pick, for each point, the camera where it lies nearest the image
+    centre. "Nearest" is measured in normalised image coordinates ((u-cx)/fx, (v-cy)/fy), i.e. by the
+    angle off the optical axis, so CAM_BACK's wider lens is compared fairly with the others."""
+    m = len(xyz_ego)
+    best = np.full(m, np.inf)
+    cam = np.full(m, -1, np.int64)
+    uv = np.zeros((m, 2))
+    for ci, channel in enumerate(cameras):
+        view = frame.camera(channel)
+        ego_to_cam = geometry.invert(view.cam_to_ego) @ geometry.invert(view.ego_to_global) @ frame.ego_to_global_lidar
+        proj = geometry.project_to_image(
+            geometry.transform_points(ego_to_cam, xyz_ego), view.intrinsics, view.image.shape[:2], min_depth
+        )
+        K = view.intrinsics
+        off = ((proj.uv[:, 0] - K[0, 2]) / K[0, 0]) ** 2 + ((proj.uv[:, 1] - K[1, 2]) / K[1, 1]) ** 2
+        better = off < best[proj.index]
+        rows = proj.index[better]
+        best[rows] = off[better]
+        cam[rows] = ci
+        uv[rows] = proj.uv[better]
+    return CameraChoice(cam, uv)
+
+
+def lidar_points(frame, sweeps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The keyframe's LiDAR points in the ego frame at the keyframe's LiDAR time, with the previous
+    ``sweeps - 1`` sweeps motion-compensated into it through the global frame (the standard nuScenes
+    multi-sweep input). Returns (xyz (M,3) float64, intensity (M,) float32, time lag (M,) float32 s)."""
+    xyz = [frame.points_ego()]
+    inten = [frame.points[:, 3]]
+    lag = [np.zeros(len(frame.points), np.float32)]
+    if sweeps > 1:
+        for sw in frame.previous_sweeps(sweeps - 1):
+            to_key = geometry.invert(frame.ego_to_global_lidar) @ sw.ego_to_global @ sw.lidar_to_ego
+            xyz.append(geometry.transform_points(to_key, sw.points[:, :3]))
+            inten.append(sw.points[:, 3])
+            lag.append(np.full(len(sw.points), (frame.timestamp - sw.timestamp) * 1e-6, np.float32))
+    return np.concatenate(xyz), np.concatenate(inten).astype(np.float32), np.concatenate(lag)
+
+
+def fuse(
+    frame,
+    image_features: ImageFeatureExtractor | None = None,
+    cameras: Sequence[str] = FRONT_ONLY,
+    sweeps: int = 1,
+) -> FusedInput:
+    """Paint the frame's LiDAR with its cameras and voxelise it (see the module docstring).
+
+    Front-only (``cameras=("CAM_FRONT",)``, the paper): only points inside CAM_FRONT are kept.
+    With several cameras every in-grid point is kept: a point no camera sees gets the "no colour"
+    features R = G = B = 0 after normalisation (the ImageNet mean colour, so it carries no colour
+    signal) and painted flag 0. Image features (front-only) are sampled from CAM_FRONT.
+    """
+    cameras = tuple(cameras)
+    front_only = cameras == FRONT_ONLY
     extra = sum(image_features.out_channels) if image_features is not None else 0
-    if frame.points is None or len(frame.points) == 0 or frame.image is None or frame.image.size == 0:
-        return FusedInput.empty(BASE_CHANNELS + extra)
-    proj = frame.project_lidar()
-    if len(proj.index) == 0:
-        return FusedInput.empty(BASE_CHANNELS + extra)
-    rgb = bilinear_sample(frame.image, proj.uv)
-    intensity = frame.points[proj.index, 3]
-    xyz = geometry.transform_points(frame.lidar_to_ego, frame.points[proj.index, :3])
-    ijk, inside = geometry.points_to_voxels(xyz)
+    channels = input_channels(cameras, sweeps) + extra
+    if frame.points is None or len(frame.points) == 0:
+        return FusedInput.empty(channels)
+    xyz, intensity, lag = lidar_points(frame, sweeps)
+    choice = choose_cameras(xyz, frame, cameras)
+    painted = choice.camera >= 0
+    n_in_image = int(painted.sum())
+    keep = painted if front_only else np.ones(len(xyz), bool)
+    rgb = np.zeros((len(xyz), 3), np.float32)
+    for ci, channel in enumerate(cameras):
+        rows = np.flatnonzero(choice.camera == ci)
+        if len(rows):
+            rgb[rows] = bilinear_sample(frame.camera(channel).image, choice.uv[rows])
     feats = normalise_features(rgb, intensity)
+    feats[~painted, :3] = 0.0
+    parts = [feats]
+    if not front_only:
+        parts.append(painted.astype(np.float32)[:, None])
+    if sweeps > 1:
+        parts.append(lag[:, None])
     if image_features is not None:
+        if not front_only:
+            raise ValueError("image features are only defined for the front-only input")
         maps = image_features(frame.image)
-        feats = np.concatenate([feats, sample_feature_maps(maps, proj.uv, frame.image.shape[:2])], axis=1)
-    values = np.concatenate([feats, rgb], axis=1)[inside]
-    coords, means = voxel_mean(ijk[inside], values)
+        parts.append(sample_feature_maps(maps, choice.uv, frame.image.shape[:2]))
+    feats = np.concatenate(parts, axis=1)
+    ijk, inside = geometry.points_to_voxels(xyz)
+    sel = keep & inside
+    values = np.concatenate([feats, rgb], axis=1)[sel]
+    coords, means = voxel_mean(ijk[sel], values)
     colour = np.clip(np.rint(means[:, -3:]), 0, 255).astype(np.uint8)
-    return FusedInput(coords, means[:, :-3].copy(), colour, int(len(proj.index)))
+    return FusedInput(coords, means[:, :-3].copy(), colour, n_in_image)
 
 
 class TinyImageEncoder(torch.nn.Module):

@@ -21,6 +21,9 @@ from occmodel import geometry
 from occmodel.classes import FREE, NUM_CLASSES, NUM_SEMANTIC
 
 REGIONS = ("front", "all")
+# Distance bands of the tables (Occ3D-style breakdown): radial distance of the voxel centre from the
+# ego origin in the xy plane. The grid's corners (40..56.6 m) fall in no band.
+DISTANCE_BANDS: dict[str, tuple[float, float]] = {"0-20m": (0.0, 20.0), "20-40m": (20.0, 40.0)}
 
 
 class MetricsError(ValueError):
@@ -152,3 +155,50 @@ def evaluation_mask(frame, region: str = "front") -> np.ndarray:
     if region == "front":
         mask = front_visible(frame, within=mask)
     return mask
+
+
+def native_region(cameras) -> str:
+    """The region a model with these cameras is trained and scored in by its own standard:
+    ``front`` for the paper's CAM_FRONT-only input, ``all`` (the whole grid) otherwise."""
+    return "front" if tuple(cameras) == ("CAM_FRONT",) else "all"
+
+
+@lru_cache(maxsize=1)
+def distance_band_masks() -> dict[str, np.ndarray]:
+    """(200,200,16) bool volume of each band in ``DISTANCE_BANDS``."""
+    c = geometry.grid_centers()
+    r = np.hypot(c[..., 0], c[..., 1])
+    out = {}
+    for name, (lo, hi) in DISTANCE_BANDS.items():
+        m = (r >= lo) & (r < hi)
+        m.flags.writeable = False
+        out[name] = m
+    return out
+
+
+class BandedMetrics:
+    """One confusion matrix over the whole evaluation mask plus one per distance band, so the tables
+    can say how a model does near (0-20 m) and far (20-40 m). ``compute()`` returns the whole-mask
+    figures with ``bands = {name: {iou, precision, recall, f1, miou, class_iou}}`` added."""
+
+    def __init__(self) -> None:
+        self.total = OccMetrics()
+        self.bands = {name: OccMetrics() for name in DISTANCE_BANDS}
+
+    @property
+    def frames(self) -> int:
+        return self.total.frames
+
+    def update(self, pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> None:
+        mask = np.ones(geometry.GRID_SHAPE, bool) if mask is None else np.asarray(mask, bool)
+        self.total.update(pred, gt, mask)
+        for name, band in distance_band_masks().items():
+            self.bands[name].update(pred, gt, mask & band)
+
+    def compute(self) -> dict:
+        res = self.total.compute()
+        res["bands"] = {}
+        for name, acc in self.bands.items():
+            b = acc.compute()
+            res["bands"][name] = {k: b[k] for k in ("iou", "precision", "recall", "f1", "miou", "class_iou")}
+        return res

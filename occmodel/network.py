@@ -36,7 +36,7 @@ from torch import nn
 
 from occmodel.classes import NUM_CLASSES
 from occmodel.geometry import GRID_SHAPE
-from occmodel.fusion import BASE_CHANNELS, TinyImageEncoder
+from occmodel.fusion import BASE_CHANNELS, CHANNELS, FRONT_ONLY, TinyImageEncoder, input_channels
 from occmodel.sparse import SparseTensor
 from occmodel.sparse import functional as spf
 from occmodel.sparse import nn as spnn
@@ -60,8 +60,27 @@ class ModelConfig:
     cb_beta: float = 0.9
     focal_gamma: float = 2.0
     image_features: bool = False
+    # Input setting (what the fusion feeds the network): the paper's CAM_FRONT only, or several cameras;
+    # 1 LiDAR sweep, or the keyframe plus its previous sweeps-1. Checkpoints without these keys are
+    # front-only single-sweep models (all checkpoints written before these switches existed).
+    cameras: list[str] = field(default_factory=lambda: list(FRONT_ONLY))
+    sweeps: int = 1
 
     def __post_init__(self) -> None:
+        self.cameras = [str(c) for c in self.cameras]
+        unknown = [c for c in self.cameras if c not in CHANNELS]
+        if unknown or not self.cameras or len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras {self.cameras}: expected distinct names from {', '.join(CHANNELS)}")
+        if int(self.sweeps) < 1:
+            raise ValueError(f"sweeps must be >= 1 (got {self.sweeps})")
+        self.sweeps = int(self.sweeps)
+        if self.in_channels != input_channels(self.cameras, self.sweeps):
+            raise ValueError(
+                f"in_channels {self.in_channels} does not match the input setting (cameras {self.cameras}, "
+                f"sweeps {self.sweeps}: {input_channels(self.cameras, self.sweeps)} channels)"
+            )
+        if self.image_features and tuple(self.cameras) != FRONT_ONLY:
+            raise ValueError("image features are only defined for the front-only input (cameras CAM_FRONT)")
         if self.loss not in LOSSES:
             raise ValueError(f"unknown loss {self.loss!r}; expected one of: {', '.join(LOSSES)}")
         if len(self.enc_channels) != len(self.sem_channels) or len(self.enc_channels) < 2:
@@ -74,6 +93,11 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def for_input(cls, cameras=FRONT_ONLY, sweeps: int = 1, **kw) -> "ModelConfig":
+        """A config whose ``in_channels`` follows from the input setting."""
+        return cls(in_channels=input_channels(cameras, sweeps), cameras=list(cameras), sweeps=sweeps, **kw)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":

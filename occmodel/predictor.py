@@ -63,7 +63,8 @@ class Predictor:
     @torch.inference_mode()
     def predict(self, frame) -> Prediction:
         t0 = time.perf_counter()
-        fused = fuse(frame, self.model.image_encoder)
+        cfg = self.model.cfg
+        fused = fuse(frame, self.model.image_encoder, cfg.cameras, cfg.sweeps)
         t1 = time.perf_counter()
         labels = np.full(geometry.GRID_SHAPE, FREE, dtype=np.uint8)
         if len(fused) == 0:

@@ -28,7 +28,7 @@ from occmodel import checkpoint as ckpt
 from occmodel.classes import FREE, NUM_CLASSES
 from occmodel.fusion import fuse
 from occmodel.losses import OccupancyLoss, Targets, batch_iou_counts, class_balanced_weights
-from occmodel.metrics import evaluation_mask
+from occmodel.metrics import evaluation_mask, native_region
 from occmodel.network import ModelConfig, OccupancyNet
 from occmodel.sparse import SparseTensor
 
@@ -68,17 +68,17 @@ class TrainConfig:
     progress: bool = True
 
 
-def prepare(frame, image_encoder=None) -> Sample | None:
+def prepare(frame, image_encoder=None, cameras=("CAM_FRONT",), sweeps: int = 1) -> Sample | None:
     """Fusion + GT + loss region of one frame; None when it has no GT."""
     if frame.gt is None:
         return None
-    fused = fuse(frame, image_encoder)
+    fused = fuse(frame, image_encoder, cameras, sweeps)
     return Sample(
         frame.sample_token,
         fused.coords,
         fused.feats,
         np.asarray(frame.gt.semantics, dtype=np.uint8),
-        evaluation_mask(frame, "front"),
+        evaluation_mask(frame, native_region(cameras)),
     )
 
 
@@ -184,7 +184,7 @@ def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console) -> 
     with _progress(cfg.progress and d.main, console) as prog:
         task = prog.add_task(f"preprocessing {cfg.split}", total=len(mine), info="")
         for tok in mine:
-            s = prepare(ds.frame(tok), image_encoder)
+            s = prepare(ds.frame(tok), image_encoder, cfg.model.cameras, cfg.model.sweeps)
             if s is None:
                 no_gt += 1
             elif len(s.coords) < MIN_INPUT_VOXELS or not ((s.labels != FREE) & s.region).any():
