@@ -152,7 +152,9 @@ def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth
     cam = np.full(m, -1, np.int64)
     uv = np.zeros((m, 2))
     for ci, channel in enumerate(cameras):
-        view = frame.camera(channel)
+        view = frame.cameras.get(channel)
+        if view is None:
+            raise ValueError(f"frame {frame.sample_token} has no {channel}; the model needs {', '.join(cameras)}")
         ego_to_cam = geometry.invert(view.cam_to_ego) @ geometry.invert(view.ego_to_global) @ frame.ego_to_global_lidar
         proj = geometry.project_to_image(
             geometry.transform_points(ego_to_cam, xyz_ego), view.intrinsics, view.image.shape[:2], min_depth
@@ -170,17 +172,11 @@ def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth
 def lidar_points(frame, sweeps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The keyframe's LiDAR points in the ego frame at the keyframe's LiDAR time, with the previous
     ``sweeps - 1`` sweeps motion-compensated into it through the global frame (the standard nuScenes
-    multi-sweep input). Returns (xyz (M,3) float64, intensity (M,) float32, time lag (M,) float32 s)."""
-    xyz = [frame.points_ego()]
-    inten = [frame.points[:, 3]]
-    lag = [np.zeros(len(frame.points), np.float32)]
-    if sweeps > 1:
-        for sw in frame.previous_sweeps(sweeps - 1):
-            to_key = geometry.invert(frame.ego_to_global_lidar) @ sw.ego_to_global @ sw.lidar_to_ego
-            xyz.append(geometry.transform_points(to_key, sw.points[:, :3]))
-            inten.append(sw.points[:, 3])
-            lag.append(np.full(len(sw.points), (frame.timestamp - sw.timestamp) * 1e-6, np.float32))
-    return np.concatenate(xyz), np.concatenate(inten).astype(np.float32), np.concatenate(lag)
+    multi-sweep input, ``Frame.multisweep``; read the frame with ``sweeps=N-1``). Returns (xyz (M,3) float64, intensity (M,) float32, time lag (M,) float32 s)."""
+    if sweeps <= 1:
+        return frame.points_ego(), frame.points[:, 3].astype(np.float32), np.zeros(len(frame.points), np.float32)
+    ms = frame.multisweep(sweeps)
+    return ms.xyz, ms.intensity.astype(np.float32), ms.time_lag.astype(np.float32)
 
 
 def fuse(
@@ -211,7 +207,7 @@ def fuse(
     for ci, channel in enumerate(cameras):
         rows = np.flatnonzero(choice.camera == ci)
         if len(rows):
-            rgb[rows] = bilinear_sample(frame.camera(channel).image, choice.uv[rows])
+            rgb[rows] = bilinear_sample(frame.cameras[channel].image, choice.uv[rows])
     feats = normalise_features(rgb, intensity)
     feats[~painted, :3] = 0.0
     parts = [feats]

@@ -1,12 +1,11 @@
 """Six-camera painting and multi-sweep accumulation, on hand-built rigs whose answers are worked out
 by hand (pinhole u = cx + f x/z), independent of the fusion code."""
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 
 from occmodel import geometry
+from occmodel.data.frame import CameraView, Frame, Sweep
 from occmodel.fusion import fuse, input_channels
 
 RED, GREEN, BLUE = (255, 0, 0), (0, 255, 0), (0, 0, 255)
@@ -22,19 +21,20 @@ def _camera(R, f, w, h, colour):
     K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]], float)
     image = np.zeros((h, w, 3), np.uint8)
     image[:] = colour
-    return SimpleNamespace(image=image, intrinsics=K, cam_to_ego=T, ego_to_global=np.eye(4))
+    return dict(image=image, intrinsics=K, cam_to_ego=T, ego_to_global=np.eye(4))
 
 
-def _frame(points, cameras, sweeps=(), timestamp=1_000_000):
-    pts = np.zeros((len(points), 5), np.float32)
-    pts[:, :3] = points
+def _points(xyz):
+    pts = np.zeros((len(xyz), 5), np.float32)
+    pts[:, :3] = xyz
     pts[:, 3] = 100.0
-    f = SimpleNamespace(points=pts, lidar_to_ego=np.eye(4), ego_to_global_lidar=np.eye(4), timestamp=timestamp)
-    f.points_ego = lambda: geometry.transform_points(f.lidar_to_ego, f.points[:, :3])
-    f.camera = lambda ch: cameras[ch]
-    f.previous_sweeps = lambda n: list(sweeps)[:n]
-    f.image = cameras["CAM_FRONT"].image
-    return f
+    return pts
+
+
+def _frame(points, rig, sweeps=(), timestamp=1_000_000):
+    cameras = {ch: CameraView(ch, **kw) for ch, kw in rig.items()}
+    return Frame("tok", "scene", "scene-x", 0, timestamp, np.eye(4), np.eye(4), _points(points), cameras=cameras,
+                 sweeps=list(sweeps), meta={"sweeps_requested": len(sweeps)})
 
 
 def _voxel(xyz):
@@ -48,7 +48,7 @@ def _by_voxel(fused):
 
 
 RIG = {
-    "CAM_FRONT": _camera(LOOK_FORWARD, 100.0, 400, 100, RED),
+    "CAM_FRONT": _camera(LOOK_FORWARD, 100.0, 400, 100, RED),  # u = 200 - 100 y/x
     "CAM_BACK": _camera(LOOK_BACK, 100.0, 400, 100, BLUE),
     "CAM_FRONT_LEFT": _camera(LOOK_LEFT, 50.0, 200, 100, GREEN),
 }
@@ -93,9 +93,7 @@ def test_previous_sweeps_are_motion_compensated_through_the_global_frame_with_th
     # keyframe's ego frame here); a return 9 m ahead of it is 8 m ahead of the keyframe's ego.
     back = np.eye(4)
     back[0, 3] = -1.0
-    sweep_pts = np.zeros((1, 5), np.float32)
-    sweep_pts[0, :3] = (9.0, 0.0, 0.0)
-    sweep = SimpleNamespace(points=sweep_pts, lidar_to_ego=np.eye(4), ego_to_global=back, timestamp=950_000)
+    sweep = Sweep(points=_points([(9.0, 0.0, 0.0)]), lidar_to_ego=np.eye(4), ego_to_global=back, timestamp=950_000)
     frame = _frame([(10.0, 0.0, 0.0)], RIG, sweeps=[sweep])
     one = _by_voxel(fuse(frame, cameras=list(RIG), sweeps=1))
     two = _by_voxel(fuse(frame, cameras=list(RIG), sweeps=2))
@@ -103,3 +101,37 @@ def test_previous_sweeps_are_motion_compensated_through_the_global_frame_with_th
     assert set(two) == {_voxel((10, 0, 0)), _voxel((8, 0, 0))}
     assert two[_voxel((8, 0, 0))][1][-1] == pytest.approx(0.05)
     assert two[_voxel((10, 0, 0))][1][-1] == 0.0
+
+
+# --- the real keyframe (../shared/data/nuscenes-real) -----------------------------------------
+from pathlib import Path  # noqa: E402
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes-real"
+# the nuScenes devkit's map_pointcloud_to_image counts per camera on this keyframe (REAL/SOURCE.md)
+DEVKIT_COUNTS = {"CAM_FRONT": 3053, "CAM_FRONT_RIGHT": 3076, "CAM_FRONT_LEFT": 3696,
+                 "CAM_BACK": 4820, "CAM_BACK_LEFT": 4089, "CAM_BACK_RIGHT": 3369}
+
+
+@pytest.fixture(scope="module")
+def real_frame():
+    if not (REAL / "v1.0-mini").is_dir():
+        pytest.skip("the real nuScenes keyframe is not here (expected ../shared/data/nuscenes-real beside the repository)")
+    from occmodel.data.nuscenes import NuScenes
+
+    ds = NuScenes(REAL)
+    return ds.frame(ds.sample_tokens("scene-0061")[0])
+
+
+def test_real_keyframe_fuses_as_many_points_per_camera_as_the_devkit_projects(real_frame):
+    for channel, count in DEVKIT_COUNTS.items():
+        assert fuse(real_frame, cameras=[channel]).n_points_in_image == count, channel
+
+
+def test_real_keyframe_six_cameras_paint_each_point_once_and_keep_every_in_grid_point(real_frame):
+    six = fuse(real_frame, cameras=list(DEVKIT_COUNTS))
+    # overlapping fields of view: each painted point counted once, so between the largest camera and the sum
+    assert max(DEVKIT_COUNTS.values()) < six.n_points_in_image < sum(DEVKIT_COUNTS.values())
+    ijk, inside = geometry.points_to_voxels(real_frame.points_ego())
+    assert len(six) == len(np.unique(ijk[inside], axis=0))  # every in-grid point kept, painted or not
+    painted = six.feats[:, 4] > 0
+    assert 0.5 < painted.mean() < 1.0  # most voxels coloured; the ones no camera sees keep only intensity
