@@ -50,6 +50,9 @@ class Predictor:
         self.device = torch.device(device)
         self.model, self.meta = ckpt.load(checkpoint, self.device)
         self.decoder_depth: int = self.model.decoder_depth
+        # what a frame must carry for this model: read frames with ``sweeps=predictor.sweeps_to_read``
+        self.cameras: list[str] = list(self.model.cfg.cameras)
+        self.sweeps_to_read: int = self.model.cfg.sweeps - 1
         self.strides = self.model.cfg.strides()[: self.decoder_depth][::-1]  # coarse to fine
 
     def _sync(self) -> None:

@@ -184,7 +184,7 @@ def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console) -> 
     with _progress(cfg.progress and d.main, console) as prog:
         task = prog.add_task(f"preprocessing {cfg.split}", total=len(mine), info="")
         for tok in mine:
-            s = prepare(ds.frame(tok), image_encoder, cfg.model.cameras, cfg.model.sweeps)
+            s = prepare(ds.frame(tok, sweeps=cfg.model.sweeps - 1), image_encoder, cfg.model.cameras, cfg.model.sweeps)
             if s is None:
                 no_gt += 1
             elif len(s.coords) < MIN_INPUT_VOXELS or not ((s.labels != FREE) & s.region).any():
