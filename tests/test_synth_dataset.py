@@ -39,12 +39,22 @@ def db(root):
     return tabs, index, ann
 
 
+CAMS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes-real" / "v1.0-mini"
+
+
+def _channel(index, r) -> str:
+    return index["sensor"][index["calibrated_sensor"][r["calibrated_sensor_token"]]["sensor_token"]]["channel"]
+
+
 def _frames(db):
-    """(scene record, [(sample, lidar sample_data, camera sample_data), ...]) in time order."""
+    """(scene record, [(sample, lidar sample_data, CAM_FRONT sample_data), ...]) in time order."""
     tabs, index, _ = db
     sd = {}
     for r in tabs["sample_data"]:
-        sd[(r["sample_token"], r["fileformat"])] = r
+        ch = _channel(index, r)
+        if r["is_key_frame"] and ch in ("LIDAR_TOP", "CAM_FRONT"):
+            sd[(r["sample_token"], "pcd" if ch == "LIDAR_TOP" else "jpg")] = r
     for scene in tabs["scene"]:
         out, tok = [], scene["first_sample_token"]
         while tok:
@@ -60,7 +70,10 @@ def test_every_table_file_and_record_is_well_formed(root, db):
     for name in ("category", "attribute", "visibility", "instance", "sample_annotation"):
         assert tabs[name] == []
     assert len(tabs["scene"]) == SCENES and len(tabs["sample"]) == SCENES * FRAMES
-    assert len(tabs["sample_data"]) == len(tabs["ego_pose"]) == 2 * SCENES * FRAMES
+    # Six cameras and LIDAR_TOP per keyframe, and nine LiDAR sweeps between two keyframes.
+    n_sd = 7 * SCENES * FRAMES + 9 * SCENES * (FRAMES - 1)
+    assert len(tabs["sample_data"]) == len(tabs["ego_pose"]) == n_sd
+    assert sorted(r["channel"] for r in tabs["sensor"]) == sorted(CAMS + ("LIDAR_TOP",))
     for name, records in tabs.items():
         for r in records:
             assert HEX32.match(r["token"]), (name, r["token"])
@@ -69,13 +82,16 @@ def test_every_table_file_and_record_is_well_formed(root, db):
     for r in tabs["sample_data"]:
         assert r["ego_pose_token"] in index["ego_pose"]
         assert r["calibrated_sensor_token"] in index["calibrated_sensor"]
-        assert r["is_key_frame"] is True
+        ch = _channel(index, r)
+        folder = "samples" if r["is_key_frame"] else "sweeps"
+        assert r["is_key_frame"] is True or ch == "LIDAR_TOP"  # no camera sweeps are written
         if r["fileformat"] == "jpg":
             assert (r["height"], r["width"]) == (900, 1600)
-            assert r["filename"].startswith("samples/CAM_FRONT/") and r["filename"].endswith(".jpg")
+            assert r["filename"].startswith(f"samples/{ch}/") and r["filename"].endswith(".jpg")
+            assert f"__{ch}__" in r["filename"]
         else:
             assert r["fileformat"] == "pcd" and (r["height"], r["width"]) == (0, 0)
-            assert r["filename"].startswith("samples/LIDAR_TOP/") and r["filename"].endswith(".pcd.bin")
+            assert r["filename"].startswith(f"{folder}/LIDAR_TOP/") and r["filename"].endswith(".pcd.bin")
         log = index["log"][index["scene"][index["sample"][r["sample_token"]]["scene_token"]]["log_token"]]
         assert Path(r["filename"]).name.startswith(log["logfile"] + "__")
         assert str(r["timestamp"]) in r["filename"]
@@ -98,6 +114,8 @@ def test_files_named_by_the_tables_exist_with_the_right_format(root, db):
         else:
             img = cv2.imread(str(path))
             assert img is not None and img.shape == (900, 1600, 3)
+    on_disk = {str(p.relative_to(root)) for d in ("samples", "sweeps") for p in (root / d).rglob("*") if p.is_file()}
+    assert on_disk == {r["filename"] for r in tabs["sample_data"]}  # every file has its row, and back
     for scene_name, samples in ann["scene_infos"].items():
         for info in samples.values():
             with np.load(root / info["gt_path"]) as z:
@@ -107,7 +125,9 @@ def test_files_named_by_the_tables_exist_with_the_right_format(root, db):
                 assert z["semantics"].max() <= FREE
                 assert set(np.unique(z["mask_lidar"])) <= {0, 1} and set(np.unique(z["mask_camera"])) <= {0, 1}
                 assert z["mask_lidar"].sum() > 10000 and z["mask_camera"].sum() > 5000
-            assert (root / info["camera_sensor"]["CAM_FRONT"]["img_path"]).is_file()
+            assert sorted(info["camera_sensor"]) == sorted(CAMS)
+            for c in info["camera_sensor"].values():
+                assert (root / c["img_path"]).is_file()
 
 
 def test_chains_timestamps_and_sensor_rig(db):
@@ -120,15 +140,17 @@ def test_chains_timestamps_and_sensor_rig(db):
         assert all(480_000 < b - a < 520_000 for a, b in zip(ts, ts[1:]))  # 2 Hz keyframes
         for ch in (1, 2):
             chain = [f[ch] for f in frames]
-            assert chain[0]["prev"] == "" and chain[-1]["next"] == ""
-            assert all(a["next"] == b["token"] and b["prev"] == a["token"] for a, b in zip(chain, chain[1:]))
+            if ch == 2:  # the camera chain holds keyframes only; the LiDAR's has the sweeps between
+                assert chain[0]["prev"] == "" and chain[-1]["next"] == ""
+                assert all(a["next"] == b["token"] and b["prev"] == a["token"] for a, b in zip(chain, chain[1:]))
         for s, lid, cam in frames:
             assert lid["timestamp"] == s["timestamp"]
-            assert 10_000 <= cam["timestamp"] - lid["timestamp"] <= 20_000
+            # CAM_FRONT fires ~35 ms before the LiDAR keyframe's timestamp (the real keyframe: 35.5 ms).
+            assert -37_000 <= cam["timestamp"] - lid["timestamp"] <= -34_000
             p_l, p_c = index["ego_pose"][lid["ego_pose_token"]], index["ego_pose"][cam["ego_pose_token"]]
             assert p_l["timestamp"] == lid["timestamp"] and p_c["timestamp"] == cam["timestamp"]
             assert np.hypot(*p_l["translation"][:2]) > 100  # global frame, like real logs
-            assert 0.0 < np.linalg.norm(np.subtract(p_c["translation"], p_l["translation"])) < 0.25  # ego moved
+            assert 0.0 < np.linalg.norm(np.subtract(p_c["translation"], p_l["translation"])) < 0.4  # ego moved (<= 10 m/s, 35 ms)
     sensors = {r["token"]: r for r in tabs["sensor"]}
     for cs in tabs["calibrated_sensor"]:
         ch = sensors[cs["sensor_token"]]["channel"]
@@ -138,12 +160,71 @@ def test_chains_timestamps_and_sensor_rig(db):
             assert cs["camera_intrinsic"] == []
             # Sensor x points to the ego's right.
             assert np.allclose(G.quat_to_matrix(cs["rotation"]) @ [1, 0, 0], [0, -1, 0], atol=0.02)
-        else:
+        elif ch == "CAM_FRONT":  # the other five: test_six_cameras_follow_the_real_rig_and_firing_order
             assert np.allclose(cs["translation"], [1.70, 0.016, 1.51], atol=0.02)
             R = G.quat_to_matrix(cs["rotation"])
             assert np.allclose(R @ [0, 0, 1], [1, 0, 0], atol=0.02) and np.allclose(R @ [1, 0, 0], [0, -1, 0], atol=0.02)
             K = np.array(cs["camera_intrinsic"])
             assert abs(K[0, 0] - 1266.4) < 5 and abs(K[0, 2] - 816.3) < 5 and abs(K[1, 2] - 491.5) < 5
+
+
+def test_lidar_sweeps_chain_between_keyframes_at_20_hz_with_ego_motion(db):
+    tabs, index, _ = db
+    sd = index["sample_data"]
+    for scene, frames in _frames(db):
+        chain, tok = [], frames[0][1]["token"]
+        while tok:
+            chain.append(sd[tok])
+            tok = sd[tok]["next"]
+        assert chain[0]["prev"] == "" and all(b["prev"] == a["token"] for a, b in zip(chain, chain[1:]))
+        assert [r["token"] for r in chain if r["is_key_frame"]] == [f[1]["token"] for f in frames]
+        assert len(chain) == 10 * (FRAMES - 1) + 1  # nine sweeps between two keyframes
+        ts = [r["timestamp"] for r in chain]
+        assert all(45_000 < b - a < 55_000 for a, b in zip(ts, ts[1:]))  # 20 Hz
+        samples = [f[0]["token"] for f in frames]
+        for r in chain:
+            assert _channel(index, r) == "LIDAR_TOP" and r["ego_pose_token"] == r["token"]
+            pose = index["ego_pose"][r["ego_pose_token"]]
+            assert pose["timestamp"] == r["timestamp"]
+            if not r["is_key_frame"]:
+                # nuScenes links a sweep to the next keyframe's sample (nuscenes-devkit issue #995).
+                nxt = next(t for t in samples if index["sample"][t]["timestamp"] > r["timestamp"])
+                assert r["sample_token"] == nxt
+        moved = [np.linalg.norm(np.subtract(index["ego_pose"][b["token"]]["translation"],
+                                            index["ego_pose"][a["token"]]["translation"])) for a, b in zip(chain, chain[1:])]
+        assert min(moved) > 0.1 and max(moved) < 1.0  # 4-10 m/s over 50 ms
+
+
+def test_six_cameras_follow_the_real_rig_and_firing_order(db):
+    if not (REAL / "sample_data.json").is_file():
+        pytest.skip("the real nuScenes keyframe is not here (../shared/data/nuscenes-real)")
+    real = {n: json.loads((REAL / f"{n}.json").read_text()) for n in ("sample_data", "calibrated_sensor", "sensor")}
+    rsensor = {r["token"]: r["channel"] for r in real["sensor"]}
+    rcs = {r["token"]: r for r in real["calibrated_sensor"]}
+    rsd = {rsensor[rcs[r["calibrated_sensor_token"]]["sensor_token"]]: r for r in real["sample_data"]}
+    real_off = {ch: rsd[ch]["timestamp"] - rsd["LIDAR_TOP"]["timestamp"] for ch in CAMS}
+    tabs, index, _ = db
+    by_sample: dict = {}
+    for r in tabs["sample_data"]:
+        if r["is_key_frame"]:
+            by_sample.setdefault(r["sample_token"], {})[_channel(index, r)] = r
+    for rows in by_sample.values():
+        assert sorted(rows) == sorted(CAMS + ("LIDAR_TOP",))
+        for ch in CAMS:
+            off = rows[ch]["timestamp"] - rows["LIDAR_TOP"]["timestamp"]
+            assert abs(off - real_off[ch]) <= 500, (ch, off, real_off[ch])
+            cs = index["calibrated_sensor"][rows[ch]["calibrated_sensor_token"]]
+            real_cs = rcs[rsd[ch]["calibrated_sensor_token"]]
+            assert np.allclose(cs["translation"], real_cs["translation"], atol=0.011)
+            R, R_real = G.quat_to_matrix(cs["rotation"]), G.quat_to_matrix(real_cs["rotation"])
+            assert np.degrees(np.arccos(np.clip((np.trace(R.T @ R_real) - 1) / 2, -1, 1))) < 1.0
+            K, K_real = np.array(cs["camera_intrinsic"]), np.array(real_cs["camera_intrinsic"])
+            assert np.allclose(K, K_real, atol=3.5)
+        # Firing order as in the real keyframe.
+        assert sorted(CAMS, key=lambda c: rows[c]["timestamp"]) == sorted(CAMS, key=lambda c: real_off[c])
+    back = [index["calibrated_sensor"][r["calibrated_sensor_token"]] for r in tabs["sample_data"]
+            if _channel(index, r) == "CAM_BACK"]
+    assert all(abs(c["camera_intrinsic"][0][0] - 809.2) < 4 for c in back)  # the wide rear lens
 
 
 def test_occ3d_annotations_match_the_tables(db):

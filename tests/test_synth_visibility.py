@@ -80,6 +80,8 @@ def test_lidar_marks_the_ray_up_to_and_including_its_return():
     expected = np.zeros(GRID_SHAPE, np.uint8)
     expected[100:111, 100, 6] = 1
     assert np.array_equal(m, expected)
-    m2 = lidar_mask(EYE, pts)
-    expected[100:200, 100, 6] = 1  # the far return marks its ray to the grid's edge
-    assert np.array_equal(m2, expected)
+    # A return beyond the grid: Occ3D crops the cloud to the grid first, so it marks nothing;
+    # uncropped, it marks its ray up to the grid's edge.
+    assert np.array_equal(lidar_mask(EYE, pts), expected)
+    expected[100:200, 100, 6] = 1
+    assert np.array_equal(lidar_mask(EYE, pts, crop=False), expected)

@@ -80,10 +80,17 @@ def traverse(origin: np.ndarray, dirs: np.ndarray, t_end: np.ndarray | None, occ
     return seen.reshape(GRID_SHAPE)
 
 
-def lidar_mask(origin_ego: np.ndarray, points_ego: np.ndarray) -> np.ndarray:
+def lidar_mask(origin_ego: np.ndarray, points_ego: np.ndarray, crop: bool = True) -> np.ndarray:
     """Occ3D mask_lidar (uint8 0/1): the voxels on each ray from the sensor to its return, the
-    return's own voxel included. Returns outside the grid mark the ray up to the grid's edge."""
-    v = np.asarray(points_ego, np.float64)[:, :3] - origin_ego
+    return's own voxel included.
+
+    With ``crop`` (the default) only returns inside the grid cast rays: Occ3D works on the point
+    cloud cropped to the occupancy range ([-40, -40, -1, 40, 40, 5.4] m, its point_cloud_range).
+    Without it, a return beyond the grid marks its ray up to the grid's edge."""
+    pts = np.asarray(points_ego, np.float64)[:, :3]
+    if crop:
+        pts = pts[np.all((pts >= GRID_MIN) & (pts < GRID_MIN + VOXEL_SIZE * np.array(GRID_SHAPE)), axis=1)]
+    v = pts - origin_ego
     dist = np.linalg.norm(v, axis=1)
     ok = dist > 1e-6
     dirs = v[ok] / dist[ok, None]

@@ -41,6 +41,6 @@ Modules: ``layout`` (streets, objects, traffic) over ``roads``/``ground``/``mode
 
 from occmodel.data.synth.generate import generate
 
-GENERATOR_VERSION = 2  # bump when the output for a given seed changes, so caches regenerate
+GENERATOR_VERSION = 3  # bump when the output for a given seed changes, so caches regenerate (3: six cameras, sweeps, Occ3D masks, surface labels)
 
 __all__ = ["generate", "GENERATOR_VERSION"]

@@ -1,7 +1,8 @@
 """Write a synthetic dataset in the nuScenes v1.0-mini + Occ3D-nuScenes layout.
 
-Scenes are independent (each is a pure function of the seed and its index), so they are spread
-over worker processes; every file's bytes depend only on the seed, never on timing or order.
+Keyframes are independent (each is a pure function of the seed, its scene and its index), so they
+are spread over worker processes, scene by scene (the first scene is complete first); every file's
+bytes depend only on the seed, never on timing, order or the worker count.
 """
 
 from __future__ import annotations
@@ -9,7 +10,6 @@ from __future__ import annotations
 import io
 import multiprocessing as mp
 import os
-import queue
 import zipfile
 from pathlib import Path
 
@@ -19,8 +19,6 @@ from occmodel.data.errors import OutputExistsError
 
 from occmodel.data.synth import camera, frames, tables
 from occmodel.data.synth.plan import ScenePlan, plan_scenes
-
-_PROGRESS: "mp.Queue | None" = None
 
 
 def npz_bytes(**arrays: np.ndarray) -> bytes:
@@ -37,31 +35,41 @@ def npz_bytes(**arrays: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def write_frame(out: Path, seed: int, plan: ScenePlan, k: int, f: frames.FrameSim) -> None:
+def write_frame(out: Path, seed: int, plan: ScenePlan, k: int, f: frames.FrameSim,
+                sweeps: list[frames.SweepSim]) -> None:
     tables.atomic_write(out / tables.lidar_filename(plan, f.lidar_ts), f.points.astype("<f4").tobytes())
-    tables.atomic_write(out / tables.cam_filename(plan, f.cam_ts), camera.encode_jpeg(f.image))
+    for sw in sweeps:
+        tables.atomic_write(out / tables.lidar_filename(plan, sw.ts, key=False), sw.points.astype("<f4").tobytes())
+    for ch, img in f.images.items():
+        tables.atomic_write(out / tables.cam_filename(plan, f.cam_ts[ch], ch), camera.encode_jpeg(img))
     tables.atomic_write(
         out / tables.gt_path(seed, plan, k),
         npz_bytes(semantics=f.semantics, mask_lidar=f.mask_lidar, mask_camera=f.mask_camera),
     )
 
 
-def _scene_job(args) -> tuple:
-    out, seed, plan, n_frames = args
-    sc = frames.make_scene(seed, plan, n_frames)
-    poses = []
-    for k in range(n_frames):
-        f = frames.simulate(sc, k)
-        write_frame(Path(out), seed, plan, k, f)
-        poses.append(tables.FramePoses(f.lidar_ts, f.cam_ts, f.ego_to_world_lidar, f.ego_to_world_cam))
-        if _PROGRESS is not None:
-            _PROGRESS.put(1)
-    return sc.rig, poses, sc.world.description, dict(sc.world.tags)
+_SCENES: dict = {}  # per process: the scene being worked on (a world takes ~0.5 s to build)
 
 
-def _init_worker(q) -> None:
-    global _PROGRESS
-    _PROGRESS = q
+def _scene(seed: int, plan: ScenePlan, n_frames: int) -> frames.SceneSim:
+    key = (seed, plan.index, n_frames)
+    if key not in _SCENES:
+        _SCENES.clear()
+        _SCENES[key] = frames.make_scene(seed, plan, n_frames)
+    return _SCENES[key]
+
+
+def _frame_job(args) -> tuple:
+    """Simulate and write keyframe k of one scene (and the sweeps after it); every file depends
+    only on (seed, scene, k), so frames can run in any process and any order."""
+    out, seed, plan, n_frames, k = args
+    sc = _scene(seed, plan, n_frames)
+    f = frames.simulate(sc, k)
+    sw = frames.sweeps(sc, k)
+    write_frame(Path(out), seed, plan, k, f, sw)
+    poses = tables.FramePoses(f.lidar_ts, f.cam_ts, f.ego_to_world_lidar, f.ego_to_world_cam,
+                              [(s.ts, s.ego_to_world) for s in sw])
+    return plan.index, k, poses, sc.rig, sc.world.description
 
 
 def _check_args(out_dir, scenes, frames_, seed) -> Path:
@@ -83,62 +91,92 @@ def default_workers(n_scenes: int) -> int:
 
 
 def generate(out_dir, scenes: int = 10, frames: int = 20, seed: int = 0, progress: bool = True,
-             *, workers: int | None = None) -> Path:
+             *, workers: int | None = None, only: list[int] | None = None) -> Path:
     """Generate ``scenes`` x ``frames`` keyframes into ``out_dir`` (created; must be new or empty).
 
-    Returns the dataset root. Same seed -> byte-identical files. Scenes run in ``workers``
-    processes (default: 2, or $OCCVIZ_SYNTH_WORKERS).
+    Returns the dataset root. Same seed -> byte-identical files. Keyframes run in ``workers``
+    processes (default: 2, or $OCCVIZ_SYNTH_WORKERS), scene by scene. ``only`` (scene indices)
+    writes those scenes alone, as a dataset of its own whose files are byte for byte the ones
+    the whole set holds for them.
     """
     out = _check_args(out_dir, scenes, frames, seed)
-    out.mkdir(parents=True, exist_ok=True)
     plans = plan_scenes(seed, scenes, frames)
-    jobs = [(str(out), seed, p, frames) for p in plans]
-    n_workers = default_workers(scenes) if workers is None else max(1, min(int(workers), scenes))
-    total = scenes * frames
-    text = f"synthesising {scenes} scenes x {frames} frames"
-    if n_workers == 1:
-        results = _run_local(jobs, _Bar(progress, total, text))
-    else:
-        # Fork the workers before the progress bar starts its refresh thread.
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
-        q = ctx.Queue()
-        with ctx.Pool(n_workers, initializer=_init_worker, initargs=(q,)) as pool:
-            pending = pool.map_async(_scene_job, jobs, chunksize=1)
-            with _Bar(progress, total, text) as bar:
-                while not pending.ready():
-                    try:
-                        q.get(timeout=0.2)
-                        bar.advance()
-                    except queue.Empty:
-                        pass
-            results = pending.get()
-    rigs = [r[0] for r in results]
-    poses = [r[1] for r in results]
-    descriptions = [r[2] for r in results]
-    tab = tables.build(seed, plans, rigs, poses, descriptions)
-    tables.write_tables(out, tab, tables.annotations(seed, plans, rigs, poses))
+    if only is not None:
+        if not only or any(not 0 <= int(i) < scenes for i in only):
+            raise ValueError(f"only must list scene indices in 0..{scenes - 1}, got {only!r}")
+        plans = [plans[int(i)] for i in only]
+    out.mkdir(parents=True, exist_ok=True)
+    run = Run(out, seed, plans, frames, workers).start()
+    with _Bar(progress, run.total, f"synthesising {len(plans)} scenes x {frames} frames") as bar:
+        for _ in run.results():
+            bar.advance()
+    run.write_tables()
     return out
 
 
-def _run_local(jobs, bar: "_Bar") -> list:
-    global _PROGRESS
-    results = []
-    with bar:
-        _PROGRESS = _LocalQueue(bar)
+class Run:
+    """One generation: keyframe jobs in scene order, over a pool of worker processes (or inline
+    with one worker); results() yields as keyframes finish, scene_done() says when a scene's are in."""
+
+    def __init__(self, out: Path, seed: int, plans: list[ScenePlan], n_frames: int, workers: int | None = None):
+        self.out, self.seed, self.plans, self.n_frames = Path(out), seed, plans, n_frames
+        self.total = len(plans) * n_frames
+        self.n_workers = default_workers(self.total) if workers is None else max(1, min(int(workers), self.total))
+        self.done: dict[int, dict] = {p.index: {} for p in plans}
+        self.meta: dict[int, tuple] = {}
+        self.pool = None
+
+    def _jobs(self):
+        return [(str(self.out), self.seed, p, self.n_frames, k) for p in self.plans for k in range(self.n_frames)]
+
+    def start(self) -> "Run":
+        """Start the worker processes (before any thread is: a progress bar's would be forked too)."""
+        if self.n_workers > 1 and self.pool is None:
+            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
+            self.pool = ctx.Pool(self.n_workers, initializer=_init_worker)
+        return self
+
+    def results(self):
+        jobs = self._jobs()
+        self.start()
+        it = map(_frame_job, jobs) if self.pool is None else self.pool.imap_unordered(_frame_job, jobs, chunksize=1)
         try:
-            for job in jobs:
-                results.append(_scene_job(job))
+            for index, k, poses, rig, desc in it:
+                self.done[index][k] = poses
+                self.meta[index] = (rig, desc)
+                yield index, k
         finally:
-            _PROGRESS = None
-    return results
+            self.close()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
+            self.pool = None
+
+    def scene_done(self, index: int) -> bool:
+        return len(self.done[index]) == self.n_frames
+
+    def write_tables(self, out: Path | None = None, plans: list[ScenePlan] | None = None) -> None:
+        """The tables (last: annotations.json marks a complete dataset) of ``plans`` (default all)."""
+        plans = self.plans if plans is None else plans
+        rigs = [self.meta[p.index][0] for p in plans]
+        descriptions = [self.meta[p.index][1] for p in plans]
+        poses = [[self.done[p.index][k] for k in range(self.n_frames)] for p in plans]
+        tab = tables.build(self.seed, plans, rigs, poses, descriptions)
+        tables.write_tables(self.out if out is None else Path(out), tab, tables.annotations(self.seed, plans, rigs, poses))
 
 
-class _LocalQueue:
-    def __init__(self, bar: "_Bar") -> None:
-        self.bar = bar
+def _init_worker() -> None:
+    # A worker must not outlive the process that started it (Linux: ask the kernel to end it then).
+    try:
+        import ctypes
+        import signal
 
-    def put(self, _item) -> None:
-        self.bar.advance()
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 class _Bar:

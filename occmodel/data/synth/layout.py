@@ -250,7 +250,8 @@ def _furniture(b: _Builder, road: Road, side: int, a: float, c: float) -> None:
             head = np.array(road.at(s, side * (half + 0.6 - 1.5))[:2])
             b.lamps.append(np.array([head[0], head[1], lamp_h - 0.45]))
         mid = s + rng.uniform(12.0, 16.0)
-        if sw >= 3.2 and mid < c and rng.random() < 0.7:
+        # Street trees in pits on most sidewalks: the canopy over the kerb that real streets have.
+        if sw >= 2.6 and mid < c and rng.random() < 0.9:
             px, py, _ = road.at(mid, side * (half + 0.9))
             b.put(models.tree(rng, b.new_id()), px, py, 0.0, (0.6, 0.6), (SIDEWALK,), 0.1, "tree")
         s += rng.uniform(26.0, 36.0)

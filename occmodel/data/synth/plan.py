@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from occmodel.data.synth.rig import FIRE_JITTER_US, REAL_CAMERAS
+
 LOCATIONS = (
     ("singapore-onenorth", "n015", 8),
     ("singapore-queenstown", "n015", 8),
@@ -16,6 +18,7 @@ LOCATIONS = (
     ("boston-seaport", "n008", -4),
 )
 KEYFRAME_US = 500_000
+SWEEPS_PER_KEYFRAME = 10  # LIDAR_TOP spins at 20 Hz, keyframes are taken at 2 Hz
 
 
 def token(seed: int, *key) -> str:
@@ -35,7 +38,8 @@ class ScenePlan:
     logfile: str
     date_captured: str
     lidar_ts: tuple[int, ...]  # keyframe LiDAR timestamps, microseconds
-    cam_ts: tuple[int, ...]  # CAM_FRONT timestamps, a few ms after each LiDAR one
+    cam_ts: dict  # channel -> keyframe timestamps of that camera (rig.REAL_CAMERAS' offsets, jittered)
+    sweep_ts: tuple[tuple[int, ...], ...]  # per keyframe, the LiDAR sweeps until the next keyframe
     offset: tuple[float, float]  # world -> global translation (x, y)
 
     def t_of(self, ts_us: int) -> float:
@@ -76,7 +80,18 @@ def plan_scenes(seed: int, n_scenes: int, frames: int) -> list[ScenePlan]:
         jitter = rng.integers(-2000, 2001, frames)
         jitter[0] = 0
         lidar = [t0 + k * KEYFRAME_US + int(jitter[k]) for k in range(frames)]
-        cam = [t + int(rng.integers(10_000, 20_001)) for t in lidar]
+        rng.integers(10_000, 20_001, frames)  # the old CAM_FRONT offsets: drawn still, so later draws keep their values
+        sub = np.random.default_rng([int(seed), i, 0x5EE9])  # camera and sweep times, a stream of their own
+        cam = {ch: tuple(t + off + int(j) for t, j in zip(lidar, sub.integers(-FIRE_JITTER_US, FIRE_JITTER_US + 1, frames)))
+               for ch, (_, _, _, off) in REAL_CAMERAS.items()}
+        sweeps = []
+        for k in range(frames):
+            if k + 1 == frames:
+                sweeps.append(())
+                continue
+            gap = lidar[k + 1] - lidar[k]
+            sweeps.append(tuple(lidar[k] + (m * gap) // SWEEPS_PER_KEYFRAME + int(sub.integers(-200, 201))
+                                for m in range(1, SWEEPS_PER_KEYFRAME)))
         plans.append(
             ScenePlan(
                 index=i,
@@ -88,7 +103,8 @@ def plan_scenes(seed: int, n_scenes: int, frames: int) -> list[ScenePlan]:
                 logfile=logfile,
                 date_captured=f"{local:%Y-%m-%d}",
                 lidar_ts=tuple(lidar),
-                cam_ts=tuple(cam),
+                cam_ts=cam,
+                sweep_ts=tuple(sweeps),
                 offset=(float(rng.uniform(400.0, 1600.0)), float(rng.uniform(400.0, 1600.0))),
             )
         )

@@ -8,18 +8,18 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from occmodel.geometry import matrix_to_quat
 from occmodel.data.synth.plan import ScenePlan, token
-from occmodel.data.synth.rig import Rig
+from occmodel.data.synth.rig import CHANNEL_ORDER, Rig
 
 VERSION = "v1.0-mini"
 EMPTY_TABLES = ("category", "attribute", "visibility", "instance", "sample_annotation")
-SENSORS = (("CAM_FRONT", "camera"), ("LIDAR_TOP", "lidar"))
+SENSORS = tuple((ch, "camera") for ch in CHANNEL_ORDER) + (("LIDAR_TOP", "lidar"),)
 OCC3D_END = "EOF"  # Occ3D's annotations.json marks a scene's first/last keyframe's prev/next so
 
 
@@ -28,17 +28,18 @@ class FramePoses:
     """What the tables need from one simulated keyframe (poses in the scene's world frame)."""
 
     lidar_ts: int
-    cam_ts: int
+    cam_ts: dict  # channel -> timestamp
     ego_lidar: np.ndarray  # 4x4 ego -> world at the LiDAR timestamp
-    ego_cam: np.ndarray  # 4x4 ego -> world at the camera timestamp
+    ego_cam: dict  # channel -> 4x4 ego -> world at that camera's timestamp
+    sweeps: list = field(default_factory=list)  # [(timestamp, 4x4 ego -> world)] after this keyframe
 
 
-def lidar_filename(plan: ScenePlan, ts: int) -> str:
-    return f"samples/LIDAR_TOP/{plan.logfile}__LIDAR_TOP__{ts}.pcd.bin"
+def lidar_filename(plan: ScenePlan, ts: int, key: bool = True) -> str:
+    return f"{'samples' if key else 'sweeps'}/LIDAR_TOP/{plan.logfile}__LIDAR_TOP__{ts}.pcd.bin"
 
 
-def cam_filename(plan: ScenePlan, ts: int) -> str:
-    return f"samples/CAM_FRONT/{plan.logfile}__CAM_FRONT__{ts}.jpg"
+def cam_filename(plan: ScenePlan, ts: int, channel: str = "CAM_FRONT") -> str:
+    return f"samples/{channel}/{plan.logfile}__{channel}__{ts}.jpg"
 
 
 def sample_token(seed: int, plan: ScenePlan, k: int) -> str:
@@ -55,6 +56,11 @@ def _pose(T: np.ndarray, plan: ScenePlan) -> tuple[list, list]:
     return t, q
 
 
+def _sd_token(seed: int, plan: ScenePlan, k: int, ch: str, sweep: int | None = None) -> str:
+    # Keyframe tokens keep their old key, so CAM_FRONT/LIDAR_TOP keyframe tokens stay stable.
+    return token(seed, "sample_data", plan.index, k, ch) if sweep is None else token(seed, "sweep", plan.index, k, ch, sweep)
+
+
 def build(seed: int, plans: list[ScenePlan], rigs: list[Rig], poses: list[list[FramePoses]],
           descriptions: list[str]) -> dict[str, list]:
     """All nuScenes tables as {name: records}."""
@@ -67,15 +73,13 @@ def build(seed: int, plans: list[ScenePlan], rigs: list[Rig], poses: list[list[F
         by_location.setdefault(plan.location, []).append(log_tok)
         tab["log"].append({"token": log_tok, "logfile": plan.logfile, "vehicle": plan.vehicle,
                            "date_captured": plan.date_captured, "location": plan.location})
-        cs = {
-            "CAM_FRONT": {"token": token(seed, "calibrated_sensor", plan.index, "CAM_FRONT"),
-                          "sensor_token": sensor_tok["CAM_FRONT"], "translation": list(rig.cam_translation),
-                          "rotation": list(rig.cam_rotation), "camera_intrinsic": [list(r) for r in rig.intrinsic]},
-            "LIDAR_TOP": {"token": token(seed, "calibrated_sensor", plan.index, "LIDAR_TOP"),
-                          "sensor_token": sensor_tok["LIDAR_TOP"], "translation": list(rig.lidar_translation),
-                          "rotation": list(rig.lidar_rotation), "camera_intrinsic": []},
-        }
-        tab["calibrated_sensor"] += [cs["CAM_FRONT"], cs["LIDAR_TOP"]]
+        cs = {ch: {"token": token(seed, "calibrated_sensor", plan.index, ch), "sensor_token": sensor_tok[ch],
+                   "translation": list(rig.cameras[ch].translation), "rotation": list(rig.cameras[ch].rotation),
+                   "camera_intrinsic": [list(r) for r in rig.cameras[ch].intrinsic]} for ch in CHANNEL_ORDER}
+        cs["LIDAR_TOP"] = {"token": token(seed, "calibrated_sensor", plan.index, "LIDAR_TOP"),
+                           "sensor_token": sensor_tok["LIDAR_TOP"], "translation": list(rig.lidar_translation),
+                           "rotation": list(rig.lidar_rotation), "camera_intrinsic": []}
+        tab["calibrated_sensor"] += [cs[ch] for ch, _ in SENSORS]
         n = len(frames)
         samples = [sample_token(seed, plan, k) for k in range(n)]
         scene_tok = token(seed, "scene", plan.index)
@@ -86,21 +90,33 @@ def build(seed: int, plans: list[ScenePlan], rigs: list[Rig], poses: list[list[F
             tab["sample"].append({"token": samples[k], "timestamp": fp.lidar_ts,
                                   "prev": samples[k - 1] if k else "", "next": samples[k + 1] if k + 1 < n else "",
                                   "scene_token": scene_tok})
-        for ch in ("CAM_FRONT", "LIDAR_TOP"):
-            sd = [token(seed, "sample_data", plan.index, k, ch) for k in range(n)]
-            for k, fp in enumerate(frames):
-                cam = ch == "CAM_FRONT"
-                ts = fp.cam_ts if cam else fp.lidar_ts
-                trans, rot = _pose(fp.ego_cam if cam else fp.ego_lidar, plan)
+        # One chain per channel, in time order: (token, sample, timestamp, ego pose, filename, key?).
+        chains = {ch: [(_sd_token(seed, plan, k, ch), samples[k], fp.cam_ts[ch], fp.ego_cam[ch],
+                        cam_filename(plan, fp.cam_ts[ch], ch), True) for k, fp in enumerate(frames)]
+                  for ch in CHANNEL_ORDER}
+        lidar = []
+        for k, fp in enumerate(frames):
+            lidar.append((_sd_token(seed, plan, k, "LIDAR_TOP"), samples[k], fp.lidar_ts, fp.ego_lidar,
+                          lidar_filename(plan, fp.lidar_ts), True))
+            # A sweep belongs to the next keyframe's sample, as nuScenes links them
+            # (nutonomy/nuscenes-devkit issue #995).
+            for m, (ts, ego) in enumerate(fp.sweeps):
+                lidar.append((_sd_token(seed, plan, k, "LIDAR_TOP", m), samples[min(k + 1, n - 1)], ts, ego,
+                              lidar_filename(plan, ts, key=False), False))
+        chains["LIDAR_TOP"] = lidar
+        for ch, _ in SENSORS:
+            chain = chains[ch]
+            cam = ch != "LIDAR_TOP"
+            for i, (tok, smp, ts, ego, fname, key) in enumerate(chain):
+                trans, rot = _pose(ego, plan)
                 # As in nuScenes, an ego_pose shares its sample_data's token.
-                tab["ego_pose"].append({"token": sd[k], "timestamp": ts, "rotation": rot, "translation": trans})
+                tab["ego_pose"].append({"token": tok, "timestamp": ts, "rotation": rot, "translation": trans})
                 tab["sample_data"].append({
-                    "token": sd[k], "sample_token": samples[k], "ego_pose_token": sd[k],
+                    "token": tok, "sample_token": smp, "ego_pose_token": tok,
                     "calibrated_sensor_token": cs[ch]["token"], "timestamp": ts,
-                    "fileformat": "jpg" if cam else "pcd", "is_key_frame": True,
-                    "height": 900 if cam else 0, "width": 1600 if cam else 0,
-                    "filename": cam_filename(plan, ts) if cam else lidar_filename(plan, ts),
-                    "prev": sd[k - 1] if k else "", "next": sd[k + 1] if k + 1 < n else "",
+                    "fileformat": "jpg" if cam else "pcd", "is_key_frame": key,
+                    "height": 900 if cam else 0, "width": 1600 if cam else 0, "filename": fname,
+                    "prev": chain[i - 1][0] if i else "", "next": chain[i + 1][0] if i + 1 < len(chain) else "",
                 })
     tab["sensor"] = sensor
     # The devkit indexes map[0]["log_tokens"] while loading, so an empty map table would not load.
@@ -121,15 +137,19 @@ def annotations(seed: int, plans: list[ScenePlan], rigs: list[Rig], poses: list[
         scene: dict[str, dict] = {}
         for k, fp in enumerate(frames):
             t_l, q_l = _pose(fp.ego_lidar, plan)
-            t_c, q_c = _pose(fp.ego_cam, plan)
+            cams = {}
+            for ch in CHANNEL_ORDER:
+                t_c, q_c = _pose(fp.ego_cam[ch], plan)
+                c = rig.cameras[ch]
+                cams[ch] = {
+                    "img_path": cam_filename(plan, fp.cam_ts[ch], ch),
+                    "intrinsics": [list(r) for r in c.intrinsic],
+                    "extrinsic": {"translation": list(c.translation), "rotation": list(c.rotation)},
+                    "ego_pose": {"translation": t_c, "rotation": q_c},
+                }
             scene[samples[k]] = {
                 "timestamp": fp.lidar_ts,
-                "camera_sensor": {"CAM_FRONT": {
-                    "img_path": cam_filename(plan, fp.cam_ts),
-                    "intrinsics": [list(r) for r in rig.intrinsic],
-                    "extrinsic": {"translation": list(rig.cam_translation), "rotation": list(rig.cam_rotation)},
-                    "ego_pose": {"translation": t_c, "rotation": q_c},
-                }},
+                "camera_sensor": cams,
                 "ego_pose": {"translation": t_l, "rotation": q_l},
                 "gt_path": gt_path(seed, plan, k),
                 "prev": samples[k - 1] if k else OCC3D_END,
