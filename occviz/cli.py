@@ -102,7 +102,7 @@ def scene(
 
     if save is not None:
         check_writable(save)
-    ds = open_dataset(dataroot, version, occ_root)
+    ds = open_dataset(dataroot, version, occ_root, scene=token)  # embedded: this scene first
     rec_scene, start = ds.resolve(token)
     stop = None if frames is None else start + frames
     from occviz.rerun_app import load_predictor, record_to_file, record_to_viewer, serve_web

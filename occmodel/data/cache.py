@@ -4,17 +4,30 @@ Folder: ``$OCCVIZ_DATA_DIR`` if set, else ``$XDG_CACHE_HOME/occviz/synth-v<N>`` 
 XDG_CACHE_HOME is unset), N being the generator version, so a cache written by an incompatible
 generator is never reused. Generation goes to a temporary sibling folder that is renamed into
 place only when complete: an interrupted run never leaves a half dataset behind.
+
+:func:`embedded_dataroot` makes the whole set before returning. :func:`embedded_for_scene` (what
+``occviz scene`` uses) returns as soon as the one scene it needs is written: that scene's files are
+hard-linked into a private one-scene dataset (same bytes, same tokens), the other scenes go on in
+the worker processes, and the complete set is renamed into place when they are done. When the
+process ends first, it waits for them (Ctrl-C abandons them); the workers never outlive it and the
+temporary folders are removed either way. Temporaries left by a killed process are removed by the
+next run (their names carry the owner's pid).
 """
 
 from __future__ import annotations
 
+import atexit
 import os
+import re
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 
 from occmodel.data.errors import OutputExistsError
 from occmodel.data.synth import GENERATOR_VERSION, generate
+from occmodel.data.synth.generate import Run, _Bar
+from occmodel.data.synth.plan import plan_scenes
 
 DEFAULT_SCENES = 10
 DEFAULT_FRAMES = 20
@@ -35,30 +48,169 @@ def is_complete(root: Path) -> bool:
     return (root / _MARKER).is_file() and (root / "v1.0-mini" / "sample_data.json").is_file()
 
 
-def embedded_dataroot(progress: bool = True) -> Path:
-    """The embedded dataset folder, generating it (10 scenes x 20 keyframes, seed 0) on first use."""
-    root = default_dataroot()
-    if is_complete(root):
-        return root
+def _check_target(root: Path) -> None:
     if root.exists() and any(root.iterdir()):
         raise OutputExistsError(
             f"{root} exists but does not hold a complete synthetic dataset; delete it (or point "
             "OCCVIZ_DATA_DIR elsewhere) to have it regenerated"
         )
+
+
+def _temp(root: Path, kind: str) -> Path:
     root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
+    _remove_stale(root)
+    return Path(tempfile.mkdtemp(prefix=f".{root.name}.{kind}-{os.getpid()}-", dir=root.parent))
+
+
+def _remove_stale(root: Path) -> None:
+    """Remove temporaries of ``root`` whose owning process is gone (killed before it could)."""
+    pat = re.compile(rf"^\.{re.escape(root.name)}\.(partial|preview)-(\d+)-")
+    for p in root.parent.iterdir() if root.parent.is_dir() else ():
+        m = pat.match(p.name)
+        if m and p.is_dir() and not _alive(int(m.group(2))):
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _install(tmp: Path, root: Path) -> Path:
+    """Rename a complete dataset in ``tmp`` into place at ``root``."""
+    if root.exists() and not any(root.iterdir()):
+        root.rmdir()  # an empty folder (checked before generating) is in the way of the rename
+    try:
+        os.replace(tmp, root)
+    except OSError:
+        if is_complete(root):  # another process finished first: use theirs
+            shutil.rmtree(tmp, ignore_errors=True)
+            return root
+        raise
+    return root
+
+
+def embedded_dataroot(progress: bool = True) -> Path:
+    """The embedded dataset folder, generating it (10 scenes x 20 keyframes, seed 0) on first use."""
+    root = default_dataroot()
+    if is_complete(root):
+        return root
+    _check_target(root)
+    tmp = _temp(root, "partial")
     try:
         generate(tmp, scenes=DEFAULT_SCENES, frames=DEFAULT_FRAMES, seed=DEFAULT_SEED, progress=progress)
-        if root.exists():
-            root.rmdir()  # an empty folder (checked above) is in the way of the rename
-        try:
-            os.replace(tmp, root)
-        except OSError:
-            if is_complete(root):  # another process finished first: use theirs
-                shutil.rmtree(tmp, ignore_errors=True)
-                return root
-            raise
+        return _install(tmp, root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return root
+
+
+def scene_index(name: str | None) -> int:
+    """Index of an embedded scene named ``scene-NNNN`` (0 for anything else: the default scene)."""
+    m = re.fullmatch(r"scene-(\d{4})", name or "")
+    i = int(m.group(1)) - 1 if m else 0
+    return i if 0 <= i < DEFAULT_SCENES else 0
+
+
+def embedded_for_scene(name: str | None = None, progress: bool = True) -> Path:
+    """A dataroot holding at least embedded scene ``name`` (default: the first), as soon as it is
+    written; the rest of the set is generated in the background (see the module docstring)."""
+    root = default_dataroot()
+    if is_complete(root):
+        return root
+    _check_target(root)
+    want = scene_index(name)
+    plans = plan_scenes(DEFAULT_SEED, DEFAULT_SCENES, DEFAULT_FRAMES)
+    plans = [plans[want]] + [p for p in plans if p.index != want]  # the wanted scene's keyframes go first
+    full = _temp(root, "partial")
+    preview = _temp(root, "preview")
+    job = _Background(Run(full, DEFAULT_SEED, plans, DEFAULT_FRAMES), root, full, preview, progress)
+    try:
+        job.start(want)
+    except BaseException:
+        job.abandon()
+        raise
+    _JOBS.append(job)
+    return preview
+
+
+_JOBS: list["_Background"] = []
+
+
+def finish_background() -> None:
+    """Wait for the background generation this process started, then remove its temporaries
+    (also run at exit)."""
+    while _JOBS:
+        _JOBS.pop().finish()
+
+
+atexit.register(finish_background)
+
+
+class _Background:
+    def __init__(self, run: Run, root: Path, full: Path, preview: Path, progress: bool) -> None:
+        self.run, self.root, self.full, self.preview, self.progress = run, root, full, preview, progress
+        self.count = 0
+        self.failed: BaseException | None = None
+        self.thread: threading.Thread | None = None
+
+    def start(self, want: int) -> None:
+        self.run.start()
+        self.results = self.run.results()
+        name = self.run.plans[0].name
+        with _Bar(self.progress, self.run.n_frames, f"synthesising {name} (first; the other scenes follow)") as bar:
+            while not self.run.scene_done(want):
+                next(self.results)
+                self.count += 1
+                bar.advance()
+        for rel in self.run.scene_files(want):
+            dst = self.preview / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.link(self.full / rel, dst)  # same bytes, no copy; survives the rename of `full`
+            except OSError:
+                shutil.copy2(self.full / rel, dst)
+        self.run.write_tables(self.preview, [self.run.plans[0]])
+        self.thread = threading.Thread(target=self._rest, name="occviz-synth", daemon=True)
+        self.thread.start()
+
+    def _rest(self) -> None:
+        try:
+            for _ in self.results:
+                self.count += 1
+            self.run.write_tables()
+            _install(self.full, self.root)
+        except BaseException as e:  # noqa: BLE001 - reported by finish()
+            self.failed = e
+
+    def finish(self) -> None:
+        """At exit: wait for the background scenes (Ctrl-C abandons them), then clean up."""
+        try:
+            if self.thread is not None and self.thread.is_alive():
+                left = self.run.total - self.count
+                print(f"finishing the embedded dataset ({left} keyframes left; Ctrl-C abandons it, "
+                      "the next run starts again)", flush=True)
+                with _Bar(self.progress, self.run.total, "synthesising the other scenes") as bar:
+                    done = 0
+                    while self.thread.is_alive():
+                        self.thread.join(0.5)
+                        while done < self.count:
+                            bar.advance()
+                            done += 1
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.abandon()
+
+    def abandon(self) -> None:
+        self.run.close()
+        shutil.rmtree(self.preview, ignore_errors=True)
+        if self.full.exists():
+            shutil.rmtree(self.full, ignore_errors=True)

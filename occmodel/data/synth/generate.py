@@ -159,12 +159,25 @@ class Run:
 
     def write_tables(self, out: Path | None = None, plans: list[ScenePlan] | None = None) -> None:
         """The tables (last: annotations.json marks a complete dataset) of ``plans`` (default all)."""
-        plans = self.plans if plans is None else plans
+        plans = sorted(self.plans if plans is None else plans, key=lambda p: p.index)  # bytes: order-free
         rigs = [self.meta[p.index][0] for p in plans]
         descriptions = [self.meta[p.index][1] for p in plans]
         poses = [[self.done[p.index][k] for k in range(self.n_frames)] for p in plans]
         tab = tables.build(self.seed, plans, rigs, poses, descriptions)
         tables.write_tables(self.out if out is None else Path(out), tab, tables.annotations(self.seed, plans, rigs, poses))
+
+
+    def scene_files(self, index: int) -> list[str]:
+        """Paths (relative to the output) of every file scene ``index`` wrote."""
+        plan = next(p for p in self.plans if p.index == index)
+        out = []
+        for k in range(self.n_frames):
+            fp = self.done[index][k]
+            out.append(tables.lidar_filename(plan, fp.lidar_ts))
+            out += [tables.lidar_filename(plan, ts, key=False) for ts, _ in fp.sweeps]
+            out += [tables.cam_filename(plan, ts, ch) for ch, ts in fp.cam_ts.items()]
+            out.append(tables.gt_path(self.seed, plan, k))
+        return out
 
 
 def _init_worker() -> None:

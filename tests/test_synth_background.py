@@ -1,0 +1,63 @@
+"""occmodel.data.cache.embedded_for_scene: the scene a viewer needs first, the rest in the background.
+
+The embedded set is shrunk to 2 scenes x 1 keyframe so this runs in seconds; the logic is the one
+`occviz scene` uses on a fresh install.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+
+import pytest
+
+from occmodel.data import cache
+from occmodel.data.synth import generate
+
+
+@pytest.fixture
+def small(monkeypatch, tmp_path):
+    monkeypatch.setattr(cache, "DEFAULT_SCENES", 2)
+    monkeypatch.setattr(cache, "DEFAULT_FRAMES", 1)
+    monkeypatch.setenv("OCCVIZ_DATA_DIR", str(tmp_path / "cache" / "synth"))
+    return tmp_path / "cache" / "synth"
+
+
+def _files(root, scene_dirs=("samples", "sweeps", "gts")):
+    return {str(p.relative_to(root)): p.read_bytes() for d in scene_dirs if (root / d).is_dir()
+            for p in sorted((root / d).rglob("*")) if p.is_file()}
+
+
+def test_the_wanted_scene_comes_first_then_the_whole_set_lands_in_place(small, tmp_path):
+    preview = cache.embedded_for_scene("scene-0002", progress=False)
+    assert not cache.is_complete(small) or preview == small
+    scenes = json.loads((preview / "v1.0-mini" / "scene.json").read_text())
+    assert [s["name"] for s in scenes] == ["scene-0002"]  # a valid dataroot holding that scene
+    first = _files(preview)
+    assert first and all("gts/scene-0002/" in k or "__" in k for k in first)
+    cache.finish_background()
+    assert cache.is_complete(small)
+    assert not preview.exists()  # the temporary one-scene dataset is gone
+    assert [p.name for p in small.parent.iterdir()] == ["synth"]  # no temporaries left
+    assert mp.active_children() == []  # no worker outlives the job
+    whole = _files(small)
+    assert {k: whole[k] for k in first} == first  # byte for byte what the whole set holds
+    alone = generate(tmp_path / "alone", scenes=2, frames=1, seed=cache.DEFAULT_SEED, progress=False, only=[1])
+    assert _files(alone) == first  # and what generating that scene alone writes
+    assert cache.embedded_for_scene(None, progress=False) == small  # complete: used as it is
+
+
+def test_a_killed_run_s_temporaries_are_removed_by_the_next(small):
+    small.parent.mkdir(parents=True)
+    dead = small.parent / ".synth.partial-999999999-abc"
+    (dead / "v1.0-mini").mkdir(parents=True)
+    cache._remove_stale(small)
+    assert not dead.exists()
+
+
+def test_a_foreign_folder_is_left_alone(small):
+    small.mkdir(parents=True)
+    (small / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="complete synthetic dataset"):
+        cache.embedded_for_scene(None, progress=False)
+    assert (small / "notes.txt").read_text() == "mine" and [p.name for p in small.parent.iterdir()] == ["synth"]
