@@ -213,6 +213,27 @@ def session(
     run_session(s, out)
 
 
+@app.command()
+@friendly
+def stats(
+    dataroot: Optional[Path] = DataRoot,
+    real: Optional[Path] = typer.Option(None, "--real", help="the real Occ3D labels.npz to compare with "
+                                        "(default: ../shared/data/occ3d-real/labels.npz beside the checkout, else its SOURCE.md figures)"),
+):
+    """Occ3D label statistics (occupied, mask sizes, class shares, z-profile) beside a real Occ3D frame."""
+    from occmodel.data import stats as S
+
+    if dataroot is None:
+        from occmodel.data.cache import embedded_dataroot
+
+        root, shown = embedded_dataroot(progress=True), "<embedded dataset>"
+    else:
+        root, shown = dataroot, str(dataroot)
+    if real is not None and not real.is_file():
+        raise DataError(f"--real {real}: no such file; pass an Occ3D labels.npz")
+    typer.echo(S.report(S.of_dataset(root, shown), S.real_frame(real or S.default_real_labels()), shown))
+
+
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Viewer benchmarks.")
 app.add_typer(bench_app, name="bench")
 
