@@ -22,6 +22,7 @@ import re
 import shutil
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 from occmodel.data.errors import OutputExistsError
@@ -162,6 +163,7 @@ class _Background:
         self.thread: threading.Thread | None = None
 
     def start(self, want: int) -> None:
+        t0 = time.perf_counter()
         self.run.start()
         self.results = self.run.results()
         name = self.run.plans[0].name
@@ -178,6 +180,9 @@ class _Background:
             except OSError:
                 shutil.copy2(self.full / rel, dst)
         self.run.write_tables(self.preview, [self.run.plans[0]])
+        if self.progress:
+            print(f"{name} ready after {time.perf_counter() - t0:.0f} s; the other {len(self.run.plans) - 1} scenes "
+                  "are being generated in the background", flush=True)
         self.thread = threading.Thread(target=self._rest, name="occviz-synth", daemon=True)
         self.thread.start()
 

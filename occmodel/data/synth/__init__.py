@@ -1,5 +1,5 @@
 """Synthetic nuScenes v1.0-mini + Occ3D-nuScenes dataset: procedural streets seen by a 32-beam
-LIDAR_TOP and CAM_FRONT, with Occ3D labels and masks made from the same geometry.
+LIDAR_TOP (20 Hz) and nuScenes' six cameras, with Occ3D labels and masks made from the same geometry.
 
     from occmodel.data.synth import generate
     root = generate("out/synth", scenes=10, frames=20, seed=0)   # new or empty folder
@@ -7,8 +7,9 @@ LIDAR_TOP and CAM_FRONT, with Occ3D labels and masks made from the same geometry
 Layout written (exactly the real one)::
 
     v1.0-mini/{log,scene,sample,sample_data,ego_pose,calibrated_sensor,sensor,map,...}.json
-    samples/CAM_FRONT/<logfile>__CAM_FRONT__<us>.jpg       1600x900, JPEG quality 90
+    samples/CAM_*/<logfile>__CAM_*__<us>.jpg               six cameras, 1600x900, JPEG quality 90
     samples/LIDAR_TOP/<logfile>__LIDAR_TOP__<us>.pcd.bin   float32 (N,5) x,y,z,intensity,ring (sensor frame)
+    sweeps/LIDAR_TOP/<logfile>__LIDAR_TOP__<us>.pcd.bin    the nine 20 Hz sweeps between two keyframes
     gts/<scene>/<sample_token>/labels.npz                  semantics, mask_lidar, mask_camera (uint8 200x200x16)
     annotations.json                                       Occ3D train_split / val_split / scene_infos
 
@@ -19,11 +20,17 @@ Conventions worth knowing when reading it:
 - annotations.json follows Occ3D: prev/next of a scene's first/last keyframe are ``"EOF"``, camera
   ``img_path`` is relative to the dataset root (the same path as the sample_data filename),
   ``timestamp`` and ``ego_pose`` are the LiDAR keyframe's.
-- Every camera sample_data has its own ego_pose 10-20 ms after the LiDAR's; each scene has its own
-  slightly different calibration. Scenes sit at global offsets of hundreds of metres.
+- The rig is the real nuScenes keyframe's (rig.REAL_CAMERAS): the cameras fire in its order at its
+  offsets (CAM_FRONT_LEFT 43 ms before the LiDAR keyframe ... CAM_BACK_LEFT 0.5 ms before), each
+  image at its own timestamp with its own ego_pose; each scene has its own slightly different
+  calibration. LiDAR sweeps are sample_data rows with is_key_frame false in one prev/next chain
+  with the keyframes, each with its own ego_pose, linked to the next keyframe's sample as nuScenes
+  does. Scenes sit at global offsets of hundreds of metres.
 - Labels: the ground (z = 0) occupies layer k = 2 and takes the ground-map class at each column's
-  centre; an object labels every voxel it intersects (exactly); shared voxels go to the smaller
-  class (see labels.PRIORITY). Returns therefore land in a voxel of their class when nudged 5 cm
+  centre; an object labels every voxel it intersects (exactly) except those wholly inside it
+  (surfaces only, as Occ3D's accumulated LiDAR sees them); shared voxels go to the smaller
+  class (see labels.PRIORITY). The masks follow Occ3D's rules (occmodel.data.visibility):
+  mask_lidar from the keyframe's returns inside the grid, mask_camera from all six cameras. Returns therefore land in a voxel of their class when nudged 5 cm
   further along their ray (a return sits on the surface, i.e. on the face between a free voxel
   and the object's); boundary voxels between two classes are the only misses.
 - Image colours: every class has its own hue (materials.BASE_RGB / VARIANT_RGB), and
@@ -31,12 +38,13 @@ Conventions worth knowing when reading it:
 
 Internal API (what the tests use): ``frames.scene(seed, scenes, frames, index)`` rebuilds a scene,
 ``frames.sweep(scene, k)`` its k-th LiDAR sweep with the class and object id each return hit, and
-``frames.simulate(scene, k)`` the whole keyframe as written.
+``frames.simulate(scene, k)`` the whole keyframe as written, ``frames.sweeps(scene, k)`` the sweeps
+after it.
 
 Modules: ``layout`` (streets, objects, traffic) over ``roads``/``ground``/``models``/``primitives``;
 ``lidar`` and ``camera`` (sensors, via ``raycast``); ``labels`` (semantics and masks);
 ``plan``/``rig``/``tables`` (metadata and the JSON tables); ``frames`` (one keyframe);
-``generate`` (files, worker processes, progress).
+``generate`` (files, worker processes, progress; keyframes are the unit of work, scene by scene).
 """
 
 from occmodel.data.synth.generate import generate
