@@ -264,16 +264,18 @@ def test_night_scene_is_described_and_darker(root, db):
 def _consistency(root, db):
     tabs, index, ann = db
     plans = plan_scenes(SEED, SCENES, FRAMES)
+    keyed = {(r["sample_token"], _channel(index, r)): r for r in tabs["sample_data"] if r["is_key_frame"]}
     out = {}
     for (scene, frames), plan in zip(_frames(db), plans):
         sc = F.make_scene(SEED, plan, FRAMES)
-        label_hits = label_total = color_hits = color_total = 0
-        for k, (s, lid, cam) in enumerate(frames):
+        label_hits = label_total = 0
+        color = {ch: [0, 0] for ch in CAMS}
+        depth = {ch: [] for ch in CAMS}
+        for k, (s, lid, _) in enumerate(frames):
             pts = np.fromfile(root / lid["filename"], dtype=np.float32).reshape(-1, 5)
             sw = F.sweep(sc, k)
             assert np.array_equal(sw.points, pts)  # the internal API reproduces the file
             cs_l = index["calibrated_sensor"][lid["calibrated_sensor_token"]]
-            cs_c = index["calibrated_sensor"][cam["calibrated_sensor_token"]]
             l2e = G.make_transform(cs_l["translation"], cs_l["rotation"])
             with np.load(root / ann["scene_infos"][scene["name"]][s["token"]]["gt_path"]) as z:
                 sem = z["semantics"]
@@ -286,17 +288,31 @@ def _consistency(root, db):
             lab = sem[ijk[inside, 0], ijk[inside, 1], ijk[inside, 2]]
             label_hits += int((lab == sw.cls[inside]).sum())
             label_total += int(inside.sum())
-            # (b) The devkit chain from the tables' values, then the nearest class colour.
+            # (b) Into every camera by the devkit chain from the tables' values (each camera at its
+            # own timestamp and ego pose), then the nearest class colour.
             pose = lambda tok: G.make_transform(index["ego_pose"][tok]["translation"], index["ego_pose"][tok]["rotation"])
-            T = G.lidar_to_camera(l2e, pose(lid["ego_pose_token"]), pose(cam["ego_pose_token"]),
-                                  G.make_transform(cs_c["translation"], cs_c["rotation"]))
-            proj = G.project_to_image(G.transform_points(T, pts[:, :3]), np.array(cs_c["camera_intrinsic"]), (900, 1600))
-            img = cv2.cvtColor(cv2.imread(str(root / cam["filename"])), cv2.COLOR_BGR2RGB)
-            uv = np.floor(proj.uv).astype(int)
-            got = materials.nearest_class(img[uv[:, 1], uv[:, 0]])
-            color_hits += int((got == sw.cls[proj.index]).sum())
-            color_total += len(proj.index)
-        out[scene["name"]] = (label_hits / label_total, color_hits / color_total, plan.night, label_total, color_total)
+            for ch in CAMS:
+                cam = keyed[(s["token"], ch)]
+                cs_c = index["calibrated_sensor"][cam["calibrated_sensor_token"]]
+                T = G.lidar_to_camera(l2e, pose(lid["ego_pose_token"]), pose(cam["ego_pose_token"]),
+                                      G.make_transform(cs_c["translation"], cs_c["rotation"]))
+                proj = G.project_to_image(G.transform_points(T, pts[:, :3]), np.array(cs_c["camera_intrinsic"]), (900, 1600))
+                img = cv2.cvtColor(cv2.imread(str(root / cam["filename"])), cv2.COLOR_BGR2RGB)
+                uv = np.floor(proj.uv).astype(int)
+                got = materials.nearest_class(img[uv[:, 1], uv[:, 0]])
+                color[ch][0] += int((got == sw.cls[proj.index]).sum())
+                color[ch][1] += len(proj.index)
+                # The image's own depth where each return lands, against the return's depth.
+                ts, _, image, dmap = F.render_camera(sc, k, ch, with_depth=True)
+                assert ts == cam["timestamp"] and np.abs(image.astype(int) - img).mean() < 3  # the file is this render
+                pc = G.transform_points(T, pts[proj.index, :3])
+                depth[ch].append(np.abs(dmap[uv[:, 1], uv[:, 0]] - pc[:, 2]))
+        # The sweeps after the first keyframe: the files are what the internal API makes.
+        for sim in F.sweeps(sc, 0):
+            path = root / f"sweeps/LIDAR_TOP/{plan.logfile}__LIDAR_TOP__{sim.ts}.pcd.bin"
+            assert np.array_equal(np.fromfile(path, dtype=np.float32).reshape(-1, 5), sim.points)
+        out[scene["name"]] = (label_hits / label_total, color, plan.night, label_total,
+                              {ch: np.concatenate(v) for ch, v in depth.items()})
     return out
 
 
@@ -311,12 +327,30 @@ def test_lidar_returns_land_in_voxels_of_the_class_they_hit(consistency):
         assert rate >= 0.97, f"{name}: {rate:.4f} of in-grid returns in a voxel of their class"
 
 
-def test_lidar_returns_project_onto_pixels_of_their_class_colour(consistency):
-    day = [(name, r[1], r[4]) for name, r in consistency.items() if not r[2]]
+def test_lidar_returns_project_onto_pixels_of_their_class_colour_in_all_six_cameras(consistency):
+    day = [(name, r[1]) for name, r in consistency.items() if not r[2]]
     assert day
-    for name, rate, n in day:
-        assert n > 3000
-        assert rate >= 0.90, f"{name}: {rate:.4f} of projected returns on a pixel of their class colour"
+    for name, color in day:
+        for ch, (hits, n) in color.items():
+            # The real keyframe projects 3,053-4,820 points per camera (nuscenes-real/SOURCE.md);
+            # the synthetic LiDAR has 32 beams like it, so each camera gets a comparable share.
+            assert n > 1500 * FRAMES, (ch, n)
+            # CAM_FRONT as before. The other cameras look across the verges and sidewalks beside the
+            # car, where sunlit dry patches in the grass and bright paving sit nearest other classes'
+            # colours (measured: the misses are lit ground 6-9 m away, not shade or misplacement;
+            # the geometry itself is checked by the depth test below).
+            floor = 0.90 if ch == "CAM_FRONT" else 0.75
+            assert hits / n >= floor, f"{name} {ch}: {hits / n:.4f} of projected returns on a pixel of their class colour"
+
+
+def test_every_camera_image_shows_each_lidar_return_at_its_depth(consistency):
+    # The devkit chain (each camera at its own timestamp and ego pose, from the tables) puts every
+    # return on a pixel whose rendered depth is the return's: the rig, poses and images agree.
+    # Misses are silhouette edges and agents that moved in the 0.5-43 ms between LiDAR and camera.
+    for name, (*_, errs) in consistency.items():
+        for ch, err in errs.items():
+            assert np.median(err) < 0.05, (name, ch, np.median(err))
+            assert (err < 0.5).mean() >= 0.88, (name, ch, (err < 0.5).mean())
 
 
 def test_labels_hold_the_street_classes(root, db):

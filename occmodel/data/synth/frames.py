@@ -110,8 +110,9 @@ def sweeps(sc: SceneSim, k: int) -> list[SweepSim]:
     return out
 
 
-def render_camera(sc: SceneSim, k: int, ch: str) -> tuple[int, np.ndarray, np.ndarray]:
-    """(timestamp, ego pose at it, RGB image) of camera ``ch`` at keyframe k."""
+def render_camera(sc: SceneSim, k: int, ch: str, with_depth: bool = False) -> tuple:
+    """(timestamp, ego pose at it, RGB image) of camera ``ch`` at keyframe k, and with
+    ``with_depth`` the (H,W) camera depth of every pixel (inf: sky) after them."""
     world, calib = sc.world, sc.rig.cameras[ch]
     ts = sc.plan.cam_ts[ch][k]
     t_c = sc.plan.t_of(ts)
@@ -122,9 +123,9 @@ def render_camera(sc: SceneSim, k: int, ch: str) -> tuple[int, np.ndarray, np.nd
     else:
         moving = world.agent_prims_at(t_c, ego_c[:2, 3], PRIM_RADIUS)
         shadows = camera.shadow_raster(world.ground, moving, world.sun, sc.ground_light)
-    image, _, _ = camera.render(prims_c, world.ground, ego_c @ calib.to_ego, calib.K, world.sun, shadows, world.night,
-                                world.lamps, ego_c, _rng(sc, k, *_CAM_STREAM[ch]))
-    return ts, ego_c, image
+    image, depth, _ = camera.render(prims_c, world.ground, ego_c @ calib.to_ego, calib.K, world.sun, shadows, world.night,
+                                    world.lamps, ego_c, _rng(sc, k, *_CAM_STREAM[ch]))
+    return (ts, ego_c, image, depth) if with_depth else (ts, ego_c, image)
 
 
 def simulate(sc: SceneSim, k: int) -> FrameSim:
