@@ -396,3 +396,46 @@ def test_refuses_a_folder_that_is_not_empty(root):
 def test_rejects_bad_arguments(tmp_path, kwargs):
     with pytest.raises(ValueError):
         generate(tmp_path / "x", **({"scenes": 1, "frames": 1, "seed": 0, "progress": False} | kwargs))
+
+
+# --- the reader on this output -------------------------------------------------------------------
+def test_the_reader_reads_six_cameras_and_the_sweeps_which_land_on_the_keyframe_s_surfaces(root):
+    from occmodel.data.nuscenes import NuScenes
+
+    ds = NuScenes(root)
+    scene = ds.scenes[0]
+    tok = ds.sample_tokens(scene.token)[1]  # the second keyframe: nine sweeps before it
+    f = ds.frame(tok, sweeps=9)
+    assert sorted(f.cameras) == sorted(CAMS)
+    assert all(v.image.shape == (900, 1600, 3) for v in f.cameras.values())
+    assert abs(f.cameras["CAM_BACK"].intrinsics[0, 0] - 809.2) < 4  # the wide rear lens
+    assert len(f.sweeps) == 9 and all(not s.is_key_frame and s.path.startswith("sweeps/") for s in f.sweeps)
+    # Each sweep, moved into the keyframe's ego frame through its own ego pose, lands on the keyframe's
+    # labelled surfaces: above the ground (z > 0.3 m, where a wrong pose shows), a return on the
+    # static world nudged 5 cm along its ray falls in an occupied voxel. (Returns from moving agents
+    # do not: they moved in the 0.05-0.45 s since; the internal API says which returns those are.)
+    plan = plan_scenes(SEED, SCENES, FRAMES)[0]
+    sc = F.make_scene(SEED, plan, FRAMES)
+    agents = np.unique(np.concatenate([a.parts.obj for a in sc.world.agents]))
+    sims = {s.ts: s for s in F.sweeps(sc, 0)}
+    occ = f.gt.semantics != FREE
+    to_key = G.invert(f.ego_to_global_lidar)
+
+    def on_surfaces(points, T):
+        p = G.transform_points(T, points[:, :3].astype(np.float64))
+        ray = p - T[:3, 3]
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        ijk, inside = G.points_to_voxels(p + 0.05 * ray)
+        up = inside & (p[:, 2] > 0.3)
+        return occ[ijk[up, 0], ijk[up, 1], ijk[up, 2]].mean(), int(up.sum())
+
+    for sw in f.sweeps:
+        sim = sims[sw.timestamp]
+        assert np.array_equal(sim.points, sw.points)
+        static = ~np.isin(sim.point_obj, agents)
+        rate, n = on_surfaces(sw.points[static], to_key @ sw.ego_to_global @ sw.lidar_to_ego)
+        assert n > 2000 and rate >= 0.95, (sw.timestamp, n, rate)
+    # The oldest sweep read as if taken at the keyframe's pose misses them: the ego moved 2-5 m.
+    oldest = f.sweeps[-1]
+    rate, _ = on_surfaces(oldest.points[~np.isin(sims[oldest.timestamp].point_obj, agents)], f.lidar_to_ego)
+    assert rate < 0.8

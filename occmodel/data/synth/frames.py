@@ -59,6 +59,7 @@ class SweepSim:
     ts: int
     ego_to_world: np.ndarray
     points: np.ndarray  # (N,5) float32, LiDAR frame
+    point_obj: np.ndarray  # (N,) int32 object each return hit (0 = ground); not written, for tests
 
 
 def make_scene(seed: int, plan: ScenePlan, frames: int) -> SceneSim:
@@ -106,7 +107,7 @@ def sweeps(sc: SceneSim, k: int) -> list[SweepSim]:
         ego = ego_matrix(sc.world, t)
         prims = sc.world.prims_at(t, ego[:2, 3], PRIM_RADIUS)
         sw = lidar.scan(prims, sc.world.ground, ego @ sc.rig.lidar_to_ego, _rng(sc, k, 3, m))
-        out.append(SweepSim(ts, ego, sw.points))
+        out.append(SweepSim(ts, ego, sw.points, sw.obj))
     return out
 
 
