@@ -61,3 +61,30 @@ def test_a_foreign_folder_is_left_alone(small):
     with pytest.raises(FileExistsError, match="complete synthetic dataset"):
         cache.embedded_for_scene(None, progress=False)
     assert (small / "notes.txt").read_text() == "mine" and [p.name for p in small.parent.iterdir()] == ["synth"]
+
+
+_SCRIPT = """
+import sys
+from occmodel.data import cache
+cache.DEFAULT_SCENES, cache.DEFAULT_FRAMES = 3, 1
+root = cache.embedded_for_scene(None, progress=False)
+print(root.name)
+"""
+
+
+def test_a_process_that_ends_first_finishes_the_set_at_exit_and_leaves_no_temporaries(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    target = tmp_path / "c" / "synth"
+    env = dict(os.environ, OCCVIZ_DATA_DIR=str(target), PYTHONPATH=str(repo), OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-c", _SCRIPT], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(".synth.preview-")  # it returned before the set was complete
+    assert cache.is_complete(target)
+    assert [p.name for p in target.parent.iterdir()] == ["synth"]
+    scenes = json.loads((target / "v1.0-mini" / "scene.json").read_text())
+    assert [s["name"] for s in scenes] == ["scene-0001", "scene-0002", "scene-0003"]

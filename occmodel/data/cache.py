@@ -139,6 +139,9 @@ def embedded_for_scene(name: str | None = None, progress: bool = True) -> Path:
         job.abandon()
         raise
     _JOBS.append(job)
+    # Registered now, after the pool: atexit runs last-in first-out, so this waits for the workers
+    # before multiprocessing's own exit hook terminates them.
+    atexit.register(finish_background)
     return preview
 
 
@@ -150,9 +153,6 @@ def finish_background() -> None:
     (also run at exit)."""
     while _JOBS:
         _JOBS.pop().finish()
-
-
-atexit.register(finish_background)
 
 
 class _Background:
@@ -200,11 +200,12 @@ class _Background:
         try:
             if self.thread is not None and self.thread.is_alive():
                 left = self.run.total - self.count
-                print(f"finishing the embedded dataset ({left} keyframes left; Ctrl-C abandons it, "
-                      "the next run starts again)", flush=True)
+                if self.progress:
+                        print(f"finishing the embedded dataset ({left} keyframes left; Ctrl-C abandons it, "
+                          "the next run starts again)", flush=True)
                 with _Bar(self.progress, self.run.total, "synthesising the other scenes") as bar:
                     done = 0
-                    while self.thread.is_alive():
+                    while self.thread.is_alive() and self.run.alive():
                         self.thread.join(0.5)
                         while done < self.count:
                             bar.advance()

@@ -154,6 +154,13 @@ class Run:
             self.pool.join()
             self.pool = None
 
+    def alive(self) -> bool:
+        """Whether work can still arrive: inline, or a pool with live workers."""
+        if self.n_workers == 1:
+            return True
+        pool = self.pool
+        return pool is not None and any(w.is_alive() for w in getattr(pool, "_pool", []))
+
     def scene_done(self, index: int) -> bool:
         return len(self.done[index]) == self.n_frames
 
