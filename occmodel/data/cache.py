@@ -201,7 +201,7 @@ class _Background:
             if self.thread is not None and self.thread.is_alive():
                 left = self.run.total - self.count
                 if self.progress:
-                        print(f"finishing the embedded dataset ({left} keyframes left; Ctrl-C abandons it, "
+                    print(f"finishing the embedded dataset ({left} keyframes left; Ctrl-C abandons it, "
                           "the next run starts again)", flush=True)
                 with _Bar(self.progress, self.run.total, "synthesising the other scenes") as bar:
                     done = 0
