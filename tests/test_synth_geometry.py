@@ -171,3 +171,35 @@ def test_class_colours_are_recognised_in_sun_and_shade():
         cols = np.array([np.minimum(np.array(col, float) * lv, 255) for col in [base] + M.VARIANT_RGB.get(c, [])
                          for lv in levels])
         assert (M.nearest_class(cols) == c).all(), c
+
+
+def test_labels_are_surfaces_a_building_s_inside_and_the_ground_under_it_stay_free():
+    # A 4 m cube on the ground whose faces lie on voxel boundaries: x, y in [8, 12] m (voxels
+    # 120..129), z in [0, 4] m (layers 2..12; z = 0 and z = 4 cut layers 2 and 12 in half).
+    parts = PartList().box(10.0, 10.0, 0.0, 4.0, 4.0, 4.0, 15, np.ones(3, np.float32))
+    gm = GroundMap(-50.0, -50.0, 100.0, 100.0)  # all terrain (class 14)
+    sem = labels.semantics(parts.build(1, M.REFLECTIVITY), gm, np.eye(4))
+    block = sem[120:130, 120:130, 2:13]
+    assert (block == 15).sum() == 10 * 10 * 11 - 8 * 8 * 10  # the walls and the roof layer: 460 voxels
+    assert (block[1:-1, 1:-1, :-1] == 17).all()  # inside, and the ground under it: free
+    assert sem[120, 125, 5] == 15 and sem[125, 125, 12] == 15 and sem[120, 125, 2] == 15
+    assert sem[119, 125, 2] == 14 and sem[119, 125, 5] == 17  # the ground beside it, the air beside it
+
+
+def test_voxels_called_inside_a_primitive_are_wholly_inside_it():
+    rng = np.random.default_rng(5)
+    prims = _prims(rng, n=4)
+    prims.center[:, 2] = prims.half[:, 2] + rng.uniform(-0.3, 0.3, len(prims))  # some cross the ground
+    s = np.linspace(-0.2, 0.2, 5)
+    sub = np.stack(np.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)  # corners, edges, faces, centre
+    hidden_total = 0
+    for i in range(len(prims)):
+        xc = GRID_MIN[0] + VOXEL_SIZE * (np.arange(80, 120) + 0.5)
+        zc = GRID_MIN[2] + VOXEL_SIZE * (np.arange(16) + 0.5)
+        m = labels._contains(prims.kind[i], prims.half[i], prims.center[i], prims.yaw[i], xc, xc, zc)
+        for a, b, c in np.argwhere(m):
+            p = np.array([xc[a], xc[b], zc[c]]) + sub
+            p = p[p[:, 2] >= 0.0]  # below the ground counts as solid
+            assert _inside(prims.kind[i], prims.center[i], prims.half[i], prims.yaw[i], p).all()
+        hidden_total += int(m.sum())
+    assert hidden_total > 50  # the rule does hide voxels

@@ -93,22 +93,26 @@ def _contains(kind, half, ctr, yaw, xc, yc, zc) -> np.ndarray:
     returns), so these stay free. A voxel straddling a surface is never wholly inside."""
     dx = (xc - ctr[0])[:, None, None]
     dy = (yc - ctr[1])[None, :, None]
+    # A voxel sharing a face with the primitive holds that face's surface, so it is not "inside":
+    # the tests are strict by EPS, except at the ground, which is solid below the voxel's cut.
+    eps = 1e-4
+    cut = zc - _H < 0.0
     z_lo = np.maximum(zc - _H, 0.0) - ctr[2]
     z_hi = zc + _H - ctr[2]
-    zin = (z_hi > z_lo) & (z_lo >= -half[2] - 1e-6) & (z_hi <= half[2] + 1e-6)
+    zin = (z_hi > z_lo) & np.where(cut, z_lo >= -half[2] - 1e-6, z_lo >= -half[2] + eps) & (z_hi <= half[2] - eps)
     zin = zin[None, None, :]
     H = _H + 1e-4  # the whole voxel, up to its faces
     if kind == BOX:
         c, s = np.cos(yaw), np.sin(yaw)
         reach = H * (abs(c) + abs(s))  # half extent of the voxel along the box's own axes
-        ok = (np.abs(c * dx + s * dy) + reach <= half[0] + 1e-6) & (np.abs(-s * dx + c * dy) + reach <= half[1] + 1e-6)
+        ok = (np.abs(c * dx + s * dy) + reach <= half[0] - eps) & (np.abs(-s * dx + c * dy) + reach <= half[1] - eps)
         return ok & zin
     fx, fy = np.abs(dx) + H, np.abs(dy) + H  # the voxel corner farthest from the axis
     r2 = (fx * fx + fy * fy) / half[0] ** 2
     if kind == CYL:
-        return (r2 <= 1.0) & zin
+        return (r2 <= 1.0 - eps) & zin
     fz = np.maximum(np.abs(z_lo), np.abs(z_hi))[None, None, :]
-    return (r2 + (fz * fz) / half[2] ** 2 <= 1.0) & (z_hi > z_lo)[None, None, :]
+    return (r2 + (fz * fz) / half[2] ** 2 <= 1.0 - eps) & (z_hi > z_lo)[None, None, :]
 
 
 def _ego_aabb(prims: Prims, ctr: np.ndarray, yaw: np.ndarray):
