@@ -20,6 +20,7 @@ import atexit
 import os
 import re
 import shutil
+import signal
 import tempfile
 import threading
 import time
@@ -142,7 +143,37 @@ def embedded_for_scene(name: str | None = None, progress: bool = True) -> Path:
     # Registered now, after the pool: atexit runs last-in first-out, so this waits for the workers
     # before multiprocessing's own exit hook terminates them.
     atexit.register(finish_background)
+    _note_termination()
     return preview
+
+
+_TERMINATING = False
+
+
+def _note_termination() -> None:
+    """Chain a note onto the SIGTERM/SIGHUP handlers: a process asked to stop abandons the
+    background scenes at exit instead of waiting for them (Ctrl-C is caught while waiting)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is None:
+            continue
+        prev = signal.getsignal(sig)
+        if prev is signal.SIG_IGN or getattr(prev, "_occviz_noted", False):
+            continue
+
+        def handler(signum, frame, prev=prev):
+            global _TERMINATING
+            _TERMINATING = True
+            if callable(prev):
+                prev(signum, frame)
+            else:  # the default action: end now (the workers end with us; the next run tidies up)
+                signal.signal(signum, signal.SIG_DFL)
+                os.kill(os.getpid(), signum)
+
+        handler._occviz_noted = True
+        signal.signal(sig, handler)
 
 
 _JOBS: list["_Background"] = []
@@ -198,7 +229,7 @@ class _Background:
     def finish(self) -> None:
         """At exit: wait for the background scenes (Ctrl-C abandons them), then clean up."""
         try:
-            if self.thread is not None and self.thread.is_alive():
+            if self.thread is not None and self.thread.is_alive() and not _TERMINATING:
                 left = self.run.total - self.count
                 if self.progress:
                     print(f"finishing the embedded dataset ({left} keyframes left; Ctrl-C abandons it, "
