@@ -88,3 +88,43 @@ def test_a_process_that_ends_first_finishes_the_set_at_exit_and_leaves_no_tempor
     assert [p.name for p in target.parent.iterdir()] == ["synth"]
     scenes = json.loads((target / "v1.0-mini" / "scene.json").read_text())
     assert [s["name"] for s in scenes] == ["scene-0001", "scene-0002", "scene-0003"]
+
+
+_SCRIPT_TERM = """
+import time
+from occmodel.terminate import install
+from occmodel.data import cache
+install()  # as occviz's main() does
+cache.DEFAULT_SCENES, cache.DEFAULT_FRAMES = 6, 2
+cache.embedded_for_scene(None, progress=False)
+print("ready", flush=True)
+time.sleep(120)
+"""
+
+
+def test_sigterm_abandons_the_background_at_once_and_leaves_nothing(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    target = tmp_path / "c" / "synth"
+    env = dict(os.environ, OCCVIZ_DATA_DIR=str(target), PYTHONPATH=str(repo), OMP_NUM_THREADS="1")
+    p = subprocess.Popen([sys.executable, "-c", _SCRIPT_TERM], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert p.stdout.readline().strip() == "ready"
+        workers = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+        assert workers  # the background workers are running
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=30)
+        assert time.monotonic() - t0 < 5  # it did not wait for the ten keyframes left (~10 s)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 128 + signal.SIGTERM
+    assert not any(Path(f"/proc/{w}").exists() for w in workers)  # no orphan
+    assert not target.parent.exists() or list(target.parent.iterdir()) == []  # no temporary, no half set
