@@ -13,6 +13,7 @@ import torch
 from occmodel import checkpoint as ckpt
 from occmodel import geometry
 from occmodel.classes import FREE
+from occmodel.device import check_device
 from occmodel.fusion import FusedInput, fuse
 from occmodel.sparse import SparseTensor
 
@@ -35,6 +36,11 @@ class Prediction:
     timings: dict[str, float]  # seconds: fusion, completion, semantic, total
 
 
+def _host(t: torch.Tensor) -> np.ndarray:
+    """A tensor as a numpy array: one device -> host copy (none on CPU)."""
+    return t.numpy() if t.device.type == "cpu" else t.cpu().numpy()
+
+
 def to_sparse(fused: list[FusedInput], device: str | torch.device = "cpu") -> SparseTensor:
     """Batch fused inputs into one SparseTensor (batch index = position in the list)."""
     coords = [np.concatenate([np.full((len(f), 1), b, np.int64), f.coords], 1) for b, f in enumerate(fused)]
@@ -47,7 +53,7 @@ class Predictor:
     """``Predictor(checkpoint=None, device="cpu").predict(frame) -> Prediction`` (None = bundled weights)."""
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu"):
-        self.device = torch.device(device)
+        self.device = check_device(device)  # "cuda" without CUDA: one line listing what the machine has
         self.model, self.meta = ckpt.load(checkpoint, self.device)
         self.decoder_depth: int = self.model.decoder_depth
         # what a frame must carry for this model: read frames with ``sweeps=predictor.sweeps_to_read``
@@ -63,12 +69,17 @@ class Predictor:
         z = np.zeros
         return [LevelRecord(s, z((0, 3), np.int64), z(0, np.float32), z(0, bool)) for s in self.strides]
 
-    @torch.inference_mode()
     def predict(self, frame) -> Prediction:
         t0 = time.perf_counter()
         cfg = self.model.cfg
         fused = fuse(frame, self.model.image_encoder, cfg.cameras, cfg.sweeps)
+        return self.predict_fused(fused, fusion_s=time.perf_counter() - t0)
+
+    @torch.inference_mode()
+    def predict_fused(self, fused: FusedInput, fusion_s: float = 0.0) -> Prediction:
+        """The network on an already fused input (``fusion_s``: the time its fusion took, for the timings)."""
         t1 = time.perf_counter()
+        t0 = t1 - fusion_s
         labels = np.full(geometry.GRID_SHAPE, FREE, dtype=np.uint8)
         if len(fused) == 0:
             return Prediction(labels, fused, self._empty_levels(),
@@ -79,16 +90,17 @@ class Predictor:
         t2 = time.perf_counter()
         if len(completed):
             cls = self.model.semantic(completed).argmax(1)
-            c = completed.coords[:, 1:].cpu().numpy()
-            labels[c[:, 0], c[:, 1], c[:, 2]] = cls.to(torch.uint8).cpu().numpy()
+            c = _host(completed.coords)
+            labels[c[:, 1], c[:, 2], c[:, 3]] = _host(cls)
         self._sync()
         t3 = time.perf_counter()
+        # one device -> host copy per array; slicing and casting happen in numpy
         records = [
             LevelRecord(
                 tuple(int(v) for v in lv.stride),
-                lv.tensor.coords[:, 1:].cpu().numpy().astype(np.int64),
-                lv.logits.float().cpu().numpy(),
-                lv.kept.cpu().numpy().astype(bool),
+                _host(lv.tensor.coords)[:, 1:].astype(np.int64),
+                _host(lv.logits).astype(np.float32, copy=False),
+                _host(lv.kept).astype(bool, copy=False),
             )
             for lv in levels
         ]

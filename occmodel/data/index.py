@@ -14,11 +14,11 @@ data) are indexed in memory each time: that takes milliseconds and leaves no fil
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,13 +27,13 @@ import numpy as np
 
 from occmodel.data.errors import DataError
 from occmodel.data.frame import CAMERAS
-from occmodel.data.rows import iter_rows, raw_strings
+from occmodel.data.rows import iter_rows, raw_poses, raw_strings
 
 LIDAR = "LIDAR_TOP"
 CHANNELS: tuple[str, ...] = CAMERAS + (LIDAR,)
 LIDAR_COL = len(CAMERAS)
 TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")
-FORMAT = 1
+FORMAT = 1  # bump whenever what the index holds or means changes: older cache files are then rebuilt
 MAGIC = b"OCCVIDX\x01"
 AUTO_CACHE_BYTES = 16 << 20  # below this, indexing takes well under a second: no cache file
 NO_ROW, DANGLING = -1, -2  # sd_prev values besides a row number
@@ -119,20 +119,32 @@ def _poses(rows, shown: str, table: str) -> np.ndarray:
 
 
 class _Progress:
-    def __init__(self, enabled: bool, shown: str):
+    def __init__(self, enabled: bool, shown: str, cached: bool):
         self.enabled, self.t0 = enabled, time.perf_counter()
         if enabled:
-            print(f"indexing the tables of {shown} (first use; cached for next time) ...", file=sys.stderr, flush=True)
+            note = " (first use; cached for next time)" if cached else ""
+            print(f"indexing the tables of {shown}{note} ...", file=sys.stderr, flush=True)
 
     def step(self, what: str) -> None:
         if self.enabled:
             print(f"  {what} ({time.perf_counter() - self.t0:.1f} s)", file=sys.stderr, flush=True)
 
 
-def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableIndex:
+def build_index(table_dir: Path, shown: str, progress: bool = False, cached: bool = False) -> TableIndex:
     """Read the six tables and link what the reader needs. ``shown``: the table folder as the
     user should see it in messages."""
-    say = _Progress(progress, shown)
+    # Millions of short-lived objects, none in a cycle: the cyclic collector would only rescan the
+    # growing lists again and again.
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _build(table_dir, shown, _Progress(progress, shown, cached))
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def _build(table_dir: Path, shown: str, say: _Progress) -> TableIndex:
 
     def rows(table: str) -> list:
         return [r for chunk in iter_rows(table_dir / f"{table}.json", f"{shown}/{table}.json", table) for r in chunk]
@@ -225,7 +237,7 @@ def build_index(table_dir: Path, shown: str, progress: bool = False) -> TableInd
     for chunk in iter_rows(table_dir / "ego_pose.json", f"{shown}/ego_pose.json", "ego_pose"):
         hit = [p for p in chunk if p.token in want]
         if hit:
-            vals = _poses(hit, shown, "ego_pose")
+            vals = raw_poses(hit, f"{shown}/ego_pose.json")
             for p, v in zip(hit, vals):
                 sd_pose[want[p.token]] = v
     say.step("ego poses")
@@ -290,17 +302,9 @@ def save(path: Path, index: TableIndex, stats: dict, table_dir: Path) -> None:
         "digest": hashlib.sha256(blob).hexdigest(), "arrays": arrays, "meta": index.meta,
     }).encode()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(MAGIC + len(header).to_bytes(8, "little") + header + blob)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    from occmodel.atomic import write_bytes
+
+    write_bytes(path, MAGIC + len(header).to_bytes(8, "little") + header + blob)
 
 
 def load(path: Path, stats: dict, table_dir: Path) -> TableIndex | None:
@@ -340,10 +344,10 @@ def open_index(table_dir: Path, shown: str, cache: bool | None = None) -> TableI
         index = load(path, stats, table_dir)
         if index is not None:
             return index
-    index = build_index(table_dir, shown, progress=size >= AUTO_CACHE_BYTES)
+    index = build_index(table_dir, shown, progress=size >= AUTO_CACHE_BYTES, cached=path is not None)
     if path is not None and table_stats(table_dir) == stats:  # tables changed meanwhile: do not cache
         try:
             save(path, index, stats, table_dir)
-        except OSError:
+        except (OSError, DataError):  # DataError: occmodel.atomic could not create the temporary file
             pass  # a read-only cache folder only costs the next open its speed
     return index

@@ -1,0 +1,400 @@
+"""The default backend: gather + GEMM over the output-stationary neighbour tables.
+
+For a table (R, K) the offsets that at least ``fill`` of the R output rows use are gathered side by
+side ("im2col": (rows, Kd * Cin)) and multiplied by the stacked weights (Kd * Cin, Cout) in one GEMM
+per chunk of rows; a missing neighbour reads an appended zero row. The remaining, sparsely filled
+offsets run as pairs: gather, matmul, ``index_add_`` into the output (each offset writes distinct
+rows). Why both: a GEMM over an offset that few rows use multiplies mostly zeros, a pair list per
+offset costs a handful of dispatches and a scatter. Small maps (rows x input channels under
+``split_elems``) go into one GEMM whole: there the cost is dispatch overhead, not arithmetic.
+
+Backward passes reuse the same two primitives, no scatter beyond the pairs' (the old loop scattered
+every offset in both passes):
+- submanifold: the table is symmetric, so the input gradient is the same gather-GEMM with flipped,
+  transposed weights; weight gradient = gathered columns^T @ output gradient, chunk by chunk;
+- kernel == stride maps: every fine row has one parent, so "coarse -> fine" is one GEMM against all K
+  weights side by side followed by one row pick (``slot``), and "fine -> coarse" is a gather-GEMM over
+  the ``children`` table. Downsampling uses the second forward and the first backward; its transposed
+  conv the other way round; the generative conv is the pick with every child present (a reshape).
+
+The plan of a map (which offsets go into the GEMM, the padded gather index, the pair lists) is built
+once per map and backend settings and cached on the map; on CPU it reads the per-offset counts back
+to the host once (inside kernel-map building). The CUDA settings use every offset in one GEMM, so a
+CUDA plan needs no host read at all.
+
+bf16: ``TableSettings(dtype=torch.bfloat16)``, or ``torch.autocast(device, dtype=torch.bfloat16)``
+around the forward, runs gathers and GEMMs in bf16 (fp32 accumulation inside each GEMM) and returns
+the input's dtype.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as TF
+
+from .. import kmap as _km
+from . import MapBuilders
+
+
+@dataclass(frozen=True)
+class TableSettings:
+    """fill: an offset used by at least this share of a map's output rows goes into the GEMM;
+    pair_macs: ... and so does a less filled offset whose empty rows would cost the GEMM fewer than
+        this many multiply-adds (rows without a neighbour x Cin x Cout): not worth the pairs' dispatches;
+        the other offsets run as pairs, all of them in one batched matmul;
+    split_elems: maps with output rows x input channels beyond this are chunked (and the submanifold
+        centre is a plain matmul); smaller ones run as one GEMM;
+    chunk_bytes: size of the gathered columns per GEMM chunk (rows x offsets x Cin); 0 = one GEMM;
+    drop_empty: leave out offsets that no row uses (costs one host read of the counts per map);
+    dtype: compute dtype of gathers and GEMMs (None: the input's; torch.bfloat16 for bf16)."""
+
+    fill: float = 0.5
+    pair_macs: int = 1 << 23
+    split_elems: int = 1 << 18
+    chunk_bytes: int = 1 << 21
+    drop_empty: bool = True
+    dtype: torch.dtype | None = None
+
+
+# Measured on the 2-core machine (BENCHMARKS.md, "Sparse engine"): 2 MB of gathered columns per GEMM
+# stay in cache (larger chunks were up to 2x slower: fresh memory per chunk); half-filled offsets are
+# where GEMM and pairs cost about the same; below ~8k rows x 32 channels per map dispatches cost more
+# than the flops that pairs and chunks save (the bundled network's maps on a real frame are all smaller).
+CPU_SETTINGS = TableSettings()
+# GPUs: launches dominate at these sizes, so one GEMM over all K offsets and no host read.
+CUDA_SETTINGS = TableSettings(fill=0.0, pair_macs=1 << 62, split_elems=1 << 62, chunk_bytes=0, drop_empty=False)
+
+
+@dataclass(eq=False)
+class _Plan:
+    rows: int  # output rows of the table
+    src: int  # rows of the tensor the table indexes (its zero pad row is number ``src``)
+    k_vol: int
+    dense_ks: torch.Tensor | None  # offsets in the GEMM, None = all K in order
+    kd: int
+    index: torch.Tensor | None  # (rows * kd,) padded gather index, row-major
+    chunk_bytes: int
+    pairs: list  # [_Pairs]: the sparsely filled offsets, in groups of similar length
+    identity: int | None = None  # offset computed as one plain matmul (its column is arange)
+
+    def chunks(self, row_bytes: int):
+        """[(start, end, gather index of rows start..end)] for columns of ``row_bytes`` per offset and row."""
+        step = self.rows if self.chunk_bytes <= 0 else max(1, self.chunk_bytes // max(1, self.kd * row_bytes))
+        if step >= self.rows:
+            return [(0, self.rows, self.index)]
+        return [(s, min(self.rows, s + step), self.index[s * self.kd:min(self.rows, s + step) * self.kd])
+                for s in range(0, self.rows, step)]
+
+
+@dataclass(eq=False)
+class _Pairs:
+    """The pairs of S sparsely filled offsets of similar length, padded to the longest one: (S * longest,)
+    gather rows (padding reads the zero row) and output rows (padding adds that zero to row 0, which
+    leaves it as it is), so that all S run as one gather, one batched matmul and one ``index_add_``."""
+
+    ks: torch.Tensor  # (S,) offsets
+    longest: int
+    # [(src, dst, length)]: pieces of `length` pairs per offset (large maps: a few MB per piece; fresh
+    # allocations beyond that cost page faults), src/dst (S * length,) rows of the gathered tensor (its
+    # zero row where padded) and output rows (0 where padded)
+    pieces: list
+
+
+def _group_pairs(table: torch.Tensor, src: int, sparse: list, counts: list, piece_bytes: int, row_bytes: int) -> _Pairs:
+    dev = table.device
+    s, longest = len(sparse), max(counts)
+    sub = table.index_select(1, _km.const(tuple(sparse), dev)).T  # (S, rows)
+    ks, out_rows = (sub >= 0).nonzero(as_tuple=True)  # sorted by offset, then row
+    starts = [0]
+    for c in counts[:-1]:
+        starts.append(starts[-1] + c)
+    # position of each pair inside its offset's padded block
+    pos = torch.arange(ks.shape[0], device=dev) - _km.const(tuple(starts), dev)[ks] + ks * longest
+    src_rows = torch.full((s * longest,), src, dtype=torch.long, device=dev).index_put_((pos,), sub[ks, out_rows])
+    dst_rows = torch.zeros((s * longest,), dtype=torch.long, device=dev).index_put_((pos,), out_rows)
+    step = longest if piece_bytes <= 0 else max(1, piece_bytes // (s * row_bytes))
+    if step >= longest:
+        pieces = [(src_rows, dst_rows, longest)]
+    else:
+        sv, dv = src_rows.view(s, longest), dst_rows.view(s, longest)
+        pieces = [(sv[:, a:a + step].reshape(-1), dv[:, a:a + step].reshape(-1), min(step, longest - a))
+                  for a in range(0, longest, step)]
+    return _Pairs(_km.const(tuple(sparse), dev), longest, pieces)
+
+
+def _split(counts: list | None, rows: int, k_vol: int, macs: int, st: TableSettings) -> tuple[tuple, tuple]:
+    """(GEMM offsets, pair offsets) for a map with these per-offset counts and Cin x Cout = ``macs``."""
+    if counts is None:
+        return tuple(range(k_vol)), ()
+    dense = tuple(k for k, c in enumerate(counts) if c and (c >= st.fill * rows or (rows - c) * macs < st.pair_macs))
+    sparse = tuple(k for k, c in enumerate(counts) if c and k not in dense)
+    return dense, sparse
+
+
+def _make_plan(table: torch.Tensor, src: int, st: TableSettings, dense: tuple, sparse: tuple, counts, split: bool,
+               identity: int | None = None, row_bytes: int = 128) -> _Plan:
+    """GEMM over the ``dense`` offsets, batched pairs for the ``sparse`` ones; ``split``: chunk the GEMM,
+    and ``identity`` (an offset whose column is ``arange``, the submanifold centre) is a plain matmul."""
+    rows, k_vol = table.shape
+    with _km.building():
+        if rows == 0:
+            return _Plan(0, src, k_vol, None, 0, None, st.chunk_bytes, [])
+        dense = list(dense)
+        ident = identity if split and identity in dense else None
+        if ident is not None:
+            dense.remove(ident)
+        # groups whose shortest offset has at least half the pairs of its longest: padding at most doubles
+        groups: list = []
+        for k in sorted(sparse, key=lambda k: -counts[k]):
+            if groups and counts[k] * 2 >= counts[groups[-1][0]]:
+                groups[-1].append(k)
+            else:
+                groups.append([k])
+        piece = st.chunk_bytes if split else 0
+        pairs = [_group_pairs(table, src, sorted(g), [counts[k] for k in sorted(g)], piece, row_bytes) for g in groups]
+        kd = len(dense)
+        dense_ks = index = None
+        if kd:
+            index = torch.where(table >= 0, table, src)
+            if dense != list(range(k_vol)):
+                dense_ks = _km.const(tuple(dense), table.device)
+                index = index.index_select(1, dense_ks)
+            index = index.reshape(-1)
+        return _Plan(rows, src, k_vol, dense_ks, kd, index, st.chunk_bytes if split else 0, pairs, ident)
+
+
+_ZERO_ROWS: dict = {}
+
+
+def _padded(x: torch.Tensor) -> torch.Tensor:
+    """``x`` with one zero row appended (what missing neighbours read); a copy, no fill of the whole."""
+    key = (x.shape[1], x.dtype, str(x.device))
+    z = _ZERO_ROWS.get(key)
+    if z is None:
+        z = _ZERO_ROWS[key] = torch.zeros((1, x.shape[1]), dtype=x.dtype, device=x.device)
+    return torch.cat([x, z])
+
+
+def _stacked(w: torch.Tensor, plan: _Plan) -> torch.Tensor:
+    """(Kd * Cin, Cout) weights of the GEMM's offsets."""
+    if plan.dense_ks is not None:
+        w = w.index_select(0, plan.dense_ks)
+    return w.reshape(-1, w.shape[2])
+
+
+def _gather_gemm(x: torch.Tensor, plan: _Plan, w: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    """out[r] = sum_k x[table[r, k]] @ w[k]  ((rows, Cout); missing neighbours add nothing)."""
+    cin, cout = x.shape[1], w.shape[2]
+    out = None if plan.identity is None else x.mm(w[plan.identity])
+    if plan.kd:
+        xp = _padded(x)
+        wd = _stacked(w, plan)
+        chunks = plan.chunks(cin * x.element_size())
+        if len(chunks) == 1 and out is None:
+            out = xp.index_select(0, plan.index).view(plan.rows, plan.kd * cin).mm(wd)
+        else:
+            if out is None:
+                out = torch.empty((plan.rows, cout), dtype=x.dtype, device=x.device)
+                for s, e, idx in chunks:
+                    torch.mm(xp.index_select(0, idx).view(e - s, plan.kd * cin), wd, out=out[s:e])
+            else:
+                for s, e, idx in chunks:
+                    out[s:e].addmm_(xp.index_select(0, idx).view(e - s, plan.kd * cin), wd)
+    elif out is None:
+        out = torch.zeros((plan.rows, cout), dtype=out_dtype, device=x.device)
+    out = _as(out, out_dtype)
+    if plan.pairs:
+        xp = xp if plan.kd else _padded(x)
+        for pr in plan.pairs:
+            wk = w.index_select(0, pr.ks)
+            for src, dst, length in pr.pieces:
+                y = torch.bmm(xp.index_select(0, src).view(-1, length, cin), wk).view(-1, cout)
+                out.index_add_(0, dst, _as(y, out_dtype))
+    return out
+
+
+def _corr(plan: _Plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    """(K, Cu, Cv) with [k] = sum_r u[table[r, k]]^T v[r]: the weight gradient of a gather-GEMM."""
+    cu, cv = u.shape[1], v.shape[1]
+    g = torch.zeros((plan.k_vol, cu, cv), dtype=out_dtype, device=u.device)
+    if plan.kd:
+        up = _padded(u)
+        acc = None
+        for s, e, idx in plan.chunks(cu * u.element_size()):
+            part = up.index_select(0, idx).view(e - s, plan.kd * cu).T.mm(v[s:e])
+            acc = part if acc is None else acc.add_(part)
+        acc = _as(acc.view(plan.kd, cu, cv), out_dtype)
+        if plan.dense_ks is None:
+            g = acc
+        else:
+            g.index_copy_(0, plan.dense_ks, acc)
+    if plan.pairs:
+        up = _padded(u)
+        for pr in plan.pairs:
+            acc = None
+            for src, dst, length in pr.pieces:
+                us = up.index_select(0, src).view(-1, length, cu)  # padding gathers zero rows
+                part = torch.bmm(us.transpose(1, 2), v.index_select(0, dst).view(-1, length, cv))
+                acc = part if acc is None else acc.add_(part)
+            g.index_copy_(0, pr.ks, _as(acc, out_dtype))
+    if plan.identity is not None:
+        g[plan.identity] = _as(u.T.mm(v), out_dtype)
+    return g
+
+
+def _pick(x: torch.Tensor, w: torch.Tensor, slot: torch.Tensor | None, complete: bool,
+          out_dtype: torch.dtype) -> torch.Tensor:
+    """out[i] = x[p] @ w[k] for slot[i] = p * K + k (zero where slot[i] = -1): one GEMM against all K
+    weights side by side, then one row pick. ``slot`` None: every child, in order (a reshape)."""
+    k_vol, cin, cout = w.shape
+    y = x.mm(w.permute(1, 0, 2).reshape(cin, k_vol * cout)).view(-1, cout)
+    if slot is not None:
+        if not complete:
+            y = TF.pad(y, (0, 0, 0, 1))
+        y = y.index_select(0, slot)
+    return y if y.dtype == out_dtype else y.to(out_dtype)
+
+
+class _SubmFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, feats, weight, plan, cdt):
+        ctx.save_for_backward(feats, weight)
+        ctx.plan, ctx.cdt = plan, cdt
+        return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        feats, weight = ctx.saved_tensors
+        plan, cdt = ctx.plan, ctx.cdt
+        g = g.contiguous()
+        gc = _as(g, cdt)
+        gf = gw = None
+        if ctx.needs_input_grad[0]:
+            # symmetric table: input j receives from output o through k exactly when o = table[j, K-1-k]
+            gf = _gather_gemm(gc, plan, _as(weight, cdt).flip(0).transpose(1, 2), feats.dtype)
+        if ctx.needs_input_grad[1]:
+            gw = _corr(plan, _as(feats, cdt), gc, weight.dtype)
+        return gf, gw, None, None
+
+
+class _DownFn(torch.autograd.Function):
+    """fine -> coarse over the children table."""
+
+    @staticmethod
+    def forward(ctx, feats, weight, plan, slot, cdt):
+        ctx.save_for_backward(feats, weight)
+        ctx.plan, ctx.slot, ctx.cdt = plan, slot, cdt
+        return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        feats, weight = ctx.saved_tensors
+        gc = _as(g.contiguous(), ctx.cdt)
+        gf = gw = None
+        if ctx.needs_input_grad[0]:
+            gf = _pick(gc, _as(weight, ctx.cdt).transpose(1, 2), ctx.slot, True, feats.dtype)
+        if ctx.needs_input_grad[1]:
+            gw = _corr(ctx.plan, _as(feats, ctx.cdt), gc, weight.dtype)
+        return gf, gw, None, None, None
+
+
+class _UpFn(torch.autograd.Function):
+    """coarse -> fine through the slots (the transposed conv onto an existing fine set)."""
+
+    @staticmethod
+    def forward(ctx, feats, weight, plan, slot, cdt):
+        ctx.save_for_backward(feats, weight)
+        ctx.plan, ctx.cdt = plan, cdt
+        return _pick(_as(feats, cdt), _as(weight, cdt), slot, False, feats.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        feats, weight = ctx.saved_tensors
+        gc = _as(g.contiguous(), ctx.cdt)
+        gf = gw = None
+        if ctx.needs_input_grad[0]:
+            gf = _gather_gemm(gc, ctx.plan, _as(weight, ctx.cdt).transpose(1, 2), feats.dtype)
+        if ctx.needs_input_grad[1]:
+            gw = _corr(ctx.plan, gc, _as(feats, ctx.cdt), weight.dtype).transpose(1, 2)
+        return gf, gw, None, None, None
+
+
+def _as(x: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
+    return x if x.dtype == dt else x.to(dt)
+
+
+def _needs_grad(*ts) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in ts)
+
+
+class TableBackend(MapBuilders):
+    """Gather-GEMM over neighbour tables; ``cpu`` / ``cuda`` settings apply by the features' device."""
+
+    name = "table"
+
+    def __init__(self, cpu: TableSettings = CPU_SETTINGS, cuda: TableSettings = CUDA_SETTINGS):
+        self.cpu, self.cuda = cpu, cuda
+
+    def settings(self, device: torch.device) -> TableSettings:
+        return self.cuda if device.type == "cuda" else self.cpu
+
+    def _dtype(self, feats: torch.Tensor, st: TableSettings) -> torch.dtype:
+        dev = feats.device.type
+        if torch.is_autocast_enabled(dev):
+            return torch.get_autocast_dtype(dev)
+        return st.dtype or feats.dtype
+
+    def _plan(self, kmap, table: torch.Tensor, src: int, st: TableSettings, cin: int, cout: int,
+              identity: int | None = None) -> _Plan:
+        rows, k_vol = table.shape
+        counts = None
+        if st.drop_empty or st.fill > 0:  # per-offset counts: one host read per map, shared by all settings
+            counts = kmap.plans.get("counts")
+            if counts is None:
+                with _km.building():
+                    counts = kmap.plans["counts"] = (table >= 0).sum(0).tolist()
+        dense, sparse = _split(counts, rows, k_vol, cin * cout, st)
+        split = rows * cin >= st.split_elems
+        key = (self.name, st, dense, split)
+        plan = kmap.plans.get(key)
+        if plan is None:
+            plan = kmap.plans[key] = _make_plan(table, src, st, dense, sparse, counts, split, identity,
+                                                4 * max(cin, cout))
+        return plan
+
+    def subm_conv(self, feats, weight, kmap: _km.SubmMap):
+        st = self.settings(feats.device)
+        plan = self._plan(kmap, kmap.table, kmap.n_in, st, feats.shape[1], weight.shape[2], kmap.center)
+        cdt = self._dtype(feats, st)
+        with torch.autocast(feats.device.type, enabled=False):
+            if _needs_grad(feats, weight):
+                return _SubmFn.apply(feats, weight, plan, cdt)
+            return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+
+    def down_conv(self, feats, weight, kmap: _km.StridedMap):
+        st = self.settings(feats.device)
+        plan = self._plan(kmap, kmap.children, kmap.n_fine, st, feats.shape[1], weight.shape[2])
+        cdt = self._dtype(feats, st)
+        with torch.autocast(feats.device.type, enabled=False):
+            if _needs_grad(feats, weight):
+                return _DownFn.apply(feats, weight, plan, kmap.slot, cdt)
+            return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+
+    def up_conv(self, feats, weight, kmap: _km.StridedMap):
+        st = self.settings(feats.device)
+        cdt = self._dtype(feats, st)
+        with torch.autocast(feats.device.type, enabled=False):
+            if kmap.generative:
+                # the children fast path: plain autograd ops (the reshape has a cheap backward)
+                return _pick(_as(feats, cdt), _as(weight, cdt), None, True, feats.dtype)
+            key = (self.name, st, "slot")
+            slot = kmap.plans.get(key)
+            if slot is None:  # missing parents read the zero row appended after the n_coarse * K rows
+                slot = kmap.plans[key] = torch.where(kmap.slot >= 0, kmap.slot, kmap.n_coarse * kmap.kernel_volume)
+            if _needs_grad(feats, weight):
+                plan = self._plan(kmap, kmap.children, kmap.n_fine, st, weight.shape[2], weight.shape[1])
+                return _UpFn.apply(feats, weight, plan, slot, cdt)
+            return _pick(_as(feats, cdt), _as(weight, cdt), slot, False, feats.dtype)
+
