@@ -88,3 +88,25 @@ def test_cli_errors_are_one_line(tmp_path):
     assert r.exit_code == 2
     assert "Traceback" not in r.output
     assert len(r.output.strip().splitlines()) == 1, r.output
+
+
+def test_a_six_camera_multi_sweep_model_trains_records_its_input_and_predicts_all_round(tiny_data, tmp_path):
+    from occmodel.data.nuscenes import NuScenes
+    from occmodel.fusion import CHANNELS
+    from occmodel.predictor import Predictor
+
+    out = tmp_path / "360.safetensors"
+    model = ModelConfig.for_input(CHANNELS, 2, **TINY)
+    train(TrainConfig(data=tiny_data, out=out, model=model, progress=False, lr=1e-3, epochs=1, batch_size=1))
+    meta = ckpt.read_config(out)
+    assert meta["model"]["cameras"] == list(CHANNELS) and meta["model"]["sweeps"] == 2
+    assert meta["model"]["in_channels"] == 6  # RGB, intensity, painted flag, time lag
+    pred = Predictor(out)
+    assert pred.sweeps_to_read == 1
+    ds = NuScenes(tiny_data)
+    frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[1], sweeps=pred.sweeps_to_read)
+    fused = pred.predict(frame).fused
+    # the input covers all round the ego, not only the front wedge: points behind it (x < 0) are in
+    assert (fused.coords[:, 0] < 100).sum() > 0.2 * len(fused)
+    # a previous sweep's points carry a time lag of about 50 ms (channel 5)
+    assert 0.02 < fused.feats[:, 5].max() < 0.1
