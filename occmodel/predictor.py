@@ -56,6 +56,9 @@ class Predictor:
         self.device = check_device(device)  # "cuda" without CUDA: one line listing what the machine has
         self.model, self.meta = ckpt.load(checkpoint, self.device)
         self.decoder_depth: int = self.model.decoder_depth
+        # what a frame must carry for this model: read frames with ``sweeps=predictor.sweeps_to_read``
+        self.cameras: list[str] = list(self.model.cfg.cameras)
+        self.sweeps_to_read: int = self.model.cfg.sweeps - 1
         self.strides = self.model.cfg.strides()[: self.decoder_depth][::-1]  # coarse to fine
 
     def _sync(self) -> None:
@@ -68,7 +71,8 @@ class Predictor:
 
     def predict(self, frame) -> Prediction:
         t0 = time.perf_counter()
-        fused = fuse(frame, self.model.image_encoder)
+        cfg = self.model.cfg
+        fused = fuse(frame, self.model.image_encoder, cfg.cameras, cfg.sweeps)
         return self.predict_fused(fused, fusion_s=time.perf_counter() - t0)
 
     @torch.inference_mode()

@@ -29,7 +29,7 @@ from occmodel import geometry
 from occmodel.bench.engine import _median_ms, _peak_mb, _sync
 from occmodel.bench.machine import describe, machine
 from occmodel.classes import NUM_CLASSES
-from occmodel.fusion import FusedInput, bilinear_sample, fuse, normalise_features, voxel_mean
+from occmodel.fusion import BASE_CHANNELS, CHANNELS, FusedInput, fuse
 from occmodel.network import ModelConfig
 from occmodel.predictor import Predictor, to_sparse
 from occmodel.sparse.backend import ReferenceBackend, use_backend
@@ -42,26 +42,16 @@ ALL_CUDA_PEAK_MB = 600.0
 
 
 def fuse_all_points(frame, image_features=None) -> FusedInput:
-    """Every LiDAR point of the frame that falls into the grid, voxelised like :func:`occmodel.fusion.fuse`:
-    points seen by CAM_FRONT carry its colour, the others a neutral grey (normalised RGB 0) and their
-    intensity; image-feature channels are 0. The 360-degree input's cost, not a trained fusion."""
+    """The 360-degree input of the frame: every in-grid LiDAR point painted by the six cameras
+    (:func:`occmodel.fusion.fuse` with all cameras the frame has), cut to the bundled network's 4 base
+    channels (the painted flag dropped; image-feature channels 0) so the bundled weights, and their
+    pruning, run on it. Its cost is the 360-degree model's, not a trained 360-degree fusion."""
     extra = sum(image_features.out_channels) if image_features is not None else 0
-    if frame.points is None or len(frame.points) == 0:
-        return FusedInput.empty(4 + extra)
-    pts = frame.points
-    rgb = np.tile(np.asarray([0.485, 0.456, 0.406], np.float32) * 255.0, (len(pts), 1))  # normalises to 0
-    if frame.image is not None and frame.image.size:
-        proj = frame.project_lidar()
-        if len(proj.index):
-            rgb[proj.index] = bilinear_sample(frame.image, proj.uv)
-    xyz = geometry.transform_points(frame.lidar_to_ego, pts[:, :3])
-    ijk, inside = geometry.points_to_voxels(xyz)
-    feats = normalise_features(rgb, pts[:, 3])
+    fused = fuse(frame, cameras=[c for c in CHANNELS if c in frame.cameras])
+    feats = fused.feats[:, :BASE_CHANNELS]
     if extra:
-        feats = np.concatenate([feats, np.zeros((len(pts), extra), np.float32)], axis=1)
-    coords, means = voxel_mean(ijk[inside], np.concatenate([feats, rgb], axis=1)[inside])
-    colour = np.clip(np.rint(means[:, -3:]), 0, 255).astype(np.uint8)
-    return FusedInput(coords, means[:, :-3].copy(), colour, int(inside.sum()))
+        feats = np.concatenate([feats, np.zeros((len(feats), extra), np.float32)], axis=1)
+    return FusedInput(fused.coords, np.ascontiguousarray(feats), fused.rgb, fused.n_points_in_image)
 
 
 # --- dense twin ---------------------------------------------------------------------------------
