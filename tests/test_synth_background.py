@@ -1,0 +1,130 @@
+"""occmodel.data.cache.embedded_for_scene: the scene a viewer needs first, the rest in the background.
+
+The embedded set is shrunk to 2 scenes x 1 keyframe so this runs in seconds; the logic is the one
+`occviz scene` uses on a fresh install.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+
+import pytest
+
+from occmodel.data import cache
+from occmodel.data.synth import generate
+
+
+@pytest.fixture
+def small(monkeypatch, tmp_path):
+    monkeypatch.setattr(cache, "DEFAULT_SCENES", 2)
+    monkeypatch.setattr(cache, "DEFAULT_FRAMES", 1)
+    monkeypatch.setenv("OCCVIZ_DATA_DIR", str(tmp_path / "cache" / "synth"))
+    return tmp_path / "cache" / "synth"
+
+
+def _files(root, scene_dirs=("samples", "sweeps", "gts")):
+    return {str(p.relative_to(root)): p.read_bytes() for d in scene_dirs if (root / d).is_dir()
+            for p in sorted((root / d).rglob("*")) if p.is_file()}
+
+
+def test_the_wanted_scene_comes_first_then_the_whole_set_lands_in_place(small, tmp_path):
+    preview = cache.embedded_for_scene("scene-0002", progress=False)
+    assert not cache.is_complete(small) or preview == small
+    scenes = json.loads((preview / "v1.0-mini" / "scene.json").read_text())
+    assert [s["name"] for s in scenes] == ["scene-0002"]  # a valid dataroot holding that scene
+    first = _files(preview)
+    assert first and all("gts/scene-0002/" in k or "__" in k for k in first)
+    cache.finish_background()
+    assert cache.is_complete(small)
+    assert not preview.exists()  # the temporary one-scene dataset is gone
+    assert [p.name for p in small.parent.iterdir()] == ["synth"]  # no temporaries left
+    assert mp.active_children() == []  # no worker outlives the job
+    whole = _files(small)
+    assert {k: whole[k] for k in first} == first  # byte for byte what the whole set holds
+    alone = generate(tmp_path / "alone", scenes=2, frames=1, seed=cache.DEFAULT_SEED, progress=False, only=[1])
+    assert _files(alone) == first  # and what generating that scene alone writes
+    assert cache.embedded_for_scene(None, progress=False) == small  # complete: used as it is
+
+
+def test_a_killed_run_s_temporaries_are_removed_by_the_next(small):
+    small.parent.mkdir(parents=True)
+    dead = small.parent / ".synth.partial-999999999-abc"
+    (dead / "v1.0-mini").mkdir(parents=True)
+    cache._remove_stale(small)
+    assert not dead.exists()
+
+
+def test_a_foreign_folder_is_left_alone(small):
+    small.mkdir(parents=True)
+    (small / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="complete synthetic dataset"):
+        cache.embedded_for_scene(None, progress=False)
+    assert (small / "notes.txt").read_text() == "mine" and [p.name for p in small.parent.iterdir()] == ["synth"]
+
+
+_SCRIPT = """
+import sys
+from occmodel.data import cache
+cache.DEFAULT_SCENES, cache.DEFAULT_FRAMES = 3, 1
+root = cache.embedded_for_scene(None, progress=False)
+print(root.name)
+"""
+
+
+def test_a_process_that_ends_first_finishes_the_set_at_exit_and_leaves_no_temporaries(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    target = tmp_path / "c" / "synth"
+    env = dict(os.environ, OCCVIZ_DATA_DIR=str(target), PYTHONPATH=str(repo), OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-c", _SCRIPT], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(".synth.preview-")  # it returned before the set was complete
+    assert cache.is_complete(target)
+    assert [p.name for p in target.parent.iterdir()] == ["synth"]
+    scenes = json.loads((target / "v1.0-mini" / "scene.json").read_text())
+    assert [s["name"] for s in scenes] == ["scene-0001", "scene-0002", "scene-0003"]
+
+
+_SCRIPT_TERM = """
+import time
+from occmodel.terminate import install
+from occmodel.data import cache
+install()  # as occviz's main() does
+cache.DEFAULT_SCENES, cache.DEFAULT_FRAMES = 6, 2
+cache.embedded_for_scene(None, progress=False)
+print("ready", flush=True)
+time.sleep(120)
+"""
+
+
+def test_sigterm_abandons_the_background_at_once_and_leaves_nothing(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    target = tmp_path / "c" / "synth"
+    env = dict(os.environ, OCCVIZ_DATA_DIR=str(target), PYTHONPATH=str(repo), OMP_NUM_THREADS="1")
+    p = subprocess.Popen([sys.executable, "-c", _SCRIPT_TERM], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert p.stdout.readline().strip() == "ready"
+        workers = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+        assert workers  # the background workers are running
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=30)
+        assert time.monotonic() - t0 < 5  # it did not wait for the ten keyframes left (~10 s)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 128 + signal.SIGTERM
+    assert not any(Path(f"/proc/{w}").exists() for w in workers)  # no orphan
+    assert not target.parent.exists() or list(target.parent.iterdir()) == []  # no temporary, no half set
