@@ -21,6 +21,9 @@ out = Console()
 DataRoot = typer.Option(None, "--dataroot", help="nuScenes root (default: the embedded synthetic dataset)")
 Version = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-mini (detected when only one is present)")
 OccRoot = typer.Option(None, "--occ-root", help="folder holding Occ3D's gts/ (default: the dataroot)")
+Pred = typer.Option(None, "--pred", help="predictions from a folder instead of the model: <dir>/<sample_token>.npz or "
+                    "<dir>/<scene>/<sample_token>/labels.npz; twice to compare A and B")
+PredName = typer.Option(None, "--pred-name", help="a label for each --pred folder, in order (default: the folder name)")
 
 
 def friendly(fn):
@@ -38,6 +41,21 @@ def friendly(fn):
             raise typer.Exit(130) from None
 
     return wrapper
+
+
+def announce(sources, ds) -> None:
+    """Say which layout each prediction folder was found in (people check they gave the right one),
+    and how many of its files name sample tokens this dataset does not know (another split or dataset)."""
+    from occviz.pred_sources import unknown_tokens
+
+    for src in sources or []:
+        if src.kind == "directory":
+            label = "" if src.name == Path(src.dir.shown).name else f" (labelled {src.name})"
+            err.print(f"{src.dir.describe()}{label}", highlight=False, soft_wrap=True, markup=False)
+            unknown = unknown_tokens(src, ds)
+            if unknown:
+                err.print(f"{src.dir.shown}: {len(unknown)} predictions for sample tokens {ds.shown_root} does not know "
+                          f"(ignored; e.g. {unknown[0]})", highlight=False, soft_wrap=True, markup=False)
 
 
 @app.command("list")
@@ -89,6 +107,8 @@ def scene(
     no_model: bool = typer.Option(False, "--no-model", help="browse data and ground truth only"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    pred: Optional[list[Path]] = Pred,
+    pred_name: Optional[list[str]] = PredName,
 ):
     """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
     input, decoder levels, prediction, errors and IoU. --backend viser serves the browser inspection app."""
@@ -105,34 +125,15 @@ def scene(
     ds = open_dataset(dataroot, version, occ_root, scene=token)  # embedded: this scene first
     rec_scene, start = ds.resolve(token)
     stop = None if frames is None else start + frames
-    from occviz.rerun_app import load_predictor, record_to_file, record_to_viewer, recording_path, serve_web
+    from occviz.show import serve_viser, show_rerun
+    from occviz.pred_sources import open_sources
 
-    predictor = None if no_model else load_predictor(checkpoint, device)
+    sources = open_sources(no_model, checkpoint, device, pred, pred_name) or None
+    announce(sources, ds)
     if backend == "viser":
-        from occviz.sinks.viser import ViserApp
-        from occviz.sessions import serve_until_interrupted
-
-        app = ViserApp(ds, rec_scene.token, predictor, start=start, stop=stop, host=host, port=8080 if port is None else port)
-        url = app.serve()
-        out.print(f"{rec_scene.name}: keyframes {app.indices[0]}..{app.indices[-1]} at {url} (Ctrl-C stops)")
-        serve_until_interrupted(app, out)
-        return
-    port = 9090 if port is None else port
-    if save is not None:
-        stats = record_to_file(ds, rec_scene.token, save, start, stop, predictor)
-        out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {save}{stats.note}")
-    elif web:
-        serve_web(ds, rec_scene, start, stop, host, port, predictor)
+        serve_viser(ds, rec_scene, start, stop, sources, out, host=host, port=8080 if port is None else port)
     else:
-        from occviz.sinks.rerun_sink import has_display
-
-        if not has_display():
-            path = recording_path(ds, rec_scene)
-            stats = record_to_file(ds, rec_scene.token, path, start, stop, predictor)
-            out.print(f"no display here: wrote {stats.frames} keyframes of {rec_scene.name} to {path}{stats.note}; "
-                      f"open it with `rerun {path}` on a machine with a screen, or use --web", soft_wrap=True)
-        else:
-            record_to_viewer(ds, rec_scene.token, start, stop, predictor)
+        show_rerun(ds, rec_scene, start, stop, sources, out, save=save, web=web, host=host, port=9090 if port is None else port)
 
 
 @app.command()
@@ -147,14 +148,17 @@ def export(
     no_model: bool = typer.Option(False, "--no-model", help="data and ground truth only"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    pred: Optional[list[Path]] = Pred,
+    pred_name: Optional[list[str]] = PredName,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
     from occviz.failures import export_scenes
-    from occviz.rerun_app import load_predictor
     from occviz.source import open_dataset
+    from occviz.pred_sources import open_sources
 
     ds = open_dataset(dataroot, version, occ_root)
-    predictor = None if no_model else load_predictor(checkpoint, device)
+    predictor = open_sources(no_model, checkpoint, device, pred, pred_name) or None
+    announce(predictor, ds)
     for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames):
         out.print(f"wrote {stats.frames} keyframes of {name} to {path}{stats.note}")
 
@@ -172,17 +176,21 @@ def worst(
     occ_root: Optional[Path] = OccRoot,
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    pred: Optional[list[Path]] = Pred,
+    pred_name: Optional[list[str]] = PredName,
 ):
-    """Score every frame of a split, print the ranking, record the N worst frames (rank timeline)."""
+    """Score every frame of a split, print the ranking, record the N worst frames (rank timeline).
+    With two --pred folders the frames are ranked by A and recorded with the comparison."""
     from occviz.failures import Criterion, rank_split, ranking_table, write_worst
     from occviz.outputs import check_writable
-    from occviz.rerun_app import load_predictor
     from occviz.source import open_dataset
+    from occviz.pred_sources import open_sources
 
     check_writable(out_file)
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split
     ds = open_dataset(dataroot, version, occ_root)
-    predictor = load_predictor(checkpoint, device)
+    predictor = open_sources(False, checkpoint, device, pred, pred_name)
+    announce(predictor, ds)
     ranking = rank_split(ds, split, predictor, by, night)
     out.print(ranking_table(ranking, top))
     stats = write_worst(ds, ranking, top, out_file, predictor)
@@ -200,6 +208,7 @@ def session(
     top: Optional[int] = typer.Option(None, "--top", min=1, help="override select.worst.top"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="override output.dir"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="override model.checkpoint"),
+    pred: Optional[list[Path]] = typer.Option(None, "--pred", help="override model.pred (prediction folders; twice to compare)"),
     backend: Optional[str] = typer.Option(None, "--backend", help="override view.backend (rerun or viser)"),
     host: Optional[str] = typer.Option(None, "--host", help="override view.host"),
     port: Optional[int] = typer.Option(None, "--port", help="override view.port (0 = any free port)"),
@@ -208,7 +217,8 @@ def session(
     from occviz.sessions import load_session, run_session
 
     s = load_session(path).with_overrides(dataroot=dataroot, version=version, occ_root=occ_root, frames=frames, top=top,
-                                          out_dir=out_dir, checkpoint=checkpoint, backend=backend, host=host, port=port)
+                                          out_dir=out_dir, checkpoint=checkpoint, backend=backend, host=host, port=port,
+                                          pred=tuple(pred) if pred else None)
     run_session(s, out)
 
 
