@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from occmodel import geometry
-from occmodel.attribution import Attribution, stage_names
+from occmodel.attribution import NO_LEVELS_MESSAGE, Attribution, AttributionUnavailable, attribute, stage_names
 from occmodel.classes import CLASS_NAMES, NUM_CLASSES
 
 BANDS: tuple[tuple[float, float], ...] = ((0.0, 20.0), (20.0, 40.0), (40.0, math.inf))
@@ -45,6 +45,7 @@ class AttributionSummary:
         self.gt_cells = np.zeros(len(self.strides), np.int64)
         self.gt_cells_kept = np.zeros(len(self.strides), np.int64)
         self.frames = 0
+        self.frames_without_levels = 0  # predictions that could not be traced (read from files)
 
     @classmethod
     def of(cls, att: Attribution) -> "AttributionSummary":
@@ -64,6 +65,17 @@ class AttributionSummary:
         self.gt_cells_kept += att.gt_cells_kept
         self.frames += 1
 
+    def add_prediction(self, prediction, gt: np.ndarray, mask: np.ndarray) -> bool:
+        """Trace one frame's ``Prediction`` against its GT inside ``mask`` and add it; a prediction
+        without decoder levels is counted in ``frames_without_levels`` instead (returns False)."""
+        try:
+            att = attribute(prediction.labels, getattr(prediction, "levels", None), gt, mask)
+        except AttributionUnavailable:
+            self.frames_without_levels += 1
+            return False
+        self.add(att)
+        return True
+
     def __add__(self, other: "AttributionSummary") -> "AttributionSummary":
         if other.strides != self.strides:
             raise ValueError(f"decoder strides {other.strides} differ from {self.strides}: summaries do not add up")
@@ -71,6 +83,7 @@ class AttributionSummary:
         for name in ("by_class", "by_band", "gt_cells", "gt_cells_kept"):
             setattr(out, name, getattr(self, name) + getattr(other, name))
         out.frames = self.frames + other.frames
+        out.frames_without_levels = self.frames_without_levels + other.frames_without_levels
         return out
 
     # --- figures -------------------------------------------------------------------------------
@@ -101,6 +114,8 @@ class AttributionSummary:
         total = self.missed
         return {
             "frames": self.frames,
+            "frames_without_levels": self.frames_without_levels,
+            **({"note": NO_LEVELS_MESSAGE} if self.frames_without_levels else {}),
             "stages": list(self.stages),
             "missed": total,
             "false_negatives": self.false_negatives,
@@ -125,6 +140,10 @@ class AttributionSummary:
     def markdown(self, heading: str = "## Where the missed voxels were lost") -> str:
         total = self.missed
         lines = [heading, ""]
+        if self.frames_without_levels:
+            lines += [f"Not traced in {self.frames_without_levels} frames: {NO_LEVELS_MESSAGE}.", ""]
+        if self.frames == 0:
+            return "\n".join(lines + (["No frame traced."] if not self.frames_without_levels else []))
         if total == 0:
             lines.append(f"No missed voxel inside the evaluation mask ({self.frames} frames).")
         else:

@@ -110,6 +110,8 @@ def eval_cmd(
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
 ) -> None:
     """Evaluate a checkpoint: per-class IoU + mIoU, completion IoU / precision / recall / F1."""
+    from rich.markdown import Markdown
+
     from occmodel.evaluate import evaluate, tables, write_json
 
     try:
@@ -120,6 +122,7 @@ def eval_cmd(
         console.print(t)
     console.print(f"{res['frames']} frames scored, {res['skipped_no_gt']} skipped without GT; "
                   f"median latency {res['median_latency_s'] * 1000:.0f} ms/frame")
+    console.print(Markdown(res["attribution"].markdown()))
     if json_out:
         write_json(res, json_out)
         console.print(f"wrote {json_out}")

@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from occmodel.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.metrics import OccMetrics, evaluation_mask
 from occmodel.predictor import Predictor
@@ -30,7 +31,8 @@ def evaluate(
     console: Console | None = None,
 ) -> dict:
     """Run the Predictor over ``split`` of the dataset at ``data`` and score it; returns the metrics
-    dict of ``OccMetrics.compute()`` plus frames, skipped_no_gt, split, region and latency figures."""
+    dict of ``OccMetrics.compute()`` plus frames, skipped_no_gt, split, region, latency figures and
+    ``attribution`` (an ``AttributionSummary``: where the missed voxels were lost)."""
     from occmodel.data.nuscenes import NuScenes
 
     ds = NuScenes(data)
@@ -39,6 +41,7 @@ def evaluate(
     if limit:
         tokens = tokens[:limit]
     acc, skipped, latency = OccMetrics(), 0, []
+    attribution = AttributionSummary(predictor.strides)  # where the missed voxels were lost (occmodel.attribution)
     with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=not progress) as prog:
         task = prog.add_task("eval", total=len(tokens))
@@ -50,7 +53,9 @@ def evaluate(
                 continue
             pred = predictor.predict(frame)
             latency.append(pred.timings["total"])
-            acc.update(pred.labels, frame.gt.semantics, evaluation_mask(frame, region))
+            mask = evaluation_mask(frame, region)
+            acc.update(pred.labels, frame.gt.semantics, mask)
+            attribution.add_prediction(pred, frame.gt.semantics, mask)
     res = acc.compute()
     res.update(
         frames=acc.frames,
@@ -59,6 +64,7 @@ def evaluate(
         region=region,
         checkpoint=str(checkpoint) if checkpoint else "bundled default",
         median_latency_s=float(np.median(latency)) if latency else float("nan"),
+        attribution=attribution,
     )
     return res
 
@@ -97,6 +103,8 @@ def to_json(res: dict) -> dict:
     out = dict(res)
     out["confusion"] = np.asarray(res["confusion"]).tolist()
     out["class_names"] = list(CLASS_NAMES)
+    if res.get("attribution") is not None:
+        out["attribution"] = res["attribution"].to_dict()
 
     def clean(v):
         if isinstance(v, float) and math.isnan(v):
