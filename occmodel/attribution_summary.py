@@ -77,11 +77,14 @@ class AttributionSummary:
         return True
 
     def __add__(self, other: "AttributionSummary") -> "AttributionSummary":
-        if other.strides != self.strides:
+        # a summary that traced no frame (predictions without levels) adds only its frame count
+        if self.frames and other.frames and other.strides != self.strides:
             raise ValueError(f"decoder strides {other.strides} differ from {self.strides}: summaries do not add up")
-        out = AttributionSummary(self.strides)
-        for name in ("by_class", "by_band", "gt_cells", "gt_cells_kept"):
-            setattr(out, name, getattr(self, name) + getattr(other, name))
+        out = AttributionSummary(self.strides if self.frames or not other.frames else other.strides)
+        for part in (self, other):
+            if part.frames:
+                for name in ("by_class", "by_band", "gt_cells", "gt_cells_kept"):
+                    setattr(out, name, getattr(out, name) + getattr(part, name))
         out.frames = self.frames + other.frames
         out.frames_without_levels = self.frames_without_levels + other.frames_without_levels
         return out
@@ -149,7 +152,8 @@ class AttributionSummary:
         else:
             lines += [f"{total} missed voxels inside the evaluation mask over {self.frames} frames: "
                       f"{self.false_negatives} false negatives (predicted free) and {self.counts['wrong_class']} "
-                      "of the wrong class. Each is counted at the first stage that lost it (levels coarse to fine).", ""]
+                      "of the wrong class. Each is counted at the first stage that lost it (levels coarse to fine); "
+                      "a distance column gives the voxels of that band (share of the band's missed voxels).", ""]
             cell = lambda n, t: f"{n} ({100 * _share(n, t):.0f} %)" if t else "0"  # noqa: E731
             lines += ["| stage | voxels | share | " + " | ".join(BAND_NAMES) + " |", "|---|---:|---:|" + "---:|" * len(BANDS)]
             band_tot = self.by_band.sum(1)

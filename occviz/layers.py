@@ -15,6 +15,7 @@ import numpy as np
 from occmodel import geometry
 from occmodel.classes import FREE, PALETTE
 from occmodel.data.frame import Frame
+from occviz.attribution_layers import stage_layers
 
 
 @dataclass
@@ -244,7 +245,19 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
     layers.images["overlay/errors"] = project_voxels(frame.image, ijk, np.concatenate(err_col), ego_to_cam, frame.intrinsics)
     m = frame_metrics(pred, gt, mask)
     layers.scalars.update(metric_scalars(m))
+    add_stage_layers(layers, m, stage_layers(prediction, gt, mask))
     return m
+
+
+def add_stage_layers(layers: FrameLayers, metrics: dict, stages) -> None:
+    """Where the false negatives were lost (``occviz.attribution_layers``): errors/fn/<stage> voxel sets,
+    metrics/levels/<k>/recall scalars, and the frame's summary under ``metrics["attribution"]``."""
+    if stages is None:
+        return
+    for name, (ijk, color) in stages.voxels.items():
+        layers.voxels[name] = Voxels(ijk, (geometry.VOXEL_SIZE,) * 3, np.broadcast_to(color, (len(ijk), 3)).copy())
+    layers.scalars.update(stages.scalars)
+    metrics["attribution"] = stages.summary
 
 
 def metric_scalars(m: dict) -> dict[str, float]:

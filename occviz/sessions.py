@@ -53,6 +53,7 @@ LAYER_GROUPS = ("all", "errors", "levels")
 LAYER_NAMES = ("camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred",
                "errors/tp", "errors/fp", "errors/fn", "errors/wrong_class")
 _LEVEL = re.compile(r"^levels/\d+/(generated|kept|pruned)$")
+_FN_STAGE = re.compile(r"^errors/fn/(not_generated|head_free|pruned/\d+)$")  # occviz.attribution_layers
 
 
 class SessionError(DataError):
@@ -215,9 +216,9 @@ def _check(s: Session) -> None:
     if s.frames is not None and s.frames < 1:
         raise SessionError(f"{p}: select.frames = {s.frames} must be at least 1")
     for layer in s.layers or ():
-        if layer not in LAYER_NAMES and layer not in LAYER_GROUPS and not _LEVEL.match(layer):
+        if layer not in LAYER_NAMES and layer not in LAYER_GROUPS and not _LEVEL.match(layer) and not _FN_STAGE.match(layer):
             raise SessionError(f"{p}: view.layers has unknown layer {layer!r} (layers: {', '.join(LAYER_NAMES)}, "
-                               f"levels/<k>/generated|kept|pruned, or the groups {', '.join(LAYER_GROUPS)})")
+                               f"levels/<k>/generated|kept|pruned, errors/fn/not_generated|pruned/<k>|head_free, or the groups {', '.join(LAYER_GROUPS)})")
     if s.worst is not None:
         w = s.worst
         _one_of(p, "select.worst.split", w.split, SPLITS)

@@ -28,4 +28,13 @@ def scene_summary(scene_name: str, per_frame: list[tuple[int, str, dict]], worst
     ranked = sorted(per_frame, key=lambda t: (np.nan_to_num(t[2]["miou"], nan=-1.0), t[0]))[:worst]
     lines += ["", f"## Worst {len(ranked)} frames by mIoU", "", "| frame | sample token | mIoU | IoU |", "|---|---|---|---|"]
     lines += [f"| {i} | {tok} | {_fmt(fm['miou'])} | {_fmt(fm['iou'])} |" for i, tok, fm in ranked]
+    attribution = scene_attribution(per_frame)
+    if attribution is not None:
+        lines += ["", attribution.markdown()]
     return "\n".join(lines)
+
+
+def scene_attribution(per_frame: list[tuple[int, str, dict]]):
+    """The scene's AttributionSummary (the sum of its frames'), or None where no frame has one."""
+    parts = [fm["attribution"] for _, _, fm in per_frame if fm.get("attribution") is not None]
+    return sum(parts[1:], parts[0]) if parts else None

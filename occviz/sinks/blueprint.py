@@ -38,16 +38,21 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
     views3d = rrb.Horizontal(
         _view3d("Prediction", ["world/ego/occ/pred", *sensors[1:]]),
         _view3d("Ground truth", ["world/ego/occ/gt", *sensors[1:]]),
-        _view3d("Errors", ["world/ego/occ/errors/**", *sensors[1:]]),
+        _view3d("Errors", [f"world/ego/occ/errors/{e}" for e in ("tp", "fp", "fn", "wrong_class")] + sensors[1:]),
     )
+    # the false negatives again, split by the decoder stage that lost them (occviz.attribution_layers)
+    why = _view3d("Why missed", ["world/ego/occ/errors/fn/**", "- world/ego/occ/errors/fn", "world/ego/occ/errors/wrong_class", *sensors[1:]])
     levels = [
         _view3d(f"Level {k}", [f"world/ego/occ/levels/{k}/kept", f"world/ego/occ/levels/{k}/pruned"]) for k in range(n_levels)
     ]
     cameras = rrb.Tabs(camera, _camera("Prediction on image", ["overlay/pred"]), _camera("Errors on image", ["overlay/errors"]), name="Camera")
     inputs = _view3d("Fused input", ["world/ego/occ/input", "world/ego/lidar", *sensors[1:]])
-    tabs = rrb.Tabs(views3d, inputs, *levels, name="3D")
+    tabs = rrb.Tabs(views3d, why, inputs, *levels, name="3D")
     side = rrb.Vertical(
-        rrb.TimeSeriesView(name="IoU", origin="metrics", contents=["metrics/iou", "metrics/miou", "metrics/precision", "metrics/recall"]),
+        rrb.Tabs(
+            rrb.TimeSeriesView(name="IoU", origin="metrics", contents=["metrics/iou", "metrics/miou", "metrics/precision", "metrics/recall"]),
+            rrb.TimeSeriesView(name="Level recall", origin="metrics/levels"),
+        ),
         rrb.Horizontal(rrb.Spatial2DView(name="BEV prediction", origin="bev/pred"), rrb.Spatial2DView(name="BEV ground truth", origin="bev/gt")),
         rrb.TextDocumentView(name="Summary", origin="summary"),
     )

@@ -8,7 +8,8 @@ world/ego/cam_front/lidar      Points2D, LiDAR projected onto the image, coloure
 world/ego/cam_front/overlay/*  EncodedImage, prediction / errors drawn over the image
 world/ego/lidar                Points3D, coloured by distance
 world/ego/occ/<layer>          VoxelGridMap per voxel layer (gt, mask_camera, mask_lidar, input, pred,
-                               levels/<k>/{generated,kept,pruned}, errors/{tp,fp,fn,wrong_class})
+                               levels/<k>/{generated,kept,pruned}, errors/{tp,fp,fn,wrong_class},
+                               errors/fn/{not_generated,pruned/<k>,head_free}: where each FN was lost)
 bev/<name>                     EncodedImage, top-down views
 metrics/<name>                 Scalars
 summary                        TextDocument (Markdown), static

@@ -21,7 +21,9 @@ import viser
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import metrics_from_confusion
+from occviz.attribution_layers import FN_PREFIX, fn_layer_names
 from occviz.sinks.filtered import layer_predicate
+from occviz.summary import scene_attribution
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
 from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels
 
@@ -37,6 +39,7 @@ def layer_names(decoder_depth: int | None) -> list[str]:
     if decoder_depth is not None:
         names += ["input", "pred", *(f"errors/{e}" for e in ERROR_SETS)]
         names += [f"levels/{k}/{s}" for k in range(decoder_depth) for s in LEVEL_SETS]
+        names += fn_layer_names(decoder_depth)  # where the false negatives were lost
     return names
 
 
@@ -49,6 +52,9 @@ def layer_label(layer: str) -> str:
     }
     if layer in fixed:
         return fixed[layer]
+    if layer.startswith(FN_PREFIX):
+        stage = layer[len(FN_PREFIX):]
+        return {"not_generated": "FN never generated", "head_free": "FN head said free"}.get(stage, f"FN pruned at level {stage[7:]}")
     _, k, s = layer.split("/")
     return f"level {k} {s}"
 
@@ -195,6 +201,10 @@ class ViserApp:
                 with gui.add_folder("Errors"):
                     for e in ERROR_SETS:
                         checkbox(f"errors/{e}")
+                with gui.add_folder("Why missed", expand_by_default=False):
+                    for layer in self.layers:
+                        if layer.startswith(FN_PREFIX):
+                            checkbox(layer)
                 with gui.add_folder("Decoder levels", expand_by_default=False):
                     for layer in self.layers:
                         if layer.startswith("levels/"):
@@ -366,6 +376,11 @@ class ViserApp:
             "", "| class | frame IoU % | scored frames IoU % |", "|---|---|---|",
             *(f"| {CLASS_NAMES[c]} | {_pct(m['class_iou'][c])} | {_pct(scene['class_iou'][c])} |" for c in range(NUM_SEMANTIC)),
         ]
+        # where the missed voxels were lost: this frame, then the scored frames together
+        if m.get("attribution") is not None:
+            lines += ["", m["attribution"].markdown("#### Where this frame's missed voxels were lost")]
+            lines += ["", scene_attribution([(i, "", s) for i, s in scored]).markdown(
+                f"#### Where the missed voxels were lost, {len(scored)} scored frames")]
         self.iou_table.content = "\n".join(lines)
 
     def _score_all(self) -> None:
