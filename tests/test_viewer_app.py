@@ -103,6 +103,12 @@ def test_every_layer_has_a_checkbox(app, tiny_predictor):  # noqa: F811
     assert len({layer_label(x) for x in want}) == len(want)  # labels unique: a client can address each one
 
 
+def test_no_layer_node_lies_under_another_layers_node(app):
+    # Viser nodes form a tree: a layer under another one would vanish when that one is hidden or redrawn
+    names = [node_name(layer) for layer in app.toggles]
+    assert not [(a, b) for a in names for b in names if b.startswith(a + "/")]
+
+
 # --- toggles, filters ---------------------------------------------------------------------------------
 def test_toggles_show_and_hide_each_layer(app, probe):
     app.show_frame(0)
@@ -249,6 +255,16 @@ def test_iou_panel_shows_the_frame_metrics_and_the_scored_frames(app):
     assert x == [float(i) for i in app.cached()]
     i = x.index(1.0)
     assert app.iou_plot.data[1][i] == pytest.approx(100 * np.nan_to_num(m["miou"]))
+
+
+def test_iou_panel_shows_where_the_missed_voxels_were_lost(app):
+    app.show_frame(1)
+    v = app.frame(1).layers.voxels
+    missed = len(v["errors/fn"]) + len(v["errors/wrong_class"])  # FN + wrong class, from the error sets
+    content = app.iou_table.content
+    assert "Where this frame's missed voxels were lost" in content
+    assert f"| **all** | **{missed}** |" in content
+    assert "scored frames" in content.split("Where this frame's")[1]
 
 
 def test_score_every_frame_fills_the_plot(app, probe):
