@@ -134,16 +134,17 @@ def attribute(labels: np.ndarray, levels, gt: np.ndarray, mask: np.ndarray) -> A
     mask = np.asarray(mask, bool)
     if not labels.shape == gt.shape == mask.shape:
         raise ValueError(f"prediction {labels.shape}, ground truth {gt.shape} and mask {mask.shape} must have one shape")
-    gt_occ = (gt != FREE) & mask
-    fn = gt_occ & (labels == FREE)
-    wrong = gt_occ & (labels != FREE) & (labels != gt)
-    fn_ijk = np.argwhere(fn)
+    # one pass over the grid (flat, the fast nonzero), then everything on the GT voxels in the mask
+    flat = np.flatnonzero((gt != FREE).ravel() & mask.ravel())
+    g, p = gt.ravel()[flat], labels.ravel()[flat]
+    gt_ijk = np.stack(np.unravel_index(flat, gt.shape), 1).astype(np.int64)
+    fn_ijk = gt_ijk[p == FREE]
+    w_ijk = gt_ijk[(p != FREE) & (p != g)]
     n_levels = len(levels)
 
     stage = np.full(len(fn_ijk), HEAD_FREE, np.int8)
     level = np.full(len(fn_ijk), NO_LEVEL, np.int8)
     open_ = np.arange(len(fn_ijk))  # voxels whose cell survived every level so far
-    gt_ijk = np.argwhere(gt_occ)
     gt_cells = np.zeros(n_levels, np.int64)
     gt_kept = np.zeros(n_levels, np.int64)
     for k, rec in enumerate(levels):
@@ -157,7 +158,6 @@ def attribute(labels: np.ndarray, levels, gt: np.ndarray, mask: np.ndarray) -> A
         cells = np.unique(index.cell_keys(gt_ijk))
         gt_cells[k], gt_kept[k] = len(cells), int(index.lookup(cells)[1].sum())
 
-    w_ijk = np.argwhere(wrong)
     ijk = np.concatenate([fn_ijk, w_ijk]).astype(np.int32)
     return Attribution(
         ijk=ijk,

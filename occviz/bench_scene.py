@@ -56,6 +56,42 @@ def bench_export(ds, scene: str, predictor, frames: int, out: Path | None = None
             "within_budget": wall / n <= BUDGET_S / BUDGET_FRAMES, "load_average": (load_before, load_average())}
 
 
+def bench_attribution_cost(ds, scene: str, predictor, frames: int, rounds: int = 2) -> dict:
+    """The cost of the "why missed" attribution on ``occviz scene --save``: the export of
+    ``bench_export`` with it off and on, alternating ``rounds`` times in this run (so both see the same
+    machine load and warm caches), medians of each."""
+    from occviz.attribution_layers import attribution_enabled
+
+    runs: dict[str, list[dict]] = {"off": [], "on": []}
+    for _ in range(rounds):
+        for setting in ("off", "on"):
+            with attribution_enabled(setting == "on"):
+                runs[setting].append(bench_export(ds, scene, predictor, frames))
+    med = {k: {"wall_s": statistics.median(r["wall_s"] for r in v),
+               "layers_s": statistics.median(r["seconds"]["layers"] for r in v),
+               "log_s": statistics.median(r["seconds"]["log"] for r in v),
+               "bytes_per_frame": statistics.median(r["bytes_per_frame"] for r in v)} for k, v in runs.items()}
+    return {"frames": runs["on"][0]["frames"], "rounds": rounds, **med,
+            "overhead": med["on"]["wall_s"] / med["off"]["wall_s"] - 1.0,
+            "walls": {k: [r["wall_s"] for r in v] for k, v in runs.items()}}
+
+
+def format_attribution_cost(cost: dict, budget: float = 0.20) -> str:
+    off, on = cost["off"], cost["on"]
+    ok = cost["overhead"] <= budget
+    return "\n".join([
+        f"| attribution cost ({cost['frames']} keyframes, medians of {cost['rounds']} alternating runs) | off | on |",
+        "|---|---|---|",
+        f"| wall time | {off['wall_s']:.2f} s | {on['wall_s']:.2f} s |",
+        f"| layers from the prediction | {off['layers_s']:.2f} s | {on['layers_s']:.2f} s |",
+        f"| logging to Rerun | {off['log_s']:.2f} s | {on['log_s']:.2f} s |",
+        f"| .rrd size per frame | {off['bytes_per_frame'] / 1e6:.2f} MB | {on['bytes_per_frame'] / 1e6:.2f} MB |",
+        f"| overhead of attribution | | {100 * cost['overhead']:+.1f} % (budget {100 * budget:.0f} %: {'met' if ok else 'NOT met'}) |",
+        "", "wall times per run (off / on): " + " / ".join(
+            f"{', '.join(f'{w:.2f}' for w in cost['walls'][k])} s" for k in ("off", "on")),
+    ])
+
+
 def _client_latency(app, probe, i: int) -> tuple[float, float]:
     """Switch to frame ``i``; (server seconds until every scene message is queued, seconds until the
     client has received the last node the frame changes)."""

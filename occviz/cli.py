@@ -242,6 +242,8 @@ def bench_scene(
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
     save: Optional[Path] = typer.Option(None, "--save", help="keep the exported .rrd here"),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch intra-op threads (default: torch's choice)"),
+    attribution_cost: int = typer.Option(0, "--attribution-cost", min=0,
+                                         help="also export N times each with the why-missed attribution off and on, alternating, and report its cost"),
 ):
     """A scene with inference and all layers to .rrd (time split, size per frame), then Viser's
     frame-switch latency as the server and a connected client see it."""
@@ -261,6 +263,10 @@ def bench_scene(
     viser = bench_viser(ds, rec.token, predictor, viser_frames) if viser_frames > 1 else None
     what = f"{rec.name}, checkpoint {checkpoint or 'bundled'}, device {device}, {os.cpu_count()} CPUs, {torch.get_num_threads()} torch threads"
     typer.echo(format_scene_bench(export, viser, what))
+    if attribution_cost:
+        from occviz.bench_scene import bench_attribution_cost, format_attribution_cost
+
+        typer.echo("\n" + format_attribution_cost(bench_attribution_cost(ds, rec.token, predictor, frames, attribution_cost)))
 
 
 def main() -> None:
