@@ -135,3 +135,12 @@ def test_predictions_without_levels_say_why_they_are_not_traced(small_dataset, t
     assert "errors/fn" in layers.voxels and not any(k.startswith("errors/fn/") for k in layers.voxels)
     text = scene_summary("s", [(0, frame.sample_token, m)])
     assert "Not traced in 1 frames" in text and "loaded from a directory have no levels" in text
+
+
+def test_sessions_accept_the_stage_layers_and_refuse_unknown_stages():
+    from occviz.sessions import SessionError, parse_session
+
+    s = parse_session('[view]\nlayers = ["pred", "errors/fn/pruned/1", "errors/fn/head_free"]\n[select]\nscenes = "first"\n', "s.toml")
+    assert "errors/fn/pruned/1" in s.layers
+    with pytest.raises(SessionError, match="unknown layer 'errors/fn/pruned'"):
+        parse_session('[view]\nlayers = ["errors/fn/pruned"]\n[select]\nscenes = "first"\n', "s.toml")
