@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,17 +51,27 @@ def fn_layer_names(n_levels: int) -> list[str]:
 
 
 # The attribution is on by default. The scene benchmark switches it off to measure its cost in the
-# same run (``occviz bench scene --attribution-cost``); nothing else needs to.
-_ENABLED = contextvars.ContextVar("occviz_attribution", default=True)
+# same run (``occviz bench scene --attribution-cost``), and times it; nothing else needs to.
+@dataclass
+class Switch:
+    on: bool
+    seconds: float = 0.0  # spent in stage_layers while this switch was set
+    calls: int = 0
+
+
+_SWITCH: contextvars.ContextVar[Switch | None] = contextvars.ContextVar("occviz_attribution", default=None)
 
 
 @contextlib.contextmanager
 def attribution_enabled(on: bool):
-    token = _ENABLED.set(on)
+    """``with attribution_enabled(False): ...`` records without the attribution; yields a Switch whose
+    ``seconds`` add up the time the attribution took inside the block."""
+    switch = Switch(on)
+    token = _SWITCH.set(switch)
     try:
-        yield
+        yield switch
     finally:
-        _ENABLED.reset(token)
+        _SWITCH.reset(token)
 
 
 @dataclass
@@ -76,8 +87,19 @@ class StageLayers:
 def stage_layers(prediction, gt: np.ndarray, mask: np.ndarray) -> StageLayers | None:
     """The stage layers and level-recall scalars of one frame (None while switched off). A prediction
     without decoder levels gets no layers, and a summary that counts it as not traced."""
-    if not _ENABLED.get():
+    switch = _SWITCH.get()
+    if switch is not None and not switch.on:
         return None
+    t0 = time.perf_counter()
+    try:
+        return _stage_layers(prediction, gt, mask)
+    finally:
+        if switch is not None:
+            switch.seconds += time.perf_counter() - t0
+            switch.calls += 1
+
+
+def _stage_layers(prediction, gt: np.ndarray, mask: np.ndarray) -> StageLayers:
     try:
         att = attribute(prediction.labels, getattr(prediction, "levels", None), gt, mask)
     except AttributionUnavailable:

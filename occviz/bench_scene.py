@@ -63,16 +63,20 @@ def bench_attribution_cost(ds, scene: str, predictor, frames: int, rounds: int =
     from occviz.attribution_layers import attribution_enabled
 
     runs: dict[str, list[dict]] = {"off": [], "on": []}
+    traced_s = []  # time inside the attribution itself: less sensitive to machine load than wall differences
     for _ in range(rounds):
         for setting in ("off", "on"):
-            with attribution_enabled(setting == "on"):
+            with attribution_enabled(setting == "on") as switch:
                 runs[setting].append(bench_export(ds, scene, predictor, frames))
+            if switch.on:
+                traced_s.append(switch.seconds)
     med = {k: {"wall_s": statistics.median(r["wall_s"] for r in v),
                "layers_s": statistics.median(r["seconds"]["layers"] for r in v),
                "log_s": statistics.median(r["seconds"]["log"] for r in v),
                "bytes_per_frame": statistics.median(r["bytes_per_frame"] for r in v)} for k, v in runs.items()}
     return {"frames": runs["on"][0]["frames"], "rounds": rounds, **med,
             "overhead": med["on"]["wall_s"] / med["off"]["wall_s"] - 1.0,
+            "attribution_s": statistics.median(traced_s),
             "walls": {k: [r["wall_s"] for r in v] for k, v in runs.items()}}
 
 
@@ -86,6 +90,8 @@ def format_attribution_cost(cost: dict, budget: float = 0.20) -> str:
         f"| layers from the prediction | {off['layers_s']:.2f} s | {on['layers_s']:.2f} s |",
         f"| logging to Rerun | {off['log_s']:.2f} s | {on['log_s']:.2f} s |",
         f"| .rrd size per frame | {off['bytes_per_frame'] / 1e6:.2f} MB | {on['bytes_per_frame'] / 1e6:.2f} MB |",
+        f"| of which the attribution itself (stage_layers) | | {cost['attribution_s']:.2f} s "
+        f"({100 * cost['attribution_s'] / off['wall_s']:.1f} % of the wall time off) |",
         f"| overhead of attribution | | {100 * cost['overhead']:+.1f} % (budget {100 * budget:.0f} %: {'met' if ok else 'NOT met'}) |",
         "", "wall times per run (off / on): " + " / ".join(
             f"{', '.join(f'{w:.2f}' for w in cost['walls'][k])} s" for k in ("off", "on")),

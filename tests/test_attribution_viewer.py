@@ -144,3 +144,16 @@ def test_sessions_accept_the_stage_layers_and_refuse_unknown_stages():
     assert "errors/fn/pruned/1" in s.layers
     with pytest.raises(SessionError, match="unknown layer 'errors/fn/pruned'"):
         parse_session('[view]\nlayers = ["errors/fn/pruned"]\n[select]\nscenes = "first"\n', "s.toml")
+
+
+@pytest.mark.slow
+def test_bench_measures_the_export_with_attribution_off_and_on(small_dataset, tiny_predictor):  # noqa: F811
+    from occviz.bench_scene import bench_attribution_cost, format_attribution_cost
+
+    ds = NuScenes(small_dataset)
+    with torch_threads(1):
+        cost = bench_attribution_cost(ds, ds.scenes[0].token, tiny_predictor, frames=1, rounds=1)
+    # the "on" recording carries the stage layers and level scalars, the "off" one does not
+    assert cost["on"]["bytes_per_frame"] > cost["off"]["bytes_per_frame"]
+    assert cost["attribution_s"] > 0 and cost["overhead"] == pytest.approx(cost["on"]["wall_s"] / cost["off"]["wall_s"] - 1)
+    assert "overhead of attribution" in format_attribution_cost(cost)
