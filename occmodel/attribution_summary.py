@@ -36,7 +36,14 @@ class AttributionSummary:
     """Counts of missed voxels by stage (``stage_names(n_levels)``), by GT class x stage and by
     distance band x stage, plus per-level GT cells and kept GT cells, over ``frames`` frames."""
 
-    def __init__(self, strides: list[tuple[int, int, int]]):
+    def __init__(self, strides: list[tuple[int, int, int]] | None = None):
+        """``strides``: the decoder's, coarse to fine; None = those of the first frame added (a summary
+        that has traced no frame takes the strides of the first one it gets)."""
+        self.frames = 0
+        self.frames_without_levels = 0  # predictions that could not be traced (read from files)
+        self._reset(strides or [])
+
+    def _reset(self, strides) -> None:
         self.strides = [tuple(int(v) for v in s) for s in strides]
         self.stages = stage_names(len(self.strides))
         s = len(self.stages)
@@ -44,8 +51,6 @@ class AttributionSummary:
         self.by_band = np.zeros((len(BANDS), s), np.int64)
         self.gt_cells = np.zeros(len(self.strides), np.int64)
         self.gt_cells_kept = np.zeros(len(self.strides), np.int64)
-        self.frames = 0
-        self.frames_without_levels = 0  # predictions that could not be traced (read from files)
 
     @classmethod
     def of(cls, att: Attribution) -> "AttributionSummary":
@@ -54,6 +59,8 @@ class AttributionSummary:
         return out
 
     def add(self, att: Attribution) -> None:
+        if self.frames == 0 and att.strides != self.strides:
+            self._reset(att.strides)
         if att.strides != self.strides:
             raise ValueError(f"decoder strides {att.strides} differ from this summary's {self.strides}: "
                              "attributions of different architectures do not add up")
@@ -77,16 +84,17 @@ class AttributionSummary:
         return True
 
     def __add__(self, other: "AttributionSummary") -> "AttributionSummary":
-        # a summary that traced no frame (predictions without levels) adds only its frame count
         if self.frames and other.frames and other.strides != self.strides:
             raise ValueError(f"decoder strides {other.strides} differ from {self.strides}: summaries do not add up")
-        out = AttributionSummary(self.strides if self.frames or not other.frames else other.strides)
+        out = AttributionSummary()
         for part in (self, other):
-            if part.frames:
+            if part.frames:  # one that traced no frame (predictions without levels) adds only its count
+                if out.frames == 0:
+                    out._reset(part.strides)
                 for name in ("by_class", "by_band", "gt_cells", "gt_cells_kept"):
                     setattr(out, name, getattr(out, name) + getattr(part, name))
-        out.frames = self.frames + other.frames
-        out.frames_without_levels = self.frames_without_levels + other.frames_without_levels
+                out.frames += part.frames
+            out.frames_without_levels += part.frames_without_levels
         return out
 
     # --- figures -------------------------------------------------------------------------------

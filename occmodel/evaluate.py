@@ -41,7 +41,7 @@ def evaluate(
     if limit:
         tokens = tokens[:limit]
     acc, skipped, latency = OccMetrics(), 0, []
-    attribution = AttributionSummary(predictor.strides)  # where the missed voxels were lost (occmodel.attribution)
+    attribution = AttributionSummary()  # where the missed voxels were lost (occmodel.attribution)
     with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=not progress) as prog:
         task = prog.add_task("eval", total=len(tokens))

@@ -103,7 +103,7 @@ def _stage_layers(prediction, gt: np.ndarray, mask: np.ndarray) -> StageLayers:
     try:
         att = attribute(prediction.labels, getattr(prediction, "levels", None), gt, mask)
     except AttributionUnavailable:
-        summary = AttributionSummary([])
+        summary = AttributionSummary()
         summary.frames_without_levels = 1
         return StageLayers({}, {}, summary)
     voxels = {}

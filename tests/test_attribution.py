@@ -176,3 +176,24 @@ def test_real_predictor_stage_counts_sum_to_the_false_negatives(small_dataset):
         assert brute_force_stage(att.ijk[r], pred.levels) == (int(att.stage[r]), int(att.level[r]))
     assert len(att.strides) == predictor.decoder_depth and att.strides[-1] == (1, 1, 1)
     assert ((att.recall >= 0) & (att.recall <= 1)).all()
+
+
+def test_a_summary_takes_the_strides_of_its_first_traced_frame_and_counts_untraced_ones():
+    pred, gt, mask, levels = hand_built()
+
+    class Pred:  # a prediction as read from files: labels only
+        labels, levels = pred, None
+
+    s = AttributionSummary()
+    assert not s.add_prediction(Pred, gt, mask)
+    assert s.add_prediction(type("P", (), {"labels": pred, "levels": levels}), gt, mask)
+    assert s.strides == STRIDES and s.counts["pruned/2"] == 1 and (s.frames, s.frames_without_levels) == (1, 1)
+    d = s.to_dict()
+    assert d["frames_without_levels"] == 1 and "loaded from a directory" in d["note"]
+    untraced = AttributionSummary()
+    untraced.frames_without_levels = 2
+    both = untraced + s
+    assert both.counts == s.counts and (both.frames, both.frames_without_levels) == (1, 3)
+    assert "No frame traced" not in both.markdown() and "Not traced in 3 frames" in both.markdown()
+    with pytest.raises(ValueError, match="do not add up"):
+        s + AttributionSummary.of(attribute(pred, levels[1:], gt, mask))
