@@ -31,11 +31,9 @@ def node_name(layer: str) -> str:
         return "/lidar"
     if layer == "camera":
         return "/cam_front"
-    if layer.startswith("errors/fn/"):
-        # Viser nodes form a tree: under /occ/errors/fn, the stage layers would vanish whenever the
-        # fn layer is hidden or redrawn. They get their own branch.
-        return f"/occ/why_missed/{layer[len('errors/fn/'):]}"
-    return f"/occ/{layer}"
+    # Viser nodes form a tree: under /occ/errors/fn, the stage layers (errors/fn/<stage>) would vanish
+    # whenever the fn layer is hidden or redrawn. They get their own branch.
+    return "/occ/" + layer.replace("errors/fn/", "why_missed/")
 
 
 def box_mesh(size) -> tuple[np.ndarray, np.ndarray]:
