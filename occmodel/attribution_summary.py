@@ -152,7 +152,8 @@ class AttributionSummary:
         total = self.missed
         lines = [heading, ""]
         if self.frames_without_levels:
-            lines += [f"Not traced in {self.frames_without_levels} frames: {NO_LEVELS_MESSAGE}.", ""]
+            n = self.frames_without_levels
+            lines += [f"Not traced in {n} frame{'s' if n != 1 else ''}: {NO_LEVELS_MESSAGE}.", ""]
         if self.frames == 0:
             return "\n".join(lines + (["No frame traced."] if not self.frames_without_levels else []))
         if total == 0:

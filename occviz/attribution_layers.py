@@ -45,6 +45,12 @@ def stage_color(stage: str, n_levels: int) -> tuple[int, int, int]:
     return pruned_color(int(stage.split("/")[1]), n_levels)
 
 
+def stage_label(layer: str) -> str:
+    """The checkbox label of a stage layer (``errors/fn/pruned/1`` -> "FN pruned at level 1")."""
+    stage = layer[len(FN_PREFIX):]
+    return {"not_generated": "FN never generated", "head_free": "FN head said free"}.get(stage, f"FN {stage.replace('/', ' at level ')}")
+
+
 def fn_layer_names(n_levels: int) -> list[str]:
     """The stage layers of a model with ``n_levels`` decoder levels, in pipeline order."""
     return [FN_PREFIX + s for s in stage_names(n_levels) if s != "wrong_class"]

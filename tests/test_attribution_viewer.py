@@ -134,7 +134,7 @@ def test_predictions_without_levels_say_why_they_are_not_traced(small_dataset, t
         layers, m = describe_frame(frame, LevellessPredictor(tiny_predictor))
     assert "errors/fn" in layers.voxels and not any(k.startswith("errors/fn/") for k in layers.voxels)
     text = scene_summary("s", [(0, frame.sample_token, m)])
-    assert "Not traced in 1 frames" in text and "loaded from a directory have no levels" in text
+    assert "Not traced in 1 frame:" in text and "loaded from a directory have no levels" in text
 
 
 def test_sessions_accept_the_stage_layers_and_refuse_unknown_stages():

@@ -21,7 +21,7 @@ import viser
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import metrics_from_confusion
-from occviz.attribution_layers import FN_PREFIX, fn_layer_names
+from occviz.attribution_layers import FN_PREFIX, fn_layer_names, stage_label
 from occviz.sinks.filtered import layer_predicate
 from occviz.summary import scene_attribution
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
@@ -53,8 +53,7 @@ def layer_label(layer: str) -> str:
     if layer in fixed:
         return fixed[layer]
     if layer.startswith(FN_PREFIX):
-        stage = layer[len(FN_PREFIX):]
-        return {"not_generated": "FN never generated", "head_free": "FN head said free"}.get(stage, f"FN pruned at level {stage[7:]}")
+        return stage_label(layer)
     _, k, s = layer.split("/")
     return f"level {k} {s}"
 
