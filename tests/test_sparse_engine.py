@@ -10,6 +10,13 @@ from occmodel.sparse import SparseTensor
 from occmodel.sparse import functional as spf
 from occmodel.sparse import kmap as spk
 from occmodel.sparse import nn as spnn
+from occmodel.sparse.backend import ReferenceBackend, TableBackend, TableSettings, use_backend
+
+GRAD_BACKENDS = {
+    "reference": ReferenceBackend(),
+    "table": TableBackend(),
+    "table-split": TableBackend(cpu=TableSettings(fill=0.5, pair_macs=0, split_elems=0, chunk_bytes=64)),
+}
 
 
 def random_tensor(n_cells=60, channels=3, batch=2, shape=(8, 8, 4), stride=(1, 1, 1), seed=0, dtype=torch.float64):
@@ -39,21 +46,28 @@ def key_set(coords):
     ],
     ids=["subm3", "subm1", "down221", "generative"],
 )
-def test_gradcheck_conv_functions(op, stride, k_vol):
+@pytest.mark.parametrize("backend", list(GRAD_BACKENDS))
+def test_gradcheck_conv_functions(op, stride, k_vol, backend):
     x = random_tensor(40, 3, stride=stride, seed=3)
     f = x.feats.clone().requires_grad_(True)
     w = torch.randn(k_vol, 3, 2, dtype=torch.float64, requires_grad=True)
     b = torch.randn(2, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda f, w, b: op(x.replace(f), w, b).feats, (f, w, b))
+    with use_backend(GRAD_BACKENDS[backend]):
+        assert torch.autograd.gradcheck(lambda f, w, b: op(x.replace(f), w, b).feats, (f, w, b))
 
 
-def test_gradcheck_transpose_onto_target():
+@pytest.mark.parametrize("backend", list(GRAD_BACKENDS))
+@pytest.mark.parametrize("onto_source", [False, True], ids=["pruned-coarse", "cached-down-map"])
+def test_gradcheck_transpose_onto_target(backend, onto_source):
     fine = random_tensor(50, 3, seed=4)
     coarse = spnn.Conv3d(3, 3, 2, stride=2).double()(fine)
-    coarse = spf.prune(coarse, torch.arange(len(coarse)) % 2 == 0)
+    if not onto_source:  # some fine sites lose their parent: a map of its own, built from the targets
+        coarse = spf.prune(coarse, torch.arange(len(coarse)) % 2 == 0)
     w = torch.randn(8, 3, 2, dtype=torch.float64, requires_grad=True)
     f = coarse.feats.detach().clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda f, w: spf.conv_transpose3d(coarse.replace(f), fine, w).feats, (f, w))
+    with use_backend(GRAD_BACKENDS[backend]):
+        assert torch.autograd.gradcheck(lambda f, w: spf.conv_transpose3d(coarse.replace(f), fine, w).feats, (f, w))
+    assert fine.cache.builds["transpose"] == (0 if onto_source else 1)  # the downsampling's map is reused
 
 
 def test_prune_and_union_add_gradients():
@@ -75,7 +89,13 @@ def test_prune_and_union_add_gradients():
 
 
 # --- determinism --------------------------------------------------------------------------------
-def test_results_do_not_depend_on_thread_count():
+@pytest.mark.parametrize("backend", ["table", "table-split"])
+def test_results_do_not_depend_on_thread_count(backend):
+    with use_backend(GRAD_BACKENDS[backend]):
+        _thread_count_check()
+
+
+def _thread_count_check():
     x = random_tensor(3000, 16, batch=2, shape=(32, 32, 8), seed=7, dtype=torch.float32)
     torch.manual_seed(0)
     layers = [spnn.SubMConv3d(16, 16, 3), spnn.Conv3d(16, 16, 2, 2), spnn.GenerativeConvTranspose3d(16, 16, 2, 2)]
@@ -102,11 +122,12 @@ def test_results_do_not_depend_on_thread_count():
         two = run()
     finally:
         torch.set_num_threads(prev)
-    # features and feature gradients: bitwise equal. Weight gradients are one BLAS reduction over the
-    # pairs whose split may follow the thread count, so they are compared to rounding only.
+    # features and feature gradients: bitwise equal. Weight gradients are one BLAS reduction over all
+    # rows (gathered columns^T @ output gradient) whose split may follow the thread count, so they are
+    # compared to fp32 rounding of such a sum only (relative to the gradient's scale).
     assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
     for a, b in zip(one[2:], two[2:]):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(a.abs().max()))
 
 
 # --- edge cases ---------------------------------------------------------------------------------
