@@ -16,15 +16,18 @@ import numpy as np
 from occmodel import geometry
 from occmodel.attribution import NO_LEVELS_MESSAGE, Attribution, AttributionUnavailable, attribute, stage_names
 from occmodel.classes import CLASS_NAMES, NUM_CLASSES
+from occmodel.metrics import DISTANCE_BANDS
 
-BANDS: tuple[tuple[float, float], ...] = ((0.0, 20.0), (20.0, 40.0), (40.0, math.inf))
-BAND_NAMES: tuple[str, ...] = ("0-20 m", "20-40 m", "40 m+")
+# The metrics' distance bands (occmodel.metrics.DISTANCE_BANDS), plus what lies beyond them (the grid's
+# corners), so that the bands of a table add up to its total.
+BANDS: tuple[tuple[float, float], ...] = (*DISTANCE_BANDS.values(), (max(hi for _, hi in DISTANCE_BANDS.values()), math.inf))
+BAND_NAMES: tuple[str, ...] = (*DISTANCE_BANDS, f"{BANDS[-1][0]:g}m+")
 
 
 def band_of(ijk: np.ndarray) -> np.ndarray:
     """(N,) band index of finest-grid voxels, by the xy distance of their centres from the ego."""
     xy = geometry.voxel_centers(np.asarray(ijk).reshape(-1, 3))[:, :2]
-    edges = np.array([b[1] for b in BANDS[:-1]])
+    edges = np.array([lo for lo, _ in BANDS[1:]])  # contiguous bands: each starts where the last ends
     return np.searchsorted(edges, np.linalg.norm(xy, axis=1), side="right")
 
 

@@ -94,8 +94,8 @@ def test_summary_counts_shares_classes_and_bands():
     assert d["shares"]["pruned/0"] == pytest.approx(2 / 9)
     assert d["by_class"]["car"] == {"not_generated": 0, "pruned/0": 1, "pruned/1": 0, "pruned/2": 0, "head_free": 0, "wrong_class": 1}
     # A is 23 m out, J (a grid corner) 56 m, the rest within 9 m of the ego
-    assert d["by_band"]["20-40 m"]["not_generated"] == 1 and d["by_band"]["40 m+"]["not_generated"] == 1
-    assert sum(d["by_band"]["0-20 m"].values()) == 7
+    assert d["by_band"]["20-40m"]["not_generated"] == 1 and d["by_band"]["40m+"]["not_generated"] == 1
+    assert sum(d["by_band"]["0-20m"].values()) == 7
     md = s.markdown()
     assert "| pruned at level 0 (stride 4x4x4) | 2 | 22.2 % |" in md
     assert "| never generated (no parent site) | 3 | 33.3 % | 1 (14 %) | 1 (100 %) | 1 (100 %) |" in md
