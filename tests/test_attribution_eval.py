@@ -33,3 +33,21 @@ def test_eval_json_attribution_matches_the_confusion(small_dataset, tmp_path):
         c = res["class_names"].index(name)
         assert sum(row.values()) == int(conf[c].sum() - conf[c, c])
     assert [lv["stride"] for lv in a["levels"]][-1] == [1, 1, 1]
+
+
+def test_eval_of_a_prediction_folder_says_it_cannot_be_traced(small_dataset, tmp_path):
+    from occmodel.data.nuscenes import NuScenes
+    from occmodel.evaluate import evaluate, split_tokens, to_json
+
+    ds = NuScenes(small_dataset)
+    tokens = split_tokens(ds, "val")
+    folder = tmp_path / "pred"
+    folder.mkdir()
+    for tok in tokens:  # the labels of a folder: all free, so everything is missed, and none of it traceable
+        np.savez_compressed(folder / f"{tok}.npz", semantics=np.full((200, 200, 16), FREE, np.uint8))
+    res = evaluate(ds, pred=folder, progress=False)
+    a = to_json(res)["attribution"]
+    assert res["frames"] == len(tokens) > 0
+    assert (a["frames"], a["frames_without_levels"], a["missed"]) == (0, len(tokens), 0)
+    assert "loaded from a directory have no levels" in a["note"]
+    assert f"Not traced in {len(tokens)} frame" in res["attribution"].markdown()
