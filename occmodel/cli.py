@@ -129,6 +129,8 @@ def eval_cmd(
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
 ) -> None:
     """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1."""
+    from rich.markdown import Markdown
+
     from occmodel.evaluate import evaluate, report_lines, tables, write_json
 
     try:
@@ -146,6 +148,7 @@ def eval_cmd(
         console.print(t)
     for line in report_lines(res):
         console.print(line)
+    console.print(Markdown(res["attribution"].markdown()))
     if json_out:
         try:
             write_json(res, json_out)

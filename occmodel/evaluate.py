@@ -17,6 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from occmodel import atomic
+from occmodel.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import OccMetrics, confusion_matrix, evaluation_mask
@@ -61,7 +62,8 @@ def evaluate(
     """Score ``split`` of the dataset at ``data``: the predictions of a checkpoint (run here), or of a
     prediction folder ``pred`` (either layout, see ``occmodel.predictions``). Returns the metrics dict
     of ``OccMetrics.compute()`` plus frames, skipped_no_gt, missing, unknown_tokens, split, region,
-    source and timing figures."""
+    source, timing figures and ``attribution`` (an ``AttributionSummary``: where the missed voxels
+    were lost; predictions from a folder have no decoder levels and are counted as not traced)."""
     from occmodel.data.nuscenes import NuScenes
 
     ds = data if isinstance(data, NuScenes) else NuScenes(data)
@@ -76,6 +78,7 @@ def evaluate(
         absent = set(missing)
         tokens = [t for t in tokens if t not in absent]
     acc, skipped, latency = OccMetrics(), 0, []
+    attribution = AttributionSummary()  # where the missed voxels were lost (occmodel.attribution)
     seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}  # summed over workers
 
     def score(tok: str):
@@ -84,11 +87,14 @@ def evaluate(
         frame = ds.frame(tok, with_image=source.needs_image)
         t1 = time.perf_counter()
         if frame.gt is None:
-            return None, 0.0, (t1 - t0, 0.0, 0.0)
+            return None, 0.0, (t1 - t0, 0.0, 0.0), None
         p = source.predict(frame)
         t2 = time.perf_counter()
-        conf = confusion_matrix(p.labels, frame.gt.semantics, evaluation_mask(frame, region))
-        return conf, p.timings["total"], (t1 - t0, t2 - t1, time.perf_counter() - t2)
+        mask = evaluation_mask(frame, region)
+        conf = confusion_matrix(p.labels, frame.gt.semantics, mask)
+        traced = AttributionSummary()  # where this frame's missed voxels were lost (none traced for a folder)
+        traced.add_prediction(p, frame.gt.semantics, mask)
+        return conf, p.timings["total"], (t1 - t0, t2 - t1, time.perf_counter() - t2), traced
 
     # A folder is scored on two threads: reading (zlib), projecting and counting release the GIL, and
     # the integer confusion sums the same in any order. A model runs on one (torch has its own threads).
@@ -100,7 +106,7 @@ def evaluate(
             task = prog.add_task("eval", total=len(tokens))
             head = [score(tokens[0])] if tokens else []  # the first alone: the reader's tables load once
             rest = pool.map(score, tokens[1:]) if pool else map(score, tokens[1:])
-            for conf, lat, dt in itertools.chain(head, rest):
+            for conf, lat, dt, traced in itertools.chain(head, rest):
                 prog.advance(task)
                 for k, v in zip(seconds, dt):
                     seconds[k] += v
@@ -110,6 +116,7 @@ def evaluate(
                 latency.append(lat)
                 acc.confusion += conf
                 acc.frames += 1
+                attribution = attribution + traced
     finally:
         if pool:  # a bad file stops the run now: queued frames are dropped, not scored first
             pool.shutdown(wait=True, cancel_futures=True)
@@ -127,6 +134,7 @@ def evaluate(
         layout=source.dir.layout if source.kind == "directory" else None,
         median_latency_s=float(np.median(latency)) if latency else float("nan"),
         seconds=seconds,
+        attribution=attribution,
     )
     if unknown:
         res["unknown_examples"] = unknown[:5]
@@ -182,6 +190,8 @@ def to_json(res: dict) -> dict:
     out = dict(res)
     out["confusion"] = np.asarray(res["confusion"]).tolist()
     out["class_names"] = list(CLASS_NAMES)
+    if res.get("attribution") is not None:
+        out["attribution"] = res["attribution"].to_dict()
 
     def clean(v):
         if isinstance(v, float) and math.isnan(v):

@@ -26,6 +26,7 @@ import numpy as np
 from occmodel import geometry
 from occmodel.classes import FREE, PALETTE
 from occmodel.data.frame import Frame
+from occviz.attribution_layers import FN_PREFIX, fn_layer_names, stage_label, stage_layers
 
 
 @dataclass
@@ -94,6 +95,7 @@ LAYER_GROUPS = ("all", "errors", "levels", "compare")
 MASK_MODES = ("all", "camera-visible", "LiDAR-visible")
 CAMERA_IMAGES = ("camera", "overlay/pred", "overlay/errors")
 _LEVEL = re.compile(r"^levels/\d+/(generated|kept|pruned)$")
+_FN_STAGE = re.compile(r"^errors/fn/(not_generated|head_free|pruned/\d+)$")  # occviz.attribution_layers
 LABELS = {
     "camera": "camera (CAM_FRONT)", "lidar": "LiDAR points", "gt": "ground truth", "mask_camera": "GT camera-visible",
     "mask_lidar": "GT LiDAR-visible", "input": "model input", "pred": "prediction", "errors/tp": "true positive",
@@ -109,6 +111,8 @@ def layer_names(decoder_depth: int | None, has_input: bool = True, compare: bool
     if decoder_depth is not None:
         names += [n for n in MODEL_LAYERS if has_input or n != "input"]
         names += [f"levels/{k}/{s}" for k in range(decoder_depth) for s in LEVEL_SETS]
+        if decoder_depth:  # where the false negatives were lost: only a model with levels has them
+            names += fn_layer_names(decoder_depth)
         if compare:
             names += [f"compare/{c}" for c in COMPARE_SETS]
     return names
@@ -116,13 +120,15 @@ def layer_names(decoder_depth: int | None, has_input: bool = True, compare: bool
 
 def known_layer(name: str) -> bool:
     """A name a session may list: a fixed layer, a decoder level set, a comparison set or a group."""
-    return name in LAYER_NAMES or name in LAYER_GROUPS or bool(_LEVEL.match(name)) or name in (f"compare/{c}" for c in COMPARE_SETS)
+    return name in LAYER_NAMES or name in LAYER_GROUPS or bool(_LEVEL.match(name)) or bool(_FN_STAGE.match(name)) or name in (f"compare/{c}" for c in COMPARE_SETS)
 
 
 def layer_label(layer: str) -> str:
     """The checkbox label of a layer (unique, so a client can find each checkbox by its label)."""
     if layer in LABELS:
         return LABELS[layer]
+    if layer.startswith(FN_PREFIX):
+        return stage_label(layer)
     if _LEVEL.match(layer):
         _, k, s = layer.split("/")
         return f"level {k} {s}"
@@ -391,7 +397,20 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
     layers.images[key("overlay/errors")] = project_voxels(frame.image, ijk, np.concatenate(err_col), ego_to_cam, frame.intrinsics)
     m = frame_metrics(pred, gt, mask)
     layers.scalars.update({key(k): v for k, v in metric_scalars(m).items()})
+    add_stage_layers(layers, m, stage_layers(prediction, gt, mask), key)
     return m
+
+
+def add_stage_layers(layers: FrameLayers, metrics: dict, stages, key=lambda name: name) -> None:
+    """Where the false negatives were lost (``occviz.attribution_layers``): errors/fn/<stage> voxel sets,
+    metrics/levels/<k>/recall scalars (named by ``key``, the source's prefix), and the frame's summary
+    under ``metrics["attribution"]``."""
+    if stages is None:
+        return
+    for name, (ijk, color) in stages.voxels.items():
+        layers.voxels[key(name)] = Voxels(ijk, (geometry.VOXEL_SIZE,) * 3, np.broadcast_to(color, (len(ijk), 3)).copy())
+    layers.scalars.update({key(k): v for k, v in stages.scalars.items()})
+    metrics["attribution"] = stages.summary
 
 
 # Comparison colours: green where A alone is right, magenta where B alone is, dark red where neither is.

@@ -228,7 +228,7 @@ def _check(s: Session) -> None:
     for layer in s.layers or ():
         if not known_layer(layer):
             raise SessionError(f"{p}: view.layers has unknown layer {layer!r} (layers: {', '.join(LAYER_NAMES)}, "
-                               f"levels/<k>/generated|kept|pruned, compare/<set>, or the groups {', '.join(LAYER_GROUPS)})")
+                               f"levels/<k>/generated|kept|pruned, errors/fn/not_generated|pruned/<k>|head_free, compare/<set>, or the groups {', '.join(LAYER_GROUPS)})")
     if s.pred is not None:
         if not s.model:
             raise SessionError(f"{p}: model.pred needs model.enabled = true (predictions are the model's layers)")

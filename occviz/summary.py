@@ -66,4 +66,13 @@ def scene_summary(scene_name: str, per_frame: list[tuple[int, str, dict]], worst
     lines += ["", f"## Worst {len(ranked)} frames by mIoU{' of A' if per_model and len(per_model) == 2 else ''}", "",
               "| frame | sample token | mIoU | IoU |", "|---|---|---|---|"]
     lines += [f"| {i} | {tok} | {_fmt(fm['miou'])} | {_fmt(fm['iou'])} |" for i, tok, fm in ranked]
+    attribution = scene_attribution(per_frame)
+    if attribution is not None:
+        lines += ["", attribution.markdown()]
     return "\n".join(lines)
+
+
+def scene_attribution(per_frame: list[tuple[int, str, dict]]):
+    """The scene's AttributionSummary (the sum of its frames'), or None where no frame has one."""
+    parts = [fm["attribution"] for _, _, fm in per_frame if fm.get("attribution") is not None]
+    return sum(parts[1:], parts[0]) if parts else None

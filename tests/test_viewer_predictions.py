@@ -262,7 +262,11 @@ def test_a_folder_written_by_predict_records_what_the_checkpoint_records(small_d
         r = occviz("scene", VAL, "--dataroot", small_dataset, *args, "--save", path)
         assert r.returncode == 0, r.stderr
         recs[how] = Recording(path)
-    shared = [p for p in recs["model"].paths if p.startswith(("world/ego/occ/pred", "world/ego/occ/errors/", "metrics/", "bev/"))]
+    # where the false negatives were lost needs the model's decoder levels: a folder has none (occviz.attribution_layers)
+    traced = [p for p in recs["model"].paths if p.startswith(("world/ego/occ/errors/fn/", "metrics/levels/"))]
+    assert traced and not [p for p in recs["folder"].paths if p.startswith(("world/ego/occ/errors/fn/", "metrics/levels/"))]
+    shared = [p for p in recs["model"].paths if p.startswith(("world/ego/occ/pred", "world/ego/occ/errors/", "metrics/", "bev/"))
+              and p not in traced]
     assert len(shared) > 8
     for p in shared:
         comp = "VoxelGridMap:voxel_indices" if p.startswith("world/") else "Scalars:scalars" if p.startswith("metrics/") else "EncodedImage:blob"

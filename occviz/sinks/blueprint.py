@@ -41,8 +41,12 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
     views3d = rrb.Horizontal(
         _view3d("Prediction", ["world/ego/occ/pred", *sensors[1:]]),
         _view3d("Ground truth", ["world/ego/occ/gt", *sensors[1:]]),
-        _view3d("Errors", ["world/ego/occ/errors/**", *sensors[1:]]),
+        _view3d("Errors", [f"world/ego/occ/errors/{e}" for e in ("tp", "fp", "fn", "wrong_class")] + sensors[1:]),
     )
+    # the false negatives again, split by the decoder stage that lost them (occviz.attribution_layers);
+    # only a model with decoder levels has them
+    why = [_view3d("Why missed", ["world/ego/occ/errors/fn/**", "- world/ego/occ/errors/fn", "world/ego/occ/errors/wrong_class",
+                                  *sensors[1:]])] if n_levels else []
     levels = [
         _view3d(f"Level {k}", [f"world/ego/occ/levels/{k}/kept", f"world/ego/occ/levels/{k}/pruned"]) for k in range(n_levels)
     ]
@@ -55,15 +59,18 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
         compared = [rrb.Horizontal(
             _view3d("Comparison", ["world/ego/occ/compare/**", *sensors[1:]]),
             _view3d(f"Prediction {compare}", [f"{b}/pred", *sensors[1:]]),
-            _view3d(f"Errors {compare}", [f"{b}/errors/**", *sensors[1:]]),
+            _view3d(f"Errors {compare}", [f"{b}/errors/{e}" for e in ("tp", "fp", "fn", "wrong_class")] + sensors[1:]),
             name="Compare",
         )]
         series += [f"metrics/models/{compare}/iou", f"metrics/models/{compare}/miou"]
         cameras = rrb.Tabs(camera, _camera("Prediction on image", ["overlay/pred"]), _camera("Errors on image", ["overlay/errors"]),
                            _camera(f"Errors {compare} on image", [f"overlay/models/{compare}/errors"]), name="Camera")
-    tabs = rrb.Tabs(views3d, *compared, *inputs, *levels, name="3D")
+    tabs = rrb.Tabs(views3d, *why, *compared, *inputs, *levels, name="3D")
     side = rrb.Vertical(
-        rrb.TimeSeriesView(name="IoU", origin="metrics", contents=series),
+        rrb.Tabs(
+            rrb.TimeSeriesView(name="IoU", origin="metrics", contents=series),
+            rrb.TimeSeriesView(name="Level recall", origin="metrics/levels"),
+        ),
         rrb.Horizontal(rrb.Spatial2DView(name="BEV prediction", origin="bev/pred"), rrb.Spatial2DView(name="BEV ground truth", origin="bev/gt")),
         rrb.TextDocumentView(name="Summary", origin="summary"),
     )

@@ -21,8 +21,10 @@ import viser
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import metrics_from_confusion
+from occviz.attribution_layers import FN_PREFIX
 from occviz.layers import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, is_model_layer, layer_label, layer_names,
                            layer_predicate, model_keys, prefixed, source_list)
+from occviz.summary import scene_attribution
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
 from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels
 
@@ -186,6 +188,10 @@ class ViserApp:
                 with gui.add_folder("Errors"):
                     for e in ERROR_SETS:
                         checkbox(f"errors/{e}")
+                with gui.add_folder("Why missed", expand_by_default=False):
+                    for layer in self.layers:
+                        if layer.startswith(FN_PREFIX):
+                            checkbox(layer)
                 if len(self.sources) == 2:
                     names = [s.name for s in self.sources]
                     with gui.add_folder(f"Compare A = {names[0]}, B = {names[1]}"):
@@ -386,6 +392,11 @@ class ViserApp:
             "", "| class | frame IoU % | scored frames IoU % |", "|---|---|---|",
             *(f"| {CLASS_NAMES[c]} | {_pct(m['class_iou'][c])} | {_pct(scene['class_iou'][c])} |" for c in range(NUM_SEMANTIC)),
         ]
+        # where the missed voxels were lost: this frame, then the scored frames together
+        if m.get("attribution") is not None:
+            lines += ["", m["attribution"].markdown("#### Where this frame's missed voxels were lost")]
+            lines += ["", scene_attribution([(i, "", s) for i, s in scored]).markdown(
+                f"#### Where the missed voxels were lost, {len(scored)} scored frames")]
         self.iou_table.content = "\n".join(lines)
 
     def _score_all(self) -> None:
