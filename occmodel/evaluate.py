@@ -20,7 +20,7 @@ from occmodel import atomic
 from occmodel.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
-from occmodel.metrics import OccMetrics, confusion_matrix, evaluation_mask
+from occmodel.metrics import BandedMetrics, banded_confusion, evaluation_mask
 from occmodel.predictions import DirectorySource
 
 
@@ -77,12 +77,12 @@ def evaluate(
         missing, unknown = check_coverage(ds, source.dir, tokens, split, allow_missing)
         absent = set(missing)
         tokens = [t for t in tokens if t not in absent]
-    acc, skipped, latency = OccMetrics(), 0, []
+    acc, skipped, latency = BandedMetrics(), 0, []
     attribution = AttributionSummary()  # where the missed voxels were lost (occmodel.attribution)
     seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}  # summed over workers
 
     def score(tok: str):
-        """One keyframe -> (its confusion matrix or None without GT, prediction latency, timings)."""
+        """One keyframe -> (its confusion per distance band or None without GT, prediction latency, timings)."""
         t0 = time.perf_counter()
         frame = ds.frame(tok, with_image=source.needs_image)
         t1 = time.perf_counter()
@@ -91,7 +91,7 @@ def evaluate(
         p = source.predict(frame)
         t2 = time.perf_counter()
         mask = evaluation_mask(frame, region)
-        conf = confusion_matrix(p.labels, frame.gt.semantics, mask)
+        conf = banded_confusion(p.labels, frame.gt.semantics, mask)
         traced = AttributionSummary()  # where this frame's missed voxels were lost (none traced for a folder)
         traced.add_prediction(p, frame.gt.semantics, mask)
         return conf, p.timings["total"], (t1 - t0, t2 - t1, time.perf_counter() - t2), traced
@@ -114,7 +114,7 @@ def evaluate(
                     skipped += 1
                     continue
                 latency.append(lat)
-                acc.confusion += conf
+                acc.band_confusion += conf
                 acc.frames += 1
                 attribution = attribution + traced
     finally:
@@ -173,7 +173,15 @@ def tables(res: dict) -> list[Table]:
     for col in ("IoU", "Precision", "Recall", "F1"):
         t3.add_column(col, justify="right")
     t3.add_row(_fmt(res["iou"]), _fmt(res["precision"]), _fmt(res["recall"]), _fmt(res["f1"]))
-    return [t1, t3]
+    out = [t1, t3]
+    if res.get("bands"):
+        tb = Table(title="By distance from the ego (%, xy distance of the voxel centre)")
+        for col in ("band", "IoU", "mIoU", "Precision", "Recall"):
+            tb.add_column(col, justify="right")
+        for name, b in res["bands"].items():
+            tb.add_row(name, _fmt(b["iou"]), _fmt(b["miou"]), _fmt(b["precision"]), _fmt(b["recall"]))
+        out.append(tb)
+    return out
 
 
 def markdown(res: dict) -> str:
@@ -183,6 +191,10 @@ def markdown(res: dict) -> str:
              "| " + " | ".join([_fmt(v) for v in res["class_iou"]] + [f"**{_fmt(res['miou'])}**"]) + " |", "",
              "| IoU | Precision | Recall | F1 |", "|---:|---:|---:|---:|",
              f"| {_fmt(res['iou'])} | {_fmt(res['precision'])} | {_fmt(res['recall'])} | {_fmt(res['f1'])} |"]
+    if res.get("bands"):
+        lines += ["", "| band | IoU | mIoU | Precision | Recall |", "|---|---:|---:|---:|---:|"]
+        lines += [f"| {n} | {_fmt(b['iou'])} | {_fmt(b['miou'])} | {_fmt(b['precision'])} | {_fmt(b['recall'])} |"
+                  for n, b in res["bands"].items()]
     return "\n".join(lines)
 
 
@@ -198,6 +210,8 @@ def to_json(res: dict) -> dict:
             return None
         if isinstance(v, list):
             return [clean(x) for x in v]
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
         return v
 
     return {k: clean(v) for k, v in out.items()}

@@ -176,29 +176,51 @@ def distance_band_masks() -> dict[str, np.ndarray]:
     return out
 
 
+@lru_cache(maxsize=1)
+def _band_index() -> np.ndarray:
+    """(200,200,16) int64: the position of each voxel's band in ``DISTANCE_BANDS``, or len(bands) beyond them."""
+    idx = np.full(geometry.GRID_SHAPE, len(DISTANCE_BANDS), np.int64)
+    for i, m in enumerate(distance_band_masks().values()):
+        idx[m] = i
+    idx.flags.writeable = False
+    return idx
+
+
+def banded_confusion(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """(len(DISTANCE_BANDS) + 1, 18, 18) int64 confusion matrices of the voxels inside ``mask``, one per
+    distance band, the last for the voxels beyond every band (the grid's corners). Their sum over the
+    first axis is :func:`confusion_matrix` of the same voxels; one bincount makes them all."""
+    g, p = _check(pred, gt, mask)
+    m = np.ones(gt.shape, bool) if mask is None else np.asarray(mask).astype(bool, copy=False)
+    b = _band_index()[m]
+    n = len(DISTANCE_BANDS) + 1
+    k = NUM_CLASSES * NUM_CLASSES
+    return np.bincount(b * k + g * NUM_CLASSES + p, minlength=n * k).reshape(n, NUM_CLASSES, NUM_CLASSES).astype(np.int64)
+
+
+def band_figures(band_conf: np.ndarray) -> dict:
+    """{band name: {iou, precision, recall, f1, miou, class_iou}} from :func:`banded_confusion` sums."""
+    out = {}
+    for name, conf in zip(DISTANCE_BANDS, band_conf):
+        f = metrics_from_confusion(conf)
+        out[name] = {k: f[k] for k in ("iou", "precision", "recall", "f1", "miou", "class_iou")}
+    return out
+
+
 class BandedMetrics:
     """One confusion matrix over the whole evaluation mask plus one per distance band, so the tables
     can say how a model does near (0-20 m) and far (20-40 m). ``compute()`` returns the whole-mask
     figures with ``bands = {name: {iou, precision, recall, f1, miou, class_iou}}`` added."""
 
     def __init__(self) -> None:
-        self.total = OccMetrics()
-        self.bands = {name: OccMetrics() for name in DISTANCE_BANDS}
-
-    @property
-    def frames(self) -> int:
-        return self.total.frames
+        self.band_confusion = np.zeros((len(DISTANCE_BANDS) + 1, NUM_CLASSES, NUM_CLASSES), np.int64)
+        self.frames = 0
 
     def update(self, pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> None:
-        mask = np.ones(geometry.GRID_SHAPE, bool) if mask is None else np.asarray(mask, bool)
-        self.total.update(pred, gt, mask)
-        for name, band in distance_band_masks().items():
-            self.bands[name].update(pred, gt, mask & band)
+        self.band_confusion += banded_confusion(pred, gt, mask)
+        self.frames += 1
 
     def compute(self) -> dict:
-        res = self.total.compute()
-        res["bands"] = {}
-        for name, acc in self.bands.items():
-            b = acc.compute()
-            res["bands"][name] = {k: b[k] for k in ("iou", "precision", "recall", "f1", "miou", "class_iou")}
+        res = metrics_from_confusion(self.band_confusion.sum(0))
+        res["bands"] = band_figures(self.band_confusion)
         return res

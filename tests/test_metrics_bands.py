@@ -39,3 +39,33 @@ def test_near_perfect_far_missed_gives_iou_one_near_and_zero_far():
 def test_a_model_is_scored_in_the_region_its_cameras_cover():
     assert native_region(["CAM_FRONT"]) == "front"
     assert native_region(["CAM_FRONT", "CAM_BACK"]) == "all"
+
+
+def test_band_confusions_add_up_to_the_whole_mask_confusion():
+    from occmodel.metrics import banded_confusion, confusion_matrix
+
+    rng = np.random.default_rng(0)
+    gt = rng.integers(0, 18, GRID_SHAPE).astype(np.uint8)
+    pred = rng.integers(0, 18, GRID_SHAPE).astype(np.uint8)
+    mask = rng.random(GRID_SHAPE) < 0.3
+    per_band = banded_confusion(pred, gt, mask)
+    assert per_band.shape == (3, 18, 18)
+    assert np.array_equal(per_band.sum(0), confusion_matrix(pred, gt, mask))
+    near = distance_band_masks()["0-20m"]
+    assert np.array_equal(per_band[0], confusion_matrix(pred, gt, mask & near))
+
+
+def test_eval_json_carries_the_distance_bands(small_dataset, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from occmodel.cli import app
+
+    js = tmp_path / "e.json"
+    r = CliRunner().invoke(app, ["eval", "--data", str(small_dataset), "--split", "train", "--limit", "2", "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    assert "By distance" in r.output
+    res = json.loads(js.read_text())
+    assert set(res["bands"]) == {"0-20m", "20-40m"}  # what the tables promise, in the JSON too
+    assert set(res["bands"]["0-20m"]) == {"iou", "precision", "recall", "f1", "miou", "class_iou"}
