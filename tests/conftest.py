@@ -10,6 +10,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 REAL_LABELS = REPO.parent / "shared" / "data" / "occ3d-real" / "labels.npz"
 REAL_TOKEN = "29796060110c4163b07f06eff4af0753"
+REAL_NUSCENES = REPO.parent / "shared" / "data" / "nuscenes-real"
+# The nuScenes devkit's map_pointcloud_to_image counts per camera on that keyframe (its SOURCE.md).
+DEVKIT_COUNTS = {"CAM_FRONT": 3053, "CAM_FRONT_RIGHT": 3076, "CAM_FRONT_LEFT": 3696,
+                 "CAM_BACK": 4820, "CAM_BACK_LEFT": 4089, "CAM_BACK_RIGHT": 3369}
 
 # Strict: a bad Rerun logging call raises (the product logs nothing Rerun would reject).
 os.environ["RERUN_STRICT"] = "1"  # a bad logging call fails the test instead of a warning
@@ -20,6 +24,22 @@ def real_labels_path() -> Path:
     if not REAL_LABELS.is_file():
         pytest.skip("the real Occ3D frame is not here (expected ../shared/data/occ3d-real/labels.npz beside the repository)")
     return REAL_LABELS
+
+
+@pytest.fixture(scope="session")
+def real_nuscenes_root() -> Path:
+    if not (REAL_NUSCENES / "v1.0-mini").is_dir():
+        pytest.skip("the real nuScenes keyframe is not here (expected ../shared/data/nuscenes-real beside the repository)")
+    return REAL_NUSCENES
+
+
+@pytest.fixture(scope="session")
+def real_frame(real_nuscenes_root):
+    """The real scene-0061 keyframe: six cameras and LIDAR_TOP, no ground truth."""
+    from occmodel.data.nuscenes import NuScenes
+
+    ds = NuScenes(real_nuscenes_root)
+    return ds.frame(ds.sample_tokens("scene-0061")[0])
 
 
 @pytest.fixture(scope="session")

@@ -103,23 +103,8 @@ def test_previous_sweeps_are_motion_compensated_through_the_global_frame_with_th
     assert two[_voxel((10, 0, 0))][1][-1] == 0.0
 
 
-# --- the real keyframe (../shared/data/nuscenes-real) -----------------------------------------
-from pathlib import Path  # noqa: E402
-
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes-real"
-# the nuScenes devkit's map_pointcloud_to_image counts per camera on this keyframe (REAL/SOURCE.md)
-DEVKIT_COUNTS = {"CAM_FRONT": 3053, "CAM_FRONT_RIGHT": 3076, "CAM_FRONT_LEFT": 3696,
-                 "CAM_BACK": 4820, "CAM_BACK_LEFT": 4089, "CAM_BACK_RIGHT": 3369}
-
-
-@pytest.fixture(scope="module")
-def real_frame():
-    if not (REAL / "v1.0-mini").is_dir():
-        pytest.skip("the real nuScenes keyframe is not here (expected ../shared/data/nuscenes-real beside the repository)")
-    from occmodel.data.nuscenes import NuScenes
-
-    ds = NuScenes(REAL)
-    return ds.frame(ds.sample_tokens("scene-0061")[0])
+# --- the real keyframe (../shared/data/nuscenes-real; fixture real_frame in conftest.py) ----------
+from conftest import DEVKIT_COUNTS  # noqa: E402
 
 
 def test_real_keyframe_fuses_as_many_points_per_camera_as_the_devkit_projects(real_frame):

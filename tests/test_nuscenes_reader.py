@@ -136,18 +136,7 @@ def test_splits_come_from_annotations(small_dataset):
 
 
 # --- six cameras on the real keyframe -------------------------------------------------------
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes-real"
-# The nuScenes devkit's map_pointcloud_to_image counts on this keyframe (REAL/SOURCE.md).
-DEVKIT_COUNTS = {"CAM_FRONT": 3053, "CAM_FRONT_RIGHT": 3076, "CAM_FRONT_LEFT": 3696,
-                 "CAM_BACK": 4820, "CAM_BACK_LEFT": 4089, "CAM_BACK_RIGHT": 3369}
-
-
-@pytest.fixture(scope="module")
-def real_frame():
-    if not (REAL / "v1.0-mini").is_dir():
-        pytest.skip("the real nuScenes keyframe is not here (expected ../shared/data/nuscenes-real beside the repository)")
-    ds = NuScenes(REAL)
-    return ds.frame(ds.sample_tokens("scene-0061")[0])
+from conftest import DEVKIT_COUNTS, REAL_NUSCENES as REAL  # noqa: E402  (the real keyframe; fixture real_frame)
 
 
 def test_real_keyframe_projects_into_each_camera_as_the_devkit_does(real_frame):

@@ -5,7 +5,6 @@ host (on CUDA: torch.cuda.set_sync_debug_mode("error"))."""
 from __future__ import annotations
 
 import collections
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +16,6 @@ from occmodel.sparse import SparseTensor
 from occmodel.sparse import kmap as spk
 from occmodel.sparse import nn as spnn
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes-real"
 # ops that read a tensor's values back to the host (a device sync on CUDA)
 # (under inference_mode `.item()` / `int(t)` arrive as aten.item, otherwise as aten._local_scalar_dense)
 SYNC_OPS = {"aten._local_scalar_dense", "aten.item", "aten.nonzero", "aten._unique2", "aten.unique_dim", "aten.masked_select",
@@ -57,16 +55,6 @@ def test_one_subm_forward_with_a_cached_map_makes_at_most_8_aten_calls(grad):
             y = m(x)
     assert c.total <= 8, c.calls
     assert y.feats.shape == (len(coords), 32)
-
-
-@pytest.fixture(scope="module")
-def real_frame():
-    if not REAL.is_dir():
-        pytest.skip("the real nuScenes keyframe is not here (expected ../shared/data/nuscenes-real beside the repository)")
-    from occmodel.data.nuscenes import NuScenes
-
-    ds = NuScenes(REAL)
-    return ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
 
 
 def test_predict_on_the_real_keyframe_makes_at_most_1000_aten_calls_and_no_stray_syncs(real_frame):
