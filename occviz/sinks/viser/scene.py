@@ -11,18 +11,13 @@ from dataclasses import dataclass
 from typing import Hashable
 
 import numpy as np
+import trimesh
 
 from occmodel import geometry
 from occviz.layers import FrameLayers, Voxels
 
-# A unit cube (8 corners, 12 outward-facing triangles). Shrunk a little so neighbouring voxels keep
-# a visible seam: a solid wall of same-coloured boxes otherwise reads as one slab.
-_CORNERS = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)], np.float32)
-_FACES = np.array(
-    [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]],
-    np.uint32,
-)
+# Voxel boxes are shrunk a little so neighbouring voxels keep a visible seam: a solid wall of
+# same-coloured boxes otherwise reads as one slab.
 SEAM = 0.92
 
 
@@ -37,8 +32,10 @@ def node_name(layer: str) -> str:
 
 
 def box_mesh(size) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and faces of one box of edge lengths ``size`` (metres), centred on the origin."""
-    return (_CORNERS * np.asarray(size, np.float32) * SEAM).astype(np.float32), _FACES
+    """Vertices and faces of one box of edge lengths ``size`` (metres, times ``SEAM``), centred on the
+    origin: trimesh's box, 8 corners and 12 outward-facing triangles."""
+    box = trimesh.creation.box(extents=np.broadcast_to(np.asarray(size, np.float64), (3,)) * SEAM)
+    return np.ascontiguousarray(box.vertices, np.float32), np.ascontiguousarray(box.faces, np.uint32)
 
 
 def add_voxels(scene, name: str, v: Voxels):
