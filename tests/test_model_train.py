@@ -104,8 +104,9 @@ def test_a_six_camera_multi_sweep_model_trains_records_its_input_and_predicts_al
     pred = Predictor(out)
     assert pred.sweeps_to_read == 1
     ds = NuScenes(tiny_data)
-    frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[1], sweeps=pred.sweeps_to_read)
-    fused = pred.predict(frame).fused
+    tok = ds.sample_tokens(ds.scenes[0].token)[1]
+    fused = pred.predict(ds.frame(tok)).fused  # read without sweeps, as the viewer does: fetched on demand
+    np.testing.assert_array_equal(fused.feats, pred.predict(ds.frame(tok, sweeps=pred.sweeps_to_read)).fused.feats)
     # the input covers all round the ego, not only the front wedge: points behind it (x < 0) are in
     assert (fused.coords[:, 0] < 100).sum() > 0.2 * len(fused)
     # a previous sweep's points carry a time lag of about 50 ms (channel 5)

@@ -196,6 +196,8 @@ class Frame:
         self.lidar_to_ego, self.ego_to_global_lidar = lidar_to_ego, ego_to_global_lidar
         self.points, self.gt, self.dropped_points, self.lidar_path = points, gt, dropped_points, lidar_path
         self.sweeps = list(sweeps or [])
+        # set by the reader: n -> the n sweeps before this keyframe, so multisweep() can read on demand
+        self.sweep_reader = None
         self.meta = dict(meta or {})
         self.meta.setdefault("sweeps_requested", len(self.sweeps))
 
@@ -266,12 +268,15 @@ class Frame:
     def multisweep(self, n: int) -> MultiSweep:
         """The keyframe plus its ``n - 1`` previous sweeps, each moved into the keyframe's ego
         frame through the global frame (sweep sensor -> ego at sweep time -> global -> ego at the
-        keyframe's LiDAR time), with each point's time lag. The frame must have been read with
-        ``sweeps >= n - 1``; near the start of a scene the chain may hold fewer, and then all it
+        keyframe's LiDAR time), with each point's time lag. A frame from the reader reads missing
+        sweeps on demand; a hand-built one must carry ``sweeps >= n - 1``; near the start of a scene the chain may hold fewer, and then all it
         holds are used (``len(frame.sweeps)`` says how many).
         """
         if n < 1:
             raise ValueError("multisweep needs n >= 1 (the keyframe itself)")
+        if n - 1 > self.meta.get("sweeps_requested", 0) and self.sweep_reader is not None:
+            self.sweeps = self.sweep_reader(n - 1)
+            self.meta["sweeps_requested"] = n - 1
         if n - 1 > self.meta.get("sweeps_requested", 0):
             raise ValueError(f"frame was read with sweeps={self.meta.get('sweeps_requested', 0)}; read it with sweeps={n - 1}")
         global_to_key = geometry.invert(self.ego_to_global_lidar)

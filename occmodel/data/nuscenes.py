@@ -338,7 +338,7 @@ class NuScenes:
                  for c, ch in enumerate(CAMERAS) if ch in wanted and rows[c] != NO_ROW}
         if index is None:
             index = self.sample_tokens(scene.token).index(sample_token)
-        return Frame(
+        frame = Frame(
             sample_token=sample_token,
             scene_token=scene.token,
             scene_name=scene.name,
@@ -354,6 +354,9 @@ class NuScenes:
             sweeps=self.sweeps(sample_token, sweeps) if sweeps > 0 else [],
             meta={"night": scene.is_night, "camera_timestamp": views[CAMERA].timestamp, "sweeps_requested": sweeps},
         )
+        # a consumer that needs more sweeps than were read (a multi-sweep model) reads them on demand
+        frame.sweep_reader = lambda n, tok=sample_token: self.sweeps(tok, n)
+        return frame
 
     def iter_frames(self, scene: str, start: int = 0, with_image: bool = True, stop: int | None = None,
                     sweeps: int = 0, cameras: Iterable[str] | None = None) -> Iterator[Frame]:
