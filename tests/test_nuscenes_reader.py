@@ -238,8 +238,15 @@ def test_sweeps_are_read_newest_first_and_compensated_into_the_keyframe_ego(tmp_
     # without compensation the earlier sweeps would be off by the ego motion (~0.6 m, 1.1 degrees)
     raw = f.sweeps[1].points[:, :3] @ f.lidar_to_ego[:3, :3].T + f.lidar_to_ego[:3, 3]
     assert np.abs(raw - truth["world_in_key_ego"]).max() > 0.5
+    # a frame read without sweeps fetches them when a consumer asks (a multi-sweep model in the viewer)
+    lazy = ds.frame(truth["token"]).multisweep(3)
+    np.testing.assert_array_equal(lazy.xyz, ms.xyz)
+    np.testing.assert_array_equal(lazy.time_lag, ms.time_lag)
+    # a hand-built frame has no reader behind it: asking for more sweeps than it carries is an error
+    bare = ds.frame(truth["token"], sweeps=2)
+    bare.sweep_reader = None
     with pytest.raises(ValueError, match="sweeps=4"):
-        ds.frame(truth["token"], sweeps=2).multisweep(5)
+        bare.multisweep(5)
 
 
 def test_other_cameras_decode_on_first_use_and_refuse_a_wrong_size_there(tmp_path):
