@@ -50,3 +50,19 @@ def small_dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("synth") / "data"
     generate(out, scenes=2, frames=3, seed=7, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def small_eval(small_dataset, tmp_path_factory):
+    """`occmodel eval --json` of the bundled model on 2 train frames of the small dataset, run once:
+    (what it printed, the JSON it wrote)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from occmodel.cli import app
+
+    js = tmp_path_factory.mktemp("eval") / "eval.json"
+    r = CliRunner().invoke(app, ["eval", "--data", str(small_dataset), "--split", "train", "--limit", "2", "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    return r.output, json.loads(js.read_text())

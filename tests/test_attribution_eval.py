@@ -2,21 +2,14 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
-from typer.testing import CliRunner
 
 from occmodel.classes import FREE
-from occmodel.cli import app
 
 
-def test_eval_json_attribution_matches_the_confusion(small_dataset, tmp_path):
-    js = tmp_path / "eval.json"
-    r = CliRunner().invoke(app, ["eval", "--data", str(small_dataset), "--split", "train", "--limit", "2", "--json", str(js)])
-    assert r.exit_code == 0, r.output
-    assert "Where the missed voxels were lost" in r.output
-    res = json.loads(js.read_text())
+def test_eval_json_attribution_matches_the_confusion(small_eval):
+    output, res = small_eval
+    assert "Where the missed voxels were lost" in output
     conf = np.array(res["confusion"])
     occ = np.arange(18) != FREE
     fn = int(conf[occ, FREE].sum())  # occupied in GT, predicted free

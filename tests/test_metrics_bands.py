@@ -55,17 +55,8 @@ def test_band_confusions_add_up_to_the_whole_mask_confusion():
     assert np.array_equal(per_band[0], confusion_matrix(pred, gt, mask & near))
 
 
-def test_eval_json_carries_the_distance_bands(small_dataset, tmp_path):
-    import json
-
-    from typer.testing import CliRunner
-
-    from occmodel.cli import app
-
-    js = tmp_path / "e.json"
-    r = CliRunner().invoke(app, ["eval", "--data", str(small_dataset), "--split", "train", "--limit", "2", "--json", str(js)])
-    assert r.exit_code == 0, r.output
-    assert "By distance" in r.output
-    res = json.loads(js.read_text())
+def test_eval_json_carries_the_distance_bands(small_eval):
+    output, res = small_eval
+    assert "By distance" in output
     assert set(res["bands"]) == {"0-20m", "20-40m"}  # what the tables promise, in the JSON too
     assert set(res["bands"]["0-20m"]) == {"iou", "precision", "recall", "f1", "miou", "class_iou"}
