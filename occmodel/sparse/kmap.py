@@ -74,6 +74,12 @@ def building():
             torch.cuda.set_sync_debug_mode(mode)
 
 
+def _read(table: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+    """``table[keys]`` for a 1-D table: ``index_select`` (1-D keys) and ``take`` are 2-5x faster than
+    advanced indexing on CPU, in one dispatch each."""
+    return table.index_select(0, keys) if keys.dim() == 1 else torch.take(table, keys)
+
+
 def is_building() -> bool:
     return getattr(_STATE, "depth", 0) > 0
 
@@ -156,7 +162,7 @@ class CoordIndex:
             return
         if use_lut(self.volume, n):
             self.lut = torch.full((self.volume,), -1, dtype=torch.long, device=dev)
-            self.lut[self.keys] = torch.arange(n, dtype=torch.long, device=dev)
+            self.lut.index_copy_(0, self.keys, torch.arange(n, dtype=torch.long, device=dev))
         else:
             self.sorted_keys, self.perm = torch.sort(self.keys)
 
@@ -170,7 +176,7 @@ class CoordIndex:
             if self.lut is not None:
                 # with duplicate keys only one of the rows wins the write, so the others read back a different row
                 rows = torch.arange(self.n, dtype=torch.long, device=self.keys.device)
-                self._dup = bool(self.n) and bool((self.lut[self.keys] != rows).any())
+                self._dup = bool(self.n) and bool((_read(self.lut, self.keys) != rows).any())
             else:
                 self._dup = self.n > 1 and bool((self.sorted_keys[1:] == self.sorted_keys[:-1]).any())
         return self._dup
@@ -229,7 +235,7 @@ class CoordIndex:
     def query_keys(self, keys: torch.Tensor) -> torch.Tensor:
         """Rows of in-box keys, -1 where absent."""
         if self.lut is not None:
-            return self.lut[keys]
+            return _read(self.lut, keys)
         if self.n == 0:
             return torch.full_like(keys, -1)
         pos = torch.searchsorted(self.sorted_keys, keys).clamp_(max=self.n - 1)
@@ -272,7 +278,7 @@ def union(a: torch.Tensor, b: torch.Tensor, stride, pad) -> tuple[torch.Tensor, 
     lut = torch.full((both.volume,), -1, dtype=torch.long, device=dev)
     lut[kb] = torch.arange(na, na + kb.shape[0], device=dev)
     lut[ka] = torch.arange(na, device=dev)
-    new = (lut[kb] >= na).nonzero().squeeze(1)
+    new = (_read(lut, kb) >= na).nonzero().squeeze(1)
     n_new = new.numel()
     if n_new:
         kb_new = kb.index_select(0, new)
@@ -281,7 +287,7 @@ def union(a: torch.Tensor, b: torch.Tensor, stride, pad) -> tuple[torch.Tensor, 
         keys = torch.cat([ka, kb_new])
     else:
         coords, keys = a, ka
-    return coords, lut[kb], CoordIndex(coords, stride, _parts=(keys, lut, both.lo4, both.hi4))
+    return coords, _read(lut, kb), CoordIndex(coords, stride, _parts=(keys, lut, both.lo4, both.hi4))
 
 
 def dilate_coords(coords: torch.Tensor, stride, bounds, pad) -> tuple[torch.Tensor, CoordIndex | None]:

@@ -29,6 +29,7 @@ the input's dtype.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import torch
@@ -48,6 +49,12 @@ class TableSettings:
         centre is a plain matmul); smaller ones run as one GEMM;
     chunk_bytes: size of the gathered columns per GEMM chunk (rows x offsets x Cin); 0 = one GEMM;
     drop_empty: leave out offsets that no row uses (costs one host read of the counts per map);
+    bucket_rows: on split submanifold maps, the rows that share one exact neighbour pattern (which of
+        the K offsets they have) form a bucket of their own when there are at least this many of them:
+        one GEMM over exactly those offsets, no empty slot gathered or multiplied; the other rows run
+        the fill / pairs plan above (0: no buckets);
+    bucket_share: ... only when the buckets hold at least this share of the rows (otherwise the
+        extra pass that puts the rows back in order costs more than the buckets save);
     dtype: compute dtype of gathers and GEMMs (None: the input's; torch.bfloat16 for bf16)."""
 
     fill: float = 0.5
@@ -55,6 +62,8 @@ class TableSettings:
     split_elems: int = 1 << 18
     chunk_bytes: int = 1 << 21
     drop_empty: bool = True
+    bucket_rows: int = 0
+    bucket_share: float = 0.3
     dtype: torch.dtype | None = None
 
 
@@ -64,7 +73,8 @@ class TableSettings:
 # than the flops that pairs and chunks save (the bundled network's maps on a real frame are all smaller).
 CPU_SETTINGS = TableSettings()
 # GPUs: launches dominate at these sizes, so one GEMM over all K offsets and no host read.
-CUDA_SETTINGS = TableSettings(fill=0.0, pair_macs=1 << 62, split_elems=1 << 62, chunk_bytes=0, drop_empty=False)
+CUDA_SETTINGS = TableSettings(fill=0.0, pair_macs=1 << 62, split_elems=1 << 62, chunk_bytes=0, drop_empty=False,
+                              bucket_rows=0)
 
 
 @dataclass(eq=False)
@@ -102,26 +112,44 @@ class _Pairs:
     pieces: list
 
 
-def _group_pairs(table: torch.Tensor, src: int, sparse: list, counts: list, piece_bytes: int, row_bytes: int) -> _Pairs:
+def _group_pairs(table: torch.Tensor, src: int, groups: list, counts: list, piece_bytes: int,
+                 row_bytes: int) -> list:
+    """[_Pairs] of every group of sparse offsets (each group a sorted list), found in one pass over
+    the table: one ``nonzero`` for all of them (plan building runs once per map and forward pass)."""
     dev = table.device
-    s, longest = len(sparse), max(counts)
-    sub = table.index_select(1, _km.const(tuple(sparse), dev)).T  # (S, rows)
-    ks, out_rows = (sub >= 0).nonzero(as_tuple=True)  # sorted by offset, then row
-    starts = [0]
-    for c in counts[:-1]:
-        starts.append(starts[-1] + c)
-    # position of each pair inside its offset's padded block
-    pos = torch.arange(ks.shape[0], device=dev) - _km.const(tuple(starts), dev)[ks] + ks * longest
-    src_rows = torch.full((s * longest,), src, dtype=torch.long, device=dev).index_put_((pos,), sub[ks, out_rows])
-    dst_rows = torch.zeros((s * longest,), dtype=torch.long, device=dev).index_put_((pos,), out_rows)
-    step = longest if piece_bytes <= 0 else max(1, piece_bytes // (s * row_bytes))
-    if step >= longest:
-        pieces = [(src_rows, dst_rows, longest)]
-    else:
-        sv, dv = src_rows.view(s, longest), dst_rows.view(s, longest)
-        pieces = [(sv[:, a:a + step].reshape(-1), dv[:, a:a + step].reshape(-1), min(step, longest - a))
-                  for a in range(0, longest, step)]
-    return _Pairs(_km.const(tuple(sparse), dev), longest, pieces)
+    rows = table.shape[0]
+    ks = [k for g in groups for k in g]
+    sub = table.T.index_select(0, _km.const(tuple(ks), dev)).view(-1)  # (S * rows,): offset by offset
+    flat = (sub >= 0).nonzero().squeeze(1)  # sorted by offset, then row
+    which = flat.div(rows, rounding_mode="floor")
+    # padded position of each pair: its group's block, its offset's row in it, its rank among the offset's pairs
+    base, start, blocks, b0, c0 = [], [], [], 0, 0
+    for g in groups:
+        longest = max(counts[k] for k in g)
+        for i, k in enumerate(g):
+            base.append(b0 + i * longest)
+            start.append(c0)
+            c0 += counts[k]
+        blocks.append((b0, len(g), longest))
+        b0 += len(g) * longest
+    pos = torch.arange(flat.shape[0], device=dev).add_(_km.const(tuple(b - c for b, c in zip(base, start)), dev)[which])
+    src_rows = torch.full((b0,), src, dtype=torch.long, device=dev).index_copy_(0, pos, sub.index_select(0, flat))
+    dst_rows = torch.zeros((b0,), dtype=torch.long, device=dev).index_copy_(0, pos, flat.remainder(rows))
+    out = []
+    for g, (b, s, longest) in zip(groups, blocks):
+        if len(groups) == 1:
+            sv, dv = src_rows, dst_rows
+        else:
+            sv, dv = src_rows[b:b + s * longest], dst_rows[b:b + s * longest]
+        step = longest if piece_bytes <= 0 else max(1, piece_bytes // (s * row_bytes))
+        if step >= longest:
+            pieces = [(sv, dv, longest)]
+        else:
+            sv, dv = sv.view(s, longest), dv.view(s, longest)
+            pieces = [(sv[:, a:a + step].reshape(-1), dv[:, a:a + step].reshape(-1), min(step, longest - a))
+                      for a in range(0, longest, step)]
+        out.append(_Pairs(_km.const(tuple(g), dev), longest, pieces))
+    return out
 
 
 def _split(counts: list | None, rows: int, k_vol: int, macs: int, st: TableSettings) -> tuple[tuple, tuple]:
@@ -153,11 +181,11 @@ def _make_plan(table: torch.Tensor, src: int, st: TableSettings, dense: tuple, s
             else:
                 groups.append([k])
         piece = st.chunk_bytes if split else 0
-        pairs = [_group_pairs(table, src, sorted(g), [counts[k] for k in sorted(g)], piece, row_bytes) for g in groups]
+        pairs = _group_pairs(table, src, [sorted(g) for g in groups], counts, piece, row_bytes) if groups else []
         kd = len(dense)
         dense_ks = index = None
         if kd:
-            index = torch.where(table >= 0, table, src)
+            index = table.remainder(src + 1)  # -1 (no neighbour) -> src, the zero row
             if dense != list(range(k_vol)):
                 dense_ks = _km.const(tuple(dense), table.device)
                 index = index.index_select(1, dense_ks)
@@ -165,11 +193,148 @@ def _make_plan(table: torch.Tensor, src: int, st: TableSettings, dense: tuple, s
         return _Plan(rows, src, k_vol, dense_ks, kd, index, st.chunk_bytes if split else 0, pairs, ident)
 
 
+@dataclass(eq=False)
+class _Bucket:
+    """Rows ``start:end`` of the bucketed order, all with the same neighbour offsets ``ks`` (m of them)."""
+
+    start: int
+    end: int
+    ks: torch.Tensor  # (m,) offsets
+    m: int
+    index: torch.Tensor  # ((end - start) * m,) input rows, row-major: no missing neighbour among them
+
+    def chunks(self, row_bytes: int, chunk_bytes: int):
+        """[(start, end, gather index)] in the bucketed order, ``chunk_bytes`` of gathered columns each."""
+        rows = self.end - self.start
+        step = rows if chunk_bytes <= 0 else max(1, chunk_bytes // max(1, self.m * row_bytes))
+        return [(self.start + a, self.start + min(rows, a + step), self.index[a * self.m:min(rows, a + step) * self.m])
+                for a in range(0, rows, step)]
+
+
+@dataclass(eq=False)
+class _BucketPlan:
+    """A submanifold map with its rows sorted by neighbour pattern: exact buckets first, then the rest,
+    which runs a :class:`_Plan` of its own over its rows of the table. Results are computed in that order
+    and put back with one gather (``inv``); the weight gradient reads the output gradient through ``perm``."""
+
+    rows: int
+    k_vol: int
+    perm: torch.Tensor  # (rows,) table row at each position of the bucketed order
+    inv: torch.Tensor  # (rows,) position of each table row in the bucketed order
+    buckets: list  # [_Bucket]
+    rest_start: int
+    rest: "_Plan | None"  # over table[perm[rest_start:]], None if every row is in a bucket
+    chunk_bytes: int
+
+
+def _bucket_plan(table: torch.Tensor, st: TableSettings, macs: int, row_bytes: int) -> "_BucketPlan | None":
+    """Bucket the rows of a submanifold table by exact neighbour pattern, or None when too few rows
+    share a pattern (see ``TableSettings.bucket_rows`` / ``bucket_share``). Inside kernel-map building."""
+    rows, k_vol = table.shape
+    if st.bucket_rows <= 0 or k_vol > 62 or rows < st.bucket_rows:
+        return None
+    dev = table.device
+    with _km.building():
+        bits = _km.const(tuple(1 << k for k in range(k_vol)), dev)
+        key = ((table >= 0).long() * bits).sum(1)
+        sorted_key, perm = torch.sort(key, stable=True)
+        uniq, inv, counts = torch.unique_consecutive(sorted_key, return_inverse=True, return_counts=True)
+        big = counts >= st.bucket_rows
+        big_counts = counts[big].tolist()
+        if sum(big_counts) < st.bucket_share * rows:
+            return None
+        patterns = uniq[big].tolist()
+        # bucket rows first (pattern by pattern), then every other row, each part in table order
+        group = torch.where(big, big.cumsum(0) - 1, len(big_counts))[inv]
+        order = perm.index_select(0, torch.sort(group, stable=True)[1])
+        buckets, pos = [], 0
+        for pattern, count in zip(patterns, big_counts):
+            ks = tuple(k for k in range(k_vol) if pattern >> k & 1)
+            sub = table.index_select(0, order[pos:pos + count]).index_select(1, _km.const(ks, dev))
+            buckets.append(_Bucket(pos, pos + count, _km.const(ks, dev), len(ks), sub.reshape(-1)))
+            pos += count
+        rest = None
+        if pos < rows:
+            sub = table.index_select(0, order[pos:])
+            sub_counts = (sub >= 0).sum(0).tolist()
+            dense, sparse = _split(sub_counts, rows - pos, k_vol, macs, st)
+            rest = _make_plan(sub, rows, st, dense, sparse, sub_counts, True, None, row_bytes)
+        inv = torch.empty_like(order).index_put_((order,), torch.arange(rows, device=dev))
+        return _BucketPlan(rows, k_vol, order, inv, buckets, pos, rest, st.chunk_bytes)
+
+
+def _bucket_gemm(x: torch.Tensor, bp: _BucketPlan, w: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    """:func:`_gather_gemm` of a bucketed map: one GEMM per bucket chunk into the bucketed order, the rest's
+    plan, then one gather back into the table's row order."""
+    cin, cout = x.shape[1], w.shape[2]
+    out = torch.empty((bp.rows, cout), dtype=x.dtype, device=x.device)
+    for b in bp.buckets:
+        wb = w.index_select(0, b.ks).reshape(-1, cout)
+        for s, e, idx in b.chunks(cin * x.element_size(), bp.chunk_bytes):
+            torch.mm(_gather(x, idx, e - s, True), wb, out=out[s:e])
+    if bp.rest is not None:
+        out[bp.rest_start:].copy_(_gather_gemm(x, bp.rest, w, x.dtype))
+    return _as(out.index_select(0, bp.inv), out_dtype)
+
+
+def _bucket_corr(bp: _BucketPlan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    """:func:`_corr` of a bucketed map: (K, Cu, Cv), [k] = sum_r u[table[r, k]]^T v[r]."""
+    cu, cv = u.shape[1], v.shape[1]
+    vp = v.index_select(0, bp.perm)
+    if bp.rest is not None:
+        g = _corr(bp.rest, u, vp[bp.rest_start:], u.dtype)
+    else:
+        g = torch.zeros((bp.k_vol, cu, cv), dtype=u.dtype, device=u.device)
+    for b in bp.buckets:
+        acc = None
+        for s, e, idx in b.chunks(cu * u.element_size(), bp.chunk_bytes):
+            part = _gather(u, idx, e - s, True).T.mm(vp[s:e])
+            acc = part if acc is None else acc.add_(part)
+        g.index_add_(0, b.ks, acc.view(b.m, cu, cv))
+    return _as(g, out_dtype)
+
+
 _ZERO_ROWS: dict = {}
+_WORK = threading.local()
+# Gathered columns go into a reused per-thread buffer up to this many elements (128 MB of fp32 at most;
+# the chunks of large maps need 2 MB): a fresh allocation per gather costs page faults and cache misses
+# that were up to 3x the gather itself on this CPU (BENCHMARKS.md, "Sparse engine").
+WORK_MAX_ELEMS = 1 << 25
+WORK_MIN_ELEMS = 1 << 16  # below: small allocations are cheap, and the buffer's views cost dispatches
 
 
-def _padded(x: torch.Tensor) -> torch.Tensor:
-    """``x`` with one zero row appended (what missing neighbours read); a copy, no fill of the whole."""
+def _gather(x: torch.Tensor, idx: torch.Tensor, rows: int, reuse: bool, slot: int = 0) -> torch.Tensor:
+    """``x.index_select(0, idx).view(rows, -1)``; with ``reuse`` (the chunks of split plans) written into
+    this thread's reused buffer ``slot`` (valid until the next gather into the same slot)."""
+    n = idx.shape[0] * x.shape[1]
+    if not reuse or not WORK_MIN_ELEMS <= n <= WORK_MAX_ELEMS:
+        return x.index_select(0, idx).view(rows, -1)
+    return torch.index_select(x, 0, idx, out=_buffer(slot, n, x).view(idx.shape[0], x.shape[1])).view(rows, -1)
+
+
+def _buffer(slot, n: int, like: torch.Tensor) -> torch.Tensor:
+    """The first ``n`` elements of this thread's reused buffer ``slot`` for ``like``'s dtype and device
+    (tensors made in inference mode cannot be written outside it, so each mode has its own)."""
+    key = (slot, like.dtype, like.device, torch.is_inference_mode_enabled())
+    bufs = getattr(_WORK, "bufs", None)
+    if bufs is None:
+        bufs = _WORK.bufs = {}
+    buf = bufs.get(key)
+    if buf is None or buf.numel() < n:
+        buf = bufs[key] = torch.empty(max(n, 1 << 19), dtype=like.dtype, device=like.device)
+    return buf[:n]
+
+
+def _padded(x: torch.Tensor, reuse: bool = False) -> torch.Tensor:
+    """``x`` with one zero row appended (what missing neighbours read); a copy, no fill of the whole.
+    ``reuse`` (split plans): the copy goes into this thread's reused buffer (a fresh one of this size
+    costs page faults: ~1.5 ms of a 17 ms subm forward at 50k voxels), valid until the next such copy."""
+    n = (x.shape[0] + 1) * x.shape[1]
+    if reuse and WORK_MIN_ELEMS <= n <= WORK_MAX_ELEMS:
+        out = _buffer("pad", n, x).view(x.shape[0] + 1, x.shape[1])
+        out[:-1].copy_(x)
+        out[-1].zero_()
+        return out
     key = (x.shape[1], x.dtype, str(x.device))
     z = _ZERO_ROWS.get(key)
     if z is None:
@@ -187,9 +352,10 @@ def _stacked(w: torch.Tensor, plan: _Plan) -> torch.Tensor:
 def _gather_gemm(x: torch.Tensor, plan: _Plan, w: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
     """out[r] = sum_k x[table[r, k]] @ w[k]  ((rows, Cout); missing neighbours add nothing)."""
     cin, cout = x.shape[1], w.shape[2]
+    reuse = plan.chunk_bytes > 0
     out = None if plan.identity is None else x.mm(w[plan.identity])
     if plan.kd:
-        xp = _padded(x)
+        xp = _padded(x, reuse)
         wd = _stacked(w, plan)
         chunks = plan.chunks(cin * x.element_size())
         if len(chunks) == 1 and out is None:
@@ -198,19 +364,19 @@ def _gather_gemm(x: torch.Tensor, plan: _Plan, w: torch.Tensor, out_dtype: torch
             if out is None:
                 out = torch.empty((plan.rows, cout), dtype=x.dtype, device=x.device)
                 for s, e, idx in chunks:
-                    torch.mm(xp.index_select(0, idx).view(e - s, plan.kd * cin), wd, out=out[s:e])
+                    torch.mm(_gather(xp, idx, e - s, True), wd, out=out[s:e])
             else:
                 for s, e, idx in chunks:
-                    out[s:e].addmm_(xp.index_select(0, idx).view(e - s, plan.kd * cin), wd)
+                    out[s:e].addmm_(_gather(xp, idx, e - s, True), wd)
     elif out is None:
         out = torch.zeros((plan.rows, cout), dtype=out_dtype, device=x.device)
     out = _as(out, out_dtype)
     if plan.pairs:
-        xp = xp if plan.kd else _padded(x)
+        xp = xp if plan.kd else _padded(x, reuse)
         for pr in plan.pairs:
             wk = w.index_select(0, pr.ks)
             for src, dst, length in pr.pieces:
-                y = torch.bmm(xp.index_select(0, src).view(-1, length, cin), wk).view(-1, cout)
+                y = torch.bmm(_gather(xp, src, len(pr.ks), reuse).view(-1, length, cin), wk).view(-1, cout)
                 out.index_add_(0, dst, _as(y, out_dtype))
     return out
 
@@ -218,12 +384,13 @@ def _gather_gemm(x: torch.Tensor, plan: _Plan, w: torch.Tensor, out_dtype: torch
 def _corr(plan: _Plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
     """(K, Cu, Cv) with [k] = sum_r u[table[r, k]]^T v[r]: the weight gradient of a gather-GEMM."""
     cu, cv = u.shape[1], v.shape[1]
+    reuse = plan.chunk_bytes > 0
     g = torch.zeros((plan.k_vol, cu, cv), dtype=out_dtype, device=u.device)
     if plan.kd:
-        up = _padded(u)
+        up = _padded(u, reuse)
         acc = None
         for s, e, idx in plan.chunks(cu * u.element_size()):
-            part = up.index_select(0, idx).view(e - s, plan.kd * cu).T.mm(v[s:e])
+            part = _gather(up, idx, e - s, reuse).T.mm(v[s:e])
             acc = part if acc is None else acc.add_(part)
         acc = _as(acc.view(plan.kd, cu, cv), out_dtype)
         if plan.dense_ks is None:
@@ -231,12 +398,12 @@ def _corr(plan: _Plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype)
         else:
             g.index_copy_(0, plan.dense_ks, acc)
     if plan.pairs:
-        up = _padded(u)
+        up = _padded(u, reuse)
         for pr in plan.pairs:
             acc = None
             for src, dst, length in pr.pieces:
-                us = up.index_select(0, src).view(-1, length, cu)  # padding gathers zero rows
-                part = torch.bmm(us.transpose(1, 2), v.index_select(0, dst).view(-1, length, cv))
+                us = _gather(up, src, len(pr.ks), reuse).view(-1, length, cu)  # padding gathers zero rows
+                part = torch.bmm(us.transpose(1, 2), _gather(v, dst, len(pr.ks), reuse, 1).view(-1, length, cv))
                 acc = part if acc is None else acc.add_(part)
             g.index_copy_(0, pr.ks, _as(acc, out_dtype))
     if plan.identity is not None:
@@ -257,12 +424,20 @@ def _pick(x: torch.Tensor, w: torch.Tensor, slot: torch.Tensor | None, complete:
     return y if y.dtype == out_dtype else y.to(out_dtype)
 
 
+def _apply(x: torch.Tensor, plan, w: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    return (_bucket_gemm if isinstance(plan, _BucketPlan) else _gather_gemm)(x, plan, w, out_dtype)
+
+
+def _wgrad(plan, u: torch.Tensor, v: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    return (_bucket_corr if isinstance(plan, _BucketPlan) else _corr)(plan, u, v, out_dtype)
+
+
 class _SubmFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, feats, weight, plan, cdt):
         ctx.save_for_backward(feats, weight)
         ctx.plan, ctx.cdt = plan, cdt
-        return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+        return _apply(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
 
     @staticmethod
     def backward(ctx, g):
@@ -273,9 +448,9 @@ class _SubmFn(torch.autograd.Function):
         gf = gw = None
         if ctx.needs_input_grad[0]:
             # symmetric table: input j receives from output o through k exactly when o = table[j, K-1-k]
-            gf = _gather_gemm(gc, plan, _as(weight, cdt).flip(0).transpose(1, 2), feats.dtype)
+            gf = _apply(gc, plan, _as(weight, cdt).flip(0).transpose(1, 2), feats.dtype)
         if ctx.needs_input_grad[1]:
-            gw = _corr(plan, _as(feats, cdt), gc, weight.dtype)
+            gw = _wgrad(plan, _as(feats, cdt), gc, weight.dtype)
         return gf, gw, None, None
 
 
@@ -347,8 +522,17 @@ class TableBackend(MapBuilders):
         return st.dtype or feats.dtype
 
     def _plan(self, kmap, table: torch.Tensor, src: int, st: TableSettings, cin: int, cout: int,
-              identity: int | None = None) -> _Plan:
+              identity: int | None = None, bucket: bool = False) -> "_Plan | _BucketPlan":
+        """The cached plan of ``kmap`` for these settings and channels (``bucket``: a submanifold map,
+        which may run as pattern buckets when it is large enough to split)."""
         rows, k_vol = table.shape
+        split = rows * cin >= st.split_elems
+        if bucket and split and st.bucket_rows > 0:
+            key = (self.name, st, "buckets", cin * cout)
+            if key not in kmap.plans:
+                kmap.plans[key] = _bucket_plan(table, st, cin * cout, 4 * max(cin, cout))
+            if kmap.plans[key] is not None:
+                return kmap.plans[key]
         counts = None
         if st.drop_empty or st.fill > 0:  # per-offset counts: one host read per map, shared by all settings
             counts = kmap.plans.get("counts")
@@ -356,7 +540,6 @@ class TableBackend(MapBuilders):
                 with _km.building():
                     counts = kmap.plans["counts"] = (table >= 0).sum(0).tolist()
         dense, sparse = _split(counts, rows, k_vol, cin * cout, st)
-        split = rows * cin >= st.split_elems
         key = (self.name, st, dense, split)
         plan = kmap.plans.get(key)
         if plan is None:
@@ -366,12 +549,12 @@ class TableBackend(MapBuilders):
 
     def subm_conv(self, feats, weight, kmap: _km.SubmMap):
         st = self.settings(feats.device)
-        plan = self._plan(kmap, kmap.table, kmap.n_in, st, feats.shape[1], weight.shape[2], kmap.center)
+        plan = self._plan(kmap, kmap.table, kmap.n_in, st, feats.shape[1], weight.shape[2], kmap.center, bucket=True)
         cdt = self._dtype(feats, st)
         with torch.autocast(feats.device.type, enabled=False):
             if _needs_grad(feats, weight):
                 return _SubmFn.apply(feats, weight, plan, cdt)
-            return _gather_gemm(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
+            return _apply(_as(feats, cdt), plan, _as(weight, cdt), feats.dtype)
 
     def down_conv(self, feats, weight, kmap: _km.StridedMap):
         st = self.settings(feats.device)
