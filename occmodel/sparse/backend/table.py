@@ -55,6 +55,9 @@ class TableSettings:
         the fill / pairs plan above (0: no buckets);
     bucket_share: ... only when the buckets hold at least this share of the rows (otherwise the
         extra pass that puts the rows back in order costs more than the buckets save);
+    up_pick: the transposed conv onto a target set computes all K children of every coarse row in one
+        GEMM and picks the rows that exist (no host read); otherwise, when under ``up_waste`` of those
+        children exist, its fine rows run grouped by offset, padded to the longest group, in one bmm;
     dtype: compute dtype of gathers and GEMMs (None: the input's; torch.bfloat16 for bf16)."""
 
     fill: float = 0.5
@@ -64,6 +67,8 @@ class TableSettings:
     drop_empty: bool = True
     bucket_rows: int = 0
     bucket_share: float = 0.3
+    up_pick: bool = False
+    up_waste: float = 0.8
     dtype: torch.dtype | None = None
 
 
@@ -74,7 +79,7 @@ class TableSettings:
 CPU_SETTINGS = TableSettings()
 # GPUs: launches dominate at these sizes, so one GEMM over all K offsets and no host read.
 CUDA_SETTINGS = TableSettings(fill=0.0, pair_macs=1 << 62, split_elems=1 << 62, chunk_bytes=0, drop_empty=False,
-                              bucket_rows=0)
+                              bucket_rows=0, up_pick=True)
 
 
 @dataclass(eq=False)
@@ -475,14 +480,65 @@ class _DownFn(torch.autograd.Function):
         return gf, gw, None, None, None
 
 
+@dataclass(eq=False)
+class _ByOffset:
+    """The fine rows of a kernel == stride map grouped by their offset k, padded to ``longest``:
+    ``src`` (K * longest,) coarse row of each slot (n_coarse = the zero row where padded), ``pos``
+    (n_fine,) slot of each fine row (a padded slot, which computes zero, for rows without a parent)."""
+
+    src: torch.Tensor
+    pos: torch.Tensor
+    longest: int
+
+
+def _by_offset(kmap: _km.StridedMap, st: TableSettings, macs: int) -> "_ByOffset | None":
+    """The grouped plan of a transposed conv onto a target, or None where the one-GEMM pick is better:
+    where it would save fewer than ``st.pair_macs`` multiply-adds (``macs`` = Cin x Cout per row), less
+    than the ~20 dispatches of building this plan cost."""
+    k_vol, n_coarse, n_fine = kmap.kernel_volume, kmap.n_coarse, kmap.n_fine
+    if st.up_pick or n_coarse == 0 or n_fine == 0 or (k_vol * n_coarse - n_fine) * macs < st.pair_macs:
+        return None  # (the last: even the shortest padding would not save enough to pay for this plan)
+    dev = kmap.slot.device
+    with _km.building():
+        valid = kmap.slot >= 0
+        kk = torch.where(valid, kmap.slot.remainder(k_vol), k_vol)  # no parent: a group after the K offsets
+        counts = torch.bincount(kk, minlength=k_vol + 1).tolist()
+        longest = max(counts[:k_vol]) + 1  # + 1: offset 0 always has a padded slot (rows without a parent)
+        if k_vol * longest >= st.up_waste * k_vol * n_coarse or k_vol * (n_coarse - longest) * macs < st.pair_macs:
+            return None
+        kk_sorted, order = torch.sort(kk, stable=True)
+        starts = [0]
+        for c in counts[:-1]:
+            starts.append(starts[-1] + c)
+        rank = torch.arange(n_fine, device=dev) - _km.const(tuple(starts), dev).index_select(0, kk_sorted)
+        slot_sorted = torch.where(kk_sorted < k_vol, kk_sorted * longest + rank, longest - 1)
+        pos = torch.empty_like(slot_sorted).index_copy_(0, order, slot_sorted)
+        rows = valid.nonzero().squeeze(1)
+        src = torch.full((k_vol * longest,), n_coarse, dtype=torch.long, device=dev).index_copy_(
+            0, pos.index_select(0, rows), kmap.slot.index_select(0, rows).div(k_vol, rounding_mode="floor"))
+        return _ByOffset(src, pos, longest)
+
+
+def _up_grouped(x: torch.Tensor, bo: _ByOffset, w: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    """out[i] = x[p] @ w[k] for fine row i with parent p through offset k (zero without a parent)."""
+    k_vol, cin, cout = w.shape
+    y = torch.bmm(_padded(x).index_select(0, bo.src).view(k_vol, bo.longest, cin), w)
+    return _as(y.view(-1, cout).index_select(0, bo.pos), out_dtype)
+
+
+def _up(x: torch.Tensor, w: torch.Tensor, slot: torch.Tensor, grouped: "_ByOffset | None",
+        out_dtype: torch.dtype) -> torch.Tensor:
+    return _pick(x, w, slot, False, out_dtype) if grouped is None else _up_grouped(x, grouped, w, out_dtype)
+
+
 class _UpFn(torch.autograd.Function):
     """coarse -> fine through the slots (the transposed conv onto an existing fine set)."""
 
     @staticmethod
-    def forward(ctx, feats, weight, plan, slot, cdt):
+    def forward(ctx, feats, weight, plan, slot, grouped, cdt):
         ctx.save_for_backward(feats, weight)
         ctx.plan, ctx.cdt = plan, cdt
-        return _pick(_as(feats, cdt), _as(weight, cdt), slot, False, feats.dtype)
+        return _up(_as(feats, cdt), _as(weight, cdt), slot, grouped, feats.dtype)
 
     @staticmethod
     def backward(ctx, g):
@@ -493,7 +549,7 @@ class _UpFn(torch.autograd.Function):
             gf = _gather_gemm(gc, ctx.plan, _as(weight, ctx.cdt).transpose(1, 2), feats.dtype)
         if ctx.needs_input_grad[1]:
             gw = _corr(ctx.plan, gc, _as(feats, ctx.cdt), weight.dtype).transpose(1, 2)
-        return gf, gw, None, None, None
+        return gf, gw, None, None, None, None
 
 
 def _as(x: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
@@ -572,12 +628,13 @@ class TableBackend(MapBuilders):
             if kmap.generative:
                 # the children fast path: plain autograd ops (the reshape has a cheap backward)
                 return _pick(_as(feats, cdt), _as(weight, cdt), None, True, feats.dtype)
-            key = (self.name, st, "slot")
-            slot = kmap.plans.get(key)
-            if slot is None:  # missing parents read the zero row appended after the n_coarse * K rows
-                slot = kmap.plans[key] = torch.where(kmap.slot >= 0, kmap.slot, kmap.n_coarse * kmap.kernel_volume)
+            key = (self.name, st, "slot", weight.shape[1] * weight.shape[2])
+            if key not in kmap.plans:  # missing parents read the zero row appended after the n_coarse * K rows
+                kmap.plans[key] = (torch.where(kmap.slot >= 0, kmap.slot, kmap.n_coarse * kmap.kernel_volume),
+                                   _by_offset(kmap, st, weight.shape[1] * weight.shape[2]))
+            slot, grouped = kmap.plans[key]
             if _needs_grad(feats, weight):
                 plan = self._plan(kmap, kmap.children, kmap.n_fine, st, weight.shape[2], weight.shape[1])
-                return _UpFn.apply(feats, weight, plan, slot, cdt)
-            return _pick(_as(feats, cdt), _as(weight, cdt), slot, False, feats.dtype)
+                return _UpFn.apply(feats, weight, plan, slot, grouped, cdt)
+            return _up(_as(feats, cdt), _as(weight, cdt), slot, grouped, feats.dtype)
 
