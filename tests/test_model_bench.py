@@ -93,3 +93,18 @@ def test_cuda_commands_without_a_gpu_fail_with_one_line(args, tiny_data):
     assert r.exit_code == 2, r.output
     assert "Traceback" not in r.output and "cuda" in r.output.lower()
     assert len([ln for ln in r.output.splitlines() if ln.strip()]) == 1
+
+
+def test_model_bench_times_a_six_camera_checkpoint_on_its_own_fusion(tiny_data, tmp_path):
+    from occmodel.bench.model import _frames
+    from occmodel.fusion import CHANNELS
+
+    torch.manual_seed(0)
+    net = OccupancyNet(ModelConfig.for_input(list(CHANNELS), 3, **TINY)).eval()
+    path = ckpt.save(tmp_path / "m360.safetensors", net, np.ones(18))
+    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=1, dense=False, frames=1)
+    r = res["results"][0]
+    own = fuse(_frames(tiny_data, 1)[0], None, list(CHANNELS), 3)  # what this checkpoint sees: six cameras, three sweeps
+    assert r["own360"] and r["all360"]["voxels"] == len(own) == r["input_voxels"][0]
+    text = format_report(res)
+    assert "| cpu | 360 (own input) | 1 |" in text and "front: not measured" in text

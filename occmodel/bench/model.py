@@ -54,6 +54,11 @@ def fuse_all_points(frame, image_features=None) -> FusedInput:
     return FusedInput(fused.coords, np.ascontiguousarray(feats), fused.rgb, fused.n_points_in_image)
 
 
+def own_input_is_360(cfg: ModelConfig) -> bool:
+    """Whether the checkpoint's own input is the six-camera fusion (then its "front" row is that too)."""
+    return set(cfg.cameras) == set(CHANNELS)
+
+
 # --- dense twin ---------------------------------------------------------------------------------
 class _DenseSE(nn.Module):
     def __init__(self, c: int, r: int = 4):
@@ -157,7 +162,7 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
                  old_repeats: int | None = None) -> dict:
     model = pred.model
     old_repeats = old_repeats or max(3, repeats // 4)
-    fused = [fuse(f, model.image_encoder) for f in frames]
+    fused = [fuse(f, model.image_encoder, model.cfg.cameras, model.cfg.sweeps) for f in frames]  # its own input
     res: dict = {"device": device, "input_voxels": [len(f) for f in fused]}
 
     # batch 1, end to end (fusion included), front-only; then the same with the old per-offset loop
@@ -171,10 +176,16 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
         one()
         res["batch1"]["old_total"] = statistics.median(one().timings["total"] for _ in range(old_repeats)) * 1e3
 
-    # batch 1, 360 degrees: every in-grid LiDAR point of the same frame
+    # batch 1, 360 degrees: a six-camera checkpoint's own fusion of the frame; for a front-only one,
+    # every in-grid LiDAR point of the same frame cut to its channels (a cost figure)
+    own360 = own_input_is_360(model.cfg)
     t0 = time.perf_counter()
-    f360 = fuse_all_points(frames[0], model.image_encoder)
+    if own360:
+        f360 = fuse(frames[0], model.image_encoder, model.cfg.cameras, model.cfg.sweeps)
+    else:
+        f360 = fuse_all_points(frames[0], model.image_encoder)
     fusion_ms = (time.perf_counter() - t0) * 1e3
+    res["own360"] = own360
 
     def all360():
         return pred.predict_fused(f360)
@@ -255,16 +266,17 @@ def format_report(res: dict) -> str:
         d = r.get("dense", {})
         b1, b6, a = r["batch1"], r["batch6"], r["all360"]
         d1, d6 = d.get("batch1", {}), d.get("batch6", {})
-        lines.append(f"| {r['device']} | front | 1 | {r['input_voxels'][0]} | {_v(b1['total'])} (fusion {_v(b1['fusion'])}, "
+        own = "360 (own input)" if r.get("own360") else "front"
+        lines.append(f"| {r['device']} | {own} | 1 | {r['input_voxels'][0]} | {_v(b1['total'])} (fusion {_v(b1['fusion'])}, "
                      f"completion {_v(b1['completion'])}, semantic {_v(b1['semantic'])}) | {_v(b1['old_total'])} | "
                      f"{_v(b1['peak_mb'])} | {_v(d1.get('per_frame_ms', '-'))} | {_v(d1.get('peak_mb', '-'))} |")
         lines.append(f"| {r['device']} | 360 | 1 | {a['voxels']} | {_v(a['total'])} (fusion {_v(a['fusion'])}, network "
                      f"{_v(a['network'])}; {_v(a['fps'], '{:.1f}')} FPS) | {_v(a['old_network'])} (network) | "
                      f"{_v(a['peak_mb'])}" + (f" ({_v(a['peak_total_mb'])} with weights)" if a.get("peak_total_mb") else "")
                      + " | | |")
-        lines.append(f"| {r['device']} | front | 6 | | {_v(b6['per_frame_ms'])} (network only) | | {_v(b6['peak_mb'])} | "
+        lines.append(f"| {r['device']} | {own} | 6 | | {_v(b6['per_frame_ms'])} (network only) | | {_v(b6['peak_mb'])} | "
                      f"{_v(d6.get('per_frame_ms', '-'))} | {_v(d6.get('peak_mb', '-'))} |")
-    lines += ["", "| device | input voxels (front, subsampled) | network ms |", "|---|---:|---:|"]
+    lines += ["", "| device | input voxels (the batch-1 input, subsampled) | network ms |", "|---|---:|---:|"]
     for r in res["results"]:
         for s in r["sizes"]:
             lines.append(f"| {r['device']} | {s['voxels']} | {_v(s['ms'])} |")
@@ -272,9 +284,12 @@ def format_report(res: dict) -> str:
     for r in res["results"]:
         b1, a = r["batch1"], r["all360"]
         if r["device"] == "cpu":
-            lines.append(f"Targets (cpu, batch 1, {res['machine']['threads']} threads): front <= {FRONT_CPU_MS:.0f} ms: "
-                         f"{b1['total']:.0f} ms, {'met' if b1['total'] <= FRONT_CPU_MS else 'NOT met'}; 360 <= "
-                         f"{ALL_CPU_MS:.0f} ms: {a['total']:.0f} ms, {'met' if a['total'] <= ALL_CPU_MS else 'NOT met'}.")
+            front = ("front: not measured (the checkpoint's own input is 360 degrees)" if r.get("own360") else
+                     f"front <= {FRONT_CPU_MS:.0f} ms: {b1['total']:.0f} ms, "
+                     f"{'met' if b1['total'] <= FRONT_CPU_MS else 'NOT met'}")
+            lines.append(f"Targets (cpu, batch 1, {res['machine']['threads']} threads): {front}; 360 <= "
+                         f"{ALL_CPU_MS:.0f} ms: {a['total']:.0f} ms, {'met' if a['total'] <= ALL_CPU_MS else 'NOT met'} "
+                         f"(network {a['network']:.0f} ms).")
         else:
             peak = a.get("peak_total_mb") or a["peak_mb"]
             lines.append(f"Targets ({r['device']}, batch 1, 360; set for an H100): >= {ALL_CUDA_FPS:.0f} FPS: "
