@@ -187,13 +187,16 @@ def run_engine_bench(device: str = "cpu", voxels: int = 50_000, channels: int = 
     from rich.progress import Progress
 
     with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task("engine bench", total=len(cases) + 2)
+        task = bar.add_task("engine bench", total=len(cases) + 3)
         for case in cases:
             bar.update(task, description=case["name"])
             rows.append(_bench_case(case, device, repeats, dense_repeats))
             bar.advance(task)
         bar.update(task, description="subm 3x3x3 bf16")
         rows.append(_bench_bf16(cases[0], device, repeats))
+        bar.advance(task)
+        bar.update(task, description="subm 3x3x3 pattern buckets")
+        rows.append(_bench_buckets(cases[0], device, repeats))
         bar.advance(task)
         out["rows"] = rows
         if growth:
@@ -219,6 +222,21 @@ def _bench_bf16(case, device, repeats) -> dict:
         fwd()
         ms = _median_ms(fwd, device, repeats, warmup=2)
     return dict(layer=case["name"] + " bf16", n_in=len(x), n_out=len(x), device=str(device), fwd_ms=ms)
+
+
+def _bench_buckets(case, device, repeats) -> dict:
+    """The subm forward with its rows in exact neighbour-pattern buckets (``TableSettings.bucket_rows``,
+    off by default on CPU), against the default plan and the old loop alternately in the same run: the
+    setting's default is chosen by this row."""
+    m, x, call = case["m"], case["x"], case["call"]
+    fwd = _fwd_fn(m, x, call)
+    ms = {}
+    for name, be in (("buckets", TableBackend(cpu=TableSettings(bucket_rows=256))), ("default", TableBackend()),
+                     ("old", ReferenceBackend())):
+        with use_backend(be):
+            ms[name] = _median_ms(fwd, device, repeats, warmup=2)
+    return dict(layer=case["name"] + " pattern buckets", n_in=len(x), n_out=len(x), device=str(device),
+                fwd_ms=ms["buckets"], default_fwd_ms=ms["default"], bucket_old_fwd_ms=ms["old"])
 
 
 def growth_sweep(device, channels: int = 32, repeats: int = 10, sizes=GROWTH_SIZES) -> dict:
@@ -310,6 +328,11 @@ def format_table(res: dict) -> str:
             "old loop fwd+bwd ms | peak MB (fwd+bwd) | dense fwd ms | dense fwd+bwd ms | dense peak MB | vs dense fwd |")
     lines += [head, "|" + "---|" * 13]
     for r in rows:
+        if "default_fwd_ms" in r:  # pattern buckets: forward only, the default plan and the old loop beside it
+            lines.append(f"| {r['layer']} (default plan {r['default_fwd_ms']:.1f} ms) | {r['n_in']:,} -> {r['n_out']:,} | | "
+                         f"{r['fwd_ms']:.1f} | {r['bucket_old_fwd_ms']:.1f} | "
+                         f"{r['bucket_old_fwd_ms'] / max(r['fwd_ms'], 1e-9):.1f}x | | | | | | | |")
+            continue
         if "old_fwd_ms" not in r:  # the bf16 row: forward only
             lines.append(f"| {r['layer']} | {r['n_in']:,} -> {r['n_out']:,} | | {r['fwd_ms']:.1f} | | | | | | | | | |")
             continue
@@ -327,6 +350,9 @@ def format_table(res: dict) -> str:
         lines += ["", f"Growth fit (least squares, ms = a + b * voxels/10k): engine slope {f['slope_ms_per_10k']:.2f} ms per "
                       f"10k voxels, intercept {f['intercept_ms']:.1f} ms, R^2 {f['r2']:.3f}; old loop slope "
                       f"{o['slope_ms_per_10k']:.2f} ms per 10k, R^2 {o['r2']:.3f}."]
+        slower = [p["voxels"] for p in g["points"] if p["ms"] >= p["old_ms"]]
+        lines.append("Faster than the old loop at every size: " + (
+            "yes." if not slower else "NO (not at " + ", ".join(f"{v:,}" for v in slower) + " voxels)."))
     subm = next((r for r in rows if r["layer"] == "subm 3x3x3"), None)
     if subm is not None and res["voxels"] == 50_000 and res["channels"] == 32:
         ok_ms = subm["fwd_ms"] <= SUBM_TARGET_MS
