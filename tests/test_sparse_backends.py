@@ -68,12 +68,14 @@ def test_the_split_plan_really_uses_pairs_and_chunks():
     plan = next(v for k, v in kmap.plans.items() if k != "counts")
     assert 1 < plan.kd < 27 and plan.pairs  # both halves in use
     assert len(plan.chunks(32 * 4)) > 1
-    filled = (kmap.table >= 0).float().mean(0)  # the GEMM offsets are exactly the densely filled ones
+    # the scene is a ground height field: the 9 offsets in the plane (dz = 0, k % 3 == 1) are 75-100 % filled,
+    # the 18 above and below 3-5 %: the plane goes into the GEMM, the rest runs as pairs
+    plane = {k for k in range(27) if k % 3 == 1}
     dense = set(range(27)) if plan.dense_ks is None else set(plan.dense_ks.tolist())
     assert plan.identity == 13 and 13 not in dense  # the centre is one plain matmul, not a gathered column
-    assert dense | {13} == {k for k in range(27) if filled[k] >= CPU_SETTINGS.fill}
+    assert dense | {13} == plane
     paired = [k for pr in plan.pairs for k in pr.ks.tolist()]
-    assert sorted(paired) == sorted({k for k in range(27) if 0 < filled[k] < CPU_SETTINGS.fill})
+    assert sorted(paired) == sorted(set(range(27)) - plane)
 
 
 def test_pattern_buckets_hold_exactly_the_rows_of_frequent_neighbour_patterns():

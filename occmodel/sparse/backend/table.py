@@ -41,10 +41,14 @@ from . import MapBuilders
 
 @dataclass(frozen=True)
 class TableSettings:
-    """fill: an offset used by at least this share of a map's output rows goes into the GEMM;
+    """fill: an offset used by at least this share of a map's output rows goes into the GEMM; None: on
+        maps of at least ``model_rows`` rows the share comes from a cost model by channel count
+        (:func:`pair_fill`: a GEMM row costs ``gather_cost`` x Cin + Cin x Cout multiply-add equivalents,
+        a pair that plus ``scatter_cost`` x Cout for its ``index_add_``), on smaller maps it is 0.5;
     pair_macs: ... and so does a less filled offset whose empty rows would cost the GEMM fewer than
-        this many multiply-adds (rows without a neighbour x Cin x Cout): not worth the pairs' dispatches;
-        the other offsets run as pairs, all of them in one batched matmul;
+        this many multiply-adds (rows without a neighbour x Cin x Cout): not worth the pairs' dispatches
+        (``model_pair_macs``: the same for the cost model's saving, in its units);
+        the other offsets run as pairs, in batched matmuls of similar-length groups;
     split_elems: maps with output rows x input channels beyond this are chunked (and the submanifold
         centre is a plain matmul); smaller ones run as one GEMM;
     chunk_bytes: size of the gathered columns per GEMM chunk (rows x offsets x Cin); 0 = one GEMM;
@@ -60,8 +64,12 @@ class TableSettings:
         children exist, its fine rows run grouped by offset, padded to the longest group, in one bmm;
     dtype: compute dtype of gathers and GEMMs (None: the input's; torch.bfloat16 for bf16)."""
 
-    fill: float = 0.5
+    fill: float | None = None
     pair_macs: int = 1 << 23
+    model_rows: int = 10_000
+    model_pair_macs: int = 1 << 18
+    gather_cost: float = 40.0
+    scatter_cost: float = 120.0
     split_elems: int = 1 << 18
     chunk_bytes: int = 1 << 21
     drop_empty: bool = True
@@ -73,9 +81,11 @@ class TableSettings:
 
 
 # Measured on the 2-core machine (BENCHMARKS.md, "Sparse engine"): 2 MB of gathered columns per GEMM
-# stay in cache (larger chunks were up to 2x slower: fresh memory per chunk); half-filled offsets are
-# where GEMM and pairs cost about the same; below ~8k rows x 32 channels per map dispatches cost more
-# than the flops that pairs and chunks save (the bundled network's maps on a real frame are all smaller).
+# stay in cache (larger chunks were up to 2x slower: fresh memory per chunk); at 16 channels pairs beat
+# GEMM columns only below ~30 % fill (their index_add_ costs more than the multiply-adds), at 128-256
+# channels up to ~60-70 % (gather_cost 40 and scatter_cost 120 fit the per-layer timings of the 360
+# network); below ~10k rows (model_rows) the pairs' extra dispatches cost more than they save, and they
+# would break the op budget of the front model (tests/test_sparse_ops.py), so the plain rule applies.
 CPU_SETTINGS = TableSettings()
 # GPUs: launches dominate at these sizes, so one GEMM over all K offsets and no host read.
 CUDA_SETTINGS = TableSettings(fill=0.0, pair_macs=1 << 62, split_elems=1 << 62, chunk_bytes=0, drop_empty=False,
@@ -157,11 +167,30 @@ def _group_pairs(table: torch.Tensor, src: int, groups: list, counts: list, piec
     return out
 
 
-def _split(counts: list | None, rows: int, k_vol: int, macs: int, st: TableSettings) -> tuple[tuple, tuple]:
-    """(GEMM offsets, pair offsets) for a map with these per-offset counts and Cin x Cout = ``macs``."""
+def pair_fill(st: TableSettings, cin: int, cout: int) -> float:
+    """The fill below which an offset is cheaper as pairs than as GEMM columns: ``st.fill``, or with
+    ``fill=None`` the cost model's ratio of a GEMM row (gather Cin + Cin x Cout multiply-adds) to a pair
+    (the same + the scatter-add of Cout), in multiply-add equivalents."""
+    if st.fill is not None:
+        return st.fill
+    gemm = st.gather_cost * cin + cin * cout
+    return gemm / (gemm + st.scatter_cost * cout)
+
+
+def _split(counts: list | None, rows: int, k_vol: int, cin: int, cout: int, st: TableSettings) -> tuple[tuple, tuple]:
+    """(GEMM offsets, pair offsets) for a map with these per-offset counts and channels."""
     if counts is None:
         return tuple(range(k_vol)), ()
-    dense = tuple(k for k, c in enumerate(counts) if c and (c >= st.fill * rows or (rows - c) * macs < st.pair_macs))
+    model = st.fill is None and rows >= st.model_rows
+    f = pair_fill(st, cin, cout) if model else (0.5 if st.fill is None else st.fill)
+    if model:  # what pairs would save over GEMM columns (multiply-add equivalents), against their dispatches
+        gemm = st.gather_cost * cin + cin * cout
+        saved = lambda c: (rows - c) * gemm - c * st.scatter_cost * cout  # noqa: E731
+        least = st.model_pair_macs
+    else:
+        saved = lambda c: (rows - c) * cin * cout  # noqa: E731  (the multiply-adds of the empty rows)
+        least = st.pair_macs
+    dense = tuple(k for k, c in enumerate(counts) if c and (c >= f * rows or saved(c) < least))
     sparse = tuple(k for k, c in enumerate(counts) if c and k not in dense)
     return dense, sparse
 
@@ -232,7 +261,7 @@ class _BucketPlan:
     chunk_bytes: int
 
 
-def _bucket_plan(table: torch.Tensor, st: TableSettings, macs: int, row_bytes: int) -> "_BucketPlan | None":
+def _bucket_plan(table: torch.Tensor, st: TableSettings, cin: int, cout: int, row_bytes: int) -> "_BucketPlan | None":
     """Bucket the rows of a submanifold table by exact neighbour pattern, or None when too few rows
     share a pattern (see ``TableSettings.bucket_rows`` / ``bucket_share``). Inside kernel-map building."""
     rows, k_vol = table.shape
@@ -262,7 +291,7 @@ def _bucket_plan(table: torch.Tensor, st: TableSettings, macs: int, row_bytes: i
         if pos < rows:
             sub = table.index_select(0, order[pos:])
             sub_counts = (sub >= 0).sum(0).tolist()
-            dense, sparse = _split(sub_counts, rows - pos, k_vol, macs, st)
+            dense, sparse = _split(sub_counts, rows - pos, k_vol, cin, cout, st)
             rest = _make_plan(sub, rows, st, dense, sparse, sub_counts, True, None, row_bytes)
         inv = torch.empty_like(order).index_put_((order,), torch.arange(rows, device=dev))
         return _BucketPlan(rows, k_vol, order, inv, buckets, pos, rest, st.chunk_bytes)
@@ -586,16 +615,16 @@ class TableBackend(MapBuilders):
         if bucket and split and st.bucket_rows > 0:
             key = (self.name, st, "buckets", cin * cout)
             if key not in kmap.plans:
-                kmap.plans[key] = _bucket_plan(table, st, cin * cout, 4 * max(cin, cout))
+                kmap.plans[key] = _bucket_plan(table, st, cin, cout, 4 * max(cin, cout))
             if kmap.plans[key] is not None:
                 return kmap.plans[key]
         counts = None
-        if st.drop_empty or st.fill > 0:  # per-offset counts: one host read per map, shared by all settings
+        if st.drop_empty or st.fill is None or st.fill > 0:  # per-offset counts: one host read per map, shared by all settings
             counts = kmap.plans.get("counts")
             if counts is None:
                 with _km.building():
                     counts = kmap.plans["counts"] = (table >= 0).sum(0).tolist()
-        dense, sparse = _split(counts, rows, k_vol, cin * cout, st)
+        dense, sparse = _split(counts, rows, k_vol, cin, cout, st)
         key = (self.name, st, dense, split)
         plan = kmap.plans.get(key)
         if plan is None:
