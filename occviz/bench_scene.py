@@ -105,14 +105,14 @@ def _client_latency(app, probe, i: int) -> tuple[float, float]:
     """Switch to frame ``i``; (server seconds until every scene message is queued, seconds until the
     client has received the last node the frame changes)."""
     from occviz.sinks.viser.frames import select
-    from occviz.sinks.viser.scene import node_name
 
     t0 = time.perf_counter()
     server_s = app.show_frame(i)
     vf = app.frame(i)
     # voxel layers that are on and non-empty must arrive re-created (their content changes per frame)
-    want = [node_name(k) for k, box in app.toggles.items()
-            if box.value and (k in ("camera", "lidar") or (k in vf.layers.voxels and len(select(vf, k, app.mask_mode.value, app.class_filter.value))))]
+    want = [n for k, box in app.toggles.items()
+            if box.value and (k in ("camera", "lidar") or (k in vf.layers.voxels and len(select(vf, k, app.mask_mode.value, app.class_filter.value))))
+            for n in app.layer_nodes(k, vf)]
 
     def arrived(pb) -> bool:
         return all(n in pb.nodes and pb.nodes[n].created >= t0 for n in want)

@@ -2,8 +2,9 @@
 
 Built from a Frame (and, when prediction sources are given, their Predictions and metrics); each sink
 (Rerun, Viser) turns it into its own calls. Layer names are the entity-path suffixes the Rerun sink logs
-under ``world/ego/occ/`` and ``world/ego/cam_front/``, so the two backends show the same things by the
-same names. This module is also the one place that names layers (the vocabulary below: what exists,
+under ``world/ego/occ/`` and, per camera, ``world/ego/<channel in lower case>/`` (one ``CameraLayers``
+group per camera the frame has: image, projected LiDAR, ``overlay/*``), so the two backends show the
+same things by the same names. This module is also the one place that names layers (the vocabulary below: what exists,
 what a mask mode cuts, how a layer is labelled, how a session's layer list selects): the Rerun sink,
 the Viser sink, sessions and the mask filter all read it, so a new layer is added here once.
 
@@ -25,7 +26,7 @@ import numpy as np
 
 from occmodel import geometry
 from occmodel.classes import FREE, PALETTE
-from occmodel.data.frame import Frame
+from occmodel.data.frame import FRONT, Frame
 from occviz.attribution_layers import FN_PREFIX, fn_layer_names, stage_label, stage_layers
 
 
@@ -60,28 +61,91 @@ class Points:
     colors: np.ndarray
 
 
+class CameraLayers:
+    """One camera of a keyframe as the viewers show it: its pose and intrinsics, its image, the LiDAR
+    projected onto it (coloured by depth) and the overlays drawn over it.
+
+    - ``cam_to_ego``: 4x4 camera -> ego at the LiDAR time (through the global frame, so the camera's
+      own ego pose counts), the pose that makes its image and the voxels agree;
+    - ``image``: (H,W,3) uint8 RGB, decoded on first use (a recording of the data alone never decodes
+      the five cameras other than CAM_FRONT); ``image_hw``: (H, W), the size ``intrinsics`` are for;
+    - ``encoded()``: the image file's bytes as stored (JPEG), or None (a frame built by hand);
+    - ``overlays``: "overlay/pred", "overlay/errors" (and ``overlay/models/<b>/...`` for a second
+      model) -> (H,W,3) uint8 images, the prediction / errors drawn over this camera's image.
+    """
+
+    def __init__(self, channel: str, cam_to_ego: np.ndarray, intrinsics: np.ndarray, image: np.ndarray | Callable[[], np.ndarray],
+                 image_hw: tuple[int, int], lidar_2d: "Points", encoded: Callable[[], bytes | None] | None = None):
+        self.channel, self.cam_to_ego, self.intrinsics, self.image_hw, self.lidar_2d = channel, cam_to_ego, intrinsics, tuple(image_hw), lidar_2d
+        self._image = None if callable(image) else image
+        self._load = image if callable(image) else None
+        self._encoded = encoded
+        self.overlays: dict[str, np.ndarray] = {}
+
+    @property
+    def image(self) -> np.ndarray:
+        if self._image is None:
+            self._image, self._load = self._load(), None
+        return self._image
+
+    @image.setter
+    def image(self, value: np.ndarray) -> None:
+        self._image, self._load = value, None
+
+    def encoded(self) -> bytes | None:
+        return self._encoded() if self._encoded is not None else None
+
+    @property
+    def entity(self) -> str:
+        """The channel as a path component: ``cam_front_left`` (a fixed nuScenes name, never a file path)."""
+        return self.channel.lower()
+
+
 @dataclass
 class FrameLayers:
     """Everything to show for one keyframe. Poses are relative to the ego at the LiDAR timestamp,
-    the frame the Occ3D labels live in."""
+    the frame the Occ3D labels live in. ``cameras``: one group per camera the frame has, in
+    nuScenes' order (``occmodel.data.frame.CAMERAS``); ``image``, ``cam_to_ego``, ``intrinsics`` and
+    ``lidar_2d`` are CAM_FRONT's, as before the viewer showed six cameras."""
 
     index: int
     sample_token: str
     scene_name: str
     timestamp_us: int
     ego_to_global: np.ndarray  # 4x4, ego (LiDAR time) -> global
-    cam_to_ego: np.ndarray  # 4x4, CAM_FRONT -> ego at LiDAR time (includes ego motion to camera time)
-    intrinsics: np.ndarray  # 3x3
-    image: np.ndarray  # (H,W,3) uint8 RGB
-    lidar_2d: Points  # LiDAR projected onto the image, coloured by depth
+    cameras: dict[str, CameraLayers]
     lidar_3d: Points  # LiDAR in the ego frame, coloured by distance
     voxels: dict[str, Voxels] = field(default_factory=dict)  # "gt", "mask_camera", "pred", "levels/0/kept", ...
-    images: dict[str, np.ndarray] = field(default_factory=dict)  # "bev/gt", "overlay/pred", ...
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # "bev/gt", "bev/pred", ... (overlays: per camera)
     scalars: dict[str, float] = field(default_factory=dict)  # "metrics/iou", ...
     night: bool = False
     dropped_points: int = 0  # non-finite LiDAR rows the reader dropped (shown when not 0)
     models: list[str] = field(default_factory=list)  # source names, in order (first = the unprefixed layers)
     metrics: list = field(default_factory=list)  # frame metrics per source (None without GT)
+
+    @property
+    def front(self) -> CameraLayers:
+        return self.cameras[FRONT]
+
+    @property
+    def image(self) -> np.ndarray:
+        return self.front.image
+
+    @image.setter
+    def image(self, value: np.ndarray) -> None:
+        self.front.image = value
+
+    @property
+    def cam_to_ego(self) -> np.ndarray:
+        return self.front.cam_to_ego
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return self.front.intrinsics
+
+    @property
+    def lidar_2d(self) -> Points:
+        return self.front.lidar_2d
 
 
 # --- the layer vocabulary ----------------------------------------------------------------------
@@ -97,7 +161,7 @@ CAMERA_IMAGES = ("camera", "overlay/pred", "overlay/errors")
 _LEVEL = re.compile(r"^levels/\d+/(generated|kept|pruned)$")
 _FN_STAGE = re.compile(r"^errors/fn/(not_generated|head_free|pruned/\d+)$")  # occviz.attribution_layers
 LABELS = {
-    "camera": "camera (CAM_FRONT)", "lidar": "LiDAR points", "gt": "ground truth", "mask_camera": "GT camera-visible",
+    "camera": "cameras (all six frustums)", "lidar": "LiDAR points", "gt": "ground truth", "mask_camera": "GT camera-visible",
     "mask_lidar": "GT LiDAR-visible", "input": "model input", "pred": "prediction", "errors/tp": "true positive",
     "errors/fp": "false positive", "errors/fn": "false negative", "errors/wrong_class": "wrong class",
     "compare/a_right_b_wrong": "A right, B wrong", "compare/b_right_a_wrong": "B right, A wrong",
@@ -234,26 +298,35 @@ def label_voxels(labels: np.ndarray, keep: np.ndarray | None = None) -> Voxels:
     return Voxels(ijk, (geometry.VOXEL_SIZE,) * 3, PALETTE[lab], lab)
 
 
-def camera_in_lidar_ego(frame: Frame) -> np.ndarray:
-    """CAM_FRONT -> ego at the LiDAR timestamp: the camera pose that makes image and voxels agree."""
-    return geometry.invert(frame.ego_to_global_lidar) @ frame.ego_to_global_cam @ frame.cam_to_ego
+def camera_in_lidar_ego(frame: Frame, channel: str = FRONT) -> np.ndarray:
+    """``channel`` -> ego at the LiDAR timestamp (through the global frame, at that camera's own ego
+    pose): the camera pose that makes image and voxels agree."""
+    cam = frame.cameras[channel]
+    return geometry.invert(frame.ego_to_global_lidar) @ cam.ego_to_global @ cam.cam_to_ego
+
+
+def camera_layers(frame: Frame, channel: str) -> CameraLayers:
+    """One camera's group: pose, intrinsics, (lazy) image and the LiDAR projected onto it with the
+    devkit's chain (``Frame.project_lidar``), coloured by depth."""
+    cam = frame.cameras[channel]
+    proj = frame.project_lidar(channel=channel)
+    # the image stays undecoded until a sink or an overlay needs its pixels
+    return CameraLayers(channel, camera_in_lidar_ego(frame, channel), cam.intrinsics, lambda: cam.image, cam.image_hw,
+                        Points(proj.uv.astype(np.float32), colormap(proj.depth, 1.0, 50.0)), encoded=cam.encoded)
 
 
 def sensor_layers(frame: Frame) -> FrameLayers:
-    """The data layers: camera, LiDAR (3D and projected) and the Occ3D ground truth."""
+    """The data layers: every camera (with the LiDAR projected onto it), the LiDAR in 3D and the
+    Occ3D ground truth."""
     xyz = frame.points_ego()
     dist = np.linalg.norm(xyz[:, :2], axis=1)
-    proj = frame.project_lidar()
     layers = FrameLayers(
         index=frame.index,
         sample_token=frame.sample_token,
         scene_name=frame.scene_name,
         timestamp_us=frame.timestamp,
         ego_to_global=frame.ego_to_global_lidar,
-        cam_to_ego=camera_in_lidar_ego(frame),
-        intrinsics=frame.intrinsics,
-        image=frame.image,
-        lidar_2d=Points(proj.uv.astype(np.float32), colormap(proj.depth, 1.0, 50.0)),
+        cameras={ch: camera_layers(frame, ch) for ch in frame.cameras},
         lidar_3d=Points(xyz.astype(np.float32), colormap(dist, 0.0, 50.0)),
         night=bool(frame.meta.get("night", False)),
         dropped_points=int(getattr(frame, "dropped_points", 0)),
@@ -357,6 +430,12 @@ def level_voxels(coords: np.ndarray, stride, color) -> Voxels:
 LEVEL_COLORS = {"generated": (180, 180, 180), "kept": (60, 170, 255), "pruned": (255, 90, 60)}
 
 
+def draw_overlays(layers: FrameLayers, name: str, ijk: np.ndarray, colors: np.ndarray) -> None:
+    """Voxels ``ijk`` in ``colors`` drawn over every camera's image, as that camera's overlay ``name``."""
+    for cam in layers.cameras.values():
+        cam.overlays[name] = project_voxels(cam.image, ijk, colors, geometry.invert(cam.cam_to_ego), cam.intrinsics)
+
+
 def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.ndarray | None, model: str | None = None) -> dict | None:
     """Add one source's layers (input and decoder levels when it has them, prediction, errors, BEV,
     overlays, metrics) to ``layers``, named for ``model`` (None: the unprefixed names). ``mask`` is the
@@ -377,9 +456,8 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
     pred = prediction.labels
     layers.voxels[key("pred")] = label_voxels(pred)
     layers.images[key("bev/pred")] = bev_image(pred)
-    ego_to_cam = geometry.invert(layers.cam_to_ego)
     occ = np.argwhere(pred != FREE)
-    layers.images[key("overlay/pred")] = project_voxels(frame.image, occ, PALETTE[pred[pred != FREE]], ego_to_cam, frame.intrinsics)
+    draw_overlays(layers, key("overlay/pred"), occ, PALETTE[pred[pred != FREE]])
     if frame.gt is None or mask is None:
         return None
     gt = frame.gt.semantics
@@ -393,8 +471,7 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
         vol = sets[name] if name != "tp" else sets["tp"] & ~sets["wrong_class"]
         err_ijk.append(np.argwhere(vol))
         err_col.append(np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)))
-    ijk = np.concatenate(err_ijk)
-    layers.images[key("overlay/errors")] = project_voxels(frame.image, ijk, np.concatenate(err_col), ego_to_cam, frame.intrinsics)
+    draw_overlays(layers, key("overlay/errors"), np.concatenate(err_ijk), np.concatenate(err_col))
     m = frame_metrics(pred, gt, mask)
     layers.scalars.update({key(k): v for k, v in metric_scalars(m).items()})
     add_stage_layers(layers, m, stage_layers(prediction, gt, mask), key)

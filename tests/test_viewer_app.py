@@ -52,7 +52,7 @@ def expected_nodes(app: ViserApp) -> dict[str, int | None]:
         if not box.value:
             continue
         if layer in ("camera", "lidar"):
-            out[node_name(layer)] = None
+            out.update(dict.fromkeys(app.layer_nodes(layer, vf)))
         elif layer in vf.layers.voxels:
             n = len(select(vf, layer, app.mask_mode.value, app.class_filter.value))
             if n:

@@ -53,11 +53,14 @@ class CameraView:
     - ``ego_to_global``: ego pose at this camera's own timestamp (cameras fire in sequence, so
       each camera has its own pose).
     - ``timestamp``: µs; ``path``: the image file relative to the dataroot.
+    - ``encoded()``: the image file's bytes as stored (the JPEG), read on call, or None for a camera
+      built by hand: a viewer logs these rather than re-encoding the decoded pixels.
     """
 
     def __init__(self, channel: str, image: np.ndarray | Callable[[], np.ndarray], intrinsics: np.ndarray,
                  cam_to_ego: np.ndarray, ego_to_global: np.ndarray, timestamp: int = 0, path: str = "",
-                 image_hw: tuple[int, int] | None = None):
+                 image_hw: tuple[int, int] | None = None, encoded: Callable[[], bytes] | None = None):
+        self._encoded = encoded
         self.channel, self.intrinsics, self.cam_to_ego, self.ego_to_global = channel, intrinsics, cam_to_ego, ego_to_global
         self.timestamp, self.path = timestamp, path
         self._image: np.ndarray | None = None
@@ -83,6 +86,9 @@ class CameraView:
     @property
     def image_hw(self) -> tuple[int, int]:
         return self._hw
+
+    def encoded(self) -> bytes | None:
+        return self._encoded() if self._encoded is not None else None
 
     def __repr__(self) -> str:
         return f"CameraView({self.channel}, {self._hw[1]}x{self._hw[0]}, t={self.timestamp}, {self.path!r})"

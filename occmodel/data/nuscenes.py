@@ -108,6 +108,14 @@ def read_image(path: Path, shown: str, expect_wh: tuple[int, int] | None = None)
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
+def read_bytes(path: Path, shown: str) -> bytes:
+    """A sensor file's bytes as stored (a camera's JPEG, for viewers that log it as is)."""
+    try:
+        return path.read_bytes()
+    except OSError as e:
+        raise DataError(f"{shown}: cannot be read ({e.strerror or e})") from None
+
+
 class NuScenes:
     """Reader of one nuScenes version plus its Occ3D ground truth.
 
@@ -278,8 +286,9 @@ class NuScenes:
             image = functools.partial(read_image, path, shown, (w, h))  # picklable, unlike a lambda
         else:
             image = read_image(path, shown, (w, h))
+        encoded = functools.partial(read_bytes, path, shown) if with_image else None
         return CameraView(channel, image, np.array(K), self._extrinsic(row), self._pose(row),
-                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw)
+                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw, encoded=encoded)
 
     def _sweep_rows(self, lidar_row: int, n: int) -> list[int]:
         rows, seen, row = [], {lidar_row}, lidar_row

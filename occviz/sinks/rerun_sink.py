@@ -2,10 +2,11 @@
 
 world                          static RIGHT_HAND_Z_UP
 world/ego                      Transform3D: ego (LiDAR time) in the global frame
-world/ego/cam_front            Transform3D (camera -> ego) + Pinhole
-world/ego/cam_front/image      EncodedImage (JPEG)
-world/ego/cam_front/lidar      Points2D, LiDAR projected onto the image, coloured by depth
-world/ego/cam_front/overlay/*  EncodedImage, prediction / errors drawn over the image
+world/ego/<cam>                Transform3D (camera -> ego) + Pinhole, per camera (<cam>: cam_front,
+                               cam_front_right, cam_front_left, cam_back, cam_back_left, cam_back_right)
+world/ego/<cam>/image          EncodedImage: the camera's JPEG file as stored (not re-encoded)
+world/ego/<cam>/lidar          Points2D, LiDAR projected onto the image, coloured by depth
+world/ego/<cam>/overlay/*      EncodedImage, prediction / errors drawn over the image
 world/ego/lidar                Points3D, coloured by distance
 world/ego/occ/<layer>          VoxelGridMap per voxel layer (gt, mask_camera, mask_lidar, input, pred,
                                levels/<k>/{generated,kept,pruned}, errors/{tp,fp,fn,wrong_class},
@@ -15,8 +16,8 @@ bev/<name>                     EncodedImage, top-down views
 metrics/<name>                 Scalars
 summary                        TextDocument (Markdown), static
 
-Layer names (occviz.layers) map to paths one to one: voxel layers under world/ego/occ/, images named
-overlay/* under world/ego/cam_front/, everything else (bev/*, metrics/*) at the root.
+Layer names (occviz.layers) map to paths one to one: voxel layers under world/ego/occ/, each camera's
+overlays under its world/ego/<cam>/, everything else (bev/*, metrics/*) at the root.
 """
 
 from __future__ import annotations
@@ -36,10 +37,16 @@ import rerun as rr
 
 from occmodel import geometry
 from occmodel.data.errors import DataError
-from occviz.layers import FrameLayers, Voxels
+from occviz.layers import CameraLayers, FrameLayers, Voxels
 
-CAMERA = "world/ego/cam_front"
 OCC = "world/ego/occ"
+# What a stored image file starts with -> its media type (anything else is re-encoded from the pixels).
+MAGIC = {b"\xff\xd8\xff": "image/jpeg", b"\x89PNG\r\n\x1a\n": "image/png"}
+
+
+def camera_path(channel: str) -> str:
+    """``CAM_FRONT_LEFT`` -> ``world/ego/cam_front_left`` (CAM_FRONT keeps ``world/ego/cam_front``)."""
+    return f"world/ego/{channel.lower()}"
 
 
 def _jpeg(rgb: np.ndarray, quality: int = 85) -> rr.EncodedImage:
@@ -47,6 +54,17 @@ def _jpeg(rgb: np.ndarray, quality: int = 85) -> rr.EncodedImage:
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg")
+
+
+def camera_image(cam: CameraLayers) -> rr.EncodedImage:
+    """The camera's image file as stored: six cameras a frame, re-encoding each would cost ~15 ms and
+    lose quality (BENCHMARKS.md); a camera without its file (built by hand) is encoded from its pixels."""
+    data = cam.encoded()
+    if data:
+        for magic, media_type in MAGIC.items():
+            if data.startswith(magic):
+                return rr.EncodedImage(contents=data, media_type=media_type)
+    return _jpeg(cam.image)
 
 
 def _transform(T: np.ndarray) -> rr.Transform3D:
@@ -77,12 +95,19 @@ class RerunSink:
     def log_ego(self, layers: FrameLayers) -> None:
         self.rec.log("world/ego", _transform(layers.ego_to_global))
 
-    def log_camera(self, layers: FrameLayers) -> None:
-        h, w = layers.image.shape[:2]
-        self.rec.log(CAMERA, _transform(layers.cam_to_ego))
-        self.rec.log(CAMERA, rr.Pinhole(image_from_camera=layers.intrinsics, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=2.0))
-        self.rec.log(f"{CAMERA}/image", _jpeg(layers.image))
-        self.rec.log(f"{CAMERA}/lidar", rr.Points2D(layers.lidar_2d.positions, colors=layers.lidar_2d.colors, radii=2.0))
+    def log_camera(self, cam: CameraLayers) -> None:
+        path = camera_path(cam.channel)
+        h, w = cam.image_hw
+        self.rec.log(path, _transform(cam.cam_to_ego))
+        self.rec.log(path, rr.Pinhole(image_from_camera=cam.intrinsics, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=2.0))
+        self.rec.log(f"{path}/image", camera_image(cam))
+        self.rec.log(f"{path}/lidar", rr.Points2D(cam.lidar_2d.positions, colors=cam.lidar_2d.colors, radii=2.0))
+        for name, img in cam.overlays.items():
+            self.rec.log(f"{path}/{name}", _jpeg(img))
+
+    def log_cameras(self, layers: FrameLayers) -> None:
+        for cam in layers.cameras.values():
+            self.log_camera(cam)
 
     def log_lidar(self, layers: FrameLayers) -> None:
         self.rec.log("world/ego/lidar", rr.Points3D(layers.lidar_3d.positions, colors=layers.lidar_3d.colors, radii=0.04))
@@ -93,8 +118,7 @@ class RerunSink:
 
     def log_images(self, layers: FrameLayers) -> None:
         for name, img in layers.images.items():
-            path = f"{CAMERA}/{name}" if name.startswith("overlay/") else name
-            self.rec.log(path, _jpeg(img))
+            self.rec.log(name, _jpeg(img))
 
     def log_scalars(self, layers: FrameLayers) -> None:
         for name, value in layers.scalars.items():
@@ -103,7 +127,7 @@ class RerunSink:
     def log_frame(self, layers: FrameLayers, rank: int | None = None) -> None:
         self.log_time(layers, rank)
         self.log_ego(layers)
-        self.log_camera(layers)
+        self.log_cameras(layers)
         self.log_lidar(layers)
         self.log_voxels(layers)
         self.log_images(layers)

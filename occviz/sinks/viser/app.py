@@ -19,6 +19,7 @@ import numpy as np
 import viser
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.data.frame import FRONT
 from occmodel.data.errors import DataError
 from occmodel.metrics import metrics_from_confusion
 from occviz.attribution_layers import FN_PREFIX
@@ -26,7 +27,7 @@ from occviz.layers import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, is_model_lay
                            layer_predicate, model_keys, prefixed, source_list)
 from occviz.summary import scene_attribution
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
-from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels
+from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels, camera_node, node_name
 
 __all__ = ["ViserApp", "layer_label", "layer_names"]
 METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
@@ -81,6 +82,8 @@ class ViserApp:
         self._stopping = threading.Event()
         self._threads: list[threading.Thread] = []
         self._panel_key = None
+        self._camera_panel_key = None
+        self.channels: list[str] = []  # the cameras of the first frame, in nuScenes' order
 
     # --- frames: inference once per frame, cached while the page is open ---------------------
     def frame(self, i: int) -> ViewFrame:
@@ -125,6 +128,7 @@ class ViserApp:
         cam.position, cam.look_at, cam.up = (-18.0, 0.0, 14.0), (12.0, 0.0, 0.0), (0.0, 0.0, 1.0)
         self.server.scene.world_axes.visible = False
         self.nodes = LayerNodes(self.server.scene)
+        self.channels = list(self.frame(self.indices[0]).layers.cameras)
         self._build_gui()
         self.refresh()
         for target, name in ((self._render_loop, "occviz-render"), (self._play_loop, "occviz-play")):
@@ -176,7 +180,8 @@ class ViserApp:
             for layer in ("camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred"):
                 if layer in self.layers:
                     checkbox(layer)
-            self.camera_image = gui.add_dropdown("camera image", [c for c in CAMERA_IMAGES if c == "camera" or self.predictor is not None])
+            self.camera_image = gui.add_dropdown("camera image", [c for c in CAMERA_IMAGES if c == "camera" or self.predictor is not None],
+                                                 hint="what every camera frustum and the camera panel show: the image, or the prediction / errors over it")
             self.camera_image.on_update(lambda _: self._schedule())
             self.model_choice = None
             if len(self.sources) > 1:
@@ -201,6 +206,13 @@ class ViserApp:
                     for layer in self.layers:
                         if layer.startswith("levels/"):
                             checkbox(layer)
+
+        with gui.add_folder("Camera panel"):
+            # which camera the panel shows large, with the overlay "camera image" picks
+            self.panel_camera = gui.add_dropdown("panel camera", self.channels, initial_value=FRONT if FRONT in self.channels else self.channels[0],
+                                                 hint="the camera whose image (with the prediction or errors, as 'camera image' says) the panel shows")
+            self.panel_camera.on_update(lambda _: self._schedule())
+            self.camera_panel = gui.add_image(np.zeros((9, 16, 3), np.uint8), label="camera panel", format="jpeg", jpeg_quality=85)
 
         with gui.add_folder("Filters"):
             self.class_filter = gui.add_dropdown("classes", CLASS_CHOICES, initial_value=ALL_CLASSES,
@@ -319,15 +331,23 @@ class ViserApp:
             for layer in self.layers:
                 self._sync_layer(layer, i, vf, mode, cls, image)
         self.last_draw_s = time.perf_counter() - t0
+        self._sync_camera_panel(i, vf, image)
         self._update_panels(i, vf)
 
     def _sync_layer(self, layer: str, i: int, vf: ViewFrame, mode: str, cls: str, image: str) -> None:
         L = vf.layers
-        if layer == "camera":
-            wanted = self.key(image) if image != "camera" else image
-            img = L.images.get(wanted, L.image) if image != "camera" else L.image
-            key, draw = (i, wanted), lambda scene, name: add_camera(scene, name, L, img)
-        elif layer == "lidar":
+        on = self.toggles[layer].value
+        if layer == "camera":  # one frustum per camera, all under the one checkbox
+            wanted = self.key(image) if image != "camera" else None
+            for ch in dict.fromkeys([*self.channels, *L.cameras]):
+                cam = L.cameras.get(ch)
+                if cam is None:
+                    self.nodes.drop(camera_node(ch))  # a frame without this camera
+                    continue
+                img = cam.overlays.get(wanted, cam.image) if wanted else cam.image
+                self._show(camera_node(ch), on, i, (i, wanted), lambda scene, name, cam=cam, img=img: add_camera(scene, name, cam, img))
+            return
+        if layer == "lidar":
             key, draw = (i,), lambda scene, name: add_lidar(scene, name, L)
         elif self.key(layer) not in L.voxels:
             self.nodes.drop(layer)  # e.g. errors of a frame without ground truth
@@ -341,10 +361,33 @@ class ViserApp:
                 v = select(vf, src, mode, cls)
                 return add_voxels(scene, name, v) if len(v) else None
 
-        if self.toggles[layer].value:
-            self.nodes.show(layer, key, draw)
+        self._show(layer, on, i, key, draw)
+
+    def _show(self, node: str, on: bool, i: int, key, draw) -> None:
+        if on:
+            self.nodes.show(node, key, draw)
         else:
-            self.nodes.hide(layer, i)
+            self.nodes.hide(node, i)
+
+    def layer_nodes(self, layer: str, vf: ViewFrame) -> list[str]:
+        """The scene nodes that ``layer`` draws for a frame (the "camera" layer: one per camera)."""
+        if layer == "camera":
+            return [node_name(camera_node(ch)) for ch in vf.layers.cameras]
+        return [node_name(layer)]
+
+    def _sync_camera_panel(self, i: int, vf: ViewFrame, image: str) -> None:
+        """The panel camera's image, with the overlay "camera image" picks (for the selected model)."""
+        ch = self.panel_camera.value
+        wanted = self.key(image) if image != "camera" else None
+        key = (i, ch, wanted)
+        if key == self._camera_panel_key:
+            return
+        cam = vf.layers.cameras.get(ch)
+        if cam is None:  # this frame lacks that camera
+            self.camera_panel.image = np.zeros((9, 16, 3), np.uint8)
+        else:
+            self.camera_panel.image = cam.overlays.get(wanted, cam.image) if wanted else cam.image
+        self._camera_panel_key = key
 
     # --- panels -------------------------------------------------------------------------------------
     def _update_panels(self, i: int, vf: ViewFrame) -> None:

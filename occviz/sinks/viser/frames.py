@@ -63,8 +63,9 @@ def build_view_frame(frame, predictor=None, region: str = "front", load_s: float
     layers, metrics = describe_frame(frame, predictor, region)
     describe_s = time.perf_counter() - t0
     # Keep only what is drawn: smaller images (the cache holds every visited frame while the page is open).
-    layers.image = shrink(layers.image)
-    layers.images = {k: (shrink(v) if k.startswith("overlay/") else v) for k, v in layers.images.items()}
+    for cam in layers.cameras.values():
+        cam.image = shrink(cam.image)
+        cam.overlays = {k: shrink(v) for k, v in cam.overlays.items()}
     vf = ViewFrame(layers, metrics, frame.gt is not None, seconds={"load": load_s, "describe": describe_s})
     gt = frame.gt
     dense = {k: _dense(v) for k, v in layers.voxels.items() if k.split("/")[-1] == "pred" and v.labels is not None}

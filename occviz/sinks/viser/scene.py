@@ -1,6 +1,7 @@
 """Drawing one frame's layers into a Viser scene, keeping exactly one node per shown layer.
 
-Every layer has a fixed node name (``/occ/<layer>``, ``/lidar``, ``/cam_front``). Drawing a layer again
+Every layer has a fixed node name (``/occ/<layer>``, ``/lidar``, one frustum per camera: ``/cam_front``,
+``/cam_front_left``, ...). Drawing a layer again
 under the same name makes Viser replace the node, so frame changes never accumulate nodes;
 ``LayerNodes`` remembers what each node currently shows so that unchanged layers are not re-sent.
 """
@@ -14,11 +15,18 @@ import numpy as np
 import trimesh
 
 from occmodel import geometry
-from occviz.layers import FrameLayers, Voxels
+from occmodel.data.frame import FRONT
+from occviz.layers import CameraLayers, FrameLayers, Voxels
 
 # Voxel boxes are shrunk a little so neighbouring voxels keep a visible seam: a solid wall of
 # same-coloured boxes otherwise reads as one slab.
 SEAM = 0.92
+
+
+def camera_node(channel: str) -> str:
+    """The ``LayerNodes`` key of one camera's frustum: the "camera" layer is CAM_FRONT's (its node
+    ``/cam_front`` as before), ``camera/<CHANNEL>`` each other camera's."""
+    return "camera" if channel == FRONT else f"camera/{channel}"
 
 
 def node_name(layer: str) -> str:
@@ -26,6 +34,8 @@ def node_name(layer: str) -> str:
         return "/lidar"
     if layer == "camera":
         return "/cam_front"
+    if layer.startswith("camera/"):  # a nuScenes channel name (the reader knows only those six), not data
+        return "/" + layer.split("/", 1)[1].lower()
     # Viser nodes form a tree: under /occ/errors/fn, the stage layers (errors/fn/<stage>) would vanish
     # whenever the fn layer is hidden or redrawn. They get their own branch.
     return "/occ/" + layer.replace("errors/fn/", "why_missed/")
@@ -60,19 +70,18 @@ def add_lidar(scene, name: str, layers: FrameLayers):
     return scene.add_point_cloud(name, layers.lidar_3d.positions, layers.lidar_3d.colors, point_size=0.06, point_shape="circle")
 
 
-def add_camera(scene, name: str, layers: FrameLayers, image: np.ndarray, scale: float = 2.0):
-    """The CAM_FRONT frustum at its pose in the ego frame, with ``image`` on its far plane.
+def add_camera(scene, name: str, cam: CameraLayers, image: np.ndarray, scale: float = 2.0):
+    """One camera's frustum at its pose in the ego frame, with ``image`` on its far plane.
 
     nuScenes cameras are x right, y down, z forward, the convention Viser's frustums use."""
-    K = layers.intrinsics
-    # The intrinsics are for the original resolution; the shown image may be smaller.
-    h = 2.0 * K[1, 2]
-    w = 2.0 * K[0, 2]
+    K = cam.intrinsics
+    # The intrinsics are for the original resolution (image_hw); the shown image may be smaller.
+    h, w = cam.image_hw
     fov = 2.0 * float(np.arctan2(h / 2.0, K[1, 1]))
-    T = layers.cam_to_ego
+    T = cam.cam_to_ego
     return scene.add_camera_frustum(
         name, fov=fov, aspect=w / h, scale=scale, image=image, format="jpeg", jpeg_quality=80,
-        wxyz=geometry.matrix_to_quat(T[:3, :3]), position=T[:3, 3], color=(255, 200, 0),
+        wxyz=geometry.matrix_to_quat(T[:3, :3]), position=T[:3, 3], color=(255, 200, 0) if cam.channel == FRONT else (200, 200, 200),
     )
 
 
