@@ -36,3 +36,37 @@ class Recording:
 
     def frames(self, path: str, component: str) -> list[int]:
         return [t for t, _ in self.rows(path, component)]
+
+
+class Layout:
+    """The default blueprint stored in an .rrd, read back: containers and views by id.
+
+    ``grid(name)`` -> (grid_columns, [(view name, origin, contents)]) in the container's order."""
+
+    def __init__(self, path: str | Path):
+        reader = rrc.RrdReader(str(path))
+        self.entities: dict[str, dict[str, object]] = defaultdict(dict)
+        for store in reader.blueprints():
+            for chunk in reader.stream(store=store):
+                rb = chunk.to_record_batch()
+                for name in rb.schema.names:
+                    if ":" not in name:  # components only (not the time columns)
+                        continue
+                    values = [v for v in rb.column(name).to_pylist() if v is not None]
+                    if values:
+                        self.entities[chunk.entity_path.strip("/")][name] = values[-1]
+
+    @staticmethod
+    def _one(v):
+        return v[0] if isinstance(v, list) and len(v) == 1 else v
+
+    def view(self, vid: str) -> tuple[str, str, list[str]]:
+        e, c = self.entities[vid], self.entities.get(f"{vid}/ViewContents", {})
+        return (self._one(e.get("ViewBlueprint:display_name")), self._one(e.get("ViewBlueprint:space_origin")),
+                list(c.get("ViewContents:query", [])))
+
+    def grid(self, name: str) -> tuple[int, list[tuple[str, str, list[str]]]]:
+        for path, e in self.entities.items():
+            if path.startswith("container/") and self._one(e.get("ContainerBlueprint:display_name")) == name:
+                return self._one(e.get("ContainerBlueprint:grid_columns")), [self.view(v) for v in e["ContainerBlueprint:contents"]]
+        raise KeyError(f"no container named {name!r}")
