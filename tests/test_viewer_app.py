@@ -8,6 +8,7 @@ import threading
 import time
 import urllib.request
 
+import cv2
 import numpy as np
 import pytest
 
@@ -248,6 +249,47 @@ def test_eight_clients_and_two_hundred_rapid_slider_moves(app):
     finally:
         for p in probes:
             p.close()
+
+
+# --- the six cameras ------------------------------------------------------------------------------------
+CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")  # nuScenes' order
+
+
+def test_six_camera_frustums_are_drawn(app, probe):
+    set_toggles(app, {"camera"})
+    settle(app, probe)
+    assert set(visible(probe)) == {"/" + ch.lower() for ch in CHANNELS}
+    set_toggles(app, set())
+    settle(app, probe)
+    assert not visible(probe)
+
+
+def test_panel_camera_selector_switches_the_overlay_panel_between_the_six_cameras(app, probe, small_dataset):
+    # Oracle: each camera's JPEG decoded here and scaled to the panel's width; the overlay leaves the
+    # pixels where nothing is drawn as they are, so the panel is nearest to its own camera's picture.
+    app.show_frame(0)
+    frame = app.ds.frame(app.tokens[0], index=0)
+    originals = {}
+    for ch in CHANNELS:
+        bgr = cv2.imread(str(small_dataset / frame.cameras[ch].path))
+        originals[ch] = cv2.resize(bgr[:, :, ::-1], (640, 360), interpolation=cv2.INTER_AREA).astype(np.int16)
+    assert tuple(app.panel_camera.options) == CHANNELS
+    probe.set_gui_value("camera image", "overlay/pred")
+    shown = {}
+    for ch in (*CHANNELS[1:], CHANNELS[0]):
+        probe.set_gui_value("panel camera", ch)  # as the page sends it
+        assert probe.wait_for(lambda pb: app.panel_camera.value == ch and app.camera_image.value == "overlay/pred", 20)
+        assert app.wait_idle(60)
+        panel = np.asarray(app.camera_panel.image, np.int16)
+        diffs = {c: float(np.abs(panel - o).mean()) for c, o in originals.items()}
+        assert min(diffs, key=diffs.get) == ch, diffs
+        shown[ch] = panel
+    # the front camera sees the model's voxels: the overlay is drawn over it, not the bare image
+    assert (np.abs(shown["CAM_FRONT"] - originals["CAM_FRONT"]).max(axis=2) > 40).mean() > 0.01
+    probe.set_gui_value("camera image", "camera")
+    assert probe.wait_for(lambda pb: app.camera_image.value == "camera", 20) and app.wait_idle(60)
+    assert np.abs(np.asarray(app.camera_panel.image, np.int16) - originals["CAM_FRONT"]).max() <= 1  # the plain image
+    assert app.errors == []
 
 
 # --- panels, playback ----------------------------------------------------------------------------------------
