@@ -340,12 +340,11 @@ class ViserApp:
         if layer == "camera":  # one frustum per camera, all under the one checkbox
             wanted = self.key(image) if image != "camera" else None
             for ch in dict.fromkeys([*self.channels, *L.cameras]):
-                cam = L.cameras.get(ch)
-                if cam is None:
+                if ch not in L.cameras:
                     self.nodes.drop(camera_node(ch))  # a frame without this camera
                     continue
-                img = cam.overlays.get(wanted, cam.image) if wanted else cam.image
-                self._show(camera_node(ch), on, i, (i, wanted), lambda scene, name, cam=cam, img=img: add_camera(scene, name, cam, img))
+                self._show(camera_node(ch), on, i, (i, wanted),
+                           lambda scene, name, ch=ch: add_camera(scene, name, L.cameras[ch], vf.camera_image(ch, wanted)))
             return
         if layer == "lidar":
             key, draw = (i,), lambda scene, name: add_lidar(scene, name, L)
@@ -382,11 +381,8 @@ class ViserApp:
         key = (i, ch, wanted)
         if key == self._camera_panel_key:
             return
-        cam = vf.layers.cameras.get(ch)
-        if cam is None:  # this frame lacks that camera
-            self.camera_panel.image = np.zeros((9, 16, 3), np.uint8)
-        else:
-            self.camera_panel.image = cam.overlays.get(wanted, cam.image) if wanted else cam.image
+        img = vf.camera_image(ch, wanted)
+        self.camera_panel.image = img if img is not None else np.zeros((9, 16, 3), np.uint8)  # None: this frame lacks that camera
         self._camera_panel_key = key
 
     # --- panels -------------------------------------------------------------------------------------

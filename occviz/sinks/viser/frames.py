@@ -23,6 +23,20 @@ CLASS_CHOICES = (ALL_CLASSES, *CLASS_NAMES[:NUM_SEMANTIC])
 IMAGE_WIDTH = 640  # the frustum image: the 1600 px original would cost ~4 MB per frame switch
 
 
+class Picture:
+    """An image kept as JPEG bytes while cached: twelve overlays a frame (two per camera) as arrays
+    would hold ~8 MB per visited frame; as JPEG ~0.6 MB. Decoded (about 1 ms) when drawn."""
+
+    def __init__(self, rgb: np.ndarray, quality: int = 90):
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if not ok:
+            raise RuntimeError("JPEG encoding failed")
+        self.data = buf.tobytes()
+
+    def array(self) -> np.ndarray:
+        return np.ascontiguousarray(cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1])
+
+
 @dataclass
 class ViewFrame:
     layers: FrameLayers
@@ -31,6 +45,16 @@ class ViewFrame:
     visible_in: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # layer -> mode -> (N,) bool
     classes: dict[str, np.ndarray] = field(default_factory=dict)  # layer -> (N,k) uint8 class ids (FREE = none)
     seconds: dict[str, float] = field(default_factory=dict)  # load / describe (inference included)
+    overlays: dict[tuple[str, str], Picture] = field(default_factory=dict)  # (channel, "overlay/pred") -> image
+
+    def camera_image(self, channel: str, overlay: str | None = None) -> np.ndarray | None:
+        """What a camera shows: its image, or ``overlay`` over it where the frame has that overlay
+        (a frame without ground truth has no error overlay: the image then). None: no such camera."""
+        cam = self.layers.cameras.get(channel)
+        if cam is None:
+            return None
+        pic = self.overlays.get((channel, overlay)) if overlay else None
+        return pic.array() if pic is not None else cam.image
 
 
 def shrink(image: np.ndarray, width: int = IMAGE_WIDTH) -> np.ndarray:
@@ -62,11 +86,14 @@ def build_view_frame(frame, predictor=None, region: str = "front", load_s: float
     t0 = time.perf_counter()
     layers, metrics = describe_frame(frame, predictor, region)
     describe_s = time.perf_counter() - t0
-    # Keep only what is drawn: smaller images (the cache holds every visited frame while the page is open).
-    for cam in layers.cameras.values():
+    # Keep only what is drawn, small (the cache holds every visited frame while the page is open): each
+    # camera's image scaled down, its overlays scaled down and kept as JPEG in the ViewFrame.
+    overlays = {}
+    for ch, cam in layers.cameras.items():
         cam.image = shrink(cam.image)
-        cam.overlays = {k: shrink(v) for k, v in cam.overlays.items()}
-    vf = ViewFrame(layers, metrics, frame.gt is not None, seconds={"load": load_s, "describe": describe_s})
+        overlays.update({(ch, k): Picture(shrink(v)) for k, v in cam.overlays.items()})
+        cam.overlays = {}
+    vf = ViewFrame(layers, metrics, frame.gt is not None, seconds={"load": load_s, "describe": describe_s}, overlays=overlays)
     gt = frame.gt
     dense = {k: _dense(v) for k, v in layers.voxels.items() if k.split("/")[-1] == "pred" and v.labels is not None}
     for name, v in layers.voxels.items():
