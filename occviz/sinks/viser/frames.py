@@ -28,13 +28,13 @@ class Picture:
     would hold ~8 MB per visited frame; as JPEG ~0.6 MB. Decoded (about 1 ms) when drawn."""
 
     def __init__(self, rgb: np.ndarray, quality: int = 90):
-        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
         if not ok:
             raise RuntimeError("JPEG encoding failed")
         self.data = buf.tobytes()
 
     def array(self) -> np.ndarray:
-        return np.ascontiguousarray(cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1])
+        return cv2.cvtColor(cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 @dataclass
