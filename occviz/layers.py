@@ -67,8 +67,8 @@ class CameraLayers:
 
     - ``cam_to_ego``: 4x4 camera -> ego at the LiDAR time (through the global frame, so the camera's
       own ego pose counts), the pose that makes its image and the voxels agree;
-    - ``image``: (H,W,3) uint8 RGB, decoded on first use (a recording of the data alone never decodes
-      the five cameras other than CAM_FRONT); ``image_hw``: (H, W), the size ``intrinsics`` are for;
+    - ``image``: (H,W,3) uint8 RGB, decoded on first use (the reader checks it then: readable, the
+      size its calibration is for); ``image_hw``: (H, W), the size ``intrinsics`` are for;
     - ``encoded()``: the image file's bytes as stored (JPEG), or None (a frame built by hand);
     - ``overlays``: "overlay/pred", "overlay/errors" (and ``overlay/models/<b>/...`` for a second
       model) -> (H,W,3) uint8 images, the prediction / errors drawn over this camera's image.

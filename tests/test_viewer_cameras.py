@@ -10,6 +10,7 @@ nuScenes devkit's per-camera point counts (conftest.DEVKIT_COUNTS, from its SOUR
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -132,3 +133,25 @@ def test_real_keyframe_shows_six_cameras_with_the_devkits_point_counts(real_nusc
         assert len(uv) == DEVKIT_COUNTS[ch], ch
         (_, blob), = rec.rows(f"{entity(ch)}/image", "EncodedImage:blob")
         assert blob_bytes(blob) == files[ch], ch
+
+
+@pytest.mark.parametrize("damage", ["not a jpeg", "resized"])
+def test_a_damaged_side_camera_image_is_one_line_and_no_recording(small_dataset, tmp_path, damage):
+    # The stored JPEG is logged as is, but only after the reader has decoded and checked it: a broken
+    # CAM_BACK_LEFT image (only the viewer reads it without a model) must not reach the recording.
+    root = tmp_path / "data"
+    shutil.copytree(small_dataset, root, ignore=shutil.ignore_patterns("sweeps"))
+    ds = NuScenes(root)
+    name = ds.scenes[0].name
+    rel = ds.frame(ds.sample_tokens(name)[1], index=1).cameras["CAM_BACK_LEFT"].path
+    target = root / rel
+    if damage == "not a jpeg":
+        target.write_bytes(b"<html>404 Not Found</html>")  # what a failed download leaves
+    else:
+        img = cv2.imread(str(target))
+        cv2.imwrite(str(target), cv2.resize(img, (800, 450)))
+    out = tmp_path / "x.rrd"
+    r = occviz("scene", name, "--dataroot", root, "--no-model", "--save", out)
+    assert r.returncode == 2, r.stderr
+    assert rel in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not out.exists() and not list(tmp_path.glob(".x.rrd*"))

@@ -58,8 +58,11 @@ def _jpeg(rgb: np.ndarray, quality: int = 85) -> rr.EncodedImage:
 
 
 def camera_image(cam: CameraLayers) -> rr.EncodedImage:
-    """The camera's image file as stored: six cameras a frame, re-encoding each would cost ~15 ms and
-    lose quality (BENCHMARKS.md); a camera without its file (built by hand) is encoded from its pixels."""
+    """The camera's image file as stored: six cameras a frame, re-encoding each would cost time and
+    lose quality; a camera without its file (built by hand) is encoded from its pixels."""
+    # Decoded first all the same: the reader then refuses, in one line naming the file, an image that
+    # is unreadable or not the size its calibration is for, rather than it going into the recording.
+    cam.image  # noqa: B018 (the decode is the check)
     data = cam.encoded()
     if data:
         for magic, media_type in MAGIC.items():
