@@ -95,11 +95,6 @@ class CameraLayers:
     def encoded(self) -> bytes | None:
         return self._encoded() if self._encoded is not None else None
 
-    @property
-    def entity(self) -> str:
-        """The channel as a path component: ``cam_front_left`` (a fixed nuScenes name, never a file path)."""
-        return self.channel.lower()
-
 
 @dataclass
 class FrameLayers:
