@@ -156,7 +156,7 @@ CAMERA_IMAGES = ("camera", "overlay/pred", "overlay/errors")
 _LEVEL = re.compile(r"^levels/\d+/(generated|kept|pruned)$")
 _FN_STAGE = re.compile(r"^errors/fn/(not_generated|head_free|pruned/\d+)$")  # occviz.attribution_layers
 LABELS = {
-    "camera": "cameras (all six frustums)", "lidar": "LiDAR points", "gt": "ground truth", "mask_camera": "GT camera-visible",
+    "camera": "cameras (frustums)", "lidar": "LiDAR points", "gt": "ground truth", "mask_camera": "GT camera-visible",
     "mask_lidar": "GT LiDAR-visible", "input": "model input", "pred": "prediction", "errors/tp": "true positive",
     "errors/fp": "false positive", "errors/fn": "false negative", "errors/wrong_class": "wrong class",
     "compare/a_right_b_wrong": "A right, B wrong", "compare/b_right_a_wrong": "B right, A wrong",
