@@ -12,6 +12,7 @@ class Recording:
     """entity path -> component column name -> list of (frame index or None for static, value)."""
 
     def __init__(self, path: str | Path):
+        self.path = Path(path)
         self.columns: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
         for chunk in rrc.RrdReader(str(path)).stream():
             rb = chunk.to_record_batch()

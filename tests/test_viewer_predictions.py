@@ -11,7 +11,7 @@ import pytest
 from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
 from occmodel.metrics import evaluation_mask
-from rrdutil import Recording
+from rrdutil import Layout, Recording
 from viewer_support import occviz, rank_rows, tiny_checkpoint  # noqa: F401 (fixture)
 
 VAL = "scene-0002"  # the small dataset's val scene (annotations.json of the synthetic generator)
@@ -107,6 +107,16 @@ def test_comparison_layers_say_where_each_model_is_right(compared, frames, erase
     b_class = compared.rows(f"metrics/models/erased/class/{CLASS_NAMES[erased]}", "Scalars:scalars")
     assert [v for _, v in b_class] == [[0.0]] * len(frames)
     assert "world/ego/cam_front/overlay/models/erased/errors" in compared.paths
+
+
+def test_comparison_draws_the_second_models_errors_on_every_camera_in_its_own_grid(compared):
+    grid = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]  # the order
+    for ch in grid:
+        for name in ("pred", "errors"):
+            assert f"world/ego/{ch.lower()}/overlay/models/erased/{name}" in compared.paths, (ch, name)
+    columns, views = Layout(compared.path).grid("Errors erased on images")
+    assert columns == 3
+    assert [contents for _, _, contents in views] == [[f"world/ego/{ch.lower()}/overlay/models/erased/errors"] for ch in grid]
 
 
 def test_comparison_summary_tables_iou_of_a_b_and_the_difference(compared, erased):
