@@ -279,7 +279,9 @@ def test_panel_camera_selector_switches_the_overlay_panel_between_the_six_camera
     for ch in (*CHANNELS[1:], CHANNELS[0]):
         probe.set_gui_value("panel camera", ch)  # as the page sends it
         assert probe.wait_for(lambda pb: app.panel_camera.value == ch and app.camera_image.value == "overlay/pred", 20)
+        # the value lands before its callback has scheduled the redraw: wait, then draw the newest state
         assert app.wait_idle(60)
+        app.refresh()
         panel = np.asarray(app.camera_panel.image, np.int16)
         diffs = {c: float(np.abs(panel - o).mean()) for c, o in originals.items()}
         assert min(diffs, key=diffs.get) == ch, diffs
@@ -288,6 +290,7 @@ def test_panel_camera_selector_switches_the_overlay_panel_between_the_six_camera
     assert (np.abs(shown["CAM_FRONT"] - originals["CAM_FRONT"]).max(axis=2) > 40).mean() > 0.01
     probe.set_gui_value("camera image", "camera")
     assert probe.wait_for(lambda pb: app.camera_image.value == "camera", 20) and app.wait_idle(60)
+    app.refresh()
     assert np.abs(np.asarray(app.camera_panel.image, np.int16) - originals["CAM_FRONT"]).max() <= 1  # the plain image
     assert app.errors == []
 
