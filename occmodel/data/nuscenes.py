@@ -105,7 +105,7 @@ def read_image(path: Path, shown: str, expect_wh: tuple[int, int] | None = None)
             f"{shown}: image is {bgr.shape[1]}x{bgr.shape[0]} but sample_data says {w}x{h}, the size its "
             "calibration is for; use the original images (resized ones would be projected wrongly)"
         )
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)  # ~15x faster than a reversed-channel copy of 1600x900
 
 
 def read_bytes(path: Path, shown: str) -> bytes:
