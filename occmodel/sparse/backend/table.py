@@ -330,10 +330,11 @@ def _bucket_corr(bp: _BucketPlan, u: torch.Tensor, v: torch.Tensor, out_dtype: t
 
 _ZERO_ROWS: dict = {}
 _WORK = threading.local()
-# Gathered columns go into a reused per-thread buffer up to this many elements (128 MB of fp32 at most;
-# the chunks of large maps need 2 MB): a fresh allocation per gather costs page faults and cache misses
-# that were up to 3x the gather itself on this CPU (BENCHMARKS.md, "Sparse engine").
-WORK_MAX_ELEMS = 1 << 25
+# Gathered columns go into a reused per-thread buffer up to this many elements (32 MB of fp32 per
+# buffer at most, three buffers per thread and autograd mode; the chunks of large maps need 2 MB, the
+# zero-row pad of a 200k x 32 input 26 MB): a fresh allocation per gather costs page faults and cache
+# misses that were up to 3x the gather itself on this CPU (BENCHMARKS.md, "Sparse engine").
+WORK_MAX_ELEMS = 1 << 23
 WORK_MIN_ELEMS = 1 << 16  # below: small allocations are cheap, and the buffer's views cost dispatches
 
 
