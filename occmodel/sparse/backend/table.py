@@ -60,8 +60,8 @@ class TableSettings:
     bucket_share: ... only when the buckets hold at least this share of the rows (otherwise the
         extra pass that puts the rows back in order costs more than the buckets save);
     up_pick: the transposed conv onto a target set computes all K children of every coarse row in one
-        GEMM and picks the rows that exist (no host read); otherwise, when under ``up_waste`` of those
-        children exist, its fine rows run grouped by offset, padded to the longest group, in one bmm;
+        GEMM and picks the rows that exist (no host read); otherwise its fine rows run grouped by offset,
+        padded to the longest group, in one bmm, where that multiplies under ``up_waste`` of the pick's rows;
     dtype: compute dtype of gathers and GEMMs (None: the input's; torch.bfloat16 for bf16)."""
 
     fill: float | None = None
