@@ -69,6 +69,23 @@ def test_predict_on_the_real_keyframe_makes_at_most_1000_aten_calls_and_no_stray
     assert not c.syncs_outside, c.syncs_outside
 
 
+def test_predict_with_the_gpu_plan_makes_at_most_1000_aten_calls(real_frame):
+    # what a GPU would launch: the CUDA settings (one GEMM per map, no chunks, no host read of the plan)
+    # run here on CPU tensors; the CPU settings chunk large maps (5-7 calls per 2 MB chunk) for speed
+    from occmodel.predictor import Predictor
+    from occmodel.sparse.backend import CUDA_SETTINGS, TableBackend, use_backend
+
+    p = Predictor()
+    frame = real_frame
+    with use_backend(TableBackend(cpu=CUDA_SETTINGS)):
+        p.predict(frame)
+        with Counter() as c:
+            pred = p.predict(frame)
+    assert (pred.labels != 17).sum() > 100
+    assert c.total <= 1000, c.calls.most_common(15)
+    assert not c.syncs_outside, c.syncs_outside
+
+
 def _synthetic_input(n=600, seed=0, device="cpu"):
     g = torch.Generator().manual_seed(seed)
     cells = torch.unique(torch.stack([torch.randint(60, 140, (n,), generator=g), torch.randint(60, 140, (n,), generator=g),
