@@ -14,6 +14,8 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from occmodel.regions import DEFAULT_REGION, REGION_HELP
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="occmodel: train, evaluate and benchmark the occupancy model.")
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Benchmarks (engine layers, whole model).")
 app.add_typer(bench_app, name="bench")
@@ -123,7 +125,7 @@ def eval_cmd(
     allow_missing: bool = typer.Option(False, "--allow-missing", help="with --pred: score the keyframes that have a prediction"),
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root; default: the embedded synthetic set"),
     split: str = typer.Option("val", "--split"),
-    region: str = typer.Option("front", "--region", help="front (mask_camera ∩ CAM_FRONT) | all (mask_camera)"),
+    region: str = typer.Option(DEFAULT_REGION, "--region", help=REGION_HELP),
     device: str = typer.Option("cpu", "--device"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the figures (and confusion) here"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),

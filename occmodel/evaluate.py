@@ -20,7 +20,7 @@ from occmodel import atomic
 from occmodel.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
-from occmodel.metrics import BandedMetrics, banded_confusion, evaluation_mask
+from occmodel.metrics import DEFAULT_REGION, BandedMetrics, banded_confusion, check_region, evaluation_mask
 from occmodel.predictions import DirectorySource
 
 
@@ -50,7 +50,7 @@ def evaluate(
     data: str | Path,
     checkpoint: str | Path | None = None,
     split: str = "val",
-    region: str = "front",
+    region: str = DEFAULT_REGION,
     device: str = "cpu",
     limit: int | None = None,
     progress: bool = True,
@@ -63,8 +63,12 @@ def evaluate(
     prediction folder ``pred`` (either layout, see ``occmodel.predictions``). Returns the metrics dict
     of ``OccMetrics.compute()`` plus frames, skipped_no_gt, missing, unknown_tokens, split, region,
     source, timing figures and ``attribution`` (an ``AttributionSummary``: where the missed voxels
-    were lost; predictions from a folder have no decoder levels and are counted as not traced)."""
+    were lost; predictions from a folder have no decoder levels and are counted as not traced).
+    ``region``: ``all`` (Occ3D's protocol: ``mask_camera`` over the whole grid) or ``front`` (within
+    CAM_FRONT too, the paper's setting), the same for a checkpoint and a folder."""
     from occmodel.data.nuscenes import NuScenes
+
+    check_region(region)  # before a model is loaded or a frame read
 
     ds = data if isinstance(data, NuScenes) else NuScenes(data)
     if source is None:

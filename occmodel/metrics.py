@@ -19,8 +19,8 @@ import numpy as np
 
 from occmodel import geometry
 from occmodel.classes import FREE, NUM_CLASSES, NUM_SEMANTIC
+from occmodel.regions import DEFAULT_REGION, REGIONS, region_error  # noqa: F401 (REGIONS: importable from here, as before)
 
-REGIONS = ("front", "all")
 # Distance bands of the tables (Occ3D-style breakdown): radial distance of the voxel centre from the
 # ego origin in the xy plane. The grid's corners (40..56.6 m) fall in no band.
 DISTANCE_BANDS: dict[str, tuple[float, float]] = {"0-20m": (0.0, 20.0), "20-40m": (20.0, 40.0)}
@@ -144,11 +144,18 @@ def front_visible(frame, min_depth: float = 0.1, within: np.ndarray | None = Non
     return out.reshape(geometry.GRID_SHAPE)
 
 
-def evaluation_mask(frame, region: str = "front") -> np.ndarray:
-    """(200,200,16) bool voxels to score: ``mask_camera``, and for ``region="front"`` also only
-    voxels whose centres project into CAM_FRONT (the only camera the model sees)."""
+def check_region(region: str) -> str:
+    """``region`` if it is one of ``REGIONS``, else a MetricsError saying what the choices mean."""
     if region not in REGIONS:
-        raise MetricsError(f"unknown region {region!r}; expected one of: {', '.join(REGIONS)}")
+        raise MetricsError(region_error(region))
+    return region
+
+
+def evaluation_mask(frame, region: str = DEFAULT_REGION) -> np.ndarray:
+    """(200,200,16) bool voxels to score: ``mask_camera`` over the whole grid (``region="all"``, Occ3D's
+    protocol and the default), and for ``region="front"`` only voxels whose centres also project into
+    CAM_FRONT (the only camera the paper's front model sees)."""
+    check_region(region)
     if frame.gt is None:
         raise MetricsError(f"frame {frame.sample_token} has no occupancy ground truth; cannot build its mask")
     mask = np.asarray(frame.gt.mask_camera).astype(bool)

@@ -9,6 +9,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from occmodel.regions import DEFAULT_REGION
+
 BUDGET_S, BUDGET_FRAMES = 60.0, 20  # the target: a 20-frame scene with inference and all layers to .rrd on 2 cores
 
 
@@ -129,7 +131,7 @@ def bench_viser(ds, scene: str, predictor, frames: int = 5, rounds: int = 4) -> 
     from occviz.sinks.viser import ViserApp
     from occviz.sinks.viser.probe import ViserProbe
 
-    app = ViserApp(ds, scene, predictor, stop=frames, host="127.0.0.1", port=0)
+    app = ViserApp(ds, scene, predictor, stop=frames, host="127.0.0.1", port=0, region=DEFAULT_REGION)
     app.serve()
     res: dict = {"frames": len(app.indices)}
     try:

@@ -13,6 +13,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from occmodel.data.errors import DataError
+from occmodel.regions import DEFAULT_REGION, REGION_HELP, REGIONS, region_error
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Look inside 3D semantic occupancy: sensors, model, errors.")
 err = Console(stderr=True)
@@ -24,6 +25,14 @@ OccRoot = typer.Option(None, "--occ-root", help="folder holding Occ3D's gts/ (de
 Pred = typer.Option(None, "--pred", help="predictions from a folder instead of the model: <dir>/<sample_token>.npz or "
                     "<dir>/<scene>/<sample_token>/labels.npz; twice to compare A and B")
 PredName = typer.Option(None, "--pred-name", help="a label for each --pred folder, in order (default: the folder name)")
+Region = typer.Option(DEFAULT_REGION, "--region", help=REGION_HELP + " (the metrics, errors and ranking)")
+
+
+def check_region(region: str) -> str:
+    """A wrong --region fails before any data is read, in one line."""
+    if region not in REGIONS:
+        raise DataError(region_error(region))
+    return region
 
 
 def friendly(fn):
@@ -109,6 +118,7 @@ def scene(
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
+    region: str = Region,
 ):
     """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
     input, decoder levels, prediction, errors and IoU. --backend viser serves the browser inspection app."""
@@ -119,6 +129,7 @@ def scene(
         raise DataError(f"--backend {backend}: expected rerun or viser")
     if backend == "viser" and (save is not None or web):
         raise DataError("--save and --web are Rerun options; the viser backend serves a page (use --host/--port)")
+    check_region(region)
 
     if save is not None:
         check_writable(save)
@@ -131,9 +142,10 @@ def scene(
     sources = open_sources(no_model, checkpoint, device, pred, pred_name) or None
     announce(sources, ds)
     if backend == "viser":
-        serve_viser(ds, rec_scene, start, stop, sources, out, host=host, port=8080 if port is None else port)
+        serve_viser(ds, rec_scene, start, stop, sources, out, region=region, host=host, port=8080 if port is None else port)
     else:
-        show_rerun(ds, rec_scene, start, stop, sources, out, save=save, web=web, host=host, port=9090 if port is None else port)
+        show_rerun(ds, rec_scene, start, stop, sources, out, save=save, web=web, host=host, port=9090 if port is None else port,
+                   region=region)
 
 
 @app.command()
@@ -150,16 +162,18 @@ def export(
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
+    region: str = Region,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
     from occviz.failures import export_scenes
     from occviz.source import open_dataset
     from occviz.pred_sources import open_sources
 
+    check_region(region)
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name) or None
     announce(predictor, ds)
-    for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames):
+    for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames, region):
         out.print(f"wrote {stats.frames} keyframes of {name} to {path}{stats.note}")
 
 
@@ -178,6 +192,7 @@ def worst(
     device: str = typer.Option("cpu", "--device", help="torch device for inference"),
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
+    region: str = Region,
 ):
     """Score every frame of a split, print the ranking, record the N worst frames (rank timeline).
     With two --pred folders the frames are ranked by A and recorded with the comparison."""
@@ -187,13 +202,14 @@ def worst(
     from occviz.pred_sources import open_sources
 
     check_writable(out_file)
+    check_region(region)
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(False, checkpoint, device, pred, pred_name)
     announce(predictor, ds)
-    ranking = rank_split(ds, split, predictor, by, night)
+    ranking = rank_split(ds, split, predictor, by, night, region)
     out.print(ranking_table(ranking, top))
-    stats = write_worst(ds, ranking, top, out_file, predictor)
+    stats = write_worst(ds, ranking, top, out_file, predictor, region)
     out.print(f"wrote the {stats.frames} worst frames to {out_file} (rank timeline)")
 
 
@@ -212,13 +228,14 @@ def session(
     backend: Optional[str] = typer.Option(None, "--backend", help="override view.backend (rerun or viser)"),
     host: Optional[str] = typer.Option(None, "--host", help="override view.host"),
     port: Optional[int] = typer.Option(None, "--port", help="override view.port (0 = any free port)"),
+    region: Optional[str] = typer.Option(None, "--region", help="override model.region: " + REGION_HELP),
 ):
     """Run an inspection described by a session file (sessions/*.toml)."""
     from occviz.sessions import load_session, run_session
 
     s = load_session(path).with_overrides(dataroot=dataroot, version=version, occ_root=occ_root, frames=frames, top=top,
                                           out_dir=out_dir, checkpoint=checkpoint, backend=backend, host=host, port=port,
-                                          pred=tuple(pred) if pred else None)
+                                          pred=tuple(pred) if pred else None, region=region)
     run_session(s, out)
 
 

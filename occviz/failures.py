@@ -21,6 +21,7 @@ from rich.table import Table
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.metrics import evaluation_mask, frame_metrics
+from occmodel.regions import DEFAULT_REGION
 from occviz.layers import source_list
 from occviz.outputs import ensure_dir
 from occviz.pipeline import Item, RecordStats, check_coverage, frames as read_frames, needs_image, run, scene_items, summarise, write_recording
@@ -87,7 +88,7 @@ class Ranking:
         return self.frames[:n]
 
 
-def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = False, region: str = "front",
+def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = False, region: str = DEFAULT_REGION,
                progress: bool = True) -> Ranking:
     """Score every keyframe of ``split`` (optionally only night scenes) with the (first) prediction
     source and rank the frames worst first by ``by``. Ties keep the split's order (scene, then keyframe)."""
@@ -162,14 +163,14 @@ def ranked_items(frames: list[RankedFrame]) -> list[Item]:
     return [Item(r.sample_token, r.index, r.rank) for r in frames]
 
 
-def record_ranked(ds, frames: list[RankedFrame], sink, predictor, region: str = "front", on_frame=None) -> RecordStats:
+def record_ranked(ds, frames: list[RankedFrame], sink, predictor, region: str = DEFAULT_REGION, on_frame=None) -> RecordStats:
     """Log ``frames`` in rank order with all layers; each frame also on the ``rank`` timeline."""
     items = ranked_items(frames)
     check_coverage(predictor, items, "the ranked frames")
     return run(ds, items, sink, predictor, region, on_frame)
 
 
-def write_ranked(ds, frames: list[RankedFrame], summary: str, path: str | Path, predictor, region: str = "front",
+def write_ranked(ds, frames: list[RankedFrame], summary: str, path: str | Path, predictor, region: str = DEFAULT_REGION,
                  wrap=None, progress: bool = True) -> RecordStats:
     """One .rrd of ``frames`` in rank order (the ``rank`` timeline), ``summary`` as its document."""
     if not frames:
@@ -181,7 +182,7 @@ def write_ranked(ds, frames: list[RankedFrame], summary: str, path: str | Path, 
                                timeline="rank", wrap=wrap, on_frame=lambda i, n: bar.update(task, completed=i))
 
 
-def write_worst(ds, ranking: Ranking, top: int, path: str | Path, predictor, region: str = "front", wrap=None,
+def write_worst(ds, ranking: Ranking, top: int, path: str | Path, predictor, region: str = DEFAULT_REGION, wrap=None,
                 progress: bool = True) -> RecordStats:
     """One .rrd of the ``top`` worst frames of ``ranking``, its summary the ranking table."""
     if not ranking.frames:
@@ -208,7 +209,7 @@ def listed_frames(ds, sample_tokens: list[str]) -> list[RankedFrame]:
     return out
 
 
-def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, frames: int | None = None, region: str = "front",
+def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, frames: int | None = None, region: str = DEFAULT_REGION,
                   wrap=None, progress: bool = True) -> list[tuple[str, Path, RecordStats]]:
     """One .rrd per scene (``<out_dir>/<scene name>.rrd``, each written atomically), at most ``frames``
     keyframes each. ``scenes``: names or tokens; empty = every scene."""

@@ -17,6 +17,7 @@ from typing import Callable, Iterable, Iterator, Protocol
 
 from occmodel.data.errors import DataError
 from occmodel.data.frame import Frame
+from occmodel.regions import DEFAULT_REGION
 from occviz.layers import FrameLayers, describe_frame, source_list
 from occviz.summary import scene_summary
 
@@ -80,7 +81,7 @@ def frames(ds, items: Iterable[Item], stats: RecordStats | None = None, with_ima
         yield it, frame
 
 
-def run(ds, items: list[Item], sink: Sink, sources=None, region: str = "front",
+def run(ds, items: list[Item], sink: Sink, sources=None, region: str = DEFAULT_REGION,
         on_frame: Callable[[int, int], None] | None = None) -> RecordStats:
     """Describe every item's frame with ``sources`` and log it to ``sink``; returns timings and the
     per-frame metrics of every source."""
@@ -123,7 +124,7 @@ def blueprint_for(sources, timeline: str | None = None):
                              has_input=first.kind == "model", compare=model_keys(sources)[1] if len(sources) > 1 else None)
 
 
-def write_recording(ds, items: list[Item], path: str | Path, sources=None, region: str = "front", *, name: str,
+def write_recording(ds, items: list[Item], path: str | Path, sources=None, region: str = DEFAULT_REGION, *, name: str,
                     summary: str | Callable[[RecordStats], str] | None = None, timeline: str | None = None,
                     wrap=None, on_frame=None) -> RecordStats:
     """The pipeline into one .rrd at ``path``, written atomically. ``summary``: the document, or a

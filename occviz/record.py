@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Callable
 
 from occmodel.data.nuscenes import NuScenes
+from occmodel.regions import DEFAULT_REGION
 from occviz.pipeline import RecordStats, Sink, check_coverage, run, scene_items, summarise
 
 __all__ = ["RecordStats", "Sink", "record_scene"]
@@ -17,7 +18,7 @@ def record_scene(
     start: int = 0,
     stop: int | None = None,
     predictor=None,
-    region: str = "front",
+    region: str = DEFAULT_REGION,
     on_frame: Callable[[int, int], None] | None = None,
 ) -> RecordStats:
     """Log every keyframe of ``scene`` from index ``start`` (to ``stop``). With prediction sources

@@ -8,6 +8,7 @@ from typing import Optional
 
 from rich.console import Console
 
+from occmodel.regions import DEFAULT_REGION
 from occviz.pred_sources import load_predictor  # noqa: F401 (kept importable from here)
 
 err = Console(stderr=True)
@@ -26,16 +27,18 @@ def _progress_run(ds, scene_token: str, start: int, stop: Optional[int], record)
         return record(items, lambda i, total: bar.update(task, completed=i))
 
 
-def record_to_file(ds, scene_token: str, path: Path, start: int = 0, stop: Optional[int] = None, predictor=None):
+def record_to_file(ds, scene_token: str, path: Path, start: int = 0, stop: Optional[int] = None, predictor=None,
+                   region: str = DEFAULT_REGION):
     from occviz.pipeline import summarise, write_recording
 
     name = ds.scene(scene_token).name
     summary = (lambda stats: summarise(name, predictor, stats)) if predictor else None
     return _progress_run(ds, scene_token, start, stop, lambda items, on_frame: write_recording(
-        ds, items, path, predictor, name=name, summary=summary, on_frame=on_frame))
+        ds, items, path, predictor, region, name=name, summary=summary, on_frame=on_frame))
 
 
-def record_to_viewer(ds, scene_token: str, start: int = 0, stop: Optional[int] = None, predictor=None):
+def record_to_viewer(ds, scene_token: str, start: int = 0, stop: Optional[int] = None, predictor=None,
+                     region: str = DEFAULT_REGION):
     from occviz.pipeline import blueprint_for, check_coverage, run, summarise
     from occviz.sinks.rerun_sink import RerunSink, open_recording, spawn_viewer
 
@@ -46,7 +49,7 @@ def record_to_viewer(ds, scene_token: str, start: int = 0, stop: Optional[int] =
     def record(items, on_frame):
         check_coverage(predictor, items, name)
         sink = RerunSink(open_recording(name, viewer_uri=spawn_viewer(), blueprint=blueprint_for(predictor)))
-        stats = run(ds, items, sink, predictor, on_frame=on_frame)
+        stats = run(ds, items, sink, predictor, region, on_frame=on_frame)
         if predictor:
             sink.log_summary(summarise(name, predictor, stats))
         sink.close()
@@ -69,7 +72,8 @@ def recording_path(ds, rec_scene) -> Path:
     return output_file(folder, rec_scene.name, source=f"{ds.version}/scene.json scene {rec_scene.token}")
 
 
-def serve_web(ds, rec_scene, start: int, stop: Optional[int], host: str, port: int, predictor=None) -> None:
+def serve_web(ds, rec_scene, start: int, stop: Optional[int], host: str, port: int, predictor=None,
+              region: str = DEFAULT_REGION) -> None:
     """Write the recording under recordings/, then serve it with the web viewer bound to ``host``
     (the SDK's own web server listens on every interface; the rerun CLI lets us bind one)."""
     from occmodel.data.errors import DataError
@@ -79,7 +83,7 @@ def serve_web(ds, rec_scene, start: int, stop: Optional[int], host: str, port: i
     ports.require_free(host, port, f"--port {port}")  # before the recording is made, not after
     ports.require_free(host, port + 1, f"--port {port} + 1 (Rerun's gRPC port)")
     path = recording_path(ds, rec_scene)
-    record_to_file(ds, rec_scene.token, path, start, stop, predictor)
+    record_to_file(ds, rec_scene.token, path, start, stop, predictor, region)
     url = f"http://{host}:{port}/?url=rerun%2Bhttp%3A%2F%2F{host}%3A{port + 1}%2Fproxy"
     proc = children.spawn([rerun_executable(), "--serve-web", "--bind", host, "--web-viewer-port", str(port), "--port", str(port + 1), str(path)])
     ports.wait_listening(proc, host, [port, port + 1], "rerun --serve-web")

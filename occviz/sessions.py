@@ -16,7 +16,7 @@
                                        # see README); a list of two compares them: ["a", "b"]
     pred_names = ["mine", "theirs"]    # optional labels of the pred folders
     device = "cpu"
-    region = "front"                   # evaluation region: front | all
+    region = "all"                     # evaluation region: all (Occ3D, the default) | front (within CAM_FRONT)
     [view]
     backend = "viser"                  # or "rerun"
     layers = ["camera", "pred", "errors"]   # layer names, or the groups "errors", "levels", "all"
@@ -41,6 +41,7 @@ from typing import Any
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
+from occmodel.regions import DEFAULT_REGION, REGIONS
 from occviz.layers import LAYER_GROUPS, LAYER_NAMES, MASK_MODES, known_layer
 
 if sys.version_info >= (3, 11):
@@ -49,7 +50,6 @@ else:  # pragma: no cover - 3.10
     import tomli as tomllib
 
 BACKENDS = ("rerun", "viser")
-REGIONS = ("front", "all")
 SPLITS = ("train", "val")
 
 
@@ -82,7 +82,7 @@ class Session:
     pred: tuple[Path, ...] | None = None  # prediction folders instead of the model (two: a comparison)
     pred_names: tuple[str, ...] | None = None
     device: str = "cpu"
-    region: str = "front"
+    region: str = DEFAULT_REGION
     backend: str = "viser"
     layers: tuple[str, ...] | None = None  # None = the backend's default
     mask_mode: str = "all"
@@ -201,7 +201,7 @@ def parse_session(text: str, path: str = "<session>") -> Session:
     if "pred_names" in model:
         kw["pred_names"] = _strings(path, "model.pred_names", model["pred_names"])
     kw["device"] = model.get("device", "cpu")
-    kw["region"] = model.get("region", "front")
+    kw["region"] = model.get("region", DEFAULT_REGION)
 
     kw["backend"] = view.get("backend", "viser")
     kw["layers"] = _strings(path, "view.layers", view["layers"]) if "layers" in view else None

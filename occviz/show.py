@@ -6,6 +6,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from occmodel.regions import DEFAULT_REGION
+
 
 def serve_until_interrupted(app, out) -> None:
     """Block while the Viser app serves; Ctrl-C stops it."""
@@ -18,7 +20,7 @@ def serve_until_interrupted(app, out) -> None:
         app.stop()
 
 
-def serve_viser(ds, scene, start: int, stop: int | None, sources, out, *, region: str = "front", host: str = "127.0.0.1",
+def serve_viser(ds, scene, start: int, stop: int | None, sources, out, *, region: str = DEFAULT_REGION, host: str = "127.0.0.1",
                 port: int = 8080, layers=None, mask_mode: str = "all", label: str | None = None, block: bool = True):
     """Serve the Viser page for ``scene`` (a SceneRecord) frames start..stop; with ``block`` until Ctrl-C.
     Returns the ViserApp."""
@@ -36,21 +38,21 @@ def serve_viser(ds, scene, start: int, stop: int | None, sources, out, *, region
 
 
 def show_rerun(ds, scene, start: int, stop: int | None, sources, out, *, save: Path | None = None, web: bool = False,
-               host: str = "127.0.0.1", port: int = 9090) -> None:
+               host: str = "127.0.0.1", port: int = 9090, region: str = DEFAULT_REGION) -> None:
     """Record ``scene`` to ``save``, to the web viewer (``web``), or to the native viewer; without a
     screen, to recordings/<scene>.rrd, saying so."""
     from occviz.rerun_app import record_to_file, record_to_viewer, recording_path, serve_web
     from occviz.sinks.rerun_sink import has_display
 
     if save is not None:
-        stats = record_to_file(ds, scene.token, save, start, stop, sources)
+        stats = record_to_file(ds, scene.token, save, start, stop, sources, region)
         out.print(f"wrote {stats.frames} keyframes of {scene.name} to {save}{stats.note}")
     elif web:
-        serve_web(ds, scene, start, stop, host, port, sources)
+        serve_web(ds, scene, start, stop, host, port, sources, region)
     elif not has_display():
         path = recording_path(ds, scene)
-        stats = record_to_file(ds, scene.token, path, start, stop, sources)
+        stats = record_to_file(ds, scene.token, path, start, stop, sources, region)
         out.print(f"no display here: wrote {stats.frames} keyframes of {scene.name} to {path}{stats.note}; "
                   f"open it with `rerun {path}` on a machine with a screen, or use --web", soft_wrap=True)
     else:
-        record_to_viewer(ds, scene.token, start, stop, sources)
+        record_to_viewer(ds, scene.token, start, stop, sources, region)

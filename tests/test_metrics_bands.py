@@ -58,5 +58,6 @@ def test_band_confusions_add_up_to_the_whole_mask_confusion():
 def test_eval_json_carries_the_distance_bands(small_eval):
     output, res = small_eval
     assert "By distance" in output
+    assert res["region"] == "all"  # the default: Occ3D's whole grid, and its tables carry the bands
     assert set(res["bands"]) == {"0-20m", "20-40m"}  # what the tables promise, in the JSON too
     assert set(res["bands"]["0-20m"]) == {"iou", "precision", "recall", "f1", "miou", "class_iou"}

@@ -10,7 +10,7 @@ import pytest
 
 from occmodel import checkpoint as ckpt
 from occmodel.data import synth  # the project's own module: a broken import must fail, never skip
-from occmodel.metrics import OccMetrics, evaluation_mask, frame_metrics
+from occmodel.metrics import OccMetrics, evaluation_mask, frame_metrics, native_region
 from occmodel.predictor import Predictor
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -80,7 +80,7 @@ def test_bundled_model_scores_the_readme_figures_on_val():
         if frame.gt is None:
             continue
         pred = p.predict(frame).labels
-        mask = evaluation_mask(frame, "front")
+        mask = evaluation_mask(frame, native_region(p.cameras))  # the region the README's figure is for
         hand.add(pred, frame.gt.semantics, mask)
         acc.update(pred, frame.gt.semantics, mask)
     iou, miou = published()
@@ -106,7 +106,7 @@ def test_bundled_model_completes_an_unseen_scene(unseen_scene):
     hand = ByHand()
     for frame in unseen_scene:
         pred = p.predict(frame)
-        mask = evaluation_mask(frame)
+        mask = evaluation_mask(frame, native_region(p.cameras))  # the region the README's figure is for
         one = ByHand()
         one.add(pred.labels, frame.gt.semantics, mask)
         hand.add(pred.labels, frame.gt.semantics, mask)

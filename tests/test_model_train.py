@@ -80,7 +80,7 @@ def test_eval_cli_prints_tables_and_json(tiny_data, tmp_path):
     assert "mIoU" in r.output and "Precision" in r.output
     res = json.loads(js.read_text())
     assert len(res["class_iou"]) == 17 and np.array(res["confusion"]).shape == (18, 18)
-    assert res["frames"] >= 1 and res["region"] == "front"
+    assert res["frames"] >= 1 and res["region"] == "all"  # Occ3D's protocol unless --region front
 
 
 def test_cli_errors_are_one_line(tmp_path):

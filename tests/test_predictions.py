@@ -68,7 +68,8 @@ def test_per_scene_layout_is_detected_and_all_free_scores_zero(ds, val_tokens, t
 
 def test_predict_then_eval_pred_equals_eval_checkpoint_to_the_last_digit(small_dataset, tiny_checkpoint, tmp_path):  # noqa: F811
     ref = tmp_path / "ckpt.json"
-    r = occmodel("eval", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--json", ref)
+    # the same region on both sides, named: the comparison must not hang on two defaults agreeing
+    r = occmodel("eval", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--region", "all", "--json", ref)
     assert r.returncode == 0, r.stderr
     want = json.loads(ref.read_text())
     for fmt in ("occ3d", "per-scene"):
@@ -76,11 +77,12 @@ def test_predict_then_eval_pred_equals_eval_checkpoint_to_the_last_digit(small_d
         r = occmodel("predict", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--split", "val", "--out", out, "--format", fmt)
         assert r.returncode == 0, r.stderr
         got_path = tmp_path / f"{fmt}.json"
-        r = occmodel("eval", "--pred", out, "--data", small_dataset, "--json", got_path)
+        r = occmodel("eval", "--pred", out, "--data", small_dataset, "--region", "all", "--json", got_path)
         assert r.returncode == 0, r.stderr
         assert f"{fmt} layout" in r.stdout
         got = json.loads(got_path.read_text())
-        for k in ("confusion", "class_iou", "miou", "iou", "precision", "recall", "f1", "frames"):
+        assert got["region"] == want["region"] == "all"
+        for k in ("confusion", "class_iou", "miou", "iou", "precision", "recall", "f1", "frames", "bands"):
             assert got[k] == want[k], (fmt, k)
 
 
