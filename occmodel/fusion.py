@@ -8,6 +8,12 @@ Feature normalisation (fixed constants, so train and inference agree without dat
 - RGB: ``rgb/255`` then standardised with the ImageNet mean/std (``RGB_MEAN``, ``RGB_STD``);
 - intensity: ``intensity/255`` (nuScenes stores 0..255; the synthetic set writes the same range),
   then standardised with ``INTENSITY_MEAN``/``INTENSITY_STD`` (rough nuScenes values).
+Painting six cameras (``cameras`` other than CAM_FRONT alone) samples each image at half size
+(``PAINT_REDUCTION``): the JPEG is decoded at that scale (``CameraView.reduced``, libjpeg's DCT
+scaling) and the projected position scaled to it (``reduced_position``), only for the cameras that paint
+some point, on a small thread pool (the decoder releases the GIL). tests/test_model_fusion_speed.py
+bounds what that changes against a full-size bilinear sample on the real images. The front-only input
+(the paper's) samples CAM_FRONT at full size, as before, so its checkpoints see what they were trained on.
 Optional image features (off by default; the paper's ablation found no gain): any callable
 ``image (H,W,3) uint8 -> 3 feature maps (C_i,H_i,W_i)`` is sampled at the same projected points with
 coordinates scaled to each map, and its channels are appended after the 4 base features.
@@ -15,6 +21,7 @@ coordinates scaled to each map, and its channels are appended after the 4 base f
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, Sequence
@@ -30,6 +37,8 @@ RGB_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 INTENSITY_MEAN = np.float32(0.1)
 INTENSITY_STD = np.float32(0.15)
 BASE_CHANNELS = 4
+PAINT_REDUCTION = 2  # six-camera painting samples images at 1/2 size (module docstring)
+DECODE_THREADS = 2  # JPEG decodes at once when painting several cameras
 
 
 @dataclass
@@ -76,10 +85,44 @@ def bilinear_sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     v1 = np.minimum(v0 + 1, h - 1)
     du = (u - u0).astype(np.float32)[:, None]
     dv = (v - v0).astype(np.float32)[:, None]
-    img = image.astype(np.float32, copy=False)
-    top = img[v0, u0] * (1 - du) + img[v0, u1] * du
-    bot = img[v1, u0] * (1 - du) + img[v1, u1] * du
+    # gather the four neighbours first, then convert: converting the whole image costs more than the sample
+    f32 = np.float32
+    top = image[v0, u0].astype(f32) * (1 - du) + image[v0, u1].astype(f32) * du
+    bot = image[v1, u0].astype(f32) * (1 - du) + image[v1, u1].astype(f32) * du
     return (top * (1 - dv) + bot * dv).astype(np.float32)
+
+
+def reduced_position(uv: np.ndarray, full_hw: tuple[int, int], small_hw: tuple[int, int]) -> np.ndarray:
+    """Full-size pixel positions (pixel centres at integers) -> the same points in an image of
+    ``small_hw`` covering the same view: centre-aligned, (u + 0.5) * w_small / w - 0.5."""
+    sy, sx = small_hw[0] / full_hw[0], small_hw[1] / full_hw[1]
+    return np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], axis=1)
+
+
+def paint(views: dict, choice: "CameraChoice", cameras: Sequence[str], reduction: int = 1) -> np.ndarray:
+    """(M,3) float32 RGB 0..255 of each point from the camera ``choice`` picked (0 where none): each
+    image bilinearly sampled at the point's position, at 1/``reduction`` size. Only the cameras that
+    paint some point are decoded, on ``DECODE_THREADS`` threads when there are several."""
+    rgb = np.zeros((len(choice.camera), 3), np.float32)
+    used = [(ci, ch) for ci, ch in enumerate(cameras) if (choice.camera == ci).any()]
+    if not used:
+        return rgb
+
+    def image_of(item):
+        return views[item[1]].reduced(reduction)
+
+    if len(used) > 1 and reduction > 1:
+        with ThreadPoolExecutor(min(DECODE_THREADS, len(used))) as pool:
+            images = list(pool.map(image_of, used))
+    else:
+        images = [image_of(item) for item in used]
+    for (ci, ch), image in zip(used, images):
+        rows = np.flatnonzero(choice.camera == ci)
+        uv = choice.uv[rows]
+        if reduction > 1:
+            uv = reduced_position(uv, views[ch].image_hw, image.shape[:2])
+        rgb[rows] = bilinear_sample(image, uv)
+    return rgb
 
 
 def sample_feature_maps(maps: Sequence[torch.Tensor], uv: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
@@ -156,8 +199,8 @@ def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth
         if view is None:
             raise ValueError(f"frame {frame.sample_token} has no {channel}; the model needs {', '.join(cameras)}")
         ego_to_cam = geometry.invert(view.cam_to_ego) @ geometry.invert(view.ego_to_global) @ frame.ego_to_global_lidar
-        proj = geometry.project_to_image(
-            geometry.transform_points(ego_to_cam, xyz_ego), view.intrinsics, view.image.shape[:2], min_depth
+        proj = geometry.project_to_image(  # image_hw: the size, without decoding the image
+            geometry.transform_points(ego_to_cam, xyz_ego), view.intrinsics, view.image_hw, min_depth
         )
         K = view.intrinsics
         off = ((proj.uv[:, 0] - K[0, 2]) / K[0, 0]) ** 2 + ((proj.uv[:, 1] - K[1, 2]) / K[1, 1]) ** 2
@@ -203,11 +246,7 @@ def fuse(
     painted = choice.camera >= 0
     n_in_image = int(painted.sum())
     keep = painted if front_only else np.ones(len(xyz), bool)
-    rgb = np.zeros((len(xyz), 3), np.float32)
-    for ci, channel in enumerate(cameras):
-        rows = np.flatnonzero(choice.camera == ci)
-        if len(rows):
-            rgb[rows] = bilinear_sample(frame.cameras[channel].image, choice.uv[rows])
+    rgb = paint(frame.cameras, choice, cameras, 1 if front_only else PAINT_REDUCTION)
     feats = normalise_features(rgb, intensity)
     feats[~painted, :3] = 0.0
     parts = [feats]

@@ -48,6 +48,7 @@ class CameraView:
       its DataError there. Read with ``with_image=False`` it is a read-only all-zero array of the
       right shape (no JPEG decoded).
     - ``image_hw``: (H, W), known without decoding.
+    - ``reduced(f)``: the image at 1/f size (for sampling colours cheaply; see the method).
     - ``intrinsics``: (3,3) float64 K.
     - ``cam_to_ego``: camera -> ego (calibrated_sensor).
     - ``ego_to_global``: ego pose at this camera's own timestamp (cameras fire in sequence, so
@@ -57,11 +58,13 @@ class CameraView:
 
     def __init__(self, channel: str, image: np.ndarray | Callable[[], np.ndarray], intrinsics: np.ndarray,
                  cam_to_ego: np.ndarray, ego_to_global: np.ndarray, timestamp: int = 0, path: str = "",
-                 image_hw: tuple[int, int] | None = None):
+                 image_hw: tuple[int, int] | None = None, reduced: Callable[[int], np.ndarray] | None = None):
         self.channel, self.intrinsics, self.cam_to_ego, self.ego_to_global = channel, intrinsics, cam_to_ego, ego_to_global
         self.timestamp, self.path = timestamp, path
         self._image: np.ndarray | None = None
         self._load: Callable[[], np.ndarray] | None = None
+        self._load_reduced = reduced  # factor -> the file decoded at 1/factor size (the reader's)
+        self._reduced: dict[int, np.ndarray] = {}
         if callable(image):
             if image_hw is None:
                 raise TypeError("a lazily read image needs image_hw")
@@ -83,6 +86,26 @@ class CameraView:
     @property
     def image_hw(self) -> tuple[int, int]:
         return self._hw
+
+    def reduced(self, factor: int) -> np.ndarray:
+        """(ceil(H/f), ceil(W/f), 3) uint8 RGB: the image at 1/``factor`` size, cached. From the file
+        when the reader gave one (the JPEG decoded at that scale by libjpeg's DCT scaling, a fraction
+        of a full decode, whether or not the full image was decoded too), so the same frame always gets
+        the same pixels; else the full image area-averaged (``cv2.INTER_AREA``). Pixel (i, j) covers
+        full-size pixels f*i .. f*i + f - 1: sample it at ((u + 0.5) / f - 0.5, (v + 0.5) / f - 0.5)."""
+        if factor == 1:
+            return self.image
+        if factor not in self._reduced:
+            if self._load_reduced is not None:
+                small = self._load_reduced(factor)
+            else:
+                import cv2
+
+                h, w = self._hw
+                small = cv2.resize(np.ascontiguousarray(self.image), (-(-w // factor), -(-h // factor)),
+                                   interpolation=cv2.INTER_AREA)
+            self._reduced[factor] = small
+        return self._reduced[factor]
 
     def __repr__(self) -> str:
         return f"CameraView({self.channel}, {self._hw[1]}x{self._hw[0]}, t={self.timestamp}, {self.path!r})"

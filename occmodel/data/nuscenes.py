@@ -91,21 +91,32 @@ def read_pcd_bin(path: Path, shown: str) -> tuple[np.ndarray, int]:
     return np.ascontiguousarray(pts[finite]), int((~finite).sum())
 
 
-def read_image(path: Path, shown: str, expect_wh: tuple[int, int] | None = None) -> np.ndarray:
+# cv2's decode-at-a-smaller-scale flags (libjpeg's DCT scaling for JPEG files)
+_REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def read_image(path: Path, shown: str, expect_wh: tuple[int, int] | None = None, reduce: int = 1) -> np.ndarray:
     """JPEG -> (H,W,3) uint8 RGB. ``expect_wh``: the size sample_data gives for it (the calibration
-    is for that size, so an image of another size would be projected wrongly)."""
+    is for that size, so an image of another size would be projected wrongly). ``reduce`` (2, 4 or 8):
+    decode at that fraction of the size, (ceil(H/reduce), ceil(W/reduce)), the size still checked."""
     if not path.is_file():
         raise DataError(f"{shown}: camera image not found")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    bgr = cv2.imread(str(path), _REDUCED_FLAGS[reduce] if reduce > 1 else cv2.IMREAD_COLOR)
     if bgr is None:
         raise DataError(f"{shown}: not a readable image")
-    if expect_wh and all(expect_wh) and (bgr.shape[1], bgr.shape[0]) != tuple(expect_wh):
+    if expect_wh and all(expect_wh):
         w, h = expect_wh
-        raise DataError(
-            f"{shown}: image is {bgr.shape[1]}x{bgr.shape[0]} but sample_data says {w}x{h}, the size its "
-            "calibration is for; use the original images (resized ones would be projected wrongly)"
-        )
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+        if (bgr.shape[1], bgr.shape[0]) != (-(-w // reduce), -(-h // reduce)):
+            got = f"{bgr.shape[1]}x{bgr.shape[0]}" + (f" at 1/{reduce} size" if reduce > 1 else "")
+            raise DataError(
+                f"{shown}: image is {got} but sample_data says {w}x{h}, the size its "
+                "calibration is for; use the original images (resized ones would be projected wrongly)"
+            )
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)  # one vectorised pass (a reversed-channel copy costs as much as the decode)
+
+
+def _read_reduced(path: Path, shown: str, expect_wh: tuple[int, int], factor: int) -> np.ndarray:
+    return read_image(path, shown, expect_wh, reduce=factor)
 
 
 class NuScenes:
@@ -270,6 +281,7 @@ class NuScenes:
         path, shown = self._file(row)
         w, h = (int(v) for v in self.index.sd_wh[row])
         hw = (h, w) if w > 0 and h > 0 else None
+        reduced = None
         if not with_image:  # callers that only need geometry skip the JPEG decode; the shape stays right, no memory used
             image = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (*(hw or DEFAULT_HW), 3))
         elif lazy and hw is not None:
@@ -278,8 +290,10 @@ class NuScenes:
             image = functools.partial(read_image, path, shown, (w, h))  # picklable, unlike a lambda
         else:
             image = read_image(path, shown, (w, h))
+        if with_image:  # the fusion's colours come from the file decoded at a smaller scale (CameraView.reduced)
+            reduced = functools.partial(_read_reduced, path, shown, (w, h))
         return CameraView(channel, image, np.array(K), self._extrinsic(row), self._pose(row),
-                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw)
+                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw, reduced=reduced)
 
     def _sweep_rows(self, lidar_row: int, n: int) -> list[int]:
         rows, seen, row = [], {lidar_row}, lidar_row
