@@ -157,8 +157,9 @@ def voxel_mean(ijk: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndar
     lin = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
     uniq, inv = np.unique(lin, return_inverse=True)
     counts = np.bincount(inv, minlength=len(uniq)).astype(np.float64)
-    sums = np.zeros((len(uniq), values.shape[1]), np.float64)
-    np.add.at(sums, inv, values.astype(np.float64))
+    # one weighted bincount per channel: the same float64 sums in the same order as np.add.at, several times faster
+    sums = np.stack([np.bincount(inv, weights=values[:, c].astype(np.float64), minlength=len(uniq))
+                     for c in range(values.shape[1])], axis=1) if values.shape[1] else np.zeros((len(uniq), 0))
     coords = np.stack([uniq // (Y * Z), (uniq // Z) % Y, uniq % Z], axis=1).astype(np.int64)
     return coords, (sums / counts[:, None]).astype(np.float32)
 
@@ -199,9 +200,10 @@ def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth
         if view is None:
             raise ValueError(f"frame {frame.sample_token} has no {channel}; the model needs {', '.join(cameras)}")
         ego_to_cam = geometry.invert(view.cam_to_ego) @ geometry.invert(view.ego_to_global) @ frame.ego_to_global_lidar
-        proj = geometry.project_to_image(  # image_hw: the size, without decoding the image
-            geometry.transform_points(ego_to_cam, xyz_ego), view.intrinsics, view.image_hw, min_depth
-        )
+        xyz_cam = geometry.transform_points(ego_to_cam, xyz_ego)
+        ahead = np.flatnonzero(xyz_cam[:, 2] > min_depth)  # project only what lies in front of the camera
+        proj = geometry.project_to_image(xyz_cam[ahead], view.intrinsics, view.image_hw, min_depth)  # no decode
+        proj = geometry.Projection(proj.uv, proj.depth, ahead[proj.index])
         K = view.intrinsics
         off = ((proj.uv[:, 0] - K[0, 2]) / K[0, 0]) ** 2 + ((proj.uv[:, 1] - K[1, 2]) / K[1, 1]) ** 2
         better = off < best[proj.index]

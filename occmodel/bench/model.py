@@ -1,18 +1,25 @@
-"""Whole-model benchmark: per-frame latency and peak memory of the sparse network at batch 1 and 6,
-front-only (the LiDAR points inside CAM_FRONT, what the bundled model is trained on) and 360-degree
-(the same network fed every in-grid LiDAR point of the frame: a cost figure until the six-camera fusion
-exists), against the engine's old per-offset loop (reference backend) and a dense twin (the same layer
-list with torch conv3d / conv_transpose3d on the full grid) in the same run, and latency against input size.
+"""Whole-model benchmark: per-frame latency and peak memory of a checkpoint at batch 1 and 6 on its own
+input and on the other input setting, against the engine's old per-offset loop (reference backend) and a
+dense twin (the same layer list with torch conv3d / conv_transpose3d on the full grid) in the same run,
+and latency against input size.
 
-- latency: median of ``repeats`` runs after one warm-up; batch 1 includes fusion (``Predictor.predict``,
-  split into its fusion / completion / semantic timings); batch 6 times the network on 6 fused frames
-  and divides by 6;
+- inputs: ``front`` (the paper's: LiDAR points inside CAM_FRONT, one sweep) and ``360`` (six cameras
+  painting every in-grid point, plus ``SWEEPS_360`` sweeps, the bundled 360-degree model's shape).
+  The checkpoint's own input runs as ``Predictor.predict`` does; the other is fused the same way and
+  laid out in the checkpoint's channels (``fuse_for``: a painted flag of 1 for the front input's
+  points, a time lag of 0 for one sweep; channels it lacks dropped), so its trained weights, and their
+  pruning, run on it: a cost figure, not a model trained on that input;
+- latency: median of ``repeats`` runs after one warm-up. Batch 1 is the whole frame: each run starts
+  from a frame as the reader gives it to this model (LiDAR, its sweeps, CAM_FRONT decoded, the other
+  cameras not), so the fusion time includes decoding the images it paints from; split into fusion /
+  completion / semantic. Batch 6 times the network on 6 fused frames and divides by 6;
 - peak memory: CUDA ``torch.cuda.max_memory_allocated`` beyond the memory in use before; CPU: peak
   of the summed sizes of live tensors created during the call (``occmodel.bench.engine``'s method;
   operator-internal scratch buffers are not seen);
 - dense twin: SubM3 -> conv3d(k3, pad 1), Conv3d k2 -> conv3d(kernel = stride), generative/non-
   generative transpose -> conv_transpose3d(kernel = stride), BN -> BatchNorm3d, SE on the whole grid,
-  pruning -> multiply by (logit > 0). Same channels, random weights: only cost is compared.
+  pruning -> multiply by (logit > 0). Same channels as the checkpoint, random weights: only cost is
+  compared. It computes every cell of the grid, so its cost is the same for either input.
   If a dense run does not fit in memory the error is reported instead of a figure (its memory wall).
 """
 
@@ -29,7 +36,7 @@ from occmodel import geometry
 from occmodel.bench.engine import _median_ms, _peak_mb, _sync
 from occmodel.bench.machine import describe, machine
 from occmodel.classes import NUM_CLASSES
-from occmodel.fusion import BASE_CHANNELS, CHANNELS, FusedInput, fuse
+from occmodel.fusion import BASE_CHANNELS, CHANNELS, FRONT_ONLY, FusedInput, fuse
 from occmodel.network import ModelConfig
 from occmodel.predictor import Predictor, to_sparse
 from occmodel.sparse.backend import ReferenceBackend, use_backend
@@ -39,19 +46,52 @@ FRONT_CPU_MS = 50.0  # 2 CPU cores
 ALL_CPU_MS = 150.0
 ALL_CUDA_FPS = 100.0  # one H100
 ALL_CUDA_PEAK_MB = 600.0
+# issue 9: the 360-degree model (six-camera fusion + sweeps), the whole frame at batch 1 on 2 CPU cores
+MODEL360_CPU_MS = 250.0
+SWEEPS_360 = 3  # the bundled 360-degree model's input: the keyframe and its 2 previous sweeps
+INPUTS = ("front", "360")
+
+
+def input_of(cfg: ModelConfig) -> str:
+    """``front`` for the paper's input (CAM_FRONT, one sweep), ``360`` for anything else."""
+    return "front" if tuple(cfg.cameras) == FRONT_ONLY and cfg.sweeps == 1 else "360"
+
+
+def setting(kind: str, cfg: ModelConfig) -> tuple[tuple[str, ...], int]:
+    """(cameras, sweeps) of input ``kind`` for this checkpoint: its own, or the other one."""
+    if kind == input_of(cfg):
+        return tuple(cfg.cameras), cfg.sweeps
+    return (FRONT_ONLY, 1) if kind == "front" else (CHANNELS, SWEEPS_360)
+
+
+def fuse_for(frame, cfg: ModelConfig, cameras=FRONT_ONLY, sweeps: int = 1, image_features=None) -> FusedInput:
+    """``frame`` fused with ``cameras`` and ``sweeps``, laid out in the channels the network of ``cfg``
+    takes: R, G, B, intensity, [painted flag], [time lag], [image features]. A flag the input lacks is
+    1 (the front input keeps only painted points), a lag it lacks 0 (one sweep), image features 0."""
+    cameras = tuple(c for c in cameras if c in frame.cameras)
+    if (cameras, sweeps) == (tuple(cfg.cameras), cfg.sweeps):
+        return fuse(frame, image_features, cameras, sweeps)
+    fused = fuse(frame, cameras=cameras, sweeps=sweeps)
+    f, n = fused.feats, len(fused)
+    col, parts = BASE_CHANNELS, [f[:, :BASE_CHANNELS]]
+    has_flag, has_lag = cameras != FRONT_ONLY, sweeps > 1
+    if tuple(cfg.cameras) != FRONT_ONLY:
+        parts.append(f[:, col:col + 1] if has_flag else np.ones((n, 1), np.float32))
+    col += has_flag
+    if cfg.sweeps > 1:
+        parts.append(f[:, col:col + 1] if has_lag else np.zeros((n, 1), np.float32))
+    extra = cfg.input_channels - cfg.in_channels
+    if extra:
+        parts.append(np.zeros((n, extra), np.float32))
+    return FusedInput(fused.coords, np.ascontiguousarray(np.concatenate(parts, 1)), fused.rgb, fused.n_points_in_image)
 
 
 def fuse_all_points(frame, image_features=None) -> FusedInput:
-    """The 360-degree input of the frame: every in-grid LiDAR point painted by the six cameras
-    (:func:`occmodel.fusion.fuse` with all cameras the frame has), cut to the bundled network's 4 base
-    channels (the painted flag dropped; image-feature channels 0) so the bundled weights, and their
-    pruning, run on it. Its cost is the 360-degree model's, not a trained 360-degree fusion."""
+    """The 360-degree input of the frame (one sweep) for a front-only network: every in-grid LiDAR point
+    painted by the six cameras, cut to the 4 base channels (+ image-feature channels at 0)."""
     extra = sum(image_features.out_channels) if image_features is not None else 0
-    fused = fuse(frame, cameras=[c for c in CHANNELS if c in frame.cameras])
-    feats = fused.feats[:, :BASE_CHANNELS]
-    if extra:
-        feats = np.concatenate([feats, np.zeros((len(feats), extra), np.float32)], axis=1)
-    return FusedInput(fused.coords, np.ascontiguousarray(feats), fused.rgb, fused.n_points_in_image)
+    cfg = ModelConfig(image_features=bool(extra))
+    return fuse_for(frame, cfg, CHANNELS, 1)
 
 
 # --- dense twin ---------------------------------------------------------------------------------
@@ -119,7 +159,7 @@ class DenseTwin(nn.Module):
 
 
 # --- measurements -------------------------------------------------------------------------------
-def _frames(data, n: int) -> list:
+def _tokens(data, n: int) -> tuple[object, list[str]]:
     from occmodel.data.nuscenes import NuScenes
 
     ds = NuScenes(data)
@@ -127,7 +167,12 @@ def _frames(data, n: int) -> list:
     tokens = [t for s in ds.split_scenes(split) for t in ds.sample_tokens(s)]
     if not tokens:
         raise ValueError(f"no frames in {data} to benchmark on")
-    return [ds.frame(tokens[i * len(tokens) // n]) for i in range(min(n, len(tokens)))]
+    return ds, [tokens[i * len(tokens) // n] for i in range(min(n, len(tokens)))]
+
+
+def _frames(data, n: int) -> list:
+    ds, tokens = _tokens(data, n)
+    return [ds.frame(t) for t in tokens]
 
 
 def _subset(f: FusedInput, frac: float, seed: int = 0) -> FusedInput:
@@ -153,40 +198,36 @@ def _cuda_peak_total_mb(fn, device) -> float | None:
     return torch.cuda.max_memory_allocated() / 2**20
 
 
+def _whole_frame(pred: Predictor, read, kind: str, repeats: int) -> dict:
+    """Median timings (ms) of ``repeats`` whole frames of input ``kind``, each from a fresh ``read()``
+    (outside the timer), after one warm-up."""
+    model = pred.model
+    cameras, sweeps = setting(kind, model.cfg)
+
+    def once():
+        frame = read(sweeps - 1)
+        t0 = time.perf_counter()
+        fused = fuse_for(frame, model.cfg, cameras, sweeps, model.image_encoder)
+        return pred.predict_fused(fused, fusion_s=time.perf_counter() - t0)
+
+    once()
+    runs = [once() for _ in range(repeats)]
+    out = {k: statistics.median(r.timings[k] for r in runs) * 1e3 for k in runs[0].timings}
+    out["network"] = statistics.median(r.timings["completion"] + r.timings["semantic"] for r in runs) * 1e3
+    out.update(voxels=len(runs[0].fused), cameras=len(cameras), sweeps=sweeps, own=kind == input_of(model.cfg),
+               fps=1e3 / max(out["total"], 1e-9), network_fps=1e3 / max(out["network"], 1e-9))
+    return out
+
+
 def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense: bool, dense_repeats: int = 3,
-                 old_repeats: int | None = None) -> dict:
+                 old_repeats: int | None = None, read=None) -> dict:
+    """Both inputs on one device. ``read(n_sweeps)``: a fresh read of ``frames[0]`` with that many
+    previous sweeps (``ds_reader``), so every timed run decodes its images; without it ``frames[0]``
+    itself is reused, and its images are decoded only in the warm-up."""
     model = pred.model
     old_repeats = old_repeats or max(3, repeats // 4)
-    fused = [fuse(f, model.image_encoder) for f in frames]
-    res: dict = {"device": device, "input_voxels": [len(f) for f in fused]}
-
-    # batch 1, end to end (fusion included), front-only; then the same with the old per-offset loop
-    def one():
-        return pred.predict(frames[0])
-
-    one()
-    parts = [one().timings for _ in range(repeats)]
-    res["batch1"] = {k: statistics.median(p[k] for p in parts) * 1e3 for k in parts[0]}
-    with use_backend(ReferenceBackend()):
-        one()
-        res["batch1"]["old_total"] = statistics.median(one().timings["total"] for _ in range(old_repeats)) * 1e3
-
-    # batch 1, 360 degrees: every in-grid LiDAR point of the same frame
-    t0 = time.perf_counter()
-    f360 = fuse_all_points(frames[0], model.image_encoder)
-    fusion_ms = (time.perf_counter() - t0) * 1e3
-
-    def all360():
-        return pred.predict_fused(f360)
-
-    all360()
-    parts = [all360().timings for _ in range(repeats)]
-    net = statistics.median(p["total"] for p in parts) * 1e3
-    res["all360"] = {"voxels": len(f360), "fusion": fusion_ms, "network": net, "total": fusion_ms + net,
-                     "fps": 1e3 / max(fusion_ms + net, 1e-9), "network_fps": 1e3 / max(net, 1e-9)}
-    with use_backend(ReferenceBackend()):
-        all360()
-        res["all360"]["old_network"] = statistics.median(all360().timings["total"] for _ in range(old_repeats)) * 1e3
+    read = read or (lambda n: frames[0])
+    res: dict = {"device": device, "own": input_of(model.cfg)}
 
     @torch.inference_mode()
     def net_on(batch):
@@ -195,16 +236,30 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
         _sync(device)
         return out
 
-    res["batch1"]["peak_mb"] = _peak_mb(lambda: net_on(fused[:1]), device)
-    res["all360"]["peak_mb"] = _peak_mb(lambda: net_on([f360]), device)
-    res["all360"]["peak_total_mb"] = _cuda_peak_total_mb(lambda: net_on([f360]), device)
-    six = (fused * 6)[:6]
-    res["batch6"] = {"per_frame_ms": _median_ms(lambda: net_on(six), device, repeats) / 6,
-                     "peak_mb": _peak_mb(lambda: net_on(six), device)}
-    res["sizes"] = []
-    for frac in (0.1, 0.25, 0.5, 0.75, 1.0):
-        sub = [_subset(fused[0], frac)]
-        res["sizes"].append({"voxels": len(sub[0]), "ms": _median_ms(lambda: net_on(sub), device, repeats)})
+    for kind, key in (("front", "batch1"), ("360", "all360")):
+        cameras, sweeps = setting(kind, model.cfg)
+        r = _whole_frame(pred, read, kind, repeats)
+        fused = [fuse_for(f, model.cfg, cameras, sweeps, model.image_encoder) for f in frames]
+        with use_backend(ReferenceBackend()):  # the old per-offset loop, same input, same run
+            pred.predict_fused(fused[0])
+            r["old_network"] = statistics.median(pred.predict_fused(fused[0]).timings["total"]
+                                                 for _ in range(old_repeats)) * 1e3
+        r["old_total"] = r["fusion"] + r["old_network"]
+        r["peak_mb"] = _peak_mb(lambda: net_on(fused[:1]), device)
+        r["peak_total_mb"] = _cuda_peak_total_mb(lambda: net_on(fused[:1]), device)
+        six = (fused * 6)[:6]
+        r["batch6"] = {"per_frame_ms": _median_ms(lambda: net_on(six), device, repeats) / 6,
+                       "peak_mb": _peak_mb(lambda: net_on(six), device)}
+        r["input_voxels"] = [len(f) for f in fused]
+        res[key] = r
+        if kind == res["own"]:
+            res["sizes"] = []
+            for frac in (0.1, 0.25, 0.5, 0.75, 1.0):
+                sub = [_subset(fused[0], frac)]
+                res["sizes"].append({"voxels": len(sub[0]), "ms": _median_ms(lambda: net_on(sub), device, repeats)})
+    # figures kept under the names earlier reports used (the front input's)
+    res["input_voxels"] = res["batch1"]["input_voxels"]
+    res["batch6"] = res["batch1"]["batch6"]
     if dense:
         twin = DenseTwin(model.cfg).to(device).eval()
         res["dense"] = {}
@@ -222,6 +277,11 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
     return res
 
 
+def ds_reader(ds, frame):
+    """``n -> frame`` re-read from ``ds`` with ``n`` previous sweeps: camera images not yet decoded."""
+    return lambda n: ds.frame(frame.sample_token, index=frame.index, sweeps=max(n, 0))
+
+
 def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dense: bool = True, frames: int = 6,
                     console=None) -> dict:
     """Benchmark the checkpoint on ``frames`` frames of ``data`` on each device (default cpu [+ cuda])."""
@@ -230,13 +290,16 @@ def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dens
         if torch.device(dev).type == "cuda" and not torch.cuda.is_available():
             raise ValueError("--device cuda requested but torch.cuda.is_available() is False (no GPU, or a CPU-only "
                              "torch build); use --device cpu")
-    fr = _frames(data, frames)
+    ds, tokens = _tokens(data, frames)
+    fr = [ds.frame(t) for t in tokens]
     out = {"machine": machine(), "checkpoint": str(checkpoint) if checkpoint else "bundled default", "results": []}
     for dev in devices:
         if console is not None:
             console.print(f"benchmarking on {dev} ...")
         t0 = time.perf_counter()
-        out["results"].append(bench_device(Predictor(checkpoint, dev), fr, dev, repeats, dense))
+        pred = Predictor(checkpoint, dev)
+        out["model"] = {"cameras": list(pred.model.cfg.cameras), "sweeps": pred.model.cfg.sweeps}
+        out["results"].append(bench_device(pred, fr, dev, repeats, dense, read=ds_reader(ds, fr[0])))
         out["results"][-1]["bench_s"] = time.perf_counter() - t0
     return out
 
@@ -245,26 +308,37 @@ def _v(x, fmt="{:.0f}"):
     return fmt.format(x) if isinstance(x, (int, float)) else str(x)
 
 
+def _input_label(r: dict) -> str:
+    return f"{r['cameras']} cam{'s' if r['cameras'] > 1 else ''}, {r['sweeps']} sweep{'s' if r['sweeps'] > 1 else ''}" + (
+        ", own" if r["own"] else ", cost figure")
+
+
 def format_report(res: dict) -> str:
     """Markdown tables of a ``run_model_bench`` result, the machine first and the targets last."""
-    lines = [describe(res["machine"]), f"Checkpoint: {res['checkpoint']}. Old loop = the reference backend (the "
-             "engine's original per-offset loop), same run.", ""]
-    lines += ["| device | input | batch | voxels in | sparse ms/frame | old loop ms/frame | sparse peak MB | "
-              "dense ms/frame | dense peak MB |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    m = res.get("model", {})
+    lines = [describe(res["machine"]), f"Checkpoint: {res['checkpoint']}"
+             + (f" (cameras {len(m['cameras'])}, sweeps {m['sweeps']})" if m else "") + ". Batch 1 = the whole frame "
+             "(fusion, images decoded, + network) from a frame as the reader gives it; 'own' = the checkpoint's input, "
+             "'cost figure' = the other input in its channels. Old loop = the reference backend (the engine's original "
+             "per-offset loop), same run. The dense twin computes every cell: one figure for either input.", ""]
+    lines += ["| device | input | batch | what | voxels in | sparse ms/frame | old loop ms/frame | sparse peak MB | "
+              "dense ms/frame | dense peak MB |", "|---|---|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in res["results"]:
         d = r.get("dense", {})
-        b1, b6, a = r["batch1"], r["batch6"], r["all360"]
         d1, d6 = d.get("batch1", {}), d.get("batch6", {})
-        lines.append(f"| {r['device']} | front | 1 | {r['input_voxels'][0]} | {_v(b1['total'])} (fusion {_v(b1['fusion'])}, "
-                     f"completion {_v(b1['completion'])}, semantic {_v(b1['semantic'])}) | {_v(b1['old_total'])} | "
-                     f"{_v(b1['peak_mb'])} | {_v(d1.get('per_frame_ms', '-'))} | {_v(d1.get('peak_mb', '-'))} |")
-        lines.append(f"| {r['device']} | 360 | 1 | {a['voxels']} | {_v(a['total'])} (fusion {_v(a['fusion'])}, network "
-                     f"{_v(a['network'])}; {_v(a['fps'], '{:.1f}')} FPS) | {_v(a['old_network'])} (network) | "
-                     f"{_v(a['peak_mb'])}" + (f" ({_v(a['peak_total_mb'])} with weights)" if a.get("peak_total_mb") else "")
-                     + " | | |")
-        lines.append(f"| {r['device']} | front | 6 | | {_v(b6['per_frame_ms'])} (network only) | | {_v(b6['peak_mb'])} | "
-                     f"{_v(d6.get('per_frame_ms', '-'))} | {_v(d6.get('peak_mb', '-'))} |")
-    lines += ["", "| device | input voxels (front, subsampled) | network ms |", "|---|---:|---:|"]
+        for kind, key in (("front", "batch1"), ("360", "all360")):
+            a = r[key]
+            peak = _v(a["peak_mb"]) + (f" ({_v(a['peak_total_mb'])} with weights)" if a.get("peak_total_mb") else "")
+            lines.append(f"| {r['device']} | {kind} | 1 | {_input_label(a)} | {a['voxels']} | {_v(a['total'])} (fusion "
+                         f"{_v(a['fusion'])}, completion {_v(a['completion'])}, semantic {_v(a['semantic'])}; "
+                         f"{_v(a['fps'], '{:.1f}')} FPS) | {_v(a['old_total'])} (network {_v(a['old_network'])}) | {peak} | "
+                         f"{_v(d1.get('per_frame_ms', '-'))} | {_v(d1.get('peak_mb', '-'))} |")
+        for kind, key in (("front", "batch1"), ("360", "all360")):
+            b6 = r[key]["batch6"]
+            lines.append(f"| {r['device']} | {kind} | 6 | {_input_label(r[key])} | | {_v(b6['per_frame_ms'])} (network only) | | "
+                         f"{_v(b6['peak_mb'])} | {_v(d6.get('per_frame_ms', '-'))} | {_v(d6.get('peak_mb', '-'))} |")
+    own = res["results"][0]["own"] if res["results"] else "front"
+    lines += ["", f"| device | input voxels ({own}, subsampled) | network ms |", "|---|---:|---:|"]
     for r in res["results"]:
         for s in r["sizes"]:
             lines.append(f"| {r['device']} | {s['voxels']} | {_v(s['ms'])} |")
@@ -274,7 +348,10 @@ def format_report(res: dict) -> str:
         if r["device"] == "cpu":
             lines.append(f"Targets (cpu, batch 1, {res['machine']['threads']} threads): front <= {FRONT_CPU_MS:.0f} ms: "
                          f"{b1['total']:.0f} ms, {'met' if b1['total'] <= FRONT_CPU_MS else 'NOT met'}; 360 <= "
-                         f"{ALL_CPU_MS:.0f} ms: {a['total']:.0f} ms, {'met' if a['total'] <= ALL_CPU_MS else 'NOT met'}.")
+                         f"{ALL_CPU_MS:.0f} ms: {a['total']:.0f} ms, {'met' if a['total'] <= ALL_CPU_MS else 'NOT met'}; "
+                         f"the 360-degree model's whole frame <= {MODEL360_CPU_MS:.0f} ms (issue 9): {a['total']:.0f} ms, "
+                         f"{'met' if a['total'] <= MODEL360_CPU_MS else 'NOT met'}"
+                         + ("" if a["own"] else " (a cost figure: this checkpoint is front-only)") + ".")
         else:
             peak = a.get("peak_total_mb") or a["peak_mb"]
             lines.append(f"Targets ({r['device']}, batch 1, 360; set for an H100): >= {ALL_CUDA_FPS:.0f} FPS: "

@@ -88,11 +88,12 @@ class CameraView:
         return self._hw
 
     def reduced(self, factor: int) -> np.ndarray:
-        """(ceil(H/f), ceil(W/f), 3) uint8 RGB: the image at 1/``factor`` size, cached. From the file
-        when the reader gave one (the JPEG decoded at that scale by libjpeg's DCT scaling, a fraction
-        of a full decode, whether or not the full image was decoded too), so the same frame always gets
-        the same pixels; else the full image area-averaged (``cv2.INTER_AREA``). Pixel (i, j) covers
-        full-size pixels f*i .. f*i + f - 1: sample it at ((u + 0.5) / f - 0.5, (v + 0.5) / f - 0.5)."""
+        """(ceil(H/f), ceil(W/f), 3) uint8 RGB: the image at 1/``factor`` size, cached. A view the
+        reader built undecoded (every camera but CAM_FRONT) reads it from the file, the JPEG decoded at
+        that scale by libjpeg's DCT scaling (a fraction of a full decode), whether or not the full image
+        was decoded since, so a frame's pixels never depend on who looked first; a view built decoded
+        (CAM_FRONT, hand-built ones) area-averages its image (``cv2.INTER_AREA``, about 1 ms). Pixel (i, j)
+        covers full-size pixels f*i .. f*i + f - 1: sample it at ((u + 0.5) / f - 0.5, (v + 0.5) / f - 0.5)."""
         if factor == 1:
             return self.image
         if factor not in self._reduced:

@@ -290,7 +290,7 @@ class NuScenes:
             image = functools.partial(read_image, path, shown, (w, h))  # picklable, unlike a lambda
         else:
             image = read_image(path, shown, (w, h))
-        if with_image:  # the fusion's colours come from the file decoded at a smaller scale (CameraView.reduced)
+        if callable(image):  # not decoded yet: the fusion's colours come from the file decoded at a smaller scale
             reduced = functools.partial(_read_reduced, path, shown, (w, h))
         return CameraView(channel, image, np.array(K), self._extrinsic(row), self._pose(row),
                           int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw, reduced=reduced)
