@@ -10,8 +10,8 @@ import torch
 from occmodel import checkpoint as ckpt
 from occmodel import geometry
 from occmodel.bench.engine import _fit, format_table, run_engine_bench
-from occmodel.bench.model import DenseTwin, format_report, fuse_all_points, run_model_bench
-from occmodel.fusion import fuse
+from occmodel.bench.model import SWEEPS_360, DenseTwin, format_report, fuse_all_points, fuse_for, run_model_bench
+from occmodel.fusion import CHANNELS, FRONT_ONLY, fuse
 from occmodel.network import ModelConfig, OccupancyNet
 
 TINY = dict(enc_channels=[4, 8, 8], sem_channels=[4, 8, 8])
@@ -40,13 +40,49 @@ def test_model_bench_reports_every_figure(tiny_data, tmp_path):
     path = ckpt.save(tmp_path / "m.safetensors", net, np.ones(18))
     res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=2, dense=False, frames=2)
     r = res["results"][0]
+    assert r["own"] == "front" and r["batch1"]["own"] and not r["all360"]["own"]
     assert r["batch1"]["total"] > 0 and r["batch1"]["peak_mb"] >= 0 and r["batch6"]["per_frame_ms"] > 0
     assert r["batch1"]["old_total"] > 0 and r["all360"]["old_network"] > 0  # the old loop, same run
     assert r["all360"]["voxels"] > r["input_voxels"][0] and r["all360"]["fps"] > 0
+    assert (r["all360"]["cameras"], r["all360"]["sweeps"]) == (6, SWEEPS_360)  # the bundled 360 model's input
     assert len(r["sizes"]) == 5 and r["sizes"][0]["voxels"] < r["sizes"][-1]["voxels"]
     text = format_report(res)
     assert "| cpu | front | 1 |" in text and "| cpu | 360 | 1 |" in text and "| cpu | front | 6 |" in text
     assert text.startswith("Machine: ") and f"torch {torch.__version__}" in text and "Targets (cpu" in text
+
+
+def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_twin(tiny_data, tmp_path):
+    torch.manual_seed(0)
+    cfg = ModelConfig.for_input(CHANNELS, 3, **TINY)
+    path = ckpt.save(tmp_path / "m360.safetensors", OccupancyNet(cfg).eval(), np.ones(18))
+    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=1, dense=True, frames=1)
+    r = res["results"][0]
+    a = r["all360"]
+    assert r["own"] == "360" and a["own"] and (a["cameras"], a["sweeps"]) == (6, 3)
+    assert a["total"] >= a["fusion"] + a["network"] - 1e-6 and a["fusion"] > 0  # the whole frame, fusion included
+    assert isinstance(r["dense"]["batch1"]["per_frame_ms"], float)  # the dense twin, same run
+    assert r["batch1"]["voxels"] < a["voxels"]  # the front input fed to the same network, as a cost figure
+    text = format_report(res)
+    row = next(ln for ln in text.splitlines() if ln.startswith("| cpu | 360 | 1 |"))
+    assert "6 cams, 3 sweeps, own" in row and row.rstrip(" |").split("|")[-2].strip() != "-"  # dense figures present
+    assert "(issue 9)" in text and "(cameras 6, sweeps 3)" in text
+
+
+def test_the_other_input_is_laid_out_in_the_networks_channels(tiny_data):
+    from occmodel.data.nuscenes import NuScenes
+
+    ds = NuScenes(tiny_data)
+    frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[1])
+    cfg360 = ModelConfig.for_input(CHANNELS, 3, **TINY)
+    front = fuse_for(frame, cfg360, FRONT_ONLY, 1)  # the paper's input for a six-camera, 3-sweep network
+    ref = fuse(frame)
+    np.testing.assert_array_equal(front.coords, ref.coords)
+    np.testing.assert_array_equal(front.feats[:, :4], ref.feats)
+    assert front.feats.shape[1] == 6 and (front.feats[:, 4] == 1).all() and (front.feats[:, 5] == 0).all()
+    full = fuse_for(frame, ModelConfig(**TINY), CHANNELS, 3)  # six cameras, 3 sweeps for a front-only network
+    ref = fuse(frame, cameras=CHANNELS, sweeps=3)
+    assert full.feats.shape[1] == 4
+    np.testing.assert_array_equal(full.feats, ref.feats[:, :4])
 
 
 def test_360_input_holds_every_in_grid_lidar_point(tiny_data):
