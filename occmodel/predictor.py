@@ -3,9 +3,11 @@ plus what each completion decoder level generated and kept (the viewer shows it)
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -49,10 +51,19 @@ def to_sparse(fused: list[FusedInput], device: str | torch.device = "cpu") -> Sp
     return SparseTensor(c, x, batch_size=len(fused))
 
 
-class Predictor:
-    """``Predictor(checkpoint=None, device="cpu").predict(frame) -> Prediction`` (None = bundled weights)."""
+def _stderr_line(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
-    def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu"):
+
+class Predictor:
+    """``Predictor(checkpoint=None, device="cpu").predict(frame) -> Prediction`` (None = bundled weights).
+
+    A multi-sweep model given a frame with fewer previous sweeps than it takes (the first keyframes
+    of a scene, a dataset without ``sweeps/``) predicts from the sweeps there are, and says so once
+    per Predictor through ``notify`` (default: one line on stderr)."""
+
+    def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
+                 notify: Callable[[str], None] | None = None):
         self.device = check_device(device)  # "cuda" without CUDA: one line listing what the machine has
         self.model, self.meta = ckpt.load(checkpoint, self.device)
         self.decoder_depth: int = self.model.decoder_depth
@@ -60,6 +71,8 @@ class Predictor:
         self.cameras: list[str] = list(self.model.cfg.cameras)
         self.sweeps_to_read: int = self.model.cfg.sweeps - 1
         self.strides = self.model.cfg.strides()[: self.decoder_depth][::-1]  # coarse to fine
+        self.notify = notify or _stderr_line
+        self.short_sweep_frames = 0  # frames predicted with fewer previous sweeps than the model takes
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
@@ -73,7 +86,16 @@ class Predictor:
         t0 = time.perf_counter()
         cfg = self.model.cfg
         fused = fuse(frame, self.model.image_encoder, cfg.cameras, cfg.sweeps)
+        if cfg.sweeps > 1 and len(frame.sweeps) < cfg.sweeps - 1:
+            self._short_sweeps(frame, len(frame.sweeps))
         return self.predict_fused(fused, fusion_s=time.perf_counter() - t0)
+
+    def _short_sweeps(self, frame, have: int) -> None:
+        self.short_sweep_frames += 1
+        if self.short_sweep_frames == 1:  # once: at every scene's first keyframe this is normal
+            self.notify(f"note: {frame.scene_name} keyframe {frame.index} has {have} of the {self.sweeps_to_read} "
+                        f"previous LiDAR sweeps this model takes (the sweep chain ends there, or its files are not in "
+                        f"the dataset); predicting from the {have + 1} there are, here and wherever it happens again")
 
     @torch.inference_mode()
     def predict_fused(self, fused: FusedInput, fusion_s: float = 0.0) -> Prediction:

@@ -322,12 +322,16 @@ class NuScenes:
                 raise DataError(f"sample {sample_token} of {scene.name} has no {ch} keyframe in {self._table_shown('sample_data')}")
         return i, scene, rows
 
-    def sweeps(self, sample_token: str, n: int) -> list[Sweep]:
-        """Up to ``n`` LiDAR sweeps before this keyframe, newest first (sample_data's prev chain)."""
+    def sweeps(self, sample_token: str, n: int, available_only: bool = False) -> list[Sweep]:
+        """Up to ``n`` LiDAR sweeps before this keyframe, newest first (sample_data's prev chain).
+        ``available_only``: a sweep whose file is absent ends the list (a copy without ``sweeps/``, as
+        keyframe-only downloads are) instead of being an error."""
         _, _, rows = self._keyframe_rows(sample_token)
         out = []
         for r in self._sweep_rows(int(rows[LIDAR_COL]), n):
             path, shown = self._file(r)
+            if available_only and not path.exists():
+                break
             pts, dropped = read_pcd_bin(path, shown)
             out.append(Sweep(pts, self._extrinsic(r), self._pose(r), int(self.index.sd_timestamp[r]),
                              self.index.sd_filename[r], bool(self.index.sd_key[r]), dropped))
@@ -369,7 +373,8 @@ class NuScenes:
             meta={"night": scene.is_night, "camera_timestamp": views[CAMERA].timestamp, "sweeps_requested": sweeps},
         )
         # a consumer that needs more sweeps than were read (a multi-sweep model) reads them on demand
-        frame.sweep_reader = lambda n, tok=sample_token: self.sweeps(tok, n)
+        # (the sweeps there are: a model is not refused a frame whose older sweeps were not downloaded)
+        frame.sweep_reader = lambda n, tok=sample_token: self.sweeps(tok, n, available_only=True)
         return frame
 
     def iter_frames(self, scene: str, start: int = 0, with_image: bool = True, stop: int | None = None,
