@@ -23,6 +23,8 @@ from occmodel.data.errors import DataError
 from occmodel.metrics import DEFAULT_REGION, BandedMetrics, banded_confusion, check_region, evaluation_mask
 from occmodel.predictions import DirectorySource
 
+REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera within CAM_FRONT: the paper's"}
+
 
 def split_tokens(ds, split: str, limit: int | None = None) -> list[str]:
     tokens = [t for scene in ds.split_scenes(split) for t in ds.sample_tokens(scene)]
@@ -167,7 +169,8 @@ def _fmt(v: float) -> str:
 def tables(res: dict) -> list[Table]:
     """Rich tables: per-class IoU + mIoU (Table I shape) and completion figures (Table III shape)."""
     # one row per class: 17 columns do not fit a terminal (markdown() keeps the paper's wide layout)
-    t1 = Table(title=f"Semantic IoU (%) — {res['split']}, region {res['region']}, {res['frames']} frames")
+    where = REGION_TITLES.get(res["region"], res["region"])
+    t1 = Table(title=f"Semantic IoU (%) — {res['split']}, region {res['region']} ({where}), {res['frames']} frames")
     t1.add_column("class")
     t1.add_column("IoU", justify="right")
     for name, v in zip(CLASS_NAMES[:NUM_SEMANTIC], res["class_iou"]):

@@ -1,8 +1,10 @@
 """Training losses: per-level completion BCE + lambda x semantic cross-entropy (class-balanced by default).
 
-Targets (what the model, which sees only CAM_FRONT, is asked for)
-- the *loss region* of a frame is ``mask_camera`` ∩ voxels whose centres project into CAM_FRONT
-  (``occmodel.metrics.evaluation_mask(frame, "front")``, the same voxels the default evaluation scores);
+Targets (what the model is asked for)
+- the *loss region* of a frame is the evaluation region of the model's cameras
+  (``evaluation_mask(frame, native_region(cameras))`` in ``occmodel.train``): ``mask_camera`` ∩ voxels
+  whose centres project into CAM_FRONT for the paper's front-only model, ``mask_camera`` over the whole
+  grid (Occ3D's protocol, what ``occmodel eval`` scores by default) for a six-camera one;
   10 % of the region's voxels are dropped from it at random each time a frame is used (augmentation);
 - completion level at stride s: a generated voxel is scored when its s-block contains at least one
   region voxel; its target is 1 when the block contains a GT-occupied region voxel
