@@ -20,7 +20,7 @@ from occmodel import atomic
 from occmodel.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
-from occmodel.metrics import DEFAULT_REGION, BandedMetrics, banded_confusion, check_region, evaluation_mask
+from occmodel.metrics import DEFAULT_REGION, BandedMetrics, banded_confusion, check_region, evaluation_mask, native_region
 from occmodel.predictions import DirectorySource
 
 REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera within CAM_FRONT: the paper's"}
@@ -142,6 +142,9 @@ def evaluate(
         seconds=seconds,
         attribution=attribution,
     )
+    cameras = getattr(getattr(source, "predictor", None), "cameras", None)
+    if cameras is not None:  # the region a model's own cameras cover (a front-only one: CAM_FRONT's)
+        res["model_region"] = native_region(cameras)
     if unknown:
         res["unknown_examples"] = unknown[:5]
     return res
@@ -159,6 +162,9 @@ def report_lines(res: dict) -> list[str]:
                      f"(ignored; e.g. {', '.join(res['unknown_examples'])})")
     if res["source"] == "model":
         lines.append(f"median latency {res['median_latency_s'] * 1000:.0f} ms/frame")
+    if res.get("model_region") == "front" and res["region"] == "all":
+        lines.append("this checkpoint sees CAM_FRONT only, so the whole grid counts what it cannot see as missed; "
+                     "--region front scores it in the paper's setting")
     return lines
 
 

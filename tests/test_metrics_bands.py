@@ -59,5 +59,7 @@ def test_eval_json_carries_the_distance_bands(small_eval):
     output, res = small_eval
     assert "By distance" in output
     assert res["region"] == "all"  # the default: Occ3D's whole grid, and its tables carry the bands
+    # a front-only checkpoint scored on the whole grid is told where its own setting is; a 360-degree one is not
+    assert ("--region front scores it" in output) == (res["model_region"] == "front")
     assert set(res["bands"]) == {"0-20m", "20-40m"}  # what the tables promise, in the JSON too
     assert set(res["bands"]["0-20m"]) == {"iou", "precision", "recall", "f1", "miou", "class_iou"}

@@ -55,10 +55,10 @@ def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_tw
     torch.manual_seed(0)
     cfg = ModelConfig.for_input(CHANNELS, 3, **TINY)
     path = ckpt.save(tmp_path / "m360.safetensors", OccupancyNet(cfg).eval(), np.ones(18))
-    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=1, dense=True, frames=1)
+    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=1, dense=True, frames=1, dense_batches=(1,))
     r = res["results"][0]
     a = r["all360"]
-    assert r["own"] == "360" and a["own"] and (a["cameras"], a["sweeps"]) == (6, 3)
+    assert r["own"] == "360" and a["own"] and (a["cameras"], a["sweeps"], a["sweeps_used"]) == (6, 3, 3)
     assert a["total"] >= a["fusion"] + a["network"] - 1e-6 and a["fusion"] > 0  # the whole frame, fusion included
     assert isinstance(r["dense"]["batch1"]["per_frame_ms"], float)  # the dense twin, same run
     assert r["batch1"]["voxels"] < a["voxels"]  # the front input fed to the same network, as a cost figure

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from occmodel.data.frame import CameraView, Frame
-from occmodel.fusion import PAINT_REDUCTION, fuse, reduced_position
+from occmodel.fusion import PAINT_REDUCTION, bilinear_sample, fuse, reduced_position
 
 LOOK_FORWARD = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # camera x right, y down, z forward in ego axes
 LOOK_BACK = np.array([[0, 0, -1], [1, 0, 0], [0, -1, 0]], float)
@@ -37,8 +37,6 @@ def test_half_size_colours_stay_within_a_one_pixel_shift_of_the_full_size_sample
         full = bilinear_by_hand(view.image, uv)
         small = view.reduced(PAINT_REDUCTION)
         assert small.shape == (450, 800, 3)  # 1600x900 decoded at half size
-        from occmodel.fusion import bilinear_sample
-
         got = bilinear_sample(small, reduced_position(uv, view.image_hw, small.shape[:2]))
         shifted = bilinear_by_hand(view.image, uv + [1.0, 0.0])
         err, shift = np.abs(got - full), np.abs(shifted - full)

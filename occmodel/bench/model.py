@@ -164,7 +164,9 @@ def _tokens(data, n: int) -> tuple[object, list[str]]:
 
     ds = NuScenes(data)
     split = "val" if ds.split_scenes("val") else "train"
-    tokens = [t for s in ds.split_scenes(split) for t in ds.sample_tokens(s)]
+    # a scene's first keyframe has no previous sweeps: the 360-degree input is timed with all of them
+    later = [t for s in ds.split_scenes(split) for t in ds.sample_tokens(s)[1:]]
+    tokens = later or [t for s in ds.split_scenes(split) for t in ds.sample_tokens(s)]
     if not tokens:
         raise ValueError(f"no frames in {data} to benchmark on")
     return ds, [tokens[i * len(tokens) // n] for i in range(min(n, len(tokens)))]
@@ -204,23 +206,27 @@ def _whole_frame(pred: Predictor, read, kind: str, repeats: int) -> dict:
     model = pred.model
     cameras, sweeps = setting(kind, model.cfg)
 
+    used = []
+
     def once():
         frame = read(sweeps - 1)
         t0 = time.perf_counter()
         fused = fuse_for(frame, model.cfg, cameras, sweeps, model.image_encoder)
+        used.append(1 + min(len(frame.sweeps), sweeps - 1))
         return pred.predict_fused(fused, fusion_s=time.perf_counter() - t0)
 
     once()
     runs = [once() for _ in range(repeats)]
     out = {k: statistics.median(r.timings[k] for r in runs) * 1e3 for k in runs[0].timings}
     out["network"] = statistics.median(r.timings["completion"] + r.timings["semantic"] for r in runs) * 1e3
-    out.update(voxels=len(runs[0].fused), cameras=len(cameras), sweeps=sweeps, own=kind == input_of(model.cfg),
+    out.update(voxels=len(runs[0].fused), cameras=len(cameras), sweeps=sweeps, sweeps_used=min(used),
+               own=kind == input_of(model.cfg),
                fps=1e3 / max(out["total"], 1e-9), network_fps=1e3 / max(out["network"], 1e-9))
     return out
 
 
 def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense: bool, dense_repeats: int = 3,
-                 old_repeats: int | None = None, read=None) -> dict:
+                 old_repeats: int | None = None, read=None, dense_batches=(1, 6)) -> dict:
     """Both inputs on one device. ``read(n_sweeps)``: a fresh read of ``frames[0]`` with that many
     previous sweeps (``ds_reader``), so every timed run decodes its images; without it ``frames[0]``
     itself is reused, and its images are decoded only in the warm-up."""
@@ -263,7 +269,7 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
     if dense:
         twin = DenseTwin(model.cfg).to(device).eval()
         res["dense"] = {}
-        for b in (1, 6):
+        for b in dense_batches:
             def dense_fwd(b=b):
                 x = torch.zeros((b, model.cfg.input_channels, *geometry.GRID_SHAPE), device=device)
                 with torch.inference_mode():
@@ -283,7 +289,7 @@ def ds_reader(ds, frame):
 
 
 def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dense: bool = True, frames: int = 6,
-                    console=None) -> dict:
+                    console=None, dense_batches=(1, 6)) -> dict:
     """Benchmark the checkpoint on ``frames`` frames of ``data`` on each device (default cpu [+ cuda])."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     for dev in devices:
@@ -299,7 +305,8 @@ def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dens
         t0 = time.perf_counter()
         pred = Predictor(checkpoint, dev)
         out["model"] = {"cameras": list(pred.model.cfg.cameras), "sweeps": pred.model.cfg.sweeps}
-        out["results"].append(bench_device(pred, fr, dev, repeats, dense, read=ds_reader(ds, fr[0])))
+        out["results"].append(bench_device(pred, fr, dev, repeats, dense, read=ds_reader(ds, fr[0]),
+                                           dense_batches=dense_batches))
         out["results"][-1]["bench_s"] = time.perf_counter() - t0
     return out
 
@@ -309,7 +316,9 @@ def _v(x, fmt="{:.0f}"):
 
 
 def _input_label(r: dict) -> str:
-    return f"{r['cameras']} cam{'s' if r['cameras'] > 1 else ''}, {r['sweeps']} sweep{'s' if r['sweeps'] > 1 else ''}" + (
+    n = r.get("sweeps_used", r["sweeps"])
+    short = f" (of {r['sweeps']}: the frame has no more)" if n < r["sweeps"] else ""
+    return f"{r['cameras']} cam{'s' if r['cameras'] > 1 else ''}, {n} sweep{'s' if n > 1 else ''}{short}" + (
         ", own" if r["own"] else ", cost figure")
 
 
