@@ -85,10 +85,16 @@ def bilinear_sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     v1 = np.minimum(v0 + 1, h - 1)
     du = (u - u0).astype(np.float32)[:, None]
     dv = (v - v0).astype(np.float32)[:, None]
-    # gather the four neighbours first, then convert: converting the whole image costs more than the sample
-    f32 = np.float32
-    top = image[v0, u0].astype(f32) * (1 - du) + image[v0, u1].astype(f32) * du
-    bot = image[v1, u0].astype(f32) * (1 - du) + image[v1, u1].astype(f32) * du
+    # gather the four neighbours first (np.take on the flattened image: faster than 2-D fancy indexing),
+    # then convert: converting the whole image costs more than the sample
+    flat = image.reshape(h * w, -1)
+    r0, r1 = v0 * w, v1 * w
+
+    def px(idx):
+        return np.take(flat, idx, axis=0).astype(np.float32)
+
+    top = px(r0 + u0) * (1 - du) + px(r0 + u1) * du
+    bot = px(r1 + u0) * (1 - du) + px(r1 + u1) * du
     return (top * (1 - dv) + bot * dv).astype(np.float32)
 
 
@@ -195,12 +201,19 @@ def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth
     best = np.full(m, np.inf)
     cam = np.full(m, -1, np.int64)
     uv = np.zeros((m, 2))
-    for ci, channel in enumerate(cameras):
+    views, chains = [], []
+    for channel in cameras:
         view = frame.cameras.get(channel)
         if view is None:
             raise ValueError(f"frame {frame.sample_token} has no {channel}; the model needs {', '.join(cameras)}")
-        ego_to_cam = geometry.invert(view.cam_to_ego) @ geometry.invert(view.ego_to_global) @ frame.ego_to_global_lidar
-        xyz_cam = geometry.transform_points(ego_to_cam, xyz_ego)
+        views.append(view)
+        chains.append(geometry.invert(view.cam_to_ego) @ geometry.invert(view.ego_to_global) @ frame.ego_to_global_lidar)
+    # every camera's frame in one (M,3) x (3,3C) product: one BLAS call instead of C (each call wakes
+    # BLAS's threads, which costs more than the arithmetic on a busy machine); the same numbers
+    all_cam = np.asarray(xyz_ego, np.float64) @ np.concatenate([T[:3, :3].T for T in chains], axis=1)
+    all_cam += np.concatenate([T[:3, 3] for T in chains])
+    for ci, view in enumerate(views):
+        xyz_cam = all_cam[:, 3 * ci:3 * ci + 3]
         ahead = np.flatnonzero(xyz_cam[:, 2] > min_depth)  # project only what lies in front of the camera
         proj = geometry.project_to_image(xyz_cam[ahead], view.intrinsics, view.image_hw, min_depth)  # no decode
         proj = geometry.Projection(proj.uv, proj.depth, ahead[proj.index])
