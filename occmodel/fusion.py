@@ -10,8 +10,9 @@ Feature normalisation (fixed constants, so train and inference agree without dat
   then standardised with ``INTENSITY_MEAN``/``INTENSITY_STD`` (rough nuScenes values).
 Painting six cameras (``cameras`` other than CAM_FRONT alone) samples each image at half size
 (``PAINT_REDUCTION``): the JPEG is decoded at that scale (``CameraView.reduced``, libjpeg's DCT
-scaling) and the projected position scaled to it (``reduced_position``), only for the cameras that paint
-some point, on a small thread pool (the decoder releases the GIL). tests/test_model_fusion_speed.py
+scaling; CAM_FRONT, which the reader decodes at full size anyway, is area-averaged) and the projected
+position scaled to it (``reduced_position``), only for the cameras that paint some point, on a small
+thread pool (the decoder releases the GIL). tests/test_model_fusion_speed.py
 bounds what that changes against a full-size bilinear sample on the real images. The front-only input
 (the paper's) samples CAM_FRONT at full size, as before, so its checkpoints see what they were trained on.
 Optional image features (off by default; the paper's ablation found no gain): any callable
