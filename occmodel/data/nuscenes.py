@@ -119,6 +119,14 @@ def _read_reduced(path: Path, shown: str, expect_wh: tuple[int, int], factor: in
     return read_image(path, shown, expect_wh, reduce=factor)
 
 
+def read_bytes(path: Path, shown: str) -> bytes:
+    """A sensor file's bytes as stored (a camera's JPEG, for viewers that log it as is)."""
+    try:
+        return path.read_bytes()
+    except OSError as e:
+        raise DataError(f"{shown}: cannot be read ({e.strerror or e})") from None
+
+
 class NuScenes:
     """Reader of one nuScenes version plus its Occ3D ground truth.
 
@@ -292,8 +300,10 @@ class NuScenes:
             image = read_image(path, shown, (w, h))
         if callable(image):  # not decoded yet: the fusion's colours come from the file decoded at a smaller scale
             reduced = functools.partial(_read_reduced, path, shown, (w, h))
+        encoded = functools.partial(read_bytes, path, shown) if with_image else None
         return CameraView(channel, image, np.array(K), self._extrinsic(row), self._pose(row),
-                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw, reduced=reduced)
+                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw, encoded=encoded,
+                          reduced=reduced)
 
     def _sweep_rows(self, lidar_row: int, n: int) -> list[int]:
         rows, seen, row = [], {lidar_row}, lidar_row
