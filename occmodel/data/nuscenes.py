@@ -91,21 +91,32 @@ def read_pcd_bin(path: Path, shown: str) -> tuple[np.ndarray, int]:
     return np.ascontiguousarray(pts[finite]), int((~finite).sum())
 
 
-def read_image(path: Path, shown: str, expect_wh: tuple[int, int] | None = None) -> np.ndarray:
+# cv2's decode-at-a-smaller-scale flags (libjpeg's DCT scaling for JPEG files)
+_REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def read_image(path: Path, shown: str, expect_wh: tuple[int, int] | None = None, reduce: int = 1) -> np.ndarray:
     """JPEG -> (H,W,3) uint8 RGB. ``expect_wh``: the size sample_data gives for it (the calibration
-    is for that size, so an image of another size would be projected wrongly)."""
+    is for that size, so an image of another size would be projected wrongly). ``reduce`` (2, 4 or 8):
+    decode at that fraction of the size, (ceil(H/reduce), ceil(W/reduce)), the size still checked."""
     if not path.is_file():
         raise DataError(f"{shown}: camera image not found")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    bgr = cv2.imread(str(path), _REDUCED_FLAGS[reduce] if reduce > 1 else cv2.IMREAD_COLOR)
     if bgr is None:
         raise DataError(f"{shown}: not a readable image")
-    if expect_wh and all(expect_wh) and (bgr.shape[1], bgr.shape[0]) != tuple(expect_wh):
+    if expect_wh and all(expect_wh):
         w, h = expect_wh
-        raise DataError(
-            f"{shown}: image is {bgr.shape[1]}x{bgr.shape[0]} but sample_data says {w}x{h}, the size its "
-            "calibration is for; use the original images (resized ones would be projected wrongly)"
-        )
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)  # ~15x faster than a reversed-channel copy of 1600x900
+        if (bgr.shape[1], bgr.shape[0]) != (-(-w // reduce), -(-h // reduce)):
+            got = f"{bgr.shape[1]}x{bgr.shape[0]}" + (f" at 1/{reduce} size" if reduce > 1 else "")
+            raise DataError(
+                f"{shown}: image is {got} but sample_data says {w}x{h}, the size its "
+                "calibration is for; use the original images (resized ones would be projected wrongly)"
+            )
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)  # one vectorised pass (a reversed-channel copy costs as much as the decode)
+
+
+def _read_reduced(path: Path, shown: str, expect_wh: tuple[int, int], factor: int) -> np.ndarray:
+    return read_image(path, shown, expect_wh, reduce=factor)
 
 
 def read_bytes(path: Path, shown: str) -> bytes:
@@ -278,6 +289,7 @@ class NuScenes:
         path, shown = self._file(row)
         w, h = (int(v) for v in self.index.sd_wh[row])
         hw = (h, w) if w > 0 and h > 0 else None
+        reduced = None
         if not with_image:  # callers that only need geometry skip the JPEG decode; the shape stays right, no memory used
             image = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (*(hw or DEFAULT_HW), 3))
         elif lazy and hw is not None:
@@ -286,9 +298,12 @@ class NuScenes:
             image = functools.partial(read_image, path, shown, (w, h))  # picklable, unlike a lambda
         else:
             image = read_image(path, shown, (w, h))
+        if callable(image):  # not decoded yet: the fusion's colours come from the file decoded at a smaller scale
+            reduced = functools.partial(_read_reduced, path, shown, (w, h))
         encoded = functools.partial(read_bytes, path, shown) if with_image else None
         return CameraView(channel, image, np.array(K), self._extrinsic(row), self._pose(row),
-                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw, encoded=encoded)
+                          int(self.index.sd_timestamp[row]), self.index.sd_filename[row], image_hw=hw, encoded=encoded,
+                          reduced=reduced)
 
     def _sweep_rows(self, lidar_row: int, n: int) -> list[int]:
         rows, seen, row = [], {lidar_row}, lidar_row
@@ -317,12 +332,16 @@ class NuScenes:
                 raise DataError(f"sample {sample_token} of {scene.name} has no {ch} keyframe in {self._table_shown('sample_data')}")
         return i, scene, rows
 
-    def sweeps(self, sample_token: str, n: int) -> list[Sweep]:
-        """Up to ``n`` LiDAR sweeps before this keyframe, newest first (sample_data's prev chain)."""
+    def sweeps(self, sample_token: str, n: int, available_only: bool = False) -> list[Sweep]:
+        """Up to ``n`` LiDAR sweeps before this keyframe, newest first (sample_data's prev chain).
+        ``available_only``: a sweep whose file is absent ends the list (a copy without ``sweeps/``, as
+        keyframe-only downloads are) instead of being an error."""
         _, _, rows = self._keyframe_rows(sample_token)
         out = []
         for r in self._sweep_rows(int(rows[LIDAR_COL]), n):
             path, shown = self._file(r)
+            if available_only and not path.exists():
+                break
             pts, dropped = read_pcd_bin(path, shown)
             out.append(Sweep(pts, self._extrinsic(r), self._pose(r), int(self.index.sd_timestamp[r]),
                              self.index.sd_filename[r], bool(self.index.sd_key[r]), dropped))
@@ -364,7 +383,8 @@ class NuScenes:
             meta={"night": scene.is_night, "camera_timestamp": views[CAMERA].timestamp, "sweeps_requested": sweeps},
         )
         # a consumer that needs more sweeps than were read (a multi-sweep model) reads them on demand
-        frame.sweep_reader = lambda n, tok=sample_token: self.sweeps(tok, n)
+        # (the sweeps there are: a model is not refused a frame whose older sweeps were not downloaded)
+        frame.sweep_reader = lambda n, tok=sample_token: self.sweeps(tok, n, available_only=True)
         return frame
 
     def iter_frames(self, scene: str, start: int = 0, with_image: bool = True, stop: int | None = None,
