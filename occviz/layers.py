@@ -28,6 +28,7 @@ from occmodel import geometry
 from occmodel.classes import FREE, PALETTE
 from occmodel.data.frame import FRONT, Frame
 from occviz.attribution_layers import FN_PREFIX, fn_layer_names, stage_label, stage_layers
+from occmodel.regions import DEFAULT_REGION
 
 
 @dataclass
@@ -544,7 +545,7 @@ def model_keys(sources: list) -> list[str | None]:
     return keys[: len(sources)]
 
 
-def describe_frame(frame: Frame, sources=None, region: str = "front") -> tuple[FrameLayers, dict | None]:
+def describe_frame(frame: Frame, sources=None, region: str = DEFAULT_REGION) -> tuple[FrameLayers, dict | None]:
     """Everything to show for one frame: sensors and GT, plus each prediction source's layers (and,
     for two, the comparison sets). Returns the layers and the first source's frame metrics (None
     without a source or without GT); ``layers.metrics`` holds every source's."""

@@ -28,6 +28,7 @@ from occviz.layers import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, is_model_lay
 from occviz.summary import scene_attribution
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
 from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels, camera_node, node_name
+from occmodel.regions import DEFAULT_REGION
 
 __all__ = ["ViserApp", "layer_label", "layer_names"]
 METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
@@ -45,7 +46,7 @@ class ViserApp:
     a list of two sources (a comparison: a model selector and the compare/* layers), or None (data only).
     """
 
-    def __init__(self, ds, scene: str, predictor=None, *, start: int = 0, stop: int | None = None, region: str = "front",
+    def __init__(self, ds, scene: str, predictor=None, *, start: int = 0, stop: int | None = None, region: str = DEFAULT_REGION,
                  host: str = "127.0.0.1", port: int = 8080, show: Iterable[str] | None = None, mask_mode: str = "all"):
         self.ds = ds
         self.scene = ds.scene(scene)

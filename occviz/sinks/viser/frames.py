@@ -17,6 +17,7 @@ import numpy as np
 from occmodel import geometry
 from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
 from occviz.layers import MASK_MODES, FrameLayers, Voxels, describe_frame, is_masked, prefixed
+from occmodel.regions import DEFAULT_REGION
 
 ALL_CLASSES = "all classes"
 CLASS_CHOICES = (ALL_CLASSES, *CLASS_NAMES[:NUM_SEMANTIC])
@@ -80,7 +81,7 @@ def _model_of(name: str) -> str | None:
     return parts[1] if parts[0] == "models" and len(parts) > 2 else None
 
 
-def build_view_frame(frame, predictor=None, region: str = "front", load_s: float = 0.0) -> ViewFrame:
+def build_view_frame(frame, predictor=None, region: str = DEFAULT_REGION, load_s: float = 0.0) -> ViewFrame:
     """Describe ``frame`` with the prediction sources (``predictor``: one, a list, or None; each runs
     once) and precompute the filter columns."""
     t0 = time.perf_counter()
