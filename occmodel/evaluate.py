@@ -20,8 +20,10 @@ from occmodel import atomic
 from occmodel.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
-from occmodel.metrics import BandedMetrics, banded_confusion, evaluation_mask
+from occmodel.metrics import DEFAULT_REGION, BandedMetrics, banded_confusion, check_region, evaluation_mask, native_region
 from occmodel.predictions import DirectorySource
+
+REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera within CAM_FRONT: the paper's"}
 
 
 def split_tokens(ds, split: str, limit: int | None = None) -> list[str]:
@@ -50,7 +52,7 @@ def evaluate(
     data: str | Path,
     checkpoint: str | Path | None = None,
     split: str = "val",
-    region: str = "front",
+    region: str = DEFAULT_REGION,
     device: str = "cpu",
     limit: int | None = None,
     progress: bool = True,
@@ -63,8 +65,12 @@ def evaluate(
     prediction folder ``pred`` (either layout, see ``occmodel.predictions``). Returns the metrics dict
     of ``OccMetrics.compute()`` plus frames, skipped_no_gt, missing, unknown_tokens, split, region,
     source, timing figures and ``attribution`` (an ``AttributionSummary``: where the missed voxels
-    were lost; predictions from a folder have no decoder levels and are counted as not traced)."""
+    were lost; predictions from a folder have no decoder levels and are counted as not traced).
+    ``region``: ``all`` (Occ3D's protocol: ``mask_camera`` over the whole grid) or ``front`` (within
+    CAM_FRONT too, the paper's setting), the same for a checkpoint and a folder."""
     from occmodel.data.nuscenes import NuScenes
+
+    check_region(region)  # before a model is loaded or a frame read
 
     ds = data if isinstance(data, NuScenes) else NuScenes(data)
     if source is None:
@@ -136,6 +142,9 @@ def evaluate(
         seconds=seconds,
         attribution=attribution,
     )
+    cameras = getattr(getattr(source, "predictor", None), "cameras", None)
+    if cameras is not None:  # the region a model's own cameras cover (a front-only one: CAM_FRONT's)
+        res["model_region"] = native_region(cameras)
     if unknown:
         res["unknown_examples"] = unknown[:5]
     return res
@@ -153,6 +162,9 @@ def report_lines(res: dict) -> list[str]:
                      f"(ignored; e.g. {', '.join(res['unknown_examples'])})")
     if res["source"] == "model":
         lines.append(f"median latency {res['median_latency_s'] * 1000:.0f} ms/frame")
+    if res.get("model_region") == "front" and res["region"] == "all":
+        lines.append("this checkpoint sees CAM_FRONT only, so the whole grid counts what it cannot see as missed; "
+                     "--region front scores it in the paper's setting")
     return lines
 
 
@@ -163,7 +175,8 @@ def _fmt(v: float) -> str:
 def tables(res: dict) -> list[Table]:
     """Rich tables: per-class IoU + mIoU (Table I shape) and completion figures (Table III shape)."""
     # one row per class: 17 columns do not fit a terminal (markdown() keeps the paper's wide layout)
-    t1 = Table(title=f"Semantic IoU (%) — {res['split']}, region {res['region']}, {res['frames']} frames")
+    where = REGION_TITLES.get(res["region"], res["region"])
+    t1 = Table(title=f"Semantic IoU (%) — {res['split']}, region {res['region']} ({where}), {res['frames']} frames")
     t1.add_column("class")
     t1.add_column("IoU", justify="right")
     for name, v in zip(CLASS_NAMES[:NUM_SEMANTIC], res["class_iou"]):
