@@ -14,9 +14,10 @@ GRID_COLUMNS = 3
 CAMERA_PATHS = [camera_path(ch) for ch in GRID]
 
 
-# Every 3D view starts from this eye (ego frame: x forward, z up), behind and above the car looking
-# at the region ahead that CAM_FRONT sees, so prediction, ground truth and errors line up side by side.
-EYE = rrb.EyeControls3D(position=[-14.0, 10.0, 22.0], look_target=[16.0, 0.0, 0.0], eye_up=[0.0, 0.0, 1.0])
+# Every 3D view starts from this eye (ego frame: x forward, z up): high above and behind the car, looking
+# down at the ego, so the whole 80 x 80 m grid the six cameras cover is in view and prediction, ground
+# truth and errors line up side by side.
+EYE = rrb.EyeControls3D(position=[-30.0, 12.0, 42.0], look_target=[4.0, 0.0, 0.0], eye_up=[0.0, 0.0, 1.0])
 
 
 def _view3d(name: str, contents: list[str]) -> rrb.Spatial3DView:
