@@ -90,9 +90,11 @@ def train(
     image_features: bool = typer.Option(False, "--image-features", help="append 2D CNN features to the input"),
     enc_channels: Optional[str] = typer.Option(None, "--enc-channels", help="completion U-Net channels, e.g. 16,32,64,128"),
     sem_channels: Optional[str] = typer.Option(None, "--sem-channels", help="semantic U-Net channels, e.g. 32,64,96,256"),
-    cameras: str = typer.Option("CAM_FRONT", "--cameras",
-                                help="cameras that paint the LiDAR: CAM_FRONT (the paper's input) or a comma list, or 'all' for the six"),
-    sweeps: int = typer.Option(1, "--sweeps", min=1, help="LiDAR sweeps per input: the keyframe and its previous N-1"),
+    cameras: str = typer.Option("all", "--cameras",
+                                help="cameras that paint the LiDAR: 'all' (the six, the bundled model's input), CAM_FRONT "
+                                     "(the paper's input) or a comma list"),
+    sweeps: int = typer.Option(3, "--sweeps", min=1, help="LiDAR sweeps per input: the keyframe and its previous N-1 "
+                               "(3, chosen by the ablation in BENCHMARKS.md; the paper: 1)"),
 ) -> None:
     """Train the occupancy network (under torchrun: DistributedDataParallel, same command)."""
     from occmodel.network import ModelConfig
