@@ -282,7 +282,11 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
         sp = state_path(cfg.out)
         if not sp.is_file():
             raise ValueError(f"--resume: no training state {sp} beside {cfg.out}; train without --resume first")
-        ckpt.load_weights(model, cfg.out)
+        try:
+            ckpt.load_weights(model, cfg.out)
+        except (ValueError, DataError) as e:  # e names the file and what differs
+            raise DataError(f"--resume: {e}; pass the model switches of the run that wrote it "
+                            "(--cameras, --sweeps, --enc-channels, ...)") from None
         st = load_state(sp)
         try:
             opt.load_state_dict(st["optimizer"])

@@ -133,8 +133,13 @@ def test_resume_error_is_one_line_from_the_cli(tiny, small_dataset, tmp_path):
         shutil.copy(src, out.with_suffix(src.suffix))
     state_path(out).write_bytes(b"\x80\x04corrupt")
     one_line_exit_2(cli("occmodel.cli", "train", "--data", small_dataset, "--out", out, "--resume", "--epochs", 2,
-                        "--limit-frames", 2, "--enc-channels", "8,16,16", "--sem-channels", "8,16,32"),
+                        "--limit-frames", 2, "--enc-channels", "8,16,16", "--sem-channels", "8,16,32",
+                        "--cameras", "CAM_FRONT", "--sweeps", 1),  # the tiny model's input setting
                     "--resume", "m.state.pt", "cannot be read")
+    # resumed with another input setting (the CLI's six-camera default): the line says what to pass
+    one_line_exit_2(cli("occmodel.cli", "train", "--data", small_dataset, "--out", out, "--resume", "--epochs", 2,
+                        "--limit-frames", 2, "--enc-channels", "8,16,16", "--sem-channels", "8,16,32"),
+                    "--resume", "in_channels", "--cameras")
 
 
 # --- names from data are not paths -----------------------------------------------------------------------------

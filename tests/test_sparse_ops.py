@@ -88,12 +88,12 @@ def test_predict_with_the_gpu_plan_makes_at_most_1000_aten_calls(real_frame):
     assert not c.syncs_outside, c.syncs_outside
 
 
-def _synthetic_input(n=600, seed=0, device="cpu"):
+def _synthetic_input(n=600, seed=0, device="cpu", channels=4):
     g = torch.Generator().manual_seed(seed)
     cells = torch.unique(torch.stack([torch.randint(60, 140, (n,), generator=g), torch.randint(60, 140, (n,), generator=g),
                                       torch.randint(0, 8, (n,), generator=g)], 1), dim=0)
     coords = torch.cat([torch.zeros(len(cells), 1, dtype=torch.long), cells], 1)
-    feats = torch.randn(len(coords), 4, generator=g)
+    feats = torch.randn(len(coords), channels, generator=g)
     return SparseTensor(coords.to(device), feats.to(device), batch_size=1)
 
 
@@ -101,7 +101,7 @@ def test_the_bundled_network_forward_reads_nothing_back_outside_map_building():
     from occmodel import checkpoint as ckpt
 
     model, _ = ckpt.load(None, "cpu")
-    x = _synthetic_input()
+    x = _synthetic_input(channels=model.cfg.input_channels)
     with torch.inference_mode(), Counter() as c:
         out = model(x)
     assert len(out.completed) > 0
@@ -115,10 +115,10 @@ def test_cuda_forward_has_no_syncs_outside_map_building():
     from occmodel import checkpoint as ckpt
 
     model, _ = ckpt.load(None, "cuda")
-    x = _synthetic_input(device="cuda")
+    x = _synthetic_input(device="cuda", channels=model.cfg.input_channels)
     with torch.inference_mode():
         model(x)  # warm-up (lazy CUDA initialisation syncs)
-        x = _synthetic_input(device="cuda")
+        x = _synthetic_input(device="cuda", channels=model.cfg.input_channels)
         torch.cuda.synchronize()
         prev = torch.cuda.get_sync_debug_mode()
         torch.cuda.set_sync_debug_mode("error")

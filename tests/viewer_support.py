@@ -23,7 +23,8 @@ from occmodel.network import ModelConfig, OccupancyNet
 
 # One torch thread for the model in these tests: on a shared 2-core machine two intra-op threads run
 # the sparse network ~100x slower whenever another process holds a core (BENCHMARKS.md, viewer section).
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "200"}  # COLUMNS: one line per message
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "200",  # COLUMNS: one line per message
+       "PYTHONFAULTHANDLER": "1"}  # a hung server prints its threads' stacks on SIGABRT (stop())
 
 
 @contextlib.contextmanager
@@ -90,6 +91,7 @@ def start_serving(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]
         seen.append(line)
         m = URL.search(line)
         if m:
+            proc.output_lines = lines  # what it prints later, for stop() to show if it hangs
             return proc, int(m.group(2))
     proc.kill()
     proc.wait()
@@ -101,9 +103,18 @@ def stop(proc: subprocess.Popen) -> int:
     try:
         return proc.wait(timeout=30)
     except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        raise
+        # still running: SIGABRT makes faulthandler (PYTHONFAULTHANDLER in ENV) print every thread's stack
+        proc.send_signal(signal.SIGABRT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        time.sleep(0.5)  # let the reader thread drain the pipe
+        out, q = [], getattr(proc, "output_lines", None)
+        while q is not None and not q.empty():
+            out.append(q.get_nowait())
+        raise AssertionError("the server did not stop within 30 s of Ctrl-C; its output after the URL:\n" + "".join(out)[-6000:])
 
 
 def rank_rows(path, entity: str, comp: str) -> list[tuple[int, object]]:

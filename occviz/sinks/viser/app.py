@@ -126,7 +126,8 @@ class ViserApp:
             print(f"occviz viser: port {self.port} is in use; serving on {self.server.get_port()}", file=sys.stderr)
         self.server.scene.set_up_direction("+z")
         cam = self.server.initial_camera
-        cam.position, cam.look_at, cam.up = (-18.0, 0.0, 14.0), (12.0, 0.0, 0.0), (0.0, 0.0, 1.0)
+        # high above and behind the ego: the whole grid the six cameras cover is in view
+        cam.position, cam.look_at, cam.up = (-30.0, 0.0, 40.0), (4.0, 0.0, 0.0), (0.0, 0.0, 1.0)
         self.server.scene.world_axes.visible = False
         self.nodes = LayerNodes(self.server.scene)
         self.channels = list(self.frame(self.indices[0]).layers.cameras)
