@@ -93,10 +93,11 @@ def train(
     cameras: str = typer.Option("all", "--cameras",
                                 help="cameras that paint the LiDAR: 'all' (the six, the bundled model's input), CAM_FRONT "
                                      "(the paper's input) or a comma list"),
-    sweeps: int = typer.Option(3, "--sweeps", min=1, help="LiDAR sweeps per input: the keyframe and its previous N-1 "
+    sweeps: Optional[int] = typer.Option(None, "--sweeps", min=1, help="LiDAR sweeps per input: the keyframe and its previous N-1 "
                                "(3, chosen by the ablation in BENCHMARKS.md; the paper: 1)"),
 ) -> None:
     """Train the occupancy network (under torchrun: DistributedDataParallel, same command)."""
+    from occmodel.fusion import SWEEPS_360
     from occmodel.network import ModelConfig
     from occmodel.train import TrainConfig, train as run_train
 
@@ -108,7 +109,7 @@ def train(
         cfg = TrainConfig(
             data=_data(data), out=out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
             resume=resume, max_minutes=max_minutes, limit_frames=limit_frames,
-            model=ModelConfig.for_input(_cameras(cameras), sweeps, use_se=not no_se, loss=loss, lam=lam,
+            model=ModelConfig.for_input(_cameras(cameras), SWEEPS_360 if sweeps is None else sweeps, use_se=not no_se, loss=loss, lam=lam,
                                         image_features=image_features,
                                         **_channels(enc_channels=enc_channels, sem_channels=sem_channels)),
             command=shlex.join(["occmodel", *sys.argv[1:]]),

@@ -40,6 +40,7 @@ INTENSITY_STD = np.float32(0.15)
 BASE_CHANNELS = 4
 PAINT_REDUCTION = 2  # six-camera painting samples images at 1/2 size (module docstring)
 DECODE_THREADS = 2  # JPEG decodes at once when painting several cameras
+SWEEPS_360 = 3  # the 360-degree input's sweeps (keyframe + 2 previous), chosen by the ablation in BENCHMARKS.md
 
 
 @dataclass

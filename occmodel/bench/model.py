@@ -36,7 +36,7 @@ from occmodel import geometry
 from occmodel.bench.engine import _median_ms, _peak_mb, _sync
 from occmodel.bench.machine import describe, machine
 from occmodel.classes import NUM_CLASSES
-from occmodel.fusion import BASE_CHANNELS, CHANNELS, FRONT_ONLY, FusedInput, fuse
+from occmodel.fusion import BASE_CHANNELS, CHANNELS, FRONT_ONLY, SWEEPS_360, FusedInput, fuse
 from occmodel.network import ModelConfig
 from occmodel.predictor import Predictor, to_sparse
 from occmodel.sparse.backend import ReferenceBackend, use_backend
@@ -48,7 +48,6 @@ ALL_CUDA_FPS = 100.0  # one H100
 ALL_CUDA_PEAK_MB = 600.0
 # issue 9: the 360-degree model (six-camera fusion + sweeps), the whole frame at batch 1 on 2 CPU cores
 MODEL360_CPU_MS = 250.0
-SWEEPS_360 = 3  # the bundled 360-degree model's input: the keyframe and its 2 previous sweeps
 INPUTS = ("front", "360")
 
 

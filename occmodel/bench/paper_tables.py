@@ -26,7 +26,7 @@ def _load(arg: str) -> tuple[str, dict]:
     try:
         d = json.loads(Path(path).read_text())
     except (OSError, ValueError) as e:
-        raise SystemExit(f"{path}: not a readable occmodel eval JSON ({e}); write one with occmodel eval --json FILE")
+        raise ValueError(f"{path}: not a readable occmodel eval JSON ({e}); write one with occmodel eval --json FILE")
     return name or Path(path).stem, d
 
 
@@ -64,10 +64,13 @@ def ablation_table(items: list[tuple[str, dict]]) -> list[str]:
 
 def main(argv: list[str]) -> int:
     if len(argv) < 2 or argv[0] not in ("classes", "completion", "ablation"):
-        print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         print("usage: python -m occmodel.bench.paper_tables classes|completion|ablation [NAME=]EVAL.json ...", file=sys.stderr)
         return 2
-    items = [_load(a) for a in argv[1:]]
+    try:
+        items = [_load(a) for a in argv[1:]]
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return 2
     if argv[0] == "classes":
         lines = [ln for _, d in items for ln in classes_table(d)]
     elif argv[0] == "completion":
