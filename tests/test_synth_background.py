@@ -91,7 +91,8 @@ def test_a_process_that_ends_first_finishes_the_set_at_exit_and_leaves_no_tempor
 
 
 _SCRIPT_TERM = """
-import time
+import faulthandler, signal, time
+faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test asks for the stacks if it hangs
 from occmodel.terminate import install
 from occmodel.data import cache
 install()  # as occviz's main() does
@@ -113,14 +114,21 @@ def test_sigterm_abandons_the_background_at_once_and_leaves_nothing(tmp_path):
     repo = Path(__file__).resolve().parents[1]
     target = tmp_path / "c" / "synth"
     env = dict(os.environ, OCCVIZ_DATA_DIR=str(target), PYTHONPATH=str(repo), OMP_NUM_THREADS="1")
-    p = subprocess.Popen([sys.executable, "-c", _SCRIPT_TERM], stdout=subprocess.PIPE, text=True, env=env)
+    p = subprocess.Popen([sys.executable, "-c", _SCRIPT_TERM], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=env)
     try:
         assert p.stdout.readline().strip() == "ready"
         workers = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
         assert workers  # the background workers are running
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
-        p.wait(timeout=30)
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.send_signal(signal.SIGUSR1)
+            time.sleep(1)
+            p.kill()
+            pytest.fail("SIGTERM did not end the process within 30 s; its threads:\n" + p.communicate()[1][-6000:])
         assert time.monotonic() - t0 < 5  # it did not wait for the ten keyframes left (~10 s)
     finally:
         if p.poll() is None:
@@ -128,3 +136,27 @@ def test_sigterm_abandons_the_background_at_once_and_leaves_nothing(tmp_path):
     assert p.returncode == 128 + signal.SIGTERM
     assert not any(Path(f"/proc/{w}").exists() for w in workers)  # no orphan
     assert not target.parent.exists() or list(target.parent.iterdir()) == []  # no temporary, no half set
+
+
+def test_a_pool_that_hangs_in_terminate_is_killed_and_reaped(tmp_path, monkeypatch):
+    # CPython's Pool.terminate can deadlock on the pool's locks (cpython#73945, #96995); close() must
+    # still return, with no worker left alive.
+    import os
+    import threading
+    import time
+
+    from occmodel.data.synth.generate import Run
+    from occmodel.data.synth.plan import plan_scenes
+
+    run = Run(tmp_path / "out", 0, plan_scenes(0, 2, 1), 1, workers=2).start()
+    workers = list(run.pool._pool)
+    assert len(workers) == 2 and all(w.is_alive() for w in workers)
+    stuck = threading.Event()
+    terminate = type(run.pool).terminate
+    monkeypatch.setattr(type(run.pool), "terminate", lambda self: (stuck.wait(), terminate(self)))  # hangs
+    t0 = time.monotonic()
+    run.close(wait=0.5)
+    assert time.monotonic() - t0 < 5
+    assert all(w.exitcode is not None for w in workers)  # killed and reaped
+    assert not any(os.path.exists(f"/proc/{w.pid}") for w in workers)
+    stuck.set()

@@ -247,7 +247,7 @@ class _Background:
             self.abandon()
 
     def abandon(self) -> None:
-        self.run.close()
+        self.run.close(wait=2.0 if _TERMINATING else 10.0)  # asked to stop: promptly
         shutil.rmtree(self.preview, ignore_errors=True)
         if self.full.exists():
             shutil.rmtree(self.full, ignore_errors=True)

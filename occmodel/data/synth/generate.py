@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import multiprocessing as mp
 import os
+import threading
 import zipfile
 from pathlib import Path
 
@@ -125,6 +126,7 @@ class Run:
         self.done: dict[int, dict] = {p.index: {} for p in plans}
         self.meta: dict[int, tuple] = {}
         self.pool = None
+        self.complete = False  # every keyframe's result is in
 
     def _jobs(self):
         return [(str(self.out), self.seed, p, self.n_frames, k) for p in self.plans for k in range(self.n_frames)]
@@ -145,18 +147,36 @@ class Run:
                 self.done[index][k] = poses
                 self.meta[index] = (rig, desc)
                 yield index, k
+            self.complete = True
         finally:
             self.close()
 
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.terminate()
-            self.pool.join()
-            self.pool = None
+    def close(self, wait: float = 10.0) -> None:
+        """Stop the workers. ``Pool.terminate`` can deadlock on the pool's own locks when a worker is
+        stopped mid-exchange (cpython#73945, #96995); it gets ``wait`` seconds in a helper thread, after
+        which the workers are killed and reaped directly (their files are temporaries the caller removes)."""
+        pool, self.pool = self.pool, None
+        if pool is None:
+            return
+        workers = list(getattr(pool, "_pool", ()))
+
+        def stop() -> None:
+            pool.terminate()
+            pool.join()
+
+        stopper = threading.Thread(target=stop, name="occviz-synth-stop", daemon=True)
+        stopper.start()
+        stopper.join(wait)
+        if stopper.is_alive():
+            for w in workers:
+                if w.exitcode is None:
+                    w.kill()
+            for w in workers:
+                w.join(5)
 
     def alive(self) -> bool:
-        """Whether work can still arrive: inline, or a pool with live workers."""
-        if self.n_workers == 1:
+        """Whether work can still arrive (or has all arrived): inline, or a pool with live workers."""
+        if self.n_workers == 1 or self.complete:
             return True
         pool = self.pool
         return pool is not None and any(w.is_alive() for w in getattr(pool, "_pool", []))
