@@ -132,11 +132,13 @@ def _group_pairs(table: torch.Tensor, src: int, groups: list, counts: list, piec
     """[_Pairs] of every group of sparse offsets (each group a sorted list), found in one pass over
     the table: one ``nonzero`` for all of them (plan building runs once per map and forward pass)."""
     dev = table.device
-    rows = table.shape[0]
     ks = [k for g in groups for k in g]
-    sub = table.T.index_select(0, _km.const(tuple(ks), dev)).view(-1)  # (S * rows,): offset by offset
-    flat = (sub >= 0).nonzero().squeeze(1)  # sorted by offset, then row
-    which = flat.div(rows, rounding_mode="floor")
+    sub = table.T.index_select(0, _km.const(tuple(ks), dev))  # (S, rows): offset by offset
+    # (offset's position in ks, row) of every pair, sorted by offset, then row; a 2-D nonzero gives both
+    # without an int64 division of the flat positions (2x cheaper)
+    mask = sub >= 0
+    which, pair_rows = mask.nonzero().unbind(1)
+    values = sub.masked_select(mask)  # the pairs' input rows, in the same order
     # padded position of each pair: its group's block, its offset's row in it, its rank among the offset's pairs
     base, start, blocks, b0, c0 = [], [], [], 0, 0
     for g in groups:
@@ -147,9 +149,9 @@ def _group_pairs(table: torch.Tensor, src: int, groups: list, counts: list, piec
             c0 += counts[k]
         blocks.append((b0, len(g), longest))
         b0 += len(g) * longest
-    pos = torch.arange(flat.shape[0], device=dev).add_(_km.const(tuple(b - c for b, c in zip(base, start)), dev)[which])
-    src_rows = torch.full((b0,), src, dtype=torch.long, device=dev).index_copy_(0, pos, sub.index_select(0, flat))
-    dst_rows = torch.zeros((b0,), dtype=torch.long, device=dev).index_copy_(0, pos, flat.remainder(rows))
+    pos = torch.arange(which.shape[0], device=dev).add_(_km.const(tuple(b - c for b, c in zip(base, start)), dev)[which])
+    src_rows = torch.full((b0,), src, dtype=torch.long, device=dev).index_copy_(0, pos, values)
+    dst_rows = torch.zeros((b0,), dtype=torch.long, device=dev).index_copy_(0, pos, pair_rows)
     out = []
     for g, (b, s, longest) in zip(groups, blocks):
         if len(groups) == 1:
@@ -165,6 +167,16 @@ def _group_pairs(table: torch.Tensor, src: int, groups: list, counts: list, piec
                       for a in range(0, longest, step)]
         out.append(_Pairs(_km.const(tuple(g), dev), longest, pieces))
     return out
+
+
+def _counts(table: torch.Tensor) -> list:
+    """Neighbours per offset of a (rows, K) table: a ones-row GEMM over the 0/1 mask, 3x faster on CPU than
+    an integer column sum (exact: float32 counts whole numbers up to 2^24 rows; beyond, the integer sum)."""
+    mask = table >= 0
+    if table.shape[0] >= 1 << 24 or table.shape[0] == 0:
+        return mask.sum(0).tolist()
+    ones = torch.ones((1, table.shape[0]), dtype=torch.float32, device=table.device)
+    return [int(c) for c in ones.mm(mask.to(torch.float32)).view(-1).tolist()]
 
 
 def pair_fill(st: TableSettings, cin: int, cout: int) -> float:
@@ -219,11 +231,11 @@ def _make_plan(table: torch.Tensor, src: int, st: TableSettings, dense: tuple, s
         kd = len(dense)
         dense_ks = index = None
         if kd:
-            index = table.remainder(src + 1)  # -1 (no neighbour) -> src, the zero row
+            index = table
             if dense != list(range(k_vol)):
                 dense_ks = _km.const(tuple(dense), table.device)
-                index = index.index_select(1, dense_ks)
-            index = index.reshape(-1)
+                index = index.index_select(1, dense_ks)  # first: the remainder then runs on fewer entries
+            index = index.remainder(src + 1).reshape(-1)  # -1 (no neighbour) -> src, the zero row
         return _Plan(rows, src, k_vol, dense_ks, kd, index, st.chunk_bytes if split else 0, pairs, ident)
 
 
@@ -624,7 +636,7 @@ class TableBackend(MapBuilders):
             counts = kmap.plans.get("counts")
             if counts is None:
                 with _km.building():
-                    counts = kmap.plans["counts"] = (table >= 0).sum(0).tolist()
+                    counts = kmap.plans["counts"] = _counts(table)
         dense, sparse = _split(counts, rows, k_vol, cin, cout, st)
         key = (self.name, st, dense, split)
         plan = kmap.plans.get(key)
