@@ -210,9 +210,9 @@ def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth
             raise ValueError(f"frame {frame.sample_token} has no {channel}; the model needs {', '.join(cameras)}")
         views.append(view)
         chains.append(geometry.invert(view.cam_to_ego) @ geometry.invert(view.ego_to_global) @ frame.ego_to_global_lidar)
-    # every camera's frame in one (M,3) x (3,3C) product: one BLAS call instead of C (each call wakes
-    # BLAS's threads, which costs more than the arithmetic on a busy machine); the same numbers
-    all_cam = np.asarray(xyz_ego, np.float64) @ np.concatenate([T[:3, :3].T for T in chains], axis=1)
+    # every camera's frame in one (M,3) x (3,3C) product instead of C, on torch's threads (see
+    # geometry.points_matmul); the same numbers
+    all_cam = geometry.points_matmul(xyz_ego, np.concatenate([T[:3, :3].T for T in chains], axis=1))
     all_cam += np.concatenate([T[:3, 3] for T in chains])
     for ci, view in enumerate(views):
         xyz_cam = all_cam[:, 3 * ci:3 * ci + 3]

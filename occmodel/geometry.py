@@ -9,9 +9,13 @@ Conventions (the nuScenes devkit's):
 
 from __future__ import annotations
 
+import os
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 # --- the Occ3D-nuScenes grid -------------------------------------------------------------------
 GRID_SHAPE: tuple[int, int, int] = (200, 200, 16)
@@ -99,10 +103,54 @@ def invert(T: np.ndarray) -> np.ndarray:
     return Ti
 
 
+_TORCH_POOL_USABLE = True  # False in a forked child: torch's OpenMP pool does not survive a fork
+
+
+def _forked() -> None:
+    global _TORCH_POOL_USABLE
+    _TORCH_POOL_USABLE = False
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forked)
+
+
+_LOCAL = threading.local()
+
+
+@contextmanager
+def numpy_products():
+    """Inside (this thread): :func:`points_matmul` is numpy's product. The synthetic data generator runs
+    in it, so that its files are byte-identical whichever process writes them (a forked worker has to
+    use numpy's, see below, and torch's product may differ from it in the last bit)."""
+    prev = getattr(_LOCAL, "numpy", False)
+    _LOCAL.numpy = True
+    try:
+        yield
+    finally:
+        _LOCAL.numpy = prev
+
+
+def points_matmul(xyz: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``xyz @ m`` in float64 for (N,3) points, computed by torch. Why not numpy: its BLAS runs a product
+    this size on a thread pool of its own, whose threads keep spinning for a while after the call and so
+    take a core from the network that runs next (on 2 cores the 360-degree frame's network took ~15 %
+    longer right after its fusion than back to back; BENCHMARKS.md). Torch's pool is the network's own.
+    Equal to numpy's product up to the last bit. numpy's runs instead inside :func:`numpy_products` and
+    in a forked child, where the parent's OpenMP threads cannot be used (the first parallel product
+    would hang)."""
+    if not _TORCH_POOL_USABLE or getattr(_LOCAL, "numpy", False):
+        return np.asarray(xyz, dtype=np.float64) @ m
+    a, b = np.ascontiguousarray(xyz, dtype=np.float64), np.ascontiguousarray(m, dtype=np.float64)
+    a, b = (t if t.flags.writeable else t.copy() for t in (a, b))  # torch warns on read-only memory
+    return (torch.from_numpy(a) @ torch.from_numpy(b)).numpy()
+
+
 def transform_points(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N,3) points; returns float64 (N,3)."""
-    xyz = np.asarray(xyz, dtype=np.float64)
-    return xyz @ T[:3, :3].T + T[:3, 3]
+    out = points_matmul(xyz, T[:3, :3].T)
+    out += T[:3, 3]
+    return out
 
 
 @dataclass(frozen=True)
@@ -140,7 +188,7 @@ def project_to_image(
     depth = xyz_cam[:, 2]
     front = depth > min_depth
     with np.errstate(divide="ignore", invalid="ignore"):
-        uvw = xyz_cam @ np.asarray(K, dtype=np.float64).T
+        uvw = points_matmul(xyz_cam, np.asarray(K, dtype=np.float64).T)
         uv = uvw[:, :2] / uvw[:, 2:3]
     h, w = image_hw
     inside = front & (uv[:, 0] > 1) & (uv[:, 0] < w - 1) & (uv[:, 1] > 1) & (uv[:, 1] < h - 1)

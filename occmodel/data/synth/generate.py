@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from occmodel.data.errors import OutputExistsError
+from occmodel.geometry import numpy_products
 
 from occmodel.data.synth import camera, frames, tables
 from occmodel.data.synth.plan import ScenePlan, plan_scenes
@@ -64,10 +65,11 @@ def _frame_job(args) -> tuple:
     """Simulate and write keyframe k of one scene (and the sweeps after it); every file depends
     only on (seed, scene, k), so frames can run in any process and any order."""
     out, seed, plan, n_frames, k = args
-    sc = _scene(seed, plan, n_frames)
-    f = frames.simulate(sc, k)
-    sw = frames.sweeps(sc, k)
-    write_frame(Path(out), seed, plan, k, f, sw)
+    with numpy_products():  # the same bytes inline and in a forked worker
+        sc = _scene(seed, plan, n_frames)
+        f = frames.simulate(sc, k)
+        sw = frames.sweeps(sc, k)
+        write_frame(Path(out), seed, plan, k, f, sw)
     poses = tables.FramePoses(f.lidar_ts, f.cam_ts, f.ego_to_world_lidar, f.ego_to_world_cam,
                               [(s.ts, s.ego_to_world) for s in sw])
     return plan.index, k, poses, sc.rig, sc.world.description

@@ -1,0 +1,46 @@
+"""geometry.points_matmul: the point products of the fusion run on torch's threads (numpy's BLAS pool
+kept spinning after them and slowed the network that followed); numpy's product where torch's pool cannot
+be used (a forked child) and where bytes must not depend on the process (the synthetic data generator)."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+import torch
+
+from occmodel import geometry
+
+RNG = np.random.default_rng(7)
+X = RNG.normal(size=(84_000, 3)) * 40.0
+M = RNG.normal(size=(3, 18))
+
+
+def test_it_is_numpy_s_product_to_rounding():
+    ours = geometry.points_matmul(X, M)
+    np.testing.assert_allclose(ours, X @ M, rtol=1e-13, atol=1e-12)
+    pts = np.frombuffer(X.tobytes(), dtype=np.float64).reshape(-1, 3)  # read-only, as a file read gives
+    T = geometry.make_transform(np.array([1.0, -2.0, 0.5]), np.array([0.9238795, 0.0, 0.0, 0.3826834]))
+    np.testing.assert_allclose(geometry.transform_points(T, pts), pts @ T[:3, :3].T + T[:3, 3], rtol=1e-13, atol=1e-12)
+
+
+def test_inside_numpy_products_it_is_numpy_s_product_bit_for_bit():
+    with geometry.numpy_products():
+        assert np.array_equal(geometry.points_matmul(X, M), X @ M)
+
+
+def _child(_):
+    return geometry.points_matmul(X, M)
+
+
+@pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason="needs fork")
+def test_a_forked_child_does_not_hang_on_torch_s_pool_and_gets_numpy_s_product():
+    torch.set_num_threads(2)
+    a = torch.randn(600, 600)
+    (a @ a).sum()  # the parent's OpenMP threads exist now: a child using them would hang
+    with mp.get_context("fork").Pool(2) as pool:
+        res = pool.map_async(_child, range(2))
+        out = res.get(timeout=60)
+    for o in out:
+        assert np.array_equal(o, X @ M)
