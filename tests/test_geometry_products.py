@@ -44,3 +44,28 @@ def test_a_forked_child_does_not_hang_on_torch_s_pool_and_gets_numpy_s_product()
         out = res.get(timeout=60)
     for o in out:
         assert np.array_equal(o, X @ M)
+
+
+def test_the_fused_input_does_not_depend_on_which_product_runs(small_dataset):
+    from occmodel.data.nuscenes import NuScenes
+    from occmodel.fusion import CHANNELS, fuse
+
+    ds = NuScenes(small_dataset)
+    token = ds.sample_tokens(ds.scenes[0].name)[1]
+    frame = ds.frame(token, sweeps=2)
+    ours = fuse(frame, cameras=CHANNELS, sweeps=3)
+    with geometry.numpy_products():
+        theirs = fuse(frame, cameras=CHANNELS, sweeps=3)
+    assert np.array_equal(ours.coords, theirs.coords) and ours.n_points_in_image == theirs.n_points_in_image
+    np.testing.assert_allclose(ours.feats, theirs.feats, atol=1e-5)
+
+
+def test_the_after_fusion_bench_times_both_settings_and_rejects_bad_counts(small_dataset, capsys):
+    from occmodel.bench import after_fusion
+
+    res = after_fusion.run(small_dataset, n_frames=1, rounds=1)
+    assert set(res) == {"torch", "numpy", "back to back"}
+    assert all(res[s]["fusion"] > 0 and res[s]["after"] > 0 for s in ("torch", "numpy")) and res["back to back"] > 0
+    assert after_fusion.main(["--frames", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--frames" in err[0]
