@@ -3,8 +3,9 @@ products on torch's threads (the default, ``geometry.points_matmul``) and on num
 before), in one run.
 
 Why: numpy's BLAS runs a product of ~84k points on a thread pool of its own, whose threads then keep
-spinning for a while; on a 2-core machine they took a core from the network that ran next. The
-rounds interleave the settings so that a slow spell of a shared machine hits them alike.
+spinning for a while; on a 2-core machine they took a core from the network that ran next. Each round
+runs every frame with one setting, then (after a pause in which spinning threads fall asleep) with the
+other, the order alternating, so that a slow spell of a shared machine hits both alike.
 
     python -m occmodel.bench.after_fusion [--data DIR] [--frames 6] [--rounds 4] [--threads 2]
 
@@ -30,6 +31,7 @@ from occmodel.fusion import fuse
 from occmodel.predictor import Predictor, to_sparse
 
 SETTINGS = {"torch": contextlib.nullcontext, "numpy": geometry.numpy_products}
+PAUSE_S = 0.5
 
 
 def _ms(t0: float) -> float:
@@ -50,11 +52,13 @@ def run(data, n_frames: int = 6, rounds: int = 4) -> dict:
 
     out = {name: {"fusion": [], "after": []} for name in SETTINGS}
     floor = []
+    names = list(SETTINGS)
     for r in range(rounds + 1):  # round 0 warms up
-        for token in tokens:
-            for name, products in SETTINGS.items():
+        for name in names if r % 2 else names[::-1]:  # each setting's frames as one block, in turn first
+            time.sleep(PAUSE_S)  # the other block's BLAS threads, if any, go to sleep in between
+            for token in tokens:
                 t0 = time.perf_counter()
-                with products():
+                with SETTINGS[name]():
                     fused = fuse(ds.frame(token, sweeps=cfg.sweeps - 1), pred.model.image_encoder, cfg.cameras,
                                  cfg.sweeps)
                 fusion_ms = _ms(t0)
