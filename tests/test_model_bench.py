@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -118,6 +120,14 @@ def test_engine_bench_reports_old_loop_dense_and_growth():
     text = format_table(res)
     assert text.startswith("Machine: ") and "old loop" in text and "Growth fit" in text
     assert "Faster than the old loop at every size: " in text and "pattern buckets (default plan" in text
+    # the speed probe that makes runs comparable: a 1024^3 GEMM at this machine's rate, not a constant
+    probe = res["machine"]["gemm_gflops"]
+    a = torch.randn(1024, 1024)
+    t0 = time.perf_counter()
+    for _ in range(3):
+        a @ a
+    mine = 3 * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
+    assert mine / 4 < probe < mine * 4 and f"fp32 GEMM {probe:.0f} GFLOP/s" in text
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")

@@ -1,11 +1,16 @@
-"""What a benchmark ran on: CPU model and cores (from lscpu, else /proc/cpuinfo), torch and its threads, GPU."""
+"""What a benchmark ran on: CPU model and cores (from lscpu, else /proc/cpuinfo), torch and its threads, GPU,
+the load average, and a speed probe (a fixed GEMM and a fixed row gather timed at the start): a shared
+machine's speed can swing by more than the changes a benchmark compares (1.7x within an hour on the
+2-core machine of BENCHMARKS.md), so runs are comparable only at a similar probe."""
 
 from __future__ import annotations
 
 import os
 import platform
 import shutil
+import statistics
 import subprocess
+import time
 from pathlib import Path
 
 import torch
@@ -26,7 +31,29 @@ def _lscpu() -> dict:
     return out
 
 
-def machine() -> dict:
+def speed_probe(repeats: int = 5) -> dict:
+    """{"gemm_gflops": fp32 1024^3 matmul, "gather_gbs": 256k random rows of 32 floats gathered}, medians
+    at torch's thread count, on the CPU (~0.2 s)."""
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(1024, 1024, generator=g), torch.randn(1024, 1024, generator=g)
+    x = torch.randn(1 << 18, 32, generator=g)
+    idx = torch.randint(0, x.shape[0], (x.shape[0],), generator=g)
+
+    def median_s(fn) -> float:
+        fn()
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return statistics.median(ts)
+
+    gemm = median_s(lambda: a @ b)
+    gather = median_s(lambda: x.index_select(0, idx))
+    return {"gemm_gflops": 2 * 1024 ** 3 / gemm / 1e9, "gather_gbs": 2 * x.numel() * 4 / gather / 1e9}
+
+
+def machine(probe: bool = True) -> dict:
     info = _lscpu()
     cpu = info.get("Model name", "")
     if not cpu:
@@ -48,6 +75,8 @@ def machine() -> dict:
         out["load"] = os.getloadavg()[0]
     except OSError:
         pass
+    if probe:
+        out.update(speed_probe())
     return out
 
 
@@ -58,4 +87,7 @@ def describe(m: dict) -> str:
         s += f", {m['gpu']}"
     if "load" in m:
         s += f"; load average {m['load']:.2f} at the start (other processes share these cores: numbers are noisy above ~1 per core)"
+    if "gemm_gflops" in m:
+        s += (f"; speed probe: fp32 GEMM {m['gemm_gflops']:.0f} GFLOP/s, row gather {m['gather_gbs']:.1f} GB/s "
+              "(compare runs at similar probes)")
     return s
