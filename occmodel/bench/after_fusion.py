@@ -7,7 +7,7 @@ spinning for a while; on a 2-core machine they took a core from the network that
 runs every frame with one setting, then (after a pause in which spinning threads fall asleep) with the
 other, the order alternating, so that a slow spell of a shared machine hits both alike.
 
-    python -m occmodel.bench.after_fusion [--data DIR] [--frames 6] [--rounds 4] [--threads 2]
+    python -m occmodel.bench.after_fusion [--data DIR] [--frames 6] [--rounds 4] [--threads 2] [--input own|front]
 
 Prints medians in ms per frame: read + fusion, and the network after it, per setting, and the
 network back to back (the same fused input run twice in a row) as the floor.
@@ -25,7 +25,7 @@ import torch
 
 from occmodel import geometry
 from occmodel.bench.machine import describe, machine
-from occmodel.bench.model import _tokens
+from occmodel.bench.model import _tokens, fuse_for
 from occmodel.data.errors import DataError
 from occmodel.fusion import fuse
 from occmodel.predictor import Predictor, to_sparse
@@ -38,10 +38,17 @@ def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def run(data, n_frames: int = 6, rounds: int = 4) -> dict:
+def run(data, n_frames: int = 6, rounds: int = 4, kind: str = "own") -> dict:
+    """``kind``: ``own`` (the bundled model's input: six cameras, 3 sweeps) or ``front`` (the paper's input
+    laid out in its channels, as ``bench model`` times it)."""
     ds, tokens = _tokens(data, n_frames)
     pred = Predictor()
     cfg = pred.model.cfg
+
+    def fused_frame(token):
+        if kind == "front":
+            return fuse_for(ds.frame(token), cfg)
+        return fuse(ds.frame(token, sweeps=cfg.sweeps - 1), pred.model.image_encoder, cfg.cameras, cfg.sweeps)
 
     def network(fused) -> float:
         with torch.inference_mode():
@@ -59,8 +66,7 @@ def run(data, n_frames: int = 6, rounds: int = 4) -> dict:
             for token in tokens:
                 t0 = time.perf_counter()
                 with SETTINGS[name]():
-                    fused = fuse(ds.frame(token, sweeps=cfg.sweeps - 1), pred.model.image_encoder, cfg.cameras,
-                                 cfg.sweeps)
+                    fused = fused_frame(token)
                 fusion_ms = _ms(t0)
                 after = network(fused)
                 back = network(fused)
@@ -79,6 +85,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--input", choices=("own", "front"), default="own",
+                    help="own: the bundled model's six-camera, 3-sweep input; front: the paper's")
     a = ap.parse_args(argv)
     if a.frames < 1 or a.rounds < 1 or a.threads < 1:
         print("error: --frames, --rounds and --threads must be at least 1", file=sys.stderr)
@@ -92,7 +100,7 @@ def main(argv=None) -> int:
         data = a.data
     start = machine()  # the load average before this run adds its own
     try:
-        res = run(data, a.frames, a.rounds)
+        res = run(data, a.frames, a.rounds, a.input)
     except (OSError, ValueError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
