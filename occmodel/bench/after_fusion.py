@@ -81,7 +81,7 @@ def run(data, n_frames: int = 6, rounds: int = 4, kind: str = "own") -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m occmodel.bench.after_fusion", description=__doc__.split("\n")[0])
-    ap.add_argument("--data", default=None, help="dataroot (default: the embedded synthetic set)")
+    ap.add_argument("--data", "--dataroot", dest="data", default=None, help="dataroot (default: the embedded synthetic set)")
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
@@ -92,14 +92,14 @@ def main(argv=None) -> int:
         print("error: --frames, --rounds and --threads must be at least 1", file=sys.stderr)
         return 2
     torch.set_num_threads(a.threads)
-    if a.data is None:
-        from occmodel.data import cache
-
-        data = cache.embedded_dataroot()
-    else:
-        data = a.data
     start = machine()  # the load average before this run adds its own
     try:
+        if a.data is None:
+            from occmodel.data import cache
+
+            data = cache.embedded_dataroot()
+        else:
+            data = a.data
         res = run(data, a.frames, a.rounds, a.input)
     except (OSError, ValueError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)
