@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
+import signal
+import time
 
 import pytest
 
 from occmodel.data import cache
 from occmodel.data.synth import generate
+from occmodel.data.synth.workers import WorkerDied
 
 
 @pytest.fixture
@@ -138,25 +142,87 @@ def test_sigterm_abandons_the_background_at_once_and_leaves_nothing(tmp_path):
     assert not target.parent.exists() or list(target.parent.iterdir()) == []  # no temporary, no half set
 
 
-def test_a_pool_that_hangs_in_terminate_is_killed_and_reaped(tmp_path, monkeypatch):
-    # CPython's Pool.terminate can deadlock on the pool's locks (cpython#73945, #96995); close() must
-    # still return, with no worker left alive.
-    import os
-    import threading
+def _slow_square(x):
     import time
+
+    time.sleep(x[1])
+    if x[0] < 0:
+        raise ValueError(f"negative job {x[0]}")
+    return x[0] * x[0], os.getpid()
+
+
+def _gone(pid) -> bool:
+    return not os.path.exists(f"/proc/{pid}")
+
+
+def test_workers_stopped_mid_job_are_killed_and_reaped_and_none_is_replaced():
+    # multiprocessing.Pool could deadlock in terminate (cpython#73945, #96995) and replaced killed
+    # workers with fresh ones; a stopped run must leave no process behind, at once.
+    from occmodel.data.synth.workers import Workers
+
+    w = Workers(2, _slow_square)
+    it = w.imap_unordered([(2, 0.0), (3, 30.0), (4, 30.0)])
+    assert next(it)[0] == 4  # the other worker is now 30 s into its job
+    t0 = time.monotonic()
+    w.kill()
+    assert time.monotonic() - t0 < 5
+    assert all(p.exitcode is not None for p in w.procs) and all(_gone(p.pid) for p in w.procs)
+    assert mp.active_children() == []  # nothing was started in their place
+    with pytest.raises(WorkerDied, match="ended before its job was done"):
+        next(it)  # the caller learns the work is gone instead of waiting for it forever
+
+
+def test_a_worker_killed_from_outside_is_an_error_not_a_hang():
+    from occmodel.data.synth.workers import Workers
+
+    w = Workers(2, _slow_square)
+    it = w.imap_unordered([(1, 0.0), (2, 30.0)])
+    _, idle = next(it)
+    busy = next(p for p in w.procs if p.pid != idle)  # 30 s into its job
+    os.kill(busy.pid, signal.SIGKILL)  # e.g. the kernel's OOM killer
+    t0 = time.monotonic()
+    with pytest.raises(WorkerDied):
+        next(it)
+    assert time.monotonic() - t0 < 5
+    w.kill()
+    assert all(_gone(p.pid) for p in w.procs) and mp.active_children() == []
+
+
+def test_a_failing_job_raises_its_own_error_and_close_reaps_everyone():
+    from occmodel.data.synth.workers import Workers
+
+    w = Workers(2, _slow_square)
+    with pytest.raises(ValueError, match="negative job -5"):
+        list(w.imap_unordered([(1, 0.0), (-5, 0.0), (2, 0.0)]))
+    w.close(wait=5)
+    assert all(p.exitcode == 0 for p in w.procs)  # asked to stop, they ended on their own
+    assert mp.active_children() == []
+
+
+def test_a_run_closed_from_another_thread_mid_scene_stops_its_workers(tmp_path):
+    # cache.abandon() does this while the background thread is inside results().
+    import threading
 
     from occmodel.data.synth.generate import Run
     from occmodel.data.synth.plan import plan_scenes
 
-    run = Run(tmp_path / "out", 0, plan_scenes(0, 2, 1), 1, workers=2).start()
-    workers = list(run.pool._pool)
-    assert len(workers) == 2 and all(w.is_alive() for w in workers)
-    stuck = threading.Event()
-    terminate = type(run.pool).terminate
-    monkeypatch.setattr(type(run.pool), "terminate", lambda self: (stuck.wait(), terminate(self)))  # hangs
+    run = Run(tmp_path / "out", 0, plan_scenes(0, 2, 3), 3, workers=2).start()
+    procs = list(run.pool.procs)
+    failed = []
+
+    def consume():
+        try:
+            for _ in run.results():
+                pass
+        except WorkerDied as e:
+            failed.append(e)
+
+    t = threading.Thread(target=consume)
+    t.start()
+    time.sleep(0.5)  # both workers busy on the first scene's keyframes
     t0 = time.monotonic()
-    run.close(wait=0.5)
-    assert time.monotonic() - t0 < 5
-    assert all(w.exitcode is not None for w in workers)  # killed and reaped
-    assert not any(os.path.exists(f"/proc/{w.pid}") for w in workers)
-    stuck.set()
+    run.close(wait=2)
+    t.join(10)
+    assert time.monotonic() - t0 < 5 and not t.is_alive()
+    assert failed and not run.complete
+    assert all(_gone(p.pid) for p in procs) and mp.active_children() == []

@@ -140,7 +140,7 @@ def embedded_for_scene(name: str | None = None, progress: bool = True) -> Path:
         job.abandon()
         raise
     _JOBS.append(job)
-    # Registered now, after the pool: atexit runs last-in first-out, so this waits for the workers
+    # Registered now, after the workers: atexit runs last-in first-out, so this waits for them
     # before multiprocessing's own exit hook terminates them.
     atexit.register(finish_background)
     _note_termination()

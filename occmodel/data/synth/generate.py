@@ -8,7 +8,6 @@ bytes depend only on the seed, never on timing, order or the worker count.
 from __future__ import annotations
 
 import io
-import multiprocessing as mp
 import os
 import threading
 import zipfile
@@ -21,6 +20,7 @@ from occmodel.geometry import numpy_products
 
 from occmodel.data.synth import camera, frames, tables
 from occmodel.data.synth.plan import ScenePlan, plan_scenes
+from occmodel.data.synth.workers import Workers
 
 
 def npz_bytes(**arrays: np.ndarray) -> bytes:
@@ -129,6 +129,7 @@ class Run:
         self.meta: dict[int, tuple] = {}
         self.pool = None
         self.complete = False  # every keyframe's result is in
+        self._closing = threading.Lock()
 
     def _jobs(self):
         return [(str(self.out), self.seed, p, self.n_frames, k) for p in self.plans for k in range(self.n_frames)]
@@ -136,14 +137,13 @@ class Run:
     def start(self) -> "Run":
         """Start the worker processes (before any thread is: a progress bar's would be forked too)."""
         if self.n_workers > 1 and self.pool is None:
-            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
-            self.pool = ctx.Pool(self.n_workers, initializer=_init_worker)
+            self.pool = Workers(self.n_workers, _frame_job, initializer=_init_worker)
         return self
 
     def results(self):
         jobs = self._jobs()
         self.start()
-        it = map(_frame_job, jobs) if self.pool is None else self.pool.imap_unordered(_frame_job, jobs, chunksize=1)
+        it = map(_frame_job, jobs) if self.pool is None else self.pool.imap_unordered(jobs)
         try:
             for index, k, poses, rig, desc in it:
                 self.done[index][k] = poses
@@ -154,34 +154,24 @@ class Run:
             self.close()
 
     def close(self, wait: float = 10.0) -> None:
-        """Stop the workers. ``Pool.terminate`` can deadlock on the pool's own locks when a worker is
-        stopped mid-exchange (cpython#73945, #96995); it gets ``wait`` seconds in a helper thread, after
-        which the workers are killed and reaped directly (their files are temporaries the caller removes)."""
-        pool, self.pool = self.pool, None
+        """Stop the workers: when every result is in, they are asked to end (``wait`` seconds, then
+        killed); otherwise (abandoned, or called from another thread mid-run) they are killed at once.
+        No worker is left alive or unreaped."""
+        with self._closing:  # the background thread and the main one may both close
+            pool, self.pool = self.pool, None
         if pool is None:
             return
-        workers = list(getattr(pool, "_pool", ()))
-
-        def stop() -> None:
-            pool.terminate()
-            pool.join()
-
-        stopper = threading.Thread(target=stop, name="occviz-synth-stop", daemon=True)
-        stopper.start()
-        stopper.join(wait)
-        if stopper.is_alive():
-            for w in workers:
-                if w.exitcode is None:
-                    w.kill()
-            for w in workers:
-                w.join(5)
+        if self.complete:
+            pool.close(wait)
+        else:
+            pool.kill()
 
     def alive(self) -> bool:
-        """Whether work can still arrive (or has all arrived): inline, or a pool with live workers."""
+        """Whether work can still arrive (or has all arrived): inline, or workers still alive."""
         if self.n_workers == 1 or self.complete:
             return True
         pool = self.pool
-        return pool is not None and any(w.is_alive() for w in getattr(pool, "_pool", []))
+        return pool is not None and pool.alive()
 
     def scene_done(self, index: int) -> bool:
         return len(self.done[index]) == self.n_frames
