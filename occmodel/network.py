@@ -40,6 +40,7 @@ from occmodel.fusion import BASE_CHANNELS, CHANNELS, FRONT_ONLY, TinyImageEncode
 from occmodel.sparse import SparseTensor
 from occmodel.sparse import functional as spf
 from occmodel.sparse import nn as spnn
+from occmodel.sparse.fold import fold_into, folded_copy
 
 LOSSES = ("cb", "ce", "focal")
 IMAGE_ENCODER_CHANNELS = (8, 16, 32)
@@ -271,6 +272,15 @@ class OccupancyNet(nn.Module):
     @property
     def decoder_depth(self) -> int:
         return self.completion.depth
+
+    def for_inference(self) -> "OccupancyNet":
+        """An eval-mode copy with every BatchNorm folded into the convolution before it
+        (:mod:`occmodel.sparse.fold`): the same outputs up to rounding, fewer passes over the features."""
+        net = folded_copy(self)
+        for up, post in zip(net.semantic.up, net.semantic.up_post):  # the conv and its BN sit in two containers
+            fold_into(up, post[0])
+            post[0], post[1] = nn.Identity(), spnn.ReLU(inplace=True)
+        return net
 
     def forward(self, x: SparseTensor, target_coords: torch.Tensor | None = None) -> NetworkOutput:
         completed, levels = self.completion(x, target_coords)

@@ -63,9 +63,11 @@ class Predictor:
     per Predictor through ``notify`` (default: one line on stderr)."""
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
-                 notify: Callable[[str], None] | None = None):
+                 notify: Callable[[str], None] | None = None, fold_batchnorm: bool = True):
         self.device = check_device(device)  # "cuda" without CUDA: one line listing what the machine has
         self.model, self.meta = ckpt.load(checkpoint, self.device)
+        # what runs: the BatchNorms folded into the convolutions (same outputs up to rounding, faster)
+        self.net = self.model.for_inference() if fold_batchnorm else self.model
         self.decoder_depth: int = self.model.decoder_depth
         # what a frame must carry for this model: read frames with ``sweeps=predictor.sweeps_to_read``
         self.cameras: list[str] = list(self.model.cfg.cameras)
@@ -107,11 +109,11 @@ class Predictor:
             return Prediction(labels, fused, self._empty_levels(),
                               {"fusion": t1 - t0, "completion": 0.0, "semantic": 0.0, "total": t1 - t0})
         x = to_sparse([fused], self.device)
-        completed, levels = self.model.completion(x)
+        completed, levels = self.net.completion(x)
         self._sync()
         t2 = time.perf_counter()
         if len(completed):
-            cls = self.model.semantic(completed).argmax(1)
+            cls = self.net.semantic(completed).argmax(1)
             c = _host(completed.coords)
             labels[c[:, 1], c[:, 2], c[:, 3]] = _host(cls)
         self._sync()

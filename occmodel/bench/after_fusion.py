@@ -53,8 +53,8 @@ def run(data, n_frames: int = 6, rounds: int = 4, kind: str = "own") -> dict:
     def network(fused) -> float:
         with torch.inference_mode():
             t0 = time.perf_counter()
-            completed, _ = pred.model.completion(to_sparse([fused]))
-            pred.model.semantic(completed).argmax(1)
+            completed, _ = pred.net.completion(to_sparse([fused]))
+            pred.net.semantic(completed).argmax(1)
             return _ms(t0)
 
     out = {name: {"fusion": [], "after": []} for name in SETTINGS}

@@ -40,7 +40,10 @@ __all__ = [
 
 # --- convolutions on SparseTensors --------------------------------------------------------------
 def _add_bias(out: torch.Tensor, bias):
-    return out if bias is None else out + bias
+    # ``out`` is the backend's fresh output: without autograd the bias goes in place (no new tensor)
+    if bias is None:
+        return out
+    return out + bias if torch.is_grad_enabled() else out.add_(bias)
 
 
 def _check_weight(x: SparseTensor, weight: torch.Tensor, k_vol: int) -> None:
