@@ -19,6 +19,24 @@ DEVKIT_COUNTS = {"CAM_FRONT": 3053, "CAM_FRONT_RIGHT": 3076, "CAM_FRONT_LEFT": 3
 os.environ["RERUN_STRICT"] = "1"  # a bad logging call fails the test instead of a warning
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _no_worker_outlives_the_tests():
+    """After the last test: background generation finished, then no worker process may be left. A leaked
+    worker (or a pool whose shutdown hangs) would otherwise keep the test process from exiting, which CI
+    sees as a timeout instead of a failure naming what leaked."""
+    yield
+    import multiprocessing as mp
+
+    from occmodel.data import cache
+
+    cache.finish_background()
+    left = mp.active_children()
+    for p in left:
+        p.kill()
+        p.join(5)
+    assert not left, f"worker processes left running after the tests: {[p.name for p in left]}"
+
+
 @pytest.fixture(scope="session")
 def real_labels_path() -> Path:
     if not REAL_LABELS.is_file():
