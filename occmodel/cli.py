@@ -30,6 +30,10 @@ def _fail(e: Exception) -> None:
     raise typer.Exit(2)
 
 
+PRECISION_HELP = ("fp32 (the trained numbers) | bf16 (weights and features in bfloat16, GEMMs accumulating in "
+                  "float32: several times faster GEMMs on CPUs with AMX and on GPUs; BENCHMARKS.md gives what it changes)")
+
+
 def _errors() -> tuple[type[BaseException], ...]:
     from occmodel.checkpoint import CheckpointError
     from occmodel.data.errors import DataError
@@ -132,6 +136,7 @@ def eval_cmd(
     device: str = typer.Option("cpu", "--device"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the figures (and confusion) here"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
+    precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
 ) -> None:
     """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1."""
     from rich.markdown import Markdown
@@ -141,12 +146,14 @@ def eval_cmd(
     try:
         if pred is not None and checkpoint is not None:
             raise ValueError("--pred and --checkpoint: give one (a folder of predictions, or a model to run)")
+        if pred is not None and precision != "fp32":
+            raise ValueError("--precision applies to a model that runs here; --pred scores files as they are")
         if json_out:  # before the work, not after scoring the whole split
             from occmodel.atomic import check_writable
 
             check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
         res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console, pred=pred,
-                       allow_missing=allow_missing)
+                       allow_missing=allow_missing, precision=precision)
     except _errors() as e:
         _fail(e)
     for t in tables(res):
@@ -171,6 +178,7 @@ def predict_cmd(
     split: str = typer.Option("val", "--split"),
     device: str = typer.Option("cpu", "--device"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
+    precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
 ) -> None:
     """Write the model's prediction for every keyframe of a split: one file each, atomic, resumable."""
     from occmodel.data.nuscenes import NuScenes
@@ -180,7 +188,7 @@ def predict_cmd(
     try:
         check_out(out, fmt)  # before loading a model: a wrong --out fails at once
         ds = NuScenes(_data(data))
-        stats = write_split(ds, load_model(checkpoint, device), split, out, fmt, limit, console=console)
+        stats = write_split(ds, load_model(checkpoint, device, precision=precision), split, out, fmt, limit, console=console)
     except KeyboardInterrupt:
         # every file already there is whole (written under a temporary name, then renamed)
         err.print("interrupted; the predictions written so far are complete: run the same command to resume", soft_wrap=True)
@@ -227,6 +235,7 @@ def bench_model(
     frames: int = typer.Option(6, "--frames", min=1, help="frames of the split to use (batch 6 repeats them)"),
     dense: bool = typer.Option(True, "--dense/--no-dense", help="also time the dense conv3d twin (slow)"),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads (default: torch's)"),
+    bf16: bool = typer.Option(True, "--bf16/--no-bf16", help="also time --precision bf16, alternating with fp32"),
 ) -> None:
     """Whole-model latency / peak memory: front-only and 360-degree input, old loop and dense baselines."""
     from occmodel.bench.model import format_report, run_model_bench
@@ -234,7 +243,7 @@ def bench_model(
     _threads(threads)
     try:
         res = run_model_bench(_data(data), checkpoint, devices=[device] if device else None, repeats=repeats,
-                              dense=dense, frames=frames, console=console)
+                              dense=dense, frames=frames, console=console, bf16=bf16)
     except _errors() as e:
         _fail(e)
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)

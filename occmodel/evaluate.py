@@ -60,6 +60,7 @@ def evaluate(
     pred: str | Path | None = None,
     allow_missing: bool = False,
     source=None,
+    precision: str = "fp32",
 ) -> dict:
     """Score ``split`` of the dataset at ``data``: the predictions of a checkpoint (run here), or of a
     prediction folder ``pred`` (either layout, see ``occmodel.predictions``). Returns the metrics dict
@@ -76,7 +77,7 @@ def evaluate(
     if source is None:
         from occmodel.sources import load_model  # torch is imported only when a model runs
 
-        source = DirectorySource(pred) if pred is not None else load_model(checkpoint, device)
+        source = DirectorySource(pred) if pred is not None else load_model(checkpoint, device, precision=precision)
     tokens = split_tokens(ds, split, limit)
     missing, unknown = [], []
     if source.kind == "directory":

@@ -3,6 +3,7 @@ plus what each completion decoder level generated and kept (the viewer shows it)
 
 from __future__ import annotations
 
+import copy
 import sys
 import time
 from dataclasses import dataclass
@@ -38,8 +39,13 @@ class Prediction:
     timings: dict[str, float]  # seconds: fusion, completion, semantic, total
 
 
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
 def _host(t: torch.Tensor) -> np.ndarray:
-    """A tensor as a numpy array: one device -> host copy (none on CPU)."""
+    """A tensor as a numpy array: one device -> host copy (none on CPU); bf16 as float32 (numpy has none)."""
+    if t.dtype == torch.bfloat16:
+        t = t.float()
     return t.numpy() if t.device.type == "cpu" else t.cpu().numpy()
 
 
@@ -63,11 +69,19 @@ class Predictor:
     per Predictor through ``notify`` (default: one line on stderr)."""
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
-                 notify: Callable[[str], None] | None = None, fold_batchnorm: bool = True):
+                 notify: Callable[[str], None] | None = None, fold_batchnorm: bool = True,
+                 precision: str = "fp32"):
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
         self.device = check_device(device)  # "cuda" without CUDA: one line listing what the machine has
         self.model, self.meta = ckpt.load(checkpoint, self.device)
-        # what runs: the BatchNorms folded into the convolutions (same outputs up to rounding, faster)
+        # what runs: the BatchNorms folded into the convolutions (same outputs up to rounding, faster);
+        # bf16: that copy's weights and every feature in bfloat16 (GEMMs accumulate in float32; on CPUs
+        # with AMX several times faster than float32; what it changes is measured in BENCHMARKS.md)
+        self.precision, self.dtype = precision, PRECISIONS[precision]
         self.net = self.model.for_inference() if fold_batchnorm else self.model
+        if self.dtype != torch.float32:
+            self.net = (self.net if fold_batchnorm else copy.deepcopy(self.net)).to(self.dtype)
         self.decoder_depth: int = self.model.decoder_depth
         # what a frame must carry for this model: read frames with ``sweeps=predictor.sweeps_to_read``
         self.cameras: list[str] = list(self.model.cfg.cameras)
@@ -109,6 +123,8 @@ class Predictor:
             return Prediction(labels, fused, self._empty_levels(),
                               {"fusion": t1 - t0, "completion": 0.0, "semantic": 0.0, "total": t1 - t0})
         x = to_sparse([fused], self.device)
+        if self.dtype != torch.float32:
+            x = x.replace(x.feats.to(self.dtype))
         completed, levels = self.net.completion(x)
         self._sync()
         t2 = time.perf_counter()

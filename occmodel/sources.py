@@ -49,10 +49,11 @@ class ModelSource:
         return self.predictor.predict(frame)
 
 
-def load_model(checkpoint: str | Path | None = None, device: str = "cpu", name: str | None = None) -> ModelSource:
+def load_model(checkpoint: str | Path | None = None, device: str = "cpu", name: str | None = None,
+               precision: str = "fp32") -> ModelSource:
     from occmodel.predictor import Predictor
 
-    return ModelSource(Predictor(checkpoint, device=device), checkpoint, name)
+    return ModelSource(Predictor(checkpoint, device=device, precision=precision), checkpoint, name)
 
 
 def as_source(obj):

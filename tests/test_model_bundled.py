@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from occmodel import checkpoint as ckpt
 from occmodel.data import synth  # the project's own module: a broken import must fail, never skip
@@ -113,3 +114,32 @@ def test_bundled_model_completes_an_unseen_scene(unseen_scene):
         assert frame_metrics(pred.labels, frame.gt.semantics, mask)["iou"] == pytest.approx(one.iou(), abs=1e-12)
     # within 10 points of the README's val figure: a different seed, the same kind of scene
     assert 100 * hand.iou() >= published()[0] - 10, f"completion IoU {100 * hand.iou():.1f} % on an unseen scene"
+
+
+def test_bf16_predicts_what_fp32_predicts_and_scores_the_same(unseen_scene):
+    # --precision bf16 (weights and features in bfloat16, GEMMs accumulating in float32) against the
+    # float32 model: the same occupied voxels and labels but for a few near-ties, and the same score
+    p32, p16 = Predictor(), Predictor(precision="bf16")
+    assert p16.net.completion.stem[0].weight.dtype == torch.bfloat16
+    h32, h16 = ByHand(), ByHand()
+    for frame in unseen_scene:
+        a, b = p32.predict(frame), p16.predict(frame)
+        occ_a, occ_b = a.labels != FREE, b.labels != FREE
+        assert (occ_a & occ_b).sum() / (occ_a | occ_b).sum() >= 0.97
+        both = occ_a & occ_b
+        assert (a.labels[both] == b.labels[both]).mean() >= 0.95
+        assert [lv.logits.dtype for lv in b.levels] == [np.float32] * len(b.levels)  # records stay float32
+        mask = evaluation_mask(frame, native_region(p32.cameras))
+        h32.add(a.labels, frame.gt.semantics, mask)
+        h16.add(b.labels, frame.gt.semantics, mask)
+    assert abs(h32.iou() - h16.iou()) <= 0.01 and abs(h32.miou() - h16.miou()) <= 0.02
+
+
+def test_an_unknown_precision_is_one_line():
+    from typer.testing import CliRunner
+
+    from occmodel.cli import app
+
+    r = CliRunner().invoke(app, ["eval", "--precision", "fp16", "--limit", "1"])
+    assert r.exit_code == 2 and "precision 'fp16': expected one of fp32, bf16" in r.output
+    assert "Traceback" not in r.output

@@ -85,3 +85,4 @@ def test_the_bundled_network_s_inference_copy_predicts_what_it_was_trained_to():
         assert torch.allclose(a.logits, b.logits, rtol=1e-9, atol=1e-9)
     assert torch.equal(want.completed.coords, got.completed.coords)
     assert torch.allclose(want.semantic_logits, got.semantic_logits, rtol=1e-9, atol=1e-9)
+

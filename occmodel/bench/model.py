@@ -202,33 +202,48 @@ def _cuda_peak_total_mb(fn, device) -> float | None:
 def _whole_frame(pred: Predictor, read, kind: str, repeats: int) -> dict:
     """Median timings (ms) of ``repeats`` whole frames of input ``kind``, each from a fresh ``read()``
     (outside the timer), after one warm-up."""
-    model = pred.model
+    return _whole_frames([pred], read, kind, repeats)[0]
+
+
+def _whole_frames(preds: list, read, kind: str, repeats: int) -> list:
+    """:func:`_whole_frame` of several predictors of one checkpoint (e.g. fp32 and bf16), their runs
+    alternating, so that each figure comes from the same minutes of a machine whose speed drifts."""
+    model = preds[0].model
     cameras, sweeps = setting(kind, model.cfg)
 
     used = []
 
-    def once():
+    def once(pred):
         frame = read(sweeps - 1)
         t0 = time.perf_counter()
         fused = fuse_for(frame, model.cfg, cameras, sweeps, model.image_encoder)
         used.append(1 + min(len(frame.sweeps), sweeps - 1))
         return pred.predict_fused(fused, fusion_s=time.perf_counter() - t0)
 
-    once()
-    runs = [once() for _ in range(repeats)]
-    out = {k: statistics.median(r.timings[k] for r in runs) * 1e3 for k in runs[0].timings}
-    out["network"] = statistics.median(r.timings["completion"] + r.timings["semantic"] for r in runs) * 1e3
-    out.update(voxels=len(runs[0].fused), cameras=len(cameras), sweeps=sweeps, sweeps_used=min(used),
-               own=kind == input_of(model.cfg),
-               fps=1e3 / max(out["total"], 1e-9), network_fps=1e3 / max(out["network"], 1e-9))
-    return out
+    for pred in preds:
+        once(pred)
+    runs = [[] for _ in preds]
+    for i in range(repeats):
+        order = range(len(preds)) if i % 2 == 0 else reversed(range(len(preds)))
+        for j in order:
+            runs[j].append(once(preds[j]))
+    outs = []
+    for rs in runs:
+        out = {k: statistics.median(r.timings[k] for r in rs) * 1e3 for k in rs[0].timings}
+        out["network"] = statistics.median(r.timings["completion"] + r.timings["semantic"] for r in rs) * 1e3
+        out.update(voxels=len(rs[0].fused), cameras=len(cameras), sweeps=sweeps, sweeps_used=min(used),
+                   own=kind == input_of(model.cfg),
+                   fps=1e3 / max(out["total"], 1e-9), network_fps=1e3 / max(out["network"], 1e-9))
+        outs.append(out)
+    return outs
 
 
 def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense: bool, dense_repeats: int = 3,
-                 old_repeats: int | None = None, read=None, dense_batches=(1, 6)) -> dict:
+                 old_repeats: int | None = None, read=None, dense_batches=(1, 6), bf16: Predictor | None = None) -> dict:
     """Both inputs on one device. ``read(n_sweeps)``: a fresh read of ``frames[0]`` with that many
     previous sweeps (``ds_reader``), so every timed run decodes its images; without it ``frames[0]``
-    itself is reused, and its images are decoded only in the warm-up."""
+    itself is reused, and its images are decoded only in the warm-up. ``bf16``: the same checkpoint at
+    bf16 precision, whose whole frames alternate with ``pred``'s (``res["bf16"]``)."""
     model = pred.model
     old_repeats = old_repeats or max(3, repeats // 4)
     read = read or (lambda n: frames[0])
@@ -237,13 +252,18 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
     @torch.inference_mode()
     def net_on(batch):
         x = to_sparse(batch, device)
-        out = model(x)
+        out = pred.net(x)  # what predict runs: the BatchNorms folded
         _sync(device)
         return out
 
+    if bf16 is not None:
+        res["bf16"] = {}
     for kind, key in (("front", "batch1"), ("360", "all360")):
         cameras, sweeps = setting(kind, model.cfg)
-        r = _whole_frame(pred, read, kind, repeats)
+        if bf16 is None:
+            r = _whole_frame(pred, read, kind, repeats)
+        else:
+            r, res["bf16"][key] = _whole_frames([pred, bf16], read, kind, repeats)
         fused = [fuse_for(f, model.cfg, cameras, sweeps, model.image_encoder) for f in frames]
         with use_backend(ReferenceBackend()):  # the old per-offset loop, same input, same run
             pred.predict_fused(fused[0])
@@ -288,8 +308,9 @@ def ds_reader(ds, frame):
 
 
 def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dense: bool = True, frames: int = 6,
-                    console=None, dense_batches=(1, 6)) -> dict:
-    """Benchmark the checkpoint on ``frames`` frames of ``data`` on each device (default cpu [+ cuda])."""
+                    console=None, dense_batches=(1, 6), bf16: bool = False) -> dict:
+    """Benchmark the checkpoint on ``frames`` frames of ``data`` on each device (default cpu [+ cuda]);
+    ``bf16``: also at bf16 precision, whole frames alternating with fp32's."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     for dev in devices:
         if torch.device(dev).type == "cuda" and not torch.cuda.is_available():
@@ -303,9 +324,10 @@ def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dens
             console.print(f"benchmarking on {dev} ...")
         t0 = time.perf_counter()
         pred = Predictor(checkpoint, dev)
+        half = Predictor(checkpoint, dev, precision="bf16") if bf16 else None
         out["model"] = {"cameras": list(pred.model.cfg.cameras), "sweeps": pred.model.cfg.sweeps}
         out["results"].append(bench_device(pred, fr, dev, repeats, dense, read=ds_reader(ds, fr[0]),
-                                           dense_batches=dense_batches))
+                                           dense_batches=dense_batches, bf16=half))
         out["results"][-1]["bench_s"] = time.perf_counter() - t0
     return out
 
@@ -319,6 +341,16 @@ def _input_label(r: dict) -> str:
     short = f" (of {r['sweeps']}: the frame has no more)" if n < r["sweeps"] else ""
     return f"{r['cameras']} cam{'s' if r['cameras'] > 1 else ''}, {n} sweep{'s' if n > 1 else ''}{short}" + (
         ", own" if r["own"] else ", cost figure")
+
+
+def _bf16_targets(r: dict) -> str:
+    h = r.get("bf16")
+    if not h:
+        return ""
+    f, a = h["batch1"]["total"], h["all360"]["total"]
+    return (f" At bf16 (--precision bf16, runs alternating with fp32's): front {f:.0f} ms "
+            f"({'met' if f <= FRONT_CPU_MS else 'NOT met'}), 360 {a:.0f} ms ({'met' if a <= ALL_CPU_MS else 'NOT met'} "
+            f"at {ALL_CPU_MS:.0f}; {'met' if a <= MODEL360_CPU_MS else 'NOT met'} at {MODEL360_CPU_MS:.0f}).")
 
 
 def format_report(res: dict) -> str:
@@ -342,6 +374,12 @@ def format_report(res: dict) -> str:
                          f"{_v(a['fps'], '{:.1f}')} FPS) | {_v(a['old_total'])} (network {_v(a['old_network'])}) | {peak} | "
                          f"{_v(d1.get('per_frame_ms', '-'))} | {_v(d1.get('peak_mb', '-'))} |")
         for kind, key in (("front", "batch1"), ("360", "all360")):
+            if key in r.get("bf16", {}):
+                a = r["bf16"][key]
+                lines.append(f"| {r['device']} | {kind} | 1 | {_input_label(a)}, **bf16** | {a['voxels']} | {_v(a['total'])} "
+                             f"(fusion {_v(a['fusion'])}, completion {_v(a['completion'])}, semantic {_v(a['semantic'])}; "
+                             f"{_v(a['fps'], '{:.1f}')} FPS) | | | | |")
+        for kind, key in (("front", "batch1"), ("360", "all360")):
             b6 = r[key]["batch6"]
             lines.append(f"| {r['device']} | {kind} | 6 | {_input_label(r[key])} | | {_v(b6['per_frame_ms'])} (network only) | | "
                          f"{_v(b6['peak_mb'])} | {_v(d6.get('per_frame_ms', '-'))} | {_v(d6.get('peak_mb', '-'))} |")
@@ -359,7 +397,8 @@ def format_report(res: dict) -> str:
                          f"{ALL_CPU_MS:.0f} ms: {a['total']:.0f} ms, {'met' if a['total'] <= ALL_CPU_MS else 'NOT met'}; "
                          f"the 360-degree model's whole frame <= {MODEL360_CPU_MS:.0f} ms (issue 9): {a['total']:.0f} ms, "
                          f"{'met' if a['total'] <= MODEL360_CPU_MS else 'NOT met'}"
-                         + ("" if a["own"] else " (a cost figure: this checkpoint is front-only)") + ".")
+                         + ("" if a["own"] else " (a cost figure: this checkpoint is front-only)") + "."
+                         + _bf16_targets(r))
         else:
             peak = a.get("peak_total_mb") or a["peak_mb"]
             lines.append(f"Targets ({r['device']}, batch 1, 360; set for an H100): >= {ALL_CUDA_FPS:.0f} FPS: "

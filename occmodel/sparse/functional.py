@@ -275,15 +275,20 @@ def global_avg_pool(x: SparseTensor) -> torch.Tensor:
     cache = x.cache
 
     if bs == 1:  # one sample: a plain mean (the site count is known on the host)
-        return x.feats.mean(0, keepdim=True) if len(x) else x.feats.new_zeros((1, x.feats.shape[1]))
+        if not len(x):
+            return x.feats.new_zeros((1, x.feats.shape[1]))
+        return x.feats.mean(0, keepdim=True, dtype=torch.promote_types(x.feats.dtype, torch.float32)).to(x.feats.dtype)
 
     def inverse_counts():  # once per coordinate set: 1 / sites per sample (1 for an empty sample)
         with building():
             return 1.0 / torch.bincount(b, minlength=bs).clamp_(min=1).to(torch.float64)[:, None]
 
     inv = cache.get("inverse_counts", (cache.key_of(x.coords), bs), inverse_counts)
-    sums = x.feats.new_zeros((bs, x.feats.shape[1])).index_add_(0, b, x.feats)
-    return sums * inv.to(sums.dtype)
+    # summed in float32 at least: a bf16 running sum over thousands of sites loses its low bits (torch's CPU
+    # index_add_ happens to accumulate in float, CUDA's atomic adds round at every add)
+    acc = torch.promote_types(x.feats.dtype, torch.float32)
+    sums = x.feats.new_zeros((bs, x.feats.shape[1]), dtype=acc).index_add_(0, b, x.feats.to(acc))
+    return (sums * inv.to(acc)).to(x.feats.dtype)
 
 
 def broadcast_mul(x: SparseTensor, s: torch.Tensor) -> SparseTensor:
