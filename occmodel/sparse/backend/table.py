@@ -2,7 +2,9 @@
 
 For a table (R, K) the offsets that at least ``fill`` of the R output rows use are gathered side by
 side ("im2col": (rows, Kd * Cin)) and multiplied by the stacked weights (Kd * Cin, Cout) in one GEMM
-per chunk of rows; a missing neighbour reads an appended zero row. The remaining, sparsely filled
+per chunk of rows; a missing neighbour reads a zero row put before the input's rows (row 0 of the
+padded input, so that the gather index is the table + 1: -1 becomes 0 with one add, where mapping -1
+to a row after the input took an int64 division that cost ~5 % of the 360 network). The remaining, sparsely filled
 offsets run as pairs: gather, matmul, ``index_add_`` into the output (each offset writes distinct
 rows). Why both: a GEMM over an offset that few rows use multiplies mostly zeros, a pair list per
 offset costs a handful of dispatches and a scatter. Small maps (rows x input channels under
@@ -95,7 +97,7 @@ CUDA_SETTINGS = TableSettings(fill=0.0, pair_macs=1 << 62, split_elems=1 << 62, 
 @dataclass(eq=False)
 class _Plan:
     rows: int  # output rows of the table
-    src: int  # rows of the tensor the table indexes (its zero pad row is number ``src``)
+    src: int  # rows of the tensor the table indexes (its padded copy has the zero row first, then these)
     k_vol: int
     dense_ks: torch.Tensor | None  # offsets in the GEMM, None = all K in order
     kd: int
@@ -116,19 +118,18 @@ class _Plan:
 @dataclass(eq=False)
 class _Pairs:
     """The pairs of S sparsely filled offsets of similar length, padded to the longest one: (S * longest,)
-    gather rows (padding reads the zero row) and output rows (padding adds that zero to row 0, which
+    gather rows of the padded input (padding reads its zero row 0) and output rows (padding adds that zero to row 0, which
     leaves it as it is), so that all S run as one gather, one batched matmul and one ``index_add_``."""
 
     ks: torch.Tensor  # (S,) offsets
     longest: int
     # [(src, dst, length)]: pieces of `length` pairs per offset (large maps: a few MB per piece; fresh
-    # allocations beyond that cost page faults), src/dst (S * length,) rows of the gathered tensor (its
-    # zero row where padded) and output rows (0 where padded)
+    # allocations beyond that cost page faults), src/dst (S * length,) rows of the padded input (its
+    # zero row 0 where padded) and output rows (0 where padded)
     pieces: list
 
 
-def _group_pairs(table: torch.Tensor, src: int, groups: list, counts: list, piece_bytes: int,
-                 row_bytes: int) -> list:
+def _group_pairs(table: torch.Tensor, groups: list, counts: list, piece_bytes: int, row_bytes: int) -> list:
     """[_Pairs] of every group of sparse offsets (each group a sorted list), found in one pass over
     the table: one ``nonzero`` for all of them (plan building runs once per map and forward pass)."""
     dev = table.device
@@ -138,7 +139,7 @@ def _group_pairs(table: torch.Tensor, src: int, groups: list, counts: list, piec
     # without an int64 division of the flat positions (2x cheaper)
     mask = sub >= 0
     which, pair_rows = mask.nonzero().unbind(1)
-    values = sub.masked_select(mask)  # the pairs' input rows, in the same order
+    values = sub.masked_select(mask).add_(1)  # the pairs' rows of the padded input, in the same order
     # padded position of each pair: its group's block, its offset's row in it, its rank among the offset's pairs
     base, start, blocks, b0, c0 = [], [], [], 0, 0
     for g in groups:
@@ -150,7 +151,7 @@ def _group_pairs(table: torch.Tensor, src: int, groups: list, counts: list, piec
         blocks.append((b0, len(g), longest))
         b0 += len(g) * longest
     pos = torch.arange(which.shape[0], device=dev).add_(_km.const(tuple(b - c for b, c in zip(base, start)), dev)[which])
-    src_rows = torch.full((b0,), src, dtype=torch.long, device=dev).index_copy_(0, pos, values)
+    src_rows = torch.zeros((b0,), dtype=torch.long, device=dev).index_copy_(0, pos, values)
     dst_rows = torch.zeros((b0,), dtype=torch.long, device=dev).index_copy_(0, pos, pair_rows)
     out = []
     for g, (b, s, longest) in zip(groups, blocks):
@@ -227,15 +228,16 @@ def _make_plan(table: torch.Tensor, src: int, st: TableSettings, dense: tuple, s
             else:
                 groups.append([k])
         piece = st.chunk_bytes if split else 0
-        pairs = _group_pairs(table, src, [sorted(g) for g in groups], counts, piece, row_bytes) if groups else []
+        pairs = _group_pairs(table, [sorted(g) for g in groups], counts, piece, row_bytes) if groups else []
         kd = len(dense)
         dense_ks = index = None
         if kd:
-            index = table
             if dense != list(range(k_vol)):
                 dense_ks = _km.const(tuple(dense), table.device)
-                index = index.index_select(1, dense_ks)  # first: the remainder then runs on fewer entries
-            index = index.remainder(src + 1).reshape(-1)  # -1 (no neighbour) -> src, the zero row
+                index = table.index_select(1, dense_ks).add_(1)  # a fresh copy: shifted in place
+            else:
+                index = table + 1
+            index = index.reshape(-1)  # rows of the padded input: -1 (no neighbour) -> 0, its zero row
         return _Plan(rows, src, k_vol, dense_ks, kd, index, st.chunk_bytes if split else 0, pairs, ident)
 
 
@@ -373,20 +375,21 @@ def _buffer(slot, n: int, like: torch.Tensor) -> torch.Tensor:
 
 
 def _padded(x: torch.Tensor, reuse: bool = False) -> torch.Tensor:
-    """``x`` with one zero row appended (what missing neighbours read); a copy, no fill of the whole.
+    """``x`` after one zero row (row 0: what missing neighbours read; row i + 1 is x's row i); a copy,
+    no fill of the whole.
     ``reuse`` (split plans): the copy goes into this thread's reused buffer (a fresh one of this size
     costs page faults: ~1.5 ms of a 17 ms subm forward at 50k voxels), valid until the next such copy."""
     n = (x.shape[0] + 1) * x.shape[1]
     if reuse and WORK_MIN_ELEMS <= n <= WORK_MAX_ELEMS:
         out = _buffer("pad", n, x).view(x.shape[0] + 1, x.shape[1])
-        out[:-1].copy_(x)
-        out[-1].zero_()
+        out[0].zero_()
+        out[1:].copy_(x)
         return out
     key = (x.shape[1], x.dtype, str(x.device))
     z = _ZERO_ROWS.get(key)
     if z is None:
         z = _ZERO_ROWS[key] = torch.zeros((1, x.shape[1]), dtype=x.dtype, device=x.device)
-    return torch.cat([x, z])
+    return torch.cat([z, x])
 
 
 def _stacked(w: torch.Tensor, plan: _Plan) -> torch.Tensor:
@@ -525,7 +528,7 @@ class _DownFn(torch.autograd.Function):
 @dataclass(eq=False)
 class _ByOffset:
     """The fine rows of a kernel == stride map grouped by their offset k, padded to ``longest``:
-    ``src`` (K * longest,) coarse row of each slot (n_coarse = the zero row where padded), ``pos``
+    ``src`` (K * longest,) row of the padded input of each slot (coarse row + 1; 0, the zero row, where padded), ``pos``
     (n_fine,) slot of each fine row (a padded slot, which computes zero, for rows without a parent)."""
 
     src: torch.Tensor
@@ -556,8 +559,8 @@ def _by_offset(kmap: _km.StridedMap, st: TableSettings, macs: int) -> "_ByOffset
         slot_sorted = torch.where(kk_sorted < k_vol, kk_sorted * longest + rank, longest - 1)
         pos = torch.empty_like(slot_sorted).index_copy_(0, order, slot_sorted)
         rows = valid.nonzero().squeeze(1)
-        src = torch.full((k_vol * longest,), n_coarse, dtype=torch.long, device=dev).index_copy_(
-            0, pos.index_select(0, rows), kmap.slot.index_select(0, rows).div(k_vol, rounding_mode="floor"))
+        src = torch.zeros((k_vol * longest,), dtype=torch.long, device=dev).index_copy_(
+            0, pos.index_select(0, rows), kmap.slot.index_select(0, rows).div(k_vol, rounding_mode="floor").add_(1))
         return _ByOffset(src, pos, longest)
 
 
