@@ -86,3 +86,22 @@ def test_the_bundled_network_s_inference_copy_predicts_what_it_was_trained_to():
     assert torch.equal(want.completed.coords, got.completed.coords)
     assert torch.allclose(want.semantic_logits, got.semantic_logits, rtol=1e-9, atol=1e-9)
 
+
+
+@pytest.mark.parametrize("rows", [1, 15, 16, 17, 1000])
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_bias_and_channel_scaling_without_autograd_match_plain_broadcasts(rows, dtype):
+    # functional's in-place row broadcasts (half precision: over wide views) against torch's own broadcast
+    from occmodel.sparse import functional as spf
+
+    g = torch.Generator().manual_seed(rows)
+    feats = torch.randn(rows, 16, generator=g).to(dtype)
+    bias, scale = torch.randn(16, generator=g).to(dtype), torch.randn(1, 16, generator=g).to(dtype)
+    with torch.no_grad():
+        got = spf._add_bias(feats.clone(), bias)
+        x = SparseTensor(torch.stack([torch.zeros(rows, dtype=torch.long), torch.arange(rows),
+                                      torch.zeros(rows, dtype=torch.long), torch.zeros(rows, dtype=torch.long)], 1), feats)
+        scaled = spf.broadcast_mul(x, scale).feats
+    assert torch.equal(got, feats + bias)  # the same elementwise sums, bit for bit
+    assert torch.equal(scaled, feats * scale)
+    assert torch.equal(x.feats, feats)  # the input's features are left as they were

@@ -43,7 +43,28 @@ def _add_bias(out: torch.Tensor, bias):
     # ``out`` is the backend's fresh output: without autograd the bias goes in place (no new tensor)
     if bias is None:
         return out
-    return out + bias if torch.is_grad_enabled() else out.add_(bias)
+    if torch.is_grad_enabled():
+        return out + bias
+    return _rows_op(out, bias, torch.Tensor.add_)
+
+
+# bf16 / fp16 broadcasts over rows of few channels run ~10x slower than over wide rows on CPU (measured
+# with torch 2.13: (30000, 16) bf16 + (16,) 0.97 ms, the same viewed as (1875, 256) + bias x 16 0.09 ms)
+_WIDE = 256
+
+
+def _rows_op(out: torch.Tensor, row: torch.Tensor, op) -> torch.Tensor:
+    """``op(out, row)`` in place for a (C,) ``row`` broadcast over ``out``'s (N, C) rows; in half
+    precision on CPU over ``out`` viewed as wide rows (``row`` repeated), the last rows on their own."""
+    n, c = out.shape
+    r = _WIDE // c if c < _WIDE and out.device.type == "cpu" and out.dtype in (torch.bfloat16, torch.float16) else 1
+    main = n - n % r
+    if r <= 1 or main == 0 or not out.is_contiguous():
+        return op(out, row)
+    op(out[:main].view(-1, c * r), row.repeat(r))
+    if main < n:
+        op(out[main:], row)
+    return out
 
 
 def _check_weight(x: SparseTensor, weight: torch.Tensor, k_vol: int) -> None:
@@ -296,5 +317,7 @@ def broadcast_mul(x: SparseTensor, s: torch.Tensor) -> SparseTensor:
     if s.dim() != 2 or s.shape[1] != x.feats.shape[1]:
         raise ValueError(f"broadcast_mul: expected (B,{x.feats.shape[1]}) scales, got {tuple(s.shape)}")
     if s.shape[0] == 1:  # one sample: a broadcast
+        if not torch.is_grad_enabled() and x.feats.dtype in (torch.bfloat16, torch.float16):
+            return x.replace(_rows_op(x.feats.clone(), s[0], torch.Tensor.mul_))  # see _rows_op
         return x.replace(x.feats * s)
     return x.replace(x.feats * s.index_select(0, x.coords[:, 0]))
