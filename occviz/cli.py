@@ -26,6 +26,8 @@ Pred = typer.Option(None, "--pred", help="predictions from a folder instead of t
                     "<dir>/<scene>/<sample_token>/labels.npz; twice to compare A and B")
 PredName = typer.Option(None, "--pred-name", help="a label for each --pred folder, in order (default: the folder name)")
 Region = typer.Option(DEFAULT_REGION, "--region", help=REGION_HELP + " (the metrics, errors and ranking)")
+Precision = typer.Option("fp32", "--precision", help="the model's arithmetic: fp32 (the trained numbers) | bf16 "
+                         "(several times faster GEMMs on CPUs with AMX and on GPUs; occmodel's BENCHMARKS.md gives what it changes)")
 
 
 def check_region(region: str) -> str:
@@ -119,6 +121,7 @@ def scene(
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
+    precision: str = Precision,
 ):
     """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
     input, decoder levels, prediction, errors and IoU. --backend viser serves the browser inspection app."""
@@ -139,7 +142,7 @@ def scene(
     from occviz.show import serve_viser, show_rerun
     from occviz.pred_sources import open_sources
 
-    sources = open_sources(no_model, checkpoint, device, pred, pred_name) or None
+    sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
     if backend == "viser":
         serve_viser(ds, rec_scene, start, stop, sources, out, region=region, host=host, port=8080 if port is None else port)
@@ -163,6 +166,7 @@ def export(
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
+    precision: str = Precision,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
     from occviz.failures import export_scenes
@@ -171,7 +175,7 @@ def export(
 
     check_region(region)
     ds = open_dataset(dataroot, version, occ_root)
-    predictor = open_sources(no_model, checkpoint, device, pred, pred_name) or None
+    predictor = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(predictor, ds)
     for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames, region):
         out.print(f"wrote {stats.frames} keyframes of {name} to {path}{stats.note}")
@@ -193,6 +197,7 @@ def worst(
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
+    precision: str = Precision,
 ):
     """Score every frame of a split, print the ranking, record the N worst frames (rank timeline).
     With two --pred folders the frames are ranked by A and recorded with the comparison."""
@@ -205,7 +210,7 @@ def worst(
     check_region(region)
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split
     ds = open_dataset(dataroot, version, occ_root)
-    predictor = open_sources(False, checkpoint, device, pred, pred_name)
+    predictor = open_sources(False, checkpoint, device, pred, pred_name, precision)
     announce(predictor, ds)
     ranking = rank_split(ds, split, predictor, by, night, region)
     out.print(ranking_table(ranking, top))

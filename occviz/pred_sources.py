@@ -24,29 +24,37 @@ def set_cpu_threads(device: str) -> None:
         default_threads(int(threads))  # a default: an explicit --threads N stays in force
 
 
-def load_predictor(checkpoint: Optional[Path], device: str):
+PRECISIONS = ("fp32", "bf16")  # occmodel.predictor.PRECISIONS, named here without importing torch
+
+
+def load_predictor(checkpoint: Optional[Path], device: str, precision: str = "fp32"):
     """The model the viewer runs on the fly (a checkpoint file or the bundled default) as a source.
     A bad checkpoint or a device this machine lacks is bad input (one line from the CLI), not a crash."""
     from occmodel.checkpoint import CheckpointError
     from occmodel.sources import load_model
 
+    if precision not in PRECISIONS:
+        raise DataError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
     set_cpu_threads(device)
     try:
-        return load_model(checkpoint, device)
+        return load_model(checkpoint, device, precision=precision)
     except CheckpointError as e:
         raise DataError(str(e)) from None
 
 
 def open_sources(no_model: bool = False, checkpoint: Optional[Path] = None, device: str = "cpu",
-                 preds: Sequence[Path] = (), pred_names: Sequence[str] = ()) -> list:
+                 preds: Sequence[Path] = (), pred_names: Sequence[str] = (), precision: str = "fp32") -> list:
     """[] (no model), [the model], or one source per prediction folder (at most two: A and B)."""
     from occmodel.predictions import DirectorySource
 
     preds, pred_names = list(preds or ()), list(pred_names or ())
+    if precision != "fp32" and (no_model or preds):
+        raise DataError(f"--precision {precision} sets the model the viewer runs; with "
+                        f"{'--no-model' if no_model else '--pred'} none runs")
     if not preds:
         if pred_names:
             raise DataError("--pred-name labels a --pred folder; give --pred DIR")
-        return [] if no_model else [load_predictor(checkpoint, device)]
+        return [] if no_model else [load_predictor(checkpoint, device, precision)]
     if no_model:
         raise DataError("--no-model and --pred: choose one (data only, or predictions from a folder)")
     if checkpoint is not None:

@@ -169,6 +169,27 @@ def test_pred_options_that_contradict_are_refused(small_dataset, dirs, tmp_path)
         assert r.returncode == 2 and what in r.stderr, r.stderr
 
 
+def test_precision_options_that_cannot_apply_are_refused(small_dataset, dirs, tmp_path):
+    for extra, what in ((["--no-model"], "with --no-model none runs"), (["--pred", dirs[0]], "with --pred none runs"),
+                        ([], "--precision fp16: expected one of fp32, bf16")):
+        prec = "fp16" if not extra else "bf16"
+        r = occviz("scene", VAL, "--dataroot", small_dataset, "--precision", prec, *extra, "--save", tmp_path / "x.rrd")
+        assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert not (tmp_path / "x.rrd").exists()
+
+
+def test_the_viewer_runs_the_model_at_the_precision_asked_for():
+    import torch
+
+    from occmodel.predictor import PRECISIONS
+    from occviz.pred_sources import PRECISIONS as VIEWER_PRECISIONS
+    from occviz.pred_sources import open_sources
+
+    assert VIEWER_PRECISIONS == tuple(PRECISIONS)  # the viewer's list (no torch import) is the model's
+    (src,) = open_sources(precision="bf16")
+    assert src.predictor.net.semantic.head.weight.dtype == torch.bfloat16
+
+
 def test_a_session_with_model_pred_records_the_folder(small_dataset, dirs, tmp_path):
     a, b = dirs
     toml = tmp_path / "s.toml"
