@@ -234,13 +234,14 @@ def session(
     host: Optional[str] = typer.Option(None, "--host", help="override view.host"),
     port: Optional[int] = typer.Option(None, "--port", help="override view.port (0 = any free port)"),
     region: Optional[str] = typer.Option(None, "--region", help="override model.region: " + REGION_HELP),
+    precision: Optional[str] = typer.Option(None, "--precision", help="override model.precision (fp32 | bf16)"),
 ):
     """Run an inspection described by a session file (sessions/*.toml)."""
     from occviz.sessions import load_session, run_session
 
     s = load_session(path).with_overrides(dataroot=dataroot, version=version, occ_root=occ_root, frames=frames, top=top,
                                           out_dir=out_dir, checkpoint=checkpoint, backend=backend, host=host, port=port,
-                                          pred=tuple(pred) if pred else None, region=region)
+                                          pred=tuple(pred) if pred else None, region=region, precision=precision)
     run_session(s, out)
 
 

@@ -16,6 +16,7 @@
                                        # see README); a list of two compares them: ["a", "b"]
     pred_names = ["mine", "theirs"]    # optional labels of the pred folders
     device = "cpu"
+    precision = "fp32"                 # or "bf16" (the model in bfloat16: faster on CPUs with AMX and on GPUs)
     region = "all"                     # evaluation region: all (Occ3D, the default) | front (within CAM_FRONT)
     [view]
     backend = "viser"                  # or "rerun"
@@ -43,6 +44,7 @@ from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.errors import DataError
 from occmodel.regions import DEFAULT_REGION, REGIONS
 from occviz.layers import LAYER_GROUPS, LAYER_NAMES, MASK_MODES, known_layer
+from occviz.pred_sources import PRECISIONS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -82,6 +84,7 @@ class Session:
     pred: tuple[Path, ...] | None = None  # prediction folders instead of the model (two: a comparison)
     pred_names: tuple[str, ...] | None = None
     device: str = "cpu"
+    precision: str = "fp32"
     region: str = DEFAULT_REGION
     backend: str = "viser"
     layers: tuple[str, ...] | None = None  # None = the backend's default
@@ -113,7 +116,8 @@ SCHEMA: dict[str, dict[str, type | tuple]] = {
     "data": {"source": str, "dataroot": str, "version": str, "occ_root": str},
     "select": {"scenes": (list, str), "samples": list, "frames": int, "worst": dict},
     "select.worst": {"split": str, "top": int, "by": str, "night_only": bool},
-    "model": {"enabled": bool, "checkpoint": str, "pred": (str, list), "pred_names": list, "device": str, "region": str},
+    "model": {"enabled": bool, "checkpoint": str, "pred": (str, list), "pred_names": list, "device": str, "precision": str,
+              "region": str},
     "view": {"backend": str, "layers": list, "mask_mode": str, "host": str, "port": int},
     "output": {"dir": str},
 }
@@ -201,6 +205,7 @@ def parse_session(text: str, path: str = "<session>") -> Session:
     if "pred_names" in model:
         kw["pred_names"] = _strings(path, "model.pred_names", model["pred_names"])
     kw["device"] = model.get("device", "cpu")
+    kw["precision"] = model.get("precision", "fp32")
     kw["region"] = model.get("region", DEFAULT_REGION)
 
     kw["backend"] = view.get("backend", "viser")
@@ -221,6 +226,10 @@ def _check(s: Session) -> None:
     _one_of(p, "view.backend", s.backend, BACKENDS)
     _one_of(p, "view.mask_mode", s.mask_mode, MASK_MODES)
     _one_of(p, "model.region", s.region, REGIONS)
+    _one_of(p, "model.precision", s.precision, PRECISIONS)
+    if s.precision != "fp32" and (s.pred is not None or not s.model):
+        raise SessionError(f"{p}: model.precision sets the model the session runs; with "
+                           f"{'model.pred' if s.pred is not None else 'model.enabled = false'} none runs")
     if not 0 <= s.port <= 65535:
         raise SessionError(f"{p}: view.port = {s.port} must be 0..65535")
     if s.frames is not None and s.frames < 1:
@@ -281,7 +290,8 @@ def run_session(s: Session, out=None, block: bool = True):
 
     out = out or Console()
     ds = open_dataset(s.dataroot, s.version, s.occ_root)
-    predictor = open_sources(not s.model, s.checkpoint if s.pred is None else None, s.device, s.pred or (), s.pred_names or ()) or None
+    predictor = open_sources(not s.model, s.checkpoint if s.pred is None else None, s.device, s.pred or (),
+                             s.pred_names or (), s.precision) or None
     for src in predictor or []:
         if src.kind == "directory":
             unknown = unknown_tokens(src, ds)

@@ -70,6 +70,8 @@ BROKEN = [
     ('[data]\nsource = "folder"\n[select]\nscenes = "first"\n', "needs data.dataroot"),
     ('[select\nscenes = "first"\n', "not valid TOML"),
     ('[select]\nsamples = ["a", "b"]\nframes = 2\n[view]\nbackend = "rerun"\n', "select.frames does not apply"),
+    ('[select]\nscenes = "first"\n[model]\nprecision = "fp16"\n', "model.precision = 'fp16' is not one of fp32, bf16"),
+    ('[select]\nscenes = "first"\n[model]\nprecision = "bf16"\npred = "p"\n', "with model.pred none runs"),
 ]
 
 
@@ -87,7 +89,8 @@ def test_cli_reports_a_broken_session_in_one_line(tmp_path):
     for args, message in [([bad], "view.backend = 'vizer' is not one of rerun, viser"),
                           ([tmp_path / "missing.toml"], "session file not found"),
                           ([REVIEW, "--frames", 3], "select.frames applies to scenes"),
-                          ([DEMO, "--top", 3], "--top applies to [select] worst")]:
+                          ([DEMO, "--top", 3], "--top applies to [select] worst"),
+                          ([DEMO, "--precision", "fp8"], "model.precision = 'fp8' is not one of fp32, bf16")]:
         r = occviz("session", *args)
         assert r.returncode == 2, (args, r.stderr)
         assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
