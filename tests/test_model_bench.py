@@ -57,9 +57,12 @@ def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_tw
     torch.manual_seed(0)
     cfg = ModelConfig.for_input(CHANNELS, 3, **TINY)
     path = ckpt.save(tmp_path / "m360.safetensors", OccupancyNet(cfg).eval(), np.ones(18))
-    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=1, dense=True, frames=1, dense_batches=(1,))
+    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=1, dense=True, frames=1, dense_batches=(1,),
+                          bf16=True)
     r = res["results"][0]
     a = r["all360"]
+    h = r["bf16"]["all360"]  # the bf16 twin's whole frames, alternating with these in the same run
+    assert h["voxels"] == a["voxels"] and h["total"] >= h["fusion"] + h["network"] - 1e-6 and h["network"] > 0
     assert r["own"] == "360" and a["own"] and (a["cameras"], a["sweeps"], a["sweeps_used"]) == (6, 3, 3)
     assert a["total"] >= a["fusion"] + a["network"] - 1e-6 and a["fusion"] > 0  # the whole frame, fusion included
     assert isinstance(r["dense"]["batch1"]["per_frame_ms"], float)  # the dense twin, same run
@@ -68,6 +71,8 @@ def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_tw
     row = next(ln for ln in text.splitlines() if ln.startswith("| cpu | 360 | 1 |"))
     assert "6 cams, 3 sweeps, own" in row and row.rstrip(" |").split("|")[-2].strip() != "-"  # dense figures present
     assert "(issue 9)" in text and "(cameras 6, sweeps 3)" in text
+    assert any(ln.startswith("| cpu | 360 | 1 |") and "**bf16**" in ln for ln in text.splitlines())
+    assert "At bf16 (--precision bf16" in text
 
 
 def test_the_other_input_is_laid_out_in_the_networks_channels(tiny_data):

@@ -105,3 +105,21 @@ def test_bundled_checkpoint_on_cuda_predicts_what_it_predicts_on_cpu():
     # float32 on two devices: a logit near 0 may prune differently, so nearly all, not all, voxels agree
     assert occ.sum() > 100 and (cpu.labels[occ] == gpu.labels[occ]).mean() > 0.99
     np.testing.assert_allclose(gpu.levels[0].logits, cpu.levels[0].logits, rtol=1e-3, atol=1e-3)
+
+
+def test_bf16_on_cuda_predicts_what_fp32_predicts_on_cpu():
+    # --precision bf16 on the GPU against the float32 model on the CPU, on the real keyframe: the same
+    # occupied voxels and labels but for near-ties (the CPU's own bf16 agrees to the same bounds:
+    # tests/test_model_bundled.py)
+    from occmodel.data.nuscenes import NuScenes
+    from occmodel.predictor import Predictor
+
+    if not REAL.is_dir():
+        pytest.skip("the real nuScenes keyframe is not here (../shared/data/nuscenes-real)")
+    ds = NuScenes(REAL)
+    frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
+    a, b = Predictor(device="cpu").predict(frame), Predictor(device="cuda", precision="bf16").predict(frame)
+    occ_a, occ_b = a.labels != 17, b.labels != 17
+    assert occ_a.sum() > 100 and (occ_a & occ_b).sum() / (occ_a | occ_b).sum() >= 0.95
+    both = occ_a & occ_b
+    assert (a.labels[both] == b.labels[both]).mean() >= 0.93

@@ -4,7 +4,8 @@
    the GPU against dense conv3d and the reference backend, bf16, the bundled checkpoint against its CPU
    predictions; ``tests/test_sparse_ops.py``: aten-call budgets and ``torch.cuda.set_sync_debug_mode``),
    in a child process that is waited for (and killed at the time limit);
-2. ``occmodel bench model --device cuda`` (front-only and 360-degree input, old loop, dense twin).
+2. ``occmodel bench model --device cuda`` (front-only and 360-degree input, old loop, dense twin; and, when
+   the tests passed, bf16 whole frames alternating with fp32's).
 Needs a clone of the repository (the tests live beside the package).
 """
 
@@ -45,7 +46,7 @@ def run_gpu_check(data, repeats: int = 50, console=None) -> int:
     from occmodel.bench.model import format_report, run_model_bench
 
     say("[2/2] bench model --device cuda ...")
-    res = run_model_bench(data, None, devices=["cuda"], repeats=repeats, dense=True, console=console)
+    res = run_model_bench(data, None, devices=["cuda"], repeats=repeats, dense=True, console=console, bf16=rc == 0)
     say(format_report(res))
     say(f"GPU check done in {time.perf_counter() - t0:.0f} s")
     return 0 if rc == 0 else 1

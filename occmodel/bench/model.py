@@ -403,5 +403,6 @@ def format_report(res: dict) -> str:
             peak = a.get("peak_total_mb") or a["peak_mb"]
             lines.append(f"Targets ({r['device']}, batch 1, 360; set for an H100): >= {ALL_CUDA_FPS:.0f} FPS: "
                          f"{a['fps']:.0f} FPS, {'met' if a['fps'] >= ALL_CUDA_FPS else 'NOT met'}; peak <= "
-                         f"{ALL_CUDA_PEAK_MB:.0f} MB: {peak:.0f} MB, {'met' if peak <= ALL_CUDA_PEAK_MB else 'NOT met'}.")
+                         f"{ALL_CUDA_PEAK_MB:.0f} MB: {peak:.0f} MB, {'met' if peak <= ALL_CUDA_PEAK_MB else 'NOT met'}."
+                         + (f" At bf16: {r['bf16']['all360']['fps']:.0f} FPS." if r.get("bf16") else ""))
     return "\n".join(lines)
