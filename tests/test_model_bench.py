@@ -133,6 +133,13 @@ def test_engine_bench_reports_old_loop_dense_and_growth():
         a @ a
     mine = 3 * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
     assert mine / 4 < probe < mine * 4 and f"fp32 GEMM {probe:.0f} GFLOP/s" in text
+    half = res["machine"]["bf16_gemm_gflops"]  # and the bf16 rate beside it (AMX or not)
+    b = a.bfloat16()
+    t0 = time.perf_counter()
+    for _ in range(3):
+        b @ b
+    mine16 = 3 * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
+    assert mine16 / 4 < half < mine16 * 4 and f"(bf16 {half:.0f})" in text
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")

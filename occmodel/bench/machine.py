@@ -32,8 +32,9 @@ def _lscpu() -> dict:
 
 
 def speed_probe(repeats: int = 5) -> dict:
-    """{"gemm_gflops": fp32 1024^3 matmul, "gather_gbs": 256k random rows of 32 floats gathered}, medians
-    at torch's thread count, on the CPU (~0.2 s)."""
+    """{"gemm_gflops": fp32 1024^3 matmul, "bf16_gemm_gflops": the same in bf16 (several times the fp32 rate
+    where the CPU has AMX, below it where bf16 is emulated: what ``--precision bf16`` can gain),
+    "gather_gbs": 256k random rows of 32 floats gathered}, medians at torch's thread count, on the CPU (~0.3 s)."""
     g = torch.Generator().manual_seed(0)
     a, b = torch.randn(1024, 1024, generator=g), torch.randn(1024, 1024, generator=g)
     x = torch.randn(1 << 18, 32, generator=g)
@@ -49,8 +50,11 @@ def speed_probe(repeats: int = 5) -> dict:
         return statistics.median(ts)
 
     gemm = median_s(lambda: a @ b)
+    ah, bh = a.bfloat16(), b.bfloat16()
+    gemm16 = median_s(lambda: ah @ bh)
     gather = median_s(lambda: x.index_select(0, idx))
-    return {"gemm_gflops": 2 * 1024 ** 3 / gemm / 1e9, "gather_gbs": 2 * x.numel() * 4 / gather / 1e9}
+    return {"gemm_gflops": 2 * 1024 ** 3 / gemm / 1e9, "bf16_gemm_gflops": 2 * 1024 ** 3 / gemm16 / 1e9,
+            "gather_gbs": 2 * x.numel() * 4 / gather / 1e9}
 
 
 def machine(probe: bool = True) -> dict:
@@ -88,6 +92,7 @@ def describe(m: dict) -> str:
     if "load" in m:
         s += f"; load average {m['load']:.2f} at the start (other processes share these cores: numbers are noisy above ~1 per core)"
     if "gemm_gflops" in m:
-        s += (f"; speed probe: fp32 GEMM {m['gemm_gflops']:.0f} GFLOP/s, row gather {m['gather_gbs']:.1f} GB/s "
+        bf16 = f" (bf16 {m['bf16_gemm_gflops']:.0f})" if "bf16_gemm_gflops" in m else ""
+        s += (f"; speed probe: fp32 GEMM {m['gemm_gflops']:.0f} GFLOP/s{bf16}, row gather {m['gather_gbs']:.1f} GB/s "
               "(compare runs at similar probes)")
     return s
