@@ -3,7 +3,6 @@ plus what each completion decoder level generated and kept (the viewer shows it)
 
 from __future__ import annotations
 
-import copy
 import sys
 import time
 from dataclasses import dataclass
@@ -69,19 +68,17 @@ class Predictor:
     per Predictor through ``notify`` (default: one line on stderr)."""
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
-                 notify: Callable[[str], None] | None = None, fold_batchnorm: bool = True,
-                 precision: str = "fp32"):
+                 notify: Callable[[str], None] | None = None, precision: str = "fp32"):
         if precision not in PRECISIONS:
             raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
         self.device = check_device(device)  # "cuda" without CUDA: one line listing what the machine has
         self.model, self.meta = ckpt.load(checkpoint, self.device)
-        # what runs: the BatchNorms folded into the convolutions (same outputs up to rounding, faster);
-        # bf16: that copy's weights and every feature in bfloat16 (GEMMs accumulate in float32; on CPUs
-        # with AMX several times faster than float32; what it changes is measured in BENCHMARKS.md)
+        # what runs (``model`` stays the trained network): the BatchNorms folded into the convolutions
+        # (same outputs up to rounding, faster); bf16: that copy's weights and every feature in bfloat16
+        # (GEMMs accumulate in float32; on CPUs with AMX several times faster than float32; what it
+        # changes is measured in BENCHMARKS.md)
         self.precision, self.dtype = precision, PRECISIONS[precision]
-        self.net = self.model.for_inference() if fold_batchnorm else self.model
-        if self.dtype != torch.float32:
-            self.net = (self.net if fold_batchnorm else copy.deepcopy(self.net)).to(self.dtype)
+        self.net = self.model.for_inference().to(self.dtype)
         self.decoder_depth: int = self.model.decoder_depth
         # what a frame must carry for this model: read frames with ``sweeps=predictor.sweeps_to_read``
         self.cameras: list[str] = list(self.model.cfg.cameras)

@@ -343,6 +343,12 @@ def _input_label(r: dict) -> str:
         ", own" if r["own"] else ", cost figure")
 
 
+def _frame_cell(a: dict) -> str:
+    """A whole frame's figure: total ms (its split; FPS)."""
+    return (f"{_v(a['total'])} (fusion {_v(a['fusion'])}, completion {_v(a['completion'])}, semantic "
+            f"{_v(a['semantic'])}; {_v(a['fps'], '{:.1f}')} FPS)")
+
+
 def _bf16_targets(r: dict) -> str:
     h = r.get("bf16")
     if not h:
@@ -369,16 +375,14 @@ def format_report(res: dict) -> str:
         for kind, key in (("front", "batch1"), ("360", "all360")):
             a = r[key]
             peak = _v(a["peak_mb"]) + (f" ({_v(a['peak_total_mb'])} with weights)" if a.get("peak_total_mb") else "")
-            lines.append(f"| {r['device']} | {kind} | 1 | {_input_label(a)} | {a['voxels']} | {_v(a['total'])} (fusion "
-                         f"{_v(a['fusion'])}, completion {_v(a['completion'])}, semantic {_v(a['semantic'])}; "
-                         f"{_v(a['fps'], '{:.1f}')} FPS) | {_v(a['old_total'])} (network {_v(a['old_network'])}) | {peak} | "
+            lines.append(f"| {r['device']} | {kind} | 1 | {_input_label(a)} | {a['voxels']} | {_frame_cell(a)} | "
+                         f"{_v(a['old_total'])} (network {_v(a['old_network'])}) | {peak} | "
                          f"{_v(d1.get('per_frame_ms', '-'))} | {_v(d1.get('peak_mb', '-'))} |")
         for kind, key in (("front", "batch1"), ("360", "all360")):
             if key in r.get("bf16", {}):
                 a = r["bf16"][key]
-                lines.append(f"| {r['device']} | {kind} | 1 | {_input_label(a)}, **bf16** | {a['voxels']} | {_v(a['total'])} "
-                             f"(fusion {_v(a['fusion'])}, completion {_v(a['completion'])}, semantic {_v(a['semantic'])}; "
-                             f"{_v(a['fps'], '{:.1f}')} FPS) | | | | |")
+                lines.append(f"| {r['device']} | {kind} | 1 | {_input_label(a)}, **bf16** | {a['voxels']} | "
+                             f"{_frame_cell(a)} | | | | |")
         for kind, key in (("front", "batch1"), ("360", "all360")):
             b6 = r[key]["batch6"]
             lines.append(f"| {r['device']} | {kind} | 6 | {_input_label(r[key])} | | {_v(b6['per_frame_ms'])} (network only) | | "
