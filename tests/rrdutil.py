@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections import defaultdict
 from pathlib import Path
 
@@ -71,3 +73,33 @@ class Layout:
             if path.startswith("container/") and self._one(e.get("ContainerBlueprint:display_name")) == name:
                 return self._one(e.get("ContainerBlueprint:grid_columns")), [self.view(v) for v in e["ContainerBlueprint:contents"]]
         raise KeyError(f"no container named {name!r}")
+
+
+def _canonical(value):
+    """A value read back from an .rrd, with floats rounded to 4 decimals: equal data gives equal text even
+    where the last bit of a float differs between CPUs' vector paths."""
+    if isinstance(value, float):
+        return round(value, 4)
+    if isinstance(value, (list, tuple)):
+        return [_canonical(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _canonical(v) for k, v in sorted(value.items())}
+    if isinstance(value, (bytes, bytearray)):
+        return hashlib.sha256(value).hexdigest()
+    return value
+
+
+def digest(path: str | Path) -> dict[str, dict[str, dict[str, str]]]:
+    """entity -> component -> frame (or "static") -> sha256 of the canonical values logged there."""
+    rec = Recording(path)
+    out: dict[str, dict[str, dict[str, str]]] = {}
+    for entity, columns in sorted(rec.columns.items()):
+        if entity.startswith("__properties"):  # the recording's start time: differs every run
+            continue
+        for component, rows in sorted(columns.items()):
+            per_frame: dict[str, list] = defaultdict(list)
+            for t, v in rows:
+                per_frame["static" if t is None else str(t)].append(_canonical(v))
+            out.setdefault(entity, {})[component] = {
+                t: hashlib.sha256(json.dumps(vs, sort_keys=True).encode()).hexdigest()[:16] for t, vs in sorted(per_frame.items())}
+    return out
