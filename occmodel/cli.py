@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from occmodel.regions import DEFAULT_REGION, REGION_HELP
+from occmodel.eval.regions import DEFAULT_REGION, REGION_HELP
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="occmodel: train, evaluate and benchmark the occupancy model.")
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Benchmarks (engine layers, whole model).")
@@ -35,9 +35,9 @@ PRECISION_HELP = ("fp32 (the trained numbers) | bf16 (weights and features in bf
 
 
 def _errors() -> tuple[type[BaseException], ...]:
-    from occmodel.checkpoint import CheckpointError
-    from occmodel.data.errors import DataError
-    from occmodel.metrics import MetricsError
+    from occmodel.model.checkpoint import CheckpointError
+    from occmodel.runtime.errors import DataError
+    from occmodel.eval.metrics import MetricsError
 
     return (DataError, CheckpointError, MetricsError, ValueError, FileNotFoundError, NotADirectoryError)
 
@@ -63,7 +63,7 @@ def _channels(**given: Optional[str]) -> dict:
 
 
 def _cameras(text: str) -> list[str]:
-    from occmodel.fusion import CHANNELS
+    from occmodel.model.fusion import CHANNELS
 
     if text.strip().lower() == "all":
         return list(CHANNELS)
@@ -101,9 +101,9 @@ def train(
                                "(3, chosen by the ablation in BENCHMARKS.md; the paper: 1)"),
 ) -> None:
     """Train the occupancy network (under torchrun: DistributedDataParallel, same command)."""
-    from occmodel.fusion import SWEEPS_360
-    from occmodel.network import ModelConfig
-    from occmodel.train import TrainConfig, train as run_train
+    from occmodel.model.fusion import SWEEPS_360
+    from occmodel.model.network import ModelConfig
+    from occmodel.model.train import TrainConfig, train as run_train
 
     if threads:
         import torch
@@ -141,7 +141,7 @@ def eval_cmd(
     """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1."""
     from rich.markdown import Markdown
 
-    from occmodel.evaluate import evaluate, report_lines, tables, write_json
+    from occmodel.pipeline.evaluate import evaluate, report_lines, tables, write_json
 
     try:
         if pred is not None and checkpoint is not None:
@@ -149,7 +149,7 @@ def eval_cmd(
         if pred is not None and precision != "fp32":
             raise ValueError("--precision applies to a model that runs here; --pred scores files as they are")
         if json_out:  # before the work, not after scoring the whole split
-            from occmodel.atomic import check_writable
+            from occmodel.runtime.atomic import check_writable
 
             check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
         res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console, pred=pred,
@@ -182,8 +182,8 @@ def predict_cmd(
 ) -> None:
     """Write the model's prediction for every keyframe of a split: one file each, atomic, resumable."""
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.sources import load_model
-    from occmodel.write_predictions import check_out, write_split
+    from occmodel.predictions.sources import load_model
+    from occmodel.pipeline.write import check_out, write_split
 
     try:
         check_out(out, fmt)  # before loading a model: a wrong --out fails at once
@@ -282,7 +282,7 @@ def bench_gpu(
 
 
 def main() -> None:
-    from occmodel.terminate import install
+    from occmodel.runtime.terminate import install
 
     install()  # SIGTERM unwinds like Ctrl-C: temporary files are removed, children stopped
     app()

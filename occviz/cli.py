@@ -12,8 +12,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from occmodel.data.errors import DataError
-from occmodel.regions import DEFAULT_REGION, REGION_HELP, REGIONS, region_error
+from occmodel.runtime.errors import DataError
+from occmodel.eval.regions import DEFAULT_REGION, REGION_HELP, REGIONS, region_error
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Look inside 3D semantic occupancy: sensors, model, errors.")
 err = Console(stderr=True)
@@ -57,7 +57,7 @@ def friendly(fn):
 def announce(sources, ds) -> None:
     """Say which layout each prediction folder was found in (people check they gave the right one),
     and how many of its files name sample tokens this dataset does not know (another split or dataset)."""
-    from occviz.pred_sources import unknown_tokens
+    from occviz.pipeline.sources import unknown_tokens
 
     for src in sources or []:
         if src.kind == "directory":
@@ -73,7 +73,7 @@ def announce(sources, ds) -> None:
 @friendly
 def list_scenes(dataroot: Optional[Path] = DataRoot, version: Optional[str] = Version, occ_root: Optional[Path] = OccRoot):
     """Print the scenes: token, name, keyframes, whether Occ3D ground truth is present."""
-    from occviz.source import open_dataset
+    from occviz.pipeline.dataset import open_dataset
 
     ds = open_dataset(dataroot, version, occ_root)
     table = Table(title=f"{ds.shown_root} ({ds.version})")
@@ -125,8 +125,8 @@ def scene(
 ):
     """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
     input, decoder levels, prediction, errors and IoU. --backend viser serves the browser inspection app."""
-    from occviz.outputs import check_writable
-    from occviz.source import open_dataset
+    from occviz.system.outputs import check_writable
+    from occviz.pipeline.dataset import open_dataset
 
     if backend not in ("rerun", "viser"):
         raise DataError(f"--backend {backend}: expected rerun or viser")
@@ -139,8 +139,8 @@ def scene(
     ds = open_dataset(dataroot, version, occ_root, scene=token)  # embedded: this scene first
     rec_scene, start = ds.resolve(token)
     stop = None if frames is None else start + frames
-    from occviz.show import serve_viser, show_rerun
-    from occviz.pred_sources import open_sources
+    from occviz.pipeline.show import serve_viser, show_rerun
+    from occviz.pipeline.sources import open_sources
 
     sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
@@ -169,9 +169,9 @@ def export(
     precision: str = Precision,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
-    from occviz.failures import export_scenes
-    from occviz.source import open_dataset
-    from occviz.pred_sources import open_sources
+    from occviz.pipeline.ranking import export_scenes
+    from occviz.pipeline.dataset import open_dataset
+    from occviz.pipeline.sources import open_sources
 
     check_region(region)
     ds = open_dataset(dataroot, version, occ_root)
@@ -201,10 +201,10 @@ def worst(
 ):
     """Score every frame of a split, print the ranking, record the N worst frames (rank timeline).
     With two --pred folders the frames are ranked by A and recorded with the comparison."""
-    from occviz.failures import Criterion, rank_split, ranking_table, write_worst
-    from occviz.outputs import check_writable
-    from occviz.source import open_dataset
-    from occviz.pred_sources import open_sources
+    from occviz.pipeline.ranking import Criterion, rank_split, ranking_table, write_worst
+    from occviz.system.outputs import check_writable
+    from occviz.pipeline.dataset import open_dataset
+    from occviz.pipeline.sources import open_sources
 
     check_writable(out_file)
     check_region(region)
@@ -277,7 +277,7 @@ def bench_voxels(
     frames: int = typer.Option(20, "--frames", min=1),
 ):
     """Compare VoxelGridMap, Points3D and Boxes3D for drawing voxels: logging time and file size."""
-    from occviz.bench import bench_voxel_logging, format_voxel_table
+    from occviz.bench.voxels import bench_voxel_logging, format_voxel_table
 
     typer.echo(format_voxel_table(bench_voxel_logging(labels, frames)))
 
@@ -302,12 +302,12 @@ def bench_scene(
     frame-switch latency as the server and a connected client see it."""
     import torch
 
-    from occviz.bench_scene import bench_export, bench_viser, format_scene_bench
-    from occviz.rerun_app import load_predictor
-    from occviz.source import open_dataset
+    from occviz.bench.scene import bench_export, bench_viser, format_scene_bench
+    from occviz.pipeline.sources import load_predictor
+    from occviz.pipeline.dataset import open_dataset
 
     if threads is not None:
-        from occmodel.threads import set_threads
+        from occmodel.runtime.threads import set_threads
 
         set_threads(threads)  # explicit: the viewer's default of one thread must not override it
 
@@ -319,7 +319,7 @@ def bench_scene(
     what = f"{rec.name}, checkpoint {checkpoint or 'bundled'}, device {device}, {os.cpu_count()} CPUs, {torch.get_num_threads()} torch threads"
     typer.echo(format_scene_bench(export, viser, what))
     if attribution_cost:
-        from occviz.bench_scene import bench_attribution_cost, format_attribution_cost
+        from occviz.bench.scene import bench_attribution_cost, format_attribution_cost
 
         typer.echo("\n" + format_attribution_cost(bench_attribution_cost(ds, rec.token, predictor, frames, attribution_cost)))
 
@@ -332,13 +332,13 @@ def bench_tables(
 ):
     """Tables of trainval's size: bare json.load vs the reader's first open (index built) and
     second open (index cached), each in its own process (wall time and peak RSS)."""
-    from occviz.bench_tables import bench_tables as run, format_tables_bench
+    from occviz.bench.tables import bench_tables as run, format_tables_bench
 
     typer.echo(format_tables_bench(run(scale, out_dir, progress=lambda m: err.print(m, highlight=False))))
 
 
 def main() -> None:
-    from occmodel.terminate import install
+    from occmodel.runtime.terminate import install
 
     install()  # SIGTERM unwinds like Ctrl-C: no .partial file left, no child left serving
     app()

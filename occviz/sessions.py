@@ -41,10 +41,10 @@ from pathlib import Path
 from typing import Any
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
-from occmodel.data.errors import DataError
-from occmodel.regions import DEFAULT_REGION, REGIONS
-from occviz.layers import LAYER_GROUPS, LAYER_NAMES, MASK_MODES, known_layer
-from occviz.pred_sources import PRECISIONS
+from occmodel.runtime.errors import DataError
+from occmodel.eval.regions import DEFAULT_REGION, REGIONS
+from occviz.layers.frame import LAYER_GROUPS, LAYER_NAMES, MASK_MODES, known_layer
+from occviz.pipeline.sources import PRECISIONS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -282,11 +282,11 @@ def run_session(s: Session, out=None, block: bool = True):
     Viser: serve the page; with ``block`` until Ctrl-C, else return the running ``ViserApp``."""
     from rich.console import Console
 
-    from occviz import failures
-    from occviz.layers import layer_predicate
+    from occviz.pipeline import ranking as failures
+    from occviz.layers.frame import layer_predicate
     from occviz.sinks.filtered import FilteredSink
-    from occviz.source import open_dataset
-    from occviz.pred_sources import open_sources, unknown_tokens
+    from occviz.pipeline.dataset import open_dataset
+    from occviz.pipeline.sources import open_sources, unknown_tokens
 
     out = out or Console()
     ds = open_dataset(s.dataroot, s.version, s.occ_root)
@@ -298,7 +298,7 @@ def run_session(s: Session, out=None, block: bool = True):
             out.print(f"{src.dir.describe()}" + (f"; {len(unknown)} sample tokens the dataset does not know (ignored)" if unknown else ""))
 
     if s.backend == "viser":
-        from occviz.show import serve_viser
+        from occviz.pipeline.show import serve_viser
 
         if s.samples is not None:
             scene, start = ds.resolve(s.samples[0])
@@ -315,8 +315,8 @@ def run_session(s: Session, out=None, block: bool = True):
 
     wrap = filtered if keep is not None or s.mask_mode != "all" else None
 
-    from occviz.outputs import ensure_dir
-    from occviz.safe_paths import output_file
+    from occviz.system.outputs import ensure_dir
+    from occviz.system.safe_paths import output_file
 
     ensure_dir(s.out_dir, f"{s.path}: output.dir {s.out_dir}")  # a file or read-only folder: one line
     if s.scenes is not None:

@@ -1,4 +1,4 @@
-"""Where each missed voxel was lost (occmodel.attribution), on hand-built decoder levels whose answer
+"""Where each missed voxel was lost (occmodel.eval.attribution), on hand-built decoder levels whose answer
 is known voxel by voxel, and on a real Predictor run checked against the labels and a brute-force trace."""
 
 from __future__ import annotations
@@ -8,12 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from occmodel.attribution import (HEAD_FREE, NO_LEVEL, NOT_GENERATED, PRUNED, WRONG_CLASS, AttributionUnavailable,
+from occmodel.eval.attribution import (HEAD_FREE, NO_LEVEL, NOT_GENERATED, PRUNED, WRONG_CLASS, AttributionUnavailable,
                                   attribute, stage_names)
-from occmodel.attribution_summary import AttributionSummary
+from occmodel.eval.attribution_summary import AttributionSummary
 from occmodel.classes import FREE
 from occmodel.geometry import GRID_SHAPE
-from occmodel.predictor import LevelRecord
+from occmodel.model.predictor import LevelRecord
 
 O = np.array([100, 100, 0])  # the ego origin's column: voxels near it lie in the 0-20 m band
 STRIDES = [(4, 4, 4), (2, 2, 2), (1, 1, 1)]
@@ -148,8 +148,8 @@ def test_real_predictor_stage_counts_sum_to_the_false_negatives(small_dataset):
     import torch
 
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.metrics import evaluation_mask
-    from occmodel.predictor import Predictor
+    from occmodel.eval.metrics import evaluation_mask
+    from occmodel.model.predictor import Predictor
 
     ds = NuScenes(small_dataset)
     tok = ds.sample_tokens(ds.scenes[0].token)[1]

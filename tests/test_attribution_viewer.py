@@ -12,9 +12,9 @@ import pytest
 
 from occmodel.classes import FREE
 from occmodel.data.nuscenes import NuScenes
-from occmodel.metrics import evaluation_mask
-from occviz.attribution_layers import attribution_enabled, fn_layer_names
-from occviz.layers import ERROR_COLORS, describe_frame
+from occmodel.eval.metrics import evaluation_mask
+from occviz.layers.attribution import attribution_enabled, fn_layer_names
+from occviz.layers.frame import ERROR_COLORS, describe_frame
 from rrdutil import Recording
 from viewer_support import tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
 
@@ -24,7 +24,7 @@ OCC = "world/ego/occ/"
 
 @pytest.fixture(scope="module")
 def recorded(small_dataset, tiny_predictor, tmp_path_factory):  # noqa: F811
-    from occviz.rerun_app import record_to_file
+    from occviz.sinks.rerun.app import record_to_file
 
     ds = NuScenes(small_dataset)
     scene = ds.scenes[0]
@@ -126,7 +126,7 @@ class LevellessPredictor:
 
 
 def test_predictions_without_levels_say_why_they_are_not_traced(small_dataset, tiny_predictor):  # noqa: F811
-    from occviz.summary import scene_summary
+    from occviz.layers.summary import scene_summary
 
     ds = NuScenes(small_dataset)
     frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
@@ -148,7 +148,7 @@ def test_sessions_accept_the_stage_layers_and_refuse_unknown_stages():
 
 @pytest.mark.slow
 def test_bench_measures_the_export_with_attribution_off_and_on(small_dataset, tiny_predictor):  # noqa: F811
-    from occviz.bench_scene import bench_attribution_cost, format_attribution_cost
+    from occviz.bench.scene import bench_attribution_cost, format_attribution_cost
 
     ds = NuScenes(small_dataset)
     with torch_threads(1):

@@ -2,7 +2,7 @@
 with nuScenes' rates (a tiny scale here; the benchmark itself is not timed in tests)."""
 
 from occmodel.data.nuscenes import NuScenes
-from occviz.bench_tables import generate_tables
+from occviz.bench.tables import generate_tables
 
 
 def test_generated_tables_have_nuscenes_rates_and_read_back(tmp_path):

@@ -48,7 +48,7 @@ def test_a_forked_child_does_not_hang_on_torch_s_pool_and_gets_numpy_s_product()
 
 def test_the_fused_input_does_not_depend_on_which_product_runs(small_dataset):
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.fusion import CHANNELS, fuse
+    from occmodel.model.fusion import CHANNELS, fuse
 
     ds = NuScenes(small_dataset)
     token = ds.sample_tokens(ds.scenes[0].name)[1]

@@ -3,7 +3,7 @@
 import numpy as np
 
 from occmodel import geometry
-from occviz.layers import project_voxels
+from occviz.layers.frame import project_voxels
 
 K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]])
 # Camera at the height and lateral position of voxel column (j=99, k=2), looking along ego +x.

@@ -10,7 +10,7 @@ import pytest
 from occmodel import geometry
 from occmodel.classes import FREE
 from occmodel.data.frame import Frame, OccupancyGT
-from occmodel.metrics import MetricsError, OccMetrics, evaluation_mask, frame_metrics, front_visible
+from occmodel.eval.metrics import MetricsError, OccMetrics, evaluation_mask, frame_metrics, front_visible
 
 SHAPE = geometry.GRID_SHAPE
 
@@ -160,7 +160,7 @@ def test_evaluation_mask_requires_gt():
 def test_front_region_within_the_camera_mask_equals_the_full_projection(small_dataset):
     """evaluation_mask projects only the mask_camera voxels; that must equal projecting the whole grid."""
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.metrics import evaluation_mask, front_visible
+    from occmodel.eval.metrics import evaluation_mask, front_visible
 
     ds = NuScenes(small_dataset)
     f = ds.frame(ds.sample_tokens(ds.scenes[0].name)[0])

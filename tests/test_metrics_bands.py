@@ -4,7 +4,7 @@ import numpy as np
 
 from occmodel.classes import FREE
 from occmodel.geometry import GRID_SHAPE
-from occmodel.metrics import BandedMetrics, distance_band_masks, native_region
+from occmodel.eval.metrics import BandedMetrics, distance_band_masks, native_region
 
 
 def _radius_of(i: int, j: int) -> float:
@@ -42,7 +42,7 @@ def test_a_model_is_scored_in_the_region_its_cameras_cover():
 
 
 def test_band_confusions_add_up_to_the_whole_mask_confusion():
-    from occmodel.metrics import banded_confusion, confusion_matrix
+    from occmodel.eval.metrics import banded_confusion, confusion_matrix
 
     rng = np.random.default_rng(0)
     gt = rng.integers(0, 18, GRID_SHAPE).astype(np.uint8)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from occmodel.classes import FREE
-from occmodel.train import Sample, TrainConfig, augment, collate, shift_volume
+from occmodel.model.train import Sample, TrainConfig, augment, collate, shift_volume
 
 
 def _sample():
@@ -59,7 +59,7 @@ def test_collate_batches_targets_inside_the_region():
 
 def test_frames_without_gt_are_not_training_samples():
     from occmodel.data.frame import Frame
-    from occmodel.train import prepare
+    from occmodel.model.train import prepare
 
     f = Frame(sample_token="t", scene_token="s", scene_name="x", index=0, timestamp=0,
               image=np.zeros((900, 1600, 3), np.uint8), intrinsics=np.eye(3), cam_to_ego=np.eye(4),

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from occmodel import checkpoint as ckpt
+from occmodel.model import checkpoint as ckpt
 from occmodel import geometry
 from occmodel.bench.engine import _fit, format_table, run_engine_bench
 from occmodel.bench.model import SWEEPS_360, DenseTwin, format_report, fuse_all_points, fuse_for, run_model_bench
-from occmodel.fusion import CHANNELS, FRONT_ONLY, fuse
-from occmodel.network import ModelConfig, OccupancyNet
+from occmodel.model.fusion import CHANNELS, FRONT_ONLY, fuse
+from occmodel.model.network import ModelConfig, OccupancyNet
 
 TINY = dict(enc_channels=[4, 8, 8], sem_channels=[4, 8, 8])
 

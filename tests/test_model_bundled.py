@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from occmodel import checkpoint as ckpt
+from occmodel.model import checkpoint as ckpt
 from occmodel.data import synth  # the project's own module: a broken import must fail, never skip
-from occmodel.metrics import OccMetrics, evaluation_mask, frame_metrics, native_region
-from occmodel.predictor import Predictor
+from occmodel.eval.metrics import OccMetrics, evaluation_mask, frame_metrics, native_region
+from occmodel.model.predictor import Predictor
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 FREE = 17  # Occ3D's free label (README, "Conventions")
@@ -42,7 +42,7 @@ def published() -> tuple[float, float]:
 
 
 class ByHand:
-    """IoU and mIoU counted voxel by voxel with numpy, independently of occmodel.metrics:
+    """IoU and mIoU counted voxel by voxel with numpy, independently of occmodel.eval.metrics:
     completion IoU = |pred occupied & gt occupied| / |pred occupied | gt occupied| inside the mask,
     class IoU = |pred c & gt c| / |pred c | gt c| summed over frames, mIoU = mean over classes seen."""
 
@@ -102,7 +102,7 @@ def unseen_scene(tmp_path_factory):
 
 
 def test_bundled_model_completes_an_unseen_scene(unseen_scene):
-    # a scene from a seed the training never saw; scored by hand and by occmodel.metrics alike
+    # a scene from a seed the training never saw; scored by hand and by occmodel.eval.metrics alike
     p = Predictor()
     hand = ByHand()
     for frame in unseen_scene:

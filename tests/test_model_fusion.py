@@ -8,7 +8,7 @@ import torch
 
 from occmodel import geometry
 from occmodel.data.frame import Frame
-from occmodel.fusion import (
+from occmodel.model.fusion import (
     RGB_MEAN,
     RGB_STD,
     TinyImageEncoder,

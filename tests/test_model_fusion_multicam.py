@@ -6,7 +6,7 @@ import pytest
 
 from occmodel import geometry
 from occmodel.data.frame import CameraView, Frame, Sweep
-from occmodel.fusion import fuse, input_channels
+from occmodel.model.fusion import fuse, input_channels
 
 RED, GREEN, BLUE = (255, 0, 0), (0, 255, 0), (0, 0, 255)
 # camera axes (x right, y down, z forward) as columns in the ego frame (x forward, y left, z up)

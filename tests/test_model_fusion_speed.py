@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from occmodel.data.frame import CameraView, Frame
-from occmodel.fusion import PAINT_REDUCTION, bilinear_sample, fuse, reduced_position
+from occmodel.model.fusion import PAINT_REDUCTION, bilinear_sample, fuse, reduced_position
 
 LOOK_FORWARD = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # camera x right, y down, z forward in ego axes
 LOOK_BACK = np.array([[0, 0, -1], [1, 0, 0], [0, -1, 0]], float)

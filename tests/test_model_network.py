@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from occmodel import checkpoint as ckpt
+from occmodel.model import checkpoint as ckpt
 from occmodel import geometry
 from occmodel.classes import FREE
 from occmodel.data.frame import Frame
-from occmodel.losses import OccupancyLoss, Targets, class_balanced_weights
-from occmodel.network import ModelConfig, OccupancyNet, dilate
-from occmodel.predictor import Predictor
+from occmodel.model.losses import OccupancyLoss, Targets, class_balanced_weights
+from occmodel.model.network import ModelConfig, OccupancyNet, dilate
+from occmodel.model.predictor import Predictor
 from occmodel.sparse import SparseTensor
 from occmodel.sparse import nn as spnn
 

@@ -11,11 +11,11 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from occmodel import checkpoint as ckpt
+from occmodel.model import checkpoint as ckpt
 from occmodel.data.nuscenes import NuScenes
-from occmodel.fusion import CHANNELS, fuse
-from occmodel.network import ModelConfig, OccupancyNet
-from occmodel.predictor import Predictor
+from occmodel.model.fusion import CHANNELS, fuse
+from occmodel.model.network import ModelConfig, OccupancyNet
+from occmodel.model.predictor import Predictor
 
 TINY = dict(enc_channels=[4, 8, 8], sem_channels=[4, 8, 8])
 

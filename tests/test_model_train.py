@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from occmodel import checkpoint as ckpt
+from occmodel.model import checkpoint as ckpt
 from occmodel.cli import app
-from occmodel.network import ModelConfig
-from occmodel.train import TrainConfig, state_path, train
+from occmodel.model.network import ModelConfig
+from occmodel.model.train import TrainConfig, state_path, train
 
 TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
 
@@ -92,8 +92,8 @@ def test_cli_errors_are_one_line(tmp_path):
 
 def test_a_six_camera_multi_sweep_model_trains_records_its_input_and_predicts_all_round(tiny_data, tmp_path):
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.fusion import CHANNELS
-    from occmodel.predictor import Predictor
+    from occmodel.model.fusion import CHANNELS
+    from occmodel.model.predictor import Predictor
 
     out = tmp_path / "360.safetensors"
     model = ModelConfig.for_input(CHANNELS, 2, **TINY)

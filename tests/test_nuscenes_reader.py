@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 from occmodel.data.nuscenes import NuScenes
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from occmodel.classes import CLASS_INDEX, FREE
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 from occmodel.data.occ3d import Occ3D, load_labels
 from occmodel.geometry import VOXEL_SIZE, voxel_centers
 

@@ -12,7 +12,7 @@ import pytest
 
 from occmodel.classes import FREE
 from occmodel.data.nuscenes import NuScenes
-from occmodel.evaluate import evaluate, split_tokens
+from occmodel.pipeline.evaluate import evaluate, split_tokens
 from viewer_support import ENV, tiny_checkpoint  # noqa: F401 (fixture)
 
 

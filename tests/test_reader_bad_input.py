@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 from occmodel.data.nuscenes import NuScenes
 from occmodel.data.occ3d import load_labels
 

@@ -15,7 +15,7 @@ from occmodel import geometry
 from occmodel.classes import FREE
 from occmodel.data.frame import Frame, OccupancyGT
 from occmodel.data.nuscenes import NuScenes
-from occmodel.metrics import evaluation_mask, frame_metrics
+from occmodel.eval.metrics import evaluation_mask, frame_metrics
 
 SHAPE = geometry.GRID_SHAPE
 

@@ -1,4 +1,4 @@
-"""occviz.children: a child, and what the child starts itself, end when occviz stops it or exits."""
+"""occviz.system.children: a child, and what the child starts itself, end when occviz stops it or exits."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from occviz import children
+from occviz.system import children
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 
@@ -41,7 +41,7 @@ def test_stop_ends_the_child_and_its_own_children():
 
 
 def test_children_end_when_the_parent_exits_or_is_killed():
-    # the parent: spawns through occviz.children, prints the child's pid, then exits or waits to be killed
+    # the parent: spawns through occviz.system.children, prints the child's pid, then exits or waits to be killed
     for how in ("exit", "kill"):
         code = ("import sys, time; from occviz import children; "
                 "p = children.spawn([sys.executable, '-c', 'import time; time.sleep(120)']); print(p.pid, flush=True); "

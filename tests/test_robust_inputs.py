@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from occmodel import checkpoint as ckpt
-from occmodel.data.errors import DataError
-from occmodel.network import ModelConfig, OccupancyNet
+from occmodel.model import checkpoint as ckpt
+from occmodel.runtime.errors import DataError
+from occmodel.model.network import ModelConfig, OccupancyNet
 from test_robust_outputs import cli, one_line_exit_2
 
 TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
@@ -65,7 +65,7 @@ def test_unknown_device_name_is_one_line(small_dataset, tmp_path):
 
 
 def test_device_check_accepts_what_the_machine_has():
-    from occmodel.device import check_device
+    from occmodel.runtime.device import check_device
 
     assert check_device("cpu") == torch.device("cpu")
     if torch.cuda.is_available():
@@ -85,7 +85,7 @@ class RunsCode:
 
 
 def _resume(data: Path, out: Path):
-    from occmodel.train import TrainConfig, train
+    from occmodel.model.train import TrainConfig, train
 
     cfg = TrainConfig(data=data, out=out, epochs=2, resume=True, limit_frames=2, progress=False, model=ModelConfig(**TINY))
     return train(cfg)
@@ -93,7 +93,7 @@ def _resume(data: Path, out: Path):
 
 @pytest.mark.parametrize("damage", ["garbage", "truncated", "pickled", "pickled-in-zip", "not-a-state"])
 def test_resume_from_a_bad_state_file(tiny, small_dataset, tmp_path, damage):
-    from occmodel.train import state_path
+    from occmodel.model.train import state_path
 
     out = tmp_path / "m.safetensors"
     for src in ckpt.paths(tiny):
@@ -126,7 +126,7 @@ def test_resume_from_a_bad_state_file(tiny, small_dataset, tmp_path, damage):
 
 
 def test_resume_error_is_one_line_from_the_cli(tiny, small_dataset, tmp_path):
-    from occmodel.train import state_path
+    from occmodel.model.train import state_path
 
     out = tmp_path / "m.safetensors"
     for src in ckpt.paths(tiny):
@@ -193,7 +193,7 @@ def test_session_name_is_not_a_path(small_dataset, tmp_path):
 
 
 def test_safe_stem_by_hand():
-    from occviz.safe_paths import output_file, safe_stem
+    from occviz.system.safe_paths import output_file, safe_stem
 
     assert safe_stem("scene-0061") == "scene-0061"
     assert safe_stem("Boston seaport: rain") == "Boston_seaport__rain"
@@ -206,8 +206,8 @@ def test_safe_stem_by_hand():
 
 # --- threads -------------------------------------------------------------------------------------------------
 def test_explicit_threads_survive_the_viewers_default(tiny):
-    from occmodel import threads
-    from occviz.rerun_app import load_predictor
+    from occmodel.runtime import threads
+    from occviz.sinks.rerun.app import load_predictor
 
     before = torch.get_num_threads()
     try:

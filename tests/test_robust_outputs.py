@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from occmodel import atomic
-from occmodel.data.errors import DataError
+from occmodel.runtime import atomic
+from occmodel.runtime.errors import DataError
 
 ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
 ENV.update(OMP_NUM_THREADS="1", COLUMNS="200")
@@ -91,10 +91,10 @@ def test_a_failed_write_leaves_no_file_and_the_old_target_unchanged(tmp_path):
 def test_every_writer_gives_a_plain_files_permissions(tmp_path, umask_027):
     import torch
 
-    from occmodel import checkpoint as ckpt
+    from occmodel.model import checkpoint as ckpt
     from occmodel.data.synth.tables import atomic_write
-    from occmodel.evaluate import write_json
-    from occmodel.network import ModelConfig, OccupancyNet
+    from occmodel.pipeline.evaluate import write_json
+    from occmodel.model.network import ModelConfig, OccupancyNet
 
     want = plain_open_mode(tmp_path)
     assert want == 0o640
@@ -102,7 +102,7 @@ def test_every_writer_gives_a_plain_files_permissions(tmp_path, umask_027):
     write_json({"confusion": np.zeros((2, 2)), "x": float("nan")}, tmp_path / "e.json")
     atomic_write(tmp_path / "t.json", b"[]")
     atomic.write_with(tmp_path / "s.pt", lambda p: torch.save({"epoch": 1}, p))
-    from occviz.outputs import atomic_output
+    from occviz.system.outputs import atomic_output
 
     with atomic_output(tmp_path / "r.rrd") as tmp:
         tmp.write_bytes(b"rrd")

@@ -190,7 +190,7 @@ def small_dataset_module(tmp_path_factory):
 
 
 def test_bundled_checkpoint_predicts_the_same_on_both_backends(frame):
-    from occmodel.predictor import Predictor
+    from occmodel.model.predictor import Predictor
 
     p = Predictor()
     with use_backend(ReferenceBackend()):

@@ -94,7 +94,7 @@ def test_union_dilate_prune_on_cuda_equal_cpu():
 
 def test_bundled_checkpoint_on_cuda_predicts_what_it_predicts_on_cpu():
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.predictor import Predictor
+    from occmodel.model.predictor import Predictor
 
     if not REAL.is_dir():
         pytest.skip("the real nuScenes keyframe is not here (../shared/data/nuscenes-real)")
@@ -112,7 +112,7 @@ def test_bf16_on_cuda_predicts_what_fp32_predicts_on_cpu():
     # occupied voxels and labels but for near-ties (the CPU's own bf16 agrees to the same bounds:
     # tests/test_model_bundled.py)
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.predictor import Predictor
+    from occmodel.model.predictor import Predictor
 
     if not REAL.is_dir():
         pytest.skip("the real nuScenes keyframe is not here (../shared/data/nuscenes-real)")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from occmodel import checkpoint as ckpt
+from occmodel.model import checkpoint as ckpt
 from occmodel.sparse import SparseTensor
 from occmodel.sparse import nn as spnn
 from occmodel.sparse.fold import fold_sequential

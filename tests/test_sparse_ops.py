@@ -61,7 +61,7 @@ def test_predict_on_the_real_keyframe_reads_nothing_back_outside_map_building(re
     # the CPU settings (the default here) split large maps into 2 MB GEMM chunks for speed: each chunk is a
     # few slice/view calls more (2,918 calls for the bundled 360-degree model, 981 for the front-only one);
     # the dispatch budget is what a GPU launches, counted with the CUDA settings below
-    from occmodel.predictor import Predictor
+    from occmodel.model.predictor import Predictor
 
     p = Predictor()
     p.predict(real_frame)
@@ -74,7 +74,7 @@ def test_predict_on_the_real_keyframe_reads_nothing_back_outside_map_building(re
 def test_predict_with_the_gpu_plan_makes_at_most_1000_aten_calls(real_frame):
     # what a GPU would launch: the CUDA settings (one GEMM per map, no chunks, no host read of the plan)
     # run here on CPU tensors; the CPU settings chunk large maps (5-7 calls per 2 MB chunk) for speed
-    from occmodel.predictor import Predictor
+    from occmodel.model.predictor import Predictor
     from occmodel.sparse.backend import CUDA_SETTINGS, TableBackend, use_backend
 
     p = Predictor()
@@ -98,7 +98,7 @@ def _synthetic_input(n=600, seed=0, device="cpu", channels=4):
 
 
 def test_the_bundled_network_forward_reads_nothing_back_outside_map_building():
-    from occmodel import checkpoint as ckpt
+    from occmodel.model import checkpoint as ckpt
 
     model, _ = ckpt.load(None, "cpu")
     x = _synthetic_input(channels=model.cfg.input_channels)
@@ -112,7 +112,7 @@ def test_the_bundled_network_forward_reads_nothing_back_outside_map_building():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (torch.cuda.set_sync_debug_mode)")
 def test_cuda_forward_has_no_syncs_outside_map_building():
-    from occmodel import checkpoint as ckpt
+    from occmodel.model import checkpoint as ckpt
 
     model, _ = ckpt.load(None, "cuda")
     x = _synthetic_input(device="cuda", channels=model.cfg.input_channels)

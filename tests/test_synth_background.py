@@ -97,7 +97,7 @@ def test_a_process_that_ends_first_finishes_the_set_at_exit_and_leaves_no_tempor
 _SCRIPT_TERM = """
 import faulthandler, signal, time
 faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test asks for the stacks if it hangs
-from occmodel.terminate import install
+from occmodel.runtime.terminate import install
 from occmodel.data import cache
 install()  # as occviz's main() does
 cache.DEFAULT_SCENES, cache.DEFAULT_FRAMES = 6, 2

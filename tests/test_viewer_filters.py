@@ -8,7 +8,7 @@ import pytest
 
 from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
-from occviz.layers import describe_frame
+from occviz.layers.frame import describe_frame
 from occviz.sinks.filtered import FilteredSink, layer_predicate
 from occviz.sinks.viser.frames import build_view_frame, select
 

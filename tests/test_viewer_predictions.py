@@ -10,7 +10,7 @@ import pytest
 
 from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
-from occmodel.metrics import evaluation_mask
+from occmodel.eval.metrics import evaluation_mask
 from rrdutil import Layout, Recording
 from viewer_support import occviz, rank_rows, tiny_checkpoint  # noqa: F401 (fixture)
 
@@ -181,9 +181,9 @@ def test_precision_options_that_cannot_apply_are_refused(small_dataset, dirs, tm
 def test_the_viewer_runs_the_model_at_the_precision_asked_for():
     import torch
 
-    from occmodel.predictor import PRECISIONS
-    from occviz.pred_sources import PRECISIONS as VIEWER_PRECISIONS
-    from occviz.pred_sources import open_sources
+    from occmodel.model.predictor import PRECISIONS
+    from occviz.pipeline.sources import PRECISIONS as VIEWER_PRECISIONS
+    from occviz.pipeline.sources import open_sources
 
     assert VIEWER_PRECISIONS == tuple(PRECISIONS)  # the viewer's list (no torch import) is the model's
     (src,) = open_sources(precision="bf16")
@@ -209,7 +209,7 @@ def test_a_session_with_model_pred_records_the_folder(small_dataset, dirs, tmp_p
 
 
 def test_viser_model_selector_switches_prediction_and_iou(ds, dirs, erased):
-    from occmodel.predictions import DirectorySource
+    from occmodel.predictions.folders import DirectorySource
     from occviz.sinks.viser import ViserApp
     from occviz.sinks.viser.frames import select
     from occviz.sinks.viser.probe import ViserProbe
@@ -249,7 +249,7 @@ def test_tokens_the_dataset_does_not_know_are_reported(small_dataset, frames, tm
 
 
 def test_the_layer_vocabulary_treats_the_second_model_like_the_first():
-    from occviz.layers import is_masked, is_model_layer, known_layer, layer_predicate, prefixed
+    from occviz.layers.frame import is_masked, is_model_layer, known_layer, layer_predicate, prefixed
 
     assert prefixed("pred", "b") == "models/b/pred" and prefixed("bev/pred", "b") == "bev/models/b/pred"
     assert prefixed("metrics/class/car", "b") == "metrics/models/b/class/car" and prefixed("pred", None) == "pred"
@@ -293,7 +293,7 @@ def test_a_folder_written_by_predict_records_what_the_checkpoint_records(small_d
         r = occviz("scene", VAL, "--dataroot", small_dataset, *args, "--save", path)
         assert r.returncode == 0, r.stderr
         recs[how] = Recording(path)
-    # where the false negatives were lost needs the model's decoder levels: a folder has none (occviz.attribution_layers)
+    # where the false negatives were lost needs the model's decoder levels: a folder has none (occviz.layers.attribution)
     traced = [p for p in recs["model"].paths if p.startswith(("world/ego/occ/errors/fn/", "metrics/levels/"))]
     assert traced and not [p for p in recs["folder"].paths if p.startswith(("world/ego/occ/errors/fn/", "metrics/levels/"))]
     shared = [p for p in recs["model"].paths if p.startswith(("world/ego/occ/pred", "world/ego/occ/errors/", "metrics/", "bev/"))

@@ -1,5 +1,5 @@
 """`occviz export` and `occviz worst` write recordings whose model layers match the Predictor and
-occmodel.metrics frame by frame (read back from the .rrd files)."""
+occmodel.eval.metrics frame by frame (read back from the .rrd files)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import pytest
 
 from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
 from occmodel.data.nuscenes import NuScenes
-from occmodel.metrics import evaluation_mask, frame_metrics
-from occviz.failures import Criterion
+from occmodel.eval.metrics import evaluation_mask, frame_metrics
+from occviz.pipeline.ranking import Criterion
 from rrdutil import Recording
 from viewer_support import occviz, rank_rows, tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
 
@@ -43,7 +43,7 @@ def exported(small_dataset, tiny_checkpoint, tmp_path_factory):  # noqa: F811
 
 @pytest.fixture(scope="module")
 def expected(small_dataset, tiny_predictor):  # noqa: F811
-    """What the recordings must hold, computed here from the Predictor and occmodel.metrics."""
+    """What the recordings must hold, computed here from the Predictor and occmodel.eval.metrics."""
     ds = NuScenes(small_dataset)
     out = {}
     for s in ds.scenes:

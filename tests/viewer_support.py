@@ -18,8 +18,8 @@ import pytest
 import rerun.chunk as rrc
 import torch
 
-from occmodel import checkpoint as ckpt
-from occmodel.network import ModelConfig, OccupancyNet
+from occmodel.model import checkpoint as ckpt
+from occmodel.model.network import ModelConfig, OccupancyNet
 
 # One torch thread for the model in these tests: on a shared 2-core machine two intra-op threads run
 # the sparse network ~100x slower whenever another process holds a core (BENCHMARKS.md, viewer section).
@@ -60,7 +60,7 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_predictor(tiny_checkpoint):
-    from occmodel.predictor import Predictor
+    from occmodel.model.predictor import Predictor
 
     return Predictor(tiny_checkpoint)
 

@@ -26,9 +26,9 @@ import torch
 from occmodel import geometry
 from occmodel.bench.machine import describe, machine
 from occmodel.bench.model import _tokens, fuse_for
-from occmodel.data.errors import DataError
-from occmodel.fusion import fuse
-from occmodel.predictor import Predictor, to_sparse
+from occmodel.runtime.errors import DataError
+from occmodel.model.fusion import fuse
+from occmodel.model.predictor import Predictor, to_sparse
 
 SETTINGS = {"torch": contextlib.nullcontext, "numpy": geometry.numpy_products}
 PAUSE_S = 0.5

@@ -36,9 +36,9 @@ from occmodel import geometry
 from occmodel.bench.engine import _median_ms, _peak_mb, _sync
 from occmodel.bench.machine import describe, machine
 from occmodel.classes import NUM_CLASSES
-from occmodel.fusion import BASE_CHANNELS, CHANNELS, FRONT_ONLY, SWEEPS_360, FusedInput, fuse
-from occmodel.network import ModelConfig
-from occmodel.predictor import Predictor, to_sparse
+from occmodel.model.fusion import BASE_CHANNELS, CHANNELS, FRONT_ONLY, SWEEPS_360, FusedInput, fuse
+from occmodel.model.network import ModelConfig
+from occmodel.model.predictor import Predictor, to_sparse
 from occmodel.sparse.backend import ReferenceBackend, use_backend
 
 # targets of issue 11, batch 1 per frame
@@ -114,7 +114,7 @@ def _cbr(cin, cout, k=3, stride=1, transpose=False):
 
 
 class DenseTwin(nn.Module):
-    """The network of ``occmodel.network`` with every sparse layer replaced by its dense equivalent."""
+    """The network of ``occmodel.model.network`` with every sparse layer replaced by its dense equivalent."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()

@@ -9,7 +9,7 @@ with 10 % of its voxels relabelled, written once per source frame and hard-linke
 (each file is still opened and decompressed on every read). Then it measures, in the same run:
 
 1. the baseline: reading every keyframe as ``occmodel eval`` does (tables, LiDAR, ground truth);
-2. ``occmodel.evaluate.evaluate(pred=...)``: the whole scoring, wall time (it scores on two threads),
+2. ``occmodel.pipeline.evaluate.evaluate(pred=...)``: the whole scoring, wall time (it scores on two threads),
    with the thread time spent reading frames, reading prediction files, and on mask + confusion.
 
 The target is met when (2) minus (1) is at most 2 minutes (scaled for other ``--frames``).
@@ -50,7 +50,7 @@ def _bar(label: str, console, total: int):
 
 def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str = "occ3d", console=None) -> tuple[Path, Path]:
     """Write the bench dataset under ``out`` from the NuScenes ``src``; returns (dataroot, prediction folder)."""
-    from occmodel.predictions import prediction_path, write_prediction
+    from occmodel.predictions.folders import prediction_path, write_prediction
 
     version = src.version
     tabs = {name: _read(src.dataroot, version, name) for name in TABLES}
@@ -111,7 +111,7 @@ def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str 
 def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: str = "occ3d", tmp_root: Path | None = None,
                       console=None) -> dict:
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.evaluate import evaluate, split_tokens
+    from occmodel.pipeline.evaluate import evaluate, split_tokens
 
     if src_root is None:
         from occmodel.data.cache import embedded_dataroot

@@ -26,7 +26,7 @@ import threading
 import time
 from pathlib import Path
 
-from occmodel.data.errors import OutputExistsError
+from occmodel.runtime.errors import OutputExistsError
 from occmodel.data.synth import GENERATOR_VERSION, generate
 from occmodel.data.synth.generate import Run, _Bar
 from occmodel.data.synth.plan import plan_scenes

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 from occmodel.data.frame import CAMERAS
 from occmodel.data.rows import iter_rows, raw_poses, raw_strings
 
@@ -302,7 +302,7 @@ def save(path: Path, index: TableIndex, stats: dict, table_dir: Path) -> None:
         "digest": hashlib.sha256(blob).hexdigest(), "arrays": arrays, "meta": index.meta,
     }).encode()
     path.parent.mkdir(parents=True, exist_ok=True)
-    from occmodel.atomic import write_bytes
+    from occmodel.runtime.atomic import write_bytes
 
     write_bytes(path, MAGIC + len(header).to_bytes(8, "little") + header + blob)
 
@@ -348,6 +348,6 @@ def open_index(table_dir: Path, shown: str, cache: bool | None = None) -> TableI
     if path is not None and table_stats(table_dir) == stats:  # tables changed meanwhile: do not cache
         try:
             save(path, index, stats, table_dir)
-        except (OSError, DataError):  # DataError: occmodel.atomic could not create the temporary file
+        except (OSError, DataError):  # DataError: occmodel.runtime.atomic could not create the temporary file
             pass  # a read-only cache folder only costs the next open its speed
     return index

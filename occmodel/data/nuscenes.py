@@ -24,7 +24,7 @@ from typing import Iterable, Iterator
 import cv2
 import numpy as np
 
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 from occmodel.data.frame import CAMERAS, CameraView, Frame, Sweep
 from occmodel.data.index import CHANNELS, DANGLING, LIDAR, LIDAR_COL, NO_ROW, TableIndex, open_index
 from occmodel.data.occ3d import Occ3D

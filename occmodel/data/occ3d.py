@@ -16,7 +16,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 from occmodel.data.frame import OccupancyGT
 from occmodel.geometry import GRID_SHAPE
 

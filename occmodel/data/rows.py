@@ -22,7 +22,7 @@ from typing import Iterator, TypeVar
 import msgspec
 import numpy as np
 
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 
 CHUNK_BYTES = 32 << 20
 

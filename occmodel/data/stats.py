@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from occmodel.classes import CLASS_NAMES, FREE
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 from occmodel.geometry import GRID_SHAPE
 
 # ../shared/data/occ3d-real/SOURCE.md, for when the file itself is not there.

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from occmodel.data.errors import OutputExistsError
+from occmodel.runtime.errors import OutputExistsError
 from occmodel.geometry import numpy_products
 
 from occmodel.data.synth import camera, frames, tables

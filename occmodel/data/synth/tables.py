@@ -164,7 +164,7 @@ def annotations(seed: int, plans: list[ScenePlan], rigs: list[Rig], poses: list[
 
 def atomic_write(path: Path, data: bytes) -> None:
     """Write to a temporary name in the same folder, then rename into place."""
-    from occmodel.atomic import write_bytes
+    from occmodel.runtime.atomic import write_bytes
 
     path.parent.mkdir(parents=True, exist_ok=True)
     write_bytes(path, data)

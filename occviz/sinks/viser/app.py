@@ -20,15 +20,15 @@ import viser
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.frame import FRONT
-from occmodel.data.errors import DataError
-from occmodel.metrics import metrics_from_confusion
-from occviz.attribution_layers import FN_PREFIX
-from occviz.layers import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, is_model_layer, layer_label, layer_names,
+from occmodel.runtime.errors import DataError
+from occmodel.eval.metrics import metrics_from_confusion
+from occviz.layers.attribution import FN_PREFIX
+from occviz.layers.frame import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, is_model_layer, layer_label, layer_names,
                            layer_predicate, model_keys, prefixed, source_list)
-from occviz.summary import scene_attribution
+from occviz.layers.summary import scene_attribution
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
 from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels, camera_node, node_name
-from occmodel.regions import DEFAULT_REGION
+from occmodel.eval.regions import DEFAULT_REGION
 
 __all__ = ["ViserApp", "layer_label", "layer_names"]
 METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
@@ -42,7 +42,7 @@ class ViserApp:
     """``ViserApp(ds, scene, predictor).serve()`` -> URL; ``show_frame(i)``; ``stop()``.
 
     ``ds``: an ``occmodel.data.nuscenes.NuScenes``; ``scene``: token or name; frames ``start``..``stop``
-    (exclusive) of the scene; ``predictor``: a prediction source (``occmodel.sources``), a Predictor,
+    (exclusive) of the scene; ``predictor``: a prediction source (``occmodel.predictions.sources``), a Predictor,
     a list of two sources (a comparison: a model selector and the compare/* layers), or None (data only).
     """
 

@@ -16,8 +16,8 @@ import numpy as np
 
 from occmodel import geometry
 from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
-from occviz.layers import MASK_MODES, FrameLayers, Voxels, describe_frame, is_masked, prefixed
-from occmodel.regions import DEFAULT_REGION
+from occviz.layers.frame import MASK_MODES, FrameLayers, Voxels, describe_frame, is_masked, prefixed
+from occmodel.eval.regions import DEFAULT_REGION
 
 ALL_CLASSES = "all classes"
 CLASS_CHOICES = (ALL_CLASSES, *CLASS_NAMES[:NUM_SEMANTIC])
@@ -41,7 +41,7 @@ class Picture:
 @dataclass
 class ViewFrame:
     layers: FrameLayers
-    metrics: dict | None  # occmodel.metrics.frame_metrics of the frame, first source (None: no model or no GT)
+    metrics: dict | None  # occmodel.eval.metrics.frame_metrics of the frame, first source (None: no model or no GT)
     has_masks: bool  # the frame has Occ3D visibility masks (mask modes apply)
     visible_in: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # layer -> mode -> (N,) bool
     classes: dict[str, np.ndarray] = field(default_factory=dict)  # layer -> (N,k) uint8 class ids (FREE = none)

@@ -16,7 +16,7 @@ import trimesh
 
 from occmodel import geometry
 from occmodel.data.frame import FRONT
-from occviz.layers import CameraLayers, FrameLayers, Voxels
+from occviz.layers.frame import CameraLayers, FrameLayers, Voxels
 
 # Voxel boxes are shrunk a little so neighbouring voxels keep a visible seam: a solid wall of
 # same-coloured boxes otherwise reads as one slab.

@@ -1,0 +1,237 @@
+"""Evaluation on a split: one confusion matrix over all frames (``occmodel.eval.metrics``), printed in the
+shape of the paper's Table I (per-class IoU + mIoU) and Table III (IoU, precision, recall, F1)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from occmodel.runtime import atomic
+from occmodel.eval.attribution_summary import AttributionSummary
+from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.runtime.errors import DataError
+from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, banded_confusion, check_region, evaluation_mask, native_region
+from occmodel.predictions.folders import DirectorySource
+
+REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera within CAM_FRONT: the paper's"}
+
+
+def split_tokens(ds, split: str, limit: int | None = None) -> list[str]:
+    tokens = [t for scene in ds.split_scenes(split) for t in ds.sample_tokens(scene)]
+    return tokens[:limit] if limit else tokens
+
+
+def _known_tokens(ds) -> set[str]:
+    return {t for s in ds.scenes for t in ds.sample_tokens(s.token)}
+
+
+def check_coverage(ds, pred_dir, tokens: list[str], split: str, allow_missing: bool) -> tuple[list[str], list[str]]:
+    """(tokens of ``split`` with no prediction, tokens in the folder the dataset does not know).
+    Missing predictions are an error unless ``allow_missing``: a score over part of a split is not
+    the split's score."""
+    missing = [t for t in tokens if t not in pred_dir]
+    known = _known_tokens(ds)
+    unknown = sorted(t for t in pred_dir.files if t not in known)
+    if missing and not allow_missing:
+        raise DataError(f"{pred_dir.shown}: {len(missing)} of {len(tokens)} {split} keyframes have no prediction "
+                        f"(first: {missing[0]}); write them, or pass --allow-missing to score the {len(tokens) - len(missing)} present")
+    return missing, unknown
+
+
+def evaluate(
+    data: str | Path,
+    checkpoint: str | Path | None = None,
+    split: str = "val",
+    region: str = DEFAULT_REGION,
+    device: str = "cpu",
+    limit: int | None = None,
+    progress: bool = True,
+    console: Console | None = None,
+    pred: str | Path | None = None,
+    allow_missing: bool = False,
+    source=None,
+    precision: str = "fp32",
+) -> dict:
+    """Score ``split`` of the dataset at ``data``: the predictions of a checkpoint (run here), or of a
+    prediction folder ``pred`` (either layout, see ``occmodel.predictions.folders``). Returns the metrics dict
+    of ``OccMetrics.compute()`` plus frames, skipped_no_gt, missing, unknown_tokens, split, region,
+    source, timing figures and ``attribution`` (an ``AttributionSummary``: where the missed voxels
+    were lost; predictions from a folder have no decoder levels and are counted as not traced).
+    ``region``: ``all`` (Occ3D's protocol: ``mask_camera`` over the whole grid) or ``front`` (within
+    CAM_FRONT too, the paper's setting), the same for a checkpoint and a folder."""
+    from occmodel.data.nuscenes import NuScenes
+
+    check_region(region)  # before a model is loaded or a frame read
+
+    ds = data if isinstance(data, NuScenes) else NuScenes(data)
+    if source is None:
+        from occmodel.predictions.sources import load_model  # torch is imported only when a model runs
+
+        source = DirectorySource(pred) if pred is not None else load_model(checkpoint, device, precision=precision)
+    tokens = split_tokens(ds, split, limit)
+    missing, unknown = [], []
+    if source.kind == "directory":
+        missing, unknown = check_coverage(ds, source.dir, tokens, split, allow_missing)
+        absent = set(missing)
+        tokens = [t for t in tokens if t not in absent]
+    acc, skipped, latency = BandedMetrics(), 0, []
+    attribution = AttributionSummary()  # where the missed voxels were lost (occmodel.eval.attribution)
+    seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}  # summed over workers
+
+    def score(tok: str):
+        """One keyframe -> (its confusion per distance band or None without GT, prediction latency, timings)."""
+        t0 = time.perf_counter()
+        frame = ds.frame(tok, with_image=source.needs_image)
+        t1 = time.perf_counter()
+        if frame.gt is None:
+            return None, 0.0, (t1 - t0, 0.0, 0.0), None
+        p = source.predict(frame)
+        t2 = time.perf_counter()
+        mask = evaluation_mask(frame, region)
+        conf = banded_confusion(p.labels, frame.gt.semantics, mask)
+        traced = AttributionSummary()  # where this frame's missed voxels were lost (none traced for a folder)
+        traced.add_prediction(p, frame.gt.semantics, mask)
+        return conf, p.timings["total"], (t1 - t0, t2 - t1, time.perf_counter() - t2), traced
+
+    # A folder is scored on two threads: reading (zlib), projecting and counting release the GIL, and
+    # the integer confusion sums the same in any order. A model runs on one (torch has its own threads).
+    workers = min(2, os.cpu_count() or 1) if source.kind == "directory" else 1
+    pool = ThreadPoolExecutor(workers) if workers > 1 else None
+    try:
+        with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=console, disable=not progress) as prog:
+            task = prog.add_task("eval", total=len(tokens))
+            head = [score(tokens[0])] if tokens else []  # the first alone: the reader's tables load once
+            rest = pool.map(score, tokens[1:]) if pool else map(score, tokens[1:])
+            for conf, lat, dt, traced in itertools.chain(head, rest):
+                prog.advance(task)
+                for k, v in zip(seconds, dt):
+                    seconds[k] += v
+                if conf is None:
+                    skipped += 1
+                    continue
+                latency.append(lat)
+                acc.band_confusion += conf
+                acc.frames += 1
+                attribution = attribution + traced
+    finally:
+        if pool:  # a bad file stops the run now: queued frames are dropped, not scored first
+            pool.shutdown(wait=True, cancel_futures=True)
+    res = acc.compute()
+    res.update(
+        frames=acc.frames,
+        skipped_no_gt=skipped,
+        missing=len(missing),
+        unknown_tokens=len(unknown),
+        split=split,
+        region=region,
+        source=source.kind,
+        checkpoint=(str(checkpoint) if checkpoint else "bundled default") if source.kind == "model" else None,
+        pred=source.dir.shown if source.kind == "directory" else None,
+        layout=source.dir.layout if source.kind == "directory" else None,
+        median_latency_s=float(np.median(latency)) if latency else float("nan"),
+        seconds=seconds,
+        attribution=attribution,
+    )
+    cameras = getattr(getattr(source, "predictor", None), "cameras", None)
+    if cameras is not None:  # the region a model's own cameras cover (a front-only one: CAM_FRONT's)
+        res["model_region"] = native_region(cameras)
+    if unknown:
+        res["unknown_examples"] = unknown[:5]
+    return res
+
+
+def report_lines(res: dict) -> list[str]:
+    """The lines printed under the tables: what was scored, what was missing or unknown."""
+    lines = []
+    if res["source"] == "directory":
+        lines.append(f"{res['pred']}: {res['layout']} layout")
+    lines.append(f"{res['frames']} frames scored, {res['skipped_no_gt']} skipped without GT, "
+                 f"{res['missing']} without a prediction")
+    if res.get("unknown_tokens"):
+        lines.append(f"{res['pred']}: {res['unknown_tokens']} predictions for sample tokens the dataset does not know "
+                     f"(ignored; e.g. {', '.join(res['unknown_examples'])})")
+    if res["source"] == "model":
+        lines.append(f"median latency {res['median_latency_s'] * 1000:.0f} ms/frame")
+    if res.get("model_region") == "front" and res["region"] == "all":
+        lines.append("this checkpoint sees CAM_FRONT only, so the whole grid counts what it cannot see as missed; "
+                     "--region front scores it in the paper's setting")
+    return lines
+
+
+def _fmt(v: float) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:.1f}"
+
+
+def tables(res: dict) -> list[Table]:
+    """Rich tables: per-class IoU + mIoU (Table I shape) and completion figures (Table III shape)."""
+    # one row per class: 17 columns do not fit a terminal (markdown() keeps the paper's wide layout)
+    where = REGION_TITLES.get(res["region"], res["region"])
+    t1 = Table(title=f"Semantic IoU (%) — {res['split']}, region {res['region']} ({where}), {res['frames']} frames")
+    t1.add_column("class")
+    t1.add_column("IoU", justify="right")
+    for name, v in zip(CLASS_NAMES[:NUM_SEMANTIC], res["class_iou"]):
+        t1.add_row(name, _fmt(v))
+    t1.add_row("[bold]mIoU[/bold]", f"[bold]{_fmt(res['miou'])}[/bold]")
+    t3 = Table(title="Completion (%)")
+    for col in ("IoU", "Precision", "Recall", "F1"):
+        t3.add_column(col, justify="right")
+    t3.add_row(_fmt(res["iou"]), _fmt(res["precision"]), _fmt(res["recall"]), _fmt(res["f1"]))
+    out = [t1, t3]
+    if res.get("bands"):
+        tb = Table(title="By distance from the ego (%, xy distance of the voxel centre)")
+        for col in ("band", "IoU", "mIoU", "Precision", "Recall"):
+            tb.add_column(col, justify="right")
+        for name, b in res["bands"].items():
+            tb.add_row(name, _fmt(b["iou"]), _fmt(b["miou"]), _fmt(b["precision"]), _fmt(b["recall"]))
+        out.append(tb)
+    return out
+
+
+def markdown(res: dict) -> str:
+    """The same two tables in Markdown (for BENCHMARKS.md)."""
+    names = list(CLASS_NAMES[:NUM_SEMANTIC])
+    lines = ["| " + " | ".join(names + ["**mIoU**"]) + " |", "|" + "---:|" * (len(names) + 1),
+             "| " + " | ".join([_fmt(v) for v in res["class_iou"]] + [f"**{_fmt(res['miou'])}**"]) + " |", "",
+             "| IoU | Precision | Recall | F1 |", "|---:|---:|---:|---:|",
+             f"| {_fmt(res['iou'])} | {_fmt(res['precision'])} | {_fmt(res['recall'])} | {_fmt(res['f1'])} |"]
+    if res.get("bands"):
+        lines += ["", "| band | IoU | mIoU | Precision | Recall |", "|---|---:|---:|---:|---:|"]
+        lines += [f"| {n} | {_fmt(b['iou'])} | {_fmt(b['miou'])} | {_fmt(b['precision'])} | {_fmt(b['recall'])} |"
+                  for n, b in res["bands"].items()]
+    return "\n".join(lines)
+
+
+def to_json(res: dict) -> dict:
+    out = dict(res)
+    out["confusion"] = np.asarray(res["confusion"]).tolist()
+    out["class_names"] = list(CLASS_NAMES)
+    if res.get("attribution") is not None:
+        out["attribution"] = res["attribution"].to_dict()
+
+    def clean(v):
+        if isinstance(v, float) and math.isnan(v):
+            return None
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        return v
+
+    return {k: clean(v) for k, v in out.items()}
+
+
+def write_json(res: dict, path: str | Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(path, json.dumps(to_json(res), indent=2))

@@ -1,0 +1,80 @@
+"""``occmodel predict``: run a model over a split and write one prediction file per keyframe, in the
+Occ3D challenge layout or the per-scene layout (``occmodel.predictions.folders``).
+
+Each file is written atomically (temporary name, renamed when complete), so a file that exists is
+whole: a second run skips it and goes on where the first stopped.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from occmodel.runtime.atomic import ensure_dir
+from occmodel.runtime.errors import DataError
+from occmodel.predictions.folders import LAYOUTS, detect_layout, prediction_path, write_prediction
+
+
+@dataclass
+class WriteStats:
+    written: int = 0
+    skipped_existing: int = 0
+    seconds: float = 0.0
+    layout: str = ""
+
+
+def check_out(out: Path, layout: str, shown: str | None = None) -> None:
+    """``out`` can take predictions in ``layout``: new, empty, or already holding that layout (resume)."""
+    shown = shown or str(out)
+    if layout not in LAYOUTS:
+        raise DataError(f"--format {layout}: expected one of {', '.join(LAYOUTS)}")
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{shown}: is a file; --out takes a folder")
+    # hidden entries (a .partial left by a killed run) do not make a folder "not empty"
+    if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
+        try:
+            found = detect_layout(out, shown)
+        except DataError:
+            raise DataError(f"{shown}: is not empty and holds no predictions; choose an empty or new folder") from None
+        if found != layout:
+            raise DataError(f"{shown}: already holds the {found} layout; pass --format {found} to resume, or choose another --out")
+    if not out.exists():
+        parent = out.parent if str(out.parent) else Path(".")
+        if not parent.is_dir():
+            raise DataError(f"{shown}: folder {parent} does not exist; create it or choose another --out")
+
+
+def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int | None = None,
+                progress: bool = True, console: Console | None = None) -> WriteStats:
+    """Predict every keyframe of ``split`` with ``source`` and write it under ``out`` in ``layout``."""
+    from occmodel.pipeline.evaluate import split_tokens
+
+    out = Path(out)
+    check_out(out, layout)
+    tokens = split_tokens(ds, split, limit)
+    if not tokens:
+        raise DataError(f"split {split} of {ds.shown_root} has no keyframes")
+    wanted = set(tokens)
+    stats = WriteStats(layout=layout)
+    t0 = time.perf_counter()
+    ensure_dir(out, f"--out {out}")  # a read-only folder: one line now, before the model runs
+    with Progress(TextColumn(f"[bold]predict {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, disable=not progress) as prog:
+        task = prog.add_task("predict", total=len(tokens))
+        for scene in ds.split_scenes(split):
+            for tok in ds.sample_tokens(scene):
+                if tok not in wanted:
+                    continue
+                path = prediction_path(out, layout, scene, tok)
+                if path.is_file():
+                    stats.skipped_existing += 1
+                else:
+                    write_prediction(path, source.predict(ds.frame(tok, with_image=source.needs_image)).labels)
+                    stats.written += 1
+                prog.advance(task)
+    stats.seconds = time.perf_counter() - t0
+    return stats

@@ -1,0 +1,214 @@
+"""Directories of occupancy predictions: detect, read, validate and write the two layouts people use.
+
+- ``occ3d`` (the Occ3D / CVPR2023 challenge submission): ``<dir>/<sample_token>.npz`` holding
+  ``semantics``, uint8 (200,200,16); the key ``arr_0`` (``np.savez(path, labels)``) or any single
+  array is accepted too.
+- ``per-scene`` (what FlashOcc / BEVDet-style tools save, mirroring Occ3D's ``gts/``):
+  ``<dir>/<scene_name>/<sample_token>/labels.npz`` holding ``semantics`` (other keys ignored).
+
+The volume is indexed [x, y, z] on the Occ3D-nuScenes grid, class ids 0..17 (17 = free), exactly as
+the ground truth. Names found in a directory are tokens, never paths: only plain names are indexed.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from occmodel.classes import NUM_CLASSES
+from occmodel.runtime.errors import DataError
+from occmodel.geometry import GRID_SHAPE
+
+LAYOUTS = ("occ3d", "per-scene")
+LAYOUT_HELP = ("the Occ3D challenge layout <dir>/<sample_token>.npz, or the per-scene layout "
+               "<dir>/<scene_name>/<sample_token>/labels.npz")
+# nuScenes tokens are 32 hex digits and scene names like scene-0061; anything with a separator,
+# a dot-dot or odd characters is not a name we will turn into a path.
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def safe_name(name: str, what: str) -> str:
+    """``name`` if it is a plain file name (no separators, not '.' / '..'); else a DataError."""
+    if not _NAME.match(name) or name in (".", "..") or ".." in name:
+        raise DataError(f"{what} {name!r} cannot be used as a file name (expected letters, digits, '-', '_', '.')")
+    return name
+
+
+def check_labels(arr: np.ndarray, shown: str) -> np.ndarray:
+    """A prediction volume -> uint8 (200,200,16) class ids, or one-line DataError naming ``shown``."""
+    if arr.shape != GRID_SHAPE:
+        raise DataError(f"{shown}: prediction has shape {arr.shape}, expected {GRID_SHAPE} (the Occ3D-nuScenes grid)")
+    if arr.dtype.kind not in "ui":
+        raise DataError(f"{shown}: prediction has dtype {arr.dtype}, expected integer class ids (uint8)")
+    if arr.size:
+        lo, hi = int(arr.min()), int(arr.max())
+        if lo < 0 or hi >= NUM_CLASSES:
+            raise DataError(f"{shown}: prediction has class ids {lo}..{hi}, expected 0..{NUM_CLASSES - 1} (17 = free)")
+    return arr.astype(np.uint8, copy=False)
+
+
+def read_prediction(path: str | Path, shown: str | None = None) -> np.ndarray:
+    """One prediction file (.npz with ``semantics``, ``arr_0`` or a single array; or a .npy) -> labels."""
+    path = Path(path)
+    shown = shown or str(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if isinstance(z, np.ndarray):  # a .npy
+                arr = z
+            elif "semantics" in z.files:
+                arr = z["semantics"]
+            elif "arr_0" in z.files or len(z.files) == 1:
+                arr = z["arr_0" if "arr_0" in z.files else z.files[0]]
+            else:
+                raise DataError(f"{shown}: no 'semantics' array (has {', '.join(z.files) or 'nothing'}); "
+                                "save the prediction as semantics=<uint8 (200,200,16)>")
+    except DataError:
+        raise
+    except FileNotFoundError:
+        raise DataError(f"{shown}: prediction file not found") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise DataError(f"{shown}: not a readable .npz prediction ({e})") from None
+    return check_labels(arr, shown)
+
+
+def detect_layout(root: Path, shown: str) -> str:
+    """Which layout ``root`` holds; a DataError naming both when it is neither (or not a folder)."""
+    if not root.is_dir():
+        raise DataError(f"{shown}: prediction folder not found; expected {LAYOUT_HELP}")
+    with os.scandir(root) as it:
+        entries = list(it)
+    if any(e.is_file() and e.name.endswith(".npz") for e in entries):
+        return "occ3d"
+    for scene in (e for e in entries if e.is_dir()):
+        with os.scandir(scene.path) as it:
+            if any(s.is_dir() and os.path.isfile(os.path.join(s.path, "labels.npz")) for s in it):
+                return "per-scene"
+    raise DataError(f"{shown}: holds predictions in neither layout; expected {LAYOUT_HELP}")
+
+
+@dataclass
+class PredictionDir:
+    """An indexed prediction folder: ``files`` maps sample token -> path, ``scenes`` token -> the
+    scene folder it was found in (per-scene layout only). ``shown`` is how messages name the folder."""
+
+    root: Path
+    layout: str
+    shown: str
+    files: dict[str, Path] = field(default_factory=dict)
+    scenes: dict[str, str] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)  # entries that are not plain names (never read)
+
+    @classmethod
+    def open(cls, root: str | Path, shown: str | None = None) -> "PredictionDir":
+        root = Path(root)
+        shown = shown if shown is not None else str(root)
+        layout = detect_layout(root, shown)
+        d = cls(root, layout, shown)
+        if layout == "occ3d":
+            with os.scandir(root) as it:
+                for e in it:
+                    if e.is_file() and e.name.endswith(".npz"):
+                        d._add(e.name[:-4], Path(e.path), None)
+        else:
+            with os.scandir(root) as it:
+                for scene in sorted((e for e in it if e.is_dir()), key=lambda e: e.name):
+                    with os.scandir(scene.path) as st:
+                        for s in st:
+                            f = os.path.join(s.path, "labels.npz")
+                            if s.is_dir() and os.path.isfile(f):
+                                d._add(s.name, Path(f), scene.name)
+        return d
+
+    def _add(self, token: str, path: Path, scene: str | None) -> None:
+        if not _NAME.match(token) or (scene is not None and not _NAME.match(scene)):
+            self.skipped.append(str(path.relative_to(self.root)))
+            return
+        if token in self.files:
+            raise DataError(f"{self.shown}: sample {token} has two predictions ({self.relative(self.files[token])} "
+                            f"and {path.relative_to(self.root)}); keep one")
+        self.files[token] = path
+        if scene is not None:
+            self.scenes[token] = scene
+
+    def relative(self, path: Path) -> str:
+        return os.path.join(self.shown, str(path.relative_to(self.root)))
+
+    def __contains__(self, token: str) -> bool:
+        return token in self.files
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def load(self, token: str) -> np.ndarray:
+        path = self.files.get(token)
+        if path is None:
+            raise DataError(f"{self.shown}: no prediction for sample {token} ({self.layout} layout); "
+                            "write one, or choose frames that have one")
+        return read_prediction(path, self.relative(path))
+
+    def describe(self) -> str:
+        skipped = f"; {len(self.skipped)} entries ignored (not plain sample tokens)" if self.skipped else ""
+        return f"{self.shown}: {len(self)} predictions, {self.layout} layout{skipped}"
+
+
+# --- writing -------------------------------------------------------------------------------------
+def prediction_path(root: Path, layout: str, scene_name: str, token: str) -> Path:
+    """Where ``token``'s prediction goes in ``layout`` (names checked: data never becomes a path)."""
+    token = safe_name(token, "sample token")
+    if layout == "occ3d":
+        return root / f"{token}.npz"
+    if layout == "per-scene":
+        return root / safe_name(scene_name, "scene name") / token / "labels.npz"
+    raise DataError(f"--format {layout}: expected one of {', '.join(LAYOUTS)}")
+
+
+def write_prediction(path: Path, labels: np.ndarray) -> None:
+    """Write ``semantics`` atomically (``occmodel.runtime.atomic``: a temporary name, renamed when complete)."""
+    from occmodel.runtime import atomic
+
+    labels = check_labels(np.asarray(labels), str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic.atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, semantics=labels)
+
+
+# --- a directory as a prediction source ----------------------------------------------------------
+@dataclass
+class FilePrediction:
+    """What ``occmodel.model.predictor.Prediction`` holds, for a file: labels only. Its own small type so
+    that scoring a folder never imports torch (seconds on a busy machine)."""
+
+    labels: np.ndarray
+    fused: None = None
+    levels: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+
+
+class DirectorySource:
+    """A prediction directory behind the same ``predict(frame) -> Prediction`` call as the model.
+
+    It has no fused input and no decoder levels (``decoder_depth`` 0): a file holds only labels."""
+
+    kind = "directory"
+    decoder_depth = 0
+    needs_image = False  # scoring a directory never decodes a JPEG
+
+    def __init__(self, root: str | Path, name: str | None = None, shown: str | None = None):
+        self.dir = PredictionDir.open(root, shown)
+        self.name = name or Path(root).name or str(root)
+
+    @property
+    def description(self) -> str:
+        return f"predictions from {self.dir.shown} ({self.dir.layout} layout, {len(self.dir)} files)"
+
+    def predict(self, frame) -> FilePrediction:
+        t0 = time.perf_counter()
+        labels = self.dir.load(frame.sample_token)
+        dt = time.perf_counter() - t0
+        return FilePrediction(labels, timings={"read": dt, "total": dt})

@@ -1,0 +1,63 @@
+"""Where predictions come from: the bundled model, a checkpoint, or a directory of prediction files.
+
+Every consumer (evaluation, the viewer's layers, ranking, export) asks a source the same thing:
+``source.predict(frame) -> occmodel.model.predictor.Prediction``. A source also says what it is
+(``kind``, ``name``, ``description``), how many decoder levels it records (``decoder_depth``; 0 for
+a directory) and whether it reads the camera image (``needs_image``), so scoring a directory can
+skip decoding JPEGs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Protocol
+
+from occmodel.predictions.folders import DirectorySource
+
+__all__ = ["DirectorySource", "ModelSource", "PredictionSource", "as_source", "load_model"]
+
+
+class PredictionSource(Protocol):
+    kind: str  # "model" | "directory"
+    name: str  # a short label (summaries, --pred-name)
+    decoder_depth: int
+    needs_image: bool
+
+    @property
+    def description(self) -> str: ...
+
+    def predict(self, frame): ...
+
+
+class ModelSource:
+    """A Predictor (bundled weights or a checkpoint file) as a source."""
+
+    kind = "model"
+    needs_image = True
+
+    def __init__(self, predictor, checkpoint: str | Path | None = None, name: str | None = None):
+        self.predictor = predictor
+        self.checkpoint = checkpoint
+        self.name = name or (Path(checkpoint).stem if checkpoint else "bundled")
+        self.decoder_depth = predictor.decoder_depth
+
+    @property
+    def description(self) -> str:
+        return f"checkpoint {self.checkpoint}" if self.checkpoint else "the bundled checkpoint"
+
+    def predict(self, frame):
+        return self.predictor.predict(frame)
+
+
+def load_model(checkpoint: str | Path | None = None, device: str = "cpu", name: str | None = None,
+               precision: str = "fp32") -> ModelSource:
+    from occmodel.model.predictor import Predictor
+
+    return ModelSource(Predictor(checkpoint, device=device, precision=precision), checkpoint, name)
+
+
+def as_source(obj):
+    """A source as is; a bare Predictor wrapped (callers that built one themselves)."""
+    if obj is None or hasattr(obj, "kind"):
+        return obj
+    return ModelSource(obj)

@@ -1,0 +1,126 @@
+"""The one way this project writes an output file.
+
+A file is written under a hidden temporary name beside its target and renamed into place only when
+complete, so a failed or interrupted run (an exception, Ctrl-C, or SIGTERM once
+``occmodel.runtime.terminate`` is installed) never leaves a half-written file and never changes an existing
+target. Every output gets the permissions a plain ``open()`` would give it (0666 minus the umask);
+``mkstemp`` alone would make it 0600.
+
+``check_writable`` / ``ensure_dir`` are the preflight checks: they try what the write will do (create
+a file in the folder) instead of asking ``os.access``, which says yes to root on a read-only mount
+and no to nothing it should.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable, Iterator
+
+from occmodel.runtime.errors import DataError
+
+PARTIAL = ".partial"  # suffix of the temporary files; "<.name.XXXX.partial>" beside the target
+
+
+def umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _why(e: OSError) -> str:
+    return e.strerror or type(e).__name__
+
+
+def _probe(folder: Path, shown: str) -> None:
+    """Create and remove a file in ``folder``: the only honest answer to "can I write here"."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".occ-write-check.", dir=folder)
+    except OSError as e:
+        raise DataError(f"{shown}: folder {folder} is not writable ({_why(e)}); choose another path") from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def _first_existing(path: Path) -> Path:
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_writable(path: str | Path, shown: str | None = None, create_parent: bool = False, example: str = "scene.rrd") -> None:
+    """Raise DataError (one line naming ``shown``) unless a file can be written at ``path``.
+    With ``create_parent`` a missing parent folder is fine as long as it can be created;
+    ``example`` is the file name suggested when ``path`` is a folder."""
+    path = Path(path)
+    shown = shown or str(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise DataError(f"{shown}: is a folder; give a file name such as {str(path).rstrip('/')}/{example}")
+    if not parent.is_dir():
+        base = _first_existing(parent)
+        if base.exists() and not base.is_dir():
+            raise DataError(f"{shown}: {base} is a file, not a folder; choose another path")
+        if not create_parent:
+            raise DataError(f"{shown}: folder {parent} does not exist; create it or choose another path")
+        _probe(base, shown)
+        return
+    _probe(parent, shown)
+
+
+def ensure_dir(folder: str | Path, shown: str | None = None) -> Path:
+    """Create ``folder`` (and its parents) if needed and check a file can be written in it; a file in
+    the way, a read-only parent or a read-only folder raise DataError naming ``shown``."""
+    folder = Path(folder)
+    shown = shown or str(folder)
+    if folder.exists() and not folder.is_dir():
+        raise DataError(f"{shown}: is a file; an output folder is needed here (choose another path)")
+    base = _first_existing(folder)
+    if base.exists() and not base.is_dir():
+        raise DataError(f"{shown}: {base} is a file, not a folder; choose another path")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DataError(f"{shown}: cannot create the folder ({_why(e)}); choose another path") from None
+    _probe(folder, shown)
+    return folder
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path, shown: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; it becomes ``path`` only if the block succeeds, and is
+    removed whatever else happens (exception, KeyboardInterrupt, SystemExit)."""
+    path = Path(path)
+    shown = shown or str(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=PARTIAL, dir=folder)
+    except OSError as e:
+        raise DataError(f"{shown}: cannot write in {folder} ({_why(e)}); choose another path") from None
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~umask())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def write_with(path: str | Path, write: Callable[[Path], object], shown: str | None = None) -> Path:
+    """Atomically write ``path`` by calling ``write(tmp_path)`` (for libraries that take a file name)."""
+    with atomic_path(path, shown) as tmp:
+        write(tmp)
+    return Path(path)
+
+
+def write_bytes(path: str | Path, data: bytes, shown: str | None = None) -> Path:
+    return write_with(path, lambda tmp: tmp.write_bytes(data), shown)
+
+
+def write_text(path: str | Path, text: str, shown: str | None = None) -> Path:
+    return write_with(path, lambda tmp: tmp.write_text(text, encoding="utf-8"), shown)

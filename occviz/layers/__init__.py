@@ -1,0 +1,1 @@
+"""The viewer-neutral description of one frame (FrameLayers) and the one vocabulary of layer names."""

@@ -1,0 +1,78 @@
+"""The scene summary: per-class IoU from the confusion summed over the scene, and its worst frames;
+with two prediction sources, the per-class IoU of each and their difference."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.eval.metrics import metrics_from_confusion
+
+
+def _fmt(v: float) -> str:
+    return "—" if not np.isfinite(v) else f"{100 * v:.1f}"
+
+
+def dropped_note(dropped_points: int) -> str:
+    """What to add to a log line when the reader dropped non-finite LiDAR points ("" when none)."""
+    if not dropped_points:
+        return ""
+    return f"; {dropped_points} non-finite LiDAR point{'s' if dropped_points != 1 else ''} dropped"
+
+
+def _diff(a: float, b: float) -> str:
+    return "—" if not (np.isfinite(a) and np.isfinite(b)) else f"{100 * (b - a):+.1f}"
+
+
+def _scene_metrics(per_frame) -> dict:
+    return metrics_from_confusion(sum(m["confusion"] for _, _, m in per_frame))
+
+
+def source_lines(sources) -> list[str]:
+    """What made the predictions, one line per source; a folder says it has no decoder levels."""
+    lines = []
+    for k, s in enumerate(sources or []):
+        label = f"{'AB'[k]} = {s.name}: " if len(sources) > 1 else "Predictions: "
+        levels = "" if s.decoder_depth else " It has no decoder levels (a folder holds labels only): no input or levels/ layers."
+        lines.append(f"{label}{s.description}.{levels}")
+    return lines
+
+
+def scene_summary(scene_name: str, per_frame: list[tuple[int, str, dict]], worst: int = 5, sources=None,
+                  per_model: list | None = None) -> str:
+    """Markdown: the scene's class IoU table and the ``worst`` frames by mIoU.
+
+    ``per_frame``: (frame index, sample token, frame metrics incl. 'confusion') of the first source;
+    ``per_model``: the same for each source (two: a comparison table A, B, B − A)."""
+    head = [f"# {scene_name}", "", *source_lines(sources)]
+    if not per_frame:
+        return "\n".join(head + ["", "No frame with ground truth: nothing to score."])
+    m = _scene_metrics(per_frame)
+    lines = head + ["", f"{len(per_frame)} frames scored (confusion summed over the scene).", ""]
+    if per_model is not None and len(per_model) == 2 and sources is not None and len(sources) == 2:
+        b = _scene_metrics(per_model[1]) if per_model[1] else metrics_from_confusion(np.zeros_like(m["confusion"]))
+        na, nb = sources[0].name, sources[1].name
+        lines += [f"| metric | A ({na}) | B ({nb}) | B − A |", "|---|---|---|---|"]
+        lines += [f"| {k} | {_fmt(m[k])} | {_fmt(b[k])} | {_diff(m[k], b[k])} |" for k in ("miou", "iou", "precision", "recall", "f1")]
+        lines += ["", f"| class | IoU A (%) | IoU B (%) | B − A (points) |", "|---|---|---|---|"]
+        lines += [f"| {CLASS_NAMES[c]} | {_fmt(m['class_iou'][c])} | {_fmt(b['class_iou'][c])} | "
+                  f"{_diff(m['class_iou'][c], b['class_iou'][c])} |" for c in range(NUM_SEMANTIC)]
+    else:
+        lines += ["| metric | value |", "|---|---|"]
+        lines += [f"| {k} | {_fmt(m[k])} |" for k in ("miou", "iou", "precision", "recall", "f1")]
+        lines += ["", "| class | IoU (%) |", "|---|---|"]
+        lines += [f"| {CLASS_NAMES[c]} | {_fmt(m['class_iou'][c])} |" for c in range(NUM_SEMANTIC)]
+    ranked = sorted(per_frame, key=lambda t: (np.nan_to_num(t[2]["miou"], nan=-1.0), t[0]))[:worst]
+    lines += ["", f"## Worst {len(ranked)} frames by mIoU{' of A' if per_model and len(per_model) == 2 else ''}", "",
+              "| frame | sample token | mIoU | IoU |", "|---|---|---|---|"]
+    lines += [f"| {i} | {tok} | {_fmt(fm['miou'])} | {_fmt(fm['iou'])} |" for i, tok, fm in ranked]
+    attribution = scene_attribution(per_frame)
+    if attribution is not None:
+        lines += ["", attribution.markdown()]
+    return "\n".join(lines)
+
+
+def scene_attribution(per_frame: list[tuple[int, str, dict]]):
+    """The scene's AttributionSummary (the sum of its frames'), or None where no frame has one."""
+    parts = [fm["attribution"] for _, _, fm in per_frame if fm.get("attribution") is not None]
+    return sum(parts[1:], parts[0]) if parts else None
