@@ -19,6 +19,20 @@ DEVKIT_COUNTS = {"CAM_FRONT": 3053, "CAM_FRONT_RIGHT": 3076, "CAM_FRONT_LEFT": 3
 os.environ["RERUN_STRICT"] = "1"  # a bad logging call fails the test instead of a warning
 
 
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true", help="also run the tests marked slow (README's test command and CI do)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Plain ``pytest`` is the quick loop: tests marked slow run only with --slow."""
+    if config.getoption("--slow"):
+        return
+    slow = [it for it in items if it.get_closest_marker("slow")]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [it for it in items if not it.get_closest_marker("slow")]
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _no_worker_outlives_the_tests():
     """After the last test: background generation finished, then no worker process may be left. A leaked
