@@ -107,7 +107,10 @@ def render_voxels(
     vox, dirs, pix, win = face
     colors = np.asarray(colors, np.uint8).reshape(-1, 3)
     shaded = np.minimum(colors[vox].astype(np.float32) * SHADE[dirs][:, None] + 0.5, 255).astype(np.uint8)
-    img.reshape(-1, 3)[pix] = shaded[win]
+    if img.flags.c_contiguous:
+        img.reshape(-1, 3)[pix] = shaded[win]
+    else:  # a panel cut out of a larger picture: reshape would copy, so write through rows / columns
+        img[pix // w, pix % w] = shaded[win]
     return img
 
 
