@@ -147,3 +147,21 @@ def test_typical_frame_is_fast():
     t = time.perf_counter()
     render_voxels(ijk, col, cam)
     assert time.perf_counter() - t < 0.5  # about 0.07 s here; generous for a loaded machine
+
+
+def test_ground_slab_has_no_holes_by_ray_casting():
+    """Every pixel whose ray meets the top of a 200x200 slab inside its extent shows the top face's
+    colour: no cracks between faces, nothing lost to the view cull, even for faces far below a pixel."""
+    road = PALETTE[class_id("driveable_surface")]
+    slab = block((0, 0, 2), (200, 200, 3))  # z from -0.2 to 0.2 m
+    cam = camera_spec("chase").camera((320, 180))
+    img = render_voxels(slab, np.broadcast_to(road, slab.shape), cam)
+    u, v = np.meshgrid(np.arange(320), np.arange(180))
+    rays = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(cam.K).T @ cam.ego_from_camera[:3, :3].T
+    eye = cam.eye
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (0.2 - eye[2]) / rays[:, 2]
+    hit = eye + s[:, None] * rays
+    on = (s > 0) & (np.abs(hit[:, 0]) < 39.0) & (np.abs(hit[:, 1]) < 39.0)
+    assert on.sum() > 10000
+    assert (img.reshape(-1, 3)[on] == road).all()
