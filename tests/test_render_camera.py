@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from occmodel import geometry
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 from occviz.sinks.render.camera import PRESETS, bev_camera, camera_spec, parse_vec3, scaled_intrinsics
 
 SIZE = (640, 360)
@@ -94,7 +94,7 @@ def test_eye_equal_to_look_at_is_refused():
 
 
 def test_bev_camera_matches_bev_image_orientation():
-    from occviz.layers import bev_image
+    from occviz.layers.frame import bev_image
 
     labels = np.full(geometry.GRID_SHAPE, 17, np.uint8)
     labels[150, 30, 2] = 4  # ahead (+x) and to the right (-y)

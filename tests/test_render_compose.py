@@ -7,8 +7,8 @@ import pytest
 
 from occmodel import geometry
 from occmodel.classes import FREE, PALETTE, class_id
-from occmodel.data.errors import DataError
-from occviz.layers import Voxels, bev_image
+from occmodel.runtime.errors import DataError
+from occviz.layers.frame import Voxels, bev_image
 from occviz.sinks.render.bev import bev_from_voxels
 from occviz.sinks.render.camera import camera_spec
 from occviz.sinks.render.compose import (CAMERA_GRID, CameraView, RenderFrame, compose, frame_from_layers, layout,
@@ -157,7 +157,7 @@ def test_bev_from_voxels_matches_the_viewer_bev():
 
 
 def test_frame_from_layers_maps_the_viewer_layers():
-    from occviz.layers import ERROR_COLORS, CameraLayers, FrameLayers, Points
+    from occviz.layers.frame import ERROR_COLORS, CameraLayers, FrameLayers, Points
 
     def vs(ijk, color):
         ijk = np.array(ijk, np.int32).reshape(-1, 3)

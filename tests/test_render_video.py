@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from occmodel.data.errors import DataError
-from occviz import children
+from occmodel.runtime.errors import DataError
+from occviz.system import children
 from occviz.sinks.render.video import FOLDER_SIDECAR, Mp4Writer, open_output, sidecar_path, write_png
 
 SIZE = (320, 240)

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from occmodel import geometry
-from occviz.layers import bev_image  # noqa: F401  (re-exported: dense labels -> BEV picture)
+from occviz.layers.frame import bev_image  # noqa: F401  (re-exported: dense labels -> BEV picture)
 
 EMPTY = 30  # the grey of an empty column, as bev_image draws it
 

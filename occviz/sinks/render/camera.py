@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from occmodel import geometry
-from occmodel.data.errors import DataError
+from occmodel.runtime.errors import DataError
 
 PRESETS = ("chase", "top", "orbit")
 DEFAULT_PRESET = "chase"

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from occmodel.data.errors import DataError
-from occviz.layers import COMPARE_COLORS, ERROR_COLORS, Voxels
+from occmodel.runtime.errors import DataError
+from occviz.layers.frame import COMPARE_COLORS, ERROR_COLORS, Voxels
 from occviz.sinks.render.bev import fit_bev
 from occviz.sinks.render.camera import Camera, CameraSpec, bev_camera, scaled_intrinsics
 from occviz.sinks.render.raster import BACKGROUND, render_voxels
@@ -294,7 +294,7 @@ def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None
     """The viewer's ``occviz.layers.FrameLayers`` -> a RenderFrame. ``camera_image``: "camera",
     "overlay/pred" or "overlay/errors" (what the six camera panels show; the image where a camera
     lacks that overlay)."""
-    from occviz.layers import ERROR_SETS, model_key, prefixed
+    from occviz.layers.frame import ERROR_SETS, model_key, prefixed
 
     def errors(key):
         parts = []

@@ -1,12 +1,12 @@
 """Writers for rendered pictures: an H.264 MP4, one PNG, or a folder of PNGs, each with its sidecar.
 
-Everything is atomic (``occmodel.atomic``'s pattern): written under a hidden ``.partial`` name in
+Everything is atomic (``occmodel.runtime.atomic``'s pattern): written under a hidden ``.partial`` name in
 the target's folder and renamed into place only when complete, so an error, Ctrl-C or SIGTERM
 (once ``occmodel.terminate`` is installed) leaves nothing behind and an existing target unchanged.
 
 - MP4: H.264 (libx264, yuv420p, ``+faststart``: plays in browsers) through the static ffmpeg inside
   the ``imageio-ffmpeg`` wheel, run as a child that never outlives this process
-  (``occviz.children``: killed on any error, and by the kernel if this process dies). yuv420p needs
+  (``occviz.system.children``: killed on any error, and by the kernel if this process dies). yuv420p needs
   even sizes: an odd one is refused (``compose.parse_size(..., even=True)``), never rounded, so the
   sidecar's rects always match the pixels. Rate: the keyframe rate, 2 Hz, unless given.
 - PNG: one picture (exactly one frame).
@@ -32,9 +32,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from occmodel.atomic import PARTIAL, atomic_path, check_writable, umask, write_bytes
-from occmodel.data.errors import DataError, OutputExistsError
-from occviz import children
+from occmodel.runtime.atomic import PARTIAL, atomic_path, check_writable, umask, write_bytes
+from occmodel.runtime.errors import DataError, OutputExistsError
+from occviz.system import children
 
 KEYFRAME_FPS = 2.0
 FOLDER_SIDECAR = "frames.json"
