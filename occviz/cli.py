@@ -266,6 +266,62 @@ def stats(
     typer.echo(S.report(S.of_dataset(root, shown), S.real_frame(real or S.default_real_labels()), shown))
 
 
+@app.command()
+@friendly
+def render(
+    token: Optional[str] = typer.Argument(None, help="scene name or token, or a sample token; default: the first scene"),
+    out_path: Path = typer.Option(..., "--out", help="FILE.mp4 (a video), FILE.png (one keyframe) or a folder (a PNG per keyframe)"),
+    frame: Optional[int] = typer.Option(None, "--frame", help="only keyframe N of the scene (e.g. for a .png)"),
+    frames: Optional[int] = typer.Option(None, "--frames", min=1, help="at most this many keyframes"),
+    view: str = typer.Option("chase", "--view", help="the 3D views' camera: chase (behind and above the ego) | top | orbit"),
+    eye: Optional[str] = typer.Option(None, "--eye", help="X,Y,Z: the 3D camera's position in the ego frame (metres)"),
+    look_at: Optional[str] = typer.Option(None, "--look-at", help="X,Y,Z: the point it looks at (ego frame, metres)"),
+    fov: Optional[float] = typer.Option(None, "--fov", help="its horizontal field of view in degrees"),
+    overlay: str = typer.Option("lidar", "--overlay", help="over the camera images: lidar | pred | errors | none"),
+    mask: str = typer.Option("none", "--mask", help="cut prediction, GT and errors to the camera | lidar visibility mask, or none"),
+    size: str = typer.Option("1920x1080", "--size", help="WxH of each picture (at least 1280x720; even for .mp4)"),
+    fps: Optional[float] = typer.Option(None, "--fps", min=0.1, help="video frame rate (default: the keyframe rate, 2 Hz)"),
+    dataroot: Optional[Path] = DataRoot,
+    version: Optional[str] = Version,
+    occ_root: Optional[Path] = OccRoot,
+    no_model: bool = typer.Option(False, "--no-model", help="ground truth and cameras only"),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
+    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    pred: Optional[list[Path]] = Pred,
+    pred_name: Optional[list[str]] = PredName,
+    region: str = Region,
+    precision: str = Precision,
+):
+    """Draw pictures or a video on the CPU, with no display: the six cameras, 3D ground truth | prediction |
+    errors, BEV and the frame's scores, with a JSON sidecar describing every panel's camera."""
+    from occviz.pipeline.dataset import open_dataset
+    from occviz.pipeline.render import MASKS, output_kind, render as render_frames, render_items
+    from occviz.pipeline.sources import open_sources
+    from occviz.sinks.render import camera_spec, parse_size
+    from occviz.sinks.render.sink import OVERLAYS
+
+    # every option is checked before data is prepared or a model loaded
+    check_region(region)
+    kind = output_kind(out_path)
+    spec = camera_spec(view, eye, look_at, fov)
+    wh = parse_size(size, even=kind == "mp4")
+    if overlay not in OVERLAYS:
+        raise DataError(f"--overlay {overlay}: expected one of {', '.join(OVERLAYS)}")
+    if mask not in MASKS:
+        raise DataError(f"--mask {mask}: expected one of {', '.join(MASKS)}")
+    if kind != "folder":
+        from occmodel.runtime.atomic import check_writable
+
+        check_writable(out_path, str(out_path), example="scene.mp4")
+    ds = open_dataset(dataroot, version, occ_root, scene=token)
+    rec_scene, items = render_items(ds, token, frame, frames, kind)
+    sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
+    announce(sources, ds)
+    stats = render_frames(ds, rec_scene, items, out_path, sources, size=wh, fps=fps, camera=spec, overlay=overlay,
+                          mask=mask, region=region)
+    out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {out_path}{stats.note}")
+
+
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Viewer benchmarks.")
 app.add_typer(bench_app, name="bench")
 

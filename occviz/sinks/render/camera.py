@@ -143,7 +143,7 @@ def camera_spec(preset: str | None = None, eye=None, look_at=None, fov=None) -> 
     raises DataError with one line naming the option."""
     preset = DEFAULT_PRESET if preset in (None, "") else str(preset)
     if preset not in PRESETS:
-        raise DataError(f"--camera: unknown preset {preset!r}; expected one of: {', '.join(PRESETS)}")
+        raise DataError(f"--view {preset}: unknown preset; expected one of: {', '.join(PRESETS)}")
     e = parse_vec3(eye, "--eye") if isinstance(eye, str) else (None if eye is None else tuple(float(v) for v in eye))
     t = parse_vec3(look_at, "--look-at") if isinstance(look_at, str) else (None if look_at is None else tuple(float(v) for v in look_at))
     f = None
