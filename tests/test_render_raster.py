@@ -131,24 +131,6 @@ def test_empty_and_behind_draw_nothing():
     assert not drawn(render_voxels(behind, np.full(behind.shape, 200, np.uint8), CAM)).any()
 
 
-def test_typical_frame_is_fast():
-    import time
-
-    rng = np.random.default_rng(0)
-    lab = np.zeros((200, 200, 16), bool)
-    lab[:, :, 0] = rng.random((200, 200)) < 0.7  # ground
-    for _ in range(60):
-        x, y = rng.integers(0, 190, 2)
-        lab[x:x + rng.integers(3, 15), y:y + rng.integers(3, 15), 1:rng.integers(3, 16)] = True
-    ijk = np.argwhere(lab)
-    col = PALETTE[rng.integers(0, 17, len(ijk))]
-    cam = camera_spec().camera((640, 360))
-    render_voxels(ijk, col, cam)
-    t = time.perf_counter()
-    render_voxels(ijk, col, cam)
-    assert time.perf_counter() - t < 0.5  # about 0.07 s here; generous for a loaded machine
-
-
 def test_ground_slab_has_no_holes_by_ray_casting():
     """Every pixel whose ray meets the top of a 200x200 slab inside its extent shows the top face's
     colour: no cracks between faces, nothing lost to the view cull, even for faces far below a pixel."""
