@@ -380,6 +380,33 @@ def bench_scene(
         typer.echo("\n" + format_attribution_cost(bench_attribution_cost(ds, rec.token, predictor, frames, attribution_cost)))
 
 
+@bench_app.command("render")
+@friendly
+def bench_render_cmd(
+    token: Optional[str] = typer.Argument(None, help="scene name or token (default: the first scene)"),
+    dataroot: Optional[Path] = DataRoot,
+    frames: int = typer.Option(20, "--frames", min=1, help="keyframes to render"),
+    size: str = typer.Option("1920x1080", "--size", help="WxH of each picture"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads (default: the viewer's)"),
+):
+    """A scene with the bundled model to an H.264 MP4: wall time, split into reading, model, layers, drawing, encoding."""
+    from occmodel.bench.machine import describe, machine
+    from occviz.bench.render import bench_render, format_render_bench
+    from occviz.pipeline.dataset import open_dataset
+    from occviz.pipeline.sources import open_sources
+    from occviz.sinks.render import parse_size
+
+    wh = parse_size(size, even=True)
+    ds = open_dataset(dataroot, scene=token)
+    rec, _ = ds.resolve(token)
+    sources = open_sources()
+    if threads is not None:
+        from occmodel.runtime.threads import set_threads
+
+        set_threads(threads)
+    out.print(format_render_bench(bench_render(ds, rec.token, sources, frames, wh), describe(machine())))
+
+
 @bench_app.command("tables")
 @friendly
 def bench_tables(

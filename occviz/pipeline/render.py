@@ -63,11 +63,12 @@ def render(ds, scene, items: list[Item], out: Path, sources=None, *, size=(1920,
         raise DataError(f"--mask {mask}: expected one of {', '.join(MASKS)}")
     check_coverage(sources, items, scene.name)
     with open_output(out, size, fps or KEYFRAME_FPS) as output:
-        sink = RenderSink(output, size, camera or CameraSpec(), overlay, count=len(items))
+        pictures = sink = RenderSink(output, size, camera or CameraSpec(), overlay, count=len(items))
         if MASKS[mask] != "all":
             sink = FilteredSink(sink, None, MASKS[mask], load_gt=lambda L: ds.occ.load(L.scene_name, L.sample_token))
         with Progress(TextColumn("[bold]render"), TextColumn(scene.name), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, transient=True, disable=not progress) as bar:
             task = bar.add_task("", total=len(items))
             stats = run(ds, items, sink, sources, region, on_frame=lambda i, n: bar.update(task, completed=i))
+    stats.seconds.update(pictures.seconds)  # "log" holds them: drawing and encoding
     return stats

@@ -6,6 +6,8 @@ image, its LiDAR projection or an overlay of the prediction / errors, as the vie
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
 
@@ -36,8 +38,10 @@ class RenderSink:
             raise ValueError(f"unknown overlay {overlay!r}")
         self.output, self.size, self.camera, self.overlay, self.count = output, size, camera, overlay, count
         self.frames = 0
+        self.seconds = {"draw": 0.0, "write": 0.0}  # composing pictures; encoding and writing them
 
     def log_frame(self, layers, rank: int | None = None) -> None:
+        t0 = time.perf_counter()
         image = {"pred": "overlay/pred", "errors": "overlay/errors"}.get(self.overlay, "camera")
         frame = frame_from_layers(layers, camera_image=image, rayiou=layers.scalars.get("metrics/rayiou"))
         if self.overlay == "lidar":
@@ -45,7 +49,10 @@ class RenderSink:
                 pts = layers.cameras[channel].lidar_2d
                 view.image = draw_lidar(view.image, pts.positions, pts.colors, radius=max(1, round(view.image.shape[1] / 640)))
         picture, panels = compose(frame, self.size, self.camera, self.frames, self.count)
+        t1 = time.perf_counter()
         self.output.add(picture, sidecar_frame(frame, panels))
+        self.seconds["draw"] += t1 - t0
+        self.seconds["write"] += time.perf_counter() - t1
         self.frames += 1
 
     def log_summary(self, markdown: str) -> None:
