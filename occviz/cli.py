@@ -317,7 +317,7 @@ def render(
     rec_scene, items = render_items(ds, token, frame, frames, kind)
     sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
-    stats = render_frames(ds, rec_scene, items, out_path, sources, size=wh, fps=fps, camera=spec, overlay=overlay,
+    stats = render_frames(ds, rec_scene.name, items, out_path, sources, size=wh, fps=fps, camera=spec, overlay=overlay,
                           mask=mask, region=region)
     out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {out_path}{stats.note}")
 

@@ -26,6 +26,13 @@
     port = 8080
     [output]
     dir = "recordings/demo"            # Rerun recordings go here
+    [render]                           # optional: pictures or a video (occviz render) instead of a viewer
+    out = "renders/demo.mp4"           # .mp4, .png (one keyframe) or a folder (a PNG per keyframe)
+    view = "chase"                     # chase | top | orbit; or eye = [x, y, z], look_at = [x, y, z], fov = 60
+    overlay = "lidar"                  # lidar | pred | errors | none
+    mask = "none"                      # none | camera | lidar
+    size = "1920x1080"
+    fps = 2.0
 
 Relative paths are relative to the working directory (sessions are run from the repository root).
 With ``backend = "rerun"`` the recordings always carry the camera and LiDAR; ``layers`` picks the voxel
@@ -68,6 +75,21 @@ class Worst:
 
 
 @dataclass(frozen=True)
+class Render:
+    """A session's [render] section: ``occviz render``'s options."""
+
+    out: Path
+    view: str = "chase"
+    eye: tuple[float, ...] | None = None
+    look_at: tuple[float, ...] | None = None
+    fov: float | None = None
+    overlay: str = "lidar"
+    mask: str = "none"
+    size: str = "1920x1080"
+    fps: float | None = None
+
+
+@dataclass(frozen=True)
 class Session:
     path: str  # as the caller gave it (messages name it so)
     name: str
@@ -92,6 +114,7 @@ class Session:
     host: str = "127.0.0.1"
     port: int = 8080
     out_dir: Path = field(default_factory=lambda: Path("recordings"))
+    render: Render | None = None  # [render]: pictures or a video instead of a viewer
 
     def with_overrides(self, **kw: Any) -> "Session":
         """A copy with the non-None keyword values replaced (command-line overrides), re-validated."""
@@ -120,8 +143,10 @@ SCHEMA: dict[str, dict[str, type | tuple]] = {
               "region": str},
     "view": {"backend": str, "layers": list, "mask_mode": str, "host": str, "port": int},
     "output": {"dir": str},
+    "render": {"out": str, "view": str, "eye": list, "look_at": list, "fov": (int, float), "overlay": str, "mask": str,
+               "size": str, "fps": (int, float)},
 }
-_TYPE_NAMES = {str: "a string", int: "an integer", bool: "true or false", list: "a list", dict: "a table"}
+_TYPE_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "true or false", list: "a list", dict: "a table"}
 
 
 def _check_keys(path: str, section: str, table: dict) -> None:
@@ -158,7 +183,7 @@ def parse_session(text: str, path: str = "<session>") -> Session:
     except tomllib.TOMLDecodeError as e:
         raise SessionError(f"{path}: not valid TOML ({e})") from None
     _check_keys(path, "", doc)
-    for section in ("data", "select", "model", "view", "output"):
+    for section in ("data", "select", "model", "view", "output", "render"):
         if section in doc and not isinstance(doc[section], dict):
             raise SessionError(f"{path}: {section} must be a table ([{section}])")
         _check_keys(path, section, doc.get(section, {}))
@@ -215,9 +240,45 @@ def parse_session(text: str, path: str = "<session>") -> Session:
             kw[k] = view[k]
     if "dir" in output:
         kw["out_dir"] = Path(output["dir"])
+    if "render" in doc:
+        kw["render"] = _render_section(path, doc["render"])
     s = Session(**kw)
     _check(s)
     return s
+
+
+def _render_section(path: str, r: dict) -> Render:
+    """[render] -> Render; the options are checked as ``occviz render`` checks them (one line naming the key)."""
+    from occviz.pipeline.render import MASKS
+    from occviz.sinks.render import camera_spec, parse_size
+    from occviz.sinks.render.sink import OVERLAYS
+
+    if "out" not in r:
+        raise SessionError(f"{path}: [render] needs out (a .mp4, a .png or a folder)")
+    kw: dict[str, Any] = {"out": Path(r["out"])}
+    for key in ("eye", "look_at"):
+        if key in r:
+            v = r[key]
+            if len(v) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+                raise SessionError(f"{path}: render.{key} = {v!r} must be three numbers [x, y, z] in metres (ego frame)")
+            kw[key] = tuple(float(x) for x in v)
+    for key in ("view", "overlay", "mask", "size"):
+        if key in r:
+            kw[key] = r[key]
+    for key in ("fov", "fps"):
+        if key in r:
+            kw[key] = float(r[key])
+    out = Render(**kw)
+    _one_of(path, "render.overlay", out.overlay, OVERLAYS)
+    _one_of(path, "render.mask", out.mask, tuple(MASKS))
+    if out.fps is not None and out.fps <= 0:
+        raise SessionError(f"{path}: render.fps = {out.fps} must be positive")
+    try:
+        camera_spec(out.view, out.eye, out.look_at, out.fov)
+        parse_size(out.size, even=out.out.suffix.lower() == ".mp4")
+    except DataError as e:
+        raise SessionError(f"{path}: [render] {e}") from None
+    return out
 
 
 def _check(s: Session) -> None:
@@ -258,7 +319,7 @@ def _check(s: Session) -> None:
             raise SessionError(f"{p}: select.frames applies to scenes, not to worst (use worst.top)")
     if s.samples is not None and s.frames is not None and s.backend == "rerun":
         raise SessionError(f"{p}: select.frames does not apply to a list of samples recorded with rerun (each sample is one frame)")
-    if s.backend == "viser":
+    if s.backend == "viser" and s.render is None:
         one = (isinstance(s.scenes, tuple) and len(s.scenes) == 1) or s.scenes == "first" or (s.samples is not None and len(s.samples) == 1)
         if not one:
             raise SessionError(f"{p}: the viser backend shows one scene: select one scene (or 'first') or one sample, "
@@ -296,6 +357,9 @@ def run_session(s: Session, out=None, block: bool = True):
         if src.kind == "directory":
             unknown = unknown_tokens(src, ds)
             out.print(f"{src.dir.describe()}" + (f"; {len(unknown)} sample tokens the dataset does not know (ignored)" if unknown else ""))
+
+    if s.render is not None:
+        return [render_session(s, ds, predictor, out)]
 
     if s.backend == "viser":
         from occviz.pipeline.show import serve_viser
@@ -340,3 +404,32 @@ def run_session(s: Session, out=None, block: bool = True):
     if paths:
         out.print(f"open with: rerun {' '.join(map(str, paths))}")
     return paths
+
+
+def render_session(s: Session, ds, sources, out) -> Path:
+    """A session with [render]: its keyframes (scenes, samples or the worst N, in that order) drawn into
+    ``render.out`` as ``occviz render`` draws them."""
+    from occviz.pipeline import ranking as failures
+    from occviz.pipeline.render import output_kind, render
+    from occviz.pipeline.run import scene_items
+    from occviz.sinks.render import camera_spec, parse_size
+
+    r = s.render
+    kind = output_kind(r.out)
+    if s.scenes is not None:
+        recs = list(ds.scenes) if s.scenes == "all" else [ds.scenes[0]] if s.scenes == "first" else [ds.scene(t) for t in s.scenes]
+        items = [it for rec in recs for it in scene_items(ds, rec.token, 0, s.frames)]
+    elif s.samples is not None:
+        items = failures.ranked_items(failures.listed_frames(ds, list(s.samples)))
+    else:
+        w = s.worst
+        ranking = failures.rank_split(ds, w.split, sources, w.by, w.night_only, s.region)
+        out.print(failures.ranking_table(ranking, w.top))
+        items = failures.ranked_items(ranking.worst(w.top))
+    if kind == "png" and len(items) != 1:
+        raise SessionError(f"{s.path}: render.out {r.out} is a .png (one keyframe) but the session selects {len(items)}; "
+                           "give an .mp4 or a folder")
+    stats = render(ds, s.name, items, r.out, sources, size=parse_size(r.size, even=kind == "mp4"), fps=r.fps,
+                   camera=camera_spec(r.view, r.eye, r.look_at, r.fov), overlay=r.overlay, mask=r.mask, region=s.region)
+    out.print(f"wrote {stats.frames} keyframes to {r.out}")
+    return r.out

@@ -129,3 +129,41 @@ def test_bad_input_is_one_line_and_writes_nothing(small_dataset, tmp_path, args,
     assert r.exit_code == 2, r.output
     assert needle in r.output and "Traceback" not in r.output
     assert not any(tmp_path.rglob("*.*"))
+
+
+def test_a_session_with_render_draws_its_keyframes(small_dataset, tmp_path):
+    from rich.console import Console
+
+    from occviz.sessions import parse_session, run_session
+
+    toml = f'''
+[data]
+source = "folder"
+dataroot = "{small_dataset}"
+[select]
+samples = ["{{a}}", "{{b}}"]
+[model]
+pred = "{PREDS}"
+[render]
+out = "{tmp_path / 'review'}"
+view = "top"
+size = "1280x720"
+'''
+    from occmodel.data.nuscenes import NuScenes
+
+    tokens = NuScenes(small_dataset).sample_tokens("scene-0002")
+    s = parse_session(toml.replace("{a}", tokens[2]).replace("{b}", tokens[0]), "review.toml")
+    run_session(s, out=Console(file=open("/dev/null", "w")))
+    side = json.loads((tmp_path / "review" / "frames.json").read_text())
+    assert [f["sample_token"] for f in side["frames"]] == [tokens[2], tokens[0]]  # the session's order
+    assert sorted(p.name for p in (tmp_path / "review").glob("*.png")) == ["000000.png", "000001.png"]
+
+
+@pytest.mark.parametrize("line, needle", [('view = "spin"', "--view spin"), ('eye = [1, 2]', "render.eye"),
+                                          ('overlay = "x"', "render.overlay"), ('size = "10x10"', "--size")])
+def test_a_bad_render_section_names_the_key(line, needle):
+    from occviz.sessions import SessionError, parse_session
+
+    with pytest.raises(SessionError, match=needle.replace("[", r"\[")) as e:
+        parse_session(f'[select]\nscenes = "first"\n[render]\nout = "x.mp4"\n{line}\n', "s.toml")
+    assert "s.toml" in str(e.value)

@@ -23,7 +23,7 @@ def bench_render(ds, scene: str, sources, frames: int = 20, size=(1920, 1080), v
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mp4"
         t0 = time.perf_counter()
-        stats = render(ds, rec, items, out, timed or None, size=size, camera=camera_spec(view), progress=False)
+        stats = render(ds, rec.name, items, out, timed or None, size=size, camera=camera_spec(view), progress=False)
         wall = time.perf_counter() - t0
         mb = out.stat().st_size / 1e6
     s = dict(stats.seconds)

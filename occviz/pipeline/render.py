@@ -50,10 +50,11 @@ def render_items(ds, token: str | None, frame: int | None, frames: int | None, k
     return scene, scene_items(ds, scene.token, start, stop)
 
 
-def render(ds, scene, items: list[Item], out: Path, sources=None, *, size=(1920, 1080), fps: float | None = None,
+def render(ds, title: str, items: list[Item], out: Path, sources=None, *, size=(1920, 1080), fps: float | None = None,
            camera=None, overlay: str = "lidar", mask: str = "none", region: str = DEFAULT_REGION,
            progress: bool = True) -> RecordStats:
-    """Draw ``items`` into ``out`` (written atomically, with its JSON sidecar)."""
+    """Draw ``items`` into ``out`` (written atomically, with its JSON sidecar); ``title`` names them in
+    messages and the progress bar (a scene's name, a session's)."""
     from occviz.sinks.filtered import FilteredSink
     from occviz.sinks.render import CameraSpec, open_output
     from occviz.sinks.render.sink import RenderSink
@@ -61,12 +62,12 @@ def render(ds, scene, items: list[Item], out: Path, sources=None, *, size=(1920,
 
     if mask not in MASKS:
         raise DataError(f"--mask {mask}: expected one of {', '.join(MASKS)}")
-    check_coverage(sources, items, scene.name)
+    check_coverage(sources, items, title)
     with open_output(out, size, fps or KEYFRAME_FPS) as output:
         pictures = sink = RenderSink(output, size, camera or CameraSpec(), overlay, count=len(items))
         if MASKS[mask] != "all":
             sink = FilteredSink(sink, None, MASKS[mask], load_gt=lambda L: ds.occ.load(L.scene_name, L.sample_token))
-        with Progress(TextColumn("[bold]render"), TextColumn(scene.name), BarColumn(), MofNCompleteColumn(),
+        with Progress(TextColumn("[bold]render"), TextColumn(title), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, transient=True, disable=not progress) as bar:
             task = bar.add_task("", total=len(items))
             stats = run(ds, items, sink, sources, region, on_frame=lambda i, n: bar.update(task, completed=i))
