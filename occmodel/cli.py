@@ -148,6 +148,7 @@ def eval_cmd(
             raise ValueError("--pred and --checkpoint: give one (a folder of predictions, or a model to run)")
         if pred is not None and precision != "fp32":
             raise ValueError("--precision applies to a model that runs here; --pred scores files as they are")
+        _check_precision(precision)  # before the embedded dataset is prepared
         if json_out:  # before the work, not after scoring the whole split
             from occmodel.runtime.atomic import check_writable
 
@@ -169,6 +170,13 @@ def eval_cmd(
         console.print(f"wrote {json_out}")
 
 
+def _check_precision(precision: str) -> None:
+    from occmodel.model.predictor import PRECISIONS
+
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+
+
 @app.command("predict")
 def predict_cmd(
     out: Path = typer.Option(..., "--out", help="folder to write the predictions into (created; resumed if present)"),
@@ -187,6 +195,7 @@ def predict_cmd(
 
     try:
         check_out(out, fmt)  # before loading a model: a wrong --out fails at once
+        _check_precision(precision)
         ds = NuScenes(_data(data))
         stats = write_split(ds, load_model(checkpoint, device, precision=precision), split, out, fmt, limit, console=console)
     except KeyboardInterrupt:

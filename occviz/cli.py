@@ -30,10 +30,14 @@ Precision = typer.Option("fp32", "--precision", help="the model's arithmetic: fp
                          "(several times faster GEMMs on CPUs with AMX and on GPUs; occmodel's BENCHMARKS.md gives what it changes)")
 
 
-def check_region(region: str) -> str:
-    """A wrong --region fails before any data is read, in one line."""
+def check_region(region: str, precision: str = "fp32") -> str:
+    """A wrong --region or --precision fails before any data is read or prepared, in one line."""
+    from occviz.pipeline.sources import PRECISIONS
+
     if region not in REGIONS:
         raise DataError(region_error(region))
+    if precision not in PRECISIONS:
+        raise DataError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
     return region
 
 
@@ -132,7 +136,7 @@ def scene(
         raise DataError(f"--backend {backend}: expected rerun or viser")
     if backend == "viser" and (save is not None or web):
         raise DataError("--save and --web are Rerun options; the viser backend serves a page (use --host/--port)")
-    check_region(region)
+    check_region(region, precision)
 
     if save is not None:
         check_writable(save)
@@ -173,7 +177,7 @@ def export(
     from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources
 
-    check_region(region)
+    check_region(region, precision)
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(predictor, ds)
@@ -207,7 +211,7 @@ def worst(
     from occviz.pipeline.sources import open_sources
 
     check_writable(out_file)
-    check_region(region)
+    check_region(region, precision)
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(False, checkpoint, device, pred, pred_name, precision)
@@ -301,7 +305,7 @@ def render(
     from occviz.sinks.render.sink import OVERLAYS
 
     # every option is checked before data is prepared or a model loaded
-    check_region(region)
+    check_region(region, precision)
     kind = output_kind(out_path)
     spec = camera_spec(view, eye, look_at, fov)
     wh = parse_size(size, even=kind == "mp4")

@@ -135,11 +135,14 @@ def test_bf16_predicts_what_fp32_predicts_and_scores_the_same(unseen_scene):
     assert abs(h32.iou() - h16.iou()) <= 0.01 and abs(h32.miou() - h16.miou()) <= 0.02
 
 
-def test_an_unknown_precision_is_one_line():
+def test_an_unknown_precision_is_one_line_before_any_data_is_prepared(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
     from occmodel.cli import app
 
-    r = CliRunner().invoke(app, ["eval", "--precision", "fp16", "--limit", "1"])
-    assert r.exit_code == 2 and "precision 'fp16': expected one of fp32, bf16" in r.output
-    assert "Traceback" not in r.output
+    monkeypatch.setenv("OCCVIZ_DATA_DIR", str(tmp_path / "data"))  # an empty cache: nothing may be generated
+    for cmd in (["eval"], ["predict", "--out", str(tmp_path / "p")]):
+        r = CliRunner().invoke(app, [*cmd, "--precision", "fp16", "--limit", "1"])
+        assert r.exit_code == 2 and "precision 'fp16': expected one of fp32, bf16" in r.output
+        assert "Traceback" not in r.output
+    assert not (tmp_path / "data").exists() and not (tmp_path / "p").exists()
