@@ -1,0 +1,1 @@
+"""Scoring: voxel metrics, RayIoU, regions, attribution."""

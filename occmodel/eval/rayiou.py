@@ -1,0 +1,377 @@
+"""RayIoU, SparseOcc's ray-based occupancy metric (loaders/ray_metrics.py, loaders/ego_pose_dataset.py
+and its ``dvr`` ray-casting kernel), in torch: the same code runs on CPU and CUDA tensors.
+
+Protocol:
+
+- **Directions** (:func:`ray_directions`): pitches -(pi/2 - atan(k)) for k = 1..10, then the last
+  step added again while the last pitch is below 0.21 rad (39 pitches); azimuths 0..359 degrees in
+  1-degree steps; 14,040 unit vectors, pitch-major.
+- **Origins** (:func:`keyframe_origins`): the LiDAR position of every keyframe of the scene, in this
+  keyframe's ego frame; those with |x| < 39 m and |y| < 39 m kept; more than 8 thinned to the 8 at
+  ``round(linspace(0, n - 1, 8))``. Rays are origin-major: ray ``t * 14040 + j`` leaves origin t.
+- **Casting** (:func:`cast`): Amanatides-Woo traversal in voxel units from the voxel holding the
+  origin (``int()`` of its grid coordinate, as the kernel takes it). The first voxel whose label is
+  not free gives the ray's label and depth, the distance at which the ray leaves that voxel. A ray
+  that leaves the grid without a hit gets the label of the last voxel inside (free, necessarily) and
+  the distance at which it left. On a tie between next boundaries the kernel steps x only when x's is
+  strictly nearest, else y when y's is strictly nearer than z's, else z. A ray that never enters the
+  grid (its origin outside it, pointing away) keeps the kernel's initial values: depth -0.4 m (-1
+  voxel) and the label of voxel (0, 0, 0). Endpoints are rounded to float32 before the direction is
+  formed, as the kernel receives them.
+- **Scoring** (:class:`RayIoU`): rays whose ground-truth label is free are dropped. For each class
+  c of 0..16 and threshold t of 1, 2, 4 m: GT_c = kept rays with ground-truth label c, PRED_c = kept
+  rays with predicted label c, TP_c = kept rays with both labels c and |depth_pred - depth_gt| < t;
+  counts are summed over all frames; IoU = TP / (GT + PRED - TP). RayIoU@t is the mean over the
+  classes whose GT + PRED is not 0 (0/0 classes are skipped, numpy.nanmean in the reference), and
+  RayIoU the mean of the three. ``mask_camera`` is not used.
+
+How :func:`cast` is fast without a compiled kernel: all rays advance together, one torch operation
+per step for every ray still going. Each step jumps across the largest box around the current voxel
+that a capped Chebyshev distance transform of the occupancy proves empty, leaving it where the ray
+does (a box of one voxel is exactly the kernel's single step, tie rule included). Near surfaces the
+rays step voxel by voxel; through empty space they cross up to 2 * (JUMP_MAX - 1) + 1 voxels at once.
+Hit voxels and depths equal the per-voxel traversal's (:func:`cast_per_ray`), up to the rounding of
+a ray passing within ~1e-12 voxels of a voxel edge at the end of a jump. Rays whose origin lies
+outside the grid take single steps throughout, like the kernel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
+from occmodel.geometry import GRID_MIN, GRID_SHAPE, VOXEL_SIZE, invert
+
+THRESHOLDS: tuple[float, ...] = (1.0, 2.0, 4.0)
+ORIGIN_LIMIT = 39.0  # metres: origins with |x| or |y| at or beyond this are dropped
+MAX_ORIGINS = 8
+MAX_STEPS = 1000  # the kernel's cap on traversal steps per ray
+JUMP_MAX = 8  # cap of the distance transform: jumps cross at most 2 * JUMP_MAX - 1 voxels
+OUTCOMES: tuple[str, ...] = ("missed", "tp", "wrong_class", "early", "late")
+
+
+# --- directions and origins -------------------------------------------------------------------
+def pitch_angles() -> np.ndarray:
+    """The 39 pitch angles (radians, ascending) of the protocol's rays."""
+    p = [-(math.pi / 2 - math.atan(k)) for k in range(1, 11)]
+    while p[-1] < 0.21:
+        p.append(p[-1] + (p[-1] - p[-2]))
+    return np.array(p)
+
+
+def ray_directions() -> np.ndarray:
+    """(14040, 3) float32 unit vectors, pitch-major, azimuth 0..359 degrees within each pitch."""
+    p = pitch_angles()[:, None]
+    a = np.deg2rad(np.arange(0, 360, 1))[None, :]
+    xyz = np.stack([np.cos(p) * np.cos(a), np.cos(p) * np.sin(a), np.sin(p) + 0 * a], -1)
+    return xyz.reshape(-1, 3).astype(np.float32)
+
+
+def keyframe_origins(lidar_positions: np.ndarray, ego_to_global: np.ndarray) -> np.ndarray:
+    """Ray origins of one keyframe: ``lidar_positions`` (N, 3) the global LiDAR position of each
+    keyframe of its scene in time order (itself included), ``ego_to_global`` (4, 4) this keyframe's
+    ego pose (at its LiDAR timestamp) -> (<= 8, 3) float64 positions in its ego frame."""
+    pos = np.asarray(lidar_positions, dtype=np.float64).reshape(-1, 3)
+    g2e = invert(np.asarray(ego_to_global, dtype=np.float64))
+    local = pos @ g2e[:3, :3].T + g2e[:3, 3]
+    kept = local[(np.abs(local[:, 0]) < ORIGIN_LIMIT) & (np.abs(local[:, 1]) < ORIGIN_LIMIT)]
+    if len(kept) > MAX_ORIGINS:
+        kept = kept[np.round(np.linspace(0, len(kept) - 1, MAX_ORIGINS)).astype(np.int64)]
+    return kept
+
+
+def lidar_pose(dataset, sample_token: str) -> tuple[np.ndarray, np.ndarray]:
+    """(ego_to_global at the LiDAR timestamp, lidar_to_ego) of a keyframe, from the table index
+    alone (no sensor file is read)."""
+    _, _, rows = dataset._keyframe_rows(sample_token)
+    from occmodel.data.index import LIDAR_COL
+
+    row = int(rows[LIDAR_COL])
+    return dataset._pose(row), dataset._extrinsic(row)
+
+
+def dataset_origins(dataset, sample_token: str) -> np.ndarray:
+    """:func:`keyframe_origins` of a keyframe of a :class:`occmodel.data.nuscenes.NuScenes`: its
+    scene's keyframes' LiDAR positions (ego pose @ LiDAR calibration translation)."""
+    scene, _ = dataset.resolve(sample_token)
+    positions = []
+    for tok in dataset.sample_tokens(scene.token):
+        e2g, l2e = lidar_pose(dataset, tok)
+        positions.append(e2g[:3, :3] @ l2e[:3, 3] + e2g[:3, 3])
+    e2g, _ = lidar_pose(dataset, sample_token)
+    return keyframe_origins(np.array(positions), e2g)
+
+
+# --- casting ----------------------------------------------------------------------------------
+def _as_tensor(x, dtype=None, device=None) -> torch.Tensor:
+    t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(x))
+    return t.to(device=device if device is not None else t.device, dtype=dtype or t.dtype)
+
+
+def _rays(origins: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Origins and unit directions in voxel units, float64, as the kernel receives them: origin and
+    endpoint (origin + direction) rounded to float32 grid coordinates, the direction their difference."""
+    off = torch.as_tensor(GRID_MIN, dtype=torch.float64, device=origins.device)
+    o = ((origins.double() - off) / VOXEL_SIZE).float().double()  # (T, 3)
+    e = ((origins.double()[:, None] + directions.double()[None]) - off) / VOXEL_SIZE  # (T, D, 3)
+    r = e.float().double() - o[:, None]
+    d = r / torch.linalg.vector_norm(r, dim=-1, keepdim=True)
+    return o[:, None].expand_as(d).reshape(-1, 3), d.reshape(-1, 3)
+
+
+def _dilate(c: torch.Tensor) -> torch.Tensor:
+    """One step of Chebyshev (26-neighbour) dilation of a 3D bool volume, outside counting as empty."""
+    for axis in range(3):
+        n = c.shape[axis]
+        out = c.clone()
+        out.narrow(axis, 1, n - 1).logical_or_(c.narrow(axis, 0, n - 1))
+        out.narrow(axis, 0, n - 1).logical_or_(c.narrow(axis, 1, n - 1))
+        c = out
+    return c
+
+
+def empty_radius(occupied: torch.Tensor, cap: int = JUMP_MAX) -> torch.Tensor:
+    """(X, Y, Z) uint8: 0 on occupied voxels, else the Chebyshev distance to the nearest occupied
+    voxel, capped at ``cap``: every voxel w with max|w - v| < radius[v] is empty."""
+    r = torch.full(occupied.shape, cap, dtype=torch.uint8, device=occupied.device)
+    r.masked_fill_(occupied, 0)
+    cov = occupied
+    for j in range(1, cap):
+        cov = _dilate(cov)
+        r = torch.where(cov & (r == cap), torch.tensor(j, dtype=torch.uint8, device=r.device), r)
+    return r
+
+
+def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cast every direction from every origin through a label volume.
+
+    ``labels`` (200, 200, 16) class ids indexed [x, y, z]; ``origins`` (T, 3) metres in the ego
+    frame; ``directions`` (D, 3) unit vectors. Returns (labels (T*D,) uint8, depths (T*D,) float32
+    metres), origin-major, on ``labels``' device. ``jump=1`` steps voxel by voxel everywhere (slower,
+    same result)."""
+    lab = _as_tensor(labels)
+    dev = lab.device
+    lab = lab.to(torch.uint8)
+    if tuple(lab.shape) != GRID_SHAPE:
+        raise ValueError(f"labels have shape {tuple(lab.shape)}, expected {GRID_SHAPE}")
+    jump = max(1, int(jump))
+    o, d = _rays(_as_tensor(origins, torch.float64, dev).reshape(-1, 3), _as_tensor(directions, torch.float64, dev).reshape(-1, 3))
+    # Columns are kept in (z, y, x) order from here on: argmin's first-minimum rule then is the
+    # kernel's tie rule (z before y before x when next boundaries are equal).
+    o, d = o.flip(1).contiguous(), d.flip(1).contiguous()
+    shape = GRID_SHAPE[::-1]
+    n_rays = o.shape[0]
+    f64 = dict(dtype=torch.float64, device=dev)
+    size = torch.tensor(shape, **f64)
+    # the empty radius, padded by `jump` voxels of "outside" (255) so that any voxel a jump reaches can be looked up
+    pad = jump
+    code = torch.full([n + 2 * pad for n in GRID_SHAPE], 255, dtype=torch.uint8, device=dev)
+    code[pad:-pad, pad:-pad, pad:-pad] = empty_radius(lab != free, jump)
+    code = code.permute(2, 1, 0).reshape(-1)  # flat in (z, y, x) order
+    pshape = [n + 2 * pad for n in shape]
+    strides = torch.tensor([pshape[1] * pshape[2], pshape[2], 1], **f64)
+    lo = torch.full((3,), -pad, **f64)
+    hi = size + (pad - 1)
+    flat_lab = lab.permute(2, 1, 0).reshape(-1)
+    lab_strides = torch.tensor([shape[1] * shape[2], shape[2], 1], **f64)
+    zero_d = d == 0
+    step = torch.where(d >= 0, 1.0, -1.0).to(torch.float64)
+    pos = (step > 0).to(torch.float64)
+    inv = torch.where(zero_d, 0.0, 1.0 / d)
+    c0 = torch.where(zero_d, math.inf, -o * inv)  # distance to a boundary b of an axis: b * inv + c0
+    t_grid = torch.addcmul(c0, pos * size, inv).amin(1)  # where each ray leaves the grid
+    v = torch.trunc(o)
+    exact = ((o >= 0) & (o < size)).all(1)
+    all_exact = bool(exact.all())
+    # rays from outside the grid (or from the sliver that int() truncation maps onto its first layer)
+    # take single steps, as the kernel does, until they enter or cannot any more
+    kcap = torch.where(exact, float(jump), 1.0) if not all_exact else None
+    out_lab = flat_lab[0].expand(n_rays).clone()  # the kernel's values for a ray that never enters
+    out_d = torch.full((n_rays,), -1.0, **f64)
+    idx = torch.arange(n_rays, device=dev)
+    was = exact.clone()
+    axes = torch.arange(3, device=dev)
+    for it in range(MAX_STEPS + 1):
+        vc = v if all_exact else torch.minimum(torch.maximum(v, lo), hi)
+        k = code[torch.mv(vc + pad, strides).long()].to(torch.float64)
+        inside = k != 255
+        k = torch.where(inside, k if all_exact else torch.minimum(k, kcap), 1.0)
+        hit = k == 0
+        h = (k - 1).clamp_(min=0)[:, None]
+        t = torch.addcmul(c0, torch.addcmul(v + pos, step, h), inv)  # leaving the box v +- h
+        t_next, ax = t.min(1)
+        left = ~inside if all_exact else ~inside & was
+        fin = hit | left
+        if not all_exact:
+            fin |= ~inside & ~was & (((v < 0) & (step < 0)) | ((v >= size) & (step > 0))).any(1)
+            if it == MAX_STEPS:
+                fin[:] = True
+        if bool(fin.any()):
+            f = fin.nonzero()[:, 0]
+            fh = hit[f]
+            flat = torch.mv(v[f].clamp(min=0), lab_strides).long().clamp_(max=flat_lab.numel() - 1)
+            out_lab[idx[f]] = torch.where(fh, flat_lab[flat], torch.where(left[f], free, flat_lab[0]))
+            out_d[idx[f]] = torch.where(fh, t_next[f], torch.where(left[f], t_grid[f], -1.0))
+            keep = (~fin).nonzero()[:, 0]
+            if len(keep) == 0:
+                break
+            idx, v, o, d, step, pos, inv, c0, t_grid, h, t_next, ax = (
+                x[keep] for x in (idx, v, o, d, step, pos, inv, c0, t_grid, h, t_next, ax))
+            if not all_exact:
+                kcap, was, inside, exact = kcap[keep], was[keep], inside[keep], exact[keep]
+        if not all_exact:
+            was = was | inside
+        # advance: the exit axis moves past the box, the others to where the ray then is (a one-voxel box: unchanged)
+        p = torch.floor(torch.addcmul(o, d, t_next[:, None]))
+        p = torch.minimum(torch.maximum(p, v - h), v + h)
+        v = torch.where(axes == ax[:, None], torch.addcmul(v, step, h + 1), p)
+    return out_lab, (out_d * VOXEL_SIZE).float()
+
+
+def cast_per_ray(labels, origins, directions, free: int = FREE) -> tuple[np.ndarray, np.ndarray]:
+    """The same cast, one ray at a time in plain Python, stepping voxel by voxel as the kernel does:
+    the baseline the vectorised :func:`cast` is timed against (slow: for a few hundred rays)."""
+    lab = np.asarray(labels.cpu() if isinstance(labels, torch.Tensor) else labels)
+    o_all, d_all = _rays(_as_tensor(origins, torch.float64).reshape(-1, 3).cpu(),
+                         _as_tensor(directions, torch.float64).reshape(-1, 3).cpu())
+    nx, ny, nz = GRID_SHAPE
+    out_lab = np.empty(len(o_all), np.uint8)
+    out_d = np.empty(len(o_all), np.float32)
+    for i, (o, dvec) in enumerate(zip(o_all.tolist(), d_all.tolist())):
+        vx, vy, vz = (int(c) for c in o)
+        s = [1 if c >= 0 else -1 for c in dvec]
+        tm = [((v + (st > 0)) - oc) / dc if dc != 0 else math.inf for v, st, oc, dc in zip((vx, vy, vz), s, o, dvec)]
+        td = [st / dc if dc != 0 else math.inf for st, dc in zip(s, dvec)]
+        was, last, found = False, None, None
+        for _ in range(MAX_STEPS + 1):
+            inside = 0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz
+            if inside:
+                was = True
+            elif was:
+                break
+            if tm[0] < tm[1] and tm[0] < tm[2]:
+                dist = tm[0]; vxo, vyo, vzo = vx, vy, vz; vx += s[0]; tm[0] += td[0]
+            elif tm[1] < tm[2]:
+                dist = tm[1]; vxo, vyo, vzo = vx, vy, vz; vy += s[1]; tm[1] += td[1]
+            else:
+                dist = tm[2]; vxo, vyo, vzo = vx, vy, vz; vz += s[2]; tm[2] += td[2]
+            if inside:
+                last = (int(lab[vxo, vyo, vzo]), dist)
+                if lab[vxo, vyo, vzo] != free:
+                    found = last
+                    break
+        res = found or last or (int(lab[0, 0, 0]), -1.0)
+        out_lab[i], out_d[i] = res[0], res[1] * VOXEL_SIZE
+    return out_lab, out_d
+
+
+# --- scoring ----------------------------------------------------------------------------------
+def _np(x) -> np.ndarray:
+    return x.cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def ray_counts(gt_label, gt_depth, pred_label, pred_depth) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """One frame's counts over its kept rays (ground truth not free): GT (17,), PRED (17,), TP
+    (3, 17) per threshold, and the number of kept rays."""
+    gl, gd, pl, pd = (_np(x) for x in (gt_label, gt_depth, pred_label, pred_depth))
+    if not (gl.shape == gd.shape == pl.shape == pd.shape):
+        raise ValueError(f"ray arrays differ in shape: {gl.shape}, {gd.shape}, {pl.shape}, {pd.shape}")
+    keep = gl != FREE
+    gl, pl = gl[keep].astype(np.int64), pl[keep].astype(np.int64)
+    err = np.abs(pd[keep].astype(np.float64) - gd[keep].astype(np.float64))
+    gt = np.bincount(gl, minlength=FREE + 1)[:NUM_SEMANTIC]
+    pred = np.bincount(pl, minlength=FREE + 1)[:NUM_SEMANTIC]
+    same = gl == pl
+    tp = np.stack([np.bincount(gl[same & (err < t)], minlength=FREE + 1)[:NUM_SEMANTIC] for t in THRESHOLDS])
+    return gt, pred, tp, int(keep.sum())
+
+
+def _key(t: float) -> str:
+    return f"{t:g}"
+
+
+class RayIoU:
+    """RayIoU over many frames: counts summed, IoU taken at the end (as the reference does).
+
+    ``result()``: ``{"mean": x, "at": {"1": x, "2": x, "4": x}, "class": {name: {"1": x, "2": x,
+    "4": x} or None}, "frames": n, "rays": n}``, fractions 0..1. A class that neither the ground
+    truth nor the prediction shows on any kept ray (0/0) is None and left out of the means; "mean"
+    and the "at" values are None when every class is. "rays": the rays scored (ground truth not free).
+    """
+
+    def __init__(self) -> None:
+        self.gt = np.zeros(NUM_SEMANTIC, np.int64)
+        self.pred = np.zeros(NUM_SEMANTIC, np.int64)
+        self.tp = np.zeros((len(THRESHOLDS), NUM_SEMANTIC), np.int64)
+        self.frames = 0
+        self.rays = 0
+
+    def add(self, gt_label, gt_depth, pred_label, pred_depth) -> None:
+        gt, pred, tp, n = ray_counts(gt_label, gt_depth, pred_label, pred_depth)
+        self.gt += gt
+        self.pred += pred
+        self.tp += tp
+        self.frames += 1
+        self.rays += n
+
+    def iou(self) -> np.ndarray:
+        """(3, 17) float64, NaN where GT + PRED is 0."""
+        union = self.gt + self.pred - self.tp
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(union > 0, self.tp / np.maximum(union, 1), np.nan)
+
+    def result(self) -> dict:
+        iou = self.iou()
+        valid = ~np.isnan(iou[0])
+        at = {_key(t): (float(iou[j][valid].mean()) if valid.any() else None) for j, t in enumerate(THRESHOLDS)}
+        mean = float(np.mean(list(at.values()))) if valid.any() else None
+        classes = {CLASS_NAMES[c]: ({_key(t): float(iou[j, c]) for j, t in enumerate(THRESHOLDS)} if valid[c] else None)
+                   for c in range(NUM_SEMANTIC)}
+        return {"mean": mean, "at": at, "class": classes, "frames": self.frames, "rays": self.rays}
+
+
+def frame_rayiou(gt_label, gt_depth, pred_label, pred_depth) -> dict:
+    """:meth:`RayIoU.result` of one frame (the viewer's per-frame metrics/rayiou scalars)."""
+    acc = RayIoU()
+    acc.add(gt_label, gt_depth, pred_label, pred_depth)
+    return acc.result()
+
+
+# --- the viewer's rays layer ------------------------------------------------------------------
+def ray_outcomes(gt_label, gt_depth, pred_label, pred_depth, threshold: float = 2.0) -> dict[str, np.ndarray]:
+    """Where each ray whose ground truth hits a surface went wrong or right: name -> int64 indices.
+
+    Rays taken: ground-truth label not free (a ray that leaves the grid without a hit has the free
+    label, so these are exactly the rays that hit) and depth >= 0 (the kernel's never-entered rays
+    are left out). Disjoint sets, taken in this order: ``missed`` the prediction hits nothing along
+    the ray (free label); ``tp`` same class within ``threshold`` metres; ``wrong_class`` within it,
+    another class; ``early`` the predicted surface at least ``threshold`` before the ground truth's;
+    ``late`` at least ``threshold`` behind it."""
+    gl, gd, pl, pd = (_np(x) for x in (gt_label, gt_depth, pred_label, pred_depth))
+    hit = (gl != FREE) & (gd >= 0)
+    missed = hit & (pl == FREE)
+    rest = hit & ~missed
+    diff = pd.astype(np.float64) - gd.astype(np.float64)
+    near = rest & (np.abs(diff) < threshold)
+    sets = {
+        "missed": missed,
+        "tp": near & (pl == gl),
+        "wrong_class": near & (pl != gl),
+        "early": rest & ~near & (diff < 0),
+        "late": rest & ~near & (diff > 0),
+    }
+    return {k: np.flatnonzero(m) for k, m in sets.items()}
+
+
+def hit_points(origins, directions, depth, index=None) -> np.ndarray:
+    """(M, 3) float32 ego-frame points origin + depth * direction of the rays ``index`` (all when
+    None), rays numbered origin-major as :func:`cast` numbers them."""
+    o = np.asarray(_np(origins), np.float64).reshape(-1, 3)
+    dirs = np.asarray(_np(directions), np.float64).reshape(-1, 3)
+    depth = np.asarray(_np(depth), np.float64).reshape(-1)
+    index = np.arange(len(depth)) if index is None else np.asarray(index, np.int64)
+    n = len(dirs)
+    return (o[index // n] + depth[index, None] * dirs[index % n]).astype(np.float32)
