@@ -180,9 +180,10 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) ->
     zero_d = d == 0
     step = torch.where(d >= 0, 1.0, -1.0).to(torch.float64)
     pos = (step > 0).to(torch.float64)
-    inv = torch.where(zero_d, 0.0, 1.0 / d)
-    c0 = torch.where(zero_d, math.inf, -o * inv)  # distance to a boundary b of an axis: b * inv + c0
-    t_grid = torch.addcmul(c0, pos * size, inv).amin(1)  # where each ray leaves the grid
+    # Distances to boundaries are (b - o) / d, as the kernel computes its first ones: rays symmetric
+    # about an axis then tie exactly where the kernel's do. An axis the ray does not move along has
+    # d = +0.0 and b - o > 0 (b is above trunc(o)), so its distance is +inf.
+    t_grid = torch.where(zero_d, math.inf, (pos * size - o) / d).amin(1)  # where each ray leaves the grid
     v = torch.trunc(o)
     exact = ((o >= 0) & (o < size)).all(1)
     all_exact = bool(exact.all())
@@ -201,7 +202,7 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) ->
         k = torch.where(inside, k if all_exact else torch.minimum(k, kcap), 1.0)
         hit = k == 0
         h = (k - 1).clamp_(min=0)[:, None]
-        t = torch.addcmul(c0, torch.addcmul(v + pos, step, h), inv)  # leaving the box v +- h
+        t = (torch.addcmul(v + pos, step, h) - o) / d  # leaving the box v +- h
         t_next, ax = t.min(1)
         left = ~inside if all_exact else ~inside & was
         fin = hit | left
@@ -218,15 +219,21 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) ->
             keep = (~fin).nonzero()[:, 0]
             if len(keep) == 0:
                 break
-            idx, v, o, d, step, pos, inv, c0, t_grid, h, t_next, ax = (
-                x[keep] for x in (idx, v, o, d, step, pos, inv, c0, t_grid, h, t_next, ax))
+            idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax = (
+                x[keep] for x in (idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax))
             if not all_exact:
                 kcap, was, inside, exact = kcap[keep], was[keep], inside[keep], exact[keep]
         if not all_exact:
             was = was | inside
         # advance: the exit axis moves past the box, the others to where the ray then is (a one-voxel box: unchanged)
-        p = torch.floor(torch.addcmul(o, d, t_next[:, None]))
-        p = torch.minimum(torch.maximum(p, v - h), v + h)
+        # Another axis' boundary B crossed at the same distance counts as crossed when the kernel's tie
+        # rule steps that axis first (z before y before x), its distance computed as the kernel's are.
+        at = torch.addcmul(o, d, t_next[:, None])
+        b = torch.round(at)
+        tb = (b - o) / d
+        crossed = (tb < t_next[:, None]) | ((tb == t_next[:, None]) & (axes < ax[:, None]))
+        p = b - (crossed != (step > 0)).to(torch.float64)
+        p = torch.minimum(torch.maximum(torch.where(zero_d, v, p), v - h), v + h)
         v = torch.where(axes == ax[:, None], torch.addcmul(v, step, h + 1), p)
     return out_lab, (out_d * VOXEL_SIZE).float()
 
