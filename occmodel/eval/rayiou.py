@@ -194,10 +194,12 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) ->
     out_d = torch.full((n_rays,), -1.0, **f64)
     idx = torch.arange(n_rays, device=dev)
     was = exact.clone()
+    alive = torch.ones(n_rays, dtype=torch.bool, device=dev)
+    n_dead = 0
     axes = torch.arange(3, device=dev)
     for it in range(MAX_STEPS + 1):
-        vc = v if all_exact else torch.minimum(torch.maximum(v, lo), hi)
-        k = code[torch.mv(vc + pad, strides).long()].to(torch.float64)
+        # finished rays keep moving until the next compaction; their lookups are clamped to the volume
+        k = code[torch.mv(torch.minimum(torch.maximum(v, lo), hi) + pad, strides).long()].to(torch.float64)
         inside = k != 255
         k = torch.where(inside, k if all_exact else torch.minimum(k, kcap), 1.0)
         hit = k == 0
@@ -210,19 +212,24 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) ->
             fin |= ~inside & ~was & (((v < 0) & (step < 0)) | ((v >= size) & (step > 0))).any(1)
             if it == MAX_STEPS:
                 fin[:] = True
-        if bool(fin.any()):
-            f = fin.nonzero()[:, 0]
+        fin &= alive
+        f = fin.nonzero()[:, 0]
+        if len(f):
             fh = hit[f]
             flat = torch.mv(v[f].clamp(min=0), lab_strides).long().clamp_(max=flat_lab.numel() - 1)
             out_lab[idx[f]] = torch.where(fh, flat_lab[flat], torch.where(left[f], free, flat_lab[0]))
             out_d[idx[f]] = torch.where(fh, t_next[f], torch.where(left[f], t_grid[f], -1.0))
-            keep = (~fin).nonzero()[:, 0]
-            if len(keep) == 0:
+            alive[f] = False
+            n_dead += len(f)
+            if n_dead == len(idx):
                 break
-            idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax = (
-                x[keep] for x in (idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax))
-            if not all_exact:
-                kcap, was, inside, exact = kcap[keep], was[keep], inside[keep], exact[keep]
+            if n_dead * 4 >= len(idx):  # compact
+                keep = alive.nonzero()[:, 0]
+                idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax, alive = (
+                    x[keep] for x in (idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax, alive))
+                if not all_exact:
+                    kcap, was, inside, exact = kcap[keep], was[keep], inside[keep], exact[keep]
+                n_dead = 0
         if not all_exact:
             was = was | inside
         # advance: the exit axis moves past the box, the others to where the ray then is (a one-voxel box: unchanged)
