@@ -107,7 +107,10 @@ def dataset_origins(dataset, sample_token: str) -> np.ndarray:
 
 # --- casting ----------------------------------------------------------------------------------
 def _as_tensor(x, dtype=None, device=None) -> torch.Tensor:
-    t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(x))
+    if not isinstance(x, torch.Tensor):
+        x = np.ascontiguousarray(x)
+        x = torch.from_numpy(x if x.flags.writeable else x.copy())  # torch warns on read-only memory
+    t = x
     return t.to(device=device if device is not None else t.device, dtype=dtype or t.dtype)
 
 
