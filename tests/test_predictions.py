@@ -54,6 +54,16 @@ def test_ground_truth_as_predictions_scores_perfectly_in_the_occ3d_layout(ds, va
     assert res["miou"] == 1.0 and res["iou"] == 1.0 and res["precision"] == 1.0 and res["recall"] == 1.0
 
 
+def test_sparseocc_files_are_read_by_their_pred_key(ds, val_tokens, tmp_path):
+    # SparseOcc saves `pred` beside other arrays: the prediction is `pred`, not whichever array comes first
+    (tmp_path / "p").mkdir()
+    free = np.full((200, 200, 16), FREE, np.uint8)
+    for t in val_tokens:
+        np.savez(tmp_path / "p" / f"{t}.npz", a_first=free, pred=gt_of(ds, t).semantics)
+    res = evaluate(ds, pred=tmp_path / "p", progress=False)
+    assert res["miou"] == 1.0 and res["iou"] == 1.0
+
+
 def test_per_scene_layout_is_detected_and_all_free_scores_zero(ds, val_tokens, tmp_path):
     root = tmp_path / "flashocc"
     for t in val_tokens:

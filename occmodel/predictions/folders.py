@@ -1,8 +1,8 @@
 """Directories of occupancy predictions: detect, read, validate and write the two layouts people use.
 
 - ``occ3d`` (the Occ3D / CVPR2023 challenge submission): ``<dir>/<sample_token>.npz`` holding
-  ``semantics``, uint8 (200,200,16); the key ``arr_0`` (``np.savez(path, labels)``) or any single
-  array is accepted too.
+  ``semantics``, uint8 (200,200,16); SparseOcc's key ``pred``, the key ``arr_0`` (``np.savez(path,
+  labels)``) or any single array is accepted too.
 - ``per-scene`` (what FlashOcc / BEVDet-style tools save, mirroring Occ3D's ``gts/``):
   ``<dir>/<scene_name>/<sample_token>/labels.npz`` holding ``semantics`` (other keys ignored).
 
@@ -54,7 +54,7 @@ def check_labels(arr: np.ndarray, shown: str) -> np.ndarray:
 
 
 def read_prediction(path: str | Path, shown: str | None = None) -> np.ndarray:
-    """One prediction file (.npz with ``semantics``, ``arr_0`` or a single array; or a .npy) -> labels."""
+    """One prediction file (.npz with ``semantics``, ``pred``, ``arr_0`` or a single array; or a .npy) -> labels."""
     path = Path(path)
     shown = shown or str(path)
     try:
@@ -63,10 +63,12 @@ def read_prediction(path: str | Path, shown: str | None = None) -> np.ndarray:
                 arr = z
             elif "semantics" in z.files:
                 arr = z["semantics"]
+            elif "pred" in z.files:  # what SparseOcc's test script saves
+                arr = z["pred"]
             elif "arr_0" in z.files or len(z.files) == 1:
                 arr = z["arr_0" if "arr_0" in z.files else z.files[0]]
             else:
-                raise DataError(f"{shown}: no 'semantics' array (has {', '.join(z.files) or 'nothing'}); "
+                raise DataError(f"{shown}: no 'semantics' (or 'pred', 'arr_0') array (has {', '.join(z.files) or 'nothing'}); "
                                 "save the prediction as semantics=<uint8 (200,200,16)>")
     except DataError:
         raise
