@@ -50,6 +50,7 @@ ORIGIN_LIMIT = 39.0  # metres: origins with |x| or |y| at or beyond this are dro
 MAX_ORIGINS = 8
 MAX_STEPS = 1000  # the kernel's cap on traversal steps per ray
 JUMP_MAX = 8  # cap of the distance transform: jumps cross at most 2 * JUMP_MAX - 1 voxels
+SLAB_MAX = 16  # cap of the one-layer (x-y) distance transform
 OUTCOMES: tuple[str, ...] = ("missed", "tp", "wrong_class", "early", "late")
 
 
@@ -125,9 +126,10 @@ def _rays(origins: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor
     return o[:, None].expand_as(d).reshape(-1, 3), d.reshape(-1, 3)
 
 
-def _dilate(c: torch.Tensor) -> torch.Tensor:
-    """One step of Chebyshev (26-neighbour) dilation of a 3D bool volume, outside counting as empty."""
-    for axis in range(3):
+def _dilate(c: torch.Tensor, axes=(0, 1, 2)) -> torch.Tensor:
+    """One step of Chebyshev dilation of a 3D bool volume along ``axes`` (all three: 26-neighbour),
+    outside counting as empty."""
+    for axis in axes:
         n = c.shape[axis]
         out = c.clone()
         out.narrow(axis, 1, n - 1).logical_or_(c.narrow(axis, 0, n - 1))
@@ -136,32 +138,54 @@ def _dilate(c: torch.Tensor) -> torch.Tensor:
     return c
 
 
-def empty_radius(occupied: torch.Tensor, cap: int = JUMP_MAX) -> torch.Tensor:
-    """(X, Y, Z) uint8: 0 on occupied voxels, else the Chebyshev distance to the nearest occupied
-    voxel, capped at ``cap``: every voxel w with max|w - v| < radius[v] is empty."""
+def empty_radius(occupied: torch.Tensor, cap: int = JUMP_MAX, axes=(0, 1, 2)) -> torch.Tensor:
+    """(X, Y, Z) uint8: 0 on occupied voxels, else the Chebyshev distance (over ``axes``) to the
+    nearest occupied voxel, capped at ``cap``: every voxel w with max|w - v| < radius[v] over
+    ``axes`` (and w = v along the other axes) is empty."""
     r = torch.full(occupied.shape, cap, dtype=torch.uint8, device=occupied.device)
     r.masked_fill_(occupied, 0)
     cov = occupied
     for j in range(1, cap):
-        cov = _dilate(cov)
+        cov = _dilate(cov, axes)
         r = torch.where(cov & (r == cap), torch.tensor(j, dtype=torch.uint8, device=r.device), r)
     return r
 
 
-def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) -> tuple[torch.Tensor, torch.Tensor]:
+def _padded(field: torch.Tensor, pad: int) -> torch.Tensor:
+    """An (X, Y, Z) uint8 field padded by ``pad`` voxels of 255 ("outside"), flat in (z, y, x) order."""
+    code = torch.full([n + 2 * pad for n in field.shape], 255, dtype=torch.uint8, device=field.device)
+    code[pad:-pad, pad:-pad, pad:-pad] = field
+    return code.permute(2, 1, 0).reshape(-1)
+
+
+PASSES = [0, 0, 0]  # passes, ray-passes (working set summed over passes) and rays of the last cast(): diagnostics
+
+
+def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, rays=None,
+         slab: int = SLAB_MAX) -> tuple[torch.Tensor, torch.Tensor]:
     """Cast every direction from every origin through a label volume.
 
     ``labels`` (200, 200, 16) class ids indexed [x, y, z]; ``origins`` (T, 3) metres in the ego
     frame; ``directions`` (D, 3) unit vectors. Returns (labels (T*D,) uint8, depths (T*D,) float32
-    metres), origin-major, on ``labels``' device. ``jump=1`` steps voxel by voxel everywhere (slower,
-    same result)."""
+    metres), origin-major, on ``labels``' device. ``rays``: only these rays (int indices into the
+    T*D origin-major rays, or a (T*D,) bool mask), results in that order. ``jump=1`` steps voxel by
+    voxel everywhere (slower, same result); ``slab=1`` turns the one-layer boxes off."""
     lab = _as_tensor(labels)
     dev = lab.device
     lab = lab.to(torch.uint8)
     if tuple(lab.shape) != GRID_SHAPE:
         raise ValueError(f"labels have shape {tuple(lab.shape)}, expected {GRID_SHAPE}")
     jump = max(1, int(jump))
+    slab = max(1, int(slab)) if jump > 1 else 1
     o, d = _rays(_as_tensor(origins, torch.float64, dev).reshape(-1, 3), _as_tensor(directions, torch.float64, dev).reshape(-1, 3))
+    if rays is not None:
+        sel = _as_tensor(rays, device=dev).reshape(-1)
+        if sel.dtype == torch.bool:
+            if sel.numel() != o.shape[0]:
+                raise ValueError(f"ray mask has {sel.numel()} entries, expected {o.shape[0]}")
+            sel = sel.nonzero()[:, 0]
+        sel = sel.long()
+        o, d = o[sel], d[sel]
     # Columns are kept in (z, y, x) order from here on: argmin's first-minimum rule then is the
     # kernel's tie rule (z before y before x when next boundaries are equal).
     o, d = o.flip(1).contiguous(), d.flip(1).contiguous()
@@ -169,20 +193,28 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) ->
     n_rays = o.shape[0]
     f64 = dict(dtype=torch.float64, device=dev)
     size = torch.tensor(shape, **f64)
-    # the empty radius, padded by `jump` voxels of "outside" (255) so that any voxel a jump reaches can be looked up
-    pad = jump
-    code = torch.full([n + 2 * pad for n in GRID_SHAPE], 255, dtype=torch.uint8, device=dev)
-    code[pad:-pad, pad:-pad, pad:-pad] = empty_radius(lab != free, jump)
-    code = code.permute(2, 1, 0).reshape(-1)  # flat in (z, y, x) order
+    flat_lab = lab.permute(2, 1, 0).reshape(-1)
+    out_lab = flat_lab[0].expand(n_rays).clone()  # the kernel's values for a ray that never enters
+    out_d = torch.full((n_rays,), -1.0, **f64)
+    PASSES[:] = [0, 0, n_rays]
+    if n_rays == 0:
+        return out_lab, out_d.float()
+    # empty radii, padded by `pad` voxels of "outside" (255) so that any voxel a jump reaches can be
+    # looked up: cubes (all axes) and one-layer slabs (x and y only)
+    pad = max(jump, slab)
+    occ = lab != free
+    code = _padded(empty_radius(occ, jump), pad)
+    scode = _padded(empty_radius(occ, slab, axes=(0, 1)), pad) if slab > 1 else None
     pshape = [n + 2 * pad for n in shape]
     strides = torch.tensor([pshape[1] * pshape[2], pshape[2], 1], **f64)
-    lo = torch.full((3,), -pad, **f64)
-    hi = size + (pad - 1)
-    flat_lab = lab.permute(2, 1, 0).reshape(-1)
+    lo = torch.full((3,), -pad, **f64).expand(n_rays, 3)
+    hi = (size + (pad - 1)).expand(n_rays, 3)
+    offset = float(pad * (pshape[1] * pshape[2] + pshape[2] + 1))
     lab_strides = torch.tensor([shape[1] * shape[2], shape[2], 1], **f64)
     zero_d = d == 0
     step = torch.where(d >= 0, 1.0, -1.0).to(torch.float64)
     pos = (step > 0).to(torch.float64)
+    flat_axes = torch.tensor([0.0, 1.0, 1.0], **f64)  # a slab spans y and x, not z
     # Distances to boundaries are (b - o) / d, as the kernel computes its first ones: rays symmetric
     # about an axis then tie exactly where the kernel's do. An axis the ray does not move along has
     # d = +0.0 and b - o > 0 (b is above trunc(o)), so its distance is +inf.
@@ -192,23 +224,36 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) ->
     all_exact = bool(exact.all())
     # rays from outside the grid (or from the sliver that int() truncation maps onto its first layer)
     # take single steps, as the kernel does, until they enter or cannot any more
-    kcap = torch.where(exact, float(jump), 1.0) if not all_exact else None
-    out_lab = flat_lab[0].expand(n_rays).clone()  # the kernel's values for a ray that never enters
-    out_d = torch.full((n_rays,), -1.0, **f64)
+    hcap = torch.where(exact, math.inf, 0.0)[:, None].to(torch.float64) if not all_exact else None
     idx = torch.arange(n_rays, device=dev)
     was = exact.clone()
     alive = torch.ones(n_rays, dtype=torch.bool, device=dev)
     n_dead = 0
     axes = torch.arange(3, device=dev)
     for it in range(MAX_STEPS + 1):
+        PASSES[0] = it + 1
+        PASSES[1] += len(v)
         # finished rays keep moving until the next compaction; their lookups are clamped to the volume
-        k = code[torch.mv(torch.minimum(torch.maximum(v, lo), hi) + pad, strides).long()].to(torch.float64)
-        inside = k != 255
-        k = torch.where(inside, k if all_exact else torch.minimum(k, kcap), 1.0)
-        hit = k == 0
-        h = (k - 1).clamp_(min=0)[:, None]
-        t = (torch.addcmul(v + pos, step, h) - o) / d  # leaving the box v +- h
+        flat = (torch.mv(torch.clamp(v, lo[: len(v)], hi[: len(v)]), strides) + offset).long()
+        kc = code[flat]
+        inside = kc != 255
+        hit = kc == 0
+        h = torch.where(inside, kc.to(torch.float64) - 1, 0.0).clamp_(min=0)[:, None]
+        if not all_exact:
+            h = torch.minimum(h, hcap)
+        base = v + pos
+        t = (torch.addcmul(base, step, h) - o) / d  # leaving the box v +- h
         t_next, ax = t.min(1)
+        if scode is not None:
+            ks = torch.where(inside, scode[flat].to(torch.float64) - 1, 0.0).clamp_(min=0)[:, None] * flat_axes
+            if not all_exact:
+                ks = torch.minimum(ks, hcap)
+            ts = (torch.addcmul(base, step, ks) - o) / d  # leaving the slab
+            ts_next, ax_s = ts.min(1)
+            use = ts_next > t_next
+            t_next = torch.where(use, ts_next, t_next)
+            ax = torch.where(use, ax_s, ax)
+            h = torch.where(use[:, None], ks, h)
         left = ~inside if all_exact else ~inside & was
         fin = hit | left
         if not all_exact:
@@ -231,7 +276,7 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX) ->
                 idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax, alive = (
                     x[keep] for x in (idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax, alive))
                 if not all_exact:
-                    kcap, was, inside, exact = kcap[keep], was[keep], inside[keep], exact[keep]
+                    hcap, was, inside, exact = hcap[keep], was[keep], inside[keep], exact[keep]
                 n_dead = 0
         if not all_exact:
             was = was | inside
