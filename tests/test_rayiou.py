@@ -372,3 +372,56 @@ def test_ray_outcomes_disjoint_and_cover_every_hit():
     assert all(len(v) > 0 for v in out.values())
     pts = R.hit_points(ORIGINS, d, gd, out["tp"])
     assert pts.shape == (len(out["tp"]), 3) and pts.dtype == np.float32
+
+
+# --- casting a subset, scoring against cached ground truth ------------------------------------------
+def test_cast_of_selected_rays_equals_the_full_cast_there():
+    rng = np.random.default_rng(21)
+    sem = street_grid()
+    origins = np.array([[0.9858, 0.0, 1.8402], [-12.3, 3.7, 1.9]])
+    dirs = pick_dirs(rng, 300)
+    lab, dep = R.cast(sem, origins, dirs)
+    sel = np.sort(rng.choice(len(lab), 250, replace=False))
+    sl, sd = R.cast(sem, origins, dirs, rays=sel)
+    assert (sl.numpy() == lab.numpy()[sel]).all() and (sd.numpy() == dep.numpy()[sel]).all()
+    mask = np.zeros(len(lab), bool)
+    mask[sel] = True
+    ml, md = R.cast(sem, origins, dirs, rays=torch.from_numpy(mask))
+    assert (ml.numpy() == sl.numpy()).all() and (md.numpy() == sd.numpy()).all()
+    el, ed = R.cast(sem, origins, dirs, rays=np.array([], np.int64))
+    assert el.shape == ed.shape == (0,)
+
+
+@pytest.mark.parametrize("slab", [1, 4])
+def test_cast_without_or_with_narrow_slabs_matches_the_reference(slab):
+    rng = np.random.default_rng(31)
+    sem = random_grid(rng, 0.02)
+    sem[:, :, :3] = DRIVEABLE
+    origins = np.array([[0.9858, 0.0, 1.8402], [10.2, -6.2, 2.0]])
+    dirs = pick_dirs(rng, 150)
+    lab, dep = R.cast(sem, origins, dirs, slab=slab)
+    rl, rd = reference_rays(sem, origins, dirs)
+    assert (lab.numpy() == rl).all()
+    np.testing.assert_allclose(dep.numpy(), rd, atol=1e-4, rtol=0)
+
+
+def test_score_prediction_equals_casting_every_ray():
+    rng = np.random.default_rng(41)
+    gt_sem = street_grid()
+    pred_sem = street_grid()
+    pred_sem[118:133, 88:96, 3:8] = BUS  # a wrong, larger car
+    pred_sem[:, 160:170, 3:12] = FREE  # a missed wall
+    origins = np.array([[0.9858, 0.0, 1.8402], [-12.3, 3.7, 1.9]])
+    dirs = pick_dirs(rng, 400)
+    gl, gd = R.cast(gt_sem, origins, dirs)
+    pl, pd = R.cast(pred_sem, origins, dirs)
+    want = R.ray_counts(gl, gd, pl, pd)
+    got = R.score_prediction(pred_sem, gl.numpy(), gd.numpy(), origins, dirs)
+    for a, b in zip(want, got):
+        np.testing.assert_array_equal(a, b)
+    a, b = R.RayIoU(), R.RayIoU()
+    a.add(gl, gd, pl, pd)
+    b.add_counts(*got)
+    assert a.result() == b.result()
+    with pytest.raises(ValueError):
+        R.score_prediction(pred_sem, gl.numpy()[:-1], gd.numpy()[:-1], origins, dirs)

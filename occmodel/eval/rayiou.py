@@ -342,13 +342,33 @@ def ray_counts(gt_label, gt_depth, pred_label, pred_depth) -> tuple[np.ndarray, 
     if not (gl.shape == gd.shape == pl.shape == pd.shape):
         raise ValueError(f"ray arrays differ in shape: {gl.shape}, {gd.shape}, {pl.shape}, {pd.shape}")
     keep = gl != FREE
-    gl, pl = gl[keep].astype(np.int64), pl[keep].astype(np.int64)
-    err = np.abs(pd[keep].astype(np.float64) - gd[keep].astype(np.float64))
+    return _kept_counts(gl[keep], gd[keep], pl[keep], pd[keep])
+
+
+def _kept_counts(gl, gd, pl, pd) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    gl, pl = gl.astype(np.int64), pl.astype(np.int64)
+    err = np.abs(pd.astype(np.float64) - gd.astype(np.float64))
     gt = np.bincount(gl, minlength=FREE + 1)[:NUM_SEMANTIC]
     pred = np.bincount(pl, minlength=FREE + 1)[:NUM_SEMANTIC]
     same = gl == pl
     tp = np.stack([np.bincount(gl[same & (err < t)], minlength=FREE + 1)[:NUM_SEMANTIC] for t in THRESHOLDS])
-    return gt, pred, tp, int(keep.sum())
+    return gt, pred, tp, int(len(gl))
+
+
+def score_prediction(pred_labels, gt_label, gt_depth, origins, directions=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """:func:`ray_counts` of a predicted label volume against a frame's ground-truth rays (e.g. from
+    :func:`occmodel.eval.ray_cache.gt_rays`), casting the prediction only along the rays scoring
+    keeps (ground truth not free): the same counts as casting every ray, for a fraction of the time.
+    ``origins`` and ``directions`` (default :func:`ray_directions`) those the ground truth was cast
+    with. Feed the result to :meth:`RayIoU.add_counts`."""
+    gl, gd = _np(gt_label).reshape(-1), _np(gt_depth).reshape(-1)
+    dirs = ray_directions() if directions is None else directions
+    n = len(np.asarray(_np(origins)).reshape(-1, 3)) * len(np.asarray(_np(dirs)).reshape(-1, 3))
+    if gl.shape != (n,) or gd.shape != (n,):
+        raise ValueError(f"ground-truth rays have shapes {gl.shape}, {gd.shape}, expected ({n},) for these origins")
+    keep = np.flatnonzero(gl != FREE)
+    pl, pd = cast(pred_labels, origins, dirs, rays=keep)
+    return _kept_counts(gl[keep], gd[keep], _np(pl), _np(pd))
 
 
 def _key(t: float) -> str:
@@ -372,7 +392,10 @@ class RayIoU:
         self.rays = 0
 
     def add(self, gt_label, gt_depth, pred_label, pred_depth) -> None:
-        gt, pred, tp, n = ray_counts(gt_label, gt_depth, pred_label, pred_depth)
+        self.add_counts(*ray_counts(gt_label, gt_depth, pred_label, pred_depth))
+
+    def add_counts(self, gt, pred, tp, n) -> None:
+        """One frame's counts as :func:`ray_counts` or :func:`score_prediction` return them."""
         self.gt += gt
         self.pred += pred
         self.tp += tp
