@@ -425,3 +425,21 @@ def test_score_prediction_equals_casting_every_ray():
     assert a.result() == b.result()
     with pytest.raises(ValueError):
         R.score_prediction(pred_sem, gl.numpy()[:-1], gd.numpy()[:-1], origins, dirs)
+
+
+def test_empty_radius_is_the_capped_chebyshev_distance():
+    rng = np.random.default_rng(51)
+    occ = rng.random((12, 11, 6)) < 0.03
+    pts = np.argwhere(occ)
+    grid = np.stack(np.meshgrid(*[np.arange(n) for n in occ.shape], indexing="ij"), -1)
+    for axes, cap in (((0, 1, 2), 4), ((0, 1), 5)):
+        other = [a for a in range(3) if a not in axes]
+        diff = np.abs(grid[..., None, :] - pts)  # (X, Y, Z, P, 3)
+        dist = diff[..., list(axes)].max(-1)
+        if other:
+            dist = np.where((diff[..., other] == 0).all(-1), dist, cap)
+        want = np.minimum(dist.min(-1) if len(pts) else cap, cap)
+        got = R.empty_radius(torch.from_numpy(occ), cap, axes=axes).numpy()
+        np.testing.assert_array_equal(got, want)
+    flat = R.empty_radius(torch.from_numpy(occ), 5, axes=(0, 1))
+    assert torch.equal(R.empty_radius(None, 4, axes=(2,), start=flat), R.empty_radius(torch.from_numpy(occ), 4))

@@ -138,17 +138,26 @@ def _dilate(c: torch.Tensor, axes=(0, 1, 2)) -> torch.Tensor:
     return c
 
 
-def empty_radius(occupied: torch.Tensor, cap: int = JUMP_MAX, axes=(0, 1, 2)) -> torch.Tensor:
+def empty_radius(occupied: torch.Tensor, cap: int = JUMP_MAX, axes=(0, 1, 2), start: torch.Tensor | None = None) -> torch.Tensor:
     """(X, Y, Z) uint8: 0 on occupied voxels, else the Chebyshev distance (over ``axes``) to the
     nearest occupied voxel, capped at ``cap``: every voxel w with max|w - v| < radius[v] over
-    ``axes`` (and w = v along the other axes) is empty."""
-    r = torch.full(occupied.shape, cap, dtype=torch.uint8, device=occupied.device)
-    r.masked_fill_(occupied, 0)
-    cov = occupied
-    for j in range(1, cap):
-        cov = _dilate(cov, axes)
-        r = torch.where(cov & (r == cap), torch.tensor(j, dtype=torch.uint8, device=r.device), r)
-    return r
+    ``axes`` (and w = v along the other axes) is empty. Separable: one min-max pass per axis.
+    ``start``: an already capped field over other axes to extend (``occupied`` then unused)."""
+    if start is None:
+        f = torch.full(occupied.shape, cap, dtype=torch.uint8, device=occupied.device)
+        f.masked_fill_(occupied, 0)
+    else:
+        f = start.clamp(max=cap)
+    for axis in axes:
+        n = f.shape[axis]
+        g = f.clone()
+        for s in range(1, min(cap, n)):
+            near = g.narrow(axis, s, n - s)
+            torch.minimum(near, f.narrow(axis, 0, n - s).clamp(min=s), out=near)
+            near = g.narrow(axis, 0, n - s)
+            torch.minimum(near, f.narrow(axis, s, n - s).clamp(min=s), out=near)
+        f = g
+    return f
 
 
 def _padded(field: torch.Tensor, pad: int) -> torch.Tensor:
@@ -203,8 +212,12 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
     # looked up: cubes (all axes) and one-layer slabs (x and y only)
     pad = max(jump, slab)
     occ = lab != free
-    code = _padded(empty_radius(occ, jump), pad)
-    scode = _padded(empty_radius(occ, slab, axes=(0, 1)), pad) if slab > 1 else None
+    if slab >= jump:
+        flat_r = empty_radius(occ, slab, axes=(0, 1))
+        code, scode = _padded(empty_radius(occ, jump, axes=(2,), start=flat_r), pad), _padded(flat_r, pad)
+    else:
+        code = _padded(empty_radius(occ, jump), pad)
+        scode = _padded(empty_radius(occ, slab, axes=(0, 1)), pad) if slab > 1 else None
     pshape = [n + 2 * pad for n in shape]
     strides = torch.tensor([pshape[1] * pshape[2], pshape[2], 1], **f64)
     lo = torch.full((3,), -pad, **f64).expand(n_rays, 3)
