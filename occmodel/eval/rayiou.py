@@ -30,6 +30,10 @@ per step for every ray still going. Each step jumps across the largest box aroun
 that a capped Chebyshev distance transform of the occupancy proves empty, leaving it where the ray
 does (a box of one voxel is exactly the kernel's single step, tie rule included). Near surfaces the
 rays step voxel by voxel; through empty space they cross up to 2 * (JUMP_MAX - 1) + 1 voxels at once.
+Beside the cube each step also tries a one-layer slab (x-y distance transform within the voxel's own
+z layer, capped at SLAB_MAX) and takes whichever box the ray leaves later: rays skimming the ground
+then cross a layer per step instead of shrinking cubes. ``cast(..., rays=...)`` casts only some rays
+(:func:`score_prediction` casts a prediction only where scoring keeps the ray).
 Hit voxels and depths equal the per-voxel traversal's (:func:`cast_per_ray`), up to the rounding of
 a ray passing within ~1e-12 voxels of a voxel edge at the end of a jump. Rays whose origin lies
 outside the grid take single steps throughout, like the kernel.
