@@ -51,7 +51,7 @@ def test_resume_without_state_is_a_clear_error(tiny_data, tmp_path):
 def test_ddp_two_processes_gloo(tiny_data, tmp_path):
     out = tmp_path / "ddp.safetensors"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29531",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(free_port()),
            "-m", "occmodel.cli", "train", "--data", str(tiny_data), "--out", str(out), "--epochs", "1",
            "--batch-size", "1", "--lr", "1e-3", "--enc-channels", "8,16,16", "--sem-channels", "8,16,32"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
@@ -61,6 +61,15 @@ def test_ddp_two_processes_gloo(tiny_data, tmp_path):
     # the two ranks' shards together are the whole split
     n_split = train_frames(tiny_data)
     assert meta["training"]["data"]["frames"] + meta["training"]["data"]["skipped_sparse"] == n_split
+
+
+def free_port() -> int:
+    """A TCP port free on this machine now: a fixed one collides with a parallel run or a leftover rendezvous."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def train_frames(data) -> int:

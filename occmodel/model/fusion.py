@@ -144,9 +144,9 @@ def sample_feature_maps(maps: Sequence[torch.Tensor], uv: np.ndarray, image_hw: 
         vs = (uv[:, 1] + 0.5) * (hi / h) - 0.5
         grid = torch.from_numpy(
             np.stack([(2 * us + 1) / wi - 1, (2 * vs + 1) / hi - 1], -1).astype(np.float32)
-        ).view(1, 1, -1, 2)
+        ).view(1, 1, -1, 2).to(fm.device)  # sampled where the encoder ran (a GPU's maps stay there)
         s = F.grid_sample(fm[None].float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
-        out.append(s[0, :, 0].T.numpy())
+        out.append(s[0, :, 0].T.cpu().numpy())  # one device -> host copy of the sampled rows only
     return np.concatenate(out, axis=1) if out else np.zeros((len(uv), 0), np.float32)
 
 
@@ -309,7 +309,8 @@ class TinyImageEncoder(torch.nn.Module):
     @torch.no_grad()
     def __call__(self, image: np.ndarray) -> list[torch.Tensor]:
         x = torch.from_numpy(((image.astype(np.float32) / 255.0 - RGB_MEAN) / RGB_STD).transpose(2, 0, 1).copy())
-        x = self.stem(x[None])
+        # the encoder travels with the model (to a GPU under --device cuda): its input goes where its weights are
+        x = self.stem(x[None].to(self.stem[0].weight.device))
         maps = []
         for stage in self.stages:
             x = stage(x)

@@ -75,44 +75,45 @@ class OccupancyLoss(torch.nn.Module):
                             dtype=torch.float32)
         self.register_buffer("class_weights", w)
 
-    def semantic(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-        if len(labels) == 0:
-            return logits.sum() * 0.0
-        if self.kind == "cb":
-            return F.cross_entropy(logits, labels, weight=self.class_weights.to(logits.device))
+    def semantic(self, logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean semantic loss over the rows where ``mask`` holds (all rows without one). A masked mean
+        instead of boolean indexing: the selected row count never has to be read back to the host, so a
+        training step on a GPU does not wait on it. No selected row (or zero weight) gives 0."""
+        mask = torch.ones_like(labels, dtype=torch.bool) if mask is None else mask
+        m = mask.float()
         if self.kind == "focal":
-            return focal_loss(logits, labels, self.gamma)
-        return F.cross_entropy(logits, labels)
+            logp = F.log_softmax(logits.float(), dim=1).gather(1, labels[:, None])[:, 0]
+            per = -((1 - logp.exp()) ** self.gamma) * logp
+            return (per * m).sum() / m.sum().clamp_min(1.0)
+        nll = F.cross_entropy(logits.float(), labels, reduction="none")
+        w = m * (self.class_weights.to(logits.device)[labels] if self.kind == "cb" else 1.0)
+        # F.cross_entropy(weight=...)'s mean: sum(w_y * nll) / sum(w_y)
+        return (nll * w).sum() / w.sum().clamp_min(torch.finfo(torch.float32).tiny)
 
     def forward(self, out, t: Targets) -> dict:
         terms: dict[str, torch.Tensor] = {}
         total = out.semantic_logits.sum() * 0.0
         for lv in out.levels:
-            in_region = spf.target_lookup(lv.tensor, t.region)
-            target = spf.target_lookup(lv.tensor, t.occupied)
-            if in_region.any():
-                bce = F.binary_cross_entropy_with_logits(lv.logits[in_region], target[in_region].float())
-            else:
-                bce = lv.logits.sum() * 0.0
+            in_region = spf.target_lookup(lv.tensor, t.region).to(lv.logits.dtype)
+            target = spf.target_lookup(lv.tensor, t.occupied).to(lv.logits.dtype)
+            per = F.binary_cross_entropy_with_logits(lv.logits, target, reduction="none")
+            bce = (per * in_region).sum() / in_region.sum().clamp_min(1.0)  # 0 when no site is in the region
             terms["bce_s%d" % lv.stride[0]] = bce
             total = total + bce
         c = out.completed.coords
         b, x, y, z = c[:, 0], c[:, 1], c[:, 2], c[:, 3]
-        sel = t.region_dense[b, x, y, z]
-        sem = self.semantic(out.semantic_logits[sel], t.labels[b, x, y, z][sel])
+        sem = self.semantic(out.semantic_logits, t.labels[b, x, y, z], t.region_dense[b, x, y, z])
         terms["sem"] = sem
         terms["total"] = total + self.lam * sem
         return terms
 
 
-def batch_iou_counts(out, t: Targets) -> tuple[int, int, int]:
-    """(true positives, predicted occupied, GT occupied) inside the loss region, for a running IoU."""
+def batch_iou_counts(out, t: Targets) -> torch.Tensor:
+    """(3,) long tensor on the batch's device: (true positives, predicted occupied, GT occupied) inside
+    the loss region, for a running IoU; summed on the device and read back once per logging interval."""
     c = out.completed.coords
-    if len(c):
-        b, x, y, z = c[:, 0], c[:, 1], c[:, 2], c[:, 3]
-        pred_occ = (out.semantic_logits.argmax(1) != FREE) & t.region_dense[b, x, y, z]
-        tp = int((pred_occ & (t.labels[b, x, y, z] != FREE)).sum())
-        npred = int(pred_occ.sum())
-    else:
-        tp = npred = 0
-    return tp, npred, int(len(t.occupied))
+    b, x, y, z = c[:, 0], c[:, 1], c[:, 2], c[:, 3]
+    pred_occ = (out.semantic_logits.argmax(1) != FREE) & t.region_dense[b, x, y, z]
+    tp = (pred_occ & (t.labels[b, x, y, z] != FREE)).sum()
+    n_gt = torch.full_like(tp, t.occupied.shape[0])
+    return torch.stack([tp, pred_occ.sum(), n_gt])

@@ -1,17 +1,30 @@
 """Training of the occupancy network (single process, or several under ``torchrun`` with DDP).
 
-- Frames are preprocessed once (fusion + GT + loss region) into memory, so epochs never re-decode
+- Frames are preprocessed once (reading + fusion + GT + loss region) into memory, so epochs never re-decode
   JPEGs; frames without GT are skipped and counted. Under DDP every rank preprocesses and trains on
   its own shard (frames rank::world_size); class counts are summed over all ranks.
+- Data path: ``torch.utils.data.DataLoader`` workers (``TrainConfig.workers``; default ``default_workers``)
+  read and fuse the frames in the preprocessing pass, and augment and collate every batch while the
+  device trains on the previous one; batches arrive in pinned memory on CUDA and are copied without a
+  wait. Each item's augmentation draws from its own generator seeded by (seed, rank, epoch, position), so
+  a run is the same for a seed whatever the worker count, and a resumed run continues the same sequence.
 - Augmentation per use of a frame: N(0, 0.05) noise on the normalised features ("5 %"), one random
   translation of -4..4 voxels in x and y applied to input and GT together (cropped to the grid; z is
   not shifted, the ground would leave the 16-cell column), 10 % of the loss-region voxels dropped.
+- A step reads nothing back to the host: losses and IoU counts are summed on the device and read once
+  per ``LOG_EVERY`` steps and at the end of an epoch.
+- Learning rate: ``--lr`` is the rate for a global batch of ``LR_BASE_BATCH`` frames; the rate used is
+  scaled linearly with the global batch (batch size x processes; Goyal et al. 2017), see ``scaled_lr``.
 - Adam + cosine annealing per step over all epochs; a checkpoint is written atomically after every
   epoch (weights + JSON, and ``NAME.state.pt`` with the optimizer/scheduler for ``--resume``).
+- CUDA: TF32 on for cuBLAS and cuDNN alike (``TrainConfig.tf32``; ``occmodel.runtime.precision``);
+  under DDP the process group is ``cpu:gloo,cuda:nccl`` and every collective's tensor is on the
+  training device.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -31,13 +44,16 @@ from occmodel.model import checkpoint as ckpt
 from occmodel.classes import FREE, NUM_CLASSES
 from occmodel.runtime.errors import DataError
 from occmodel.runtime.device import check_device
+from occmodel.runtime.precision import set_fp32_precision
 from occmodel.model.fusion import fuse
 from occmodel.model.losses import OccupancyLoss, Targets, batch_iou_counts, class_balanced_weights
 from occmodel.eval.metrics import evaluation_mask, native_region
 from occmodel.model.network import ModelConfig, OccupancyNet
 from occmodel.sparse import SparseTensor
+from occmodel.sparse import nn as spnn
 
-LOG_EVERY = 20  # steps between progress lines when the console is not a terminal
+LOG_EVERY = 20  # steps between host reads of the running loss (progress info; log lines off a terminal)
+LR_BASE_BATCH = 2  # --lr is the rate for this global batch (the default --batch-size on one process)
 MIN_INPUT_VOXELS = 8  # fewer than this cannot fill BatchNorm statistics; such frames are skipped in training
 
 
@@ -71,6 +87,25 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     command: str = ""
     progress: bool = True
+    workers: int | None = None  # DataLoader worker processes; None: default_workers(device, world)
+    scale_lr: bool = True  # scale --lr with the global batch (scaled_lr)
+    tf32: bool = True  # CUDA: TF32 matmuls and convolutions (occmodel.runtime.precision)
+
+
+def scaled_lr(lr: float, batch_size: int, world: int, scale: bool = True) -> float:
+    """The rate used: ``lr`` x global batch / ``LR_BASE_BATCH`` (the linear scaling rule: the same
+    step per frame whatever the batch and process count), or ``lr`` itself with ``scale=False``."""
+    return lr * batch_size * world / LR_BASE_BATCH if scale else lr
+
+
+def default_workers(device: torch.device, world: int = 1) -> int:
+    """DataLoader workers per process: on CUDA the CPU cores this process's share leaves beside its
+    main thread (at most 6; at least 1); on a CPU the cores compute the network, so workers only where
+    there are more than 4 cores per process."""
+    cores = max((os.cpu_count() or 1) // max(world, 1), 1)
+    if torch.device(device).type == "cuda":
+        return max(1, min(6, cores - 1))
+    return 0 if cores <= 4 else 2
 
 
 def prepare(frame, image_encoder=None, cameras=("CAM_FRONT",), sweeps: int = 1) -> Sample | None:
@@ -109,26 +144,130 @@ def augment(s: Sample, rng: np.random.Generator, cfg: TrainConfig) -> Sample:
     return Sample(s.token, coords[inside], feats, shift_volume(s.labels, dx, dy, FREE), region)
 
 
-def collate(samples: list[Sample], device) -> tuple[SparseTensor, Targets]:
+@dataclass
+class HostBatch:
+    """A collated batch on the host (pinned by the DataLoader on CUDA): what ``to_device`` copies."""
+
+    coords: torch.Tensor  # (N,4) long
+    feats: torch.Tensor  # (N,C) float32
+    batch_size: int
+    occupied: torch.Tensor  # (M,4) long
+    region: torch.Tensor  # (R,4) long
+    labels: torch.Tensor  # (B,X,Y,Z) uint8
+    region_dense: torch.Tensor  # (B,X,Y,Z) bool
+
+    def pin_memory(self) -> "HostBatch":  # the DataLoader's pin_memory calls this on custom batch types
+        return HostBatch(self.coords.pin_memory(), self.feats.pin_memory(), self.batch_size, self.occupied.pin_memory(),
+                         self.region.pin_memory(), self.labels.pin_memory(), self.region_dense.pin_memory())
+
+
+def collate_host(samples: list[Sample]) -> HostBatch:
     def with_batch(arrs):
         rows = [np.concatenate([np.full((len(a), 1), b, np.int64), a], 1) for b, a in enumerate(arrs)]
-        return torch.from_numpy(np.concatenate(rows, 0)).to(device)
+        return torch.from_numpy(np.concatenate(rows, 0))
 
-    x = SparseTensor(
+    return HostBatch(
         with_batch([s.coords for s in samples]),
-        torch.from_numpy(np.concatenate([s.feats for s in samples], 0)).to(device),
-        batch_size=len(samples),
+        torch.from_numpy(np.concatenate([s.feats for s in samples], 0)),
+        len(samples),
+        with_batch([np.argwhere((s.labels != FREE) & s.region) for s in samples]),
+        with_batch([np.argwhere(s.region) for s in samples]),
+        torch.from_numpy(np.stack([s.labels for s in samples])),
+        torch.from_numpy(np.stack([s.region for s in samples])),
     )
-    labels = np.stack([s.labels for s in samples])
-    region = np.stack([s.region for s in samples])
-    occupied = with_batch([np.argwhere((s.labels != FREE) & s.region) for s in samples])
-    t = Targets(
-        occupied=occupied,
-        region=with_batch([np.argwhere(s.region) for s in samples]),
-        labels=torch.from_numpy(labels).to(device).long(),
-        region_dense=torch.from_numpy(region).to(device),
+
+
+def to_device(h: HostBatch, device) -> tuple[SparseTensor, Targets]:
+    """The batch on ``device``; from pinned memory the copies are queued without waiting (non_blocking),
+    and the labels travel as uint8, widened on the device."""
+    def mv(t):
+        return t.to(device, non_blocking=True)
+
+    x = SparseTensor(mv(h.coords), mv(h.feats), batch_size=h.batch_size)
+    return x, Targets(occupied=mv(h.occupied), region=mv(h.region), labels=mv(h.labels).long(),
+                      region_dense=mv(h.region_dense))
+
+
+def collate(samples: list[Sample], device) -> tuple[SparseTensor, Targets]:
+    return to_device(collate_host(samples), device)
+
+
+# --- the data path: DataLoader datasets (module level, so that spawned workers can unpickle them) ---
+def _as_list(items):
+    return list(items)
+
+
+class FrameDataset(torch.utils.data.Dataset):
+    """Preprocessing: item i = (i, ``prepare`` of token i, or None without GT). The dataset is opened
+    lazily in each worker; the image encoder (if any) runs where it is (a CPU copy in workers)."""
+
+    def __init__(self, data, tokens, image_encoder, cameras, sweeps: int):
+        self.data, self.tokens, self.encoder, self.cameras, self.sweeps = data, list(tokens), image_encoder, cameras, sweeps
+        self._ds = None
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    def __getitem__(self, i: int):
+        if self._ds is None:
+            from occmodel.data.nuscenes import NuScenes
+
+            self._ds = NuScenes(self.data)
+        frame = self._ds.frame(self.tokens[i], sweeps=self.sweeps - 1)
+        return i, prepare(frame, self.encoder, self.cameras, self.sweeps)
+
+
+class AugmentedDataset(torch.utils.data.Dataset):
+    """Training: item (epoch, position, index) = ``augment`` of sample ``index`` with a generator of its
+    own seeded by (seed, rank, epoch, position): independent of which worker makes it."""
+
+    def __init__(self, samples: list[Sample], cfg: TrainConfig, rank: int):
+        self.samples, self.cfg, self.rank = samples, cfg, rank
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, key):
+        epoch, pos, index = key
+        rng = np.random.default_rng([self.cfg.seed, self.rank, epoch, pos])
+        return augment(self.samples[index], rng, self.cfg)
+
+
+class EpochBatches(torch.utils.data.Sampler):
+    """``steps`` batches of ``batch_size`` keys (epoch, position, index) over a permutation of the
+    samples drawn from (seed, rank, epoch); ``set_epoch`` before each epoch."""
+
+    def __init__(self, n: int, batch_size: int, steps: int, seed: int, rank: int):
+        self.n, self.batch_size, self.steps, self.seed, self.rank = n, batch_size, steps, seed, rank
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.steps
+
+    def __iter__(self):
+        order = np.random.default_rng([self.seed, self.rank, self.epoch, 1 << 20]).permutation(self.n)
+        for step in range(self.steps):
+            lo = step * self.batch_size
+            yield [(self.epoch, lo + j, int(order[lo + j])) for j in range(self.batch_size)]
+
+
+def _collate_augmented(samples):
+    return collate_host(list(samples))
+
+
+def batch_loader(samples: list[Sample], cfg: TrainConfig, rank: int, steps: int, device: torch.device,
+                 workers: int) -> tuple[torch.utils.data.DataLoader, EpochBatches]:
+    """The training batches: augmentation and collation in ``workers`` processes (0: in this one)."""
+    sampler = EpochBatches(len(samples), cfg.batch_size, steps, cfg.seed, rank)
+    loader = torch.utils.data.DataLoader(
+        AugmentedDataset(samples, cfg, rank), batch_sampler=sampler, collate_fn=_collate_augmented,
+        num_workers=workers, pin_memory=torch.device(device).type == "cuda", persistent_workers=workers > 0,
+        prefetch_factor=2 if workers > 0 else None,
     )
-    return x, t
+    return loader, sampler
 
 
 def class_counts(samples: list[Sample]) -> np.ndarray:
@@ -145,27 +284,37 @@ class Dist:
     rank: int = 0
     world: int = 1
     local_rank: int = 0
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))  # where collectives' tensors live
 
     @property
     def main(self) -> bool:
         return self.rank == 0
 
 
+def process_group_backend(dev: torch.device) -> str:
+    """NCCL for the CUDA tensors (the gradients, the reductions), gloo beside it for any CPU tensor (a
+    barrier, a user's CPU reduction): an NCCL-only group refuses CPU tensors outright."""
+    return "cpu:gloo,cuda:nccl" if dev.type == "cuda" else "gloo"
+
+
 def init_distributed(device: str) -> tuple[Dist, torch.device]:
     dev = check_device(device)  # before any work: "cuda" without CUDA is one line, not a late traceback
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
-        return Dist(), dev
-    d = Dist(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
+        return Dist(device=dev), dev
+    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
     if dev.type == "cuda":
-        dev = torch.device("cuda", d.local_rank)
+        dev = torch.device("cuda", local_rank)
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
-    return d, dev
+        dist.init_process_group(backend=process_group_backend(dev))
+    return Dist(rank, world, local_rank, dev), dev
 
 
 def _all_reduce(t: torch.Tensor, d: Dist, op=None) -> torch.Tensor:
+    """``t`` summed (or ``op``) over the ranks, returned on the training device ``d.device``: the
+    collective always gets a tensor there, whatever device ``t`` was made on."""
+    t = t.to(d.device)
     if d.world > 1:
         dist.all_reduce(t, op=op or dist.ReduceOp.SUM)
     return t
@@ -214,8 +363,10 @@ def load_state(path: Path) -> dict:
     return st
 
 
-def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console) -> tuple[list[Sample], int, int]:
-    """This rank's preprocessed frames, plus (frames skipped without GT, frames skipped as too sparse)."""
+def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console,
+                 workers: int = 0) -> tuple[list[Sample], int, int]:
+    """This rank's preprocessed frames, plus (frames skipped without GT, frames skipped as too sparse);
+    read and fused by ``workers`` DataLoader processes (0: in this one), kept in token order."""
     from occmodel.data.nuscenes import NuScenes
 
     ds = NuScenes(cfg.data)
@@ -223,18 +374,29 @@ def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console) -> 
     if cfg.limit_frames:
         tokens = tokens[: cfg.limit_frames]
     mine = tokens[d.rank :: d.world]
-    samples, no_gt, sparse = [], 0, 0
+    if workers > 0 and image_encoder is not None:
+        # workers are CPU processes: they run a CPU copy of the fixed encoder, never the GPU's
+        image_encoder = copy.deepcopy(image_encoder).cpu()
+    loader = torch.utils.data.DataLoader(
+        FrameDataset(cfg.data, mine, image_encoder, cfg.model.cameras, cfg.model.sweeps), batch_size=1,
+        collate_fn=_as_list, num_workers=min(workers, len(mine)),
+    )
+    found: dict[int, Sample | None] = {}
     with _progress(cfg.progress and d.main, console) as prog:
         task = prog.add_task(f"preprocessing {cfg.split}", total=len(mine), info="")
-        for tok in mine:
-            s = prepare(ds.frame(tok, sweeps=cfg.model.sweeps - 1), image_encoder, cfg.model.cameras, cfg.model.sweeps)
-            if s is None:
-                no_gt += 1
-            elif len(s.coords) < MIN_INPUT_VOXELS or not ((s.labels != FREE) & s.region).any():
-                sparse += 1
-            else:
-                samples.append(s)
-            prog.advance(task)
+        for batch in loader:
+            for i, s in batch:
+                found[i] = s
+                prog.advance(task)
+    samples, no_gt, sparse = [], 0, 0
+    for i in range(len(mine)):
+        s = found[i]
+        if s is None:
+            no_gt += 1
+        elif len(s.coords) < MIN_INPUT_VOXELS or not ((s.labels != FREE) & s.region).any():
+            sparse += 1
+        else:
+            samples.append(s)
     return samples, no_gt, sparse
 
 
@@ -245,20 +407,54 @@ def _progress(enabled: bool, console: Console) -> Progress:
     )
 
 
+def bn_weight_touch(model: torch.nn.Module):
+    """``() -> 0-valued tensor`` depending on every BatchNorm weight. A sparse BatchNorm of a level with
+    at most one site uses only its bias (its normalised value is 0), so its weight would get no gradient
+    and DDP (find_unused_parameters=False) would stop with "Expected to have finished reduction". Added
+    to the loss, this gives such a weight its true gradient, 0, at the cost of a few tiny kernels,
+    instead of find_unused_parameters' walk over the autograd graph every step."""
+    ws = [m.weight for m in model.modules() if isinstance(m, spnn.BatchNorm) and m.affine and m.weight.requires_grad]
+
+    def touch():
+        return torch.stack([w.sum() for w in ws]).sum() * 0.0 if ws else torch.zeros(())
+    return touch
+
+
+def train_step(net, loss_fn, opt, sched, x: SparseTensor, t: Targets, touch) -> torch.Tensor:
+    """One optimisation step; returns (5,) float on the device: total loss, semantic loss, IoU counts
+    (tp, predicted, GT). Nothing is read back to the host here."""
+    out = net(x, t.occupied)
+    terms = loss_fn(out, t)
+    opt.zero_grad(set_to_none=True)
+    (terms["total"] + touch()).backward()
+    opt.step()
+    sched.step()
+    with torch.no_grad():
+        return torch.cat([torch.stack([terms["total"].detach(), terms["sem"].detach()]).float(),
+                          batch_iou_counts(out, t).float()])
+
+
+def _acc_dtype(device: torch.device) -> torch.dtype:
+    return torch.float32 if device.type == "mps" else torch.float64  # MPS has no float64
+
+
 def train(cfg: TrainConfig, console: Console | None = None) -> dict:
     """Train and write ``cfg.out`` (+ .json, .state.pt) after every epoch; returns a summary dict."""
     console = console or Console()
     d, device = init_distributed(cfg.device)
+    if device.type == "cuda":
+        set_fp32_precision("tf32" if cfg.tf32 else "fp32")
+    workers = default_workers(device, d.world) if cfg.workers is None else int(cfg.workers)
     if d.main:
         check_outputs(cfg.out)
     t_start = time.perf_counter()
     torch.manual_seed(cfg.seed)  # same initial weights on every rank (DDP also broadcasts them)
     model = OccupancyNet(cfg.model).to(device)
 
-    samples, no_gt, sparse = load_samples(cfg, d, model.image_encoder, console)
+    samples, no_gt, sparse = load_samples(cfg, d, model.image_encoder, console, workers)
     totals = _all_reduce(torch.tensor([len(samples), no_gt, sparse], dtype=torch.long), d)
-    n_frames, no_gt, sparse = (int(v) for v in totals)
-    counts = _all_reduce(torch.from_numpy(class_counts(samples)), d).numpy()
+    n_frames, no_gt, sparse = totals.tolist()
+    counts = _all_reduce(torch.from_numpy(class_counts(samples)), d).cpu().numpy()
     if n_frames == 0:
         raise ValueError(f"no usable training frames in split {cfg.split!r} of {cfg.data} "
                          f"({no_gt} without ground truth, {sparse} with too few LiDAR voxels in the camera)")
@@ -267,12 +463,15 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
         console.print(f"{n_frames} training frames ({no_gt} skipped without GT, {sparse} too sparse); "
                       f"preprocessed in {time.perf_counter() - t_start:.0f} s")
     steps_per_epoch = max(len(samples) // cfg.batch_size, 1 if samples else 0)
-    steps_per_epoch = int(_all_reduce(torch.tensor(steps_per_epoch), d, dist.ReduceOp.MIN if d.world > 1 else None))
+    steps_per_epoch = int(_all_reduce(torch.tensor(steps_per_epoch), d, dist.ReduceOp.MIN if d.world > 1 else None).item())
     if steps_per_epoch == 0:
         raise ValueError(f"rank {d.rank} holds no training frame: use fewer processes than the {n_frames} frames")
+    # a batch larger than this rank's frames repeats none of them: the batch is what the shard holds
+    batch_size = min(cfg.batch_size, len(samples))
 
     loss_fn = OccupancyLoss(cfg.model.loss, cfg.model.lam, weights, cfg.model.focal_gamma).to(device)
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    lr = scaled_lr(cfg.lr, cfg.batch_size, d.world, cfg.scale_lr)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
     total_steps = cfg.epochs * steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total_steps) / max(total_steps, 1)))
@@ -305,9 +504,9 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None
         )
-    rng = np.random.default_rng(cfg.seed * 1000 + d.rank)
-    for _ in range(start_epoch):  # resumed runs continue the same shuffling sequence
-        rng.permutation(len(samples))
+    touch = bn_weight_touch(model)
+    loader, batches = batch_loader(samples, cfg if batch_size == cfg.batch_size else
+                                   _with(cfg, batch_size=batch_size), d.rank, steps_per_epoch, device, workers)
     history = []
     t_train = time.perf_counter()
     summary = {}
@@ -316,40 +515,37 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
         task = prog.add_task("training", total=(cfg.epochs - start_epoch) * steps_per_epoch, info="")
         for epoch in range(start_epoch, cfg.epochs):
             model.train()
-            order = rng.permutation(len(samples))
-            sums = np.zeros(3)  # total loss sum, semantic loss sum, steps
-            tp = npred = ngt = 0
-            for step in range(steps_per_epoch):
-                batch = [augment(samples[i], rng, cfg) for i in order[step * cfg.batch_size:(step + 1) * cfg.batch_size]]
-                x, t = collate(batch, device)
-                out = net(x, t.occupied)
-                terms = loss_fn(out, t)
-                opt.zero_grad(set_to_none=True)
-                terms["total"].backward()
-                opt.step()
-                sched.step()
-                a, b, c = batch_iou_counts(out, t)
-                tp, npred, ngt = tp + a, npred + b, ngt + c
-                sums += [terms["total"].item(), terms["sem"].item(), 1]
-                iou = tp / max(npred + ngt - tp, 1)
-                info = f"ep {epoch + 1}/{cfg.epochs} loss {sums[0] / sums[2]:.3f} IoU {iou:.3f}"
-                prog.update(task, advance=1, info=info)
-                if d.main and not console.is_terminal and (step + 1) % LOG_EVERY == 0:
-                    # a log file gets no live progress bar: print a line now and then instead
-                    console.print(f"  step {step + 1}/{steps_per_epoch} {info} "
-                                  f"({time.perf_counter() - t_train:.0f} s)")
-            stats = _all_reduce(torch.tensor([sums[0], sums[1], sums[2], tp, npred, ngt], dtype=torch.float64), d)
-            loss = float(stats[0] / stats[2])
-            iou = float(stats[3] / max(stats[4] + stats[5] - stats[3], 1))
+            batches.set_epoch(epoch)
+            acc = torch.zeros(6, dtype=_acc_dtype(device), device=device)  # 5 step figures + steps
+            one = torch.ones(1, dtype=acc.dtype, device=device)
+            for step, hb in enumerate(loader):
+                x, t = to_device(hb, device)
+                acc += torch.cat([train_step(net, loss_fn, opt, sched, x, t, touch).to(acc.dtype), one])
+                prog.advance(task)
+                if (step + 1) % LOG_EVERY == 0 or step + 1 == steps_per_epoch:
+                    tot, _, tp, npred, ngt, n = acc.tolist()  # the one host read of the interval
+                    info = (f"ep {epoch + 1}/{cfg.epochs} loss {tot / max(n, 1):.3f} "
+                            f"IoU {tp / max(npred + ngt - tp, 1):.3f}")
+                    prog.update(task, info=info)
+                    if d.main and not console.is_terminal and (step + 1) % LOG_EVERY == 0:
+                        # a log file gets no live progress bar: print a line now and then instead
+                        console.print(f"  step {step + 1}/{steps_per_epoch} {info} "
+                                      f"({time.perf_counter() - t_train:.0f} s)")
+            tot, sem, tp, npred, ngt, n = _all_reduce(acc, d).tolist()
+            loss = tot / n
+            iou = tp / max(npred + ngt - tp, 1)
             elapsed = elapsed_before + time.perf_counter() - t_train
-            history.append({"epoch": epoch + 1, "loss": loss, "sem_loss": float(stats[1] / stats[2]),
+            history.append({"epoch": epoch + 1, "loss": loss, "sem_loss": sem / n,
                             "train_iou": iou, "lr": sched.get_last_lr()[0], "elapsed_s": elapsed})
             summary = {
                 "command": cfg.command,
                 "data": {"dataroot": _shown_dataroot(cfg.data), "split": cfg.split, "frames": n_frames,
                          "skipped_no_gt": no_gt, "skipped_sparse": sparse, "class_counts": [int(v) for v in counts]},
                 "epochs": cfg.epochs, "epochs_done": epoch + 1, "steps_per_epoch": steps_per_epoch,
-                "batch_size": cfg.batch_size, "world_size": d.world, "lr": cfg.lr, "seed": cfg.seed,
+                "batch_size": cfg.batch_size, "world_size": d.world, "lr": cfg.lr, "lr_scaled": lr,
+                "lr_rule": (f"lr x batch_size x world_size / {LR_BASE_BATCH}" if cfg.scale_lr else "as given"),
+                "seed": cfg.seed, "workers": workers,
+                "fp32_precision": ("tf32" if cfg.tf32 else "fp32") if device.type == "cuda" else "fp32",
                 "augmentation": {"feature_noise": cfg.feature_noise, "max_shift": cfg.max_shift,
                                  "drop_fraction": cfg.drop_fraction},
                 "duration_s": elapsed, "history": history[-5:] if len(history) > 5 else history,
@@ -358,7 +554,7 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
             # ranks measure slightly different times: stop all of them together when any one is over the limit
             stop = torch.tensor(int(cfg.max_minutes is not None and elapsed > cfg.max_minutes * 60
                                     and epoch + 1 < cfg.epochs))
-            stopped_early = bool(_all_reduce(stop, d, dist.ReduceOp.MAX if d.world > 1 else None))
+            stopped_early = bool(_all_reduce(stop, d, dist.ReduceOp.MAX if d.world > 1 else None).item())
             summary["stopped_early"] = stopped_early
             if d.main:
                 ckpt.save(cfg.out, model, weights, summary)
@@ -373,9 +569,16 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
                 if d.main:
                     console.print(f"stopping after epoch {epoch + 1}: --max-minutes {cfg.max_minutes} reached")
                 break
+    del loader  # its persistent workers end here, not at interpreter exit
     if d.world > 1 and dist.is_initialized():
         dist.destroy_process_group()
     return summary
+
+
+def _with(cfg: TrainConfig, **kw) -> TrainConfig:
+    from dataclasses import replace
+
+    return replace(cfg, **kw)
 
 
 def _shown_dataroot(data) -> str:
