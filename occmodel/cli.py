@@ -1,4 +1,4 @@
-"""``occmodel`` command line: train, eval, predict, bench engine, bench model, bench gpu, bench scoring.
+"""``occmodel`` command line: train, eval, predict, bench engine, bench model, bench train, bench gpu, bench scoring.
 
 Library errors (bad data, bad checkpoint, bad arguments) become one line on stderr and exit code 2.
 """
@@ -249,6 +249,27 @@ def bench_model(
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
 
 
+@bench_app.command("train")
+def bench_train(
+    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to train on; default: the embedded synthetic set"),
+    device: str = typer.Option("cpu", "--device"),
+    batch_size: int = typer.Option(8, "--batch-size", min=1),
+    steps: int = typer.Option(4, "--steps", min=1, help="timed steps (after one warm-up step)"),
+    workers: Optional[int] = typer.Option(None, "--workers", min=0, help="DataLoader workers (default: by device and cores)"),
+    limit_frames: int = typer.Option(8, "--limit-frames", min=1, help="frames preprocessed for the bench"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads (default: torch's)"),
+) -> None:
+    """Training steps per second at a batch (default 8) with occmodel train's data path."""
+    from occmodel.bench.train import format_report, run_train_bench
+
+    _threads(threads)
+    try:
+        res = run_train_bench(_data(data), device, batch_size, steps, workers=workers, limit_frames=limit_frames)
+    except _errors() as e:
+        _fail(e)
+    console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
+
+
 @bench_app.command("scoring")
 def bench_scoring(
     frames: int = typer.Option(6019, "--frames", min=1, help="keyframes to score (6019 = Occ3D-nuScenes val)"),
@@ -269,13 +290,15 @@ def bench_scoring(
 @bench_app.command("gpu")
 def bench_gpu(
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to time; default: the embedded synthetic set"),
-    repeats: int = typer.Option(50, "--repeats", min=1),
+    repeats: int = typer.Option(30, "--repeats", min=1),
+    report: Path = typer.Option(Path("bench-gpu-report.md"), "--report", help="the report file written (Markdown)"),
 ) -> None:
-    """The GPU check (one GPU, < 10 min): the engine tests on CUDA, then `bench model --device cuda`."""
+    """The GPU check (< 10 min on an H100): CUDA tests (a skip fails), engine, model and training benches on
+    CUDA, two-process DDP on NCCL when two GPUs are there; one report file."""
     from occmodel.bench.gpu import run_gpu_check
 
     try:
-        code = run_gpu_check(_data(data), repeats, console)
+        code = run_gpu_check(_data(data), repeats, console, report=report)
     except _errors() as e:
         _fail(e)
     raise typer.Exit(code)

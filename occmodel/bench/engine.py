@@ -95,9 +95,19 @@ class _LiveBytes(TorchDispatchMode):
         return out
 
 
+def cuda_device(device) -> torch.device | None:
+    """The CUDA device ``device`` names, with its index (``cuda`` = the current one), or None for any
+    other device: timers and memory counters then read that GPU, not cuda:0."""
+    dev = torch.device(device)
+    if dev.type != "cuda":
+        return None
+    return dev if dev.index is not None else torch.device("cuda", torch.cuda.current_device())
+
+
 def _sync(device) -> None:
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize()
+    dev = cuda_device(device)
+    if dev is not None:
+        torch.cuda.synchronize(dev)
 
 
 def _median_ms(fn, device, repeats: int, warmup: int = 1) -> float:
@@ -114,13 +124,14 @@ def _median_ms(fn, device, repeats: int, warmup: int = 1) -> float:
 
 
 def _peak_mb(fn, device) -> float:
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize()
-        base = torch.cuda.memory_allocated()
-        torch.cuda.reset_peak_memory_stats()
+    dev = cuda_device(device)
+    if dev is not None:
+        torch.cuda.synchronize(dev)
+        base = torch.cuda.memory_allocated(dev)
+        torch.cuda.reset_peak_memory_stats(dev)
         fn()
-        torch.cuda.synchronize()
-        return (torch.cuda.max_memory_allocated() - base) / 2**20
+        torch.cuda.synchronize(dev)
+        return (torch.cuda.max_memory_allocated(dev) - base) / 2**20
     mode = _LiveBytes()
     with mode:
         fn()
@@ -182,6 +193,12 @@ def run_engine_bench(device: str = "cpu", voxels: int = 50_000, channels: int = 
         raise ValueError("device='cuda' requested but torch.cuda.is_available() is False; use device='cpu'")
     torch.manual_seed(0)
     out = {"machine": machine(), "device": str(device), "voxels": voxels, "channels": channels}
+    if torch.device(device).type == "cuda":
+        # torch's defaults give dense cuDNN convolutions TF32 and the sparse cuBLAS GEMMs not: same for both
+        from occmodel.runtime.precision import set_fp32_precision
+
+        set_fp32_precision("fp32")
+        out["fp32_precision"] = "fp32 (TF32 off for cuBLAS and cuDNN)"
     cases = _cases(device, voxels, channels)
     rows = []
     from rich.progress import Progress
@@ -195,8 +212,9 @@ def run_engine_bench(device: str = "cpu", voxels: int = 50_000, channels: int = 
         bar.update(task, description="subm 3x3x3 bf16")
         rows.append(_bench_bf16(cases[0], device, repeats))
         bar.advance(task)
-        bar.update(task, description="subm 3x3x3 pattern buckets")
-        rows.append(_bench_buckets(cases[0], device, repeats))
+        if torch.device(device).type == "cpu":  # bucket_rows is a CPU setting: on CUDA the row would time the default plan
+            bar.update(task, description="subm 3x3x3 pattern buckets")
+            rows.append(_bench_buckets(cases[0], device, repeats))
         bar.advance(task)
         out["rows"] = rows
         if growth:
@@ -323,7 +341,8 @@ def format_table(res: dict) -> str:
     """Markdown tables of a :func:`run_engine_bench` result, the machine first and the targets last."""
     rows = res["rows"]
     lines = [describe(res["machine"]), f"Device: {res['device']}; {res['channels']} -> {res['channels']} channels, float32 "
-             "unless marked; medians; old loop = reference backend (the original per-offset loop), same run.", ""]
+             "unless marked" + (f" ({res['fp32_precision']})" if res.get("fp32_precision") else "")
+             + "; medians; old loop = reference backend (the original per-offset loop), same run.", ""]
     head = ("| layer | in -> out voxels | kmap build ms | fwd ms | old loop fwd ms | vs old loop | fwd+bwd ms | "
             "old loop fwd+bwd ms | peak MB (fwd+bwd) | dense fwd ms | dense fwd+bwd ms | dense peak MB | vs dense fwd |")
     lines += [head, "|" + "---|" * 13]

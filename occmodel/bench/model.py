@@ -33,19 +33,20 @@ import torch
 from torch import nn
 
 from occmodel import geometry
-from occmodel.bench.engine import _median_ms, _peak_mb, _sync
+from occmodel.bench.engine import _median_ms, _peak_mb, _sync, cuda_device
 from occmodel.bench.machine import describe, machine
 from occmodel.classes import NUM_CLASSES
 from occmodel.model.fusion import BASE_CHANNELS, CHANNELS, FRONT_ONLY, SWEEPS_360, FusedInput, fuse
 from occmodel.model.network import ModelConfig
 from occmodel.model.predictor import Predictor, to_sparse
+from occmodel.runtime.precision import fp32_precision_as
 from occmodel.sparse.backend import ReferenceBackend, use_backend
 
 # targets of issue 11, batch 1 per frame
 FRONT_CPU_MS = 50.0  # 2 CPU cores
 ALL_CPU_MS = 150.0
-ALL_CUDA_FPS = 100.0  # one H100
-ALL_CUDA_PEAK_MB = 600.0
+ALL_CUDA_FPS = 100.0  # one H100, the network alone (the fusion runs on the CPU whatever the GPU does)
+ALL_CUDA_PEAK_MB = 600.0  # one predictor loaded, weights included
 # issue 9: the 360-degree model (six-camera fusion + sweeps), the whole frame at batch 1 on 2 CPU cores
 MODEL360_CPU_MS = 250.0
 INPUTS = ("front", "360")
@@ -189,14 +190,27 @@ def _safe(fn):
 
 
 def _cuda_peak_total_mb(fn, device) -> float | None:
-    """CUDA only: the whole peak of allocated memory during ``fn`` (weights included), in MB."""
-    if torch.device(device).type != "cuda":
+    """CUDA only: the whole peak of allocated memory on ``device`` during ``fn`` (weights included), in MB."""
+    dev = cuda_device(device)
+    if dev is None:
         return None
-    torch.cuda.synchronize()
-    torch.cuda.reset_peak_memory_stats()
+    torch.cuda.synchronize(dev)
+    torch.cuda.reset_peak_memory_stats(dev)
     fn()
-    torch.cuda.synchronize()
-    return torch.cuda.max_memory_allocated() / 2**20
+    torch.cuda.synchronize(dev)
+    return torch.cuda.max_memory_allocated(dev) / 2**20
+
+
+class AtPrecision:
+    """A predictor whose runs use float32 precision ``mode`` (``fp32`` / ``tf32``, set for each call), so
+    that fp32 and TF32 whole frames of the same predictor can alternate in one run."""
+
+    def __init__(self, pred: Predictor, mode: str):
+        self.pred, self.mode, self.model = pred, mode, pred.model
+
+    def predict_fused(self, *a, **kw):
+        with fp32_precision_as(self.mode):
+            return self.pred.predict_fused(*a, **kw)
 
 
 def _whole_frame(pred: Predictor, read, kind: str, repeats: int) -> dict:
@@ -239,14 +253,29 @@ def _whole_frames(preds: list, read, kind: str, repeats: int) -> list:
 
 
 def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense: bool, dense_repeats: int = 3,
-                 old_repeats: int | None = None, read=None, dense_batches=(1, 6), bf16: Predictor | None = None) -> dict:
+                 old_repeats: int | None = None, read=None, dense_batches=(1, 6), bf16=None) -> dict:
     """Both inputs on one device. ``read(n_sweeps)``: a fresh read of ``frames[0]`` with that many
     previous sweeps (``ds_reader``), so every timed run decodes its images; without it ``frames[0]``
     itself is reused, and its images are decoded only in the warm-up. ``bf16``: the same checkpoint at
-    bf16 precision, whose whole frames alternate with ``pred``'s (``res["bf16"]``)."""
+    bf16 precision (a Predictor, or a callable making one: then it is loaded only after the peak memory
+    of ``pred`` alone was measured), whose whole frames alternate with ``pred``'s (``res["bf16"]``).
+    On CUDA everything runs with TF32 off (cuBLAS and cuDNN alike, the dense twin too), and TF32 whole
+    frames alternate with them (``res["tf32"]``)."""
+    cuda = torch.device(device).type == "cuda"
+    if cuda:
+        with fp32_precision_as("fp32"):
+            res = _bench_device(pred, frames, device, repeats, dense, dense_repeats, old_repeats, read,
+                                dense_batches, bf16)
+        res["fp32_precision"] = "fp32 rows: TF32 off for cuBLAS and cuDNN; TF32 rows: on for both"
+        return res
+    return _bench_device(pred, frames, device, repeats, dense, dense_repeats, old_repeats, read, dense_batches, bf16)
+
+
+def _bench_device(pred, frames, device, repeats, dense, dense_repeats, old_repeats, read, dense_batches, bf16) -> dict:
     model = pred.model
     old_repeats = old_repeats or max(3, repeats // 4)
     read = read or (lambda n: frames[0])
+    cuda = torch.device(device).type == "cuda"
     res: dict = {"device": device, "own": input_of(model.cfg)}
 
     @torch.inference_mode()
@@ -256,22 +285,31 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
         _sync(device)
         return out
 
-    if bf16 is not None:
-        res["bf16"] = {}
-    for kind, key in (("front", "batch1"), ("360", "all360")):
+    kinds = (("front", "batch1"), ("360", "all360"))
+    fused_of, peaks = {}, {}
+    for kind, key in kinds:  # the peaks first, with this one predictor loaded
         cameras, sweeps = setting(kind, model.cfg)
-        if bf16 is None:
-            r = _whole_frame(pred, read, kind, repeats)
-        else:
-            r, res["bf16"][key] = _whole_frames([pred, bf16], read, kind, repeats)
-        fused = [fuse_for(f, model.cfg, cameras, sweeps, model.image_encoder) for f in frames]
+        fused_of[key] = [fuse_for(f, model.cfg, cameras, sweeps, model.image_encoder) for f in frames]
+        peaks[key] = (_peak_mb(lambda: net_on(fused_of[key][:1]), device),
+                      _cuda_peak_total_mb(lambda: net_on(fused_of[key][:1]), device))
+    if callable(bf16) and not isinstance(bf16, Predictor):
+        bf16 = bf16()
+    extra = ([("tf32", AtPrecision(pred, "tf32"))] if cuda else []) + ([("bf16", bf16)] if bf16 is not None else [])
+    runner = AtPrecision(pred, "fp32") if cuda else pred
+    for name, _ in extra:
+        res[name] = {}
+    for kind, key in kinds:
+        figures = _whole_frames([runner, *(p for _, p in extra)], read, kind, repeats)
+        r = figures[0]
+        for (name, _), f in zip(extra, figures[1:]):
+            res[name][key] = f
+        fused = fused_of[key]
         with use_backend(ReferenceBackend()):  # the old per-offset loop, same input, same run
             pred.predict_fused(fused[0])
             r["old_network"] = statistics.median(pred.predict_fused(fused[0]).timings["total"]
                                                  for _ in range(old_repeats)) * 1e3
         r["old_total"] = r["fusion"] + r["old_network"]
-        r["peak_mb"] = _peak_mb(lambda: net_on(fused[:1]), device)
-        r["peak_total_mb"] = _cuda_peak_total_mb(lambda: net_on(fused[:1]), device)
+        r["peak_mb"], r["peak_total_mb"] = peaks[key]
         six = (fused * 6)[:6]
         r["batch6"] = {"per_frame_ms": _median_ms(lambda: net_on(six), device, repeats) / 6,
                        "peak_mb": _peak_mb(lambda: net_on(six), device)}
@@ -324,7 +362,8 @@ def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dens
             console.print(f"benchmarking on {dev} ...")
         t0 = time.perf_counter()
         pred = Predictor(checkpoint, dev)
-        half = Predictor(checkpoint, dev, precision="bf16") if bf16 else None
+        # made after the peak memory of the fp32 predictor alone is measured
+        half = (lambda: Predictor(checkpoint, dev, precision="bf16")) if bf16 else None
         out["model"] = {"cameras": list(pred.model.cfg.cameras), "sweeps": pred.model.cfg.sweeps}
         out["results"].append(bench_device(pred, fr, dev, repeats, dense, read=ds_reader(ds, fr[0]),
                                            dense_batches=dense_batches, bf16=half))
@@ -346,7 +385,7 @@ def _input_label(r: dict) -> str:
 def _frame_cell(a: dict) -> str:
     """A whole frame's figure: total ms (its split; FPS)."""
     return (f"{_v(a['total'])} (fusion {_v(a['fusion'])}, completion {_v(a['completion'])}, semantic "
-            f"{_v(a['semantic'])}; {_v(a['fps'], '{:.1f}')} FPS)")
+            f"{_v(a['semantic'])}; {_v(a['fps'], '{:.1f}')} FPS, network alone {_v(a['network_fps'], '{:.1f}')} FPS)")
 
 
 def _bf16_targets(r: dict) -> str:
@@ -378,11 +417,12 @@ def format_report(res: dict) -> str:
             lines.append(f"| {r['device']} | {kind} | 1 | {_input_label(a)} | {a['voxels']} | {_frame_cell(a)} | "
                          f"{_v(a['old_total'])} (network {_v(a['old_network'])}) | {peak} | "
                          f"{_v(d1.get('per_frame_ms', '-'))} | {_v(d1.get('peak_mb', '-'))} |")
-        for kind, key in (("front", "batch1"), ("360", "all360")):
-            if key in r.get("bf16", {}):
-                a = r["bf16"][key]
-                lines.append(f"| {r['device']} | {kind} | 1 | {_input_label(a)}, **bf16** | {a['voxels']} | "
-                             f"{_frame_cell(a)} | | | | |")
+        for name in ("tf32", "bf16"):
+            for kind, key in (("front", "batch1"), ("360", "all360")):
+                if key in r.get(name, {}):
+                    a = r[name][key]
+                    lines.append(f"| {r['device']} | {kind} | 1 | {_input_label(a)}, **{name}** | {a['voxels']} | "
+                                 f"{_frame_cell(a)} | | | | |")
         for kind, key in (("front", "batch1"), ("360", "all360")):
             b6 = r[key]["batch6"]
             lines.append(f"| {r['device']} | {kind} | 6 | {_input_label(r[key])} | | {_v(b6['per_frame_ms'])} (network only) | | "
@@ -404,9 +444,30 @@ def format_report(res: dict) -> str:
                          + ("" if a["own"] else " (a cost figure: this checkpoint is front-only)") + "."
                          + _bf16_targets(r))
         else:
-            peak = a.get("peak_total_mb") or a["peak_mb"]
-            lines.append(f"Targets ({r['device']}, batch 1, 360; set for an H100): >= {ALL_CUDA_FPS:.0f} FPS: "
-                         f"{a['fps']:.0f} FPS, {'met' if a['fps'] >= ALL_CUDA_FPS else 'NOT met'}; peak <= "
-                         f"{ALL_CUDA_PEAK_MB:.0f} MB: {peak:.0f} MB, {'met' if peak <= ALL_CUDA_PEAK_MB else 'NOT met'}."
-                         + (f" At bf16: {r['bf16']['all360']['fps']:.0f} FPS." if r.get("bf16") else ""))
+            lines.append(cuda_target_line(r))
     return "\n".join(lines)
+
+
+def cuda_targets(r: dict) -> dict:
+    """The GPU targets of one device's result, judged on the network alone (completion + semantic, batch 1,
+    the 360-degree input): the fusion runs on the CPU whatever the GPU does, so the whole frame's FPS is
+    reported beside it, not judged. Peak memory: one fp32 predictor loaded, weights included. Per precision
+    (fp32, and tf32 / bf16 where measured): {"network_fps", "frame_fps", "met"}; plus "peak_mb", "peak_met"."""
+    out = {}
+    for name, a in (("fp32", r["all360"]), ("tf32", r.get("tf32", {}).get("all360")),
+                    ("bf16", r.get("bf16", {}).get("all360"))):
+        if a:
+            out[name] = {"network_fps": a["network_fps"], "frame_fps": a["fps"], "met": a["network_fps"] >= ALL_CUDA_FPS}
+    a = r["all360"]
+    peak = a.get("peak_total_mb") or a["peak_mb"]
+    out["peak_mb"], out["peak_met"] = peak, peak <= ALL_CUDA_PEAK_MB
+    return out
+
+
+def cuda_target_line(r: dict) -> str:
+    t = cuda_targets(r)
+    per = "; ".join(f"{name} {v['network_fps']:.0f} FPS network only ({'met' if v['met'] else 'NOT met'}), "
+                    f"{v['frame_fps']:.0f} FPS whole frame" for name, v in t.items() if isinstance(v, dict))
+    return (f"Targets ({r['device']}, batch 1, 360; set for an H100): network >= {ALL_CUDA_FPS:.0f} FPS: {per}; "
+            f"peak (one fp32 predictor, weights included) <= {ALL_CUDA_PEAK_MB:.0f} MB: {t['peak_mb']:.0f} MB, "
+            f"{'met' if t['peak_met'] else 'NOT met'}. Precision: {r.get('fp32_precision', 'torch defaults')}.")
