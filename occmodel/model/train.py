@@ -421,7 +421,7 @@ def bn_weight_touch(model: torch.nn.Module):
 
 
 def train_step(net, loss_fn, opt, sched, x: SparseTensor, t: Targets, touch) -> torch.Tensor:
-    """One optimisation step; returns (5,) float on the device: total loss, semantic loss, IoU counts
+    """One optimisation step; returns (5,) float64 on the device: total loss, semantic loss, IoU counts
     (tp, predicted, GT). Nothing is read back to the host here."""
     out = net(x, t.occupied)
     terms = loss_fn(out, t)
@@ -430,8 +430,9 @@ def train_step(net, loss_fn, opt, sched, x: SparseTensor, t: Targets, touch) -> 
     opt.step()
     sched.step()
     with torch.no_grad():
-        return torch.cat([torch.stack([terms["total"].detach(), terms["sem"].detach()]).float(),
-                          batch_iou_counts(out, t).float()])
+        dt = _acc_dtype(terms["total"].device)  # float64: voxel counts stay exact past 2**24
+        return torch.cat([torch.stack([terms["total"].detach(), terms["sem"].detach()]).to(dt),
+                          batch_iou_counts(out, t).to(dt)])
 
 
 def _acc_dtype(device: torch.device) -> torch.dtype:
