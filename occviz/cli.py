@@ -169,7 +169,7 @@ def export(
     precision: str = Precision,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
-    from occviz.pipeline.ranking import export_scenes
+    from occviz.pipeline.export import export_scenes
     from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources
 
@@ -212,7 +212,7 @@ def worst(
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(False, checkpoint, device, pred, pred_name, precision)
     announce(predictor, ds)
-    ranking = rank_split(ds, split, predictor, by, night, region)
+    ranking = rank_split(ds, split, predictor, by, night, region, keep=top)
     out.print(ranking_table(ranking, top))
     stats = write_worst(ds, ranking, top, out_file, predictor, region)
     out.print(f"wrote the {stats.frames} worst frames to {out_file} (rank timeline)")

@@ -283,6 +283,7 @@ def run_session(s: Session, out=None, block: bool = True):
     from rich.console import Console
 
     from occviz.pipeline import ranking as failures
+    from occviz.pipeline.export import export_scenes
     from occviz.layers.frame import layer_predicate
     from occviz.sinks.filtered import FilteredSink
     from occviz.pipeline.dataset import open_dataset
@@ -321,7 +322,7 @@ def run_session(s: Session, out=None, block: bool = True):
     ensure_dir(s.out_dir, f"{s.path}: output.dir {s.out_dir}")  # a file or read-only folder: one line
     if s.scenes is not None:
         names = [] if s.scenes == "all" else [ds.scenes[0].name] if s.scenes == "first" else list(s.scenes)
-        written = failures.export_scenes(ds, names, s.out_dir, predictor, s.frames, s.region, wrap)
+        written = export_scenes(ds, names, s.out_dir, predictor, s.frames, s.region, wrap)
         paths = [p for _, p, _ in written]
     else:
         path = output_file(s.out_dir, s.name, source=f"{s.path}: session name")
@@ -331,7 +332,7 @@ def run_session(s: Session, out=None, block: bool = True):
             failures.write_ranked(ds, frames, summary, path, predictor, s.region, wrap)
         else:
             w = s.worst
-            ranking = failures.rank_split(ds, w.split, predictor, w.by, w.night_only, s.region)
+            ranking = failures.rank_split(ds, w.split, predictor, w.by, w.night_only, s.region, keep=w.top)
             out.print(failures.ranking_table(ranking, w.top))
             failures.write_worst(ds, ranking, w.top, path, predictor, s.region, wrap)
         paths = [path]

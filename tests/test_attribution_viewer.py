@@ -14,7 +14,8 @@ from occmodel.classes import FREE
 from occmodel.data.nuscenes import NuScenes
 from occmodel.eval.metrics import evaluation_mask
 from occviz.layers.attribution import attribution_enabled, fn_layer_names
-from occviz.layers.frame import ERROR_COLORS, describe_frame
+from occviz.layers.frame import ERROR_COLORS
+from occviz.pipeline.run import describe
 from rrdutil import Recording
 from viewer_support import tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
 
@@ -105,9 +106,9 @@ def test_the_switch_turns_attribution_off_and_on(small_dataset, tiny_predictor):
     ds = NuScenes(small_dataset)
     frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
     with torch_threads(1), attribution_enabled(False):
-        off, m_off = describe_frame(frame, tiny_predictor)
+        off, m_off = describe(frame, tiny_predictor)
     with torch_threads(1):
-        on, m_on = describe_frame(frame, tiny_predictor)
+        on, m_on = describe(frame, tiny_predictor)
     assert not any(k.startswith("errors/fn/") for k in off.voxels) and "attribution" not in m_off
     assert not any(k.startswith("metrics/levels/") for k in off.scalars)
     assert {k for k in on.voxels if k.startswith("errors/fn/")} == set(fn_layer_names(tiny_predictor.decoder_depth))
@@ -131,7 +132,7 @@ def test_predictions_without_levels_say_why_they_are_not_traced(small_dataset, t
     ds = NuScenes(small_dataset)
     frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
     with torch_threads(1):
-        layers, m = describe_frame(frame, LevellessPredictor(tiny_predictor))
+        layers, m = describe(frame, LevellessPredictor(tiny_predictor))
     assert "errors/fn" in layers.voxels and not any(k.startswith("errors/fn/") for k in layers.voxels)
     text = scene_summary("s", [(0, frame.sample_token, m)])
     assert "Not traced in 1 frame:" in text and "loaded from a directory have no levels" in text

@@ -53,8 +53,6 @@ def test_resolve_scene_token_name_and_sample_token(small_dataset):
     assert ds.resolve(s.name) == (s, 0)
     assert ds.resolve(tokens[2]) == (s, 2)
     assert ds.resolve(None) == (ds.scenes[0], 0)
-    frames = list(ds.iter_frames(s.name, start=1))
-    assert [f.sample_token for f in frames] == tokens[1:]
 
 
 def test_unknown_token_names_dataroot_version_and_close_names(small_dataset):

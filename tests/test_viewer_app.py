@@ -14,6 +14,7 @@ import pytest
 
 from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
+from occviz.pipeline.show import viser_app
 from occviz.sinks.viser import ViserApp, layer_label
 from occviz.sinks.viser.frames import select
 from occviz.sinks.viser.probe import ViserProbe
@@ -30,7 +31,7 @@ def ds(small_dataset):
 @pytest.fixture(scope="module")
 def app(ds, tiny_predictor):  # noqa: F811
     with torch_threads(1):  # the app infers on its own threads; the setting is per process
-        a = ViserApp(ds, ds.scenes[0].name, tiny_predictor, port=0)  # the default host: what a user gets
+        a = viser_app(ds, ds.scenes[0].name, tiny_predictor, port=0)  # the default host: what a user gets
         a.serve()
         yield a
         a.stop()

@@ -8,7 +8,7 @@ import pytest
 
 from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
-from occviz.layers.frame import describe_frame
+from occviz.pipeline.run import describe
 from occviz.sinks.filtered import FilteredSink, layer_predicate
 from occviz.sinks.viser.frames import build_view_frame, select
 
@@ -40,7 +40,7 @@ def test_layer_groups_select_layers():
 @pytest.mark.parametrize("mode,mask_name", [("camera-visible", "mask_camera"), ("LiDAR-visible", "mask_lidar")])
 def test_mask_mode_cuts_gt_to_the_mask_and_leaves_other_layers(frame, mode, mask_name):
     ds, f = frame
-    layers, _ = describe_frame(f)
+    layers, _ = describe(f)
     cap = Capture()
     sink = FilteredSink(cap, layer_predicate(["gt", "mask_camera"]), mode, load_gt=lambda L: ds.occ.load(L.scene_name, L.sample_token))
     sink.log_frame(layers, rank=3)
@@ -57,7 +57,7 @@ def test_mask_mode_cuts_gt_to_the_mask_and_leaves_other_layers(frame, mode, mask
 
 def test_view_frame_filters_match_the_masks_and_classes(frame):
     _, f = frame
-    vf = build_view_frame(f)
+    vf = build_view_frame(describe(f)[0], f.gt)
     sem = f.gt.semantics
     assert vf.layers.image.shape[1] == 640  # the frustum image is kept small
     for mode, mask in (("camera-visible", f.gt.mask_camera), ("LiDAR-visible", f.gt.mask_lidar)):

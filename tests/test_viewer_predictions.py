@@ -210,12 +210,12 @@ def test_a_session_with_model_pred_records_the_folder(small_dataset, dirs, tmp_p
 
 def test_viser_model_selector_switches_prediction_and_iou(ds, dirs, erased):
     from occmodel.predictions.folders import DirectorySource
-    from occviz.sinks.viser import ViserApp
+    from occviz.pipeline.show import viser_app
     from occviz.sinks.viser.frames import select
     from occviz.sinks.viser.probe import ViserProbe
 
     a, b = dirs
-    app = ViserApp(ds, VAL, [DirectorySource(a, "perfect"), DirectorySource(b, "erased")], host="127.0.0.1", port=0)
+    app = viser_app(ds, VAL, [DirectorySource(a, "perfect"), DirectorySource(b, "erased")], host="127.0.0.1", port=0)
     app.serve()
     try:
         assert {f"compare/{c}" for c in ("a_right_b_wrong", "b_right_a_wrong", "both_wrong")} <= set(app.toggles)

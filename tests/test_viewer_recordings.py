@@ -201,3 +201,29 @@ def test_bench_scene_reports_the_time_split_and_switch_latency(small_dataset, ti
     assert all(v >= 0 for v in split) and sum(split) <= wall + 0.1
     assert float(figures[".rrd size per frame"].split()[0]) > 0
     assert figures["cached frame, all layers"].endswith("ms")
+
+
+def test_ranking_then_recording_the_worst_runs_the_model_once_per_frame(small_dataset, tiny_predictor, tmp_path):  # noqa: F811
+    from collections import Counter
+
+    from occmodel.predictions.sources import ModelSource
+    from occviz.pipeline.ranking import rank_split, write_worst
+
+    class Counting(ModelSource):
+        def __init__(self, predictor):
+            super().__init__(predictor)
+            self.calls = Counter()
+
+        def predict(self, frame):
+            self.calls[frame.sample_token] += 1
+            return super().predict(frame)
+
+    ds = NuScenes(small_dataset)
+    source = Counting(tiny_predictor)
+    with torch_threads():
+        ranking = rank_split(ds, "val", source, progress=False, keep=2)
+        stats = write_worst(ds, ranking, 2, tmp_path / "worst.rrd", source, progress=False)
+    scored = [t for s in ds.split_scenes("val") for t in ds.sample_tokens(s) if ds.has_gt(t)]
+    assert stats.frames == 2 and sorted(source.calls) == sorted(scored)
+    assert set(source.calls.values()) == {1}  # the worst frames were recorded from what ranking computed
+    assert [r for r, _ in rank_rows(tmp_path / "worst.rrd", "world/ego/occ/pred", "VoxelGridMap:voxel_indices")] == [1, 2]

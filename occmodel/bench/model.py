@@ -158,22 +158,29 @@ class DenseTwin(nn.Module):
 
 
 # --- measurements -------------------------------------------------------------------------------
-def _tokens(data, n: int) -> tuple[object, list[str]]:
+def _items(data, n: int) -> tuple[object, list]:
     from occmodel.data.nuscenes import NuScenes
+    from occmodel.pipeline.frames import split_items
 
     ds = NuScenes(data)
     split = "val" if ds.split_scenes("val") else "train"
     # a scene's first keyframe has no previous sweeps: the 360-degree input is timed with all of them
-    later = [t for s in ds.split_scenes(split) for t in ds.sample_tokens(s)[1:]]
-    tokens = later or [t for s in ds.split_scenes(split) for t in ds.sample_tokens(s)]
-    if not tokens:
+    items = split_items(ds, split)
+    items = [it for it in items if it.index > 0] or items
+    if not items:
         raise ValueError(f"no frames in {data} to benchmark on")
-    return ds, [tokens[i * len(tokens) // n] for i in range(min(n, len(tokens)))]
+    return ds, [items[i * len(items) // n] for i in range(min(n, len(items)))]
+
+
+def _tokens(data, n: int) -> tuple[object, list[str]]:
+    ds, items = _items(data, n)
+    return ds, [it.sample_token for it in items]
 
 
 def _frames(data, n: int) -> list:
-    ds, tokens = _tokens(data, n)
-    return [ds.frame(t) for t in tokens]
+    from occmodel.pipeline.frames import frames_of
+
+    return frames_of(*_items(data, n))
 
 
 def _subset(f: FusedInput, frac: float, seed: int = 0) -> FusedInput:
@@ -316,8 +323,9 @@ def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dens
         if torch.device(dev).type == "cuda" and not torch.cuda.is_available():
             raise ValueError("--device cuda requested but torch.cuda.is_available() is False (no GPU, or a CPU-only "
                              "torch build); use --device cpu")
-    ds, tokens = _tokens(data, frames)
-    fr = [ds.frame(t) for t in tokens]
+    from occmodel.pipeline.frames import frames_of
+
+    fr = frames_of(*_items(data, frames))
     out = {"machine": machine(), "checkpoint": str(checkpoint) if checkpoint else "bundled default", "results": []}
     for dev in devices:
         if console is not None:

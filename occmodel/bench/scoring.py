@@ -111,7 +111,8 @@ def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str 
 def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: str = "occ3d", tmp_root: Path | None = None,
                       console=None) -> dict:
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.pipeline.evaluate import evaluate, split_tokens
+    from occmodel.pipeline.evaluate import evaluate
+    from occmodel.pipeline.frames import frame_results, split_items
 
     if src_root is None:
         from occmodel.data.cache import embedded_dataroot
@@ -123,13 +124,13 @@ def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: 
         root, preds = build_dataset(src, Path(tmp), frames, layout=layout, console=console)
         build_s = time.perf_counter() - t0
         ds = NuScenes(root)
-        tokens = split_tokens(ds, "val")
-        prog, task = _bar("baseline: read the frames", console, len(tokens))
+        items = split_items(ds, "val")
+        prog, task = _bar("baseline: read the frames", console, len(items))
         t0 = time.perf_counter()
-        with prog:
-            for tok in tokens:  # the baseline: reading what scoring reads, ground truth included
-                ds.frame(tok, with_image=False)
-                prog.advance(task)
+        with prog:  # the baseline: reading what scoring reads, ground truth included, on one thread
+            for _ in frame_results(ds, items, scoring=None, with_image=False, coverage=None,
+                                   on_frame=lambda n, t: prog.advance(task)):
+                pass
         read_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         res = evaluate(NuScenes(root), pred=preds, progress=console is not None, console=console)

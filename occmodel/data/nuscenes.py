@@ -386,15 +386,3 @@ class NuScenes:
         # (the sweeps there are: a model is not refused a frame whose older sweeps were not downloaded)
         frame.sweep_reader = lambda n, tok=sample_token: self.sweeps(tok, n, available_only=True)
         return frame
-
-    def iter_frames(self, scene: str, start: int = 0, with_image: bool = True, stop: int | None = None,
-                    sweeps: int = 0, cameras: Iterable[str] | None = None) -> Iterator[Frame]:
-        """The one loop that walks a scene's keyframes (viewer, training, evaluation, export all use it)."""
-        tokens = self.sample_tokens(scene)
-        for i in range(start, len(tokens) if stop is None else min(stop, len(tokens))):
-            yield self.frame(tokens[i], with_image=with_image, index=i, sweeps=sweeps, cameras=cameras)
-
-    def iter_split(self, split: str, with_image: bool = True, sweeps: int = 0,
-                   cameras: Iterable[str] | None = None) -> Iterator[Frame]:
-        for name in self.split_scenes(split):
-            yield from self.iter_frames(name, with_image=with_image, sweeps=sweeps, cameras=cameras)

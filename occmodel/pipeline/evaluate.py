@@ -3,12 +3,8 @@ shape of the paper's Table I (per-class IoU + mIoU) and Table III (IoU, precisio
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
-import os
-import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -20,31 +16,30 @@ from occmodel.runtime import atomic
 from occmodel.eval.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.runtime.errors import DataError
-from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, banded_confusion, check_region, evaluation_mask, native_region
+from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, check_region, native_region
+from occmodel.pipeline import frames
+from occmodel.pipeline.frames import Scoring, split_items
 from occmodel.predictions.folders import DirectorySource
 
 REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera within CAM_FRONT: the paper's"}
 
 
 def split_tokens(ds, split: str, limit: int | None = None) -> list[str]:
-    tokens = [t for scene in ds.split_scenes(split) for t in ds.sample_tokens(scene)]
-    return tokens[:limit] if limit else tokens
+    return [it.sample_token for it in split_items(ds, split, limit)]
 
 
 def _known_tokens(ds) -> set[str]:
     return {t for s in ds.scenes for t in ds.sample_tokens(s.token)}
 
 
-def check_coverage(ds, pred_dir, tokens: list[str], split: str, allow_missing: bool) -> tuple[list[str], list[str]]:
+def check_coverage(ds, source, tokens: list[str], split: str, allow_missing: bool) -> tuple[list[str], list[str]]:
     """(tokens of ``split`` with no prediction, tokens in the folder the dataset does not know).
     Missing predictions are an error unless ``allow_missing``: a score over part of a split is not
     the split's score."""
-    missing = [t for t in tokens if t not in pred_dir]
+    missing = frames.check_coverage([source], tokens, f"{{n}} {split} keyframes", allow_missing=allow_missing,
+                                    hint="write them, or pass --allow-missing to score the {present} present")
     known = _known_tokens(ds)
-    unknown = sorted(t for t in pred_dir.files if t not in known)
-    if missing and not allow_missing:
-        raise DataError(f"{pred_dir.shown}: {len(missing)} of {len(tokens)} {split} keyframes have no prediction "
-                        f"(first: {missing[0]}); write them, or pass --allow-missing to score the {len(tokens) - len(missing)} present")
+    unknown = sorted(t for t in source.dir.files if t not in known)
     return missing, unknown
 
 
@@ -78,55 +73,32 @@ def evaluate(
         from occmodel.predictions.sources import load_model  # torch is imported only when a model runs
 
         source = DirectorySource(pred) if pred is not None else load_model(checkpoint, device, precision=precision)
-    tokens = split_tokens(ds, split, limit)
+    items = split_items(ds, split, limit)
     missing, unknown = [], []
     if source.kind == "directory":
-        missing, unknown = check_coverage(ds, source.dir, tokens, split, allow_missing)
+        missing, unknown = check_coverage(ds, source, [it.sample_token for it in items], split, allow_missing)
         absent = set(missing)
-        tokens = [t for t in tokens if t not in absent]
+        items = [it for it in items if it.sample_token not in absent]
     acc, skipped, latency = BandedMetrics(), 0, []
     attribution = AttributionSummary()  # where the missed voxels were lost (occmodel.eval.attribution)
     seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}  # summed over workers
 
-    def score(tok: str):
-        """One keyframe -> (its confusion per distance band or None without GT, prediction latency, timings)."""
-        t0 = time.perf_counter()
-        frame = ds.frame(tok, with_image=source.needs_image)
-        t1 = time.perf_counter()
-        if frame.gt is None:
-            return None, 0.0, (t1 - t0, 0.0, 0.0), None
-        p = source.predict(frame)
-        t2 = time.perf_counter()
-        mask = evaluation_mask(frame, region)
-        conf = banded_confusion(p.labels, frame.gt.semantics, mask)
-        traced = AttributionSummary()  # where this frame's missed voxels were lost (none traced for a folder)
-        traced.add_prediction(p, frame.gt.semantics, mask)
-        return conf, p.timings["total"], (t1 - t0, t2 - t1, time.perf_counter() - t2), traced
-
-    # A folder is scored on two threads: reading (zlib), projecting and counting release the GIL, and
-    # the integer confusion sums the same in any order. A model runs on one (torch has its own threads).
-    workers = min(2, os.cpu_count() or 1) if source.kind == "directory" else 1
-    pool = ThreadPoolExecutor(workers) if workers > 1 else None
-    try:
-        with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      console=console, disable=not progress) as prog:
-            task = prog.add_task("eval", total=len(tokens))
-            head = [score(tokens[0])] if tokens else []  # the first alone: the reader's tables load once
-            rest = pool.map(score, tokens[1:]) if pool else map(score, tokens[1:])
-            for conf, lat, dt, traced in itertools.chain(head, rest):
-                prog.advance(task)
-                for k, v in zip(seconds, dt):
-                    seconds[k] += v
-                if conf is None:
-                    skipped += 1
-                    continue
-                latency.append(lat)
-                acc.band_confusion += conf
-                acc.frames += 1
-                attribution = attribution + traced
-    finally:
-        if pool:  # a bad file stops the run now: queued frames are dropped, not scored first
-            pool.shutdown(wait=True, cancel_futures=True)
+    # the frame pipeline sums the same in any order: a folder is read on two threads, a model on one
+    with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, disable=not progress) as prog:
+        task = prog.add_task("eval", total=len(items))
+        for r in frames.frame_results(ds, items, [source], region, scoring=Scoring(attribution=True),
+                                      predict_without_gt=False, coverage=None, on_frame=lambda n, t: prog.advance(task)):
+            for k, key in zip(seconds, ("load", "predict", "score")):
+                seconds[k] += r.seconds[key]
+            if not r.has_gt:
+                skipped += 1
+                continue
+            scores = r.scores[0]
+            latency.append(r.predictions[0].timings["total"])
+            acc.band_confusion += scores.bands
+            acc.frames += 1
+            attribution = attribution + scores.attribution
     res = acc.compute()
     res.update(
         frames=acc.frames,

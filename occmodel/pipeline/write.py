@@ -51,30 +51,25 @@ def check_out(out: Path, layout: str, shown: str | None = None) -> None:
 def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int | None = None,
                 progress: bool = True, console: Console | None = None) -> WriteStats:
     """Predict every keyframe of ``split`` with ``source`` and write it under ``out`` in ``layout``."""
-    from occmodel.pipeline.evaluate import split_tokens
+    from occmodel.pipeline.frames import frame_results, split_items
 
     out = Path(out)
     check_out(out, layout)
-    tokens = split_tokens(ds, split, limit)
-    if not tokens:
+    items = split_items(ds, split, limit)
+    if not items:
         raise DataError(f"split {split} of {ds.shown_root} has no keyframes")
-    wanted = set(tokens)
+    scene_of = {tok: scene for scene in ds.split_scenes(split) for tok in ds.sample_tokens(scene)}
     stats = WriteStats(layout=layout)
     t0 = time.perf_counter()
     ensure_dir(out, f"--out {out}")  # a read-only folder: one line now, before the model runs
+    paths = {it.sample_token: prediction_path(out, layout, scene_of[it.sample_token], it.sample_token) for it in items}
+    todo = [it for it in items if not paths[it.sample_token].is_file()]  # a file that exists is whole: resume
+    stats.skipped_existing = len(items) - len(todo)
     with Progress(TextColumn(f"[bold]predict {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=not progress) as prog:
-        task = prog.add_task("predict", total=len(tokens))
-        for scene in ds.split_scenes(split):
-            for tok in ds.sample_tokens(scene):
-                if tok not in wanted:
-                    continue
-                path = prediction_path(out, layout, scene, tok)
-                if path.is_file():
-                    stats.skipped_existing += 1
-                else:
-                    write_prediction(path, source.predict(ds.frame(tok, with_image=source.needs_image)).labels)
-                    stats.written += 1
-                prog.advance(task)
+        task = prog.add_task("predict", total=len(items), completed=stats.skipped_existing)
+        for r in frame_results(ds, todo, [source], scoring=None, coverage=None, on_frame=lambda n, t: prog.advance(task)):
+            write_prediction(paths[r.item.sample_token], r.predictions[0].labels)
+            stats.written += 1
     stats.seconds = time.perf_counter() - t0
     return stats

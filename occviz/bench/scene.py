@@ -128,10 +128,10 @@ def _client_latency(app, probe, i: int) -> tuple[float, float]:
 def bench_viser(ds, scene: str, predictor, frames: int = 5, rounds: int = 4) -> dict:
     """Frame switches in the Viser app on ``frames`` keyframes: the first visit (load + inference +
     draw), then switches between cached frames with the default layers and with every layer on."""
-    from occviz.sinks.viser import ViserApp
+    from occviz.pipeline.show import viser_app
     from occviz.sinks.viser.probe import ViserProbe
 
-    app = ViserApp(ds, scene, predictor, stop=frames, host="127.0.0.1", port=0, region=DEFAULT_REGION)
+    app = viser_app(ds, scene, predictor, stop=frames, host="127.0.0.1", port=0, region=DEFAULT_REGION)
     app.serve()
     res: dict = {"frames": len(app.indices)}
     try:

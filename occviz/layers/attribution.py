@@ -1,7 +1,7 @@
 """The "why was it missed" layers of one frame: each false negative drawn under the stage of the
 completion decoder that lost it (``occmodel.eval.attribution``), and per-level recall scalars.
 
-Layer names (suffixes of ``world/ego/occ/``), all at the finest voxel size, each in its own colour:
+Layer names (``occviz.layers.names``; suffixes of ``world/ego/occ/``), all at the finest voxel size, each in its own colour:
 ``errors/fn/not_generated``, ``errors/fn/pruned/<k>`` (k = decoder level, coarse to fine) and
 ``errors/fn/head_free``; together they are exactly ``errors/fn``. The wrong-class stage is the
 existing ``errors/wrong_class``. Scalars: ``metrics/levels/<k>/recall``.
@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from occmodel.eval.attribution import AttributionUnavailable, attribute, stage_names
+from occmodel.eval.attribution import stage_names
 from occmodel.eval.attribution_summary import AttributionSummary
 
-FN_PREFIX = "errors/fn/"
+from occviz.layers.names import FN_PREFIX, fn_stage, fn_stage_names, level_recall, stage_label  # noqa: F401 (FN_PREFIX, stage_label: importable from here)
 
 # Apart from the error colours (tp green, fp red, fn blue, wrong_class amber) and from each other.
 NOT_GENERATED_COLOR = (175, 60, 230)  # purple: no parent site
@@ -45,15 +45,9 @@ def stage_color(stage: str, n_levels: int) -> tuple[int, int, int]:
     return pruned_color(int(stage.split("/")[1]), n_levels)
 
 
-def stage_label(layer: str) -> str:
-    """The checkbox label of a stage layer (``errors/fn/pruned/1`` -> "FN pruned at level 1")."""
-    stage = layer[len(FN_PREFIX):]
-    return {"not_generated": "FN never generated", "head_free": "FN head said free"}.get(stage, f"FN {stage.replace('/', ' at level ')}")
-
-
 def fn_layer_names(n_levels: int) -> list[str]:
     """The stage layers of a model with ``n_levels`` decoder levels, in pipeline order."""
-    return [FN_PREFIX + s for s in stage_names(n_levels) if s != "wrong_class"]
+    return fn_stage_names(n_levels)
 
 
 # The attribution is on by default. The scene benchmark switches it off to measure its cost in the
@@ -71,7 +65,8 @@ _SWITCH: contextvars.ContextVar[Switch | None] = contextvars.ContextVar("occviz_
 @contextlib.contextmanager
 def attribution_enabled(on: bool):
     """``with attribution_enabled(False): ...`` records without the attribution; yields a Switch whose
-    ``seconds`` add up the time the attribution took inside the block."""
+    ``seconds`` add up the time the attribution took inside the block (the pipeline's trace, which
+    ``occviz.pipeline.run`` charges, and the layers made from it)."""
     switch = Switch(on)
     token = _SWITCH.set(switch)
     try:
@@ -90,31 +85,38 @@ class StageLayers:
     summary: AttributionSummary
 
 
-def stage_layers(prediction, gt: np.ndarray, mask: np.ndarray) -> StageLayers | None:
-    """The stage layers and level-recall scalars of one frame (None while switched off). A prediction
-    without decoder levels gets no layers, and a summary that counts it as not traced."""
+def current() -> Switch | None:
+    return _SWITCH.get()
+
+
+def wanted() -> bool:
+    """Whether the frames described now should be traced (the pipeline then computes the trace)."""
     switch = _SWITCH.get()
-    if switch is not None and not switch.on:
+    return switch is None or switch.on
+
+
+def stage_layers(scores) -> StageLayers | None:
+    """The stage layers and level-recall scalars of one frame from its pipeline scores
+    (``occmodel.pipeline.frames.FrameScores``; None when it was not traced, i.e. switched off). A
+    prediction without decoder levels gets no layers, and a summary that counts it as not traced."""
+    if scores is None or scores.attribution is None:
         return None
+    switch = _SWITCH.get()
     t0 = time.perf_counter()
     try:
-        return _stage_layers(prediction, gt, mask)
+        return _stage_layers(scores.trace, scores.attribution)
     finally:
         if switch is not None:
             switch.seconds += time.perf_counter() - t0
             switch.calls += 1
 
 
-def _stage_layers(prediction, gt: np.ndarray, mask: np.ndarray) -> StageLayers:
-    try:
-        att = attribute(prediction.labels, getattr(prediction, "levels", None), gt, mask)
-    except AttributionUnavailable:
-        summary = AttributionSummary()
-        summary.frames_without_levels = 1
+def _stage_layers(att, summary: AttributionSummary) -> StageLayers:
+    if att is None:
         return StageLayers({}, {}, summary)
     voxels = {}
     for stage in stage_names(att.n_levels):
         if stage != "wrong_class":
-            voxels[FN_PREFIX + stage] = (att.ijk[att.select(stage)], np.asarray(stage_color(stage, att.n_levels), np.uint8))
-    scalars = {f"metrics/levels/{k}/recall": float(r) for k, r in enumerate(att.recall) if np.isfinite(r)}
-    return StageLayers(voxels, scalars, AttributionSummary.of(att))
+            voxels[fn_stage(stage)] = (att.ijk[att.select(stage)], np.asarray(stage_color(stage, att.n_levels), np.uint8))
+    scalars = {level_recall(k): float(r) for k, r in enumerate(att.recall) if np.isfinite(r)}
+    return StageLayers(voxels, scalars, summary)

@@ -1,12 +1,9 @@
 """A viewer-neutral description of one keyframe: named voxel sets, images, points and scalars.
 
-Built from a Frame (and, when prediction sources are given, their Predictions and metrics); each sink
-(Rerun, Viser) turns it into its own calls. Layer names are the entity-path suffixes the Rerun sink logs
-under ``world/ego/occ/`` and, per camera, ``world/ego/<channel in lower case>/`` (one ``CameraLayers``
-group per camera the frame has: image, projected LiDAR, ``overlay/*``), so the two backends show the
-same things by the same names. This module is also the one place that names layers (the vocabulary below: what exists,
-what a mask mode cuts, how a layer is labelled, how a session's layer list selects): the Rerun sink,
-the Viser sink, sessions and the mask filter all read it, so a new layer is added here once.
+Built from a result of the frame pipeline (a Frame, its Predictions, mask and scores); each sink
+(Rerun, Viser) turns it into its own calls. Layers are named by ``occviz.layers.names`` (what
+exists, how it maps to a Rerun path and a Viser node, what a mask mode cuts, how a layer is labelled,
+how a session's layer list selects), so the two backends show the same things by the same names.
 
 With two sources (a comparison), the first drives the usual names (``pred``, ``errors/fp``,
 ``bev/pred``, ``metrics/miou`` ...); the second's are the same names with ``models/<name>/`` after
@@ -17,7 +14,6 @@ the first component (``models/b/pred``, ``bev/models/b/pred``, ``metrics/models/
 from __future__ import annotations
 
 import dataclasses
-import re
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
@@ -27,8 +23,11 @@ import numpy as np
 from occmodel import geometry
 from occmodel.classes import FREE, PALETTE
 from occmodel.data.frame import FRONT, Frame
-from occviz.layers.attribution import FN_PREFIX, fn_layer_names, stage_label, stage_layers
-from occmodel.eval.regions import DEFAULT_REGION
+from occviz.layers import names
+from occviz.layers.attribution import stage_layers
+from occviz.layers.names import (  # noqa: F401 (the vocabulary, importable from here as before)
+    CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR_SETS, LABELS, LAYER_GROUPS, LAYER_NAMES, LEVEL_SETS, MODEL_LAYERS,
+    is_masked, is_model_layer, known_layer, layer_label, layer_names, layer_predicate, model_key, prefixed, unprefixed)
 
 
 @dataclass
@@ -144,111 +143,8 @@ class FrameLayers:
         return self.front.lidar_2d
 
 
-# --- the layer vocabulary ----------------------------------------------------------------------
-ERROR_SETS = ("tp", "fp", "fn", "wrong_class")
-LEVEL_SETS = ("generated", "kept", "pruned")
-COMPARE_SETS = ("a_right_b_wrong", "b_right_a_wrong", "both_wrong")
-DATA_LAYERS = ("camera", "lidar", "gt", "mask_camera", "mask_lidar")
-MODEL_LAYERS = ("input", "pred", *(f"errors/{e}" for e in ERROR_SETS))
-LAYER_NAMES = (*DATA_LAYERS, *MODEL_LAYERS)  # fixed names; levels/<k>/<set> and compare/<set> besides
-LAYER_GROUPS = ("all", "errors", "levels", "compare")
+# --- the layer vocabulary: occviz.layers.names (importable from here too) -------------------------
 MASK_MODES = ("all", "camera-visible", "LiDAR-visible")
-CAMERA_IMAGES = ("camera", "overlay/pred", "overlay/errors")
-_LEVEL = re.compile(r"^levels/\d+/(generated|kept|pruned)$")
-_FN_STAGE = re.compile(r"^errors/fn/(not_generated|head_free|pruned/\d+)$")  # occviz.layers.attribution
-LABELS = {
-    "camera": "cameras (frustums)", "lidar": "LiDAR points", "gt": "ground truth", "mask_camera": "GT camera-visible",
-    "mask_lidar": "GT LiDAR-visible", "input": "model input", "pred": "prediction", "errors/tp": "true positive",
-    "errors/fp": "false positive", "errors/fn": "false negative", "errors/wrong_class": "wrong class",
-    "compare/a_right_b_wrong": "A right, B wrong", "compare/b_right_a_wrong": "B right, A wrong",
-    "compare/both_wrong": "both wrong",
-}
-
-
-def layer_names(decoder_depth: int | None, has_input: bool = True, compare: bool = False) -> list[str]:
-    """Every layer a view can show, in panel order; ``decoder_depth`` None = no model."""
-    names = list(DATA_LAYERS)
-    if decoder_depth is not None:
-        names += [n for n in MODEL_LAYERS if has_input or n != "input"]
-        names += [f"levels/{k}/{s}" for k in range(decoder_depth) for s in LEVEL_SETS]
-        if decoder_depth:  # where the false negatives were lost: only a model with levels has them
-            names += fn_layer_names(decoder_depth)
-        if compare:
-            names += [f"compare/{c}" for c in COMPARE_SETS]
-    return names
-
-
-def known_layer(name: str) -> bool:
-    """A name a session may list: a fixed layer, a decoder level set, a comparison set or a group."""
-    return name in LAYER_NAMES or name in LAYER_GROUPS or bool(_LEVEL.match(name)) or bool(_FN_STAGE.match(name)) or name in (f"compare/{c}" for c in COMPARE_SETS)
-
-
-def layer_label(layer: str) -> str:
-    """The checkbox label of a layer (unique, so a client can find each checkbox by its label)."""
-    if layer in LABELS:
-        return LABELS[layer]
-    if layer.startswith(FN_PREFIX):
-        return stage_label(layer)
-    if _LEVEL.match(layer):
-        _, k, s = layer.split("/")
-        return f"level {k} {s}"
-    return layer  # a layer added without a label still gets a unique one
-
-
-def is_masked(name: str) -> bool:
-    """Layers a mask mode applies to: pred, GT, errors and comparisons (of every model). The mask
-    layers already are "GT inside a mask", and the model's input and decoder levels are not scored."""
-    base = unprefixed(name)
-    return base in ("pred", "gt") or base.startswith(("errors/", "compare/"))
-
-
-def is_model_layer(name: str) -> bool:
-    """Layers each prediction source has its own of (what a model selector switches): input, pred,
-    errors, decoder levels, its camera overlays, its BEV and its metrics. GT, masks, sensors and the
-    comparison sets are shared."""
-    head = name.split("/")[0]
-    return name != "bev/gt" and (name in ("input", "pred") or head in ("errors", "levels", "overlay", "bev", "metrics"))
-
-
-def model_key(name: str) -> str:
-    """A source's name as an entity-path component: names come from users and folders, not code."""
-    return re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") or "model"
-
-
-def prefixed(layer: str, model: str | None) -> str:
-    """``pred`` of the second model -> ``models/<model>/pred``; ``bev/pred`` -> ``bev/models/<model>/pred``."""
-    if model is None:
-        return layer
-    head, _, rest = layer.partition("/")
-    if head in ("bev", "overlay", "metrics") and rest:
-        return f"{head}/models/{model}/{rest}"
-    return f"models/{model}/{layer}"
-
-
-def unprefixed(layer: str) -> str:
-    parts = layer.split("/")
-    if parts[0] == "models" and len(parts) > 2:
-        return "/".join(parts[2:])
-    if len(parts) > 3 and parts[1] == "models":
-        return "/".join([parts[0], *parts[3:]])
-    return layer
-
-
-def layer_predicate(names: Iterable[str] | None) -> Callable[[str], bool] | None:
-    """Layer selection -> predicate. Names are layer names ("gt", "errors/fp", "levels/0/kept") or the
-    groups "errors", "levels", "compare", "all"; None or "all" keeps everything. A selection applies to
-    every model's layers alike (``pred`` keeps ``models/b/pred`` too)."""
-    if names is None:
-        return None
-    names = set(names)
-    if "all" in names:
-        return None
-
-    def keep(layer: str) -> bool:
-        base = unprefixed(layer)
-        return base in names or base.split("/")[0] in names
-
-    return keep
 
 
 def in_mask(v: "Voxels", mask: np.ndarray) -> "Voxels":
@@ -438,11 +334,12 @@ def draw_overlays(layers: FrameLayers, name: str, ijk: np.ndarray, colors: np.nd
         cam.overlays[name] = project_voxels(cam.image, ijk, colors, geometry.invert(cam.cam_to_ego), cam.intrinsics)
 
 
-def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.ndarray | None, model: str | None = None) -> dict | None:
+def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.ndarray | None, scores=None,
+                     model: str | None = None) -> dict | None:
     """Add one source's layers (input and decoder levels when it has them, prediction, errors, BEV,
     overlays, metrics) to ``layers``, named for ``model`` (None: the unprefixed names). ``mask`` is the
-    evaluation mask (None without GT). Returns the frame's metrics or None."""
-    from occmodel.eval.metrics import frame_metrics
+    evaluation mask and ``scores`` the source's ``FrameScores`` from the pipeline (None without GT).
+    Returns the frame's metrics or None."""
 
     def key(layer: str) -> str:
         return prefixed(layer, model)
@@ -452,44 +349,43 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
         layers.voxels[key("input")] = Voxels(np.asarray(fused.coords, np.int32).reshape(-1, 3), (geometry.VOXEL_SIZE,) * 3, np.asarray(fused.rgb, np.uint8).reshape(-1, 3))
     for k, level in enumerate(prediction.levels):
         kept = np.asarray(level.kept, bool)
-        layers.voxels[key(f"levels/{k}/generated")] = level_voxels(level.coords, level.stride, LEVEL_COLORS["generated"])
-        layers.voxels[key(f"levels/{k}/kept")] = level_voxels(level.coords[kept], level.stride, LEVEL_COLORS["kept"])
-        layers.voxels[key(f"levels/{k}/pruned")] = level_voxels(level.coords[~kept], level.stride, LEVEL_COLORS["pruned"])
+        layers.voxels[key(names.level(k, "generated"))] = level_voxels(level.coords, level.stride, LEVEL_COLORS["generated"])
+        layers.voxels[key(names.level(k, "kept"))] = level_voxels(level.coords[kept], level.stride, LEVEL_COLORS["kept"])
+        layers.voxels[key(names.level(k, "pruned"))] = level_voxels(level.coords[~kept], level.stride, LEVEL_COLORS["pruned"])
     pred = prediction.labels
     layers.voxels[key("pred")] = label_voxels(pred)
-    layers.images[key("bev/pred")] = bev_image(pred)
+    layers.images[key(names.bev("pred"))] = bev_image(pred)
     occ = np.argwhere(pred != FREE)
-    draw_overlays(layers, key("overlay/pred"), occ, PALETTE[pred[pred != FREE]])
-    if frame.gt is None or mask is None:
+    draw_overlays(layers, key(names.overlay("pred")), occ, PALETTE[pred[pred != FREE]])
+    if frame.gt is None or mask is None or scores is None:
         return None
     gt = frame.gt.semantics
-    layers.images["bev/gt"] = bev_image(gt)
+    layers.images[names.bev("gt")] = bev_image(gt)
     sets = error_sets(pred, gt, mask)
     for name, vol in sets.items():
-        layers.voxels[key(f"errors/{name}")] = Voxels(np.argwhere(vol).astype(np.int32), (geometry.VOXEL_SIZE,) * 3, np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)).copy())
+        layers.voxels[key(names.error(name))] = Voxels(np.argwhere(vol).astype(np.int32), (geometry.VOXEL_SIZE,) * 3, np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)).copy())
     # one colour per voxel for the overlay: class errors drawn over the plain true positives
     err_ijk, err_col = [], []
-    for name in ("tp", "fp", "fn", "wrong_class"):
+    for name in ERROR_SETS:
         vol = sets[name] if name != "tp" else sets["tp"] & ~sets["wrong_class"]
         err_ijk.append(np.argwhere(vol))
         err_col.append(np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)))
-    draw_overlays(layers, key("overlay/errors"), np.concatenate(err_ijk), np.concatenate(err_col))
-    m = frame_metrics(pred, gt, mask)
+    draw_overlays(layers, key(names.overlay("errors")), np.concatenate(err_ijk), np.concatenate(err_col))
+    m = scores.metrics
     layers.scalars.update({key(k): v for k, v in metric_scalars(m).items()})
-    add_stage_layers(layers, m, stage_layers(prediction, gt, mask), key)
+    add_stage_layers(layers, stage_layers(scores), key)
     return m
 
 
-def add_stage_layers(layers: FrameLayers, metrics: dict, stages, key=lambda name: name) -> None:
-    """Where the false negatives were lost (``occviz.layers.attribution``): errors/fn/<stage> voxel sets,
-    metrics/levels/<k>/recall scalars (named by ``key``, the source's prefix), and the frame's summary
-    under ``metrics["attribution"]``."""
+def add_stage_layers(layers: FrameLayers, stages, key=lambda name: name) -> None:
+    """Where the false negatives were lost (``occviz.layers.attribution``): errors/fn/<stage> voxel sets
+    and metrics/levels/<k>/recall scalars, named by ``key`` (the source's prefix). The frame's summary
+    is in its metrics already (``metrics["attribution"]``, put there by the pipeline)."""
     if stages is None:
         return
     for name, (ijk, color) in stages.voxels.items():
         layers.voxels[key(name)] = Voxels(ijk, (geometry.VOXEL_SIZE,) * 3, np.broadcast_to(color, (len(ijk), 3)).copy())
     layers.scalars.update({key(k): v for k, v in stages.scalars.items()})
-    metrics["attribution"] = stages.summary
 
 
 # Comparison colours: green where A alone is right, magenta where B alone is, dark red where neither is.
@@ -508,7 +404,7 @@ def compare_sets(pred_a: np.ndarray, pred_b: np.ndarray, gt: np.ndarray, mask: n
 
 def add_compare_layers(layers: FrameLayers, pred_a: np.ndarray, pred_b: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> None:
     for name, vol in compare_sets(pred_a, pred_b, gt, mask).items():
-        layers.voxels[f"compare/{name}"] = Voxels(np.argwhere(vol).astype(np.int32), (geometry.VOXEL_SIZE,) * 3,
+        layers.voxels[names.compare(name)] = Voxels(np.argwhere(vol).astype(np.int32), (geometry.VOXEL_SIZE,) * 3,
                                                   np.broadcast_to(COMPARE_COLORS[name], (int(vol.sum()), 3)).copy())
 
 
@@ -516,10 +412,10 @@ def metric_scalars(m: dict) -> dict[str, float]:
     """The per-frame scalars logged under metrics/; classes scored NaN (absent from both) are left out."""
     from occmodel.classes import CLASS_NAMES
 
-    out = {f"metrics/{k}": float(m[k]) for k in ("iou", "miou", "precision", "recall") if np.isfinite(m[k])}
+    out = {names.metric(k): float(m[k]) for k in names.METRICS if np.isfinite(m[k])}
     for name, v in zip(CLASS_NAMES, m["class_iou"]):
         if np.isfinite(v):
-            out[f"metrics/class/{name}"] = float(v)
+            out[names.class_metric(name)] = float(v)
     return out
 
 
@@ -545,23 +441,21 @@ def model_keys(sources: list) -> list[str | None]:
     return keys[: len(sources)]
 
 
-def describe_frame(frame: Frame, sources=None, region: str = DEFAULT_REGION) -> tuple[FrameLayers, dict | None]:
-    """Everything to show for one frame: sensors and GT, plus each prediction source's layers (and,
-    for two, the comparison sets). Returns the layers and the first source's frame metrics (None
-    without a source or without GT); ``layers.metrics`` holds every source's."""
+def describe_frame(result, sources=None) -> tuple[FrameLayers, dict | None]:
+    """Everything to show for one frame of the pipeline (an ``occmodel.pipeline.frames.FrameResult``,
+    one prediction per source): sensors and GT, plus each prediction source's layers (and, for two,
+    the comparison sets). Returns the layers and the first source's frame metrics (None without a
+    source or without GT); ``layers.metrics`` holds every source's."""
+    frame = result.frame
     layers = sensor_layers(frame)
     sources = source_list(sources)
     if not sources:
         return layers, None
-    from occmodel.eval.metrics import evaluation_mask
-
-    mask = evaluation_mask(frame, region) if frame.gt is not None else None
-    labels = []
-    for src, key in zip(sources, model_keys(sources)):
-        prediction = src.predict(frame)
+    mask = result.mask if frame.gt is not None else None
+    scores = result.scores or [None] * len(sources)
+    for src, key, prediction, sc in zip(sources, model_keys(sources), result.predictions, scores):
         layers.models.append(src.name)
-        layers.metrics.append(add_model_layers(layers, frame, prediction, mask, key))
-        labels.append(prediction.labels)
-    if len(labels) == 2 and mask is not None:
-        add_compare_layers(layers, labels[0], labels[1], frame.gt.semantics, mask)
+        layers.metrics.append(add_model_layers(layers, frame, prediction, mask, sc, key))
+    if len(result.predictions) == 2 and mask is not None:
+        add_compare_layers(layers, result.predictions[0].labels, result.predictions[1].labels, frame.gt.semantics, mask)
     return layers, layers.metrics[0]

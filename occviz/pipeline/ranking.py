@@ -1,15 +1,17 @@
-"""Failure analysis: export scenes to recordings, and rank the frames of a split by how badly the model
-did, then record the worst ones in rank order.
+"""Failure analysis: rank the frames of a split by how badly the model did, then record the worst
+ones in rank order.
 
-The ranking scores each frame on its own (``occmodel.eval.metrics.frame_metrics`` inside the evaluation
-mask): the dataset figures sum one confusion matrix over frames, but to find *where* the model fails
-a per-frame figure is the point.
+The ranking takes each frame's own metrics from the frame pipeline (``occmodel.pipeline.frames``,
+inside the evaluation mask): the dataset figures sum one confusion matrix over frames, but to find
+*where* the model fails a per-frame figure is the point. It keeps the results of the frames it will
+record (a heap of the N worst), so recording them does not run the model again.
 """
 
 from __future__ import annotations
 
+import heapq
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +22,10 @@ from rich.table import Table
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.runtime.errors import DataError
-from occmodel.eval.metrics import evaluation_mask, frame_metrics
 from occmodel.eval.regions import DEFAULT_REGION
+from occmodel.pipeline.frames import FrameResult, Scoring, frame_results
 from occviz.layers.frame import source_list
-from occviz.system.outputs import ensure_dir
-from occviz.pipeline.run import Item, RecordStats, check_coverage, frames as read_frames, needs_image, run, scene_items, summarise, write_recording
-from occviz.system.safe_paths import output_file
+from occviz.pipeline.run import Item, RecordStats, check_coverage, scene_items, write_recording
 
 err = Console(stderr=True)
 
@@ -83,15 +83,17 @@ class Ranking:
     skipped_no_gt: int = 0
     unscored: int = 0  # frames with GT where the criterion is undefined (class absent)
     seconds: float = 0.0
+    kept: dict[str, FrameResult] = field(default_factory=dict)  # the pipeline results of the worst frames, by sample token
 
     def worst(self, n: int) -> list[RankedFrame]:
         return self.frames[:n]
 
 
 def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = False, region: str = DEFAULT_REGION,
-               progress: bool = True) -> Ranking:
+               progress: bool = True, keep: int = 0) -> Ranking:
     """Score every keyframe of ``split`` (optionally only night scenes) with the (first) prediction
-    source and rank the frames worst first by ``by``. Ties keep the split's order (scene, then keyframe)."""
+    source and rank the frames worst first by ``by``. Ties keep the split's order (scene, then keyframe).
+    ``keep``: how many of the worst frames' pipeline results to keep (``Ranking.kept``) for recording."""
     crit = Criterion.parse(by)
     source = source_list(predictor)[0]
     scenes = ds.split_scenes(split)
@@ -99,31 +101,36 @@ def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = F
         scenes = [s for s in scenes if ds.scene(s).is_night]
     if not scenes:
         raise DataError(f"split {split} of {ds.shown_root} has no {'night ' if night_only else ''}scenes to rank")
-    items = {s: scene_items(ds, s) for s in scenes}
-    check_coverage(source, [it for its in items.values() for it in its], f"the {split} split")
-    total = sum(len(v) for v in items.values())
+    night = {s: ds.scene(s).is_night for s in scenes}
+    items = [it for s in scenes for it in scene_items(ds, s)]
+    scene_of = {it.sample_token: s for s in scenes for it in scene_items(ds, s)}
+    check_coverage(source, items, f"the {split} split")
     rows, skipped, unscored = [], 0, 0
+    worst: list = []  # max-heap by (score, order) of the ``keep`` worst: (-score, -order, result)
     t0 = time.perf_counter()
     with _progress(f"rank {split}", progress) as bar:
-        task = bar.add_task("", total=total)
-        for scene in scenes:
-            bar.update(task, description=scene)
-            night = ds.scene(scene).is_night
-            for _, frame in read_frames(ds, items[scene], with_image=needs_image(source)):
-                bar.advance(task)
-                if frame.gt is None:
-                    skipped += 1
-                    continue
-                m = frame_metrics(source.predict(frame).labels, frame.gt.semantics, evaluation_mask(frame, region))
-                s = crit.score(m)
-                if not np.isfinite(s):
-                    unscored += 1
-                    continue
-                rows.append((s, len(rows), frame.scene_name, frame.index, frame.sample_token, night, m))
+        task = bar.add_task("", total=len(items))
+        for r in frame_results(ds, items, [source], region, scoring=Scoring(), predict_without_gt=False, coverage=None):
+            bar.update(task, advance=1, description=r.frame.scene_name)
+            if not r.has_gt:
+                skipped += 1
+                continue
+            m = r.scores[0].metrics
+            s = crit.score(m)
+            if not np.isfinite(s):
+                unscored += 1
+                continue
+            order = len(rows)
+            rows.append((s, order, r.frame.scene_name, r.frame.index, r.frame.sample_token, night[scene_of[r.frame.sample_token]], m))
+            if keep:
+                heapq.heappush(worst, (-s, -order, r))
+                if len(worst) > keep:
+                    heapq.heappop(worst)
     rows.sort(key=lambda r: (r[0], r[1]))
     ranked = [RankedFrame(k, sc, i, tok, night, s, float(m["miou"]), float(m["iou"]))
               for k, (s, _, sc, i, tok, night, m) in enumerate(rows, 1)]
-    return Ranking(crit, split, ranked, skipped, unscored, time.perf_counter() - t0)
+    kept = {r.item.sample_token: r for _, _, r in worst}
+    return Ranking(crit, split, ranked, skipped, unscored, time.perf_counter() - t0, kept)
 
 
 def _pct(v: float) -> str:
@@ -158,28 +165,22 @@ def ranking_markdown(ranking: Ranking, top: int) -> str:
     return "\n".join(lines)
 
 
-# --- recordings: the pipeline (occviz.pipeline.run) over ranked frames and over scenes ---------------
+# --- recordings: the pipeline (occviz.pipeline.run) over ranked frames ------------------------------
 def ranked_items(frames: list[RankedFrame]) -> list[Item]:
     return [Item(r.sample_token, r.index, r.rank) for r in frames]
 
 
-def record_ranked(ds, frames: list[RankedFrame], sink, predictor, region: str = DEFAULT_REGION, on_frame=None) -> RecordStats:
-    """Log ``frames`` in rank order with all layers; each frame also on the ``rank`` timeline."""
-    items = ranked_items(frames)
-    check_coverage(predictor, items, "the ranked frames")
-    return run(ds, items, sink, predictor, region, on_frame)
-
-
 def write_ranked(ds, frames: list[RankedFrame], summary: str, path: str | Path, predictor, region: str = DEFAULT_REGION,
-                 wrap=None, progress: bool = True) -> RecordStats:
-    """One .rrd of ``frames`` in rank order (the ``rank`` timeline), ``summary`` as its document."""
+                 wrap=None, progress: bool = True, done: dict[str, FrameResult] | None = None) -> RecordStats:
+    """One .rrd of ``frames`` in rank order (the ``rank`` timeline), ``summary`` as its document.
+    ``done``: pipeline results already made for some of them (a ranking's), not predicted again."""
     if not frames:
         raise DataError(f"{path}: no frames to record")
     path = Path(path)
     with _progress("record", progress) as bar:
         task = bar.add_task(path.name, total=len(frames))
         return write_recording(ds, ranked_items(frames), path, predictor, region, name=path.stem, summary=summary,
-                               timeline="rank", wrap=wrap, on_frame=lambda i, n: bar.update(task, completed=i))
+                               timeline="rank", wrap=wrap, on_frame=lambda i, n: bar.update(task, completed=i), done=done)
 
 
 def write_worst(ds, ranking: Ranking, top: int, path: str | Path, predictor, region: str = DEFAULT_REGION, wrap=None,
@@ -194,7 +195,7 @@ def write_worst(ds, ranking: Ranking, top: int, path: str | Path, predictor, reg
     if notes:  # what was ranked: which model or folder (a folder has no decoder levels)
         head, _, rest = summary.partition("\n\n")
         summary = "\n\n".join([head, "\n".join(notes), rest])
-    return write_ranked(ds, ranking.worst(top), summary, path, predictor, region, wrap, progress)
+    return write_ranked(ds, ranking.worst(top), summary, path, predictor, region, wrap, progress, done=ranking.kept)
 
 
 def listed_frames(ds, sample_tokens: list[str]) -> list[RankedFrame]:
@@ -207,34 +208,3 @@ def listed_frames(ds, sample_tokens: list[str]) -> list[RankedFrame]:
         nan = float("nan")
         out.append(RankedFrame(k, scene.name, index, tok, scene.is_night, nan, nan, nan))
     return out
-
-
-def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, frames: int | None = None, region: str = DEFAULT_REGION,
-                  wrap=None, progress: bool = True) -> list[tuple[str, Path, RecordStats]]:
-    """One .rrd per scene (``<out_dir>/<scene name>.rrd``, each written atomically), at most ``frames``
-    keyframes each. ``scenes``: names or tokens; empty = every scene."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise DataError(f"{out_dir}: is a file; --out takes a folder")
-    records = [ds.scene(s) for s in scenes] if scenes else list(ds.scenes)
-    if not records:
-        raise DataError(f"{ds.shown_root}: no scenes to export")
-    # scene names come from scene.json: never trusted as paths (all checked before the first is written)
-    targets = {r.token: output_file(out_dir, r.name, source=f"{ds.version}/scene.json scene {r.token}") for r in records}
-    plan = [(rec, scene_items(ds, rec.token, 0, frames)) for rec in records]
-    for rec, items in plan:  # every folder covers every frame, or nothing is written
-        check_coverage(predictor, items, rec.name)
-    ensure_dir(out_dir)  # a read-only parent or folder: one line now, before any work
-    written = []
-    with _progress("export", progress) as bar:
-        task = bar.add_task("", total=sum(len(items) for _, items in plan))
-        done = 0
-        for rec, items in plan:
-            bar.update(task, description=rec.name)
-            path = targets[rec.token]
-            summary = (lambda st, name=rec.name: summarise(name, predictor, st)) if predictor else None
-            stats = write_recording(ds, items, path, predictor, region, name=rec.name, summary=summary, wrap=wrap,
-                                    on_frame=lambda i, n, base=done: bar.update(task, completed=base + i))
-            done += len(items)
-            written.append((rec.name, path, stats))
-    return written

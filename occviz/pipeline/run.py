@@ -1,38 +1,34 @@
-"""One pipeline from keyframes to a sink: the only loop over keyframes in the viewer.
+"""The viewer on top of occmodel's frame pipeline (``occmodel.pipeline.frames``):
 
-    items (sample token, index, rank) -> Frame -> prediction sources -> FrameLayers -> sink
+    items -> FrameResult (frame, predictions, mask, scores) -> FrameLayers -> sink
 
-A scene, a ranked list of worst frames and a session's samples are all lists of ``Item``; the loop
-reads each frame once (``frames``), describes it with every source (``occviz.layers.frame.describe_frame``),
-hands it to the sink and keeps each source's per-frame metrics for the summary. ``write_recording``
-puts that loop behind an atomically written .rrd. Ranking uses the same ``frames`` iterator.
+The pipeline reads, predicts and scores; this module only describes each result
+(``occviz.layers.frame.describe_frame``) and hands it to a sink. ``record`` is the one recording
+function: a scene to a file or to a viewer, an export, the worst frames and a session's samples all
+go through it. Ranking (``occviz.pipeline.ranking``) consumes the same pipeline and hands the
+results it kept to ``record``, so no frame is predicted twice.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Protocol
 
-from occmodel.runtime.errors import DataError
 from occmodel.data.frame import Frame
 from occmodel.eval.regions import DEFAULT_REGION
+from occmodel.pipeline import frames as pipeline
+from occmodel.pipeline.frames import FrameResult, Item, Scoring, scene_items  # noqa: F401 (Item, scene_items: importable from here)
+from occmodel.runtime.errors import DataError
+from occviz.layers import attribution
 from occviz.layers.frame import FrameLayers, describe_frame, source_list
 from occviz.layers.summary import scene_summary
 
 
 class Sink(Protocol):
     def log_frame(self, layers: FrameLayers, rank: int | None = None) -> None: ...
-
-
-@dataclass(frozen=True)
-class Item:
-    """A keyframe to show: its sample token, its index in its scene, and its rank (ranked recordings)."""
-
-    sample_token: str
-    index: int
-    rank: int | None = None
 
 
 @dataclass
@@ -50,57 +46,65 @@ class RecordStats:
         return dropped_note(self.dropped_points)
 
 
-def scene_items(ds, scene: str, start: int = 0, stop: int | None = None) -> list[Item]:
-    tokens = ds.sample_tokens(scene)
-    stop = len(tokens) if stop is None else min(stop, len(tokens))
-    return [Item(tokens[i], i) for i in range(start, stop)]
-
-
 def check_coverage(sources, items: list[Item], what: str) -> None:
     """A prediction folder must hold every frame to show: say so before anything is written."""
-    for src in source_list(sources):
-        if src.kind != "directory":
-            continue
-        missing = [it.sample_token for it in items if it.sample_token not in src.dir]
-        if missing:
-            raise DataError(f"{src.dir.shown}: {len(missing)} of the {len(items)} keyframes of {what} have no prediction "
-                            f"(first: {missing[0]}); choose frames the folder covers")
+    pipeline.check_coverage(source_list(sources), [it.sample_token for it in items], f"the {{n}} keyframes of {what}")
 
 
-def needs_image(sources) -> bool:
-    return any(s.needs_image for s in source_list(sources))
+def scoring() -> Scoring:
+    """What the viewer scores per frame: the metrics, and the attribution unless it is switched off."""
+    return Scoring(metrics=True, attribution=attribution.wanted())
 
 
-def frames(ds, items: Iterable[Item], stats: RecordStats | None = None, with_image: bool = True) -> Iterator[tuple[Item, Frame]]:
-    """Read each item's frame, adding the reading time to ``stats.seconds['load']``."""
-    for it in items:
-        t0 = time.perf_counter()
-        frame = ds.frame(it.sample_token, with_image=with_image, index=it.index)
-        if stats is not None:
-            stats.seconds["load"] += time.perf_counter() - t0
-        yield it, frame
+def results(ds, items: list[Item], sources=None, region: str = DEFAULT_REGION, on_frame=None) -> Iterator[FrameResult]:
+    """The pipeline as the viewer runs it: camera images read, every frame predicted (with or
+    without GT), scored as ``scoring()`` says. Coverage is the caller's to check (it names the frames)."""
+    return pipeline.frame_results(ds, items, source_list(sources), region, scoring=scoring(), with_image=True,
+                                  coverage=None, on_frame=on_frame)
 
 
-def run(ds, items: list[Item], sink: Sink, sources=None, region: str = DEFAULT_REGION,
-        on_frame: Callable[[int, int], None] | None = None) -> RecordStats:
-    """Describe every item's frame with ``sources`` and log it to ``sink``; returns timings and the
-    per-frame metrics of every source."""
+def complete(ds, result: FrameResult, sources=None, region: str = DEFAULT_REGION, item: Item | None = None) -> FrameResult:
+    """A result made for another use (ranking: the first source, metrics only, maybe without camera
+    images) made whole for the viewer: images read, the other sources predicted, the attribution
+    traced. What it holds already is kept; the model is not run again."""
+    frame = result.frame if result.with_image else pipeline.read_frame(ds, result.item, with_image=True)
+    out = pipeline.evaluate_frame(item or result.item, frame, source_list(sources), region, scoring(), done=result)
+    out.with_image = True
+    return out
+
+
+def describe(frame: Frame, sources=None, region: str = DEFAULT_REGION) -> tuple[FrameLayers, dict | None]:
+    """One frame (read by the caller) through the pipeline's per-frame step and described: the layers
+    and the first source's frame metrics."""
+    sources = source_list(sources)
+    item = Item(frame.sample_token, frame.index)
+    return describe_frame(pipeline.evaluate_frame(item, frame, sources, region, scoring()), sources)
+
+
+def run(results: Iterable[FrameResult], sink: Sink, sources=None, on_frame: Callable[[int, int], None] | None = None,
+        total: int | None = None) -> RecordStats:
+    """Describe every result with ``sources`` and log it to ``sink``; returns timings and the per-frame
+    metrics of every source."""
     sources = source_list(sources)
     stats = RecordStats(per_model=[[] for _ in sources])
-    for it, frame in frames(ds, items, stats):
+    switch = attribution.current()
+    for r in results:
         t0 = time.perf_counter()
-        layers, _ = describe_frame(frame, sources, region)
+        layers, _ = describe_frame(r, sources)
         for k, m in enumerate(layers.metrics):
             if m is not None:
-                stats.per_model[k].append((frame.index, frame.sample_token, m))
+                stats.per_model[k].append((r.frame.index, r.frame.sample_token, m))
         t1 = time.perf_counter()
-        sink.log_frame(layers, rank=it.rank)
-        stats.seconds["infer"] += t1 - t0
+        sink.log_frame(layers, rank=r.item.rank)
+        stats.seconds["load"] += r.seconds["load"]
+        stats.seconds["infer"] += r.seconds["predict"] + r.seconds["score"] + t1 - t0  # the model, the scores, the layers
         stats.seconds["log"] += time.perf_counter() - t1
+        if switch is not None:
+            switch.seconds += r.seconds.get("attribution", 0.0)
         stats.frames += 1
         stats.dropped_points += layers.dropped_points
         if on_frame:
-            on_frame(stats.frames, len(items))
+            on_frame(stats.frames, total)
     stats.per_frame = stats.per_model[0] if stats.per_model else []
     return stats
 
@@ -112,36 +116,57 @@ def summarise(title: str, sources, stats: RecordStats) -> str:
 
 
 def blueprint_for(sources, timeline: str | None = None):
+    from occviz.layers.frame import model_keys
     from occviz.sinks.rerun.blueprint import default_blueprint
 
     sources = source_list(sources)
     if not sources:
         return default_blueprint(with_model=False, timeline=timeline)
-    from occviz.layers.frame import model_keys
-
     first = sources[0]
     return default_blueprint(with_model=True, n_levels=first.decoder_depth, timeline=timeline,
                              has_input=first.kind == "model", compare=model_keys(sources)[1] if len(sources) > 1 else None)
 
 
-def write_recording(ds, items: list[Item], path: str | Path, sources=None, region: str = DEFAULT_REGION, *, name: str,
-                    summary: str | Callable[[RecordStats], str] | None = None, timeline: str | None = None,
-                    wrap=None, on_frame=None) -> RecordStats:
-    """The pipeline into one .rrd at ``path``, written atomically. ``summary``: the document, or a
-    function of the run's stats (None: no document). ``wrap`` puts a filter in front of the sink."""
-    from occviz.system.outputs import atomic_output
+def record(ds, items: list[Item], sources=None, region: str = DEFAULT_REGION, *, name: str, save: str | Path | None = None,
+           viewer: Callable[[], str] | None = None, summary: str | Callable[[RecordStats], str] | None = None,
+           timeline: str | None = None, wrap=None, on_frame=None, done: dict[str, FrameResult] | None = None) -> RecordStats:
+    """``items`` through the pipeline into one Rerun recording: a file at ``save`` (written atomically)
+    or a viewer (``viewer()`` starts it and returns its URI, after the folders' coverage is checked).
+    ``summary``: the document, or a function of the run's stats (None: no document). ``wrap`` puts a
+    filter in front of the sink. ``done``: results already made, by sample token (a ranking's), used
+    instead of predicting those frames again."""
     from occviz.sinks.rerun.sink import RerunSink, open_recording
+    from occviz.system.outputs import atomic_output
 
     if not items:
-        raise DataError(f"{path}: no frames to record")
+        raise DataError(f"{save or name}: no frames to record")
     check_coverage(sources, items, name)
-    path = Path(path)
-    with atomic_output(path) as tmp:
-        sink = RerunSink(open_recording(name, save=tmp, blueprint=blueprint_for(sources, timeline)))
+
+    def stream(sink) -> RecordStats:
         sink = wrap(sink) if wrap else sink
-        stats = run(ds, items, sink, sources, region, on_frame)
+        if done:
+            made = (complete(ds, done[it.sample_token], sources, region, it) if it.sample_token in done
+                    else next(results(ds, [it], sources, region)) for it in items)
+        else:
+            made = results(ds, items, sources, region)
+        stats = run(made, sink, sources, on_frame, len(items))
         text = summary(stats) if callable(summary) else summary
         if text is not None:
             sink.log_summary(text)
         sink.close()
-    return stats
+        return stats
+
+    blueprint = blueprint_for(sources, timeline)
+    if save is None:
+        return stream(RerunSink(open_recording(name, viewer_uri=viewer(), blueprint=blueprint)))
+    with atomic_output(Path(save)) as tmp:
+        return stream(RerunSink(open_recording(name, save=tmp, blueprint=blueprint)))
+
+
+def write_recording(ds, items: list[Item], path: str | Path, sources=None, region: str = DEFAULT_REGION, **kw) -> RecordStats:
+    """``record`` into the .rrd at ``path``."""
+    return record(ds, items, sources, region, save=path, **kw)
+
+
+def with_rank(result: FrameResult, rank: int) -> FrameResult:
+    return dataclasses.replace(result, item=dataclasses.replace(result.item, rank=rank))

@@ -20,16 +20,42 @@ def serve_until_interrupted(app, out) -> None:
         app.stop()
 
 
+def viser_describe(ds, scene: str, sources, region: str = DEFAULT_REGION):
+    """The Viser app's frames from the pipeline: ``describe(indices)`` yields (index, FrameLayers,
+    OccupancyGT or None, {load, describe} seconds) for keyframes of ``scene``, in order."""
+    from occviz.layers.frame import describe_frame, source_list
+    from occviz.pipeline.run import Item, check_coverage, results
+
+    sources = source_list(sources)
+    name, tokens = ds.scene(scene).name, ds.sample_tokens(scene)
+
+    def describe(indices):
+        items = [Item(tokens[i], i) for i in indices]
+        check_coverage(sources, items, name)  # a folder without the frame: said on the page, not a traceback
+        for r in results(ds, items, sources, region):
+            t0 = time.perf_counter()
+            layers, _ = describe_frame(r, sources)
+            spent = r.seconds["predict"] + r.seconds["score"] + time.perf_counter() - t0
+            yield r.item.index, layers, r.frame.gt, {"load": r.seconds["load"], "describe": spent}
+
+    return describe
+
+
+def viser_app(ds, scene: str, sources=None, *, region: str = DEFAULT_REGION, **kw):
+    """A ``ViserApp`` of ``scene`` (token or name) whose frames come from the pipeline."""
+    from occviz.sinks.viser import ViserApp
+
+    return ViserApp(ds, scene, sources, describe=viser_describe(ds, scene, sources, region), **kw)
+
+
 def serve_viser(ds, scene, start: int, stop: int | None, sources, out, *, region: str = DEFAULT_REGION, host: str = "127.0.0.1",
                 port: int = 8080, layers=None, mask_mode: str = "all", label: str | None = None, block: bool = True):
     """Serve the Viser page for ``scene`` (a SceneRecord) frames start..stop; with ``block`` until Ctrl-C.
     Returns the ViserApp."""
     from occviz.pipeline.run import check_coverage, scene_items
-    from occviz.sinks.viser import ViserApp
-
     check_coverage(sources, scene_items(ds, scene.token, start, stop), scene.name)  # before serving, not on the page
-    app = ViserApp(ds, scene.token, sources, start=start, stop=stop, region=region, host=host, port=port,
-                   show=layers, mask_mode=mask_mode)
+    app = viser_app(ds, scene.token, sources, start=start, stop=stop, region=region, host=host, port=port,
+                    show=layers, mask_mode=mask_mode)
     url = app.serve()
     out.print(f"{label or ''}{scene.name}: keyframes {app.indices[0]}..{app.indices[-1]} at {url} (Ctrl-C stops)")
     if block:

@@ -15,52 +15,37 @@ err = Console(stderr=True)
 out = Console(soft_wrap=True)  # URLs and paths stay whole, copyable
 
 
-def _progress_run(ds, scene_token: str, start: int, stop: Optional[int], record):
-    """Run ``record(items, on_frame)`` under a progress bar named after the scene."""
-    from rich.progress import Progress
-
-    from occviz.pipeline.run import scene_items
-
-    items = scene_items(ds, scene_token, start, stop)
-    with Progress(console=err, transient=True) as bar:
-        task = bar.add_task(ds.scene(scene_token).name, total=len(items))
-        return record(items, lambda i, total: bar.update(task, completed=i))
-
-
 def record_to_file(ds, scene_token: str, path: Path, start: int = 0, stop: Optional[int] = None, predictor=None,
                    region: str = DEFAULT_REGION):
-    from occviz.pipeline.run import summarise, write_recording
-
-    name = ds.scene(scene_token).name
-    summary = (lambda stats: summarise(name, predictor, stats)) if predictor else None
-    return _progress_run(ds, scene_token, start, stop, lambda items, on_frame: write_recording(
-        ds, items, path, predictor, region, name=name, summary=summary, on_frame=on_frame))
+    return _record(ds, scene_token, start, stop, predictor, region, save=path)
 
 
 def record_to_viewer(ds, scene_token: str, start: int = 0, stop: Optional[int] = None, predictor=None,
                      region: str = DEFAULT_REGION):
-    from occviz.pipeline.run import blueprint_for, check_coverage, run, summarise
-    from occviz.sinks.rerun.sink import RerunSink, open_recording, spawn_viewer
-
+    from occviz.sinks.rerun.sink import spawn_viewer
     from occviz.system import children
 
-    name = ds.scene(scene_token).name
-
-    def record(items, on_frame):
-        check_coverage(predictor, items, name)
-        sink = RerunSink(open_recording(name, viewer_uri=spawn_viewer(), blueprint=blueprint_for(predictor)))
-        stats = run(ds, items, sink, predictor, region, on_frame=on_frame)
-        if predictor:
-            sink.log_summary(summarise(name, predictor, stats))
-        sink.close()
-        return stats
-
-    stats = _progress_run(ds, scene_token, start, stop, record)
+    stats = _record(ds, scene_token, start, stop, predictor, region, viewer=spawn_viewer)
     out.print("the viewer is open; close its window (or Ctrl-C) to end")
     with contextlib.suppress(KeyboardInterrupt):
         for proc in children.live():  # the viewer is our child: it ends with us, so we wait for it
             children.wait(proc)
     return stats
+
+
+def _record(ds, scene_token: str, start: int, stop: Optional[int], predictor, region: str, **target):
+    """One scene through ``occviz.pipeline.run.record`` under a progress bar named after the scene."""
+    from rich.progress import Progress
+
+    from occviz.pipeline.run import record, scene_items, summarise
+
+    name = ds.scene(scene_token).name
+    items = scene_items(ds, scene_token, start, stop)
+    summary = (lambda stats: summarise(name, predictor, stats)) if predictor else None
+    with Progress(console=err, transient=True) as bar:
+        task = bar.add_task(name, total=len(items))
+        return record(ds, items, predictor, region, name=name, summary=summary,
+                      on_frame=lambda i, total: bar.update(task, completed=i), **target)
 
 
 def recording_path(ds, rec_scene) -> Path:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import rerun.blueprint as rrb
 
-from occviz.sinks.rerun.sink import camera_path
+from occviz.layers import names as n
+from occviz.layers.names import camera_path
 
 CAMERA = camera_path("CAM_FRONT")
 # The six cameras as rerun's nuScenes example lays them out: the front three over the back three,
@@ -22,12 +23,12 @@ EYE = rrb.EyeControls3D(position=[-30.0, 12.0, 42.0], look_target=[4.0, 0.0, 0.0
 
 def _view3d(name: str, contents: list[str]) -> rrb.Spatial3DView:
     # Origin at the ego: the views follow the car.
-    return rrb.Spatial3DView(name=name, origin="world/ego", contents=contents, eye_controls=EYE)
+    return rrb.Spatial3DView(name=name, origin=n.EGO, contents=contents, eye_controls=EYE)
 
 
 def _cameras(name: str, layers: list[str], suffix: str = "") -> rrb.Grid:
     """The six cameras in a 2x3 grid (``GRID``), each view showing ``layers`` of its camera."""
-    views = [rrb.Spatial2DView(name=f"{ch}{suffix}", origin=camera_path(ch), contents=[f"{camera_path(ch)}/{layer}" for layer in layers])
+    views = [rrb.Spatial2DView(name=f"{ch}{suffix}", origin=camera_path(ch), contents=[n.camera_entity(ch, layer) for layer in layers])
              for ch in GRID]
     return rrb.Grid(*views, grid_columns=GRID_COLUMNS, name=name)
 
@@ -43,50 +44,49 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
     timeline = timeline or "frame"
     camera = _cameras("Cameras + LiDAR", ["image", "lidar"])
     # the frustums (the camera entities alone, not their images) in every 3D view
-    sensors = ["world/ego/lidar", *CAMERA_PATHS]
+    sensors = [n.LIDAR, *CAMERA_PATHS]
     if not with_model:
         main = rrb.Horizontal(
             _view3d("LiDAR", sensors),
-            _view3d("Ground truth", ["world/ego/occ/gt", *sensors[1:]]),
+            _view3d("Ground truth", [n.voxel_path("gt"), *sensors[1:]]),
         )
         return rrb.Blueprint(rrb.Vertical(camera, main, row_shares=[1, 1]), rrb.TimePanel(state="expanded", timeline=timeline), collapse_panels=False)
 
     views3d = rrb.Horizontal(
-        _view3d("Prediction", ["world/ego/occ/pred", *sensors[1:]]),
-        _view3d("Ground truth", ["world/ego/occ/gt", *sensors[1:]]),
-        _view3d("Errors", [f"world/ego/occ/errors/{e}" for e in ("tp", "fp", "fn", "wrong_class")] + sensors[1:]),
+        _view3d("Prediction", [n.voxel_path("pred"), *sensors[1:]]),
+        _view3d("Ground truth", [n.voxel_path("gt"), *sensors[1:]]),
+        _view3d("Errors", [n.voxel_path(n.error(e)) for e in n.ERROR_SETS] + sensors[1:]),
     )
     # the false negatives again, split by the decoder stage that lost them (occviz.layers.attribution);
     # only a model with decoder levels has them
-    why = [_view3d("Why missed", ["world/ego/occ/errors/fn/**", "- world/ego/occ/errors/fn", "world/ego/occ/errors/wrong_class",
-                                  *sensors[1:]])] if n_levels else []
+    fn = n.voxel_path(n.error("fn"))
+    why = [_view3d("Why missed", [f"{fn}/**", f"- {fn}", n.voxel_path(n.error("wrong_class")), *sensors[1:]])] if n_levels else []
     levels = [
-        _view3d(f"Level {k}", [f"world/ego/occ/levels/{k}/kept", f"world/ego/occ/levels/{k}/pruned"]) for k in range(n_levels)
+        _view3d(f"Level {k}", [n.voxel_path(n.level(k, "kept")), n.voxel_path(n.level(k, "pruned"))]) for k in range(n_levels)
     ]
-    overlays = [_cameras("Prediction on images", ["overlay/pred"], " prediction"), _cameras("Errors on images", ["overlay/errors"], " errors")]
+    overlays = [_cameras("Prediction on images", [n.overlay("pred")], " prediction"), _cameras("Errors on images", [n.overlay("errors")], " errors")]
     cameras = rrb.Tabs(camera, *overlays, name="Camera")
-    inputs = [_view3d("Fused input", ["world/ego/occ/input", "world/ego/lidar", *sensors[1:]])] if has_input else []
-    series = ["metrics/iou", "metrics/miou", "metrics/precision", "metrics/recall"]
+    inputs = [_view3d("Fused input", [n.voxel_path("input"), n.LIDAR, *sensors[1:]])] if has_input else []
+    series = [n.metric(m) for m in n.METRICS]
     compared = []
     if compare is not None:
-        b = f"world/ego/occ/models/{compare}"
         compared = [rrb.Horizontal(
-            _view3d("Comparison", ["world/ego/occ/compare/**", *sensors[1:]]),
-            _view3d(f"Prediction {compare}", [f"{b}/pred", *sensors[1:]]),
-            _view3d(f"Errors {compare}", [f"{b}/errors/{e}" for e in ("tp", "fp", "fn", "wrong_class")] + sensors[1:]),
+            _view3d("Comparison", [n.voxel_path("compare/**"), *sensors[1:]]),
+            _view3d(f"Prediction {compare}", [n.voxel_path(n.prefixed("pred", compare)), *sensors[1:]]),
+            _view3d(f"Errors {compare}", [n.voxel_path(n.prefixed(n.error(e), compare)) for e in n.ERROR_SETS] + sensors[1:]),
             name="Compare",
         )]
-        series += [f"metrics/models/{compare}/iou", f"metrics/models/{compare}/miou"]
-        cameras = rrb.Tabs(camera, *overlays, _cameras(f"Errors {compare} on images", [f"overlay/models/{compare}/errors"], f" errors {compare}"),
+        series += [n.prefixed(n.metric("iou"), compare), n.prefixed(n.metric("miou"), compare)]
+        cameras = rrb.Tabs(camera, *overlays, _cameras(f"Errors {compare} on images", [n.prefixed(n.overlay("errors"), compare)], f" errors {compare}"),
                            name="Camera")
     tabs = rrb.Tabs(views3d, *why, *compared, *inputs, *levels, name="3D")
     side = rrb.Vertical(
         rrb.Tabs(
-            rrb.TimeSeriesView(name="IoU", origin="metrics", contents=series),
-            rrb.TimeSeriesView(name="Level recall", origin="metrics/levels"),
+            rrb.TimeSeriesView(name="IoU", origin=n.METRICS_ROOT, contents=series),
+            rrb.TimeSeriesView(name="Level recall", origin=n.metric("levels")),
         ),
-        rrb.Horizontal(rrb.Spatial2DView(name="BEV prediction", origin="bev/pred"), rrb.Spatial2DView(name="BEV ground truth", origin="bev/gt")),
-        rrb.TextDocumentView(name="Summary", origin="summary"),
+        rrb.Horizontal(rrb.Spatial2DView(name="BEV prediction", origin=n.bev("pred")), rrb.Spatial2DView(name="BEV ground truth", origin=n.bev("gt"))),
+        rrb.TextDocumentView(name="Summary", origin=n.SUMMARY),
     )
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Vertical(cameras, tabs, row_shares=[1, 1]), side, column_shares=[3, 1]),

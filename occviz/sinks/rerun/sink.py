@@ -1,23 +1,9 @@
-"""FrameLayers -> Rerun entities. The paths are documented in the README.
+"""FrameLayers -> Rerun entities.
 
-world                          static RIGHT_HAND_Z_UP
-world/ego                      Transform3D: ego (LiDAR time) in the global frame
-world/ego/<cam>                Transform3D (camera -> ego) + Pinhole, per camera (<cam>: cam_front,
-                               cam_front_right, cam_front_left, cam_back, cam_back_left, cam_back_right)
-world/ego/<cam>/image          EncodedImage: the camera's JPEG file as stored (not re-encoded)
-world/ego/<cam>/lidar          Points2D, LiDAR projected onto the image, coloured by depth
-world/ego/<cam>/overlay/*      EncodedImage, prediction / errors drawn over the image
-world/ego/lidar                Points3D, coloured by distance
-world/ego/occ/<layer>          VoxelGridMap per voxel layer (gt, mask_camera, mask_lidar, input, pred,
-                               levels/<k>/{generated,kept,pruned}, errors/{tp,fp,fn,wrong_class},
-                               errors/fn/{not_generated,pruned/<k>,head_free}: where each FN
-                               was lost, compare/*, and models/<B>/... for a compared second model)
-bev/<name>                     EncodedImage, top-down views
-metrics/<name>                 Scalars
-summary                        TextDocument (Markdown), static
-
-Layer names (occviz.layers.frame) map to paths one to one: voxel layers under world/ego/occ/, each camera's
-overlays under its world/ego/<cam>/, everything else (bev/*, metrics/*) at the root.
+Every path is built by ``occviz.layers.names`` (its ``ENTITY_TEMPLATES`` is the list, the README's
+table documents it): layer ids map to paths one to one, voxel layers under ``world/ego/occ/``, each
+camera's image, LiDAR and overlays under its ``world/ego/<cam>/``, everything else (bev/*,
+metrics/*, summary) at the root.
 """
 
 from __future__ import annotations
@@ -37,16 +23,12 @@ import rerun as rr
 
 from occmodel import geometry
 from occmodel.runtime.errors import DataError
+from occviz.layers import names
 from occviz.layers.frame import CameraLayers, FrameLayers, Voxels
+from occviz.layers.names import OCC, camera_path  # noqa: F401 (importable from here)
 
-OCC = "world/ego/occ"
 # What a stored image file starts with -> its media type (anything else is re-encoded from the pixels).
 MAGIC = {b"\xff\xd8\xff": "image/jpeg", b"\x89PNG\r\n\x1a\n": "image/png"}
-
-
-def camera_path(channel: str) -> str:
-    """``CAM_FRONT_LEFT`` -> ``world/ego/cam_front_left`` (CAM_FRONT keeps ``world/ego/cam_front``)."""
-    return f"world/ego/{channel.lower()}"
 
 
 def _jpeg(rgb: np.ndarray, quality: int = 85) -> rr.EncodedImage:
@@ -87,7 +69,7 @@ class RerunSink:
 
     def __init__(self, recording: rr.RecordingStream):
         self.rec = recording
-        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.rec.log(names.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
     # --- one function per thing logged ----------------------------------------------------
     def log_time(self, layers: FrameLayers, rank: int | None = None) -> None:
@@ -97,28 +79,28 @@ class RerunSink:
             self.rec.set_time("rank", sequence=rank)
 
     def log_ego(self, layers: FrameLayers) -> None:
-        self.rec.log("world/ego", _transform(layers.ego_to_global))
+        self.rec.log(names.EGO, _transform(layers.ego_to_global))
 
     def log_camera(self, cam: CameraLayers) -> None:
         path = camera_path(cam.channel)
         h, w = cam.image_hw
         self.rec.log(path, _transform(cam.cam_to_ego))
         self.rec.log(path, rr.Pinhole(image_from_camera=cam.intrinsics, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=2.0))
-        self.rec.log(f"{path}/image", camera_image(cam))
-        self.rec.log(f"{path}/lidar", rr.Points2D(cam.lidar_2d.positions, colors=cam.lidar_2d.colors, radii=2.0))
+        self.rec.log(names.camera_entity(cam.channel, "image"), camera_image(cam))
+        self.rec.log(names.camera_entity(cam.channel, "lidar"), rr.Points2D(cam.lidar_2d.positions, colors=cam.lidar_2d.colors, radii=2.0))
         for name, img in cam.overlays.items():
-            self.rec.log(f"{path}/{name}", _jpeg(img))
+            self.rec.log(names.camera_entity(cam.channel, name), _jpeg(img))
 
     def log_cameras(self, layers: FrameLayers) -> None:
         for cam in layers.cameras.values():
             self.log_camera(cam)
 
     def log_lidar(self, layers: FrameLayers) -> None:
-        self.rec.log("world/ego/lidar", rr.Points3D(layers.lidar_3d.positions, colors=layers.lidar_3d.colors, radii=0.04))
+        self.rec.log(names.LIDAR, rr.Points3D(layers.lidar_3d.positions, colors=layers.lidar_3d.colors, radii=0.04))
 
     def log_voxels(self, layers: FrameLayers) -> None:
         for name, v in layers.voxels.items():
-            self.rec.log(f"{OCC}/{name}", voxel_grid(v))
+            self.rec.log(names.voxel_path(name), voxel_grid(v))
 
     def log_images(self, layers: FrameLayers) -> None:
         for name, img in layers.images.items():
@@ -138,7 +120,7 @@ class RerunSink:
         self.log_scalars(layers)
 
     def log_summary(self, markdown: str) -> None:
-        self.rec.log("summary", rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN), static=True)
+        self.rec.log(names.SUMMARY, rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN), static=True)
 
     def close(self) -> None:
         self.rec.flush()

@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 import traceback
-from typing import Iterable
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 import viser
@@ -22,13 +22,13 @@ from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.frame import FRONT
 from occmodel.runtime.errors import DataError
 from occmodel.eval.metrics import metrics_from_confusion
-from occviz.layers.attribution import FN_PREFIX
-from occviz.layers.frame import (CAMERA_IMAGES, COMPARE_SETS, ERROR_SETS, is_model_layer, layer_label, layer_names,
-                           layer_predicate, model_keys, prefixed, source_list)
+from occviz.layers import names
+from occviz.layers.frame import model_keys, source_list
+from occviz.layers.names import (CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR_SETS, is_fn_stage, is_level, is_model_layer,
+                                 layer_label, layer_names, layer_predicate, prefixed)
 from occviz.layers.summary import scene_attribution
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
 from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels, camera_node, node_name
-from occmodel.eval.regions import DEFAULT_REGION
 
 __all__ = ["ViserApp", "layer_label", "layer_names"]
 METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
@@ -39,15 +39,20 @@ def _pct(v: float) -> str:
 
 
 class ViserApp:
-    """``ViserApp(ds, scene, predictor).serve()`` -> URL; ``show_frame(i)``; ``stop()``.
+    """``ViserApp(ds, scene, predictor, describe=...).serve()`` -> URL; ``show_frame(i)``; ``stop()``
+    (``occviz.pipeline.show.viser_app`` builds one with the frame pipeline).
 
-    ``ds``: an ``occmodel.data.nuscenes.NuScenes``; ``scene``: token or name; frames ``start``..``stop``
-    (exclusive) of the scene; ``predictor``: a prediction source (``occmodel.predictions.sources``), a Predictor,
-    a list of two sources (a comparison: a model selector and the compare/* layers), or None (data only).
+    ``ds``: an ``occmodel.data.nuscenes.NuScenes`` (the scene's keyframe list); ``scene``: token or name;
+    frames ``start``..``stop`` (exclusive) of the scene; ``predictor``: a prediction source
+    (``occmodel.predictions.sources``), a Predictor, a list of two sources (a comparison: a model selector
+    and the compare/* layers), or None (data only). ``describe(indices)`` yields, for keyframes of the
+    scene in order, (index, FrameLayers, the frame's OccupancyGT or None, seconds {load, describe}):
+    one index when the slider asks, all the unscored ones for the IoU plot.
     """
 
-    def __init__(self, ds, scene: str, predictor=None, *, start: int = 0, stop: int | None = None, region: str = DEFAULT_REGION,
-                 host: str = "127.0.0.1", port: int = 8080, show: Iterable[str] | None = None, mask_mode: str = "all"):
+    def __init__(self, ds, scene: str, predictor=None, *, describe: Callable[[list[int]], Iterator[tuple]], start: int = 0,
+                 stop: int | None = None, host: str = "127.0.0.1", port: int = 8080, show: Iterable[str] | None = None,
+                 mask_mode: str = "all"):
         self.ds = ds
         self.scene = ds.scene(scene)
         self.tokens = ds.sample_tokens(self.scene.token)
@@ -58,7 +63,7 @@ class ViserApp:
         self.sources = source_list(predictor)
         self.predictor = self.sources[0] if self.sources else None
         self.model_keys = model_keys(self.sources)
-        self.region = region
+        self.describe = describe
         self.host, self.port = host, port
         first = self.predictor
         self.layers = layer_names(first.decoder_depth if first is not None else None, has_input=first is not None and first.kind == "model",
@@ -99,15 +104,13 @@ class ViserApp:
             with self._cache_lock:
                 if i in self._cache:
                     return self._cache[i]
-            t0 = time.perf_counter()
-            frame = self.ds.frame(self.tokens[i], index=i)
-            for src in self.sources:  # a folder without this frame: say so on the page, not a traceback
-                if src.kind == "directory" and self.tokens[i] not in src.dir:
-                    raise DataError(f"{src.dir.shown}: no prediction for keyframe {i} ({self.tokens[i]})")
-            vf = build_view_frame(frame, self.sources, self.region, load_s=time.perf_counter() - t0)
-            with self._cache_lock:
-                self._cache[i] = vf
-            return vf
+            (_, layers, gt, seconds), = self.describe([i])  # a folder without this frame: said on the page
+            return self._keep(i, layers, gt, seconds)
+
+    def _keep(self, i: int, layers, gt, seconds) -> ViewFrame:
+        vf = build_view_frame(layers, gt, seconds)
+        with self._cache_lock:
+            return self._cache.setdefault(i, vf)
 
     def cached(self) -> list[int]:
         with self._cache_lock:
@@ -179,7 +182,7 @@ class ViserApp:
             self.toggles[layer] = box
 
         with gui.add_folder("Layers"):
-            for layer in ("camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred"):
+            for layer in (*DATA_LAYERS, "input", "pred"):
                 if layer in self.layers:
                     checkbox(layer)
             self.camera_image = gui.add_dropdown("camera image", [c for c in CAMERA_IMAGES if c == "camera" or self.predictor is not None],
@@ -194,19 +197,19 @@ class ViserApp:
             if self.predictor is not None:
                 with gui.add_folder("Errors"):
                     for e in ERROR_SETS:
-                        checkbox(f"errors/{e}")
+                        checkbox(names.error(e))
                 with gui.add_folder("Why missed", expand_by_default=False):
                     for layer in self.layers:
-                        if layer.startswith(FN_PREFIX):
+                        if is_fn_stage(layer):
                             checkbox(layer)
                 if len(self.sources) == 2:
                     names = [s.name for s in self.sources]
                     with gui.add_folder(f"Compare A = {names[0]}, B = {names[1]}"):
                         for c in COMPARE_SETS:
-                            checkbox(f"compare/{c}")
+                            checkbox(names.compare(c))
                 with gui.add_folder("Decoder levels", expand_by_default=False):
                     for layer in self.layers:
-                        if layer.startswith("levels/"):
+                        if is_level(layer):
                             checkbox(layer)
 
         with gui.add_folder("Camera panel"):
@@ -245,7 +248,7 @@ class ViserApp:
                 self.iou_table = gui.add_markdown("")
             with gui.add_folder("Bird's-eye view", expand_by_default=False):
                 blank = np.zeros((8, 8, 3), np.uint8)
-                self.bev = {"bev/pred": gui.add_image(blank, label="BEV prediction"), "bev/gt": gui.add_image(blank, label="BEV ground truth")}
+                self.bev = {names.bev("pred"): gui.add_image(blank, label="BEV prediction"), names.bev("gt"): gui.add_image(blank, label="BEV ground truth")}
 
     # --- the model selector ---------------------------------------------------------------------------
     def model_index(self) -> int:
@@ -443,10 +446,12 @@ class ViserApp:
     def _score_all(self) -> None:
         try:
             self.score_progress.visible = True
-            for n, i in enumerate(self.indices, 1):
+            todo = [i for i in self.indices if i not in self.cached()]
+            done = len(self.indices) - len(todo)
+            for n, (i, layers, gt, seconds) in enumerate(self.describe(todo), done + 1):
                 if self._stopping.is_set():
                     return
-                self.frame(i)
+                self._keep(i, layers, gt, seconds)
                 self.score_progress.value = 100.0 * n / len(self.indices)
                 self._panel_key = None
                 self._schedule()  # the plot and the scene columns now include frame i

@@ -1,14 +1,13 @@
 """What the Viser app keeps per keyframe, and the filters it applies before drawing.
 
-A ``ViewFrame`` is the frame's ``FrameLayers`` (built once by ``describe_frame``, so inference runs
-once per frame) plus what the filters need per voxel: whether each voxel of pred / GT / errors lies in
+A ``ViewFrame`` is the frame's ``FrameLayers`` (built once by the frame pipeline, which the app is
+handed, so inference runs once per frame) plus what the filters need per voxel: whether each voxel of pred / GT / errors lies in
 the camera- and LiDAR-visible masks, and its class(es). Filtering is then an index into arrays the
 frame already has, cheap enough to run on every GUI change.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import cv2
@@ -16,8 +15,8 @@ import numpy as np
 
 from occmodel import geometry
 from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
-from occviz.layers.frame import MASK_MODES, FrameLayers, Voxels, describe_frame, is_masked, prefixed
-from occmodel.eval.regions import DEFAULT_REGION
+from occviz.layers.frame import MASK_MODES, FrameLayers, Voxels, is_masked
+from occviz.layers.names import model_of, prefixed
 
 ALL_CLASSES = "all classes"
 CLASS_CHOICES = (ALL_CLASSES, *CLASS_NAMES[:NUM_SEMANTIC])
@@ -76,17 +75,10 @@ def _dense(v: Voxels) -> np.ndarray:
     return out
 
 
-def _model_of(name: str) -> str | None:
-    parts = name.split("/")
-    return parts[1] if parts[0] == "models" and len(parts) > 2 else None
-
-
-def build_view_frame(frame, predictor=None, region: str = DEFAULT_REGION, load_s: float = 0.0) -> ViewFrame:
-    """Describe ``frame`` with the prediction sources (``predictor``: one, a list, or None; each runs
-    once) and precompute the filter columns."""
-    t0 = time.perf_counter()
-    layers, metrics = describe_frame(frame, predictor, region)
-    describe_s = time.perf_counter() - t0
+def build_view_frame(layers: FrameLayers, gt=None, seconds: dict | None = None) -> ViewFrame:
+    """A described frame (``gt``: its OccupancyGT, None without) made small for the cache, with the
+    filter columns precomputed. ``seconds``: load / describe (inference included)."""
+    metrics = layers.metrics[0] if layers.metrics else None
     # Keep only what is drawn, small (the cache holds every visited frame while the page is open): each
     # camera's image scaled down, its overlays scaled down and kept as JPEG in the ViewFrame.
     overlays = {}
@@ -94,11 +86,10 @@ def build_view_frame(frame, predictor=None, region: str = DEFAULT_REGION, load_s
         cam.image = shrink(cam.image)
         overlays.update({(ch, k): Picture(shrink(v)) for k, v in cam.overlays.items()})
         cam.overlays = {}
-    vf = ViewFrame(layers, metrics, frame.gt is not None, seconds={"load": load_s, "describe": describe_s}, overlays=overlays)
-    gt = frame.gt
+    vf = ViewFrame(layers, metrics, gt is not None, seconds=dict(seconds or {"load": 0.0, "describe": 0.0}), overlays=overlays)
     dense = {k: _dense(v) for k, v in layers.voxels.items() if k.split("/")[-1] == "pred" and v.labels is not None}
     for name, v in layers.voxels.items():
-        pred_key = prefixed("pred", _model_of(name))
+        pred_key = prefixed("pred", model_of(name))
         if v.labels is not None:
             vf.classes[name] = np.asarray(v.labels, np.uint8).reshape(-1, 1)
         elif gt is not None and "/errors/" in f"/{name}" and pred_key in dense:

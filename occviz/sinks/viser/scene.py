@@ -1,7 +1,7 @@
 """Drawing one frame's layers into a Viser scene, keeping exactly one node per shown layer.
 
-Every layer has a fixed node name (``/occ/<layer>``, ``/lidar``, one frustum per camera: ``/cam_front``,
-``/cam_front_left``, ...). Drawing a layer again
+Every layer has a fixed node name (``occviz.layers.names.node_name``: ``/occ/<layer>``, ``/lidar``, one
+frustum per camera: ``/cam_front``, ``/cam_front_left``, ...). Drawing a layer again
 under the same name makes Viser replace the node, so frame changes never accumulate nodes;
 ``LayerNodes`` remembers what each node currently shows so that unchanged layers are not re-sent.
 """
@@ -17,28 +17,11 @@ import trimesh
 from occmodel import geometry
 from occmodel.data.frame import FRONT
 from occviz.layers.frame import CameraLayers, FrameLayers, Voxels
+from occviz.layers.names import camera_node, node_name  # noqa: F401 (camera_node: importable from here)
 
 # Voxel boxes are shrunk a little so neighbouring voxels keep a visible seam: a solid wall of
 # same-coloured boxes otherwise reads as one slab.
 SEAM = 0.92
-
-
-def camera_node(channel: str) -> str:
-    """The ``LayerNodes`` key of one camera's frustum: the "camera" layer is CAM_FRONT's (its node
-    ``/cam_front`` as before), ``camera/<CHANNEL>`` each other camera's."""
-    return "camera" if channel == FRONT else f"camera/{channel}"
-
-
-def node_name(layer: str) -> str:
-    if layer == "lidar":
-        return "/lidar"
-    if layer == "camera":
-        return "/cam_front"
-    if layer.startswith("camera/"):  # a nuScenes channel name (the reader knows only those six), not data
-        return "/" + layer.split("/", 1)[1].lower()
-    # Viser nodes form a tree: under /occ/errors/fn, the stage layers (errors/fn/<stage>) would vanish
-    # whenever the fn layer is hidden or redrawn. They get their own branch.
-    return "/occ/" + layer.replace("errors/fn/", "why_missed/")
 
 
 def box_mesh(size) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,262 @@
+"""The frame pipeline: the one loop over keyframes that every consumer uses.
+
+    items (sample token, index in its scene, rank) -> Frame -> one Prediction per source
+        -> evaluation mask -> per-source frame scores -> FrameResult
+
+``occmodel eval`` sums the results, ``occmodel predict`` writes their predictions (scoring off), the
+benchmarks read their frames, and the viewer (occviz) turns each into layers. Training keeps its own
+loader (batches, augmentation, workers), which is a different job.
+
+What lives here and nowhere else: reading each frame once (its camera images only when a source
+needs them), the check that prediction folders cover the frames asked for, the evaluation mask and
+the per-frame scores (``FrameScores``, filled by ``fill_scores``), the load / predict / score
+timings, the optional two-thread prefetch for prediction folders, and the progress callback.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from occmodel.eval.regions import DEFAULT_REGION
+from occmodel.runtime.errors import DataError
+
+
+@dataclass(frozen=True)
+class Item:
+    """A keyframe to process: its sample token, its index in its scene, and its rank (ranked lists)."""
+
+    sample_token: str
+    index: int
+    rank: int | None = None
+
+
+def scene_items(ds, scene: str, start: int = 0, stop: int | None = None) -> list[Item]:
+    """Keyframes ``start``..``stop`` (exclusive) of ``scene`` (name or token)."""
+    tokens = ds.sample_tokens(scene)
+    stop = len(tokens) if stop is None else min(stop, len(tokens))
+    return [Item(tokens[i], i) for i in range(start, stop)]
+
+
+def split_items(ds, split: str, limit: int | None = None) -> list[Item]:
+    """Every keyframe of ``split``, scene by scene (at most ``limit``)."""
+    items = [it for scene in ds.split_scenes(split) for it in scene_items(ds, scene)]
+    return items[:limit] if limit else items
+
+
+# --- what is scored per frame ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class Scoring:
+    """Which per-frame scores to compute. ``None`` (no scoring at all) skips the mask too."""
+
+    metrics: bool = True  # confusion per distance band and the frame metrics
+    attribution: bool = False  # where the missed voxels were lost (occmodel.eval.attribution)
+
+
+@dataclass
+class FrameScores:
+    """One source's scores of one frame, inside the evaluation mask. A score not asked for is None.
+    A new per-frame score is one field here and one branch in ``fill_scores``.
+
+    - ``bands``: (len(DISTANCE_BANDS) + 1, 18, 18) int64 confusion per distance band (their sum is the
+      frame's confusion; ``occmodel.eval.metrics.banded_confusion``);
+    - ``metrics``: ``frame_metrics`` of the frame (miou, class_iou, iou, precision, recall, f1,
+      confusion), plus ``"attribution"`` (the summary below) once traced;
+    - ``attribution``: an ``AttributionSummary`` of this frame (a prediction without decoder levels
+      is counted as not traced), ``trace``: the ``Attribution`` itself (None without levels).
+    """
+
+    bands: np.ndarray | None = None
+    metrics: dict | None = None
+    attribution: object | None = None
+    trace: object | None = None
+
+
+def fill_scores(scores: FrameScores, prediction, gt: np.ndarray, mask: np.ndarray, scoring: Scoring) -> FrameScores:
+    """Compute the scores ``scoring`` asks for that ``scores`` does not hold yet."""
+    if scoring.metrics and scores.metrics is None:
+        from occmodel.eval.metrics import banded_confusion, metrics_from_confusion
+
+        scores.bands = banded_confusion(prediction.labels, gt, mask)
+        scores.metrics = metrics_from_confusion(scores.bands.sum(0))
+    if scoring.attribution and scores.attribution is None:
+        from occmodel.eval.attribution import AttributionUnavailable, attribute
+        from occmodel.eval.attribution_summary import AttributionSummary
+
+        summary = AttributionSummary()
+        try:
+            scores.trace = attribute(prediction.labels, getattr(prediction, "levels", None), gt, mask)
+            summary.add(scores.trace)
+        except AttributionUnavailable:
+            summary.frames_without_levels = 1
+        scores.attribution = summary
+        if scores.metrics is not None:
+            scores.metrics["attribution"] = summary
+    return scores
+
+
+@dataclass
+class FrameResult:
+    """One keyframe through the pipeline: the frame, one prediction per source (in source order), the
+    evaluation mask (None without GT or without scoring) and each source's scores (None likewise);
+    ``seconds``: load / predict / score (and attribution, inside score) of this frame."""
+
+    item: Item
+    frame: object  # occmodel.data.frame.Frame
+    predictions: list = field(default_factory=list)
+    mask: np.ndarray | None = None
+    scores: list = field(default_factory=list)
+    seconds: dict = field(default_factory=lambda: {"load": 0.0, "predict": 0.0, "score": 0.0})
+    with_image: bool = True
+
+    @property
+    def has_gt(self) -> bool:
+        return self.frame.gt is not None
+
+
+# --- prediction folders must cover the frames ----------------------------------------------------
+def directory_sources(sources) -> list:
+    return [s for s in sources if getattr(s, "kind", None) == "directory"]
+
+
+def check_coverage(sources, tokens: Sequence[str], what: str, hint: str = "choose frames the folder covers",
+                   allow_missing: bool = False) -> list[str]:
+    """Every prediction folder among ``sources`` holds every token, or a DataError names the first
+    folder that does not: "<folder>: <n> of <what> have no prediction (first: <token>); <hint>".
+    ``what`` holds ``{n}``, the number of tokens (e.g. "the {n} keyframes of scene-0001"), ``hint``
+    may hold ``{present}``, the number the folder has. With
+    ``allow_missing`` nothing is raised; returns the tokens some folder lacks, in order."""
+    absent: set[str] = set()
+    for src in directory_sources(sources):
+        missing = [t for t in tokens if t not in src.dir]
+        if missing and not allow_missing:
+            raise DataError(f"{src.dir.shown}: {len(missing)} of {what.format(n=len(tokens))} have no prediction "
+                            f"(first: {missing[0]}); {hint.format(present=len(tokens) - len(missing))}")
+        absent.update(missing)
+    return [t for t in tokens if t in absent]
+
+
+def needs_image(sources) -> bool:
+    return any(s.needs_image for s in sources)
+
+
+# --- one frame --------------------------------------------------------------------------------------
+def evaluate_frame(item: Item, frame, sources, region: str = DEFAULT_REGION, scoring: Scoring | None = Scoring(),
+                   predict_without_gt: bool = True, done: FrameResult | None = None) -> FrameResult:
+    """``frame`` through the sources and the scores. ``done``: a result of this frame already made
+    (e.g. by a ranking that scored the first source only): its predictions and scores are kept, and
+    only the sources and scores it lacks are computed."""
+    res = FrameResult(item, frame, with_image=done.with_image if done is not None and frame is done.frame else True)
+    if done is not None:
+        res.predictions, res.mask, res.scores = list(done.predictions), done.mask, list(done.scores)
+        res.seconds = dict(done.seconds)
+    if frame.gt is None and not predict_without_gt:
+        return res
+    t0 = time.perf_counter()
+    for src in sources[len(res.predictions):]:
+        res.predictions.append(src.predict(frame))
+    t1 = time.perf_counter()
+    res.seconds["predict"] += t1 - t0
+    if scoring is not None and frame.gt is not None:
+        from occmodel.eval.metrics import evaluation_mask
+
+        if res.mask is None:
+            res.mask = evaluation_mask(frame, region)
+        gt = frame.gt.semantics
+        res.scores += [FrameScores() for _ in res.predictions[len(res.scores):]]
+        for p, s in zip(res.predictions, res.scores):
+            t = time.perf_counter()
+            fill_scores(s, p, gt, res.mask, scoring)
+            if scoring.attribution:
+                res.seconds["attribution"] = res.seconds.get("attribution", 0.0) + time.perf_counter() - t
+        res.seconds["score"] += time.perf_counter() - t1
+    else:
+        res.scores = [None] * len(res.predictions)
+    return res
+
+
+def read_frame(ds, item: Item, with_image: bool = True):
+    return ds.frame(item.sample_token, with_image=with_image, index=item.index)
+
+
+# --- every frame ------------------------------------------------------------------------------------
+def frame_results(ds, items: Sequence[Item], sources=(), region: str = DEFAULT_REGION, *,
+                  scoring: Scoring | None = Scoring(), with_image: bool | None = None, predict_without_gt: bool = True,
+                  coverage: str | None = "the {n} keyframes", prefetch: bool | None = None,
+                  on_frame: Callable[[int, int], None] | None = None) -> Iterator[FrameResult]:
+    """Every item through the pipeline, in order.
+
+    ``sources``: prediction sources (``occmodel.predictions.sources``); ``scoring``: the scores to
+    compute (None: none, and no mask); ``with_image``: decode camera images (default: when a source
+    needs them); ``predict_without_gt``: run the sources on frames without ground truth too;
+    ``coverage``: what the items are, for the folder coverage check (None: the caller checked);
+    ``prefetch``: work on two threads (default: when every source is a prediction folder; reading
+    and decompressing files, projecting and counting release the GIL, and integer confusions sum the
+    same in any order; a model runs on one, torch has its own threads); ``on_frame(done, total)``
+    after each frame."""
+    import os
+
+    sources = list(sources)
+    items = list(items)
+    if coverage is not None:
+        check_coverage(sources, [it.sample_token for it in items], coverage)
+    if with_image is None:
+        with_image = needs_image(sources)
+    if prefetch is None:
+        prefetch = bool(sources) and all(s.kind == "directory" for s in sources)
+    workers = min(2, os.cpu_count() or 1) if prefetch else 1
+
+    def one(item: Item) -> FrameResult:
+        t0 = time.perf_counter()
+        frame = read_frame(ds, item, with_image)
+        load = time.perf_counter() - t0
+        res = evaluate_frame(item, frame, sources, region, scoring, predict_without_gt)
+        res.seconds["load"] = load
+        res.with_image = with_image
+        return res
+
+    total = len(items)
+    if workers == 1 or total < 2:
+        for n, item in enumerate(items, 1):
+            res = one(item)
+            if on_frame:
+                on_frame(n, total)
+            yield res
+        return
+    # the first frame alone (the reader's tables load once), then at most 2 x workers frames in flight
+    # (results hold whole frames: a slow consumer must not let them pile up)
+    res = one(items[0])
+    if on_frame:
+        on_frame(1, total)
+    yield res
+    pool = ThreadPoolExecutor(workers)
+    pending: deque = deque()
+    rest = iter(items[1:])
+    try:
+        for item in rest:
+            pending.append(pool.submit(one, item))
+            if len(pending) >= 2 * workers:
+                break
+        n = 1
+        while pending:
+            res = pending.popleft().result()
+            nxt = next(rest, None)
+            if nxt is not None:
+                pending.append(pool.submit(one, nxt))
+            n += 1
+            if on_frame:
+                on_frame(n, total)
+            yield res
+    finally:  # a bad file (or a consumer that stops) ends the run now: queued frames are dropped
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def frames_of(ds, items: Iterable[Item], with_image: bool = True) -> list:
+    """The frames of ``items``, read through the pipeline (no source, no scoring): what the benchmarks
+    time a model on."""
+    return [r.frame for r in frame_results(ds, list(items), scoring=None, with_image=with_image, coverage=None)]
