@@ -22,7 +22,7 @@ from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.data.frame import FRONT
 from occmodel.runtime.errors import DataError
 from occmodel.eval.metrics import metrics_from_confusion
-from occviz.layers import names
+from occviz.layers import names as vocab
 from occviz.layers.frame import model_keys, source_list
 from occviz.layers.names import (CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR_SETS, is_fn_stage, is_level, is_model_layer,
                                  layer_label, layer_names, layer_predicate, prefixed)
@@ -197,7 +197,7 @@ class ViserApp:
             if self.predictor is not None:
                 with gui.add_folder("Errors"):
                     for e in ERROR_SETS:
-                        checkbox(names.error(e))
+                        checkbox(vocab.error(e))
                 with gui.add_folder("Why missed", expand_by_default=False):
                     for layer in self.layers:
                         if is_fn_stage(layer):
@@ -206,7 +206,7 @@ class ViserApp:
                     names = [s.name for s in self.sources]
                     with gui.add_folder(f"Compare A = {names[0]}, B = {names[1]}"):
                         for c in COMPARE_SETS:
-                            checkbox(names.compare(c))
+                            checkbox(vocab.compare(c))
                 with gui.add_folder("Decoder levels", expand_by_default=False):
                     for layer in self.layers:
                         if is_level(layer):
@@ -248,7 +248,7 @@ class ViserApp:
                 self.iou_table = gui.add_markdown("")
             with gui.add_folder("Bird's-eye view", expand_by_default=False):
                 blank = np.zeros((8, 8, 3), np.uint8)
-                self.bev = {names.bev("pred"): gui.add_image(blank, label="BEV prediction"), names.bev("gt"): gui.add_image(blank, label="BEV ground truth")}
+                self.bev = {vocab.bev("pred"): gui.add_image(blank, label="BEV prediction"), vocab.bev("gt"): gui.add_image(blank, label="BEV ground truth")}
 
     # --- the model selector ---------------------------------------------------------------------------
     def model_index(self) -> int:
