@@ -455,6 +455,9 @@ class ViserApp:
                 self.score_progress.value = 100.0 * n / len(self.indices)
                 self._panel_key = None
                 self._schedule()  # the plot and the scene columns now include frame i
+            self.score_progress.value = 100.0  # every frame scored (some were, before the click)
+            self._panel_key = None
+            self._schedule()
         except Exception:
             self.errors.append(traceback.format_exc(limit=4))
         finally:
