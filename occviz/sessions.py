@@ -43,7 +43,8 @@ from typing import Any
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.runtime.errors import DataError
 from occmodel.eval.regions import DEFAULT_REGION, REGIONS
-from occviz.layers.frame import LAYER_GROUPS, LAYER_NAMES, MASK_MODES, known_layer
+from occviz.layers.frame import MASK_MODES
+from occviz.layers.names import LAYER_GROUPS, LAYER_NAMES, known_layer
 from occviz.pipeline.sources import PRECISIONS
 
 if sys.version_info >= (3, 11):
@@ -284,7 +285,7 @@ def run_session(s: Session, out=None, block: bool = True):
 
     from occviz.pipeline import ranking as failures
     from occviz.pipeline.export import export_scenes
-    from occviz.layers.frame import layer_predicate
+    from occviz.layers.names import layer_predicate
     from occviz.sinks.filtered import FilteredSink
     from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources, unknown_tokens

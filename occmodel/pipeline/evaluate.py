@@ -15,7 +15,6 @@ from rich.table import Table
 from occmodel.runtime import atomic
 from occmodel.eval.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
-from occmodel.runtime.errors import DataError
 from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, check_region, native_region
 from occmodel.pipeline import frames
 from occmodel.pipeline.frames import Scoring, split_items

@@ -11,7 +11,6 @@ results it kept to ``record``, so no frame is predicted twice.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -167,6 +166,3 @@ def write_recording(ds, items: list[Item], path: str | Path, sources=None, regio
     """``record`` into the .rrd at ``path``."""
     return record(ds, items, sources, region, save=path, **kw)
 
-
-def with_rank(result: FrameResult, rank: int) -> FrameResult:
-    return dataclasses.replace(result, item=dataclasses.replace(result.item, rank=rank))

@@ -2,14 +2,15 @@
 
 Sessions use it to make a Rerun recording show what the session asks for (its ``layers`` and
 ``mask_mode``), with the same meaning as the Viser app's checkboxes and mask modes: both apply
-``occviz.layers.frame.filter_layers`` and its vocabulary.
+``occviz.layers.frame.filter_layers`` and the vocabulary of ``occviz.layers.names``.
 """
 
 from __future__ import annotations
 
 from typing import Callable
 
-from occviz.layers.frame import MASK_MODES, FrameLayers, filter_layers, in_mask, is_masked, layer_predicate
+from occviz.layers.frame import MASK_MODES, FrameLayers, filter_layers, in_mask
+from occviz.layers.names import is_masked, layer_predicate
 
 __all__ = ["FilteredSink", "MASK_MODES", "in_mask", "is_masked", "layer_predicate"]
 
