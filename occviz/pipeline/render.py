@@ -9,7 +9,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.runtime.errors import DataError
-from occviz.pipeline.run import Item, RecordStats, check_coverage, run, scene_items
+from occviz.pipeline.run import Item, RecordStats, check_coverage, results, run, scene_items
 
 # --mask as the viewer's mask modes (what pred, GT and errors are cut to)
 MASKS = {"camera": "camera-visible", "lidar": "LiDAR-visible", "none": "all"}
@@ -70,6 +70,7 @@ def render(ds, title: str, items: list[Item], out: Path, sources=None, *, size=(
         with Progress(TextColumn("[bold]render"), TextColumn(title), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, transient=True, disable=not progress) as bar:
             task = bar.add_task("", total=len(items))
-            stats = run(ds, items, sink, sources, region, on_frame=lambda i, n: bar.update(task, completed=i))
+            stats = run(results(ds, items, sources, region), sink, sources,
+                        on_frame=lambda i, n: bar.update(task, completed=i), total=len(items))
     stats.seconds.update(pictures.seconds)  # "log" holds them: drawing and encoding
     return stats
