@@ -117,14 +117,12 @@ def test_engine_bench_reports_old_loop_dense_and_growth():
     res = run_engine_bench(voxels=3000, channels=8, repeats=1, dense_repeats=1, progress=False,
                            growth_sizes=(2000, 4000))
     names = [r["layer"] for r in res["rows"]]
-    assert names[0] == "subm 3x3x3" and names[-2:] == ["subm 3x3x3 bf16", "subm 3x3x3 pattern buckets"]
-    assert all(r["old_fwd_ms"] > 0 and r["dense_fwd_ms"] > 0 for r in res["rows"][:-2])
-    buckets = res["rows"][-1]  # the setting's row: its default plan and the old loop measured beside it
-    assert buckets["fwd_ms"] > 0 and buckets["default_fwd_ms"] > 0 and buckets["bucket_old_fwd_ms"] > 0
+    assert names[0] == "subm 3x3x3" and names[-1] == "subm 3x3x3 bf16"
+    assert all(r["old_fwd_ms"] > 0 and r["dense_fwd_ms"] > 0 for r in res["rows"][:-1])
     assert len(res["growth"]["points"]) == 2
     text = format_table(res)
     assert text.startswith("Machine: ") and "old loop" in text and "Growth fit" in text
-    assert "Faster than the old loop at every size: " in text and "pattern buckets (default plan" in text
+    assert "Faster than the old loop at every size: " in text
     # the speed probe that makes runs comparable: a 1024^3 GEMM at this machine's rate, not a constant
     probe = res["machine"]["gemm_gflops"]
     a = torch.randn(1024, 1024)

@@ -52,8 +52,7 @@ def test_table_backend_equals_reference_loop_on_a_lidar_scene():
     with use_backend(ReferenceBackend()):
         ref_out, ref_grad = _run_all_layers(coords, feats)
     small_chunks = TableBackend(cpu=TableSettings(chunk_bytes=1 << 16))
-    buckets = TableBackend(cpu=TableSettings(bucket_rows=256))
-    for be in (TableBackend(), small_chunks, buckets):
+    for be in (TableBackend(), small_chunks):
         with use_backend(be):
             out, grad = _run_all_layers(coords, feats)
         for a, b in zip(out + grad, ref_out + ref_grad):
@@ -78,34 +77,8 @@ def test_the_split_plan_really_uses_pairs_and_chunks():
     assert sorted(paired) == sorted(set(range(27)) - plane)
 
 
-def test_pattern_buckets_hold_exactly_the_rows_of_frequent_neighbour_patterns():
-    from occmodel.sparse.backend.table import _BucketPlan
-
-    coords = lidar_like_coords(50_000)
-    x = SparseTensor(coords, torch.randn(len(coords), 32))
-    with use_backend(TableBackend(cpu=TableSettings(bucket_rows=256))):
-        spnn.SubMConv3d(32, 32, 3)(x)
-    kmap = next(v for k, v in x.cache._entries.items() if k[0] == "subm")
-    plan = next(v for v in kmap.plans.values() if isinstance(v, _BucketPlan))
-    # the oracle: the table's rows counted by their set of present offsets, in plain Python
-    table = kmap.table.tolist()
-    patterns = {}
-    for r, row in enumerate(table):
-        patterns.setdefault(tuple(k for k, v in enumerate(row) if v >= 0), []).append(r)
-    frequent = {p: rows for p, rows in patterns.items() if len(rows) >= 256}
-    assert len(plan.buckets) == len(frequent) > 1
-    perm = plan.perm.tolist()
-    for b in plan.buckets:
-        ks = tuple(b.ks.tolist())
-        assert sorted(perm[b.start:b.end]) == frequent[ks]  # exactly the rows of that pattern
-        # only real neighbours are gathered (no zero row), in row-major (row, offset) order
-        assert b.index.tolist() == [table[r][k] for r in perm[b.start:b.end] for k in ks]
-    assert plan.rest_start == sum(len(r) for r in frequent.values())
-    assert sorted(perm) == list(range(len(table)))
-
-
 def test_transposed_conv_onto_a_lidar_scene_runs_grouped_by_offset_and_equals_the_loop():
-    from occmodel.sparse.backend.table import _ByOffset
+    from occmodel.sparse.backend.plans import ByOffset
 
     coords = lidar_like_coords(50_000)
     x = SparseTensor(coords, torch.randn(len(coords), 16, dtype=torch.float64))
@@ -118,7 +91,7 @@ def test_transposed_conv_onto_a_lidar_scene_runs_grouped_by_offset_and_equals_th
             ref = tr(d, x).feats
     kmap = next(v for k, v in x.cache._entries.items() if k[0] == "transpose")
     grouped = [v[1] for v in kmap.plans.values() if isinstance(v, tuple)]
-    assert grouped and isinstance(grouped[0], _ByOffset)  # not the all-children pick
+    assert grouped and isinstance(grouped[0], ByOffset)  # not the all-children pick
     assert grouped[0].src.numel() < 0.8 * 8 * len(d)  # it multiplies fewer rows than the pick would
     torch.testing.assert_close(y, ref, rtol=1e-12, atol=1e-12)
 

@@ -16,8 +16,8 @@ GRAD_BACKENDS = {
     "reference": ReferenceBackend(),
     "table": TableBackend(),
     "table-split": TableBackend(cpu=TableSettings(fill=0.5, pair_macs=0, split_elems=0, chunk_bytes=64)),
-    "table-buckets": TableBackend(cpu=TableSettings(fill=0.5, pair_macs=0, split_elems=0, chunk_bytes=64, bucket_rows=2,
-                                                    bucket_share=0.0, up_waste=2.0)),
+    "table-grouped": TableBackend(cpu=TableSettings(fill=0.5, pair_macs=0, split_elems=0, chunk_bytes=64,
+                                                    up_waste=2.0)),
 }
 
 
@@ -91,7 +91,7 @@ def test_prune_and_union_add_gradients():
 
 
 # --- determinism --------------------------------------------------------------------------------
-@pytest.mark.parametrize("backend", ["table", "table-split", "table-buckets"])
+@pytest.mark.parametrize("backend", ["table", "table-split", "table-grouped"])
 def test_results_do_not_depend_on_thread_count(backend):
     with use_backend(GRAD_BACKENDS[backend]):
         _thread_count_check()

@@ -1,7 +1,7 @@
 """Every sparse conv layer equals its dense torch counterpart (float64), read at the layer's output sites,
 and produces exactly the coordinate set that the dense arithmetic implies, on every backend: the
 reference per-offset loop, the table backend with its CPU settings, with every map split into GEMM
-offsets + pairs in many small chunks, with pattern buckets and offset-grouped transposed convs, and with
+offsets + pairs in many small chunks, with offset-grouped transposed convs, and with
 the CUDA settings (one GEMM over all offsets)."""
 
 from __future__ import annotations
@@ -17,15 +17,13 @@ from occmodel.sparse.backend import CUDA_SETTINGS, ReferenceBackend, TableBacken
 
 # split_elems=0 and a tiny chunk: every map runs half-filled offsets as pairs, the rest in many GEMM chunks
 SPLIT = TableSettings(fill=0.5, pair_macs=0, split_elems=0, chunk_bytes=256)
-# ... and every submanifold row whose neighbour pattern another row shares runs in an exact pattern bucket,
-# every transposed conv onto a target grouped by offset
-BUCKETS = TableSettings(fill=0.5, pair_macs=0, split_elems=0, chunk_bytes=256, bucket_rows=2, bucket_share=0.0,
-                        up_waste=2.0)
+# ... and every transposed conv onto a target grouped by offset
+GROUPED = TableSettings(fill=0.5, pair_macs=0, split_elems=0, chunk_bytes=256, up_waste=2.0)
 BACKENDS = {
     "reference": ReferenceBackend(),
     "table-cpu": TableBackend(),
     "table-split": TableBackend(cpu=SPLIT),
-    "table-buckets": TableBackend(cpu=BUCKETS),
+    "table-grouped": TableBackend(cpu=GROUPED),
     "table-cuda-settings": TableBackend(cpu=CUDA_SETTINGS),
 }
 

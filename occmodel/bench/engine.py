@@ -24,7 +24,6 @@ import torch.nn.functional as TF
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from occmodel.sparse import SparseTensor
-from occmodel.sparse import kmap as spk
 from occmodel.sparse import nn as spnn
 from occmodel.sparse.backend import ReferenceBackend, TableBackend, TableSettings, get_backend, use_backend
 from occmodel.sparse.tensor import INDEX_PAD
@@ -154,7 +153,7 @@ def _cases(device, voxels: int, channels: int):
     coarse_shape = tuple(n // 2 for n in GRID)
 
     def kmap_subm3():
-        be.subm_map(spk.CoordIndex(fine, (1, 1, 1), INDEX_PAD), (3, 3, 3))
+        be.subm_map(be.coord_index(fine, (1, 1, 1), INDEX_PAD), (3, 3, 3))
 
     return [
         dict(name="subm 3x3x3", m=subm3, x=x1, call=lambda m, x: m(x), kmap=kmap_subm3,
@@ -168,7 +167,7 @@ def _cases(device, voxels: int, channels: int):
              kmap=lambda: be.generative_map(coarse_in, (1, 1, 1), (2, 2, 2)),
              dense=lambda w, b, d: TF.conv_transpose3d(d, w, b, stride=2), dense_shape=coarse_shape),
         dict(name="transpose k2s2 (onto target)", m=tr, x=xd, call=lambda m, x: m(x, x1),
-             kmap=lambda: be.transpose_map(spk.CoordIndex(xd.coords, (2, 2, 2), INDEX_PAD), fine, (2, 2, 2),
+             kmap=lambda: be.transpose_map(be.coord_index(xd.coords, (2, 2, 2), INDEX_PAD), fine, (2, 2, 2),
                                            (1, 1, 1), (2, 2, 2)),
              dense=lambda w, b, d: TF.conv_transpose3d(d, w, b, stride=2), dense_shape=coarse_shape),
     ]
@@ -187,16 +186,13 @@ def run_engine_bench(device: str = "cpu", voxels: int = 50_000, channels: int = 
     from rich.progress import Progress
 
     with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task("engine bench", total=len(cases) + 3)
+        task = bar.add_task("engine bench", total=len(cases) + 2)
         for case in cases:
             bar.update(task, description=case["name"])
             rows.append(_bench_case(case, device, repeats, dense_repeats))
             bar.advance(task)
         bar.update(task, description="subm 3x3x3 bf16")
         rows.append(_bench_bf16(cases[0], device, repeats))
-        bar.advance(task)
-        bar.update(task, description="subm 3x3x3 pattern buckets")
-        rows.append(_bench_buckets(cases[0], device, repeats))
         bar.advance(task)
         out["rows"] = rows
         if growth:
@@ -222,21 +218,6 @@ def _bench_bf16(case, device, repeats) -> dict:
         fwd()
         ms = _median_ms(fwd, device, repeats, warmup=2)
     return dict(layer=case["name"] + " bf16", n_in=len(x), n_out=len(x), device=str(device), fwd_ms=ms)
-
-
-def _bench_buckets(case, device, repeats) -> dict:
-    """The subm forward with its rows in exact neighbour-pattern buckets (``TableSettings.bucket_rows``,
-    off by default on CPU), against the default plan and the old loop alternately in the same run: the
-    setting's default is chosen by this row."""
-    m, x, call = case["m"], case["x"], case["call"]
-    fwd = _fwd_fn(m, x, call)
-    ms = {}
-    for name, be in (("buckets", TableBackend(cpu=TableSettings(bucket_rows=256))), ("default", TableBackend()),
-                     ("old", ReferenceBackend())):
-        with use_backend(be):
-            ms[name] = _median_ms(fwd, device, repeats, warmup=2)
-    return dict(layer=case["name"] + " pattern buckets", n_in=len(x), n_out=len(x), device=str(device),
-                fwd_ms=ms["buckets"], default_fwd_ms=ms["default"], bucket_old_fwd_ms=ms["old"])
 
 
 def growth_sweep(device, channels: int = 32, repeats: int = 10, sizes=GROWTH_SIZES) -> dict:
@@ -328,11 +309,6 @@ def format_table(res: dict) -> str:
             "old loop fwd+bwd ms | peak MB (fwd+bwd) | dense fwd ms | dense fwd+bwd ms | dense peak MB | vs dense fwd |")
     lines += [head, "|" + "---|" * 13]
     for r in rows:
-        if "default_fwd_ms" in r:  # pattern buckets: forward only, the default plan and the old loop beside it
-            lines.append(f"| {r['layer']} (default plan {r['default_fwd_ms']:.1f} ms) | {r['n_in']:,} -> {r['n_out']:,} | | "
-                         f"{r['fwd_ms']:.1f} | {r['bucket_old_fwd_ms']:.1f} | "
-                         f"{r['bucket_old_fwd_ms'] / max(r['fwd_ms'], 1e-9):.1f}x | | | | | | | |")
-            continue
         if "old_fwd_ms" not in r:  # the bf16 row: forward only
             lines.append(f"| {r['layer']} | {r['n_in']:,} -> {r['n_out']:,} | | {r['fwd_ms']:.1f} | | | | | | | | | |")
             continue

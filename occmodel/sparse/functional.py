@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as TF
 
 from .backend import get_backend
-from .kmap import CoordIndex, as_stride, building, dilate_coords, union
+from .kmap import as_stride, building
 from .tensor import INDEX_PAD, SparseTensor
 
 __all__ = [
@@ -45,26 +45,7 @@ def _add_bias(out: torch.Tensor, bias):
         return out
     if torch.is_grad_enabled():
         return out + bias
-    return _rows_op(out, bias, torch.Tensor.add_)
-
-
-# bf16 / fp16 broadcasts over rows of few channels run ~10x slower than over wide rows on CPU (measured
-# with torch 2.13: (30000, 16) bf16 + (16,) 0.97 ms, the same viewed as (1875, 256) + bias x 16 0.09 ms)
-_WIDE = 256
-
-
-def _rows_op(out: torch.Tensor, row: torch.Tensor, op) -> torch.Tensor:
-    """``op(out, row)`` in place for a (C,) ``row`` broadcast over ``out``'s (N, C) rows; in half
-    precision on CPU over ``out`` viewed as wide rows (``row`` repeated), the last rows on their own."""
-    n, c = out.shape
-    r = _WIDE // c if c < _WIDE and out.device.type == "cpu" and out.dtype in (torch.bfloat16, torch.float16) else 1
-    main = n - n % r
-    if r <= 1 or main == 0 or not out.is_contiguous():
-        return op(out, row)
-    op(out[:main].view(-1, c * r), row.repeat(r))
-    if main < n:
-        op(out[main:], row)
-    return out
+    return get_backend().add_row_(out, bias)
 
 
 def _check_weight(x: SparseTensor, weight: torch.Tensor, k_vol: int) -> None:
@@ -207,7 +188,7 @@ def add(a: SparseTensor, b: SparseTensor) -> SparseTensor:
     cache = a.cache
 
     def build():
-        coords, idx_b, index = union(a.coords, b.coords, a.stride, INDEX_PAD)
+        coords, idx_b, index = get_backend().union(a.coords, b.coords, a.stride, INDEX_PAD)
         if index is not None:  # the next submanifold conv on the union needs exactly this index
             cache.put("index", (cache.key_of(coords), a.stride, INDEX_PAD), index)
         return coords, idx_b
@@ -229,7 +210,7 @@ def dilate(x: SparseTensor, bounds=None) -> SparseTensor:
     cache = x.cache
 
     def build():
-        coords, index = dilate_coords(x.coords, x.stride, bounds, INDEX_PAD)
+        coords, index = get_backend().dilate(x.coords, x.stride, bounds, INDEX_PAD)
         if index is not None:  # the dilated set's own submanifold conv needs exactly this index
             cache.put("index", (cache.key_of(coords), x.stride, INDEX_PAD), index)
         return coords, coords.shape[0] - len(x)
@@ -282,34 +263,28 @@ def target_lookup(x: SparseTensor, target_coords: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"target_coords must be (M,4) [batch, x, y, z], got shape {tuple(t.shape)}")
     if len(x) == 0 or t.shape[0] == 0:
         return torch.zeros(len(x), dtype=torch.bool, device=x.coords.device)
-    with building():
-        s = torch.tensor(x.stride, device=t.device)
-        tc = torch.cat([t[:, :1], (t[:, 1:].long() // s) * s], 1)
-        return CoordIndex(tc, x.stride, check_duplicates=False).query_coords(x.coords) >= 0
+    return get_backend().contains(t, x.stride, x.coords)
 
 
 # --- pooling ------------------------------------------------------------------------------------
 def global_avg_pool(x: SparseTensor) -> torch.Tensor:
-    """(B,C) per-sample mean of the features (0 for a sample without sites)."""
-    b = x.coords[:, 0]
-    bs = x.batch_size
-    cache = x.cache
+    """(B,C) per-sample mean of the features (0 for a sample without sites).
 
+    Deterministic on CPU and CUDA, and independent of the rows' order when B > 1: each sample's rows are
+    summed in key order by one plain reduction (no scatter-add, whose CUDA atomics land in any order)."""
+    bs = x.batch_size
     if bs == 1:  # one sample: a plain mean (the site count is known on the host)
         if not len(x):
             return x.feats.new_zeros((1, x.feats.shape[1]))
         return x.feats.mean(0, keepdim=True, dtype=torch.promote_types(x.feats.dtype, torch.float32)).to(x.feats.dtype)
-
-    def inverse_counts():  # once per coordinate set: 1 / sites per sample (1 for an empty sample)
-        with building():
-            return 1.0 / torch.bincount(b, minlength=bs).clamp_(min=1).to(torch.float64)[:, None]
-
-    inv = cache.get("inverse_counts", (cache.key_of(x.coords), bs), inverse_counts)
-    # summed in float32 at least: a bf16 running sum over thousands of sites loses its low bits (torch's CPU
-    # index_add_ happens to accumulate in float, CUDA's atomic adds round at every add)
+    be, cache = get_backend(), x.cache
+    # once per coordinate set: its rows by sample in key order, and 1 / sites per sample
+    seg = cache.get("segments", (cache.key_of(x.coords), x.stride, bs),
+                    lambda: be.batch_segments(cache.index(x.coords, x.stride), x.coords[:, 0], bs))
+    # summed in float32 at least: a bf16 running sum over thousands of sites loses its low bits
     acc = torch.promote_types(x.feats.dtype, torch.float32)
-    sums = x.feats.new_zeros((bs, x.feats.shape[1]), dtype=acc).index_add_(0, b, x.feats.to(acc))
-    return (sums * inv.to(acc)).to(x.feats.dtype)
+    sums = be.segment_sums(x.feats, seg, acc)
+    return (sums * seg.inverse_counts.to(acc)).to(x.feats.dtype)
 
 
 def broadcast_mul(x: SparseTensor, s: torch.Tensor) -> SparseTensor:
@@ -318,6 +293,6 @@ def broadcast_mul(x: SparseTensor, s: torch.Tensor) -> SparseTensor:
         raise ValueError(f"broadcast_mul: expected (B,{x.feats.shape[1]}) scales, got {tuple(s.shape)}")
     if s.shape[0] == 1:  # one sample: a broadcast
         if not torch.is_grad_enabled() and x.feats.dtype in (torch.bfloat16, torch.float16):
-            return x.replace(_rows_op(x.feats.clone(), s[0], torch.Tensor.mul_))  # see _rows_op
+            return x.replace(get_backend().mul_row_(x.feats.clone(), s[0]))
         return x.replace(x.feats * s)
     return x.replace(x.feats * s.index_select(0, x.coords[:, 0]))

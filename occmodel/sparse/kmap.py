@@ -474,3 +474,41 @@ def build_transpose(index: CoordIndex, target: torch.Tensor, in_stride, out_stri
         parent = index.query_cells(pcell)
         slot = torch.where(parent >= 0, parent * k_vol + off_idx, -1)
         return StridedMap(_children_table(slot, index.n, k_vol), slot)
+
+
+def contains(targets: torch.Tensor, stride, queries: torch.Tensor) -> torch.Tensor:
+    """(M,) bool: which ``queries`` (M,4, multiples of ``stride``) exist among ``targets`` (T,4, finest-grid
+    units) coarsened to ``stride`` by floor division per axis (duplicates after coarsening are fine)."""
+    with building():
+        s = torch.tensor(tuple(stride), device=targets.device)
+        tc = torch.cat([targets[:, :1], (targets[:, 1:].long() // s) * s], 1)
+        return CoordIndex(tc, stride, check_duplicates=False).query_coords(queries) >= 0
+
+
+@dataclass(eq=False)
+class BatchSegments:
+    """The rows of a coordinate set by sample, in an order fixed by the coordinates alone (key order:
+    batch, then x, y, z), so that a per-sample reduction does not depend on the rows' order.
+
+    ``order`` (N,): row at each position (None: the rows are in that order already); ``bounds``
+    [(start, end)] per sample; ``inverse_counts`` (B, 1) float64, 1 / sites per sample (1 if empty)."""
+
+    order: "torch.Tensor | None"
+    bounds: list
+    inverse_counts: torch.Tensor
+
+
+def batch_segments(index: CoordIndex, batch: torch.Tensor, batch_size: int) -> BatchSegments:
+    """Segments of the set of ``index`` (``batch`` (N,): its rows' batch indices). Its keys are unique
+    and pack the batch index as their most significant digit."""
+    with building():
+        counts = torch.bincount(batch, minlength=batch_size)
+        order = None
+        if index.n > 1:
+            # the sort path's index holds this order already
+            order = index.perm if index.lut is None and hasattr(index, "perm") else torch.sort(index.keys)[1]
+            if bool((order == torch.arange(index.n, device=order.device)).all()):
+                order = None
+        ends = counts.cumsum(0).tolist()
+        bounds = [(e - c, e) for e, c in zip(ends, counts.tolist())]
+        return BatchSegments(order, bounds, 1.0 / counts.clamp(min=1).to(torch.float64)[:, None])

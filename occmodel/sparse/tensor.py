@@ -11,11 +11,15 @@ set of sites, and silently merging two rows would hide a bug upstream.
 from __future__ import annotations
 
 from collections import Counter
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import torch
 
-from .kmap import CoordIndex, as_stride, building
+from .backend import get_backend
+from .kmap import as_stride, building
+
+if TYPE_CHECKING:
+    from .kmap import CoordIndex
 
 # Neighbour lookups of kernels up to 3 per axis stay inside a box padded by 1 cell.
 INDEX_PAD = (1, 1, 1)
@@ -54,9 +58,10 @@ class CoordinateCache:
         """Register an entry built elsewhere (a downsampling map doubles as its transposed conv's)."""
         self._entries.setdefault((kind,) + key, value)
 
-    def index(self, coords: torch.Tensor, stride, pad=INDEX_PAD) -> CoordIndex:
-        """The lookup index of a coordinate set (built at most once)."""
-        return self.get("index", (self.key_of(coords), tuple(stride), tuple(pad)), lambda: CoordIndex(coords, stride, pad))
+    def index(self, coords: torch.Tensor, stride, pad=INDEX_PAD) -> "CoordIndex":
+        """The lookup index of a coordinate set (built at most once, by the backend)."""
+        return self.get("index", (self.key_of(coords), tuple(stride), tuple(pad)),
+                        lambda: get_backend().coord_index(coords, stride, pad))
 
     def clear(self) -> None:
         self._entries.clear()

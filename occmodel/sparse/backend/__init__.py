@@ -1,11 +1,14 @@
 """The one seam between the functional layer and the kernels.
 
 ``occmodel.sparse.functional`` (SparseTensor plumbing, caching, bias) only calls the methods of
-:class:`Backend`: typed kernel-map builders and the differentiable convolution kernels (the generative
-"children" fast path included). Two backends ship:
+:class:`Backend`: coordinate indexes and typed kernel-map builders, the differentiable convolution
+kernels (the generative "children" fast path included) and the row kernels (bias, per-sample scales and
+sums). Two backends ship, both on :class:`~occmodel.sparse.backend.base.BaseBackend` (the shared map
+builders and row kernels):
 
 - :class:`~occmodel.sparse.backend.table.TableBackend` (the default): gather-GEMM over the neighbour
-  tables, pairs for sparsely filled offsets; its thresholds differ per device (CPU / CUDA);
+  tables, pairs for sparsely filled offsets; its thresholds differ per device (CPU / CUDA). Its parts:
+  ``settings`` (settings, cost model), ``plans``, ``buffers``, ``kernels``, ``autograd``, ``table``;
 - :class:`~occmodel.sparse.backend.reference.ReferenceBackend`: the original per-offset loop (gather,
   matmul, ``index_add_`` per kernel offset), kept as the benchmark baseline and as a test oracle.
 
@@ -26,7 +29,10 @@ from .. import kmap as _km
 class Backend(Protocol):
     name: str
 
-    # --- kernel maps (typed) ---------------------------------------------------------------------
+    # --- coordinate sets and kernel maps (typed) ----------------------------------------------------
+    def coord_index(self, coords: torch.Tensor, stride, pad=(0, 0, 0), check_duplicates: bool = True) -> _km.CoordIndex:
+        """The lookup index of a coordinate set, its box padded by ``pad`` cells per axis."""
+
     def subm_map(self, index: _km.CoordIndex, kernel: tuple[int, int, int]) -> _km.SubmMap: ...
 
     def down_map(self, coords: torch.Tensor, in_stride, conv_stride, pad=None) -> tuple[torch.Tensor, _km.StridedMap]:
@@ -37,6 +43,17 @@ class Backend(Protocol):
     def transpose_map(self, index: _km.CoordIndex, target: torch.Tensor, in_stride, out_stride,
                       conv_stride) -> _km.StridedMap: ...
 
+    def union(self, a: torch.Tensor, b: torch.Tensor, stride, pad) -> tuple[torch.Tensor, torch.Tensor, _km.CoordIndex | None]:
+        """(a's rows then b's new ones, the union row of each b row, the union's index padded by ``pad`` or None)."""
+
+    def dilate(self, coords: torch.Tensor, stride, bounds, pad) -> tuple[torch.Tensor, _km.CoordIndex | None]:
+        """(``coords`` plus their missing 3x3x3 neighbours inside ``bounds``, the result's index or None)."""
+
+    def contains(self, targets: torch.Tensor, stride, queries: torch.Tensor) -> torch.Tensor:
+        """(M,) bool: which ``queries`` exist among ``targets`` coarsened to ``stride``."""
+
+    def batch_segments(self, index: _km.CoordIndex, batch: torch.Tensor, batch_size: int) -> _km.BatchSegments: ...
+
     # --- kernels: (n_in, Cin) feats, (K, Cin, Cout) weight -> (n_out, Cout), differentiable -------
     def subm_conv(self, feats: torch.Tensor, weight: torch.Tensor, kmap: _km.SubmMap) -> torch.Tensor: ...
 
@@ -46,26 +63,19 @@ class Backend(Protocol):
     def up_conv(self, feats: torch.Tensor, weight: torch.Tensor, kmap: _km.StridedMap) -> torch.Tensor:
         """Coarse rows -> fine rows (generative: all children; otherwise the map's fine set)."""
 
+    # --- row kernels (no autograd: the callers use plain ops where gradients are needed) ---------
+    def add_row_(self, out: torch.Tensor, row: torch.Tensor) -> torch.Tensor: ...
 
-class MapBuilders:
-    """The torch kernel-map builders of :mod:`occmodel.sparse.kmap`, shared by both shipped backends."""
+    def mul_row_(self, out: torch.Tensor, row: torch.Tensor) -> torch.Tensor: ...
 
-    def subm_map(self, index, kernel):
-        with _km.building():
-            return _km.build_subm(index, kernel)
-
-    def down_map(self, coords, in_stride, conv_stride, pad=None):
-        return _km.build_down(coords, in_stride, conv_stride, pad)
-
-    def generative_map(self, coords, out_stride, conv_stride):
-        return _km.build_generative(coords, out_stride, conv_stride)
-
-    def transpose_map(self, index, target, in_stride, out_stride, conv_stride):
-        return _km.build_transpose(index, target, in_stride, out_stride, conv_stride)
+    def segment_sums(self, feats: torch.Tensor, seg: _km.BatchSegments, dtype: torch.dtype) -> torch.Tensor:
+        """(B, C) per-sample sums, in an order fixed by the coordinates alone (differentiable)."""
 
 
-from .reference import ReferenceBackend  # noqa: E402  (they subclass MapBuilders)
-from .table import CPU_SETTINGS, CUDA_SETTINGS, TableBackend, TableSettings  # noqa: E402
+from .base import BaseBackend  # noqa: E402
+from .reference import ReferenceBackend  # noqa: E402
+from .table import TableBackend  # noqa: E402
+from .settings import CPU_SETTINGS, CUDA_SETTINGS, TableSettings  # noqa: E402
 
 _BACKEND: Backend = TableBackend()
 
@@ -93,7 +103,7 @@ def use_backend(backend: Backend) -> Iterator[Backend]:
 
 __all__ = [
     "Backend",
-    "MapBuilders",
+    "BaseBackend",
     "TableBackend",
     "TableSettings",
     "CPU_SETTINGS",

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from .. import kmap as _km
-from . import MapBuilders
+from .base import BaseBackend
 
 
 def _pairs(table: torch.Tensor, skip: int | None) -> list:
@@ -68,7 +68,7 @@ class _LoopFn(torch.autograd.Function):
         return gf, gw, None, None, None, None
 
 
-class ReferenceBackend(MapBuilders):
+class ReferenceBackend(BaseBackend):
     name = "reference"
 
     def _pairs(self, kmap, table, skip):
