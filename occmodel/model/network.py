@@ -30,6 +30,7 @@ Semantic U-Net (MinkUNet-like, on the completed stride-1 tensor, k_l = sem_chann
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
+from typing import Callable
 
 import torch
 from torch import nn
@@ -282,10 +283,18 @@ class OccupancyNet(nn.Module):
             post[0], post[1] = nn.Identity(), spnn.ReLU(inplace=True)
         return net
 
-    def forward(self, x: SparseTensor, target_coords: torch.Tensor | None = None) -> NetworkOutput:
+    def forward(self, x: SparseTensor, target_coords: torch.Tensor | None = None,
+                on_stage: Callable[[str], None] | None = None) -> NetworkOutput:
+        """``on_stage(name)`` is called when a stage is done ("completion", then "semantic"), for timing
+        (the predictor synchronises the device there). Without completed sites the semantic U-Net does
+        not run and its logits are (0, 18)."""
         completed, levels = self.completion(x, target_coords)
+        if on_stage is not None:
+            on_stage("completion")
         if len(completed) == 0:
             logits = completed.feats.new_zeros((0, NUM_CLASSES))
         else:
             logits = self.semantic(completed)
+        if on_stage is not None:
+            on_stage("semantic")
         return NetworkOutput(completed, logits, levels)

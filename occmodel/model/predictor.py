@@ -48,11 +48,14 @@ def _host(t: torch.Tensor) -> np.ndarray:
     return t.numpy() if t.device.type == "cpu" else t.cpu().numpy()
 
 
-def to_sparse(fused: list[FusedInput], device: str | torch.device = "cpu") -> SparseTensor:
-    """Batch fused inputs into one SparseTensor (batch index = position in the list)."""
+def to_sparse(fused: list[FusedInput], device: str | torch.device = "cpu",
+              dtype: torch.dtype = torch.float32) -> SparseTensor:
+    """Batch fused inputs into one SparseTensor (batch index = position in the list), features in ``dtype``."""
     coords = [np.concatenate([np.full((len(f), 1), b, np.int64), f.coords], 1) for b, f in enumerate(fused)]
     c = torch.from_numpy(np.concatenate(coords, 0) if coords else np.zeros((0, 4), np.int64)).to(device)
     x = torch.from_numpy(np.concatenate([f.feats for f in fused], 0)).to(device)
+    if dtype != x.dtype:
+        x = x.to(dtype)
     return SparseTensor(c, x, batch_size=len(fused))
 
 
@@ -119,16 +122,19 @@ class Predictor:
         if len(fused) == 0:
             return Prediction(labels, fused, self._empty_levels(),
                               {"fusion": t1 - t0, "completion": 0.0, "semantic": 0.0, "total": t1 - t0})
-        x = to_sparse([fused], self.device)
-        if self.dtype != torch.float32:
-            x = x.replace(x.feats.to(self.dtype))
-        completed, levels = self.net.completion(x)
-        self._sync()
-        t2 = time.perf_counter()
-        if len(completed):
-            cls = self.net.semantic(completed).argmax(1)
+        x = to_sparse([fused], self.device, self.dtype)
+        stamps = {}
+
+        def stage_done(name: str) -> None:
+            self._sync()
+            stamps[name] = time.perf_counter()
+
+        out = self.net(x, on_stage=stage_done)
+        t2 = stamps["completion"]
+        completed, levels = out.completed, out.levels
+        if len(completed):  # the semantic stage's time includes its labels' argmax and copy to the host
             c = _host(completed.coords)
-            labels[c[:, 1], c[:, 2], c[:, 3]] = _host(cls)
+            labels[c[:, 1], c[:, 2], c[:, 3]] = _host(out.semantic_logits.argmax(1))
         self._sync()
         t3 = time.perf_counter()
         # one device -> host copy per array; slicing and casting happen in numpy
