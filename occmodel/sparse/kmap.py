@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -44,28 +45,24 @@ KEY_LIMIT = 1 << 62
 
 
 _STATE = threading.local()
-_CUDA = None
-
-
-def _cuda_available() -> bool:
-    global _CUDA
-    if _CUDA is None:
-        _CUDA = torch.cuda.is_available()
-    return _CUDA
 
 
 @contextmanager
 def building():
     """Mark coordinate / kernel-map work (re-entrant). Host syncs are expected in here only: new
     coordinate sets have data-dependent sizes. On CUDA ``torch.cuda.set_sync_debug_mode`` is suspended
-    inside, so that a sync anywhere else in a forward pass is reported."""
+    inside, so that a sync anywhere else in a forward pass is reported.
+
+    The debug mode is read only once CUDA is initialised in this process: setting it initialises
+    CUDA, so before that it is off, and reading it would create a CUDA context (on GPU 0, which a
+    GPU in exclusive mode refuses) in runs that never touch a GPU."""
     depth = getattr(_STATE, "depth", 0)
-    _STATE.depth = depth + 1
     mode = 0
-    if depth == 0 and _cuda_available():
+    if depth == 0 and torch.cuda.is_initialized():
         mode = torch.cuda.get_sync_debug_mode()
         if mode:
             torch.cuda.set_sync_debug_mode(0)
+    _STATE.depth = depth + 1  # after the probe: if it raises, no depth is left behind
     try:
         yield
     finally:
@@ -99,15 +96,26 @@ def as_stride(stride, name: str = "stride") -> tuple[int, int, int]:
     return stride
 
 
-_CONST: dict = {}
+# Small constants by (values, device), least recently used first. Bounded: plans put their offset lists
+# here, and over a long run (training, many scenes) the distinct lists keep coming.
+CONST_MAX = 1024
+_CONST: "OrderedDict[tuple, torch.Tensor]" = OrderedDict()
+_CONST_LOCK = threading.Lock()
 
 
 def const(values: tuple, device) -> torch.Tensor:
     """A small constant long tensor, made once per device (saves an upload and a few dispatches per use)."""
     key = (values, str(device))
-    t = _CONST.get(key)
-    if t is None:
-        t = _CONST[key] = torch.tensor(values, dtype=torch.long, device=device)
+    with _CONST_LOCK:
+        t = _CONST.get(key)
+        if t is not None:
+            _CONST.move_to_end(key)
+            return t
+    t = torch.tensor(values, dtype=torch.long, device=device)
+    with _CONST_LOCK:
+        _CONST[key] = t
+        while len(_CONST) > CONST_MAX:
+            _CONST.popitem(last=False)
     return t
 
 

@@ -136,5 +136,7 @@ def segment_sums(feats: torch.Tensor, order: torch.Tensor | None, bounds: list, 
     and CUDA alike (a scatter-add would accumulate in whatever order the atomics land); an empty segment
     sums to 0. The gather backward adds each row's gradient once (``order`` is a permutation), so it is
     deterministic too."""
+    if not bounds:
+        return feats.new_zeros((0, feats.shape[1]), dtype=dtype)
     rows = feats if order is None else feats.index_select(0, order)
     return torch.stack([rows[s:e].sum(0, dtype=dtype) for s, e in bounds])
