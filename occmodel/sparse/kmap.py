@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -44,28 +45,24 @@ KEY_LIMIT = 1 << 62
 
 
 _STATE = threading.local()
-_CUDA = None
-
-
-def _cuda_available() -> bool:
-    global _CUDA
-    if _CUDA is None:
-        _CUDA = torch.cuda.is_available()
-    return _CUDA
 
 
 @contextmanager
 def building():
     """Mark coordinate / kernel-map work (re-entrant). Host syncs are expected in here only: new
     coordinate sets have data-dependent sizes. On CUDA ``torch.cuda.set_sync_debug_mode`` is suspended
-    inside, so that a sync anywhere else in a forward pass is reported."""
+    inside, so that a sync anywhere else in a forward pass is reported.
+
+    The debug mode is read only once CUDA is initialised in this process: setting it initialises
+    CUDA, so before that it is off, and reading it would create a CUDA context (on GPU 0, which a
+    GPU in exclusive mode refuses) in runs that never touch a GPU."""
     depth = getattr(_STATE, "depth", 0)
-    _STATE.depth = depth + 1
     mode = 0
-    if depth == 0 and _cuda_available():
+    if depth == 0 and torch.cuda.is_initialized():
         mode = torch.cuda.get_sync_debug_mode()
         if mode:
             torch.cuda.set_sync_debug_mode(0)
+    _STATE.depth = depth + 1  # after the probe: if it raises, no depth is left behind
     try:
         yield
     finally:
@@ -99,15 +96,26 @@ def as_stride(stride, name: str = "stride") -> tuple[int, int, int]:
     return stride
 
 
-_CONST: dict = {}
+# Small constants by (values, device), least recently used first. Bounded: plans put their offset lists
+# here, and over a long run (training, many scenes) the distinct lists keep coming.
+CONST_MAX = 1024
+_CONST: "OrderedDict[tuple, torch.Tensor]" = OrderedDict()
+_CONST_LOCK = threading.Lock()
 
 
 def const(values: tuple, device) -> torch.Tensor:
     """A small constant long tensor, made once per device (saves an upload and a few dispatches per use)."""
     key = (values, str(device))
-    t = _CONST.get(key)
-    if t is None:
-        t = _CONST[key] = torch.tensor(values, dtype=torch.long, device=device)
+    with _CONST_LOCK:
+        t = _CONST.get(key)
+        if t is not None:
+            _CONST.move_to_end(key)
+            return t
+    t = torch.tensor(values, dtype=torch.long, device=device)
+    with _CONST_LOCK:
+        _CONST[key] = t
+        while len(_CONST) > CONST_MAX:
+            _CONST.popitem(last=False)
     return t
 
 
@@ -474,3 +482,41 @@ def build_transpose(index: CoordIndex, target: torch.Tensor, in_stride, out_stri
         parent = index.query_cells(pcell)
         slot = torch.where(parent >= 0, parent * k_vol + off_idx, -1)
         return StridedMap(_children_table(slot, index.n, k_vol), slot)
+
+
+def contains(targets: torch.Tensor, stride, queries: torch.Tensor) -> torch.Tensor:
+    """(M,) bool: which ``queries`` (M,4, multiples of ``stride``) exist among ``targets`` (T,4, finest-grid
+    units) coarsened to ``stride`` by floor division per axis (duplicates after coarsening are fine)."""
+    with building():
+        s = torch.tensor(tuple(stride), device=targets.device)
+        tc = torch.cat([targets[:, :1], (targets[:, 1:].long() // s) * s], 1)
+        return CoordIndex(tc, stride, check_duplicates=False).query_coords(queries) >= 0
+
+
+@dataclass(eq=False)
+class BatchSegments:
+    """The rows of a coordinate set by sample, in an order fixed by the coordinates alone (key order:
+    batch, then x, y, z), so that a per-sample reduction does not depend on the rows' order.
+
+    ``order`` (N,): row at each position (None: the rows are in that order already); ``bounds``
+    [(start, end)] per sample; ``inverse_counts`` (B, 1) float64, 1 / sites per sample (1 if empty)."""
+
+    order: "torch.Tensor | None"
+    bounds: list
+    inverse_counts: torch.Tensor
+
+
+def batch_segments(index: CoordIndex, batch: torch.Tensor, batch_size: int) -> BatchSegments:
+    """Segments of the set of ``index`` (``batch`` (N,): its rows' batch indices). Its keys are unique
+    and pack the batch index as their most significant digit."""
+    with building():
+        counts = torch.bincount(batch, minlength=batch_size)
+        order = None
+        if index.n > 1:
+            # the sort path's index holds this order already
+            order = index.perm if index.lut is None and hasattr(index, "perm") else torch.sort(index.keys)[1]
+            if bool((order == torch.arange(index.n, device=order.device)).all()):
+                order = None
+        ends = counts.cumsum(0).tolist()
+        bounds = [(e - c, e) for e, c in zip(ends, counts.tolist())]
+        return BatchSegments(order, bounds, 1.0 / counts.clamp(min=1).to(torch.float64)[:, None])
