@@ -363,7 +363,8 @@ def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dens
                              "torch build); use --device cpu")
     from occmodel.pipeline.frames import frames_of
 
-    fr = frames_of(*_items(data, frames))
+    ds, items = _items(data, frames)
+    fr = frames_of(ds, items)
     out = {"machine": machine(), "checkpoint": str(checkpoint) if checkpoint else "bundled default", "results": []}
     for dev in devices:
         if console is not None:
