@@ -56,6 +56,7 @@ class Scoring:
 
     metrics: bool = True  # confusion per distance band and the frame metrics
     attribution: bool = False  # where the missed voxels were lost (occmodel.eval.attribution)
+    rayiou: bool = False  # SparseOcc's ray counts (occmodel.eval.rayiou), against cached ground-truth rays
 
 
 @dataclass
@@ -68,17 +69,38 @@ class FrameScores:
     - ``metrics``: ``frame_metrics`` of the frame (miou, class_iou, iou, precision, recall, f1,
       confusion), plus ``"attribution"`` (the summary below) once traced;
     - ``attribution``: an ``AttributionSummary`` of this frame (a prediction without decoder levels
-      is counted as not traced), ``trace``: the ``Attribution`` itself (None without levels).
+      is counted as not traced), ``trace``: the ``Attribution`` itself (None without levels);
+    - ``rays``: this frame's RayIoU counts ``(gt (17,), pred (17,), tp (3, 17), rays scored)`` for
+      ``RayIoU.add_counts``; the frame's own RayIoU is ``metrics["rayiou"]`` (``RayIoU.result`` shape).
     """
 
     bands: np.ndarray | None = None
     metrics: dict | None = None
     attribution: object | None = None
     trace: object | None = None
+    rays: tuple | None = None
 
 
-def fill_scores(scores: FrameScores, prediction, gt: np.ndarray, mask: np.ndarray, scoring: Scoring) -> FrameScores:
-    """Compute the scores ``scoring`` asks for that ``scores`` does not hold yet."""
+@dataclass(frozen=True)
+class GroundTruthRays:
+    """A keyframe's ground-truth rays (``occmodel.eval.ray_cache``) and the origins they were cast from."""
+
+    origins: np.ndarray
+    labels: np.ndarray
+    depths: np.ndarray
+
+
+def ground_truth_rays(ds, sample_token: str) -> GroundTruthRays:
+    from occmodel.eval import ray_cache, rayiou
+
+    labels, depths = ray_cache.gt_rays(ds, sample_token)
+    return GroundTruthRays(rayiou.dataset_origins(ds, sample_token), labels, depths)
+
+
+def fill_scores(scores: FrameScores, prediction, gt: np.ndarray, mask: np.ndarray, scoring: Scoring,
+                rays: GroundTruthRays | None = None) -> FrameScores:
+    """Compute the scores ``scoring`` asks for that ``scores`` does not hold yet (RayIoU needs the
+    frame's ground-truth ``rays``)."""
     if scoring.metrics and scores.metrics is None:
         from occmodel.eval.metrics import banded_confusion, metrics_from_confusion
 
@@ -97,6 +119,14 @@ def fill_scores(scores: FrameScores, prediction, gt: np.ndarray, mask: np.ndarra
         scores.attribution = summary
         if scores.metrics is not None:
             scores.metrics["attribution"] = summary
+    if scoring.rayiou and scores.rays is None and rays is not None:
+        from occmodel.eval.rayiou import RayIoU, score_prediction
+
+        scores.rays = score_prediction(prediction.labels, rays.labels, rays.depths, rays.origins)
+        if scores.metrics is not None:
+            one = RayIoU()
+            one.add_counts(*scores.rays)
+            scores.metrics["rayiou"] = one.result()
     return scores
 
 
@@ -147,10 +177,11 @@ def needs_image(sources) -> bool:
 
 # --- one frame --------------------------------------------------------------------------------------
 def evaluate_frame(item: Item, frame, sources, region: str = DEFAULT_REGION, scoring: Scoring | None = Scoring(),
-                   predict_without_gt: bool = True, done: FrameResult | None = None) -> FrameResult:
+                   predict_without_gt: bool = True, done: FrameResult | None = None, ds=None) -> FrameResult:
     """``frame`` through the sources and the scores. ``done``: a result of this frame already made
     (e.g. by a ranking that scored the first source only): its predictions and scores are kept, and
-    only the sources and scores it lacks are computed."""
+    only the sources and scores it lacks are computed. ``ds``: the dataset the frame is from (RayIoU's
+    origins and cached ground-truth rays come from it)."""
     res = FrameResult(item, frame, with_image=done.with_image if done is not None and frame is done.frame else True)
     if done is not None:
         res.predictions, res.mask, res.scores = list(done.predictions), done.mask, list(done.scores)
@@ -169,9 +200,12 @@ def evaluate_frame(item: Item, frame, sources, region: str = DEFAULT_REGION, sco
             res.mask = evaluation_mask(frame, region)
         gt = frame.gt.semantics
         res.scores += [FrameScores() for _ in res.predictions[len(res.scores):]]
+        rays = None
+        if scoring.rayiou and ds is not None and any(s.rays is None for s in res.scores):
+            rays = ground_truth_rays(ds, item.sample_token)
         for p, s in zip(res.predictions, res.scores):
             t = time.perf_counter()
-            fill_scores(s, p, gt, res.mask, scoring)
+            fill_scores(s, p, gt, res.mask, scoring, rays)
             if scoring.attribution:
                 res.seconds["attribution"] = res.seconds.get("attribution", 0.0) + time.perf_counter() - t
         res.seconds["score"] += time.perf_counter() - t1
@@ -215,7 +249,7 @@ def frame_results(ds, items: Sequence[Item], sources=(), region: str = DEFAULT_R
         t0 = time.perf_counter()
         frame = read_frame(ds, item, with_image)
         load = time.perf_counter() - t0
-        res = evaluate_frame(item, frame, sources, region, scoring, predict_without_gt)
+        res = evaluate_frame(item, frame, sources, region, scoring, predict_without_gt, ds=ds)
         res.seconds["load"] = load
         res.with_image = with_image
         return res

@@ -111,6 +111,7 @@ class FrameLayers:
     cameras: dict[str, CameraLayers]
     lidar_3d: Points  # LiDAR in the ego frame, coloured by distance
     voxels: dict[str, Voxels] = field(default_factory=dict)  # "gt", "mask_camera", "pred", "levels/0/kept", ...
+    points: dict[str, Points] = field(default_factory=dict)  # 3D points layers in the ego frame: "rays/tp", ...
     images: dict[str, np.ndarray] = field(default_factory=dict)  # "bev/gt", "bev/pred", ... (overlays: per camera)
     scalars: dict[str, float] = field(default_factory=dict)  # "metrics/iou", ...
     night: bool = False
@@ -169,7 +170,8 @@ def filter_layers(layers: "FrameLayers", keep: Callable[[str], bool] | None, mas
     mask = mode_mask(gt, mask_mode)
     if mask is not None:
         voxels = {k: (in_mask(v, mask) if is_masked(k) else v) for k, v in voxels.items()}
-    return dataclasses.replace(layers, voxels=voxels)
+    points = {k: v for k, v in layers.points.items() if keep is None or keep(k)}  # rays: not voxels, not masked
+    return dataclasses.replace(layers, voxels=voxels, points=points)
 
 
 # --- building blocks ---------------------------------------------------------------------------
@@ -374,6 +376,10 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
     m = scores.metrics
     layers.scalars.update({key(k): v for k, v in metric_scalars(m).items()})
     add_stage_layers(layers, stage_layers(scores), key)
+    if model is None and scores.rays is not None:  # the first model's rays, from the keyframe's own LiDAR
+        from occviz.layers.rays import ray_layers
+
+        layers.points.update(ray_layers(frame, pred))
     return m
 
 
@@ -416,6 +422,10 @@ def metric_scalars(m: dict) -> dict[str, float]:
     for name, v in zip(CLASS_NAMES, m["class_iou"]):
         if np.isfinite(v):
             out[names.class_metric(name)] = float(v)
+    ray = m.get("rayiou")
+    if ray is not None and ray["mean"] is not None:  # None: no ray of this frame saw a scored class
+        out[names.rayiou_metric()] = float(ray["mean"])
+        out.update({names.rayiou_metric(t): float(ray["at"][t]) for t in names.RAYIOU_THRESHOLDS})
     return out
 
 

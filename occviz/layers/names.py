@@ -21,6 +21,8 @@ COMPARE_SETS = ("a_right_b_wrong", "b_right_a_wrong", "both_wrong")
 FN_PREFIX = "errors/fn/"
 FN_FIXED_STAGES = ("not_generated", "head_free")  # and pruned/<k>, one per decoder level
 METRICS = ("iou", "miou", "precision", "recall")
+RAYIOU_THRESHOLDS = ("1", "2", "4")  # metres, SparseOcc's
+RAY_OUTCOMES = ("tp", "early", "late", "wrong_class", "missed")  # decided in this order (occmodel.eval.rayiou)
 CAMERA_OVERLAYS = ("pred", "errors")
 
 
@@ -64,9 +66,22 @@ def level_recall(k) -> str:
     return metric(f"levels/{k}/recall")
 
 
+def rayiou_metric(threshold: str | None = None) -> str:
+    """``metrics/rayiou`` (the mean of the three thresholds) or ``metrics/rayiou/<t>``."""
+    return metric("rayiou" if threshold is None else f"rayiou/{threshold}")
+
+
+def ray(outcome: str) -> str:
+    """The layer id of one ray outcome: ``rays/<outcome>``."""
+    return f"rays/{outcome}"
+
+
+RAY_LAYERS = tuple(ray(o) for o in RAY_OUTCOMES)
+
+
 COMPARE_LAYERS = tuple(compare(c) for c in COMPARE_SETS)
 DATA_LAYERS = ("camera", "lidar", "gt", "mask_camera", "mask_lidar")
-MODEL_LAYERS = ("input", "pred", *(error(e) for e in ERROR_SETS))
+MODEL_LAYERS = ("input", "pred", *(error(e) for e in ERROR_SETS), *RAY_LAYERS)
 LAYER_NAMES = (*DATA_LAYERS, *MODEL_LAYERS)  # fixed names; levels/<k>/<set>, errors/fn/<stage> and compare/<set> besides
 LAYER_GROUPS = ("all", "errors", "levels", "compare")
 CAMERA_IMAGES = ("camera", *(overlay(o) for o in CAMERA_OVERLAYS))
@@ -118,7 +133,8 @@ LABELS = {
     "mask_lidar": "GT LiDAR-visible", "input": "model input", "pred": "prediction", "errors/tp": "true positive",
     "errors/fp": "false positive", "errors/fn": "false negative", "errors/wrong_class": "wrong class",
     "compare/a_right_b_wrong": "A right, B wrong", "compare/b_right_a_wrong": "B right, A wrong",
-    "compare/both_wrong": "both wrong",
+    "compare/both_wrong": "both wrong", "rays/tp": "rays: right (2 m)", "rays/early": "rays: surface early",
+    "rays/late": "rays: surface late", "rays/wrong_class": "rays: wrong class", "rays/missed": "rays: missed",
 }
 
 
@@ -232,6 +248,11 @@ def voxel_path(layer: str) -> str:
     return f"{OCC}/{layer}"
 
 
+def points_path(layer: str) -> str:
+    """Where a 3D points layer (``rays/<outcome>``) is logged: under the ego, beside ``occ``."""
+    return f"{EGO}/{layer}"
+
+
 def _templates() -> tuple[str, ...]:
     cam, k, b = "<cam>", "<k>", "<B>"
     occ = [voxel_path(n) for n in ("gt", "mask_camera", "mask_lidar", "input")]
@@ -244,7 +265,9 @@ def _templates() -> tuple[str, ...]:
               prefixed(bev("pred"), b), prefixed(metric("..."), b)]
     return (WORLD, EGO, camera_path(cam), camera_entity(cam, "image"), camera_entity(cam, "lidar"),
             *(camera_entity(cam, overlay(o)) for o in CAMERA_OVERLAYS), LIDAR, *occ,
+            *(points_path(r) for r in RAY_LAYERS),
             bev("pred"), bev("gt"), *(metric(m) for m in METRICS), class_metric("<name>"), level_recall(k),
+            rayiou_metric(), *(rayiou_metric(t) for t in RAYIOU_THRESHOLDS),
             *second, SUMMARY)
 
 

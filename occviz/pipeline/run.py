@@ -51,8 +51,8 @@ def check_coverage(sources, items: list[Item], what: str) -> None:
 
 
 def scoring() -> Scoring:
-    """What the viewer scores per frame: the metrics, and the attribution unless it is switched off."""
-    return Scoring(metrics=True, attribution=attribution.wanted())
+    """What the viewer scores per frame: the metrics, RayIoU, and the attribution unless it is switched off."""
+    return Scoring(metrics=True, attribution=attribution.wanted(), rayiou=True)
 
 
 def results(ds, items: list[Item], sources=None, region: str = DEFAULT_REGION, on_frame=None) -> Iterator[FrameResult]:
@@ -67,7 +67,7 @@ def complete(ds, result: FrameResult, sources=None, region: str = DEFAULT_REGION
     images) made whole for the viewer: images read, the other sources predicted, the attribution
     traced. What it holds already is kept; the model is not run again."""
     frame = result.frame if result.with_image else pipeline.read_frame(ds, result.item, with_image=True)
-    out = pipeline.evaluate_frame(item or result.item, frame, source_list(sources), region, scoring(), done=result)
+    out = pipeline.evaluate_frame(item or result.item, frame, source_list(sources), region, scoring(), done=result, ds=ds)
     out.with_image = True
     return out
 

@@ -102,6 +102,10 @@ class RerunSink:
         for name, v in layers.voxels.items():
             self.rec.log(names.voxel_path(name), voxel_grid(v))
 
+    def log_points(self, layers: FrameLayers) -> None:
+        for name, pts in layers.points.items():
+            self.rec.log(names.points_path(name), rr.Points3D(pts.positions, colors=pts.colors, radii=0.06))
+
     def log_images(self, layers: FrameLayers) -> None:
         for name, img in layers.images.items():
             self.rec.log(name, _jpeg(img))
@@ -116,6 +120,7 @@ class RerunSink:
         self.log_cameras(layers)
         self.log_lidar(layers)
         self.log_voxels(layers)
+        self.log_points(layers)
         self.log_images(layers)
         self.log_scalars(layers)
 
