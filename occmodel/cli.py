@@ -137,8 +137,10 @@ def eval_cmd(
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the figures (and confusion) here"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
     precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
+    rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also SparseOcc's RayIoU (ground-truth rays are cast once per dataset and cached)"),
 ) -> None:
-    """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1."""
+    """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1,
+    and RayIoU."""
     from rich.markdown import Markdown
 
     from occmodel.pipeline.evaluate import evaluate, report_lines, tables, write_json
@@ -154,7 +156,7 @@ def eval_cmd(
 
             check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
         res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console, pred=pred,
-                       allow_missing=allow_missing, precision=precision)
+                       allow_missing=allow_missing, precision=precision, rayiou=rayiou)
     except _errors() as e:
         _fail(e)
     for t in tables(res):

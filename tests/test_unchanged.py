@@ -19,6 +19,11 @@ TIMING = {"seconds", "median_latency_s"}  # wall-clock figures differ run to run
 # digest was made with a spelling this test cannot reproduce (the same command on the code that made
 # it gives this test's text, not the stored hash): its text is compared by content below instead.
 SPELLED = {("summary", "TextDocument:text")}
+# What the recording gained since the figures were made: RayIoU's per-frame scalars (both models) and the
+# first model's rays layer. Everything the recording held before is still there with the same data.
+ADDED = {"metrics/rayiou", "metrics/rayiou/1", "metrics/rayiou/2", "metrics/rayiou/4",
+         "metrics/models/b/rayiou", "metrics/models/b/rayiou/1", "metrics/models/b/rayiou/2", "metrics/models/b/rayiou/4",
+         *(f"world/ego/rays/{o}" for o in ("tp", "early", "late", "wrong_class", "missed"))}
 
 
 def test_comparison_recording_is_unchanged(small_dataset, tmp_path, monkeypatch):
@@ -30,7 +35,7 @@ def test_comparison_recording_is_unchanged(small_dataset, tmp_path, monkeypatch)
     assert r.exit_code == 0, r.output
     got = digest(tmp_path / "scene-0001.rrd")
     want = json.loads((DATA / "small-compare-digest.json").read_text())
-    assert sorted(got) == sorted(want), "entities differ"
+    assert set(got) - set(want) == ADDED and set(want) <= set(got), "entities differ"
     for entity, components in want.items():
         assert sorted(got[entity]) == sorted(components), entity
         for comp, frames in components.items():

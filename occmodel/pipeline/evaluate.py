@@ -55,6 +55,7 @@ def evaluate(
     allow_missing: bool = False,
     source=None,
     precision: str = "fp32",
+    rayiou: bool = True,
 ) -> dict:
     """Score ``split`` of the dataset at ``data``: the predictions of a checkpoint (run here), or of a
     prediction folder ``pred`` (either layout, see ``occmodel.predictions.folders``). Returns the metrics dict
@@ -62,7 +63,8 @@ def evaluate(
     source, timing figures and ``attribution`` (an ``AttributionSummary``: where the missed voxels
     were lost; predictions from a folder have no decoder levels and are counted as not traced).
     ``region``: ``all`` (Occ3D's protocol: ``mask_camera`` over the whole grid) or ``front`` (within
-    CAM_FRONT too, the paper's setting), the same for a checkpoint and a folder."""
+    CAM_FRONT too, the paper's setting), the same for a checkpoint and a folder. ``rayiou``: also
+    SparseOcc's RayIoU (``res["rayiou"]``, ``RayIoU.result()``; ground-truth rays cached per dataset)."""
     from occmodel.data.nuscenes import NuScenes
 
     check_region(region)  # before a model is loaded or a frame read
@@ -80,13 +82,18 @@ def evaluate(
         items = [it for it in items if it.sample_token not in absent]
     acc, skipped, latency = BandedMetrics(), 0, []
     attribution = AttributionSummary()  # where the missed voxels were lost (occmodel.eval.attribution)
+    rays = None
+    if rayiou:
+        from occmodel.eval.rayiou import RayIoU
+
+        rays = RayIoU()
     seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}  # summed over workers
 
     # the frame pipeline sums the same in any order: a folder is read on two threads, a model on one
     with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=not progress) as prog:
         task = prog.add_task("eval", total=len(items))
-        for r in frames.frame_results(ds, items, [source], region, scoring=Scoring(attribution=True),
+        for r in frames.frame_results(ds, items, [source], region, scoring=Scoring(attribution=True, rayiou=rayiou),
                                       predict_without_gt=False, coverage=None, on_frame=lambda n, t: prog.advance(task)):
             for k, key in zip(seconds, ("load", "predict", "score")):
                 seconds[k] += r.seconds[key]
@@ -98,6 +105,8 @@ def evaluate(
             acc.band_confusion += scores.bands
             acc.frames += 1
             attribution = attribution + scores.attribution
+            if rays is not None:
+                rays.add_counts(*scores.rays)
     res = acc.compute()
     res.update(
         frames=acc.frames,
@@ -114,6 +123,8 @@ def evaluate(
         seconds=seconds,
         attribution=attribution,
     )
+    if rays is not None:
+        res["rayiou"] = rays.result()
     cameras = getattr(getattr(source, "predictor", None), "cameras", None)
     if cameras is not None:  # the region a model's own cameras cover (a front-only one: CAM_FRONT's)
         res["model_region"] = native_region(cameras)
@@ -166,7 +177,21 @@ def tables(res: dict) -> list[Table]:
         for name, b in res["bands"].items():
             tb.add_row(name, _fmt(b["iou"]), _fmt(b["miou"]), _fmt(b["precision"]), _fmt(b["recall"]))
         out.append(tb)
+    ray = res.get("rayiou")
+    if ray is not None:
+        tr = Table(title=f"RayIoU (%) — SparseOcc's protocol, {ray['rays']:,} rays of {ray['frames']} frames (mask_camera not used)")
+        for col in ("class", "@1 m", "@2 m", "@4 m"):
+            tr.add_column(col, justify="right" if col != "class" else "left")
+        for name in CLASS_NAMES[:NUM_SEMANTIC]:
+            c = ray["class"].get(name)
+            tr.add_row(name, *(_fmt(c[t]) if c else "-" for t in THRESHOLDS))
+        tr.add_row("[bold]RayIoU[/bold]", *(f"[bold]{_fmt(ray['at'][t])}[/bold]" for t in THRESHOLDS))
+        tr.caption = f"RayIoU (mean of the three): {_fmt(ray['mean'])}"
+        out.append(tr)
     return out
+
+
+THRESHOLDS = ("1", "2", "4")  # RayIoU's, in metres (the JSON's keys)
 
 
 def markdown(res: dict) -> str:
@@ -180,6 +205,10 @@ def markdown(res: dict) -> str:
         lines += ["", "| band | IoU | mIoU | Precision | Recall |", "|---|---:|---:|---:|---:|"]
         lines += [f"| {n} | {_fmt(b['iou'])} | {_fmt(b['miou'])} | {_fmt(b['precision'])} | {_fmt(b['recall'])} |"
                   for n, b in res["bands"].items()]
+    ray = res.get("rayiou")
+    if ray is not None:  # the shape of SparseOcc's Table 1 row
+        lines += ["", "| RayIoU | RayIoU@1 | RayIoU@2 | RayIoU@4 | mIoU |", "|---:|---:|---:|---:|---:|",
+                  f"| {_fmt(ray['mean'])} | {' | '.join(_fmt(ray['at'][t]) for t in THRESHOLDS)} | {_fmt(res['miou'])} |"]
     return "\n".join(lines)
 
 
