@@ -287,12 +287,13 @@ def bench_scoring(
     fmt: str = typer.Option("occ3d", "--format", help="prediction layout: occ3d | per-scene"),
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="source frames; default: the embedded synthetic set"),
     tmp: Optional[Path] = typer.Option(None, "--tmp", help="where to build the bench dataset (default: the system temp folder)"),
+    rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also time RayIoU, cold and warm ray cache, and its per-ray baseline"),
 ) -> None:
-    """Score a generated prediction folder at val size: the time beyond reading the ground truth."""
+    """Score a generated prediction folder at val size: voxels beyond reading the ground truth, then voxels + RayIoU."""
     from occmodel.bench.scoring import format_report, run_scoring_bench
 
     try:
-        res = run_scoring_bench(data, frames, fmt, tmp, console=console)
+        res = run_scoring_bench(data, frames, fmt, tmp, console=console, rays=rayiou)
     except _errors() as e:
         _fail(e)
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)

@@ -1,18 +1,21 @@
 """``occmodel bench scoring``: how long scoring a prediction folder takes at Occ3D-nuScenes val size.
 
-The target (issue 10): 6,019 keyframes from a prediction directory in 2 minutes or less on 2 cores,
-plus what reading the ground truth costs. The bench builds, in a temporary folder, a dataset of that
-many keyframes in the real on-disk layout (nuScenes tables + Occ3D gts/ + annotations.json) from a
-small synthetic one: new samples and scenes point at the source's camera, LiDAR and calibration, and
-each keyframe's labels.npz is a hard link to one of the source's. Predictions are the ground truth
-with 10 % of its voxels relabelled, written once per source frame and hard-linked per keyframe
-(each file is still opened and decompressed on every read). Then it measures, in the same run:
+The bench builds, in a temporary folder, a dataset of that many keyframes in the real on-disk layout
+(nuScenes tables + Occ3D gts/ + annotations.json) from a small synthetic one: new samples and scenes
+point at the source's camera, LiDAR and calibration, and each keyframe's labels.npz is a hard link to
+one of the source's. Predictions are the ground truth with 10 % of its voxels relabelled, written once
+per source frame and hard-linked per keyframe (each file is still opened and decompressed on every
+read). Then, in the same run:
 
 1. the baseline: reading every keyframe as ``occmodel eval`` does (tables, LiDAR, ground truth);
-2. ``occmodel.pipeline.evaluate.evaluate(pred=...)``: the whole scoring, wall time (it scores on two threads),
-   with the thread time spent reading frames, reading prediction files, and on mask + confusion.
+2. voxel scoring (``evaluate(pred=..., rayiou=False)``), wall time and thread time;
+3. voxels + RayIoU with an empty ground-truth ray cache (cold: every ground-truth ray cast too);
+4. the same again (warm: the ground truth's rays read from the cache);
+5. RayIoU's baseline: the straightforward per-ray loop (``rayiou.cast_per_ray``) on a few hundred rays
+   of a few frames, extrapolated to a keyframe's rays, beside the vectorised cast of the same frames.
 
-The target is met when (2) minus (1) is at most 2 minutes (scaled for other ``--frames``).
+Targets for 6,019 keyframes on 2 cores (scaled for other ``--frames``): voxel scoring beyond the
+baseline <= 2 minutes; voxels + rays <= 10 minutes warm and <= 20 minutes cold.
 """
 
 from __future__ import annotations
@@ -108,8 +111,32 @@ def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str 
     return root, preds
 
 
+def _ray_baseline(ds, items, rays_per_frame: int = 300) -> dict:
+    """ms per keyframe of the per-ray loop (extrapolated from ``rays_per_frame`` rays) and of the
+    vectorised cast of every ray, on the same frames, one after the other."""
+    from occmodel.eval import rayiou
+
+    dirs = rayiou.ray_directions()
+    loop_s, vec_s, rays = 0.0, 0.0, 0
+    rng = np.random.default_rng(0)
+    for it in items:
+        labels = ds.occ.load(ds.resolve(it.sample_token)[0].name, it.sample_token).semantics
+        origins = rayiou.dataset_origins(ds, it.sample_token)
+        n = len(origins) * len(dirs)
+        pick = rng.choice(len(dirs), rays_per_frame, replace=False)
+        t0 = time.perf_counter()
+        rayiou.cast_per_ray(labels, origins[:1], dirs[pick])
+        loop_s += (time.perf_counter() - t0) * n / rays_per_frame
+        t0 = time.perf_counter()
+        rayiou.cast(labels, origins, dirs)
+        vec_s += time.perf_counter() - t0
+        rays += n
+    k = max(len(items), 1)
+    return {"frames": len(items), "rays_per_frame": rays / k, "loop_ms": 1000 * loop_s / k, "vectorised_ms": 1000 * vec_s / k}
+
+
 def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: str = "occ3d", tmp_root: Path | None = None,
-                      console=None) -> dict:
+                      console=None, rays: bool = True) -> dict:
     from occmodel.data.nuscenes import NuScenes
     from occmodel.pipeline.evaluate import evaluate
     from occmodel.pipeline.frames import frame_results, split_items
@@ -119,10 +146,12 @@ def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: 
 
         src_root = embedded_dataroot()
     src = NuScenes(src_root)
+    out: dict = {"layout": layout, "cpus": os.cpu_count(),
+                 "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
     with tempfile.TemporaryDirectory(dir=tmp_root) as tmp:
         t0 = time.perf_counter()
         root, preds = build_dataset(src, Path(tmp), frames, layout=layout, console=console)
-        build_s = time.perf_counter() - t0
+        out["build_s"] = time.perf_counter() - t0
         ds = NuScenes(root)
         items = split_items(ds, "val")
         prog, task = _bar("baseline: read the frames", console, len(items))
@@ -131,31 +160,63 @@ def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: 
             for _ in frame_results(ds, items, scoring=None, with_image=False, coverage=None,
                                    on_frame=lambda n, t: prog.advance(task)):
                 pass
-        read_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        res = evaluate(NuScenes(root), pred=preds, progress=console is not None, console=console)
-        eval_s = time.perf_counter() - t0
-    sec = res["seconds"]
-    return {"frames": res["frames"], "layout": layout, "build_s": build_s, "gt_read_s": read_s, "eval_s": eval_s,
-            "eval_read_s": sec["read"], "pred_read_s": sec["predict"], "mask_confusion_s": sec["score"],
-            "scoring_s": eval_s - read_s, "miou": res["miou"], "cpus": os.cpu_count(),
-            "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
+        out["gt_read_s"] = time.perf_counter() - t0
+
+        def timed(**kw):
+            t = time.perf_counter()
+            res = evaluate(NuScenes(root), pred=preds, progress=console is not None, console=console, **kw)
+            return res, time.perf_counter() - t
+
+        res, out["eval_s"] = timed(rayiou=False)
+        sec = res["seconds"]
+        out.update(frames=res["frames"], eval_read_s=sec["read"], pred_read_s=sec["predict"], mask_confusion_s=sec["score"],
+                   scoring_s=out["eval_s"] - out["gt_read_s"], miou=res["miou"])
+        if rays:  # the ground-truth ray cache in the bench's own folder: cold, then warm
+            before = os.environ.get("XDG_CACHE_HOME")
+            os.environ["XDG_CACHE_HOME"] = str(Path(tmp) / "cache")
+            try:
+                res, out["rays_cold_s"] = timed(rayiou=True)
+                res, out["rays_warm_s"] = timed(rayiou=True)
+            finally:
+                if before is None:
+                    os.environ.pop("XDG_CACHE_HOME", None)
+                else:
+                    os.environ["XDG_CACHE_HOME"] = before
+            out["rayiou"] = res["rayiou"]["mean"]
+            out["ray_baseline"] = _ray_baseline(ds, items[:3])
+    return out
 
 
 def format_report(r: dict) -> str:
-    budget = 120.0 * r["frames"] / 6019
+    n = r["frames"]
+    scale = n / 6019
+    budget, warm_budget, cold_budget = 120.0 * scale, 600.0 * scale, 1200.0 * scale
+
+    def verdict(v, b):
+        return f"target <= {b:.0f} s: {'met' if v <= b else 'NOT met'}"
+
     lines = [
-        f"scoring {r['frames']} keyframes from a prediction folder ({r['layout']} layout), {r['cpus']} CPUs, "
-        f"load average {r['load_average']:.1f}" if r["load_average"] is not None else "",
+        f"scoring {n} keyframes from a prediction folder ({r['layout']} layout), {r['cpus']} CPUs"
+        + (f", load average {r['load_average']:.1f}" if r["load_average"] is not None else ""),
         f"  baseline, reading the frames (tables, LiDAR, ground truth): {r['gt_read_s']:.1f} s "
-        f"({1000 * r['gt_read_s'] / r['frames']:.1f} ms/frame)",
-        f"  occmodel eval --pred, wall:                                {r['eval_s']:.1f} s (2 threads; thread time below)",
+        f"({1000 * r['gt_read_s'] / n:.1f} ms/frame)",
+        f"  occmodel eval --pred --no-rayiou, wall:                    {r['eval_s']:.1f} s (2 threads; thread time below)",
         f"    reading the frames:                                      {r['eval_read_s']:.1f} s",
         f"    reading + checking the prediction files:                 {r['pred_read_s']:.1f} s",
         f"    evaluation mask + confusion:                             {r['mask_confusion_s']:.1f} s",
-        f"  eval wall minus the baseline:                              {r['scoring_s']:.1f} s "
-        f"(target <= {budget:.0f} s: {'met' if r['scoring_s'] <= budget else 'NOT met'})",
-        f"  (building the bench dataset took {r['build_s']:.1f} s; mIoU of the 10 %-relabelled predictions "
-        f"{100 * r['miou']:.1f} %)",
+        f"  voxel scoring beyond the baseline:                         {r['scoring_s']:.1f} s ({verdict(r['scoring_s'], budget)})",
     ]
-    return "\n".join(x for x in lines if x)
+    if "rays_cold_s" in r:
+        b = r["ray_baseline"]
+        lines += [
+            f"  voxels + RayIoU, cold ray cache (every ray cast):          {r['rays_cold_s']:.1f} s "
+            f"({1000 * r['rays_cold_s'] / n:.0f} ms/frame; {verdict(r['rays_cold_s'], cold_budget)})",
+            f"  voxels + RayIoU, warm ray cache:                           {r['rays_warm_s']:.1f} s "
+            f"({1000 * r['rays_warm_s'] / n:.0f} ms/frame; {verdict(r['rays_warm_s'], warm_budget)})",
+            f"  one keyframe's {b['rays_per_frame']:,.0f} rays: per-ray loop {b['loop_ms'] / 1000:.1f} s (extrapolated), "
+            f"vectorised cast {b['vectorised_ms']:.0f} ms: {b['loop_ms'] / max(b['vectorised_ms'], 1e-9):.0f}x, "
+            f"same run, {b['frames']} frames",
+        ]
+    lines.append(f"  (building the bench dataset took {r['build_s']:.1f} s; mIoU of the 10 %-relabelled predictions "
+                 f"{100 * r['miou']:.1f} %" + (f", RayIoU {100 * r['rayiou']:.1f} %)" if "rayiou" in r else ")"))
+    return "\n".join(lines)

@@ -264,6 +264,38 @@ def frame_results(ds, items: Sequence[Item], sources=(), region: str = DEFAULT_R
         return
     # the first frame alone (the reader's tables load once), then at most 2 x workers frames in flight
     # (results hold whole frames: a slow consumer must not let them pile up)
+    with _one_torch_thread_each(scoring is not None and scoring.rayiou):
+        yield from _prefetched(one, items, workers, on_frame)
+
+
+class _one_torch_thread_each:
+    """While frames are scored on several threads, torch runs each of their ray casts on one thread:
+    the casts are many small element-wise passes, and two frames side by side use two cores better
+    than one frame's passes split in two (an explicit --threads choice still wins)."""
+
+    def __init__(self, active: bool):
+        self.active, self.before = active, None
+
+    def __enter__(self):
+        if self.active:
+            import torch
+
+            from occmodel.runtime.threads import explicit
+
+            if explicit() is None:
+                self.before = torch.get_num_threads()
+                torch.set_num_threads(1)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.before is not None:
+            import torch
+
+            torch.set_num_threads(self.before)
+
+
+def _prefetched(one, items: list, workers: int, on_frame) -> Iterator[FrameResult]:
+    total = len(items)
     res = one(items[0])
     if on_frame:
         on_frame(1, total)

@@ -1,7 +1,7 @@
 """torch's CPU thread count: an explicit choice (``--threads N``) wins over a component's default.
 
 torch has one intra-op thread count per process. The viewer runs the model on one thread by default
-(see ``occviz.sinks.rerun.app.load_predictor``); without this module that default silently replaced the
+(``occviz.pipeline.sources.set_cpu_threads``); without this module that default silently replaced the
 count a user asked for with ``occviz bench scene --threads N``.
 """
 
