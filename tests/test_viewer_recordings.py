@@ -227,3 +227,54 @@ def test_ranking_then_recording_the_worst_runs_the_model_once_per_frame(small_da
     assert stats.frames == 2 and sorted(source.calls) == sorted(scored)
     assert set(source.calls.values()) == {1}  # the worst frames were recorded from what ranking computed
     assert [r for r, _ in rank_rows(tmp_path / "worst.rrd", "world/ego/occ/pred", "VoxelGridMap:voxel_indices")] == [1, 2]
+
+
+def test_worst_by_rayiou_ranks_by_each_frames_own_rayiou_and_records_its_rays(small_dataset, tiny_predictor, tmp_path):  # noqa: F811
+    from collections import Counter
+
+    from occmodel.eval import ray_cache
+    from occmodel.eval.rayiou import RayIoU, dataset_origins, score_prediction
+    from occmodel.predictions.sources import ModelSource
+    from occviz.layers import names
+    from occviz.pipeline.ranking import ranking_markdown, rank_split, write_worst
+
+    class Keeping(ModelSource):  # counts the model's runs and keeps what it predicted, for the oracle
+        def __init__(self, predictor):
+            super().__init__(predictor)
+            self.calls, self.labels = Counter(), {}
+
+        def predict(self, frame):
+            self.calls[frame.sample_token] += 1
+            p = super().predict(frame)
+            self.labels[frame.sample_token] = np.array(p.labels, copy=True)
+            return p
+
+    ds = NuScenes(small_dataset)
+    source = Keeping(tiny_predictor)
+    with torch_threads():
+        ranking = rank_split(ds, "val", source, by="rayiou", progress=False, keep=2)
+        stats = write_worst(ds, ranking, 2, tmp_path / "worst.rrd", source, progress=False)
+    # the oracle: each frame's RayIoU from its own counts, cast here against the cached GT rays
+    own = {}
+    for tok, labels in source.labels.items():
+        acc = RayIoU()
+        acc.add_counts(*score_prediction(labels, *ray_cache.gt_rays(ds, tok), dataset_origins(ds, tok)))
+        own[tok] = acc.result()["mean"]
+    order = list(source.labels)  # the split's order: ties keep it
+    want = sorted((t for t in order if own[t] is not None), key=lambda t: (own[t], order.index(t)))
+    assert [r.sample_token for r in ranking.frames] == want and ranking.criterion.label == "RayIoU"
+    assert [r.score for r in ranking.frames] == pytest.approx([own[t] for t in want], abs=1e-12)
+    assert ranking.unscored == sum(own[t] is None for t in order)
+    # the kept results carry their rays, and recording them did not run the model again
+    assert all(r.scores[0].rays is not None for r in ranking.kept.values())
+    assert stats.frames == 2 and set(source.calls.values()) == {1}
+    for layer in names.RAY_LAYERS:
+        assert [rk for rk, _ in rank_rows(tmp_path / "worst.rrd", names.points_path(layer), "Points3D:positions")] == [1, 2], layer
+    assert "by RayIoU" in ranking_markdown(ranking, 2) and "| RayIoU % |" in ranking_markdown(ranking, 2)
+
+
+def test_criterion_rayiou_is_the_frames_mean_and_undefined_without_rays():
+    c = Criterion.parse("rayiou")
+    assert c.label == "RayIoU" and c.scoring.rayiou and not Criterion.parse("miou").scoring.rayiou
+    assert c.score({"miou": 0.5, "rayiou": {"mean": 0.125}}) == 0.125
+    assert np.isnan(c.score({"miou": 0.5, "rayiou": {"mean": None}})) and np.isnan(c.score({"miou": 0.5}))

@@ -66,6 +66,7 @@ BROKEN = [
     ('[select]\nworst = { split = "val", top = 0 }\n[view]\nbackend = "rerun"\n', "select.worst.top = 0 must be at least 1"),
     ('[select]\nworst = { split = "val", colour = 1 }\n[view]\nbackend = "rerun"\n', "unknown key 'select.worst.colour'"),
     ('[select]\nworst = { split = "val" }\n[model]\nenabled = false\n[view]\nbackend = "rerun"\n', "needs model.enabled = true"),
+    ('[select]\nworst = { split = "val", by = "ray_iou" }\n[view]\nbackend = "rerun"\n', "must be miou, rayiou or class:<name>"),
     ('[select]\nscenes = ["a", "b"]\n', "the viser backend shows one scene"),
     ('[data]\nsource = "folder"\n[select]\nscenes = "first"\n', "needs data.dataroot"),
     ('[select\nscenes = "first"\n', "not valid TOML"),
@@ -81,6 +82,12 @@ def test_a_broken_session_names_the_file_and_the_problem(text, message):
         parse_session(text, "sessions/broken.toml")
     assert str(e.value).startswith("sessions/broken.toml: ") and message in str(e.value), str(e.value)
     assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("by", ["miou", "rayiou", "class:car"])
+def test_worst_may_rank_by_miou_rayiou_or_a_class(by):
+    s = parse_session(f'[select]\nworst = {{ split = "val", by = "{by}" }}\n[view]\nbackend = "rerun"\n', "sessions/w.toml")
+    assert s.worst.by == by
 
 
 def test_cli_reports_a_broken_session_in_one_line(tmp_path):

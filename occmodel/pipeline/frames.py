@@ -71,7 +71,8 @@ class FrameScores:
     - ``attribution``: an ``AttributionSummary`` of this frame (a prediction without decoder levels
       is counted as not traced), ``trace``: the ``Attribution`` itself (None without levels);
     - ``rays``: this frame's RayIoU counts ``(gt (17,), pred (17,), tp (3, 17), rays scored)`` for
-      ``RayIoU.add_counts``; the frame's own RayIoU is ``metrics["rayiou"]`` (``RayIoU.result`` shape).
+      ``RayIoU.add_counts``; the frame's own RayIoU is ``metrics["rayiou"]`` (``RayIoU.result`` shape), the
+      counts also ``metrics["ray_counts"]`` (what a consumer of the metrics alone sums over frames).
     """
 
     bands: np.ndarray | None = None
@@ -126,7 +127,7 @@ def fill_scores(scores: FrameScores, prediction, gt: np.ndarray, mask: np.ndarra
         if scores.metrics is not None:
             one = RayIoU()
             one.add_counts(*scores.rays)
-            scores.metrics["rayiou"] = one.result()
+            scores.metrics["rayiou"], scores.metrics["ray_counts"] = one.result(), scores.rays  # counts: scene sums
     return scores
 
 

@@ -38,28 +38,44 @@ def _progress(label: str, enabled: bool = True) -> Progress:
 # --- ranking -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Criterion:
-    """What a frame is ranked by: ``miou`` or one class's IoU (``class:<name>``); lower = worse."""
+    """What a frame is ranked by: ``miou``, one class's IoU (``class:<name>``) or the frame's own
+    RayIoU (``rayiou``, the mean over the 1, 2 and 4 m thresholds); lower = worse."""
 
     text: str
     class_id: int | None = None
 
     @classmethod
     def parse(cls, by: str) -> "Criterion":
-        if by == "miou":
-            return cls("miou")
+        if by in ("miou", "rayiou"):
+            return cls(by)
         if by.startswith("class:"):
             name = by[len("class:"):]
             if name in CLASS_NAMES[:NUM_SEMANTIC]:
                 return cls(by, CLASS_NAMES.index(name))
             raise DataError(f"--by {by}: unknown class {name!r}; classes are {', '.join(CLASS_NAMES[:NUM_SEMANTIC])}")
-        raise DataError(f"--by {by}: expected miou or class:<name> (e.g. class:car)")
+        raise DataError(f"--by {by}: expected miou, rayiou or class:<name> (e.g. class:car)")
+
+    @property
+    def rayiou(self) -> bool:
+        return self.text == "rayiou"
 
     @property
     def label(self) -> str:
+        if self.rayiou:
+            return "RayIoU"
         return "mIoU" if self.class_id is None else f"IoU {CLASS_NAMES[self.class_id]}"
 
+    @property
+    def scoring(self) -> Scoring:
+        """What the ranking's pipeline scores per frame: the metrics, and RayIoU when ranked by it."""
+        return Scoring(rayiou=self.rayiou)
+
     def score(self, m: dict) -> float:
-        """NaN when the frame cannot be scored (the class is in neither prediction nor GT)."""
+        """NaN when the frame cannot be scored (the class is in neither prediction nor GT; no ray of
+        the frame scored a class)."""
+        if self.rayiou:
+            ray = m.get("rayiou")
+            return float("nan") if ray is None or ray["mean"] is None else float(ray["mean"])
         return float(m["miou"] if self.class_id is None else m["class_iou"][self.class_id])
 
 
@@ -81,7 +97,7 @@ class Ranking:
     split: str
     frames: list[RankedFrame]  # every scored frame, worst first
     skipped_no_gt: int = 0
-    unscored: int = 0  # frames with GT where the criterion is undefined (class absent)
+    unscored: int = 0  # frames with GT where the criterion is undefined (class absent, no RayIoU)
     seconds: float = 0.0
     kept: dict[str, FrameResult] = field(default_factory=dict)  # the pipeline results of the worst frames, by sample token
 
@@ -110,7 +126,7 @@ def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = F
     t0 = time.perf_counter()
     with _progress(f"rank {split}", progress) as bar:
         task = bar.add_task("", total=len(items))
-        for r in frame_results(ds, items, [source], region, scoring=Scoring(), predict_without_gt=False, coverage=None):
+        for r in frame_results(ds, items, [source], region, scoring=crit.scoring, predict_without_gt=False, coverage=None):
             bar.update(task, advance=1, description=r.frame.scene_name)
             if not r.has_gt:
                 skipped += 1
@@ -144,11 +160,11 @@ def ranking_table(ranking: Ranking, top: int) -> Table:
     night = any(r.night for r in ranking.worst(top))
     t = Table(title=f"{min(top, len(ranking.frames))} worst of {len(ranking.frames)} {ranking.split} frames by {c.label}",
               caption="* night scene" if night else None, box=box.SIMPLE_HEAD)
-    cols = ["rank", "scene", "frame", "sample token", f"{c.label} %", *(["mIoU %"] if c.class_id is not None else []), "IoU %"]
+    cols = ["rank", "scene", "frame", "sample token", f"{c.label} %", *(["mIoU %"] if c.text != "miou" else []), "IoU %"]
     for col in cols:
         t.add_column(col, no_wrap=col in ("sample token", "scene"), min_width=32 if col == "sample token" else None)
     for r in ranking.worst(top):
-        extra = [_pct(r.miou)] if c.class_id is not None else []
+        extra = [_pct(r.miou)] if c.text != "miou" else []
         t.add_row(str(r.rank), r.scene + ("*" if r.night else ""), str(r.index), r.sample_token, _pct(r.score), *extra, _pct(r.iou))
     return t
 
