@@ -1,5 +1,6 @@
-"""The scene summary: per-class IoU from the confusion summed over the scene, and its worst frames;
-with two prediction sources, the per-class IoU of each and their difference."""
+"""The scene summary: per-class IoU from the confusion summed over the scene, RayIoU from the ray
+counts summed over it, and its worst frames; with two prediction sources, the figures of each and
+their difference."""
 
 from __future__ import annotations
 
@@ -28,6 +29,40 @@ def _scene_metrics(per_frame) -> dict:
     return metrics_from_confusion(sum(m["confusion"] for _, _, m in per_frame))
 
 
+RAYIOU_ROWS = (("RayIoU", None), ("RayIoU@1", "1"), ("RayIoU@2", "2"), ("RayIoU@4", "4"))
+
+
+def scene_rayiou(per_frame) -> dict | None:
+    """``RayIoU.result()`` of the scene: its frames' ray counts (``metrics["ray_counts"]``) summed, as
+    the metric is defined (not a mean of per-frame values). None where no frame has counts."""
+    from occmodel.eval.rayiou import RayIoU
+
+    counts = [fm["ray_counts"] for _, _, fm in per_frame if fm.get("ray_counts") is not None]
+    if not counts:
+        return None
+    acc = RayIoU()
+    for c in counts:
+        acc.add_counts(*c)
+    return acc.result()
+
+
+def rayiou_value(result: dict | None, threshold: str | None) -> float:
+    """The mean (``threshold`` None) or RayIoU@threshold of a ``RayIoU.result()``; NaN when undefined."""
+    v = None if result is None else result["mean"] if threshold is None else result["at"][threshold]
+    return float("nan") if v is None else float(v)
+
+
+def _rayiou_lines(a: dict | None, b: dict | None = None, names: tuple[str, str] | None = None) -> list[str]:
+    if names is None:
+        return ["", f"RayIoU over {a['rays']} rays of {a['frames']} frames (counts summed over the scene).", "",
+                "| metric | value |", "|---|---|",
+                *(f"| {label} | {_fmt(rayiou_value(a, t))} |" for label, t in RAYIOU_ROWS)]
+    return ["", "RayIoU (ray counts summed over the scene).", "",
+            f"| metric | A ({names[0]}) | B ({names[1]}) | B − A |", "|---|---|---|---|",
+            *(f"| {label} | {_fmt(rayiou_value(a, t))} | {_fmt(rayiou_value(b, t))} | "
+              f"{_diff(rayiou_value(a, t), rayiou_value(b, t))} |" for label, t in RAYIOU_ROWS)]
+
+
 def source_lines(sources) -> list[str]:
     """What made the predictions, one line per source; a folder says it has no decoder levels."""
     lines = []
@@ -40,7 +75,8 @@ def source_lines(sources) -> list[str]:
 
 def scene_summary(scene_name: str, per_frame: list[tuple[int, str, dict]], worst: int = 5, sources=None,
                   per_model: list | None = None) -> str:
-    """Markdown: the scene's class IoU table and the ``worst`` frames by mIoU.
+    """Markdown: the scene's class IoU table, its RayIoU (where the frames carry ray counts) and the
+    ``worst`` frames by mIoU.
 
     ``per_frame``: (frame index, sample token, frame metrics incl. 'confusion') of the first source;
     ``per_model``: the same for each source (two: a comparison table A, B, B − A)."""
@@ -57,11 +93,17 @@ def scene_summary(scene_name: str, per_frame: list[tuple[int, str, dict]], worst
         lines += ["", f"| class | IoU A (%) | IoU B (%) | B − A (points) |", "|---|---|---|---|"]
         lines += [f"| {CLASS_NAMES[c]} | {_fmt(m['class_iou'][c])} | {_fmt(b['class_iou'][c])} | "
                   f"{_diff(m['class_iou'][c], b['class_iou'][c])} |" for c in range(NUM_SEMANTIC)]
+        ray_a, ray_b = scene_rayiou(per_frame), scene_rayiou(per_model[1])
+        if ray_a is not None or ray_b is not None:
+            lines += _rayiou_lines(ray_a, ray_b, (na, nb))
     else:
         lines += ["| metric | value |", "|---|---|"]
         lines += [f"| {k} | {_fmt(m[k])} |" for k in ("miou", "iou", "precision", "recall", "f1")]
         lines += ["", "| class | IoU (%) |", "|---|---|"]
         lines += [f"| {CLASS_NAMES[c]} | {_fmt(m['class_iou'][c])} |" for c in range(NUM_SEMANTIC)]
+        ray = scene_rayiou(per_frame)
+        if ray is not None:
+            lines += _rayiou_lines(ray)
     ranked = sorted(per_frame, key=lambda t: (np.nan_to_num(t[2]["miou"], nan=-1.0), t[0]))[:worst]
     lines += ["", f"## Worst {len(ranked)} frames by mIoU{' of A' if per_model and len(per_model) == 2 else ''}", "",
               "| frame | sample token | mIoU | IoU |", "|---|---|---|---|"]
