@@ -14,6 +14,7 @@ import pytest
 
 from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
+from occviz.layers import names
 from occviz.pipeline.show import viser_app
 from occviz.sinks.viser import ViserApp, layer_label
 from occviz.sinks.viser.frames import select
@@ -59,6 +60,8 @@ def expected_nodes(app: ViserApp) -> dict[str, int | None]:
             n = len(select(vf, layer, app.mask_mode.value, app.class_filter.value))
             if n:
                 out[node_name(layer)] = n
+        elif layer in vf.layers.points and len(vf.layers.points[layer].positions):
+            out[node_name(layer)] = None  # a point cloud: no instances
     return out
 
 
@@ -104,7 +107,8 @@ def test_every_layer_has_a_checkbox(app, tiny_predictor):  # noqa: F811
     depth = tiny_predictor.decoder_depth
     want = {"camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred", "errors/tp", "errors/fp", "errors/fn",
             "errors/wrong_class", *(f"levels/{k}/{s}" for k in range(depth) for s in ("generated", "kept", "pruned")),
-            "errors/fn/not_generated", *(f"errors/fn/pruned/{k}" for k in range(depth)), "errors/fn/head_free"}
+            "errors/fn/not_generated", *(f"errors/fn/pruned/{k}" for k in range(depth)), "errors/fn/head_free",
+            *names.RAY_LAYERS}
     assert set(app.toggles) == want
     assert len({layer_label(x) for x in want}) == len(want)  # labels unique: a client can address each one
 
@@ -122,7 +126,8 @@ def test_toggles_show_and_hide_each_layer(app, probe):
         set_toggles(app, {layer})
         settle(app, probe)
         name = node_name(layer)
-        if layer in ("camera", "lidar") or len(app.frame(0).layers.voxels.get(layer, [])):
+        L = app.frame(0).layers
+        if layer in ("camera", "lidar") or len(L.voxels.get(layer, [])) or (layer in L.points and len(L.points[layer].positions)):
             assert name in visible(probe), layer
         set_toggles(app, set())
         settle(app, probe)
@@ -357,3 +362,59 @@ def test_scene_command_rejects_rerun_options_for_viser(small_dataset, tmp_path):
     assert r.returncode == 2 and "Rerun options" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     r = occviz("scene", "--backend", "vizer", "--dataroot", small_dataset, "--no-model")
     assert r.returncode == 2 and "expected rerun or viser" in r.stderr, r.stderr
+
+
+# --- RayIoU ----------------------------------------------------------------------------------------------
+def test_ray_checkboxes_are_the_ray_layers_and_show_their_point_clouds(app, probe):
+    from occviz.layers.rays import RAY_COLORS
+
+    assert [x for x in app.toggles if x.startswith("rays/")] == list(names.RAY_LAYERS)
+    assert {names.ray(o) for o in RAY_COLORS} == set(names.RAY_LAYERS)  # every outcome has its colour
+    app.show_frame(0)
+    pts = app.frame(0).layers.points
+    assert set(pts) == set(names.RAY_LAYERS) and sum(len(p.positions) for p in pts.values()) > 0
+    drawn = [x for x in names.RAY_LAYERS if len(pts[x].positions)]
+    for layer in drawn:
+        o = layer.split("/", 1)[1]
+        assert (pts[layer].colors == RAY_COLORS[o]).all()
+        set_toggles(app, {layer})
+        settle(app, probe)
+        assert visible(probe) == {node_name(layer): None}
+        assert probe.snapshot()[node_name(layer)].type == "PointCloudMessage"
+        probe.set_gui_value(layer_label(layer), False)  # as the page sends it
+        assert probe.wait_for(lambda pb: not pb.nodes.get(node_name(layer)) or not pb.nodes[node_name(layer)].visible, 30), layer
+    assert app.errors == []
+
+
+def rays_oracle(ds, app, indices):
+    """Each frame's RayIoU counts cast here from its drawn prediction against the cached GT rays."""
+    from occmodel.eval import ray_cache
+    from occmodel.eval.rayiou import RayIoU, dataset_origins, score_prediction
+
+    frames, scene = {}, RayIoU()
+    for i in indices:
+        tok = app.tokens[i]
+        pred = app.frame(i).layers.voxels["pred"]
+        dense = np.full((200, 200, 16), FREE, np.uint8)
+        dense[tuple(pred.indices.T)] = pred.labels
+        counts = score_prediction(dense, *ray_cache.gt_rays(ds, tok), dataset_origins(ds, tok))
+        one = RayIoU()
+        one.add_counts(*counts)
+        frames[i] = one.result()
+        scene.add_counts(*counts)
+    return frames, scene.result()
+
+
+def test_iou_panel_shows_the_frames_and_the_scored_frames_rayiou(app, ds):
+    for i in app.indices:
+        app.frame(i)  # every frame scored: the scene column sums them all
+    app.show_frame(1)
+    frames, scene = rays_oracle(ds, app, app.cached())
+
+    def pct(v):
+        return "—" if v is None else f"{100 * v:.1f}"
+
+    content = app.iou_table.content
+    assert f"| RayIoU | {pct(frames[1]['mean'])} | {pct(scene['mean'])} |" in content, content
+    for t in ("1", "2", "4"):
+        assert f"| RayIoU@{t} | {pct(frames[1]['at'][t])} | {pct(scene['at'][t])} |" in content, content

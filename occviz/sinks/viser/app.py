@@ -26,9 +26,9 @@ from occviz.layers import names as vocab
 from occviz.layers.frame import model_keys, source_list
 from occviz.layers.names import (CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR_SETS, is_fn_stage, is_level, is_model_layer,
                                  layer_label, layer_names, layer_predicate, prefixed)
-from occviz.layers.summary import scene_attribution
+from occviz.layers.summary import RAYIOU_ROWS, rayiou_value, scene_attribution, scene_rayiou
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
-from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_voxels, camera_node, node_name
+from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_points, add_voxels, camera_node, node_name
 
 __all__ = ["ViserApp", "layer_label", "layer_names"]
 METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
@@ -198,6 +198,11 @@ class ViserApp:
                 with gui.add_folder("Errors"):
                     for e in ERROR_SETS:
                         checkbox(vocab.error(e))
+                with gui.add_folder("Rays (RayIoU, first model)", expand_by_default=False):
+                    # where each ray from the keyframe's own LiDAR hit the ground truth, by its outcome at 2 m
+                    for layer in self.layers:
+                        if layer in vocab.RAY_LAYERS:
+                            checkbox(layer)
                 with gui.add_folder("Why missed", expand_by_default=False):
                     for layer in self.layers:
                         if is_fn_stage(layer):
@@ -353,6 +358,12 @@ class ViserApp:
             return
         if layer == "lidar":
             key, draw = (i,), lambda scene, name: add_lidar(scene, name, L)
+        elif layer in vocab.RAY_LAYERS:  # points, not voxels: no mask or class filter applies
+            pts = L.points.get(layer)
+            if pts is None:
+                self.nodes.drop(layer)  # a frame without ground truth, or scored without rays
+                return
+            key, draw = (i,), lambda scene, name: add_points(scene, name, pts) if len(pts.positions) else None
         elif self.key(layer) not in L.voxels:
             self.nodes.drop(layer)  # e.g. errors of a frame without ground truth
             return
@@ -430,9 +441,13 @@ class ViserApp:
             self.iou_table.content = "No ground truth for this frame: nothing to score."
             return
         scene = metrics_from_confusion(sum(s["confusion"] for _, s in scored))
+        # RayIoU of the scored frames: their ray counts summed (as the metric is defined), not a mean
+        ray_scene = scene_rayiou([(i, "", s) for i, s in scored]) if m.get("rayiou") is not None else None
+        rays = [] if ray_scene is None else [f"| {label} | {_pct(rayiou_value(m['rayiou'], t))} | {_pct(rayiou_value(ray_scene, t))} |"
+                                             for label, t in RAYIOU_ROWS]
         lines = [
             f"| | frame | {len(scored)} scored frames |", "|---|---|---|",
-            *(f"| {label} | {_pct(m[k])} | {_pct(scene[k])} |" for k, label in METRIC_LABELS.items()),
+            *(f"| {label} | {_pct(m[k])} | {_pct(scene[k])} |" for k, label in METRIC_LABELS.items()), *rays,
             "", "| class | frame IoU % | scored frames IoU % |", "|---|---|---|",
             *(f"| {CLASS_NAMES[c]} | {_pct(m['class_iou'][c])} | {_pct(scene['class_iou'][c])} |" for c in range(NUM_SEMANTIC)),
         ]

@@ -1,6 +1,7 @@
 """Drawing one frame's layers into a Viser scene, keeping exactly one node per shown layer.
 
-Every layer has a fixed node name (``occviz.layers.names.node_name``: ``/occ/<layer>``, ``/lidar``, one
+Every layer has a fixed node name (``occviz.layers.names.node_name``: ``/occ/<layer>`` (voxel and ray
+points layers), ``/lidar``, one
 frustum per camera: ``/cam_front``, ``/cam_front_left``, ...). Drawing a layer again
 under the same name makes Viser replace the node, so frame changes never accumulate nodes;
 ``LayerNodes`` remembers what each node currently shows so that unchanged layers are not re-sent.
@@ -16,7 +17,7 @@ import trimesh
 
 from occmodel import geometry
 from occmodel.data.frame import FRONT
-from occviz.layers.frame import CameraLayers, FrameLayers, Voxels
+from occviz.layers.frame import CameraLayers, FrameLayers, Points, Voxels
 from occviz.layers.names import camera_node, node_name  # noqa: F401 (camera_node: importable from here)
 
 # Voxel boxes are shrunk a little so neighbouring voxels keep a visible seam: a solid wall of
@@ -51,6 +52,12 @@ def add_voxels(scene, name: str, v: Voxels):
 
 def add_lidar(scene, name: str, layers: FrameLayers):
     return scene.add_point_cloud(name, layers.lidar_3d.positions, layers.lidar_3d.colors, point_size=0.06, point_shape="circle")
+
+
+def add_points(scene, name: str, points: Points, point_size: float = 0.15):
+    """A 3D points layer (``rays/<outcome>``: ray hit points in their outcome's colour)."""
+    return scene.add_point_cloud(name, np.ascontiguousarray(points.positions, np.float32), np.ascontiguousarray(points.colors, np.uint8),
+                                 point_size=point_size, point_shape="circle")
 
 
 def add_camera(scene, name: str, cam: CameraLayers, image: np.ndarray, scale: float = 2.0):
