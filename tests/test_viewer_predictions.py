@@ -302,3 +302,48 @@ def test_a_folder_written_by_predict_records_what_the_checkpoint_records(small_d
     for p in shared:
         comp = "VoxelGridMap:voxel_indices" if p.startswith("world/") else "Scalars:scalars" if p.startswith("metrics/") else "EncodedImage:blob"
         assert recs["folder"].rows(p, comp) == recs["model"].rows(p, comp), p
+
+
+def test_viser_iou_panel_shows_each_models_rayiou_with_the_selector(ds, frames, dirs, erased):
+    from occmodel.eval import ray_cache
+    from occmodel.eval.rayiou import RayIoU, dataset_origins, score_prediction
+    from occmodel.predictions.folders import DirectorySource
+    from occviz.pipeline.show import viser_app
+
+    # the oracle: each model's labels (GT; GT with a class erased) cast here against the cached GT rays
+    want = {}
+    for name, erase in (("perfect", None), ("erased", erased)):
+        scene, first = RayIoU(), None
+        for f in frames:
+            sem = f.gt.semantics.copy()
+            if erase is not None:
+                sem[sem == erase] = FREE
+            counts = score_prediction(sem, *ray_cache.gt_rays(ds, f.sample_token), dataset_origins(ds, f.sample_token))
+            scene.add_counts(*counts)
+            if first is None:
+                first = RayIoU()
+                first.add_counts(*counts)
+        want[name] = (first.result(), scene.result())
+    assert want["perfect"][1]["mean"] == pytest.approx(1.0) and want["erased"][1]["mean"] < 1.0
+
+    def rows(frame, scene):
+        pct = lambda v: f"{100 * v:.1f}"  # noqa: E731
+        return [f"| RayIoU | {pct(frame['mean'])} | {pct(scene['mean'])} |",
+                *(f"| RayIoU@{t} | {pct(frame['at'][t])} | {pct(scene['at'][t])} |" for t in ("1", "2", "4"))]
+
+    a, b = dirs
+    app = viser_app(ds, VAL, [DirectorySource(a, "perfect"), DirectorySource(b, "erased")], host="127.0.0.1", port=0)
+    app.serve()
+    try:
+        for i in app.indices:
+            app.frame(i)  # every frame scored: the scene column sums the whole scene
+        app.show_frame(0)
+        for name in ("perfect", "erased"):
+            app.model_choice.value = name
+            assert app.wait_idle(30)
+            app.refresh()
+            content = app.iou_table.content
+            assert all(r in content for r in rows(*want[name])), (name, content)
+        assert app.errors == []
+    finally:
+        app.stop()
