@@ -15,7 +15,7 @@ from occmodel.data.nuscenes import NuScenes
 from occmodel.eval.metrics import evaluation_mask
 from occviz.layers.attribution import attribution_enabled, fn_layer_names
 from occviz.layers.frame import ERROR_COLORS
-from occviz.pipeline.run import describe
+from viewer_support import describe
 from rrdutil import Recording
 from viewer_support import tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
 

@@ -8,7 +8,7 @@ import pytest
 
 from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
-from occviz.pipeline.run import describe
+from viewer_support import describe
 from occviz.sinks.filtered import FilteredSink, layer_predicate
 from occviz.sinks.viser.frames import build_view_frame, select
 

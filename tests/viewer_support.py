@@ -134,3 +134,14 @@ def rank_rows(path, entity: str, comp: str) -> list[tuple[int, object]]:
             continue
         rows += [(r, v) for r, v in zip(rb.column("rank").to_pylist(), rb.column(comp).to_pylist()) if v is not None]
     return sorted(rows, key=lambda rv: rv[0])
+
+
+def describe(frame, sources=None, region: str = "all"):
+    """One frame (read by the test) through the pipeline's per-frame step and described, as the viewer
+    does it: (FrameLayers, the first source's frame metrics)."""
+    from occmodel.pipeline.frames import Item, evaluate_frame
+    from occviz.layers.frame import describe_frame, source_list
+    from occviz.pipeline.run import scoring
+
+    sources = source_list(sources)
+    return describe_frame(evaluate_frame(Item(frame.sample_token, frame.index), frame, sources, region, scoring()), sources)

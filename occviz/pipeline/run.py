@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Protocol
 
-from occmodel.data.frame import Frame
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.pipeline import frames as pipeline
 from occmodel.pipeline.frames import FrameResult, Item, Scoring, scene_items  # noqa: F401 (Item, scene_items: importable from here)
@@ -70,14 +69,6 @@ def complete(ds, result: FrameResult, sources=None, region: str = DEFAULT_REGION
     out = pipeline.evaluate_frame(item or result.item, frame, source_list(sources), region, scoring(), done=result, ds=ds)
     out.with_image = True
     return out
-
-
-def describe(frame: Frame, sources=None, region: str = DEFAULT_REGION) -> tuple[FrameLayers, dict | None]:
-    """One frame (read by the caller) through the pipeline's per-frame step and described: the layers
-    and the first source's frame metrics."""
-    sources = source_list(sources)
-    item = Item(frame.sample_token, frame.index)
-    return describe_frame(pipeline.evaluate_frame(item, frame, sources, region, scoring()), sources)
 
 
 def run(results: Iterable[FrameResult], sink: Sink, sources=None, on_frame: Callable[[int, int], None] | None = None,
