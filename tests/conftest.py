@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -14,6 +16,52 @@ REAL_NUSCENES = REPO.parent / "shared" / "data" / "nuscenes-real"
 # The nuScenes devkit's map_pointcloud_to_image counts per camera on that keyframe (its SOURCE.md).
 DEVKIT_COUNTS = {"CAM_FRONT": 3053, "CAM_FRONT_RIGHT": 3076, "CAM_FRONT_LEFT": 3696,
                  "CAM_BACK": 4820, "CAM_BACK_LEFT": 4089, "CAM_BACK_RIGHT": 3369}
+
+# Child processes: one torch thread for the model (on a shared 2-core machine two intra-op threads run the
+# sparse network ~100x slower whenever another process holds a core), one line per message, and this
+# checkout's code whatever the working directory.
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "200",
+       "PYTHONFAULTHANDLER": "1",  # a hung server prints its threads' stacks on SIGABRT
+       "PYTHONPATH": os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])}
+
+
+def run_cli(program: str, *args, cwd=None, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``occviz ARGS`` or ``occmodel ARGS`` in a child process, as a user runs it (each argument str()-ed)."""
+    return subprocess.run([sys.executable, "-m", f"{program}.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, timeout=timeout, env=env or ENV)
+
+
+# Three levels -> decoder depth 2. Occupancy biases at 0 make each decoder level keep some generated
+# voxels and prune others, so every levels/<k>/{generated,kept,pruned} set is non-empty.
+TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
+
+
+def save_tiny_checkpoint(folder: Path) -> Path:
+    import numpy as np
+    import torch
+
+    from occmodel.model import checkpoint as ckpt
+    from occmodel.model.network import ModelConfig, OccupancyNet
+
+    torch.manual_seed(0)
+    net = OccupancyNet(ModelConfig(**TINY))
+    with torch.no_grad():
+        for head in net.completion.cls:
+            head.bias.fill_(0.0)
+    return ckpt.save(folder / "tiny.safetensors", net.eval(), np.ones(18))
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("tiny-model"))
+
+
+@pytest.fixture(scope="session")
+def tiny_predictor(tiny_checkpoint):
+    from occmodel.model.predictor import Predictor
+
+    return Predictor(tiny_checkpoint)
+
 
 # Strict: a bad Rerun logging call raises (the product logs nothing Rerun would reject).
 os.environ["RERUN_STRICT"] = "1"  # a bad logging call fails the test instead of a warning

@@ -17,15 +17,15 @@ from occviz.layers.attribution import attribution_enabled, fn_layer_names
 from occviz.layers.frame import ERROR_COLORS
 from viewer_support import describe
 from rrdutil import Recording
-from viewer_support import tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
+from viewer_support import torch_threads
 
 FRAMES = 2
 OCC = "world/ego/occ/"
 
 
 @pytest.fixture(scope="module")
-def recorded(small_dataset, tiny_predictor, tmp_path_factory):  # noqa: F811
-    from occviz.sinks.rerun.app import record_to_file
+def recorded(small_dataset, tiny_predictor, tmp_path_factory):
+    from occviz.pipeline.recordings import record_to_file
 
     ds = NuScenes(small_dataset)
     scene = ds.scenes[0]
@@ -41,7 +41,7 @@ def voxel_set(rows, t) -> set:
     return set(map(tuple, np.asarray(dict(rows)[t]).reshape(-1, 3).tolist()))
 
 
-def test_stage_layers_partition_the_false_negatives(recorded, tiny_predictor):  # noqa: F811
+def test_stage_layers_partition_the_false_negatives(recorded, tiny_predictor):
     rec, frames, _ = recorded
     names = fn_layer_names(tiny_predictor.decoder_depth)
     assert [n.split("errors/fn/")[1] for n in names] == ["not_generated", *(f"pruned/{k}" for k in range(tiny_predictor.decoder_depth)), "head_free"]
@@ -53,7 +53,7 @@ def test_stage_layers_partition_the_false_negatives(recorded, tiny_predictor):  
         assert sum(1 for p in parts if p) >= 2  # the tiny model loses voxels at more than one stage
 
 
-def test_each_stage_has_its_own_colour_at_the_finest_size(recorded, tiny_predictor):  # noqa: F811
+def test_each_stage_has_its_own_colour_at_the_finest_size(recorded, tiny_predictor):
     rec, _, _ = recorded
     colours = {}
     for n in fn_layer_names(tiny_predictor.decoder_depth):
@@ -102,7 +102,7 @@ def test_summary_document_holds_the_scene_table(recorded):
     assert re.search(r"\| pruned at level 0 \(stride \d+x\d+x\d+\) \| \d+ \|", text)
 
 
-def test_the_switch_turns_attribution_off_and_on(small_dataset, tiny_predictor):  # noqa: F811
+def test_the_switch_turns_attribution_off_and_on(small_dataset, tiny_predictor):
     ds = NuScenes(small_dataset)
     frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
     with torch_threads(1), attribution_enabled(False):
@@ -126,7 +126,7 @@ class LevellessPredictor:
         return dataclasses.replace(self.predictor.predict(frame), levels=[])
 
 
-def test_predictions_without_levels_say_why_they_are_not_traced(small_dataset, tiny_predictor):  # noqa: F811
+def test_predictions_without_levels_say_why_they_are_not_traced(small_dataset, tiny_predictor):
     from occviz.layers.summary import scene_summary
 
     ds = NuScenes(small_dataset)
@@ -148,7 +148,7 @@ def test_sessions_accept_the_stage_layers_and_refuse_unknown_stages():
 
 
 @pytest.mark.slow
-def test_bench_measures_the_export_with_attribution_off_and_on(small_dataset, tiny_predictor):  # noqa: F811
+def test_bench_measures_the_export_with_attribution_off_and_on(small_dataset, tiny_predictor):
     from occviz.bench.scene import bench_attribution_cost, format_attribution_cost
 
     ds = NuScenes(small_dataset)

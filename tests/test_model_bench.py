@@ -30,17 +30,11 @@ def test_dense_twin_has_the_same_layers_and_output_grid():
     assert y.shape == (1, 18, 200, 200, 16)
 
 
-@pytest.fixture()
-def tiny_data(small_dataset):
-    """The suite's shared small synthetic dataset (tests/conftest.py), generated once per session."""
-    return small_dataset
-
-
-def test_model_bench_reports_every_figure(tiny_data, tmp_path):
+def test_model_bench_reports_every_figure(small_dataset, tmp_path):
     torch.manual_seed(0)
     net = OccupancyNet(ModelConfig(**TINY)).eval()
     path = ckpt.save(tmp_path / "m.safetensors", net, np.ones(18))
-    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=2, dense=False, frames=2)
+    res = run_model_bench(small_dataset, path, devices=["cpu"], repeats=2, dense=False, frames=2)
     r = res["results"][0]
     assert r["own"] == "front" and r["batch1"]["own"] and not r["all360"]["own"]
     assert r["batch1"]["total"] > 0 and r["batch1"]["peak_mb"] >= 0 and r["batch6"]["per_frame_ms"] > 0
@@ -53,11 +47,11 @@ def test_model_bench_reports_every_figure(tiny_data, tmp_path):
     assert text.startswith("Machine: ") and f"torch {torch.__version__}" in text and "Targets (cpu" in text
 
 
-def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_twin(tiny_data, tmp_path):
+def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_twin(small_dataset, tmp_path):
     torch.manual_seed(0)
     cfg = ModelConfig.for_input(CHANNELS, 3, **TINY)
     path = ckpt.save(tmp_path / "m360.safetensors", OccupancyNet(cfg).eval(), np.ones(18))
-    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=1, dense=True, frames=1, dense_batches=(1,),
+    res = run_model_bench(small_dataset, path, devices=["cpu"], repeats=1, dense=True, frames=1, dense_batches=(1,),
                           bf16=True)
     r = res["results"][0]
     a = r["all360"]
@@ -75,10 +69,10 @@ def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_tw
     assert "At bf16 (--precision bf16" in text
 
 
-def test_the_other_input_is_laid_out_in_the_networks_channels(tiny_data):
+def test_the_other_input_is_laid_out_in_the_networks_channels(small_dataset):
     from occmodel.data.nuscenes import NuScenes
 
-    ds = NuScenes(tiny_data)
+    ds = NuScenes(small_dataset)
     frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[1])
     cfg360 = ModelConfig.for_input(CHANNELS, 3, **TINY)
     front = fuse_for(frame, cfg360, FRONT_ONLY, 1)  # the paper's input for a six-camera, 3-sweep network
@@ -92,10 +86,10 @@ def test_the_other_input_is_laid_out_in_the_networks_channels(tiny_data):
     np.testing.assert_array_equal(full.feats, ref.feats[:, :4])
 
 
-def test_360_input_holds_every_in_grid_lidar_point(tiny_data):
+def test_360_input_holds_every_in_grid_lidar_point(small_dataset):
     from occmodel.data.nuscenes import NuScenes
 
-    ds = NuScenes(tiny_data)
+    ds = NuScenes(small_dataset)
     frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
     front, full = fuse(frame), fuse_all_points(frame)
     ijk, inside = geometry.points_to_voxels(geometry.transform_points(frame.lidar_to_ego, frame.points[:, :3]))
@@ -143,12 +137,12 @@ def test_engine_bench_reports_old_loop_dense_and_growth():
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
 @pytest.mark.parametrize("args", [["bench", "gpu"], ["bench", "model", "--device", "cuda", "--no-dense"],
                                   ["bench", "engine", "--device", "cuda"]])
-def test_cuda_commands_without_a_gpu_fail_with_one_line(args, tiny_data):
+def test_cuda_commands_without_a_gpu_fail_with_one_line(args, small_dataset):
     from typer.testing import CliRunner
 
     from occmodel.cli import app
 
-    r = CliRunner().invoke(app, args + (["--data", str(tiny_data)] if args[1] != "engine" else []))
+    r = CliRunner().invoke(app, args + (["--data", str(small_dataset)] if args[1] != "engine" else []))
     assert r.exit_code == 2, r.output
     assert "Traceback" not in r.output and "cuda" in r.output.lower()
     assert len([ln for ln in r.output.splitlines() if ln.strip()]) == 1

@@ -7,7 +7,7 @@ import torch
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
-TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
+from conftest import TINY  # noqa: E402
 
 
 def test_training_with_image_features_runs_on_cuda(small_dataset, tmp_path):

@@ -5,7 +5,6 @@ failure on skipped tests."""
 
 from __future__ import annotations
 
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -17,7 +16,7 @@ from occmodel.model.losses import OccupancyLoss, Targets
 from occmodel.model.network import ModelConfig, OccupancyNet
 from occmodel.sparse import SparseTensor
 
-TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
+from conftest import TINY  # noqa: E402
 
 
 # --- collectives ---------------------------------------------------------------------------------

@@ -16,50 +16,44 @@ from occmodel.cli import app
 from occmodel.model.network import ModelConfig
 from occmodel.model.train import TrainConfig, state_path, train
 
-TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
-
-
-@pytest.fixture()
-def tiny_data(small_dataset):
-    """The suite's shared small synthetic dataset (tests/conftest.py), generated once per session."""
-    return small_dataset
+from conftest import TINY  # noqa: E402
 
 
 def _cfg(data, out, **kw):
     return TrainConfig(data=data, out=out, model=ModelConfig(**TINY), progress=False, lr=1e-3, **kw)
 
 
-def test_train_writes_checkpoint_and_resumes(tiny_data, tmp_path):
+def test_train_writes_checkpoint_and_resumes(small_dataset, tmp_path):
     out = tmp_path / "m.safetensors"
-    s = train(_cfg(tiny_data, out, epochs=1, batch_size=1, command="occmodel train test"))
+    s = train(_cfg(small_dataset, out, epochs=1, batch_size=1, command="occmodel train test"))
     assert s["epochs_done"] == 1 and s["data"]["frames"] >= 1
     meta = ckpt.read_config(out)
     assert meta["training"]["command"] == "occmodel train test"
     w = np.array(meta["class_weights"])
     assert w.shape == (18,) and w[w > 0].mean() == pytest.approx(1.0)
     assert state_path(out).is_file()
-    s2 = train(_cfg(tiny_data, out, epochs=2, batch_size=1, resume=True))
+    s2 = train(_cfg(small_dataset, out, epochs=2, batch_size=1, resume=True))
     assert s2["epochs_done"] == 2 and len(s2["history"]) == 1  # only the remaining epoch ran
     assert ckpt.read_config(out)["training"]["epochs_done"] == 2
 
 
-def test_resume_without_state_is_a_clear_error(tiny_data, tmp_path):
+def test_resume_without_state_is_a_clear_error(small_dataset, tmp_path):
     with pytest.raises(ValueError, match="no training state"):
-        train(_cfg(tiny_data, tmp_path / "none.safetensors", epochs=1, resume=True))
+        train(_cfg(small_dataset, tmp_path / "none.safetensors", epochs=1, resume=True))
 
 
-def test_ddp_two_processes_gloo(tiny_data, tmp_path):
+def test_ddp_two_processes_gloo(small_dataset, tmp_path):
     out = tmp_path / "ddp.safetensors"
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(free_port()),
-           "-m", "occmodel.cli", "train", "--data", str(tiny_data), "--out", str(out), "--epochs", "1",
+           "-m", "occmodel.cli", "train", "--data", str(small_dataset), "--out", str(out), "--epochs", "1",
            "--batch-size", "1", "--lr", "1e-3", "--enc-channels", "8,16,16", "--sem-channels", "8,16,32"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["training"]["world_size"] == 2 and meta["training"]["epochs_done"] == 1
     # the two ranks' shards together are the whole split
-    n_split = train_frames(tiny_data)
+    n_split = train_frames(small_dataset)
     assert meta["training"]["data"]["frames"] + meta["training"]["data"]["skipped_sparse"] == n_split
 
 
@@ -79,11 +73,11 @@ def train_frames(data) -> int:
     return sum(len(ds.sample_tokens(s)) for s in ds.split_scenes("train"))
 
 
-def test_eval_cli_prints_tables_and_json(tiny_data, tmp_path):
+def test_eval_cli_prints_tables_and_json(small_dataset, tmp_path):
     out = tmp_path / "m.safetensors"
-    train(_cfg(tiny_data, out, epochs=1, batch_size=1))
+    train(_cfg(small_dataset, out, epochs=1, batch_size=1))
     js = tmp_path / "eval.json"
-    r = CliRunner().invoke(app, ["eval", "--data", str(tiny_data), "--checkpoint", str(out), "--split", "train",
+    r = CliRunner().invoke(app, ["eval", "--data", str(small_dataset), "--checkpoint", str(out), "--split", "train",
                                  "--json", str(js)])
     assert r.exit_code == 0, r.output
     assert "mIoU" in r.output and "Precision" in r.output
@@ -99,20 +93,20 @@ def test_cli_errors_are_one_line(tmp_path):
     assert len(r.output.strip().splitlines()) == 1, r.output
 
 
-def test_a_six_camera_multi_sweep_model_trains_records_its_input_and_predicts_all_round(tiny_data, tmp_path):
+def test_a_six_camera_multi_sweep_model_trains_records_its_input_and_predicts_all_round(small_dataset, tmp_path):
     from occmodel.data.nuscenes import NuScenes
     from occmodel.model.fusion import CHANNELS
     from occmodel.model.predictor import Predictor
 
     out = tmp_path / "360.safetensors"
     model = ModelConfig.for_input(CHANNELS, 2, **TINY)
-    train(TrainConfig(data=tiny_data, out=out, model=model, progress=False, lr=1e-3, epochs=1, batch_size=1))
+    train(TrainConfig(data=small_dataset, out=out, model=model, progress=False, lr=1e-3, epochs=1, batch_size=1))
     meta = ckpt.read_config(out)
     assert meta["model"]["cameras"] == list(CHANNELS) and meta["model"]["sweeps"] == 2
     assert meta["model"]["in_channels"] == 6  # RGB, intensity, painted flag, time lag
     pred = Predictor(out)
     assert pred.sweeps_to_read == 1
-    ds = NuScenes(tiny_data)
+    ds = NuScenes(small_dataset)
     tok = ds.sample_tokens(ds.scenes[0].token)[1]
     fused = pred.predict(ds.frame(tok)).fused  # read without sweeps, as the viewer does: fetched on demand
     np.testing.assert_array_equal(fused.feats, pred.predict(ds.frame(tok, sweeps=pred.sweeps_to_read)).fused.feats)

@@ -4,8 +4,6 @@ scores identically to the checkpoint it came from, and bad folders or files get 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,12 +11,7 @@ import pytest
 from occmodel.classes import FREE
 from occmodel.data.nuscenes import NuScenes
 from occmodel.pipeline.evaluate import evaluate, split_tokens
-from viewer_support import ENV, tiny_checkpoint  # noqa: F401 (fixture)
-
-
-def occmodel(*args, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "occmodel.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, timeout=600, env=ENV)
+from conftest import run_cli
 
 
 def gt_of(ds, tok):
@@ -76,18 +69,18 @@ def test_per_scene_layout_is_detected_and_all_free_scores_zero(ds, val_tokens, t
     assert res["iou"] == 0.0 and np.isnan(res["precision"])  # nothing predicted occupied
 
 
-def test_predict_then_eval_pred_equals_eval_checkpoint_to_the_last_digit(small_dataset, tiny_checkpoint, tmp_path):  # noqa: F811
+def test_predict_then_eval_pred_equals_eval_checkpoint_to_the_last_digit(small_dataset, tiny_checkpoint, tmp_path):
     ref = tmp_path / "ckpt.json"
     # the same region on both sides, named: the comparison must not hang on two defaults agreeing
-    r = occmodel("eval", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--region", "all", "--json", ref)
+    r = run_cli("occmodel", "eval", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--region", "all", "--json", ref)
     assert r.returncode == 0, r.stderr
     want = json.loads(ref.read_text())
     for fmt in ("occ3d", "per-scene"):
         out = tmp_path / fmt
-        r = occmodel("predict", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--split", "val", "--out", out, "--format", fmt)
+        r = run_cli("occmodel", "predict", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--split", "val", "--out", out, "--format", fmt)
         assert r.returncode == 0, r.stderr
         got_path = tmp_path / f"{fmt}.json"
-        r = occmodel("eval", "--pred", out, "--data", small_dataset, "--region", "all", "--json", got_path)
+        r = run_cli("occmodel", "eval", "--pred", out, "--data", small_dataset, "--region", "all", "--json", got_path)
         assert r.returncode == 0, r.stderr
         assert f"{fmt} layout" in r.stdout
         got = json.loads(got_path.read_text())
@@ -96,23 +89,23 @@ def test_predict_then_eval_pred_equals_eval_checkpoint_to_the_last_digit(small_d
             assert got[k] == want[k], (fmt, k)
 
 
-def test_predict_resumes_and_leaves_no_partial_files(small_dataset, tiny_checkpoint, tmp_path, ds, val_tokens):  # noqa: F811
+def test_predict_resumes_and_leaves_no_partial_files(small_dataset, tiny_checkpoint, tmp_path, ds, val_tokens):
     out = tmp_path / "p"
     args = ["predict", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--out", out]
-    assert occmodel(*args).returncode == 0
+    assert run_cli("occmodel", *args).returncode == 0
     first = {p.name: p.read_bytes() for p in out.iterdir()}
     assert sorted(first) == sorted(f"{t}.npz" for t in val_tokens)
     (out / f"{val_tokens[0]}.npz").unlink()
-    r = occmodel(*args)
+    r = run_cli("occmodel", *args)
     assert r.returncode == 0 and f"wrote 1 predictions" in r.stdout and f"{len(val_tokens) - 1} already there" in r.stdout
     assert {p.name: p.read_bytes() for p in out.iterdir()} == first  # same bytes: resumed, not redone differently
     assert not list(out.glob(".*"))
-    r = occmodel(*args[:-2], "--out", out, "--format", "per-scene")
+    r = run_cli("occmodel", *args[:-2], "--out", out, "--format", "per-scene")
     assert r.returncode == 2 and "already holds the occ3d layout" in r.stderr
 
 
 def _eval_pred(folder, small_dataset, *extra):
-    return occmodel("eval", "--pred", folder, "--data", small_dataset, *extra)
+    return run_cli("occmodel", "eval", "--pred", folder, "--data", small_dataset, *extra)
 
 
 @pytest.mark.parametrize("bad, what", [
@@ -175,6 +168,6 @@ def test_predict_refuses_an_out_that_is_a_file_or_holds_something_else(small_dat
     (tmp_path / "junk" / "notes.txt").write_text("x")
     for out, fmt, what in ((tmp_path / "file", "occ3d", "is a file"), (tmp_path / "junk", "occ3d", "holds no predictions"),
                            (tmp_path / "new", "bev", "expected one of occ3d, per-scene")):
-        r = occmodel("predict", "--data", small_dataset, "--out", out, "--format", fmt)
+        r = run_cli("occmodel", "predict", "--data", small_dataset, "--out", out, "--format", fmt)
         assert r.returncode == 2 and what in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not (tmp_path / "new").exists() and sorted(p.name for p in (tmp_path / "junk").iterdir()) == ["notes.txt"]

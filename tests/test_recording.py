@@ -1,7 +1,5 @@
 """`occviz scene --save` writes a recording whose contents match the data it was made from."""
 
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -9,6 +7,7 @@ import pytest
 from occmodel.classes import FREE
 from occmodel.data.nuscenes import NuScenes
 from rrdutil import Recording
+from conftest import run_cli
 
 BASE_PATHS = {
     "world/ego",
@@ -22,16 +21,12 @@ BASE_PATHS = {
 }
 
 
-def occviz(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "occviz.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=600)
-
-
 @pytest.fixture(scope="module")
 def data_recording(small_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("rec") / "scene.rrd"
     ds = NuScenes(small_dataset)
     name = ds.scenes[0].name
-    r = occviz("scene", name, "--dataroot", small_dataset, "--no-model", "--save", out)
+    r = run_cli("occviz", "scene", name, "--dataroot", small_dataset, "--no-model", "--save", out)
     assert r.returncode == 0, r.stderr
     return ds, name, Recording(out)
 
@@ -79,7 +74,7 @@ def test_bad_inputs_give_one_line_and_no_file(small_dataset, tmp_path):
         (["scene", "--dataroot", small_dataset, "--no-model", "--save", tmp_path / "no" / "dir" / "x.rrd"], "does not exist"),
     ]
     for args, message in cases:
-        r = occviz(*args)
+        r = run_cli("occviz", *args)
         assert r.returncode == 2, (args, r.stderr)
         assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
@@ -87,7 +82,7 @@ def test_bad_inputs_give_one_line_and_no_file(small_dataset, tmp_path):
 
 
 def test_list_prints_scenes(small_dataset):
-    r = occviz("list", "--dataroot", small_dataset)
+    r = run_cli("occviz", "list", "--dataroot", small_dataset)
     assert r.returncode == 0, r.stderr
     ds = NuScenes(small_dataset)
     for s in ds.scenes:

@@ -7,7 +7,7 @@ import pytest
 
 from occmodel import geometry
 from occmodel.classes import PALETTE, class_id
-from occviz.sinks.render.camera import Camera, camera_spec
+from occviz.sinks.render.camera import camera_spec
 from occviz.sinks.render.raster import BACKGROUND, render_voxels, visible_faces
 
 SIZE = (320, 240)

@@ -15,7 +15,8 @@ import torch
 from occmodel.model import checkpoint as ckpt
 from occmodel.runtime.errors import DataError
 from occmodel.model.network import ModelConfig, OccupancyNet
-from test_robust_outputs import cli, one_line_exit_2
+from conftest import run_cli
+from test_robust_outputs import one_line_exit_2
 
 TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
 NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA; the case is a machine without it")
@@ -33,7 +34,7 @@ def test_checkpoint_json_that_is_not_an_object(tiny, tmp_path, small_dataset, co
     w = tmp_path / "bad.safetensors"
     shutil.copy(tiny, w)
     w.with_suffix(".json").write_text(json.dumps(config))
-    one_line_exit_2(cli("occmodel.cli", "eval", "--checkpoint", w, "--data", small_dataset), "bad.json", "not an occmodel checkpoint")
+    one_line_exit_2(run_cli("occmodel", "eval", "--checkpoint", w, "--data", small_dataset), "bad.json", "not an occmodel checkpoint")
 
 
 def test_checkpoint_json_without_model(tiny, tmp_path, small_dataset):
@@ -42,7 +43,7 @@ def test_checkpoint_json_without_model(tiny, tmp_path, small_dataset):
     meta = json.loads(tiny.with_suffix(".json").read_text())
     del meta["model"]
     w.with_suffix(".json").write_text(json.dumps(meta))
-    one_line_exit_2(cli("occviz.cli", "scene", "--dataroot", small_dataset, "--checkpoint", w, "--save", tmp_path / "x.rrd"),
+    one_line_exit_2(run_cli("occviz", "scene", "--dataroot", small_dataset, "--checkpoint", w, "--save", tmp_path / "x.rrd"),
                     "nomodel.json", "'model' is missing")
     assert not (tmp_path / "x.rrd").exists()
 
@@ -50,16 +51,16 @@ def test_checkpoint_json_without_model(tiny, tmp_path, small_dataset):
 # --- devices --------------------------------------------------------------------------------------------------
 @NO_CUDA
 def test_cuda_without_cuda_is_one_line_listing_what_there_is(small_dataset, tmp_path):
-    for r in (cli("occviz.cli", "scene", "--dataroot", small_dataset, "--device", "cuda", "--save", tmp_path / "x.rrd"),
-              cli("occmodel.cli", "eval", "--data", small_dataset, "--device", "cuda"),
-              cli("occmodel.cli", "train", "--data", small_dataset, "--device", "cuda", "--out", tmp_path / "m.safetensors")):
+    for r in (run_cli("occviz", "scene", "--dataroot", small_dataset, "--device", "cuda", "--save", tmp_path / "x.rrd"),
+              run_cli("occmodel", "eval", "--data", small_dataset, "--device", "cuda"),
+              run_cli("occmodel", "train", "--data", small_dataset, "--device", "cuda", "--out", tmp_path / "m.safetensors")):
         one_line_exit_2(r, "--device cuda", "CUDA is not available", "this machine has cpu")
         assert "training frames" not in r.stdout  # train: refused before preprocessing
     assert list(tmp_path.iterdir()) == []
 
 
 def test_unknown_device_name_is_one_line(small_dataset, tmp_path):
-    line = one_line_exit_2(cli("occmodel.cli", "eval", "--data", small_dataset, "--device", "gpu0"), "--device gpu0", "this machine has cpu")
+    line = one_line_exit_2(run_cli("occmodel", "eval", "--data", small_dataset, "--device", "gpu0"), "--device gpu0", "this machine has cpu")
     if torch.cuda.is_available():
         assert "cuda:0" in line
 
@@ -132,12 +133,12 @@ def test_resume_error_is_one_line_from_the_cli(tiny, small_dataset, tmp_path):
     for src in ckpt.paths(tiny):
         shutil.copy(src, out.with_suffix(src.suffix))
     state_path(out).write_bytes(b"\x80\x04corrupt")
-    one_line_exit_2(cli("occmodel.cli", "train", "--data", small_dataset, "--out", out, "--resume", "--epochs", 2,
+    one_line_exit_2(run_cli("occmodel", "train", "--data", small_dataset, "--out", out, "--resume", "--epochs", 2,
                         "--limit-frames", 2, "--enc-channels", "8,16,16", "--sem-channels", "8,16,32",
                         "--cameras", "CAM_FRONT", "--sweeps", 1),  # the tiny model's input setting
                     "--resume", "m.state.pt", "cannot be read")
     # resumed with another input setting (the CLI's six-camera default): the line says what to pass
-    one_line_exit_2(cli("occmodel.cli", "train", "--data", small_dataset, "--out", out, "--resume", "--epochs", 2,
+    one_line_exit_2(run_cli("occmodel", "train", "--data", small_dataset, "--out", out, "--resume", "--epochs", 2,
                         "--limit-frames", 2, "--enc-channels", "8,16,16", "--sem-channels", "8,16,32"),
                     "--resume", "in_channels", "--cameras")
 
@@ -157,7 +158,7 @@ def _rename_scene(dataset: Path, tmp_path: Path, name: str) -> Path:
 def test_export_refuses_a_scene_name_that_leaves_the_folder(small_dataset, tmp_path, name):
     root = _rename_scene(small_dataset, tmp_path, name)
     out = tmp_path / "a" / "b" / "out"
-    r = cli("occviz.cli", "export", "--dataroot", root, "--no-model", "--frames", 1, "--out", out)
+    r = run_cli("occviz", "export", "--dataroot", root, "--no-model", "--frames", 1, "--out", out)
     one_line_exit_2(r, "scene.json scene", "not a plain file name")
     written = [p for p in tmp_path.rglob("*.rrd")] + [p for p in Path("/tmp").glob("escaped*")]
     assert written == [], written  # nothing anywhere: not even the well-named second scene (checked first)
@@ -166,7 +167,7 @@ def test_export_refuses_a_scene_name_that_leaves_the_folder(small_dataset, tmp_p
 def test_awkward_scene_names_become_plain_file_names_inside_the_folder(small_dataset, tmp_path):
     root = _rename_scene(small_dataset, tmp_path, ".hidden night: cam*1?")
     out = tmp_path / "out"
-    r = cli("occviz.cli", "export", "--dataroot", root, "--no-model", "--frames", 1, "--out", out)
+    r = run_cli("occviz", "export", "--dataroot", root, "--no-model", "--frames", 1, "--out", out)
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in out.iterdir()) == ["hidden_night__cam_1_.rrd", "scene-0002.rrd"]
 
@@ -175,7 +176,7 @@ def test_scene_recordings_folder_refuses_a_traversing_name(small_dataset, tmp_pa
     root = _rename_scene(small_dataset, tmp_path, "../../outside")
     work = tmp_path / "work"
     work.mkdir()
-    one_line_exit_2(cli("occviz.cli", "scene", "--dataroot", root, "--no-model", "--frames", 1, cwd=work), "not a plain file name")
+    one_line_exit_2(run_cli("occviz", "scene", "--dataroot", root, "--no-model", "--frames", 1, cwd=work), "not a plain file name")
     assert list(tmp_path.rglob("*.rrd")) == []
 
 
@@ -207,7 +208,7 @@ def test_safe_stem_by_hand():
 # --- threads -------------------------------------------------------------------------------------------------
 def test_explicit_threads_survive_the_viewers_default(tiny):
     from occmodel.runtime import threads
-    from occviz.sinks.rerun.app import load_predictor
+    from occviz.pipeline.sources import load_predictor
 
     before = torch.get_num_threads()
     try:
@@ -223,7 +224,7 @@ def test_explicit_threads_survive_the_viewers_default(tiny):
 
 
 def test_bench_scene_reports_the_threads_asked_for(tiny, small_dataset):
-    r = cli("occviz.cli", "bench", "scene", "--dataroot", small_dataset, "--checkpoint", tiny, "--frames", 1,
+    r = run_cli("occviz", "bench", "scene", "--dataroot", small_dataset, "--checkpoint", tiny, "--frames", 1,
             "--viser-frames", 0, "--threads", 2)
     assert r.returncode == 0, r.stderr
     assert "2 torch threads" in r.stdout, r.stdout

@@ -18,16 +18,12 @@ import pytest
 
 from occmodel.runtime import atomic
 from occmodel.runtime.errors import DataError
+from conftest import run_cli
 
 ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
 ENV.update(OMP_NUM_THREADS="1", COLUMNS="200")
 ROOT = os.geteuid() == 0 if hasattr(os, "geteuid") else False
 AS_ROOT = "runs as root, for whom a read-only mode does not stop writes (the variant under a regular file covers it)"
-
-
-def cli(module: str, *args, cwd=None, timeout=600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True, cwd=cwd,
-                          env={**ENV, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}, timeout=timeout)
 
 
 def one_line_exit_2(r: subprocess.CompletedProcess, *needles: str) -> str:
@@ -159,7 +155,7 @@ def test_a_failure_in_the_middle_of_a_recording_leaves_the_old_file(small_datase
     out.mkdir()
     target = out / "scene.rrd"
     target.write_bytes(b"the recording from yesterday")
-    r = cli("occviz.cli", "scene", "--dataroot", root, "--no-model", "--save", target)
+    r = run_cli("occviz", "scene", "--dataroot", root, "--no-model", "--save", target)
     one_line_exit_2(r, second.name)
     assert target.read_bytes() == b"the recording from yesterday"
     assert sorted(p.name for p in out.iterdir()) == ["scene.rrd"]
@@ -198,34 +194,34 @@ def test_dropped_lidar_points_are_shown(small_dataset, tmp_path):
     pts.tofile(first)
     want = int((~np.isfinite(pts).all(axis=1)).sum())  # counted here, independently of the reader
     assert want == 4
-    r = cli("occviz.cli", "scene", "--dataroot", root, "--no-model", "--frames", 1, "--save", tmp_path / "a.rrd")
+    r = run_cli("occviz", "scene", "--dataroot", root, "--no-model", "--frames", 1, "--save", tmp_path / "a.rrd")
     assert r.returncode == 0, r.stderr
     assert f"{want} non-finite LiDAR points dropped" in r.stdout, r.stdout
-    r = cli("occviz.cli", "scene", "--dataroot", small_dataset, "--no-model", "--frames", 1, "--save", tmp_path / "b.rrd")
+    r = run_cli("occviz", "scene", "--dataroot", small_dataset, "--no-model", "--frames", 1, "--save", tmp_path / "b.rrd")
     assert r.returncode == 0 and "non-finite" not in r.stdout, r.stdout
 
 
 # --- unwritable outputs: one line, exit 2, before the work -------------------------------------------------
 def test_export_out_under_a_file(small_dataset, tmp_path):
     (tmp_path / "afile").write_text("x")
-    one_line_exit_2(cli("occviz.cli", "export", "--dataroot", small_dataset, "--no-model", "--out", tmp_path / "afile" / "rec"),
+    one_line_exit_2(run_cli("occviz", "export", "--dataroot", small_dataset, "--no-model", "--out", tmp_path / "afile" / "rec"),
                     "afile is a file")
 
 
 def test_export_out_under_a_read_only_parent(small_dataset, read_only_dir):
-    one_line_exit_2(cli("occviz.cli", "export", "--dataroot", small_dataset, "--no-model", "--out", read_only_dir / "rec"),
+    one_line_exit_2(run_cli("occviz", "export", "--dataroot", small_dataset, "--no-model", "--out", read_only_dir / "rec"),
                     "cannot create the folder")
 
 
 def test_scene_without_save_where_recordings_cannot_be_made(small_dataset, tmp_path):
     (tmp_path / "recordings").write_text("a file where the folder would go")
-    one_line_exit_2(cli("occviz.cli", "scene", "--dataroot", small_dataset, "--no-model", "--frames", 1, cwd=tmp_path),
+    one_line_exit_2(run_cli("occviz", "scene", "--dataroot", small_dataset, "--no-model", "--frames", 1, cwd=tmp_path),
                     "recordings")
     assert (tmp_path / "recordings").read_text() == "a file where the folder would go"
 
 
 def test_scene_without_save_in_a_read_only_working_directory(small_dataset, read_only_dir):
-    one_line_exit_2(cli("occviz.cli", "scene", "--dataroot", small_dataset, "--no-model", "--frames", 1, cwd=read_only_dir),
+    one_line_exit_2(run_cli("occviz", "scene", "--dataroot", small_dataset, "--no-model", "--frames", 1, cwd=read_only_dir),
                     "recordings")
 
 
@@ -239,23 +235,23 @@ def _session(tmp_path: Path, dataset: Path, out_dir: str, name: str = "review") 
 
 def test_session_output_dir_that_is_a_file(small_dataset, tmp_path):
     (tmp_path / "afile").write_text("x")
-    one_line_exit_2(cli("occviz.cli", "session", _session(tmp_path, small_dataset, str(tmp_path / "afile"))), "output.dir", "is a file")
+    one_line_exit_2(run_cli("occviz", "session", _session(tmp_path, small_dataset, str(tmp_path / "afile"))), "output.dir", "is a file")
 
 
 def test_session_output_dir_read_only(small_dataset, tmp_path, read_only_dir):
-    one_line_exit_2(cli("occviz.cli", "session", _session(tmp_path, small_dataset, str(read_only_dir))), "not writable")
+    one_line_exit_2(run_cli("occviz", "session", _session(tmp_path, small_dataset, str(read_only_dir))), "not writable")
 
 
 def test_eval_json_unwritable_is_refused_before_scoring(small_dataset, tmp_path):
     (tmp_path / "afile").write_text("x")
-    r = cli("occmodel.cli", "eval", "--data", small_dataset, "--json", tmp_path / "afile" / "x.json")
+    r = run_cli("occmodel", "eval", "--data", small_dataset, "--json", tmp_path / "afile" / "x.json")
     one_line_exit_2(r, "--json", "afile is a file")
     assert "frames scored" not in r.stdout
 
 
 def test_train_out_unwritable_is_refused_before_preprocessing(small_dataset, tmp_path):
     (tmp_path / "afile").write_text("x")
-    r = cli("occmodel.cli", "train", "--data", small_dataset, "--out", tmp_path / "afile" / "m.safetensors", "--epochs", 1)
+    r = run_cli("occmodel", "train", "--data", small_dataset, "--out", tmp_path / "afile" / "m.safetensors", "--epochs", 1)
     one_line_exit_2(r, "--out", "afile is a file")
     assert "training frames" not in r.stdout
 
@@ -263,7 +259,7 @@ def test_train_out_unwritable_is_refused_before_preprocessing(small_dataset, tmp
 def test_train_out_existing_folder_writes_nothing_beside_it(small_dataset, tmp_path):
     (tmp_path / "ckpt").mkdir()
     before = sorted(p.name for p in tmp_path.iterdir())
-    one_line_exit_2(cli("occmodel.cli", "train", "--data", small_dataset, "--out", tmp_path / "ckpt", "--epochs", 1),
+    one_line_exit_2(run_cli("occmodel", "train", "--data", small_dataset, "--out", tmp_path / "ckpt", "--epochs", 1),
                     "is a folder", "model.safetensors")
     assert sorted(p.name for p in tmp_path.iterdir()) == before
     assert list((tmp_path / "ckpt").iterdir()) == []

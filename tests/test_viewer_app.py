@@ -21,7 +21,8 @@ from occviz.sinks.viser.frames import select
 from occviz.sinks.viser.probe import ViserProbe
 from occviz.sinks.viser.scene import node_name
 from netutil import own_non_loopback_ipv4, refused
-from viewer_support import occviz, start_serving, stop, tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
+from viewer_support import start_serving, stop, torch_threads
+from conftest import run_cli
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +31,7 @@ def ds(small_dataset):
 
 
 @pytest.fixture(scope="module")
-def app(ds, tiny_predictor):  # noqa: F811
+def app(ds, tiny_predictor):
     with torch_threads(1):  # the app infers on its own threads; the setting is per process
         a = viser_app(ds, ds.scenes[0].name, tiny_predictor, port=0)  # the default host: what a user gets
         a.serve()
@@ -103,7 +104,7 @@ def test_first_frame_shows_the_default_layers(app, probe):
     assert nodes["/occ/pred"] == int((app.frame(0).layers.voxels["pred"].labels != FREE).sum()) > 0
 
 
-def test_every_layer_has_a_checkbox(app, tiny_predictor):  # noqa: F811
+def test_every_layer_has_a_checkbox(app, tiny_predictor):
     depth = tiny_predictor.decoder_depth
     want = {"camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred", "errors/tp", "errors/fp", "errors/fn",
             "errors/wrong_class", *(f"levels/{k}/{s}" for k in range(depth) for s in ("generated", "kept", "pruned")),
@@ -358,9 +359,9 @@ def test_scene_command_serves_viser_and_stops_on_ctrl_c(small_dataset):
 
 
 def test_scene_command_rejects_rerun_options_for_viser(small_dataset, tmp_path):
-    r = occviz("scene", "--backend", "viser", "--dataroot", small_dataset, "--no-model", "--save", tmp_path / "x.rrd")
+    r = run_cli("occviz", "scene", "--backend", "viser", "--dataroot", small_dataset, "--no-model", "--save", tmp_path / "x.rrd")
     assert r.returncode == 2 and "Rerun options" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    r = occviz("scene", "--backend", "vizer", "--dataroot", small_dataset, "--no-model")
+    r = run_cli("occviz", "scene", "--backend", "vizer", "--dataroot", small_dataset, "--no-model")
     assert r.returncode == 2 and "expected rerun or viser" in r.stderr, r.stderr
 
 

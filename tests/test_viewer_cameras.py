@@ -20,7 +20,8 @@ from conftest import DEVKIT_COUNTS
 from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
 from rrdutil import Layout, Recording
-from viewer_support import occviz
+from conftest import run_cli
+
 
 CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 GRID = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]  # the order
@@ -64,7 +65,7 @@ def block_recording(small_dataset, tmp_path_factory):
         sem[BLOCK] = CAR
         np.savez_compressed(preds / f"{tok}.npz", semantics=sem)
     out = tmp_path_factory.mktemp("rec") / "block.rrd"
-    r = occviz("scene", name, "--dataroot", small_dataset, "--pred", preds, "--save", out)
+    r = run_cli("occviz", "scene", name, "--dataroot", small_dataset, "--pred", preds, "--save", out)
     assert r.returncode == 0, r.stderr
     return ds, name, out, Recording(out)
 
@@ -123,7 +124,7 @@ def test_default_layout_is_a_2x3_grid_of_the_six_cameras(block_recording):
 
 def test_real_keyframe_shows_six_cameras_with_the_devkits_point_counts(real_nuscenes_root, tmp_path):
     out = tmp_path / "real.rrd"
-    r = occviz("scene", "--dataroot", real_nuscenes_root, "--no-model", "--save", out)
+    r = run_cli("occviz", "scene", "--dataroot", real_nuscenes_root, "--no-model", "--save", out)
     assert r.returncode == 0, r.stderr
     rec = Recording(out)
     ds = NuScenes(real_nuscenes_root)
@@ -151,7 +152,7 @@ def test_a_damaged_side_camera_image_is_one_line_and_no_recording(small_dataset,
         img = cv2.imread(str(target))
         cv2.imwrite(str(target), cv2.resize(img, (800, 450)))
     out = tmp_path / "x.rrd"
-    r = occviz("scene", name, "--dataroot", root, "--no-model", "--save", out)
+    r = run_cli("occviz", "scene", name, "--dataroot", root, "--no-model", "--save", out)
     assert r.returncode == 2, r.stderr
     assert rel in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not out.exists() and not list(tmp_path.glob(".x.rrd*"))

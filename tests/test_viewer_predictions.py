@@ -12,7 +12,8 @@ from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.data.nuscenes import NuScenes
 from occmodel.eval.metrics import evaluation_mask
 from rrdutil import Layout, Recording
-from viewer_support import occviz, rank_rows, tiny_checkpoint  # noqa: F401 (fixture)
+from viewer_support import rank_rows
+from conftest import run_cli
 
 VAL = "scene-0002"  # the small dataset's val scene (annotations.json of the synthetic generator)
 
@@ -59,7 +60,7 @@ def dirs(tmp_path_factory, frames, erased):
 def compared(small_dataset, dirs, tmp_path_factory):
     out = tmp_path_factory.mktemp("cmp") / "cmp.rrd"
     a, b = dirs
-    r = occviz("scene", VAL, "--dataroot", small_dataset, "--pred", a, "--pred", b, "--pred-name", "perfect",
+    r = run_cli("occviz", "scene", VAL, "--dataroot", small_dataset, "--pred", a, "--pred", b, "--pred-name", "perfect",
                "--pred-name", "erased", "--save", out)
     assert r.returncode == 0, r.stderr
     assert "occ3d layout" in r.stderr and "per-scene layout" in r.stderr  # says which layout it found
@@ -77,7 +78,7 @@ def idx(rows):
 
 def test_one_folder_drives_prediction_errors_metrics_and_says_it_has_no_levels(small_dataset, dirs, frames, tmp_path):
     out = tmp_path / "a.rrd"
-    r = occviz("scene", VAL, "--dataroot", small_dataset, "--pred", dirs[0], "--save", out)
+    r = run_cli("occviz", "scene", VAL, "--dataroot", small_dataset, "--pred", dirs[0], "--save", out)
     assert r.returncode == 0, r.stderr
     rec = Recording(out)
     for path in ("world/ego/occ/pred", "world/ego/occ/errors/tp", "bev/pred", "bev/gt", "world/ego/cam_front/overlay/pred",
@@ -134,7 +135,7 @@ def test_worst_ranks_by_the_folder(small_dataset, ds, frames, tmp_path):
         sem = np.full_like(f.gt.semantics, FREE) if f.sample_token == bad else f.gt.semantics
         np.savez(folder / f"{f.sample_token}.npz", sem)
     out = tmp_path / "w.rrd"
-    r = occviz("worst", "--dataroot", small_dataset, "--pred", folder, "--top", 2, "--out", out)
+    r = run_cli("occviz", "worst", "--dataroot", small_dataset, "--pred", folder, "--top", 2, "--out", out)
     assert r.returncode == 0, r.stderr
     ranks = rank_rows(out, "metrics/miou", "Scalars:scalars")
     assert ranks[0] == (1, [0.0]) and ranks[1] == (2, [1.0])
@@ -144,7 +145,7 @@ def test_worst_ranks_by_the_folder(small_dataset, ds, frames, tmp_path):
 
 def test_export_refuses_a_folder_missing_frames_and_writes_nothing(small_dataset, dirs, tmp_path):
     out = tmp_path / "out"
-    r = occviz("export", "--dataroot", small_dataset, "--pred", dirs[0], "--out", out)  # train scene not covered
+    r = run_cli("occviz", "export", "--dataroot", small_dataset, "--pred", dirs[0], "--out", out)  # train scene not covered
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()[-1:]) == 1
     assert "have no prediction" in r.stderr and "scene-0001" in r.stderr
     assert not out.exists() or not list(out.iterdir())
@@ -157,7 +158,7 @@ def test_a_bad_prediction_file_stops_the_recording_with_one_line(small_dataset, 
         np.savez(folder / f"{f.sample_token}.npz", semantics=f.gt.semantics)
     np.savez(folder / f"{frames[2].sample_token}.npz", semantics=f.gt.semantics.astype(np.float32))
     out = tmp_path / "x.rrd"
-    r = occviz("scene", VAL, "--dataroot", small_dataset, "--pred", folder, "--save", out)
+    r = run_cli("occviz", "scene", VAL, "--dataroot", small_dataset, "--pred", folder, "--save", out)
     assert r.returncode == 2 and f"{frames[2].sample_token}.npz" in r.stderr and "dtype float32" in r.stderr
     assert "Traceback" not in r.stderr
     assert not out.exists() and not list(tmp_path.glob(".x.rrd*"))
@@ -165,7 +166,7 @@ def test_a_bad_prediction_file_stops_the_recording_with_one_line(small_dataset, 
 
 def test_pred_options_that_contradict_are_refused(small_dataset, dirs, tmp_path):
     for extra, what in ((["--no-model"], "--no-model and --pred"), (["--pred", dirs[0], "--pred", dirs[1]], "at most two")):
-        r = occviz("scene", VAL, "--dataroot", small_dataset, "--pred", dirs[0], *extra, "--save", tmp_path / "x.rrd")
+        r = run_cli("occviz", "scene", VAL, "--dataroot", small_dataset, "--pred", dirs[0], *extra, "--save", tmp_path / "x.rrd")
         assert r.returncode == 2 and what in r.stderr, r.stderr
 
 
@@ -173,7 +174,7 @@ def test_precision_options_that_cannot_apply_are_refused(small_dataset, dirs, tm
     for extra, what in ((["--no-model"], "with --no-model none runs"), (["--pred", dirs[0]], "with --pred none runs"),
                         ([], "--precision fp16: expected one of fp32, bf16")):
         prec = "fp16" if not extra else "bf16"
-        r = occviz("scene", VAL, "--dataroot", small_dataset, "--precision", prec, *extra, "--save", tmp_path / "x.rrd")
+        r = run_cli("occviz", "scene", VAL, "--dataroot", small_dataset, "--precision", prec, *extra, "--save", tmp_path / "x.rrd")
         assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert not (tmp_path / "x.rrd").exists()
 
@@ -196,7 +197,7 @@ def test_a_session_with_model_pred_records_the_folder(small_dataset, dirs, tmp_p
     toml.write_text(f'[data]\nsource = "folder"\ndataroot = "{small_dataset}"\n[select]\nscenes = ["{VAL}"]\n'
                     f'[model]\npred = ["{a}", "{b}"]\npred_names = ["perfect", "erased"]\n'
                     f'[view]\nbackend = "rerun"\nlayers = ["pred", "compare"]\n[output]\ndir = "{tmp_path / "rec"}"\n')
-    r = occviz("session", toml)
+    r = run_cli("occviz", "session", toml)
     assert r.returncode == 0, r.stderr
     rec = Recording(tmp_path / "rec" / f"{VAL}.rrd")
     occ = {p for p in rec.paths if p.startswith("world/ego/occ/")}
@@ -204,7 +205,7 @@ def test_a_session_with_model_pred_records_the_folder(small_dataset, dirs, tmp_p
                    ("a_right_b_wrong", "b_right_a_wrong", "both_wrong"))}
     bad = tmp_path / "bad.toml"
     bad.write_text(toml.read_text().replace("[model]\n", '[model]\ncheckpoint = "x.safetensors"\n'))
-    r = occviz("session", bad)
+    r = run_cli("occviz", "session", bad)
     assert r.returncode == 2 and "model.pred and model.checkpoint" in r.stderr
 
 
@@ -243,7 +244,7 @@ def test_tokens_the_dataset_does_not_know_are_reported(small_dataset, frames, tm
     for f in frames:
         np.savez(folder / f"{f.sample_token}.npz", semantics=f.gt.semantics)
     np.savez(folder / f"{'f' * 32}.npz", semantics=frames[0].gt.semantics)
-    r = occviz("scene", VAL, "--dataroot", small_dataset, "--pred", folder, "--save", tmp_path / "x.rrd")
+    r = run_cli("occviz", "scene", VAL, "--dataroot", small_dataset, "--pred", folder, "--save", tmp_path / "x.rrd")
     assert r.returncode == 0, r.stderr
     assert "1 predictions for sample tokens" in r.stderr and "f" * 32 in r.stderr
 
@@ -277,7 +278,7 @@ def test_occviz_scene_serves_a_comparison_in_viser(small_dataset, dirs):
         assert stop(proc) == 0
 
 
-def test_a_folder_written_by_predict_records_what_the_checkpoint_records(small_dataset, tiny_checkpoint, tmp_path):  # noqa: F811
+def test_a_folder_written_by_predict_records_what_the_checkpoint_records(small_dataset, tiny_checkpoint, tmp_path):
     import subprocess
     import sys
 
@@ -290,7 +291,7 @@ def test_a_folder_written_by_predict_records_what_the_checkpoint_records(small_d
     recs = {}
     for how, args in (("model", ["--checkpoint", tiny_checkpoint]), ("folder", ["--pred", out])):
         path = tmp_path / f"{how}.rrd"
-        r = occviz("scene", VAL, "--dataroot", small_dataset, *args, "--save", path)
+        r = run_cli("occviz", "scene", VAL, "--dataroot", small_dataset, *args, "--save", path)
         assert r.returncode == 0, r.stderr
         recs[how] = Recording(path)
     # where the false negatives were lost needs the model's decoder levels: a folder has none (occviz.layers.attribution)

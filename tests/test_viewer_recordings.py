@@ -11,7 +11,8 @@ from occmodel.data.nuscenes import NuScenes
 from occmodel.eval.metrics import evaluation_mask, frame_metrics
 from occviz.pipeline.ranking import Criterion
 from rrdutil import Recording
-from viewer_support import occviz, rank_rows, tiny_checkpoint, tiny_predictor, torch_threads  # noqa: F401 (fixtures)
+from viewer_support import rank_rows, torch_threads
+from conftest import run_cli
 
 FRAMES = 2  # keyframes exported per scene: enough for "one row per frame", cheap on 2 cores
 BASE = ["world/ego", "world/ego/cam_front", "world/ego/cam_front/image", "world/ego/cam_front/lidar", "world/ego/lidar",
@@ -34,15 +35,15 @@ def component(path: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def exported(small_dataset, tiny_checkpoint, tmp_path_factory):  # noqa: F811
+def exported(small_dataset, tiny_checkpoint, tmp_path_factory):
     out = tmp_path_factory.mktemp("export")
-    r = occviz("export", "--dataroot", small_dataset, "--out", out, "--checkpoint", tiny_checkpoint, "--frames", FRAMES)
+    r = run_cli("occviz", "export", "--dataroot", small_dataset, "--out", out, "--checkpoint", tiny_checkpoint, "--frames", FRAMES)
     assert r.returncode == 0, r.stderr
     return out, r
 
 
 @pytest.fixture(scope="module")
-def expected(small_dataset, tiny_predictor):  # noqa: F811
+def expected(small_dataset, tiny_predictor):
     """What the recordings must hold, computed here from the Predictor and occmodel.eval.metrics."""
     ds = NuScenes(small_dataset)
     out = {}
@@ -65,7 +66,7 @@ def test_export_writes_one_recording_per_scene_and_no_partial_files(exported, sm
         assert f"{n}.rrd" in r.stdout
 
 
-def test_every_path_has_one_row_per_frame(exported, expected, tiny_predictor):  # noqa: F811
+def test_every_path_has_one_row_per_frame(exported, expected, tiny_predictor):
     out, _ = exported
     ds, _ = expected
     for s in ds.scenes:
@@ -77,7 +78,7 @@ def test_every_path_has_one_row_per_frame(exported, expected, tiny_predictor):  
         assert any(p.startswith("metrics/class/") for p in rec.paths)
 
 
-def test_decoder_levels_equal_the_predictors_depth(exported, expected, tiny_predictor):  # noqa: F811
+def test_decoder_levels_equal_the_predictors_depth(exported, expected, tiny_predictor):
     out, _ = exported
     ds, _ = expected
     for s in ds.scenes:
@@ -133,7 +134,7 @@ def test_metric_scalars_equal_occmodel_metrics(exported, expected):
 
 # --- worst -----------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_worst_records_the_lowest_miou_frames_in_rank_order(small_dataset, tiny_checkpoint, tiny_predictor, tmp_path):  # noqa: F811
+def test_worst_records_the_lowest_miou_frames_in_rank_order(small_dataset, tiny_checkpoint, tiny_predictor, tmp_path):
     ds = NuScenes(small_dataset)
     val = [(name, i, tok) for name in ds.split_scenes("val") for i, tok in enumerate(ds.sample_tokens(name))]
     scores = []
@@ -144,7 +145,7 @@ def test_worst_records_the_lowest_miou_frames_in_rank_order(small_dataset, tiny_
         scores.append(frame_metrics(labels, f.gt.semantics, evaluation_mask(f))["miou"])
     top = 2
     out = tmp_path / "worst.rrd"
-    r = occviz("worst", "--dataroot", small_dataset, "--split", "val", "--top", top, "--out", out, "--checkpoint", tiny_checkpoint)
+    r = run_cli("occviz", "worst", "--dataroot", small_dataset, "--split", "val", "--top", top, "--out", out, "--checkpoint", tiny_checkpoint)
     assert r.returncode == 0, r.stderr
     recorded = rank_rows(out, "metrics/miou", "Scalars:scalars")
     assert [rk for rk, _ in recorded] == list(range(1, top + 1))
@@ -171,7 +172,7 @@ def test_criterion_ranks_by_one_class_and_rejects_unknown_names():
         Criterion.parse("class:cars")
 
 
-def test_worst_and_export_bad_input_is_one_line(small_dataset, tiny_checkpoint, tmp_path):  # noqa: F811
+def test_worst_and_export_bad_input_is_one_line(small_dataset, tiny_checkpoint, tmp_path):
     a_file = tmp_path / "taken"
     a_file.write_text("x")
     cases = [
@@ -182,7 +183,7 @@ def test_worst_and_export_bad_input_is_one_line(small_dataset, tiny_checkpoint, 
         (["export", "--dataroot", small_dataset, "--out", tmp_path / "e", "--checkpoint", tmp_path / "nope.safetensors"], "not found"),
     ]
     for args, message in cases:
-        r = occviz(*args)
+        r = run_cli("occviz", *args)
         assert r.returncode == 2, (args, r.stdout, r.stderr)
         assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
@@ -190,8 +191,8 @@ def test_worst_and_export_bad_input_is_one_line(small_dataset, tiny_checkpoint, 
 
 
 @pytest.mark.slow
-def test_bench_scene_reports_the_time_split_and_switch_latency(small_dataset, tiny_checkpoint):  # noqa: F811
-    r = occviz("bench", "scene", "--dataroot", small_dataset, "--frames", 2, "--viser-frames", 2, "--checkpoint", tiny_checkpoint)
+def test_bench_scene_reports_the_time_split_and_switch_latency(small_dataset, tiny_checkpoint):
+    r = run_cli("occviz", "bench", "scene", "--dataroot", small_dataset, "--frames", 2, "--viser-frames", 2, "--checkpoint", tiny_checkpoint)
     assert r.returncode == 0, r.stderr
     figures = {ln.split("|")[1].strip(): ln.split("|")[2].strip() for ln in r.stdout.splitlines() if ln.count("|") >= 3}
     assert figures["keyframes"] == "2"
@@ -203,7 +204,7 @@ def test_bench_scene_reports_the_time_split_and_switch_latency(small_dataset, ti
     assert figures["cached frame, all layers"].endswith("ms")
 
 
-def test_ranking_then_recording_the_worst_runs_the_model_once_per_frame(small_dataset, tiny_predictor, tmp_path):  # noqa: F811
+def test_ranking_then_recording_the_worst_runs_the_model_once_per_frame(small_dataset, tiny_predictor, tmp_path):
     from collections import Counter
 
     from occmodel.predictions.sources import ModelSource
@@ -229,7 +230,7 @@ def test_ranking_then_recording_the_worst_runs_the_model_once_per_frame(small_da
     assert [r for r, _ in rank_rows(tmp_path / "worst.rrd", "world/ego/occ/pred", "VoxelGridMap:voxel_indices")] == [1, 2]
 
 
-def test_worst_by_rayiou_ranks_by_each_frames_own_rayiou_and_records_its_rays(small_dataset, tiny_predictor, tmp_path):  # noqa: F811
+def test_worst_by_rayiou_ranks_by_each_frames_own_rayiou_and_records_its_rays(small_dataset, tiny_predictor, tmp_path):
     from collections import Counter
 
     from occmodel.eval import ray_cache

@@ -11,7 +11,8 @@ from occmodel.data.nuscenes import NuScenes
 from occviz.sessions import SessionError, load_session, parse_session, run_session
 from occviz.sinks.viser.probe import ViserProbe
 from rrdutil import Recording
-from viewer_support import occviz, rank_rows, start_session, stop, tiny_checkpoint  # noqa: F401 (fixture)
+from viewer_support import rank_rows, start_session, stop
+from conftest import run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "sessions" / "demo.toml"
@@ -26,7 +27,7 @@ def test_shipped_sessions_are_valid():
 
 
 @pytest.mark.slow
-def test_demo_session_serves_its_layers_and_mask_mode(small_dataset, tiny_checkpoint):  # noqa: F811
+def test_demo_session_serves_its_layers_and_mask_mode(small_dataset, tiny_checkpoint):
     proc, port = start_session(DEMO, "--dataroot", small_dataset, "--frames", 2, "--port", 0, "--checkpoint", tiny_checkpoint)
     try:
         with ViserProbe("127.0.0.1", port) as probe:
@@ -40,8 +41,8 @@ def test_demo_session_serves_its_layers_and_mask_mode(small_dataset, tiny_checkp
 
 
 @pytest.mark.slow
-def test_failure_review_session_records_the_worst_night_frames(small_dataset, tiny_checkpoint, tmp_path):  # noqa: F811
-    r = occviz("session", REVIEW, "--dataroot", small_dataset, "--top", 1, "--out", tmp_path, "--checkpoint", tiny_checkpoint)
+def test_failure_review_session_records_the_worst_night_frames(small_dataset, tiny_checkpoint, tmp_path):
+    r = run_cli("occviz", "session", REVIEW, "--dataroot", small_dataset, "--top", 1, "--out", tmp_path, "--checkpoint", tiny_checkpoint)
     assert r.returncode == 0, r.stderr
     path = tmp_path / "failure_review.rrd"
     assert path.is_file() and f"rerun {path}" in r.stdout.replace("\n", "")
@@ -98,7 +99,7 @@ def test_cli_reports_a_broken_session_in_one_line(tmp_path):
                           ([REVIEW, "--frames", 3], "select.frames applies to scenes"),
                           ([DEMO, "--top", 3], "--top applies to [select] worst"),
                           ([DEMO, "--precision", "fp8"], "model.precision = 'fp8' is not one of fp32, bf16")]:
-        r = occviz("session", *args)
+        r = run_cli("occviz", "session", *args)
         assert r.returncode == 2, (args, r.stderr)
         assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr

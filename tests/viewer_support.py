@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import queue
 import re
 import signal
@@ -11,21 +10,11 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
-import numpy as np
-import pytest
 import rerun.chunk as rrc
 import torch
 
-from occmodel.model import checkpoint as ckpt
-from occmodel.model.network import ModelConfig, OccupancyNet
-
-# One torch thread for the model in these tests: on a shared 2-core machine two intra-op threads run
-# the sparse network ~100x slower whenever another process holds a core (BENCHMARKS.md, viewer section).
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "200",  # COLUMNS: one line per message
-       "PYTHONFAULTHANDLER": "1"}  # a hung server prints its threads' stacks on SIGABRT (stop())
-
+from conftest import ENV
 
 @contextlib.contextmanager
 def torch_threads(n: int = 1):
@@ -38,37 +27,6 @@ def torch_threads(n: int = 1):
 
 
 URL = re.compile(r"at (http://127\.0\.0\.1:(\d+))")
-
-# Three levels -> decoder depth 2. Occupancy biases at 0 make each decoder level keep some generated
-# voxels and prune others, so every levels/<k>/{generated,kept,pruned} set is non-empty.
-TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])
-
-
-def save_tiny_checkpoint(folder: Path) -> Path:
-    torch.manual_seed(0)
-    net = OccupancyNet(ModelConfig(**TINY))
-    with torch.no_grad():
-        for head in net.completion.cls:
-            head.bias.fill_(0.0)
-    return ckpt.save(folder / "tiny.safetensors", net.eval(), np.ones(18))
-
-
-@pytest.fixture(scope="session")
-def tiny_checkpoint(tmp_path_factory) -> Path:
-    return save_tiny_checkpoint(tmp_path_factory.mktemp("tiny-model"))
-
-
-@pytest.fixture(scope="session")
-def tiny_predictor(tiny_checkpoint):
-    from occmodel.model.predictor import Predictor
-
-    return Predictor(tiny_checkpoint)
-
-
-def occviz(*args, cwd=None, timeout=600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "occviz.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd,
-                          timeout=timeout, env=ENV)
-
 
 def start_session(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]:
     """Start `occviz session ...` serving Viser; returns the process and the port it printed."""

@@ -43,7 +43,7 @@ def load_average() -> float | None:
 
 def bench_export(ds, scene: str, predictor, frames: int, out: Path | None = None) -> dict:
     """Record ``frames`` keyframes with every layer to an .rrd; wall time, split, size per frame."""
-    from occviz.sinks.rerun.app import record_to_file
+    from occviz.pipeline.recordings import record_to_file
 
     timed = TimedPredictor(predictor)
     load_before = load_average()

@@ -67,7 +67,7 @@ def show_rerun(ds, scene, start: int, stop: int | None, sources, out, *, save: P
                host: str = "127.0.0.1", port: int = 9090, region: str = DEFAULT_REGION) -> None:
     """Record ``scene`` to ``save``, to the web viewer (``web``), or to the native viewer; without a
     screen, to recordings/<scene>.rrd, saying so."""
-    from occviz.sinks.rerun.app import record_to_file, record_to_viewer, recording_path, serve_web
+    from occviz.pipeline.recordings import record_to_file, record_to_viewer, recording_path, serve_web
     from occviz.sinks.rerun.sink import has_display
 
     if save is not None:

@@ -1,4 +1,4 @@
-"""Rerun front end: record a scene to a file, to a spawned native viewer, or to the web viewer."""
+"""A scene recorded through the pipeline to a file, to a spawned native viewer, or to the web viewer."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from typing import Optional
 from rich.console import Console
 
 from occmodel.eval.regions import DEFAULT_REGION
-from occviz.pipeline.sources import load_predictor  # noqa: F401 (kept importable from here)
 
 err = Console(stderr=True)
 out = Console(soft_wrap=True)  # URLs and paths stay whole, copyable
