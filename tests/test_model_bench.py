@@ -37,7 +37,7 @@ def test_model_bench_reports_every_figure(small_dataset, tmp_path):
     res = run_model_bench(small_dataset, path, devices=["cpu"], repeats=2, dense=False, frames=2)
     r = res["results"][0]
     assert r["own"] == "front" and r["batch1"]["own"] and not r["all360"]["own"]
-    assert r["batch1"]["total"] > 0 and r["batch1"]["peak_mb"] >= 0 and r["batch6"]["per_frame_ms"] > 0
+    assert r["batch1"]["total"] > 0 and r["batch1"]["peak_mb"] > 0 and r["batch6"]["per_frame_ms"] > 0
     assert r["batch1"]["old_total"] > 0 and r["all360"]["old_network"] > 0  # the old loop, same run
     assert r["all360"]["voxels"] > r["input_voxels"][0] and r["all360"]["fps"] > 0
     assert (r["all360"]["cameras"], r["all360"]["sweeps"]) == (6, SWEEPS_360)  # the bundled 360 model's input
@@ -59,7 +59,7 @@ def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_tw
     assert h["voxels"] == a["voxels"] and h["total"] >= h["fusion"] + h["network"] - 1e-6 and h["network"] > 0
     assert r["own"] == "360" and a["own"] and (a["cameras"], a["sweeps"], a["sweeps_used"]) == (6, 3, 3)
     assert a["total"] >= a["fusion"] + a["network"] - 1e-6 and a["fusion"] > 0  # the whole frame, fusion included
-    assert isinstance(r["dense"]["batch1"]["per_frame_ms"], float)  # the dense twin, same run
+    assert r["dense"]["batch1"]["per_frame_ms"] > 0  # the dense twin, same run
     assert r["batch1"]["voxels"] < a["voxels"]  # the front input fed to the same network, as a cost figure
     text = format_report(res)
     row = next(ln for ln in text.splitlines() if ln.startswith("| cpu | 360 | 1 |"))
@@ -117,21 +117,22 @@ def test_engine_bench_reports_old_loop_dense_and_growth():
     text = format_table(res)
     assert text.startswith("Machine: ") and "old loop" in text and "Growth fit" in text
     assert "Faster than the old loop at every size: " in text
-    # the speed probe that makes runs comparable: a 1024^3 GEMM at this machine's rate, not a constant
-    probe = res["machine"]["gemm_gflops"]
-    a = torch.randn(1024, 1024)
-    t0 = time.perf_counter()
-    for _ in range(3):
-        a @ a
-    mine = 3 * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
-    assert mine / 4 < probe < mine * 4 and f"fp32 GEMM {probe:.0f} GFLOP/s" in text
-    half = res["machine"]["bf16_gemm_gflops"]  # and the bf16 rate beside it (AMX or not)
-    b = a.bfloat16()
-    t0 = time.perf_counter()
-    for _ in range(3):
-        b @ b
-    mine16 = 3 * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
-    assert mine16 / 4 < half < mine16 * 4 and f"(bf16 {half:.0f})" in text
+    probe, half = res["machine"]["gemm_gflops"], res["machine"]["bf16_gemm_gflops"]
+    assert f"fp32 GEMM {probe:.0f} GFLOP/s" in text and f"(bf16 {half:.0f})" in text
+
+
+def test_the_speed_probe_reports_rates_from_its_timings(monkeypatch):
+    """With a clock that moves 5 ms between the two reads around each timed call, a 1024^3 GEMM is
+    2 * 1024^3 / 0.005 s = 429.5 GFLOP/s and the gather of 2^18 rows of 32 floats (read + write)
+    2 * 2^18 * 32 * 4 B / 0.005 s = 13.4 GB/s."""
+    from occmodel.bench import machine as m
+
+    ticks = iter(range(10 ** 6))
+    monkeypatch.setattr(m.time, "perf_counter", lambda: next(ticks) * 0.005)  # two reads per timed call
+    r = m.speed_probe(repeats=3)
+    assert r["gemm_gflops"] == pytest.approx(2 * 1024 ** 3 / 0.005 / 1e9)
+    assert r["bf16_gemm_gflops"] == pytest.approx(2 * 1024 ** 3 / 0.005 / 1e9)
+    assert r["gather_gbs"] == pytest.approx(2 * (1 << 18) * 32 * 4 / 0.005 / 1e9)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")

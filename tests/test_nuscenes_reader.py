@@ -148,7 +148,7 @@ def test_real_cameras_have_their_own_timestamps_poses_and_lenses(real_frame):
     assert len({c.timestamp for c in cams.values()}) == 6
     assert all(c.image.shape == (900, 1600, 3) and c.image.dtype == np.uint8 for c in cams.values())
     assert all(c.path.startswith(f"samples/{ch}/") for ch, c in cams.items())
-    # CAM_BACK has the wide lens (SOURCE.md / issue 8: 809 px against ~1,260 px)
+    # CAM_BACK has the wide lens (SOURCE.md: 809 px against ~1,260 px)
     assert 780 < cams["CAM_BACK"].intrinsics[0, 0] < 840 and cams["CAM_FRONT"].intrinsics[0, 0] > 1200
     # the CAM_FRONT views keep their old meaning
     assert real_frame.image is cams["CAM_FRONT"].image and real_frame.ego_to_global_cam is cams["CAM_FRONT"].ego_to_global

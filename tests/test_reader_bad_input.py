@@ -1,4 +1,4 @@
-"""Broken datasets the readers must refuse with one line naming what is wrong (issue 12)."""
+"""Broken datasets the readers must refuse with one line naming what is wrong."""
 
 from __future__ import annotations
 
