@@ -252,6 +252,13 @@ class NuScenes:
             raise self._unknown(sample_token)
         return self.occ.path(self._scene_of_sample(i).name, sample_token) is not None
 
+    def lidar_pose(self, sample_token: str) -> tuple[np.ndarray, np.ndarray]:
+        """(ego_to_global at the keyframe's LiDAR timestamp, lidar_to_ego), from the tables alone (no
+        sensor file is read): what a scene-wide computation over keyframe poses needs (RayIoU's origins)."""
+        _, _, rows = self._keyframe_rows(sample_token)
+        row = int(rows[LIDAR_COL])
+        return self._pose(row), self._extrinsic(row)
+
     # --- sample_data rows -------------------------------------------------------------------
     def _file(self, row: int) -> tuple[Path, str]:
         """(path, shown) of a sample_data row's file, refusing names that would leave the dataroot."""

@@ -88,25 +88,15 @@ def keyframe_origins(lidar_positions: np.ndarray, ego_to_global: np.ndarray) -> 
     return kept
 
 
-def lidar_pose(dataset, sample_token: str) -> tuple[np.ndarray, np.ndarray]:
-    """(ego_to_global at the LiDAR timestamp, lidar_to_ego) of a keyframe, from the table index
-    alone (no sensor file is read)."""
-    _, _, rows = dataset._keyframe_rows(sample_token)
-    from occmodel.data.index import LIDAR_COL
-
-    row = int(rows[LIDAR_COL])
-    return dataset._pose(row), dataset._extrinsic(row)
-
-
 def dataset_origins(dataset, sample_token: str) -> np.ndarray:
     """:func:`keyframe_origins` of a keyframe of a :class:`occmodel.data.nuscenes.NuScenes`: its
     scene's keyframes' LiDAR positions (ego pose @ LiDAR calibration translation)."""
     scene, _ = dataset.resolve(sample_token)
     positions = []
     for tok in dataset.sample_tokens(scene.token):
-        e2g, l2e = lidar_pose(dataset, tok)
+        e2g, l2e = dataset.lidar_pose(tok)
         positions.append(e2g[:3, :3] @ l2e[:3, 3] + e2g[:3, 3])
-    e2g, _ = lidar_pose(dataset, sample_token)
+    e2g, _ = dataset.lidar_pose(sample_token)
     return keyframe_origins(np.array(positions), e2g)
 
 
