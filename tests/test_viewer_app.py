@@ -48,7 +48,8 @@ def probe(app):
 
 
 def expected_nodes(app: ViserApp) -> dict[str, int | None]:
-    """Visible node -> instance count (None for non-voxel nodes) that the GUI state asks for."""
+    """Visible node -> instance count (None for non-voxel nodes) that the GUI state asks for, given the
+    layers the app described (those are checked against the files and the model in truth() below)."""
     i = app.current_index()
     vf = app.frame(i)
     out = {}
@@ -97,11 +98,30 @@ def test_serves_the_page_on_loopback_and_nowhere_else(app):
     assert refused(ip, port), f"the page answers on {ip}:{port}; it should be reachable on 127.0.0.1 only"
 
 
-def test_first_frame_shows_the_default_layers(app, probe):
+def truth(ds, predictor, index: int) -> dict[str, int]:
+    """Voxel counts of a keyframe computed here, from labels.npz and the model itself: not from the app."""
+    token = ds.sample_tokens(ds.scenes[0].name)[index]
+    frame = ds.frame(token)
+    with np.load(ds.dataroot / "gts" / ds.scenes[0].name / token / "labels.npz") as z:
+        gt, mask = z["semantics"], z["mask_camera"].astype(bool)
+    pred = predictor.predict(frame).labels
+    return {"gt": int((gt != FREE).sum()), "pred": int((pred != FREE).sum()),
+            "errors/fp": int(((pred != FREE) & (gt == FREE) & mask).sum()),
+            "errors/fn": int(((pred == FREE) & (gt != FREE) & mask).sum())}
+
+
+def test_the_described_layers_are_the_files_and_the_model(app, ds, tiny_predictor):
+    """The layers every other test compares the page with hold what the data and the model say."""
+    for i in (0, 1):
+        v = app.frame(i).layers.voxels
+        assert {k: len(v[k]) for k in ("gt", "pred", "errors/fp", "errors/fn")} == truth(ds, tiny_predictor, i)
+
+
+def test_first_frame_shows_the_default_layers(app, probe, ds, tiny_predictor):
     assert app.current_index() == 0
     nodes = visible(probe)
     assert "/cam_front" in nodes and "/occ/pred" in nodes and "/occ/gt" not in nodes
-    assert nodes["/occ/pred"] == int((app.frame(0).layers.voxels["pred"].labels != FREE).sum()) > 0
+    assert nodes["/occ/pred"] == truth(ds, tiny_predictor, 0)["pred"] > 0
 
 
 def test_every_layer_has_a_checkbox(app, tiny_predictor):
