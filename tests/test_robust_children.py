@@ -43,7 +43,7 @@ def test_stop_ends_the_child_and_its_own_children():
 def test_children_end_when_the_parent_exits_or_is_killed():
     # the parent: spawns through occviz.system.children, prints the child's pid, then exits or waits to be killed
     for how in ("exit", "kill"):
-        code = ("import sys, time; from occviz import children; "
+        code = ("import sys, time; from occviz.system import children; "
                 "p = children.spawn([sys.executable, '-c', 'import time; time.sleep(120)']); print(p.pid, flush=True); "
                 + ("sys.exit(0)" if how == "exit" else "time.sleep(120)"))
         parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
