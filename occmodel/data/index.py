@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import gc
 import hashlib
-import json
 import os
 import sys
 import time
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from occmodel.runtime import checked_file
 from occmodel.runtime.errors import DataError
 from occmodel.data.frame import CAMERAS
 from occmodel.data.rows import iter_rows, raw_poses, raw_strings
@@ -297,39 +297,24 @@ def save(path: Path, index: TableIndex, stats: dict, table_dir: Path) -> None:
         body.append(arr.tobytes())
         offset += arr.nbytes
     blob = b"".join(body)
-    header = json.dumps({
-        "format": FORMAT, "tables": stats, "table_dir": str(table_dir.resolve()),
-        "digest": hashlib.sha256(blob).hexdigest(), "arrays": arrays, "meta": index.meta,
-    }).encode()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    from occmodel.runtime.atomic import write_bytes
-
-    write_bytes(path, MAGIC + len(header).to_bytes(8, "little") + header + blob)
+    checked_file.write(path, MAGIC, {"format": FORMAT, "tables": stats, "table_dir": str(table_dir.resolve()),
+                                     "arrays": arrays, "meta": index.meta}, blob)
 
 
 def load(path: Path, stats: dict, table_dir: Path) -> TableIndex | None:
     """The cached index, or None when it is absent, for other tables, or damaged in any way."""
-    try:
-        raw = path.read_bytes()
-    except OSError:
+    got = checked_file.read(path, MAGIC, {"format": FORMAT, "tables": stats, "table_dir": str(table_dir.resolve())})
+    if got is None:
         return None
+    header, body = got
     try:
-        if raw[:8] != MAGIC:
-            return None
-        n = int.from_bytes(raw[8:16], "little")
-        header = json.loads(raw[16 : 16 + n])
-        if header.get("format") != FORMAT or header.get("tables") != stats or header.get("table_dir") != str(table_dir.resolve()):
-            return None
-        body = memoryview(raw)[16 + n :]
-        if hashlib.sha256(body).hexdigest() != header["digest"]:
-            return None
         parts = {}
         for name, dtype, shape, offset, nbytes in header["arrays"]:
             if offset + nbytes > len(body):
                 return None
             parts[name] = np.frombuffer(body[offset : offset + nbytes], dtype=np.dtype(dtype)).reshape(shape)
         return TableIndex.from_parts(header["meta"], parts)
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+    except (ValueError, KeyError, TypeError):
         return None
 
 

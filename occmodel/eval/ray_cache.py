@@ -17,7 +17,6 @@ to 3 cm, enough to move a ray across the 1 m threshold).
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import sys
 import time
@@ -26,6 +25,7 @@ from typing import Iterable
 
 import numpy as np
 
+from occmodel.runtime import checked_file
 from occmodel.runtime.errors import DataError
 from occmodel.data.occ3d import KEYS
 from occmodel.eval import rayiou
@@ -64,36 +64,23 @@ def _header_key(labels_path: Path, origins: np.ndarray) -> dict:
 
 
 def save(path: Path, key: dict, labels: np.ndarray, depths: np.ndarray) -> None:
-    from occmodel.runtime.atomic import write_bytes
-
     body = np.ascontiguousarray(labels, np.uint8).tobytes() + np.ascontiguousarray(depths, np.float32).tobytes()
-    header = json.dumps({**key, "rays": int(len(labels)), "digest": hashlib.sha256(body).hexdigest()}).encode()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes(path, MAGIC + len(header).to_bytes(8, "little") + header + body)
+    checked_file.write(path, MAGIC, {**key, "rays": int(len(labels))}, body)
 
 
 def load(path: Path, key: dict) -> tuple[np.ndarray, np.ndarray] | None:
     """The cached (labels, depths), or None when absent, for other inputs, or damaged in any way."""
-    try:
-        raw = path.read_bytes()
-    except OSError:
+    got = checked_file.read(path, MAGIC, key)
+    if got is None:
         return None
+    header, body = got
     try:
-        if raw[:8] != MAGIC:
-            return None
-        n = int.from_bytes(raw[8:16], "little")
-        header = json.loads(raw[16 : 16 + n])
-        if any(header.get(k) != v for k, v in key.items()):
-            return None
-        body = memoryview(raw)[16 + n :]
         rays = int(header["rays"])
-        if len(body) != 5 * rays or hashlib.sha256(body).hexdigest() != header["digest"]:
-            return None
-        labels = np.frombuffer(body[:rays], np.uint8)
-        depths = np.frombuffer(body[rays:], np.float32)
-        return labels, depths
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+    except (KeyError, TypeError, ValueError):
         return None
+    if len(body) != 5 * rays:
+        return None
+    return np.frombuffer(body[:rays], np.uint8), np.frombuffer(body[rays:], np.float32)
 
 
 def _labels_path(dataset, sample_token: str) -> Path:

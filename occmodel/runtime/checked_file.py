@@ -1,0 +1,42 @@
+"""One file format for caches that must never be trusted blindly: an 8-byte magic, a JSON header
+(what the cache was made from, and the SHA-256 of the body) and the body. A reader gets the header
+and the body only when the magic, the caller's key fields and the digest all match; anything else
+(absent, another version, other inputs, truncated, damaged) reads as None and is rebuilt."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+
+def write(path: Path, magic: bytes, header: dict, body: bytes) -> None:
+    """Write atomically (a hidden temporary name, renamed when complete)."""
+    from occmodel.runtime.atomic import write_bytes
+
+    assert len(magic) == 8
+    head = json.dumps({**header, "digest": hashlib.sha256(body).hexdigest()}).encode()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes(path, magic + len(head).to_bytes(8, "little") + head + body)
+
+
+def read(path: Path, magic: bytes, key: dict) -> tuple[dict, memoryview] | None:
+    """(header, body) when ``path`` holds a whole file of this ``magic`` whose header agrees with every
+    field of ``key``; else None."""
+    try:
+        raw = path.read_bytes()
+    except OSError:
+        return None
+    try:
+        if raw[:8] != magic:
+            return None
+        n = int.from_bytes(raw[8:16], "little")
+        header = json.loads(raw[16 : 16 + n])
+        if not isinstance(header, dict) or any(header.get(k) != v for k, v in key.items()):
+            return None
+        body = memoryview(raw)[16 + n :]
+        if hashlib.sha256(body).hexdigest() != header.get("digest"):
+            return None
+        return header, body
+    except (ValueError, TypeError, UnicodeDecodeError):
+        return None
