@@ -19,7 +19,7 @@ import numpy as np
 
 from occmodel import geometry
 from occmodel.classes import FREE, NUM_CLASSES, NUM_SEMANTIC
-from occmodel.eval.regions import DEFAULT_REGION, REGIONS, region_error  # noqa: F401 (REGIONS: importable from here, as before)
+from occmodel.eval.regions import DEFAULT_REGION, REGIONS, region_error  # noqa: F401 (REGIONS: importable from here)
 
 # Distance bands of the tables (Occ3D-style breakdown): radial distance of the voxel centre from the
 # ego origin in the xy plane. The grid's corners (40..56.6 m) fall in no band.

@@ -14,7 +14,7 @@ scaling; CAM_FRONT, which the reader decodes at full size anyway, is area-averag
 position scaled to it (``reduced_position``), only for the cameras that paint some point, on a small
 thread pool (the decoder releases the GIL). tests/test_model_fusion_speed.py
 bounds what that changes against a full-size bilinear sample on the real images. The front-only input
-(the paper's) samples CAM_FRONT at full size, as before, so its checkpoints see what they were trained on.
+(the paper's) samples CAM_FRONT at full size, what its checkpoints were trained on.
 Optional image features (off by default; the paper's ablation found no gain): any callable
 ``image (H,W,3) uint8 -> 3 feature maps (C_i,H_i,W_i)`` is sampled at the same projected points with
 coordinates scaled to each map, and its channels are appended after the 4 base features.

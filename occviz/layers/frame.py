@@ -25,7 +25,7 @@ from occmodel.classes import FREE, PALETTE
 from occmodel.data.frame import FRONT, Frame
 from occviz.layers import names
 from occviz.layers.attribution import stage_layers
-from occviz.layers.names import (  # noqa: F401 (the vocabulary, importable from here as before)
+from occviz.layers.names import (  # noqa: F401 (the vocabulary, importable from here)
     CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR_SETS, LABELS, LAYER_GROUPS, LAYER_NAMES, LEVEL_SETS, MODEL_LAYERS,
     is_masked, is_model_layer, known_layer, layer_label, layer_names, layer_predicate, model_key, prefixed, unprefixed)
 
@@ -101,7 +101,7 @@ class FrameLayers:
     """Everything to show for one keyframe. Poses are relative to the ego at the LiDAR timestamp,
     the frame the Occ3D labels live in. ``cameras``: one group per camera the frame has, in
     nuScenes' order (``occmodel.data.frame.CAMERAS``); ``image``, ``cam_to_ego``, ``intrinsics`` and
-    ``lidar_2d`` are CAM_FRONT's, as before the viewer showed six cameras."""
+    ``lidar_2d`` are CAM_FRONT's (the front camera is every model's)."""
 
     index: int
     sample_token: str
