@@ -22,10 +22,11 @@ coordinates scaled to each map, and its channels are appended after the 4 base f
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -107,29 +108,66 @@ def reduced_position(uv: np.ndarray, full_hw: tuple[int, int], small_hw: tuple[i
     return np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], axis=1)
 
 
-def paint(views: dict, choice: "CameraChoice", cameras: Sequence[str], reduction: int = 1) -> np.ndarray:
+def sample_colours(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(M,3) float32 colours of an (H,W,3) uint8 image at (M,2) pixel positions: the bilinear sample of
+    :func:`bilinear_sample` (positions clamped to the image) done by ``cv2.remap`` in one pass, which
+    quantises the sub-pixel position to 1/32 pixel and rounds the colour to an integer (within 0.5 of
+    the exact bilinear value on a smooth image; tests/test_model_fusion_speed.py)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    if len(uv) == 0:
+        return np.zeros((0, image.shape[2]), np.float32)
+    mx = np.clip(uv[:, 0], 0, w - 1).astype(np.float32)[None]
+    my = np.clip(uv[:, 1], 0, h - 1).astype(np.float32)[None]
+    out = cv2.remap(np.ascontiguousarray(image), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(len(uv), -1).astype(np.float32)
+
+
+_POOL: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _decode_pool() -> ThreadPoolExecutor:
+    """The process's JPEG decode threads (made again in a forked child, whose copy has no threads)."""
+    global _POOL
+    if _POOL is None or _POOL[0] != os.getpid():
+        _POOL = (os.getpid(), ThreadPoolExecutor(DECODE_THREADS, thread_name_prefix="occmodel-decode"))
+    return _POOL[1]
+
+
+def _start_decodes(views: dict, channels: Sequence[str], reduction: int) -> dict:
+    """``{channel: future of its image at 1/reduction}`` on the decode threads, when several cameras at
+    a reduced size are decoded (else ``{}``: decoded on demand in :func:`paint`)."""
+    if len(channels) < 2 or reduction == 1:
+        return {}
+    pool = _decode_pool()
+    return {ch: pool.submit(views[ch].reduced, reduction) for ch in channels}
+
+
+def paint(views: dict, choice: "CameraChoice", cameras: Sequence[str], reduction: int = 1,
+          decodes: dict | None = None) -> np.ndarray:
     """(M,3) float32 RGB 0..255 of each point from the camera ``choice`` picked (0 where none): each
-    image bilinearly sampled at the point's position, at 1/``reduction`` size. Only the cameras that
-    paint some point are decoded, on ``DECODE_THREADS`` threads when there are several."""
+    image bilinearly sampled at the point's position, at 1/``reduction`` size (:func:`sample_colours`).
+    Only the cameras that paint some point are decoded, on ``DECODE_THREADS`` threads when there are
+    several; ``decodes``: decodes already started (:func:`_start_decodes`)."""
     rgb = np.zeros((len(choice.camera), 3), np.float32)
-    used = [(ci, ch) for ci, ch in enumerate(cameras) if (choice.camera == ci).any()]
+    per_camera = np.bincount(choice.camera + 1, minlength=len(cameras) + 1)
+    used = [(ci, ch) for ci, ch in enumerate(cameras) if per_camera[ci + 1]]
     if not used:
         return rgb
-
-    def image_of(item):
-        return views[item[1]].reduced(reduction)
-
-    if len(used) > 1 and reduction > 1:
-        with ThreadPoolExecutor(min(DECODE_THREADS, len(used))) as pool:
-            images = list(pool.map(image_of, used))
-    else:
-        images = [image_of(item) for item in used]
-    for (ci, ch), image in zip(used, images):
-        rows = np.flatnonzero(choice.camera == ci)
+    decodes = dict(decodes or {})
+    missing = [ch for _, ch in used if ch not in decodes]
+    decodes.update(_start_decodes(views, missing, reduction))
+    # the points of each camera, by one stable sort instead of one scan of all points per camera
+    order = np.argsort(choice.camera, kind="stable")
+    first = np.concatenate([[0], np.cumsum(per_camera)])
+    for ci, ch in used:
+        image = decodes[ch].result() if ch in decodes else views[ch].reduced(reduction)
+        rows = order[first[ci + 1]:first[ci + 2]]
         uv = choice.uv[rows]
         if reduction > 1:
             uv = reduced_position(uv, views[ch].image_hw, image.shape[:2])
-        rgb[rows] = bilinear_sample(image, uv)
+        rgb[rows] = sample_colours(image, uv)
     return rgb
 
 
@@ -157,19 +195,34 @@ def normalise_features(rgb: np.ndarray, intensity: np.ndarray) -> np.ndarray:
     return np.concatenate([rgbn, inten[:, None]], axis=1).astype(np.float32)
 
 
+def voxel_groups(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """In-grid voxel indices (M,3) -> (coords (N,3) int64 of the distinct voxels in x,y,z order, the
+    group of each point (M,) int64, points per voxel (N,)): ``np.unique`` of the linear index, by one
+    count over the grid's cells instead of a sort."""
+    X, Y, Z = geometry.GRID_SHAPE
+    lin = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
+    per_cell = np.bincount(lin, minlength=X * Y * Z)
+    uniq = np.flatnonzero(per_cell)
+    slot = np.zeros(X * Y * Z, np.int64)
+    slot[uniq] = np.arange(len(uniq))
+    coords = np.stack([uniq // (Y * Z), (uniq // Z) % Y, uniq % Z], axis=1).astype(np.int64)
+    return coords, slot[lin], per_cell[uniq]
+
+
+def group_mean(inv: np.ndarray, counts: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(N,C) float32 mean of ``values`` (M,C) per group (``voxel_groups``): one weighted bincount per
+    channel, the same float64 sums in the same order as np.add.at, several times faster."""
+    sums = np.stack([np.bincount(inv, weights=values[:, c], minlength=len(counts))
+                     for c in range(values.shape[1])], axis=1) if values.shape[1] else np.zeros((len(counts), 0))
+    return (sums / counts[:, None]).astype(np.float32)
+
+
 def voxel_mean(ijk: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Average ``values`` (M,C) over points sharing a voxel. Returns (coords (N,3) int64, means (N,C))."""
     if len(ijk) == 0:
         return np.zeros((0, 3), np.int64), np.zeros((0, values.shape[1]), np.float32)
-    X, Y, Z = geometry.GRID_SHAPE
-    lin = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
-    uniq, inv = np.unique(lin, return_inverse=True)
-    counts = np.bincount(inv, minlength=len(uniq)).astype(np.float64)
-    # one weighted bincount per channel: the same float64 sums in the same order as np.add.at, several times faster
-    sums = np.stack([np.bincount(inv, weights=values[:, c].astype(np.float64), minlength=len(uniq))
-                     for c in range(values.shape[1])], axis=1) if values.shape[1] else np.zeros((len(uniq), 0))
-    coords = np.stack([uniq // (Y * Z), (uniq // Z) % Y, uniq % Z], axis=1).astype(np.int64)
-    return coords, (sums / counts[:, None]).astype(np.float32)
+    coords, inv, counts = voxel_groups(ijk)
+    return coords, group_mean(inv, counts, values)
 
 
 CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -194,39 +247,89 @@ class CameraChoice:
     uv: np.ndarray  # (M,2) float64 pixel position in that camera (undefined where camera == -1)
 
 
-def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth: float = 1.0) -> CameraChoice:
-    """Project ego-frame points (keyframe LiDAR time) into every camera with the devkit chain (each
-    camera at its own ego pose) and pick, for each point, the camera where it lies nearest the image
-    centre. "Nearest" is measured in normalised image coordinates ((u-cx)/fx, (v-cy)/fy), i.e. by the
-    angle off the optical axis, so CAM_BACK's wider lens is compared fairly with the others."""
-    m = len(xyz_ego)
-    best = np.full(m, np.inf)
-    cam = np.full(m, -1, np.int64)
-    uv = np.zeros((m, 2))
-    views, chains = [], []
+def _products_t(xyz: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``(xyz @ m).T`` as a C-contiguous (K, N) float32 array, on torch's threads where usable (the
+    reasons of ``geometry.points_matmul``), else numpy's."""
+    a = np.ascontiguousarray(xyz, dtype=np.float32)
+    b = np.ascontiguousarray(m.T, dtype=np.float32)
+    if geometry._TORCH_POOL_USABLE and not getattr(geometry._LOCAL, "numpy", False):
+        return (torch.from_numpy(b) @ torch.from_numpy(a).T).numpy()
+    return b @ a.T
+
+
+@dataclass
+class _Projections:
+    """Every point in every camera: (C,M) float32 pixel positions and whether the camera sees it."""
+
+    u: np.ndarray
+    v: np.ndarray
+    seen: np.ndarray  # (C,M) bool: where geometry.project_to_image keeps the point
+    K: np.ndarray  # (C,3,3)
+
+
+def _project_all(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth: float = 1.0) -> _Projections:
+    views, mats = [], []
     for channel in cameras:
         view = frame.cameras.get(channel)
         if view is None:
             raise ValueError(f"frame {frame.sample_token} has no {channel}; the model needs {', '.join(cameras)}")
         views.append(view)
-        chains.append(geometry.invert(view.cam_to_ego) @ geometry.invert(view.ego_to_global) @ frame.ego_to_global_lidar)
-    # every camera's frame in one (M,3) x (3,3C) product instead of C, on torch's threads (see
-    # geometry.points_matmul); the same numbers
-    all_cam = geometry.points_matmul(xyz_ego, np.concatenate([T[:3, :3].T for T in chains], axis=1))
-    all_cam += np.concatenate([T[:3, 3] for T in chains])
-    for ci, view in enumerate(views):
-        xyz_cam = all_cam[:, 3 * ci:3 * ci + 3]
-        ahead = np.flatnonzero(xyz_cam[:, 2] > min_depth)  # project only what lies in front of the camera
-        proj = geometry.project_to_image(xyz_cam[ahead], view.intrinsics, view.image_hw, min_depth)  # no decode
-        proj = geometry.Projection(proj.uv, proj.depth, ahead[proj.index])
-        K = view.intrinsics
-        off = ((proj.uv[:, 0] - K[0, 2]) / K[0, 0]) ** 2 + ((proj.uv[:, 1] - K[1, 2]) / K[1, 1]) ** 2
-        better = off < best[proj.index]
-        rows = proj.index[better]
-        best[rows] = off[better]
-        cam[rows] = ci
-        uv[rows] = proj.uv[better]
+        chain = geometry.invert(view.cam_to_ego) @ geometry.invert(view.ego_to_global) @ frame.ego_to_global_lidar
+        P = np.eye(4)
+        P[:3, :3] = np.asarray(view.intrinsics, np.float64)
+        mats.append((P @ chain)[:3])  # ego (keyframe LiDAR time) -> homogeneous pixel (u w, v w, w)
+    n = len(views)
+    K = np.stack([np.asarray(view.intrinsics, np.float64) for view in views])
+    # rows grouped by coordinate: [u w] of every camera, then [v w], then [w]; the translation is added
+    # in float64 before the product (centred on the points' mean) so float32 keeps its precision
+    order = [3 * ci + k for k in range(3) for ci in range(n)]
+    A = np.concatenate([T[:, :3].T for T in mats], axis=1)[:, order]
+    centre = xyz_ego.mean(axis=0) if len(xyz_ego) else np.zeros(3)
+    b = (np.concatenate([T[:, 3] for T in mats])[order] + centre @ A).astype(np.float32)
+    proj = _products_t(xyz_ego - centre, A)
+    proj += b[:, None]
+    uw, vw, w = proj[:n], proj[n:2 * n], proj[2 * n:]
+    hw = np.array([view.image_hw for view in views], np.float64)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv = np.float32(1.0) / w
+        u, v = uw * inv, vw * inv
+        seen = (w > min_depth) & (u > 1) & (u < _col(hw[:, 1] - 1)) & (v > 1) & (v < _col(hw[:, 0] - 1))
+    return _Projections(u, v, seen, K)
+
+
+def _col(a: np.ndarray) -> np.ndarray:
+    return np.asarray(a, np.float32)[:, None]
+
+
+def _pick(p: _Projections) -> CameraChoice:
+    n, m = p.seen.shape
+    with np.errstate(invalid="ignore", over="ignore"):
+        off = np.square((p.u - _col(p.K[:, 0, 2])) * _col(1.0 / p.K[:, 0, 0]))
+        off += np.square((p.v - _col(p.K[:, 1, 2])) * _col(1.0 / p.K[:, 1, 1]))
+    off[~p.seen] = np.inf
+    best = np.argmin(off, axis=0) if n > 1 else np.zeros(m, np.int64)
+    hit = np.flatnonzero(p.seen[best, np.arange(m)])
+    cam = np.full(m, -1, np.int64)
+    cam[hit] = best[hit]
+    uv = np.zeros((m, 2))
+    uv[hit, 0] = p.u[best[hit], hit]
+    uv[hit, 1] = p.v[best[hit], hit]
     return CameraChoice(cam, uv)
+
+
+def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth: float = 1.0) -> CameraChoice:
+    """Project ego-frame points (keyframe LiDAR time) into every camera with the devkit chain (each
+    camera at its own ego pose) and pick, for each point, the camera where it lies nearest the image
+    centre. "Nearest" is measured in normalised image coordinates ((u-cx)/fx, (v-cy)/fy), i.e. by the
+    angle off the optical axis, so CAM_BACK's wider lens is compared fairly with the others.
+
+    A point counts as seen where ``geometry.project_to_image`` keeps it (depth > ``min_depth``, a
+    one-pixel margin). All cameras at once: one (3C,3) x (3,M) product with each camera's intrinsics
+    folded into its chain, then contiguous (C,M) float32 rows, one pass per step instead of one
+    projection per camera (float32: positions to ~1e-4 pixel); ties go to the earlier camera."""
+    if len(xyz_ego) == 0:
+        return CameraChoice(np.full(0, -1, np.int64), np.zeros((0, 2)))
+    return _pick(_project_all(xyz_ego, frame, cameras, min_depth))
 
 
 def lidar_points(frame, sweeps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -259,30 +362,48 @@ def fuse(
     if frame.points is None or len(frame.points) == 0:
         return FusedInput.empty(channels)
     xyz, intensity, lag = lidar_points(frame, sweeps)
-    choice = choose_cameras(xyz, frame, cameras)
+    proj = _project_all(xyz, frame, cameras)
+    reduction = 1 if front_only else PAINT_REDUCTION
+    # decoding starts now, on the decode threads, for every camera that sees a point (in practice the ones
+    # that paint one: a camera sees a point and is nearer its centre than all others for none of them
+    # only where fields of view nest); the camera choice and the voxel grouping run meanwhile
+    sees = proj.seen.any(axis=1)
+    decodes = _start_decodes(frame.cameras, [ch for ch, s in zip(cameras, sees) if s], reduction)
+    choice = _pick(proj)
+    del proj
     painted = choice.camera >= 0
     n_in_image = int(painted.sum())
-    keep = painted if front_only else np.ones(len(xyz), bool)
-    rgb = paint(frame.cameras, choice, cameras, 1 if front_only else PAINT_REDUCTION)
-    feats = normalise_features(rgb, intensity)
-    feats[~painted, :3] = 0.0
-    parts = [feats]
+    # only the points that are kept are painted and averaged: in the grid (and, front-only, in the image)
+    ijk, inside = geometry.points_to_voxels(xyz)
+    rows = np.flatnonzero(inside & painted if front_only else inside)
+    if len(rows) == 0:
+        return FusedInput(np.zeros((0, 3), np.int64), np.zeros((0, channels), np.float32),
+                          np.zeros((0, 3), np.uint8), n_in_image)
+    painted = painted[rows]
+    choice = CameraChoice(choice.camera[rows], choice.uv[rows])
+    coords, inv, counts = voxel_groups(ijk[rows])
+    rgb = paint(frame.cameras, choice, cameras, reduction, decodes=decodes)
+    # per-point values whose voxel means the features are made of; the normalisation is affine, so it is
+    # applied to the means (7k voxels, not 90k points): the same numbers up to float rounding
+    raw = [rgb, intensity[rows, None]]
     if not front_only:
-        parts.append(painted.astype(np.float32)[:, None])
+        raw.append(painted.astype(np.float32)[:, None])
     if sweeps > 1:
-        parts.append(lag[:, None])
+        raw.append(lag[rows, None])
     if image_features is not None:
         if not front_only:
             raise ValueError("image features are only defined for the front-only input")
         maps = image_features(frame.image)
-        parts.append(sample_feature_maps(maps, choice.uv, frame.image.shape[:2]))
-    feats = np.concatenate(parts, axis=1)
-    ijk, inside = geometry.points_to_voxels(xyz)
-    sel = keep & inside
-    values = np.concatenate([feats, rgb], axis=1)[sel]
-    coords, means = voxel_mean(ijk[sel], values)
-    colour = np.clip(np.rint(means[:, -3:]), 0, 255).astype(np.uint8)
-    return FusedInput(coords, means[:, :-3].copy(), colour, n_in_image)
+        raw.append(sample_feature_maps(maps, choice.uv, frame.image.shape[:2]))
+    means = group_mean(inv, counts, np.concatenate(raw, axis=1))
+    mean_rgb, rest = means[:, :3], means[:, 3:]
+    # R, G, B: 0 for a point no camera painted (its rgb is 0 too), so a voxel's mean of the normalised
+    # colour is (mean rgb / 255 - share painted * RGB_MEAN) / RGB_STD
+    share = rest[:, 1:2] if not front_only else np.float32(1.0)
+    feats = [((mean_rgb / 255.0 - share * RGB_MEAN) / RGB_STD).astype(np.float32),
+             ((rest[:, :1] / 255.0 - INTENSITY_MEAN) / INTENSITY_STD).astype(np.float32), rest[:, 1:]]
+    colour = np.clip(np.rint(mean_rgb), 0, 255).astype(np.uint8)
+    return FusedInput(coords, np.ascontiguousarray(np.concatenate(feats, axis=1), np.float32), colour, n_in_image)
 
 
 class TinyImageEncoder(torch.nn.Module):
