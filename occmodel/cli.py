@@ -62,6 +62,11 @@ def _channels(**given: Optional[str]) -> dict:
     return out
 
 
+def _fine(dec_fine_kernel: Optional[int], sem_fine_kernel: Optional[int], no_fine_se: bool) -> dict:
+    out = {"dec_fine_kernel": dec_fine_kernel, "sem_fine_kernel": sem_fine_kernel, "fine_se": False if no_fine_se else None}
+    return {k: v for k, v in out.items() if v is not None}
+
+
 def _cameras(text: str) -> list[str]:
     from occmodel.model.fusion import CHANNELS
 
@@ -92,8 +97,16 @@ def train(
     lam: float = typer.Option(0.5, "--lambda", help="weight of the semantic loss"),
     no_se: bool = typer.Option(False, "--no-se", help="ablation: no squeeze-excite blocks"),
     image_features: bool = typer.Option(False, "--image-features", help="append 2D CNN features to the input"),
+    arch: str = typer.Option("paper", "--arch", help="named architecture (occmodel.model.network.ARCHS): paper (the "
+                             "paper-shaped network) | fast (half the channels, pointwise stride-1 layers; "
+                             "docs/speed-study.md); the flags below override its fields"),
     enc_channels: Optional[str] = typer.Option(None, "--enc-channels", help="completion U-Net channels, e.g. 16,32,64,128"),
     sem_channels: Optional[str] = typer.Option(None, "--sem-channels", help="semantic U-Net channels, e.g. 32,64,96,256"),
+    dec_fine_kernel: Optional[int] = typer.Option(None, "--dec-fine-kernel", help="kernel (3 or 1) of the completion "
+                                                  "decoder's stride-1 convolution"),
+    sem_fine_kernel: Optional[int] = typer.Option(None, "--sem-fine-kernel", help="kernel (3 or 1) of the semantic "
+                                                  "U-Net's stride-1 convolutions"),
+    no_fine_se: bool = typer.Option(False, "--no-fine-se", help="no squeeze-excite after the finest upsampling"),
     cameras: str = typer.Option("all", "--cameras",
                                 help="cameras that paint the LiDAR: 'all' (the six, the bundled model's input), CAM_FRONT "
                                      "(the paper's input) or a comma list"),
@@ -102,7 +115,7 @@ def train(
 ) -> None:
     """Train the occupancy network (under torchrun: DistributedDataParallel, same command)."""
     from occmodel.model.fusion import SWEEPS_360
-    from occmodel.model.network import ModelConfig
+    from occmodel.model.network import ARCHS, ModelConfig
     from occmodel.model.train import TrainConfig, train as run_train
 
     if threads:
@@ -110,12 +123,15 @@ def train(
 
         torch.set_num_threads(threads)
     try:
+        if arch not in ARCHS:
+            raise ValueError(f"unknown --arch {arch!r}; expected one of: {', '.join(ARCHS)}")
+        shape = {**ARCHS[arch], **_channels(enc_channels=enc_channels, sem_channels=sem_channels),
+                 **_fine(dec_fine_kernel, sem_fine_kernel, no_fine_se)}
         cfg = TrainConfig(
             data=_data(data), out=out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
             resume=resume, max_minutes=max_minutes, limit_frames=limit_frames,
             model=ModelConfig.for_input(_cameras(cameras), SWEEPS_360 if sweeps is None else sweeps, use_se=not no_se, loss=loss, lam=lam,
-                                        image_features=image_features,
-                                        **_channels(enc_channels=enc_channels, sem_channels=sem_channels)),
+                                        image_features=image_features, **shape),
             command=shlex.join(["occmodel", *sys.argv[1:]]),
         )
         summary = run_train(cfg, console)
@@ -236,14 +252,19 @@ def bench_model(
     dense: bool = typer.Option(True, "--dense/--no-dense", help="also time the dense conv3d twin (slow)"),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads (default: torch's)"),
     bf16: bool = typer.Option(True, "--bf16/--no-bf16", help="also time --precision bf16, alternating with fp32"),
+    baseline: Optional[str] = typer.Option(None, "--baseline", help="checkpoint to compare with in the same run (its "
+                                           "whole frames alternate with these; ratios printed); default: the earlier "
+                                           "bundled model kept for this (occmodel/checkpoints/baseline-360), or the "
+                                           "bundled one while there is none; 'none': no baseline"),
 ) -> None:
     """Whole-model latency / peak memory: front-only and 360-degree input, old loop and dense baselines."""
-    from occmodel.bench.model import format_report, run_model_bench
+    from occmodel.bench.model import default_baseline, format_report, run_model_bench
 
     _threads(threads)
     try:
+        base = None if (baseline or "").lower() == "none" else (Path(baseline) if baseline else default_baseline())
         res = run_model_bench(_data(data), checkpoint, devices=[device] if device else None, repeats=repeats,
-                              dense=dense, frames=frames, console=console, bf16=bf16)
+                              dense=dense, frames=frames, console=console, bf16=bf16, baseline=base)
     except _errors() as e:
         _fail(e)
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -49,6 +50,8 @@ ALL_CUDA_PEAK_MB = 600.0
 # issue 9: the 360-degree model (six-camera fusion + sweeps), the whole frame at batch 1 on 2 CPU cores
 MODEL360_CPU_MS = 250.0
 INPUTS = ("front", "360")
+# the earlier bundled checkpoint (the paper-shaped 360-degree network), kept as the default baseline
+BASELINE_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "baseline-360.safetensors"
 
 
 def input_of(cfg: ModelConfig) -> str:
@@ -125,16 +128,19 @@ class DenseTwin(nn.Module):
         self.enc = nn.ModuleList(nn.Sequential(*_cbr(ch, ch), *_cbr(ch, ch), *se(ch)) for ch in c)
         # on a dense grid every neighbour cell exists already: the dilation is just its conv
         self.dilation = nn.Sequential(*_cbr(c[-1], c[-1])) if cfg.bottleneck_dilation else nn.Identity()
-        self.up = nn.ModuleList(nn.Sequential(*_cbr(c[l], c[l - 1], stride=steps[l - 1], transpose=True), *se(c[l - 1]))
+        fine_se = lambda l, ch: se(ch) if l > 1 or cfg.fine_se else []  # noqa: E731
+        self.up = nn.ModuleList(nn.Sequential(*_cbr(c[l], c[l - 1], stride=steps[l - 1], transpose=True), *fine_se(l, c[l - 1]))
                                 for l in range(len(c) - 1, 0, -1))
-        self.dec = nn.ModuleList(nn.Sequential(*_cbr(c[l - 1], c[l - 1])) for l in range(len(c) - 1, 0, -1))
+        self.dec = nn.ModuleList(nn.Sequential(*_cbr(c[l - 1], c[l - 1], k=cfg.dec_fine_kernel if l == 1 else 3))
+                                 for l in range(len(c) - 1, 0, -1))
         self.cls = nn.ModuleList(nn.Conv3d(c[l - 1], 1, 1) for l in range(len(c) - 1, 0, -1))
-        self.s_stem = nn.Sequential(*_cbr(c[0], k[0]))
+        self.s_stem = nn.Sequential(*_cbr(c[0], k[0], k=cfg.sem_fine_kernel))
         self.s_enc = nn.ModuleList(nn.Sequential(*_cbr(k[l - 1], k[l], stride=steps[l - 1]), *_cbr(k[l], k[l]))
                                    for l in range(1, len(k)))
         self.s_up = nn.ModuleList(nn.Sequential(*_cbr(k[l], k[l - 1], stride=steps[l - 1], transpose=True))
                                   for l in range(len(k) - 1, 0, -1))
-        self.s_dec = nn.ModuleList(nn.Sequential(*_cbr(k[l - 1], k[l - 1])) for l in range(len(k) - 1, 0, -1))
+        self.s_dec = nn.ModuleList(nn.Sequential(*_cbr(k[l - 1], k[l - 1], k=cfg.sem_fine_kernel if l == 1 else 3))
+                                   for l in range(len(k) - 1, 0, -1))
         self.head = nn.Conv3d(k[0], NUM_CLASSES, 1)
 
     def forward(self, x):
@@ -206,17 +212,16 @@ def _whole_frame(pred: Predictor, read, kind: str, repeats: int) -> dict:
 
 
 def _whole_frames(preds: list, read, kind: str, repeats: int) -> list:
-    """:func:`_whole_frame` of several predictors of one checkpoint (e.g. fp32 and bf16), their runs
-    alternating, so that each figure comes from the same minutes of a machine whose speed drifts."""
-    model = preds[0].model
-    cameras, sweeps = setting(kind, model.cfg)
-
+    """:func:`_whole_frame` of several predictors (fp32 and bf16, this checkpoint and the baseline), their
+    runs alternating, so that each figure comes from the same minutes of a machine whose speed drifts.
+    Each predictor's frames are fused in its own checkpoint's channels."""
     used = []
 
     def once(pred):
+        cameras, sweeps = setting(kind, pred.model.cfg)
         frame = read(sweeps - 1)
         t0 = time.perf_counter()
-        fused = fuse_for(frame, model.cfg, cameras, sweeps, model.image_encoder)
+        fused = fuse_for(frame, pred.model.cfg, cameras, sweeps, pred.model.image_encoder)
         used.append(1 + min(len(frame.sweeps), sweeps - 1))
         return pred.predict_fused(fused, fusion_s=time.perf_counter() - t0)
 
@@ -228,7 +233,9 @@ def _whole_frames(preds: list, read, kind: str, repeats: int) -> list:
         for j in order:
             runs[j].append(once(preds[j]))
     outs = []
-    for rs in runs:
+    for pred, rs in zip(preds, runs):
+        model = pred.model
+        cameras, sweeps = setting(kind, model.cfg)
         out = {k: statistics.median(r.timings[k] for r in rs) * 1e3 for k in rs[0].timings}
         out["network"] = statistics.median(r.timings["completion"] + r.timings["semantic"] for r in rs) * 1e3
         out.update(voxels=len(rs[0].fused), cameras=len(cameras), sweeps=sweeps, sweeps_used=min(used),
@@ -239,11 +246,14 @@ def _whole_frames(preds: list, read, kind: str, repeats: int) -> list:
 
 
 def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense: bool, dense_repeats: int = 3,
-                 old_repeats: int | None = None, read=None, dense_batches=(1, 6), bf16: Predictor | None = None) -> dict:
+                 old_repeats: int | None = None, read=None, dense_batches=(1, 6), bf16: Predictor | None = None,
+                 baseline: list | None = None) -> dict:
     """Both inputs on one device. ``read(n_sweeps)``: a fresh read of ``frames[0]`` with that many
     previous sweeps (``ds_reader``), so every timed run decodes its images; without it ``frames[0]``
     itself is reused, and its images are decoded only in the warm-up. ``bf16``: the same checkpoint at
-    bf16 precision, whose whole frames alternate with ``pred``'s (``res["bf16"]``)."""
+    bf16 precision, whose whole frames alternate with ``pred``'s (``res["bf16"]``). ``baseline``: another
+    checkpoint's predictors ([fp32] or [fp32, bf16]) whose whole frames alternate with these
+    (``res["baseline"][precision][input]``, and its network's peak memory)."""
     model = pred.model
     old_repeats = old_repeats or max(3, repeats // 4)
     read = read or (lambda n: frames[0])
@@ -258,12 +268,30 @@ def bench_device(pred: Predictor, frames: list, device: str, repeats: int, dense
 
     if bf16 is not None:
         res["bf16"] = {}
+    baseline = list(baseline or [])
+    if baseline:
+        res["baseline"] = {p.precision: {} for p in baseline}
     for kind, key in (("front", "batch1"), ("360", "all360")):
         cameras, sweeps = setting(kind, model.cfg)
-        if bf16 is None:
-            r = _whole_frame(pred, read, kind, repeats)
-        else:
-            r, res["bf16"][key] = _whole_frames([pred, bf16], read, kind, repeats)
+        group = [pred] + ([bf16] if bf16 is not None else []) + baseline
+        outs = _whole_frames(group, read, kind, repeats)
+        r = outs[0]
+        if bf16 is not None:
+            res["bf16"][key] = outs[1]
+        for p, o in zip(baseline, outs[len(group) - len(baseline):]):
+            res["baseline"][p.precision][key] = o
+        if baseline:
+            b = baseline[0]
+            bc, bs = setting(kind, b.model.cfg)
+            bfused = [fuse_for(frames[0], b.model.cfg, bc, bs, b.model.image_encoder)]
+
+            @torch.inference_mode()
+            def base_on(batch=bfused):
+                out = b.net(to_sparse(batch, device))
+                _sync(device)
+                return out
+
+            res["baseline"]["fp32"][key]["peak_mb"] = _peak_mb(base_on, device)
         fused = [fuse_for(f, model.cfg, cameras, sweeps, model.image_encoder) for f in frames]
         with use_backend(ReferenceBackend()):  # the old per-offset loop, same input, same run
             pred.predict_fused(fused[0])
@@ -307,10 +335,19 @@ def ds_reader(ds, frame):
     return lambda n: ds.frame(frame.sample_token, index=frame.index, sweeps=max(n, 0))
 
 
+def default_baseline() -> Path:
+    """The checkpoint ``bench model`` compares against by default: the copy of the earlier bundled model
+    kept for it (``BASELINE_CHECKPOINT``), or the bundled one itself while there is no copy."""
+    from occmodel import BUNDLED_CHECKPOINT
+
+    return BASELINE_CHECKPOINT if BASELINE_CHECKPOINT.is_file() else Path(BUNDLED_CHECKPOINT)
+
+
 def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dense: bool = True, frames: int = 6,
-                    console=None, dense_batches=(1, 6), bf16: bool = False) -> dict:
+                    console=None, dense_batches=(1, 6), bf16: bool = False, baseline=None) -> dict:
     """Benchmark the checkpoint on ``frames`` frames of ``data`` on each device (default cpu [+ cuda]);
-    ``bf16``: also at bf16 precision, whole frames alternating with fp32's."""
+    ``bf16``: also at bf16 precision, whole frames alternating with fp32's; ``baseline``: a checkpoint
+    whose whole frames (and bf16's) alternate with these, for the ratios (None: no baseline)."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     for dev in devices:
         if torch.device(dev).type == "cuda" and not torch.cuda.is_available():
@@ -319,15 +356,20 @@ def run_model_bench(data, checkpoint=None, devices=None, repeats: int = 20, dens
     ds, tokens = _tokens(data, frames)
     fr = [ds.frame(t) for t in tokens]
     out = {"machine": machine(), "checkpoint": str(checkpoint) if checkpoint else "bundled default", "results": []}
+    if baseline is not None:
+        out["baseline"] = str(baseline)
     for dev in devices:
         if console is not None:
             console.print(f"benchmarking on {dev} ...")
         t0 = time.perf_counter()
         pred = Predictor(checkpoint, dev)
         half = Predictor(checkpoint, dev, precision="bf16") if bf16 else None
+        base = None
+        if baseline is not None:
+            base = [Predictor(baseline, dev)] + ([Predictor(baseline, dev, precision="bf16")] if bf16 else [])
         out["model"] = {"cameras": list(pred.model.cfg.cameras), "sweeps": pred.model.cfg.sweeps}
         out["results"].append(bench_device(pred, fr, dev, repeats, dense, read=ds_reader(ds, fr[0]),
-                                           dense_batches=dense_batches, bf16=half))
+                                           dense_batches=dense_batches, bf16=half, baseline=base))
         out["results"][-1]["bench_s"] = time.perf_counter() - t0
     return out
 
@@ -359,6 +401,32 @@ def _bf16_targets(r: dict) -> str:
             f"at {ALL_CPU_MS:.0f}; {'met' if a <= MODEL360_CPU_MS else 'NOT met'} at {MODEL360_CPU_MS:.0f}).")
 
 
+def _baseline_lines(res: dict) -> list[str]:
+    """The table against the baseline checkpoint: both whole frames of each row from the same run."""
+    if "baseline" not in res:
+        return []
+    lines = ["", f"Against the baseline {res['baseline']} (whole frames alternating with this checkpoint's, same run; "
+             "speed-up = baseline ms / this ms, peak = the network's, batch 1):", "",
+             "| device | input | precision | this ms/frame | baseline ms/frame | speed-up | this fusion ms | baseline fusion ms |",
+             "|---|---|---|---:|---:|---:|---:|---:|"]
+    for r in res["results"]:
+        base = r.get("baseline", {})
+        for prec in ("fp32", "bf16"):
+            for kind, key in (("360", "all360"), ("front", "batch1")):
+                b = base.get(prec, {}).get(key)
+                a = r[key] if prec == "fp32" else r.get("bf16", {}).get(key)
+                if not a or not b:
+                    continue
+                lines.append(f"| {r['device']} | {kind} | {prec} | {_v(a['total'])} | {_v(b['total'])} | "
+                             f"{b['total'] / max(a['total'], 1e-9):.2f}x | {_v(a['fusion'])} | {_v(b['fusion'])} |")
+        for kind, key in (("360", "all360"), ("front", "batch1")):
+            b = base.get("fp32", {}).get(key, {})
+            if "peak_mb" in b:
+                lines.append(f"| {r['device']} | {kind} | peak MB | {_v(r[key]['peak_mb'])} | {_v(b['peak_mb'])} | "
+                             f"{b['peak_mb'] / max(r[key]['peak_mb'], 1e-9):.2f}x lower | | |")
+    return lines
+
+
 def format_report(res: dict) -> str:
     """Markdown tables of a ``run_model_bench`` result, the machine first and the targets last."""
     m = res.get("model", {})
@@ -387,6 +455,7 @@ def format_report(res: dict) -> str:
             b6 = r[key]["batch6"]
             lines.append(f"| {r['device']} | {kind} | 6 | {_input_label(r[key])} | | {_v(b6['per_frame_ms'])} (network only) | | "
                          f"{_v(b6['peak_mb'])} | {_v(d6.get('per_frame_ms', '-'))} | {_v(d6.get('peak_mb', '-'))} |")
+    lines += _baseline_lines(res)
     own = res["results"][0]["own"] if res["results"] else "front"
     lines += ["", f"| device | input voxels ({own}, subsampled) | network ms |", "|---|---:|---:|"]
     for r in res["results"]:

@@ -11,10 +11,18 @@ Feature normalisation (fixed constants, so train and inference agree without dat
 Painting six cameras (``cameras`` other than CAM_FRONT alone) samples each image at half size
 (``PAINT_REDUCTION``): the JPEG is decoded at that scale (``CameraView.reduced``, libjpeg's DCT
 scaling; CAM_FRONT, which the reader decodes at full size anyway, is area-averaged) and the projected
-position scaled to it (``reduced_position``), only for the cameras that paint some point, on a small
-thread pool (the decoder releases the GIL). tests/test_model_fusion_speed.py
+position scaled to it (``reduced_position``), only for the cameras that see some point, on a small
+persistent thread pool (the decoder releases the GIL). tests/test_model_fusion_speed.py
 bounds what that changes against a full-size bilinear sample on the real images. The front-only input
 (the paper's) samples CAM_FRONT at full size, as before, so its checkpoints see what they were trained on.
+
+Order of the work (what keeps a 360-degree frame cheap): every point is projected into every camera in
+one float32 product (``_project_all``); the decodes start right then, and the camera choice
+(``_pick``) and the voxel grouping (``voxel_groups``: a count over the grid's cells, no sort) run while
+they decode; only the points that are kept (in the grid) are painted, each camera's points sampled in
+one ``cv2.remap`` call (``sample_colours``: the bilinear sample to 1/32 pixel, rounded to an integer
+colour); the raw colour, intensity, flag and lag are averaged per voxel and the normalisation, which is
+affine, is applied to the voxel means.
 Optional image features (off by default; the paper's ablation found no gain): any callable
 ``image (H,W,3) uint8 -> 3 feature maps (C_i,H_i,W_i)`` is sampled at the same projected points with
 coordinates scaled to each map, and its channels are appended after the 4 base features.

@@ -66,6 +66,14 @@ class ModelConfig:
     # front-only single-sweep models (all checkpoints written before these switches existed).
     cameras: list[str] = field(default_factory=lambda: list(FRONT_ONLY))
     sweeps: int = 1
+    # Full-resolution (stride 1) layers, the bulk of the cost (they run on the completed volume, not on the
+    # input): kernel of the completion decoder's finest convolution and of the semantic U-Net's stride-1
+    # convolutions (stem and last decoder conv); 1 = pointwise, the neighbourhood then comes from the coarser
+    # levels. fine_se: squeeze-excite after the finest generative upsampling (with use_se). The defaults are
+    # the paper's network (every checkpoint written before these switches existed).
+    dec_fine_kernel: int = 3
+    sem_fine_kernel: int = 3
+    fine_se: bool = True
 
     def __post_init__(self) -> None:
         self.cameras = [str(c) for c in self.cameras]
@@ -91,6 +99,9 @@ class ModelConfig:
             )
         self.enc_channels = [int(c) for c in self.enc_channels]
         self.sem_channels = [int(c) for c in self.sem_channels]
+        for name in ("dec_fine_kernel", "sem_fine_kernel"):
+            if getattr(self, name) not in (1, 3):
+                raise ValueError(f"{name} must be 1 or 3 (got {getattr(self, name)})")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -130,6 +141,16 @@ class ModelConfig:
         for st in self.steps():
             s.append(tuple(a * b for a, b in zip(s[-1], st)))
         return s
+
+
+# Named architectures (``occmodel train --arch``): field values over the ModelConfig defaults.
+# paper: the paper-shaped network (the defaults; the bundled 360-degree model until the speed study,
+# docs/speed-study.md); fast: the study's variant with half the channels and pointwise stride-1 layers.
+ARCHS: dict[str, dict] = {
+    "paper": {},
+    "fast": {"enc_channels": [8, 16, 32, 64], "sem_channels": [16, 24, 48, 128], "dec_fine_kernel": 1,
+             "sem_fine_kernel": 1, "fine_se": False},
+}
 
 
 def _bn_relu(c: int) -> list[nn.Module]:
@@ -183,10 +204,11 @@ class CompletionUNet(nn.Module):
         ups, decs, clss = [], [], []
         for l in range(len(c) - 1, 0, -1):  # coarse to fine
             up = [spnn.GenerativeConvTranspose3d(c[l], c[l - 1], kernel_size=2, stride=steps[l - 1]), *_bn_relu(c[l - 1])]
-            if cfg.use_se:
+            if cfg.use_se and (l > 1 or cfg.fine_se):
                 up.append(spnn.SqueezeExcite(c[l - 1], reduction=4))
             ups.append(nn.Sequential(*up))
-            decs.append(nn.Sequential(spnn.SubMConv3d(c[l - 1], c[l - 1], 3), *_bn_relu(c[l - 1])))
+            k = cfg.dec_fine_kernel if l == 1 else 3
+            decs.append(nn.Sequential(spnn.SubMConv3d(c[l - 1], c[l - 1], k), *_bn_relu(c[l - 1])))
             clss.append(spnn.SubMConv3d(c[l - 1], 1, kernel_size=1, bias=True))
         self.up, self.dec, self.cls = nn.ModuleList(ups), nn.ModuleList(decs), nn.ModuleList(clss)
         self.prune = spnn.Prune()
@@ -222,7 +244,8 @@ class SemanticUNet(nn.Module):
         super().__init__()
         k, c0 = cfg.sem_channels, cfg.enc_channels[0]
         steps = cfg.steps()
-        self.stem = nn.Sequential(spnn.SubMConv3d(c0, k[0], 3), *_bn_relu(k[0]))
+        fk = cfg.sem_fine_kernel
+        self.stem = nn.Sequential(spnn.SubMConv3d(c0, k[0], fk), *_bn_relu(k[0]))
         self.enc = nn.ModuleList(
             nn.Sequential(
                 spnn.Conv3d(k[l - 1], k[l], kernel_size=2, stride=steps[l - 1]), *_bn_relu(k[l]),
@@ -234,7 +257,7 @@ class SemanticUNet(nn.Module):
                                 for l in range(len(k) - 1, 0, -1))
         self.up_post = nn.ModuleList(nn.Sequential(*_bn_relu(k[l - 1])) for l in range(len(k) - 1, 0, -1))
         self.dec = nn.ModuleList(
-            nn.Sequential(spnn.SubMConv3d(k[l - 1], k[l - 1], 3), *_bn_relu(k[l - 1]))
+            nn.Sequential(spnn.SubMConv3d(k[l - 1], k[l - 1], fk if l == 1 else 3), *_bn_relu(k[l - 1]))
             for l in range(len(k) - 1, 0, -1)
         )
         self.head = spnn.SubMConv3d(k[0], NUM_CLASSES, kernel_size=1, bias=True)
