@@ -98,8 +98,8 @@ def train(
     no_se: bool = typer.Option(False, "--no-se", help="ablation: no squeeze-excite blocks"),
     image_features: bool = typer.Option(False, "--image-features", help="append 2D CNN features to the input"),
     arch: str = typer.Option("paper", "--arch", help="named architecture (occmodel.model.network.ARCHS): paper (the "
-                             "paper-shaped network) | fast (half the channels, pointwise stride-1 layers; "
-                             "docs/speed-study.md); the flags below override its fields"),
+                             "paper-shaped network) | fast (half the channels, a pointwise semantic U-Net at "
+                             "stride 1; docs/speed-study.md); the flags below override its fields"),
     enc_channels: Optional[str] = typer.Option(None, "--enc-channels", help="completion U-Net channels, e.g. 16,32,64,128"),
     sem_channels: Optional[str] = typer.Option(None, "--sem-channels", help="semantic U-Net channels, e.g. 32,64,96,256"),
     dec_fine_kernel: Optional[int] = typer.Option(None, "--dec-fine-kernel", help="kernel (3 or 1) of the completion "

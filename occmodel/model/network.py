@@ -144,12 +144,13 @@ class ModelConfig:
 
 
 # Named architectures (``occmodel train --arch``): field values over the ModelConfig defaults.
-# paper: the paper-shaped network (the defaults; the bundled 360-degree model until the speed study,
-# docs/speed-study.md); fast: the study's variant with half the channels and pointwise stride-1 layers.
+# paper: the paper-shaped network (the defaults; the bundled 360-degree model); fast: the speed study's
+# pick (docs/speed-study.md): half the channels, a pointwise semantic U-Net at stride 1, no SE after the
+# finest upsampling.
 ARCHS: dict[str, dict] = {
     "paper": {},
-    "fast": {"enc_channels": [8, 16, 32, 64], "sem_channels": [16, 24, 48, 128], "dec_fine_kernel": 1,
-             "sem_fine_kernel": 1, "fine_se": False},
+    "fast": {"enc_channels": [8, 16, 32, 64], "sem_channels": [16, 24, 48, 128], "sem_fine_kernel": 1,
+             "fine_se": False},
 }
 
 
