@@ -1,4 +1,4 @@
-"""``occmodel`` command line: train, eval, predict, bench engine, bench model, bench gpu, bench scoring.
+"""``occmodel`` command line: train, eval, predict, bench engine, bench model, bench train, bench gpu, bench scoring.
 
 Library errors (bad data, bad checkpoint, bad arguments) become one line on stderr and exit code 2.
 """
@@ -153,8 +153,10 @@ def eval_cmd(
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the figures (and confusion) here"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
     precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
+    rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also SparseOcc's RayIoU (ground-truth rays are cast once per dataset and cached)"),
 ) -> None:
-    """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1."""
+    """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1,
+    and RayIoU."""
     from rich.markdown import Markdown
 
     from occmodel.pipeline.evaluate import evaluate, report_lines, tables, write_json
@@ -164,12 +166,13 @@ def eval_cmd(
             raise ValueError("--pred and --checkpoint: give one (a folder of predictions, or a model to run)")
         if pred is not None and precision != "fp32":
             raise ValueError("--precision applies to a model that runs here; --pred scores files as they are")
+        _check_precision(precision)  # before the embedded dataset is prepared
         if json_out:  # before the work, not after scoring the whole split
             from occmodel.runtime.atomic import check_writable
 
             check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
         res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console, pred=pred,
-                       allow_missing=allow_missing, precision=precision)
+                       allow_missing=allow_missing, precision=precision, rayiou=rayiou)
     except _errors() as e:
         _fail(e)
     for t in tables(res):
@@ -183,6 +186,13 @@ def eval_cmd(
         except _errors() as e:
             _fail(e)
         console.print(f"wrote {json_out}")
+
+
+def _check_precision(precision: str) -> None:
+    from occmodel.model.predictor import PRECISIONS
+
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
 
 
 @app.command("predict")
@@ -203,6 +213,7 @@ def predict_cmd(
 
     try:
         check_out(out, fmt)  # before loading a model: a wrong --out fails at once
+        _check_precision(precision)
         ds = NuScenes(_data(data))
         stats = write_split(ds, load_model(checkpoint, device, precision=precision), split, out, fmt, limit, console=console)
     except KeyboardInterrupt:
@@ -270,18 +281,40 @@ def bench_model(
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
 
 
+@bench_app.command("train")
+def bench_train(
+    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to train on; default: the embedded synthetic set"),
+    device: str = typer.Option("cpu", "--device"),
+    batch_size: int = typer.Option(8, "--batch-size", min=1),
+    steps: int = typer.Option(4, "--steps", min=1, help="timed steps (after one warm-up step)"),
+    workers: Optional[int] = typer.Option(None, "--workers", min=0, help="DataLoader workers (default: by device and cores)"),
+    limit_frames: int = typer.Option(8, "--limit-frames", min=1, help="frames preprocessed for the bench"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads (default: torch's)"),
+) -> None:
+    """Training steps per second at a batch (default 8) with occmodel train's data path."""
+    from occmodel.bench.train import format_report, run_train_bench
+
+    _threads(threads)
+    try:
+        res = run_train_bench(_data(data), device, batch_size, steps, workers=workers, limit_frames=limit_frames)
+    except _errors() as e:
+        _fail(e)
+    console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
+
+
 @bench_app.command("scoring")
 def bench_scoring(
     frames: int = typer.Option(6019, "--frames", min=1, help="keyframes to score (6019 = Occ3D-nuScenes val)"),
     fmt: str = typer.Option("occ3d", "--format", help="prediction layout: occ3d | per-scene"),
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="source frames; default: the embedded synthetic set"),
     tmp: Optional[Path] = typer.Option(None, "--tmp", help="where to build the bench dataset (default: the system temp folder)"),
+    rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also time RayIoU, cold and warm ray cache, and its per-ray baseline"),
 ) -> None:
-    """Score a generated prediction folder at val size: the time beyond reading the ground truth."""
+    """Score a generated prediction folder at val size: voxels beyond reading the ground truth, then voxels + RayIoU."""
     from occmodel.bench.scoring import format_report, run_scoring_bench
 
     try:
-        res = run_scoring_bench(data, frames, fmt, tmp, console=console)
+        res = run_scoring_bench(data, frames, fmt, tmp, console=console, rays=rayiou)
     except _errors() as e:
         _fail(e)
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
@@ -290,13 +323,15 @@ def bench_scoring(
 @bench_app.command("gpu")
 def bench_gpu(
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to time; default: the embedded synthetic set"),
-    repeats: int = typer.Option(50, "--repeats", min=1),
+    repeats: int = typer.Option(30, "--repeats", min=1),
+    report: Path = typer.Option(Path("bench-gpu-report.md"), "--report", help="the report file written (Markdown)"),
 ) -> None:
-    """The GPU check (one GPU, < 10 min): the engine tests on CUDA, then `bench model --device cuda`."""
+    """The GPU check (< 10 min on an H100): CUDA tests (a skip fails), engine, model and training benches on
+    CUDA, two-process DDP on NCCL when two GPUs are there; one report file."""
     from occmodel.bench.gpu import run_gpu_check
 
     try:
-        code = run_gpu_check(_data(data), repeats, console)
+        code = run_gpu_check(_data(data), repeats, console, report=report)
     except _errors() as e:
         _fail(e)
     raise typer.Exit(code)

@@ -30,10 +30,14 @@ Precision = typer.Option("fp32", "--precision", help="the model's arithmetic: fp
                          "(several times faster GEMMs on CPUs with AMX and on GPUs; occmodel's BENCHMARKS.md gives what it changes)")
 
 
-def check_region(region: str) -> str:
-    """A wrong --region fails before any data is read, in one line."""
+def check_region(region: str, precision: str = "fp32") -> str:
+    """A wrong --region or --precision fails before any data is read or prepared, in one line."""
+    from occviz.pipeline.sources import PRECISIONS
+
     if region not in REGIONS:
         raise DataError(region_error(region))
+    if precision not in PRECISIONS:
+        raise DataError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
     return region
 
 
@@ -132,7 +136,7 @@ def scene(
         raise DataError(f"--backend {backend}: expected rerun or viser")
     if backend == "viser" and (save is not None or web):
         raise DataError("--save and --web are Rerun options; the viser backend serves a page (use --host/--port)")
-    check_region(region)
+    check_region(region, precision)
 
     if save is not None:
         check_writable(save)
@@ -169,11 +173,11 @@ def export(
     precision: str = Precision,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
-    from occviz.pipeline.ranking import export_scenes
+    from occviz.pipeline.export import export_scenes
     from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources
 
-    check_region(region)
+    check_region(region, precision)
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(predictor, ds)
@@ -187,7 +191,7 @@ def worst(
     out_file: Path = typer.Option(..., "--out", help="the .rrd to write (the N worst frames in rank order)"),
     split: str = typer.Option("val", "--split", help="train or val"),
     top: int = typer.Option(10, "--top", min=1, help="how many of the worst frames to record"),
-    by: str = typer.Option("miou", "--by", help="miou, or class:<name> for one class's IoU (e.g. class:car)"),
+    by: str = typer.Option("miou", "--by", help="miou, rayiou (the frame's own RayIoU), or class:<name> for one class's IoU (e.g. class:car)"),
     night: bool = typer.Option(False, "--night", help="rank night scenes only"),
     dataroot: Optional[Path] = DataRoot,
     version: Optional[str] = Version,
@@ -207,12 +211,12 @@ def worst(
     from occviz.pipeline.sources import open_sources
 
     check_writable(out_file)
-    check_region(region)
+    check_region(region, precision)
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(False, checkpoint, device, pred, pred_name, precision)
     announce(predictor, ds)
-    ranking = rank_split(ds, split, predictor, by, night, region)
+    ranking = rank_split(ds, split, predictor, by, night, region, keep=top)
     out.print(ranking_table(ranking, top))
     stats = write_worst(ds, ranking, top, out_file, predictor, region)
     out.print(f"wrote the {stats.frames} worst frames to {out_file} (rank timeline)")
@@ -301,7 +305,7 @@ def render(
     from occviz.sinks.render.sink import OVERLAYS
 
     # every option is checked before data is prepared or a model loaded
-    check_region(region)
+    check_region(region, precision)
     kind = output_kind(out_path)
     spec = camera_spec(view, eye, look_at, fov)
     wh = parse_size(size, even=kind == "mp4")
@@ -317,7 +321,7 @@ def render(
     rec_scene, items = render_items(ds, token, frame, frames, kind)
     sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
-    stats = render_frames(ds, rec_scene, items, out_path, sources, size=wh, fps=fps, camera=spec, overlay=overlay,
+    stats = render_frames(ds, rec_scene.name, items, out_path, sources, size=wh, fps=fps, camera=spec, overlay=overlay,
                           mask=mask, region=region)
     out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {out_path}{stats.note}")
 
@@ -378,6 +382,33 @@ def bench_scene(
         from occviz.bench.scene import bench_attribution_cost, format_attribution_cost
 
         typer.echo("\n" + format_attribution_cost(bench_attribution_cost(ds, rec.token, predictor, frames, attribution_cost)))
+
+
+@bench_app.command("render")
+@friendly
+def bench_render_cmd(
+    token: Optional[str] = typer.Argument(None, help="scene name or token (default: the first scene)"),
+    dataroot: Optional[Path] = DataRoot,
+    frames: int = typer.Option(20, "--frames", min=1, help="keyframes to render"),
+    size: str = typer.Option("1920x1080", "--size", help="WxH of each picture"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads (default: the viewer's)"),
+):
+    """A scene with the bundled model to an H.264 MP4: wall time, split into reading, model, layers, drawing, encoding."""
+    from occmodel.bench.machine import describe, machine
+    from occviz.bench.render import bench_render, format_render_bench
+    from occviz.pipeline.dataset import open_dataset
+    from occviz.pipeline.sources import open_sources
+    from occviz.sinks.render import parse_size
+
+    wh = parse_size(size, even=True)
+    ds = open_dataset(dataroot, scene=token)
+    rec, _ = ds.resolve(token)
+    sources = open_sources()
+    if threads is not None:
+        from occmodel.runtime.threads import set_threads
+
+        set_threads(threads)
+    out.print(format_render_bench(bench_render(ds, rec.token, sources, frames, wh), describe(machine())))
 
 
 @bench_app.command("tables")

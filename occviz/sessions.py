@@ -8,7 +8,7 @@
     scenes = ["scene-0001"]            # names or tokens, or "first" / "all"
     samples = ["<sample token>", ...]  # these keyframes, in this order (the rank timeline)
     frames = 10                        # at most this many keyframes per scene (scenes only)
-    worst = { split = "val", top = 8, by = "miou", night_only = true }   # by: miou | class:<name>
+    worst = { split = "val", top = 8, by = "miou", night_only = true }   # by: miou | rayiou | class:<name>
     [model]
     enabled = true
     checkpoint = "bundled"             # or a path
@@ -26,6 +26,13 @@
     port = 8080
     [output]
     dir = "recordings/demo"            # Rerun recordings go here
+    [render]                           # optional: pictures or a video (occviz render) instead of a viewer
+    out = "renders/demo.mp4"           # .mp4, .png (one keyframe) or a folder (a PNG per keyframe)
+    view = "chase"                     # chase | top | orbit; or eye = [x, y, z], look_at = [x, y, z], fov = 60
+    overlay = "lidar"                  # lidar | pred | errors | none
+    mask = "none"                      # none | camera | lidar
+    size = "1920x1080"
+    fps = 2.0
 
 Relative paths are relative to the working directory (sessions are run from the repository root).
 With ``backend = "rerun"`` the recordings always carry the camera and LiDAR; ``layers`` picks the voxel
@@ -43,7 +50,8 @@ from typing import Any
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.runtime.errors import DataError
 from occmodel.eval.regions import DEFAULT_REGION, REGIONS
-from occviz.layers.frame import LAYER_GROUPS, LAYER_NAMES, MASK_MODES, known_layer
+from occviz.layers.frame import MASK_MODES
+from occviz.layers.names import LAYER_GROUPS, LAYER_NAMES, known_layer
 from occviz.pipeline.sources import PRECISIONS
 
 if sys.version_info >= (3, 11):
@@ -65,6 +73,21 @@ class Worst:
     top: int = 8
     by: str = "miou"
     night_only: bool = False
+
+
+@dataclass(frozen=True)
+class Render:
+    """A session's [render] section: ``occviz render``'s options."""
+
+    out: Path
+    view: str = "chase"
+    eye: tuple[float, ...] | None = None
+    look_at: tuple[float, ...] | None = None
+    fov: float | None = None
+    overlay: str = "lidar"
+    mask: str = "none"
+    size: str = "1920x1080"
+    fps: float | None = None
 
 
 @dataclass(frozen=True)
@@ -92,6 +115,7 @@ class Session:
     host: str = "127.0.0.1"
     port: int = 8080
     out_dir: Path = field(default_factory=lambda: Path("recordings"))
+    render: Render | None = None  # [render]: pictures or a video instead of a viewer
 
     def with_overrides(self, **kw: Any) -> "Session":
         """A copy with the non-None keyword values replaced (command-line overrides), re-validated."""
@@ -120,8 +144,10 @@ SCHEMA: dict[str, dict[str, type | tuple]] = {
               "region": str},
     "view": {"backend": str, "layers": list, "mask_mode": str, "host": str, "port": int},
     "output": {"dir": str},
+    "render": {"out": str, "view": str, "eye": list, "look_at": list, "fov": (int, float), "overlay": str, "mask": str,
+               "size": str, "fps": (int, float)},
 }
-_TYPE_NAMES = {str: "a string", int: "an integer", bool: "true or false", list: "a list", dict: "a table"}
+_TYPE_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "true or false", list: "a list", dict: "a table"}
 
 
 def _check_keys(path: str, section: str, table: dict) -> None:
@@ -158,7 +184,7 @@ def parse_session(text: str, path: str = "<session>") -> Session:
     except tomllib.TOMLDecodeError as e:
         raise SessionError(f"{path}: not valid TOML ({e})") from None
     _check_keys(path, "", doc)
-    for section in ("data", "select", "model", "view", "output"):
+    for section in ("data", "select", "model", "view", "output", "render"):
         if section in doc and not isinstance(doc[section], dict):
             raise SessionError(f"{path}: {section} must be a table ([{section}])")
         _check_keys(path, section, doc.get(section, {}))
@@ -215,9 +241,45 @@ def parse_session(text: str, path: str = "<session>") -> Session:
             kw[k] = view[k]
     if "dir" in output:
         kw["out_dir"] = Path(output["dir"])
+    if "render" in doc:
+        kw["render"] = _render_section(path, doc["render"])
     s = Session(**kw)
     _check(s)
     return s
+
+
+def _render_section(path: str, r: dict) -> Render:
+    """[render] -> Render; the options are checked as ``occviz render`` checks them (one line naming the key)."""
+    from occviz.pipeline.render import MASKS
+    from occviz.sinks.render import camera_spec, parse_size
+    from occviz.sinks.render.sink import OVERLAYS
+
+    if "out" not in r:
+        raise SessionError(f"{path}: [render] needs out (a .mp4, a .png or a folder)")
+    kw: dict[str, Any] = {"out": Path(r["out"])}
+    for key in ("eye", "look_at"):
+        if key in r:
+            v = r[key]
+            if len(v) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+                raise SessionError(f"{path}: render.{key} = {v!r} must be three numbers [x, y, z] in metres (ego frame)")
+            kw[key] = tuple(float(x) for x in v)
+    for key in ("view", "overlay", "mask", "size"):
+        if key in r:
+            kw[key] = r[key]
+    for key in ("fov", "fps"):
+        if key in r:
+            kw[key] = float(r[key])
+    out = Render(**kw)
+    _one_of(path, "render.overlay", out.overlay, OVERLAYS)
+    _one_of(path, "render.mask", out.mask, tuple(MASKS))
+    if out.fps is not None and out.fps <= 0:
+        raise SessionError(f"{path}: render.fps = {out.fps} must be positive")
+    try:
+        camera_spec(out.view, out.eye, out.look_at, out.fov)
+        parse_size(out.size, even=out.out.suffix.lower() == ".mp4")
+    except DataError as e:
+        raise SessionError(f"{path}: [render] {e}") from None
+    return out
 
 
 def _check(s: Session) -> None:
@@ -250,15 +312,15 @@ def _check(s: Session) -> None:
         _one_of(p, "select.worst.split", w.split, SPLITS)
         if w.top < 1:
             raise SessionError(f"{p}: select.worst.top = {w.top} must be at least 1")
-        if not (w.by == "miou" or (w.by.startswith("class:") and w.by[6:] in CLASS_NAMES[:NUM_SEMANTIC])):
-            raise SessionError(f"{p}: select.worst.by = {w.by!r} must be miou or class:<name> (e.g. class:car)")
+        if not (w.by in ("miou", "rayiou") or (w.by.startswith("class:") and w.by[6:] in CLASS_NAMES[:NUM_SEMANTIC])):
+            raise SessionError(f"{p}: select.worst.by = {w.by!r} must be miou, rayiou or class:<name> (e.g. class:car)")
         if not s.model:
             raise SessionError(f"{p}: select.worst ranks frames by the model's IoU; it needs model.enabled = true")
         if s.frames is not None:
             raise SessionError(f"{p}: select.frames applies to scenes, not to worst (use worst.top)")
     if s.samples is not None and s.frames is not None and s.backend == "rerun":
         raise SessionError(f"{p}: select.frames does not apply to a list of samples recorded with rerun (each sample is one frame)")
-    if s.backend == "viser":
+    if s.backend == "viser" and s.render is None:
         one = (isinstance(s.scenes, tuple) and len(s.scenes) == 1) or s.scenes == "first" or (s.samples is not None and len(s.samples) == 1)
         if not one:
             raise SessionError(f"{p}: the viser backend shows one scene: select one scene (or 'first') or one sample, "
@@ -283,7 +345,8 @@ def run_session(s: Session, out=None, block: bool = True):
     from rich.console import Console
 
     from occviz.pipeline import ranking as failures
-    from occviz.layers.frame import layer_predicate
+    from occviz.pipeline.export import export_scenes
+    from occviz.layers.names import layer_predicate
     from occviz.sinks.filtered import FilteredSink
     from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources, unknown_tokens
@@ -296,6 +359,9 @@ def run_session(s: Session, out=None, block: bool = True):
         if src.kind == "directory":
             unknown = unknown_tokens(src, ds)
             out.print(f"{src.dir.describe()}" + (f"; {len(unknown)} sample tokens the dataset does not know (ignored)" if unknown else ""))
+
+    if s.render is not None:
+        return [render_session(s, ds, predictor, out)]
 
     if s.backend == "viser":
         from occviz.pipeline.show import serve_viser
@@ -321,7 +387,7 @@ def run_session(s: Session, out=None, block: bool = True):
     ensure_dir(s.out_dir, f"{s.path}: output.dir {s.out_dir}")  # a file or read-only folder: one line
     if s.scenes is not None:
         names = [] if s.scenes == "all" else [ds.scenes[0].name] if s.scenes == "first" else list(s.scenes)
-        written = failures.export_scenes(ds, names, s.out_dir, predictor, s.frames, s.region, wrap)
+        written = export_scenes(ds, names, s.out_dir, predictor, s.frames, s.region, wrap)
         paths = [p for _, p, _ in written]
     else:
         path = output_file(s.out_dir, s.name, source=f"{s.path}: session name")
@@ -331,7 +397,7 @@ def run_session(s: Session, out=None, block: bool = True):
             failures.write_ranked(ds, frames, summary, path, predictor, s.region, wrap)
         else:
             w = s.worst
-            ranking = failures.rank_split(ds, w.split, predictor, w.by, w.night_only, s.region)
+            ranking = failures.rank_split(ds, w.split, predictor, w.by, w.night_only, s.region, keep=w.top)
             out.print(failures.ranking_table(ranking, w.top))
             failures.write_worst(ds, ranking, w.top, path, predictor, s.region, wrap)
         paths = [path]
@@ -340,3 +406,32 @@ def run_session(s: Session, out=None, block: bool = True):
     if paths:
         out.print(f"open with: rerun {' '.join(map(str, paths))}")
     return paths
+
+
+def render_session(s: Session, ds, sources, out) -> Path:
+    """A session with [render]: its keyframes (scenes, samples or the worst N, in that order) drawn into
+    ``render.out`` as ``occviz render`` draws them."""
+    from occviz.pipeline import ranking as failures
+    from occviz.pipeline.render import output_kind, render
+    from occviz.pipeline.run import scene_items
+    from occviz.sinks.render import camera_spec, parse_size
+
+    r = s.render
+    kind = output_kind(r.out)
+    if s.scenes is not None:
+        recs = list(ds.scenes) if s.scenes == "all" else [ds.scenes[0]] if s.scenes == "first" else [ds.scene(t) for t in s.scenes]
+        items = [it for rec in recs for it in scene_items(ds, rec.token, 0, s.frames)]
+    elif s.samples is not None:
+        items = failures.ranked_items(failures.listed_frames(ds, list(s.samples)))
+    else:
+        w = s.worst
+        ranking = failures.rank_split(ds, w.split, sources, w.by, w.night_only, s.region)
+        out.print(failures.ranking_table(ranking, w.top))
+        items = failures.ranked_items(ranking.worst(w.top))
+    if kind == "png" and len(items) != 1:
+        raise SessionError(f"{s.path}: render.out {r.out} is a .png (one keyframe) but the session selects {len(items)}; "
+                           "give an .mp4 or a folder")
+    stats = render(ds, s.name, items, r.out, sources, size=parse_size(r.size, even=kind == "mp4"), fps=r.fps,
+                   camera=camera_spec(r.view, r.eye, r.look_at, r.fov), overlay=r.overlay, mask=r.mask, region=s.region)
+    out.print(f"wrote {stats.frames} keyframes to {r.out}")
+    return r.out

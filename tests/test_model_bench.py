@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -30,20 +29,14 @@ def test_dense_twin_has_the_same_layers_and_output_grid():
     assert y.shape == (1, 18, 200, 200, 16)
 
 
-@pytest.fixture()
-def tiny_data(small_dataset):
-    """The suite's shared small synthetic dataset (tests/conftest.py), generated once per session."""
-    return small_dataset
-
-
-def test_model_bench_reports_every_figure(tiny_data, tmp_path):
+def test_model_bench_reports_every_figure(small_dataset, tmp_path):
     torch.manual_seed(0)
     net = OccupancyNet(ModelConfig(**TINY)).eval()
     path = ckpt.save(tmp_path / "m.safetensors", net, np.ones(18))
-    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=2, dense=False, frames=2)
+    res = run_model_bench(small_dataset, path, devices=["cpu"], repeats=2, dense=False, frames=2)
     r = res["results"][0]
     assert r["own"] == "front" and r["batch1"]["own"] and not r["all360"]["own"]
-    assert r["batch1"]["total"] > 0 and r["batch1"]["peak_mb"] >= 0 and r["batch6"]["per_frame_ms"] > 0
+    assert r["batch1"]["total"] > 0 and r["batch1"]["peak_mb"] > 0 and r["batch6"]["per_frame_ms"] > 0
     assert r["batch1"]["old_total"] > 0 and r["all360"]["old_network"] > 0  # the old loop, same run
     assert r["all360"]["voxels"] > r["input_voxels"][0] and r["all360"]["fps"] > 0
     assert (r["all360"]["cameras"], r["all360"]["sweeps"]) == (6, SWEEPS_360)  # the bundled 360 model's input
@@ -53,11 +46,11 @@ def test_model_bench_reports_every_figure(tiny_data, tmp_path):
     assert text.startswith("Machine: ") and f"torch {torch.__version__}" in text and "Targets (cpu" in text
 
 
-def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_twin(tiny_data, tmp_path):
+def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_twin(small_dataset, tmp_path):
     torch.manual_seed(0)
     cfg = ModelConfig.for_input(CHANNELS, 3, **TINY)
     path = ckpt.save(tmp_path / "m360.safetensors", OccupancyNet(cfg).eval(), np.ones(18))
-    res = run_model_bench(tiny_data, path, devices=["cpu"], repeats=1, dense=True, frames=1, dense_batches=(1,),
+    res = run_model_bench(small_dataset, path, devices=["cpu"], repeats=1, dense=True, frames=1, dense_batches=(1,),
                           bf16=True)
     r = res["results"][0]
     a = r["all360"]
@@ -65,7 +58,7 @@ def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_tw
     assert h["voxels"] == a["voxels"] and h["total"] >= h["fusion"] + h["network"] - 1e-6 and h["network"] > 0
     assert r["own"] == "360" and a["own"] and (a["cameras"], a["sweeps"], a["sweeps_used"]) == (6, 3, 3)
     assert a["total"] >= a["fusion"] + a["network"] - 1e-6 and a["fusion"] > 0  # the whole frame, fusion included
-    assert isinstance(r["dense"]["batch1"]["per_frame_ms"], float)  # the dense twin, same run
+    assert r["dense"]["batch1"]["per_frame_ms"] > 0  # the dense twin, same run
     assert r["batch1"]["voxels"] < a["voxels"]  # the front input fed to the same network, as a cost figure
     text = format_report(res)
     row = next(ln for ln in text.splitlines() if ln.startswith("| cpu | 360 | 1 |"))
@@ -75,10 +68,10 @@ def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_tw
     assert "At bf16 (--precision bf16" in text
 
 
-def test_the_other_input_is_laid_out_in_the_networks_channels(tiny_data):
+def test_the_other_input_is_laid_out_in_the_networks_channels(small_dataset):
     from occmodel.data.nuscenes import NuScenes
 
-    ds = NuScenes(tiny_data)
+    ds = NuScenes(small_dataset)
     frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[1])
     cfg360 = ModelConfig.for_input(CHANNELS, 3, **TINY)
     front = fuse_for(frame, cfg360, FRONT_ONLY, 1)  # the paper's input for a six-camera, 3-sweep network
@@ -92,10 +85,10 @@ def test_the_other_input_is_laid_out_in_the_networks_channels(tiny_data):
     np.testing.assert_array_equal(full.feats, ref.feats[:, :4])
 
 
-def test_360_input_holds_every_in_grid_lidar_point(tiny_data):
+def test_360_input_holds_every_in_grid_lidar_point(small_dataset):
     from occmodel.data.nuscenes import NuScenes
 
-    ds = NuScenes(tiny_data)
+    ds = NuScenes(small_dataset)
     frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
     front, full = fuse(frame), fuse_all_points(frame)
     ijk, inside = geometry.points_to_voxels(geometry.transform_points(frame.lidar_to_ego, frame.points[:, :3]))
@@ -117,40 +110,39 @@ def test_engine_bench_reports_old_loop_dense_and_growth():
     res = run_engine_bench(voxels=3000, channels=8, repeats=1, dense_repeats=1, progress=False,
                            growth_sizes=(2000, 4000))
     names = [r["layer"] for r in res["rows"]]
-    assert names[0] == "subm 3x3x3" and names[-2:] == ["subm 3x3x3 bf16", "subm 3x3x3 pattern buckets"]
-    assert all(r["old_fwd_ms"] > 0 and r["dense_fwd_ms"] > 0 for r in res["rows"][:-2])
-    buckets = res["rows"][-1]  # the setting's row: its default plan and the old loop measured beside it
-    assert buckets["fwd_ms"] > 0 and buckets["default_fwd_ms"] > 0 and buckets["bucket_old_fwd_ms"] > 0
+    assert names[0] == "subm 3x3x3" and names[-1] == "subm 3x3x3 bf16"
+    assert all(r["old_fwd_ms"] > 0 and r["dense_fwd_ms"] > 0 for r in res["rows"][:-1])
     assert len(res["growth"]["points"]) == 2
     text = format_table(res)
     assert text.startswith("Machine: ") and "old loop" in text and "Growth fit" in text
-    assert "Faster than the old loop at every size: " in text and "pattern buckets (default plan" in text
-    # the speed probe that makes runs comparable: a 1024^3 GEMM at this machine's rate, not a constant
-    probe = res["machine"]["gemm_gflops"]
-    a = torch.randn(1024, 1024)
-    t0 = time.perf_counter()
-    for _ in range(3):
-        a @ a
-    mine = 3 * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
-    assert mine / 4 < probe < mine * 4 and f"fp32 GEMM {probe:.0f} GFLOP/s" in text
-    half = res["machine"]["bf16_gemm_gflops"]  # and the bf16 rate beside it (AMX or not)
-    b = a.bfloat16()
-    t0 = time.perf_counter()
-    for _ in range(3):
-        b @ b
-    mine16 = 3 * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
-    assert mine16 / 4 < half < mine16 * 4 and f"(bf16 {half:.0f})" in text
+    assert "Faster than the old loop at every size: " in text
+    probe, half = res["machine"]["gemm_gflops"], res["machine"]["bf16_gemm_gflops"]
+    assert f"fp32 GEMM {probe:.0f} GFLOP/s" in text and f"(bf16 {half:.0f})" in text
+
+
+def test_the_speed_probe_reports_rates_from_its_timings(monkeypatch):
+    """With a clock that moves 5 ms between the two reads around each timed call, a 1024^3 GEMM is
+    2 * 1024^3 / 0.005 s = 429.5 GFLOP/s and the gather of 2^18 rows of 32 floats (read + write)
+    2 * 2^18 * 32 * 4 B / 0.005 s = 13.4 GB/s."""
+    from occmodel.bench import machine as m
+
+    ticks = iter(range(10 ** 6))
+    monkeypatch.setattr(m.time, "perf_counter", lambda: next(ticks) * 0.005)  # two reads per timed call
+    r = m.speed_probe(repeats=3)
+    assert r["gemm_gflops"] == pytest.approx(2 * 1024 ** 3 / 0.005 / 1e9)
+    assert r["bf16_gemm_gflops"] == pytest.approx(2 * 1024 ** 3 / 0.005 / 1e9)
+    assert r["gather_gbs"] == pytest.approx(2 * (1 << 18) * 32 * 4 / 0.005 / 1e9)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
 @pytest.mark.parametrize("args", [["bench", "gpu"], ["bench", "model", "--device", "cuda", "--no-dense"],
                                   ["bench", "engine", "--device", "cuda"]])
-def test_cuda_commands_without_a_gpu_fail_with_one_line(args, tiny_data):
+def test_cuda_commands_without_a_gpu_fail_with_one_line(args, small_dataset):
     from typer.testing import CliRunner
 
     from occmodel.cli import app
 
-    r = CliRunner().invoke(app, args + (["--data", str(tiny_data)] if args[1] != "engine" else []))
+    r = CliRunner().invoke(app, args + (["--data", str(small_dataset)] if args[1] != "engine" else []))
     assert r.exit_code == 2, r.output
     assert "Traceback" not in r.output and "cuda" in r.output.lower()
     assert len([ln for ln in r.output.splitlines() if ln.strip()]) == 1

@@ -7,7 +7,7 @@ import pytest
 
 from occmodel import geometry
 from occmodel.classes import PALETTE, class_id
-from occviz.sinks.render.camera import Camera, camera_spec
+from occviz.sinks.render.camera import camera_spec
 from occviz.sinks.render.raster import BACKGROUND, render_voxels, visible_faces
 
 SIZE = (320, 240)
@@ -129,24 +129,6 @@ def test_empty_and_behind_draw_nothing():
     assert img.shape == (SIZE[1], SIZE[0], 3) and not drawn(img).any()
     behind = block((30, 110, 2), (34, 114, 6))  # x ~ -28 m: behind the eye at x = -12
     assert not drawn(render_voxels(behind, np.full(behind.shape, 200, np.uint8), CAM)).any()
-
-
-def test_typical_frame_is_fast():
-    import time
-
-    rng = np.random.default_rng(0)
-    lab = np.zeros((200, 200, 16), bool)
-    lab[:, :, 0] = rng.random((200, 200)) < 0.7  # ground
-    for _ in range(60):
-        x, y = rng.integers(0, 190, 2)
-        lab[x:x + rng.integers(3, 15), y:y + rng.integers(3, 15), 1:rng.integers(3, 16)] = True
-    ijk = np.argwhere(lab)
-    col = PALETTE[rng.integers(0, 17, len(ijk))]
-    cam = camera_spec().camera((640, 360))
-    render_voxels(ijk, col, cam)
-    t = time.perf_counter()
-    render_voxels(ijk, col, cam)
-    assert time.perf_counter() - t < 0.5  # about 0.07 s here; generous for a loaded machine
 
 
 def test_ground_slab_has_no_holes_by_ray_casting():

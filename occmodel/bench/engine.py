@@ -24,7 +24,6 @@ import torch.nn.functional as TF
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from occmodel.sparse import SparseTensor
-from occmodel.sparse import kmap as spk
 from occmodel.sparse import nn as spnn
 from occmodel.sparse.backend import ReferenceBackend, TableBackend, TableSettings, get_backend, use_backend
 from occmodel.sparse.tensor import INDEX_PAD
@@ -95,9 +94,19 @@ class _LiveBytes(TorchDispatchMode):
         return out
 
 
+def cuda_device(device) -> torch.device | None:
+    """The CUDA device ``device`` names, with its index (``cuda`` = the current one), or None for any
+    other device: timers and memory counters then read that GPU, not cuda:0."""
+    dev = torch.device(device)
+    if dev.type != "cuda":
+        return None
+    return dev if dev.index is not None else torch.device("cuda", torch.cuda.current_device())
+
+
 def _sync(device) -> None:
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize()
+    dev = cuda_device(device)
+    if dev is not None:
+        torch.cuda.synchronize(dev)
 
 
 def _median_ms(fn, device, repeats: int, warmup: int = 1) -> float:
@@ -114,13 +123,14 @@ def _median_ms(fn, device, repeats: int, warmup: int = 1) -> float:
 
 
 def _peak_mb(fn, device) -> float:
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize()
-        base = torch.cuda.memory_allocated()
-        torch.cuda.reset_peak_memory_stats()
+    dev = cuda_device(device)
+    if dev is not None:
+        torch.cuda.synchronize(dev)
+        base = torch.cuda.memory_allocated(dev)
+        torch.cuda.reset_peak_memory_stats(dev)
         fn()
-        torch.cuda.synchronize()
-        return (torch.cuda.max_memory_allocated() - base) / 2**20
+        torch.cuda.synchronize(dev)
+        return (torch.cuda.max_memory_allocated(dev) - base) / 2**20
     mode = _LiveBytes()
     with mode:
         fn()
@@ -154,7 +164,7 @@ def _cases(device, voxels: int, channels: int):
     coarse_shape = tuple(n // 2 for n in GRID)
 
     def kmap_subm3():
-        be.subm_map(spk.CoordIndex(fine, (1, 1, 1), INDEX_PAD), (3, 3, 3))
+        be.subm_map(be.coord_index(fine, (1, 1, 1), INDEX_PAD), (3, 3, 3))
 
     return [
         dict(name="subm 3x3x3", m=subm3, x=x1, call=lambda m, x: m(x), kmap=kmap_subm3,
@@ -168,7 +178,7 @@ def _cases(device, voxels: int, channels: int):
              kmap=lambda: be.generative_map(coarse_in, (1, 1, 1), (2, 2, 2)),
              dense=lambda w, b, d: TF.conv_transpose3d(d, w, b, stride=2), dense_shape=coarse_shape),
         dict(name="transpose k2s2 (onto target)", m=tr, x=xd, call=lambda m, x: m(x, x1),
-             kmap=lambda: be.transpose_map(spk.CoordIndex(xd.coords, (2, 2, 2), INDEX_PAD), fine, (2, 2, 2),
+             kmap=lambda: be.transpose_map(be.coord_index(xd.coords, (2, 2, 2), INDEX_PAD), fine, (2, 2, 2),
                                            (1, 1, 1), (2, 2, 2)),
              dense=lambda w, b, d: TF.conv_transpose3d(d, w, b, stride=2), dense_shape=coarse_shape),
     ]
@@ -182,21 +192,24 @@ def run_engine_bench(device: str = "cpu", voxels: int = 50_000, channels: int = 
         raise ValueError("device='cuda' requested but torch.cuda.is_available() is False; use device='cpu'")
     torch.manual_seed(0)
     out = {"machine": machine(), "device": str(device), "voxels": voxels, "channels": channels}
+    if torch.device(device).type == "cuda":
+        # torch's defaults give dense cuDNN convolutions TF32 and the sparse cuBLAS GEMMs not: same for both
+        from occmodel.runtime.precision import set_fp32_precision
+
+        set_fp32_precision("fp32")
+        out["fp32_precision"] = "fp32 (TF32 off for cuBLAS and cuDNN)"
     cases = _cases(device, voxels, channels)
     rows = []
     from rich.progress import Progress
 
     with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task("engine bench", total=len(cases) + 3)
+        task = bar.add_task("engine bench", total=len(cases) + 2)
         for case in cases:
             bar.update(task, description=case["name"])
             rows.append(_bench_case(case, device, repeats, dense_repeats))
             bar.advance(task)
         bar.update(task, description="subm 3x3x3 bf16")
         rows.append(_bench_bf16(cases[0], device, repeats))
-        bar.advance(task)
-        bar.update(task, description="subm 3x3x3 pattern buckets")
-        rows.append(_bench_buckets(cases[0], device, repeats))
         bar.advance(task)
         out["rows"] = rows
         if growth:
@@ -222,21 +235,6 @@ def _bench_bf16(case, device, repeats) -> dict:
         fwd()
         ms = _median_ms(fwd, device, repeats, warmup=2)
     return dict(layer=case["name"] + " bf16", n_in=len(x), n_out=len(x), device=str(device), fwd_ms=ms)
-
-
-def _bench_buckets(case, device, repeats) -> dict:
-    """The subm forward with its rows in exact neighbour-pattern buckets (``TableSettings.bucket_rows``,
-    off by default on CPU), against the default plan and the old loop alternately in the same run: the
-    setting's default is chosen by this row."""
-    m, x, call = case["m"], case["x"], case["call"]
-    fwd = _fwd_fn(m, x, call)
-    ms = {}
-    for name, be in (("buckets", TableBackend(cpu=TableSettings(bucket_rows=256))), ("default", TableBackend()),
-                     ("old", ReferenceBackend())):
-        with use_backend(be):
-            ms[name] = _median_ms(fwd, device, repeats, warmup=2)
-    return dict(layer=case["name"] + " pattern buckets", n_in=len(x), n_out=len(x), device=str(device),
-                fwd_ms=ms["buckets"], default_fwd_ms=ms["default"], bucket_old_fwd_ms=ms["old"])
 
 
 def growth_sweep(device, channels: int = 32, repeats: int = 10, sizes=GROWTH_SIZES) -> dict:
@@ -323,16 +321,12 @@ def format_table(res: dict) -> str:
     """Markdown tables of a :func:`run_engine_bench` result, the machine first and the targets last."""
     rows = res["rows"]
     lines = [describe(res["machine"]), f"Device: {res['device']}; {res['channels']} -> {res['channels']} channels, float32 "
-             "unless marked; medians; old loop = reference backend (the original per-offset loop), same run.", ""]
+             "unless marked" + (f" ({res['fp32_precision']})" if res.get("fp32_precision") else "")
+             + "; medians; old loop = reference backend (the original per-offset loop), same run.", ""]
     head = ("| layer | in -> out voxels | kmap build ms | fwd ms | old loop fwd ms | vs old loop | fwd+bwd ms | "
             "old loop fwd+bwd ms | peak MB (fwd+bwd) | dense fwd ms | dense fwd+bwd ms | dense peak MB | vs dense fwd |")
     lines += [head, "|" + "---|" * 13]
     for r in rows:
-        if "default_fwd_ms" in r:  # pattern buckets: forward only, the default plan and the old loop beside it
-            lines.append(f"| {r['layer']} (default plan {r['default_fwd_ms']:.1f} ms) | {r['n_in']:,} -> {r['n_out']:,} | | "
-                         f"{r['fwd_ms']:.1f} | {r['bucket_old_fwd_ms']:.1f} | "
-                         f"{r['bucket_old_fwd_ms'] / max(r['fwd_ms'], 1e-9):.1f}x | | | | | | | |")
-            continue
         if "old_fwd_ms" not in r:  # the bf16 row: forward only
             lines.append(f"| {r['layer']} | {r['n_in']:,} -> {r['n_out']:,} | | {r['fwd_ms']:.1f} | | | | | | | | | |")
             continue

@@ -252,6 +252,13 @@ class NuScenes:
             raise self._unknown(sample_token)
         return self.occ.path(self._scene_of_sample(i).name, sample_token) is not None
 
+    def lidar_pose(self, sample_token: str) -> tuple[np.ndarray, np.ndarray]:
+        """(ego_to_global at the keyframe's LiDAR timestamp, lidar_to_ego), from the tables alone (no
+        sensor file is read): what a scene-wide computation over keyframe poses needs (RayIoU's origins)."""
+        _, _, rows = self._keyframe_rows(sample_token)
+        row = int(rows[LIDAR_COL])
+        return self._pose(row), self._extrinsic(row)
+
     # --- sample_data rows -------------------------------------------------------------------
     def _file(self, row: int) -> tuple[Path, str]:
         """(path, shown) of a sample_data row's file, refusing names that would leave the dataroot."""
@@ -386,15 +393,3 @@ class NuScenes:
         # (the sweeps there are: a model is not refused a frame whose older sweeps were not downloaded)
         frame.sweep_reader = lambda n, tok=sample_token: self.sweeps(tok, n, available_only=True)
         return frame
-
-    def iter_frames(self, scene: str, start: int = 0, with_image: bool = True, stop: int | None = None,
-                    sweeps: int = 0, cameras: Iterable[str] | None = None) -> Iterator[Frame]:
-        """The one loop that walks a scene's keyframes (viewer, training, evaluation, export all use it)."""
-        tokens = self.sample_tokens(scene)
-        for i in range(start, len(tokens) if stop is None else min(stop, len(tokens))):
-            yield self.frame(tokens[i], with_image=with_image, index=i, sweeps=sweeps, cameras=cameras)
-
-    def iter_split(self, split: str, with_image: bool = True, sweeps: int = 0,
-                   cameras: Iterable[str] | None = None) -> Iterator[Frame]:
-        for name in self.split_scenes(split):
-            yield from self.iter_frames(name, with_image=with_image, sweeps=sweeps, cameras=cameras)

@@ -1,0 +1,469 @@
+"""RayIoU, SparseOcc's ray-based occupancy metric (loaders/ray_metrics.py, loaders/ego_pose_dataset.py
+and its ``dvr`` ray-casting kernel), in torch: the same code runs on CPU and CUDA tensors.
+
+Protocol:
+
+- **Directions** (:func:`ray_directions`): pitches -(pi/2 - atan(k)) for k = 1..10, then the last
+  step added again while the last pitch is below 0.21 rad (39 pitches); azimuths 0..359 degrees in
+  1-degree steps; 14,040 unit vectors, pitch-major.
+- **Origins** (:func:`keyframe_origins`): the LiDAR position of every keyframe of the scene, in this
+  keyframe's ego frame; those with |x| < 39 m and |y| < 39 m kept; more than 8 thinned to the 8 at
+  ``round(linspace(0, n - 1, 8))``. Rays are origin-major: ray ``t * 14040 + j`` leaves origin t.
+- **Casting** (:func:`cast`): Amanatides-Woo traversal in voxel units from the voxel holding the
+  origin (``int()`` of its grid coordinate, as the kernel takes it). The first voxel whose label is
+  not free gives the ray's label and depth, the distance at which the ray leaves that voxel. A ray
+  that leaves the grid without a hit gets the label of the last voxel inside (free, necessarily) and
+  the distance at which it left. On a tie between next boundaries the kernel steps x only when x's is
+  strictly nearest, else y when y's is strictly nearer than z's, else z. A ray that never enters the
+  grid (its origin outside it, pointing away) keeps the kernel's initial values: depth -0.4 m (-1
+  voxel) and the label of voxel (0, 0, 0). Endpoints are rounded to float32 before the direction is
+  formed, as the kernel receives them.
+- **Scoring** (:class:`RayIoU`): rays whose ground-truth label is free are dropped. For each class
+  c of 0..16 and threshold t of 1, 2, 4 m: GT_c = kept rays with ground-truth label c, PRED_c = kept
+  rays with predicted label c, TP_c = kept rays with both labels c and |depth_pred - depth_gt| < t;
+  counts are summed over all frames; IoU = TP / (GT + PRED - TP). RayIoU@t is the mean over the
+  classes whose GT + PRED is not 0 (0/0 classes are skipped, numpy.nanmean in the reference), and
+  RayIoU the mean of the three. ``mask_camera`` is not used.
+
+How :func:`cast` is fast without a compiled kernel: all rays advance together, one torch operation
+per step for every ray still going. Each step jumps across the largest box around the current voxel
+that a capped Chebyshev distance transform of the occupancy proves empty, leaving it where the ray
+does (a box of one voxel is exactly the kernel's single step, tie rule included). Near surfaces the
+rays step voxel by voxel; through empty space they cross up to 2 * (JUMP_MAX - 1) + 1 voxels at once.
+Beside the cube each step also tries a one-layer slab (x-y distance transform within the voxel's own
+z layer, capped at SLAB_MAX) and takes whichever box the ray leaves later: rays skimming the ground
+then cross a layer per step instead of shrinking cubes. ``cast(..., rays=...)`` casts only some rays
+(:func:`score_prediction` casts a prediction only where scoring keeps the ray).
+Hit voxels and depths equal the per-voxel traversal's (:func:`cast_per_ray`), up to the rounding of
+a ray passing within ~1e-12 voxels of a voxel edge at the end of a jump. Rays whose origin lies
+outside the grid take single steps throughout, like the kernel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
+from occmodel.geometry import GRID_MIN, GRID_SHAPE, VOXEL_SIZE, invert
+
+THRESHOLDS: tuple[float, ...] = (1.0, 2.0, 4.0)
+ORIGIN_LIMIT = 39.0  # metres: origins with |x| or |y| at or beyond this are dropped
+MAX_ORIGINS = 8
+MAX_STEPS = 1000  # the kernel's cap on traversal steps per ray
+JUMP_MAX = 8  # cap of the distance transform: jumps cross at most 2 * JUMP_MAX - 1 voxels
+SLAB_MAX = 16  # cap of the one-layer (x-y) distance transform
+OUTCOMES: tuple[str, ...] = ("missed", "tp", "wrong_class", "early", "late")
+
+
+# --- directions and origins -------------------------------------------------------------------
+def pitch_angles() -> np.ndarray:
+    """The 39 pitch angles (radians, ascending) of the protocol's rays."""
+    p = [-(math.pi / 2 - math.atan(k)) for k in range(1, 11)]
+    while p[-1] < 0.21:
+        p.append(p[-1] + (p[-1] - p[-2]))
+    return np.array(p)
+
+
+def ray_directions() -> np.ndarray:
+    """(14040, 3) float32 unit vectors, pitch-major, azimuth 0..359 degrees within each pitch."""
+    p = pitch_angles()[:, None]
+    a = np.deg2rad(np.arange(0, 360, 1))[None, :]
+    xyz = np.stack([np.cos(p) * np.cos(a), np.cos(p) * np.sin(a), np.sin(p) + 0 * a], -1)
+    return xyz.reshape(-1, 3).astype(np.float32)
+
+
+def keyframe_origins(lidar_positions: np.ndarray, ego_to_global: np.ndarray) -> np.ndarray:
+    """Ray origins of one keyframe: ``lidar_positions`` (N, 3) the global LiDAR position of each
+    keyframe of its scene in time order (itself included), ``ego_to_global`` (4, 4) this keyframe's
+    ego pose (at its LiDAR timestamp) -> (<= 8, 3) float64 positions in its ego frame."""
+    pos = np.asarray(lidar_positions, dtype=np.float64).reshape(-1, 3)
+    g2e = invert(np.asarray(ego_to_global, dtype=np.float64))
+    local = pos @ g2e[:3, :3].T + g2e[:3, 3]
+    kept = local[(np.abs(local[:, 0]) < ORIGIN_LIMIT) & (np.abs(local[:, 1]) < ORIGIN_LIMIT)]
+    if len(kept) > MAX_ORIGINS:
+        kept = kept[np.round(np.linspace(0, len(kept) - 1, MAX_ORIGINS)).astype(np.int64)]
+    return kept
+
+
+def dataset_origins(dataset, sample_token: str) -> np.ndarray:
+    """:func:`keyframe_origins` of a keyframe of a :class:`occmodel.data.nuscenes.NuScenes`: its
+    scene's keyframes' LiDAR positions (ego pose @ LiDAR calibration translation)."""
+    scene, _ = dataset.resolve(sample_token)
+    positions = []
+    for tok in dataset.sample_tokens(scene.token):
+        e2g, l2e = dataset.lidar_pose(tok)
+        positions.append(e2g[:3, :3] @ l2e[:3, 3] + e2g[:3, 3])
+    e2g, _ = dataset.lidar_pose(sample_token)
+    return keyframe_origins(np.array(positions), e2g)
+
+
+# --- casting ----------------------------------------------------------------------------------
+def _as_tensor(x, dtype=None, device=None) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        x = np.ascontiguousarray(x)
+        x = torch.from_numpy(x if x.flags.writeable else x.copy())  # torch warns on read-only memory
+    t = x
+    return t.to(device=device if device is not None else t.device, dtype=dtype or t.dtype)
+
+
+def _rays(origins: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Origins and unit directions in voxel units, float64, as the kernel receives them: origin and
+    endpoint (origin + direction) rounded to float32 grid coordinates, the direction their difference."""
+    off = torch.as_tensor(GRID_MIN, dtype=torch.float64, device=origins.device)
+    o = ((origins.double() - off) / VOXEL_SIZE).float().double()  # (T, 3)
+    e = ((origins.double()[:, None] + directions.double()[None]) - off) / VOXEL_SIZE  # (T, D, 3)
+    r = e.float().double() - o[:, None]
+    d = r / torch.linalg.vector_norm(r, dim=-1, keepdim=True)
+    return o[:, None].expand_as(d).reshape(-1, 3), d.reshape(-1, 3)
+
+
+def _dilate(c: torch.Tensor, axes=(0, 1, 2)) -> torch.Tensor:
+    """One step of Chebyshev dilation of a 3D bool volume along ``axes`` (all three: 26-neighbour),
+    outside counting as empty."""
+    for axis in axes:
+        n = c.shape[axis]
+        out = c.clone()
+        out.narrow(axis, 1, n - 1).logical_or_(c.narrow(axis, 0, n - 1))
+        out.narrow(axis, 0, n - 1).logical_or_(c.narrow(axis, 1, n - 1))
+        c = out
+    return c
+
+
+def empty_radius(occupied: torch.Tensor, cap: int = JUMP_MAX, axes=(0, 1, 2), start: torch.Tensor | None = None) -> torch.Tensor:
+    """(X, Y, Z) uint8: 0 on occupied voxels, else the Chebyshev distance (over ``axes``) to the
+    nearest occupied voxel, capped at ``cap``: every voxel w with max|w - v| < radius[v] over
+    ``axes`` (and w = v along the other axes) is empty. Separable: one min-max pass per axis.
+    ``start``: an already capped field over other axes to extend (``occupied`` then unused)."""
+    if start is None:
+        f = torch.full(occupied.shape, cap, dtype=torch.uint8, device=occupied.device)
+        f.masked_fill_(occupied, 0)
+    else:
+        f = start.clamp(max=cap)
+    for axis in axes:
+        n = f.shape[axis]
+        g = f.clone()
+        for s in range(1, min(cap, n)):
+            near = g.narrow(axis, s, n - s)
+            torch.minimum(near, f.narrow(axis, 0, n - s).clamp(min=s), out=near)
+            near = g.narrow(axis, 0, n - s)
+            torch.minimum(near, f.narrow(axis, s, n - s).clamp(min=s), out=near)
+        f = g
+    return f
+
+
+def _padded(field: torch.Tensor, pad: int) -> torch.Tensor:
+    """An (X, Y, Z) uint8 field padded by ``pad`` voxels of 255 ("outside"), flat in (z, y, x) order."""
+    code = torch.full([n + 2 * pad for n in field.shape], 255, dtype=torch.uint8, device=field.device)
+    code[pad:-pad, pad:-pad, pad:-pad] = field
+    return code.permute(2, 1, 0).reshape(-1)
+
+
+PASSES = [0, 0, 0]  # passes, ray-passes (working set summed over passes) and rays of the last cast(): diagnostics
+
+
+def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, rays=None,
+         slab: int = SLAB_MAX) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cast every direction from every origin through a label volume.
+
+    ``labels`` (200, 200, 16) class ids indexed [x, y, z]; ``origins`` (T, 3) metres in the ego
+    frame; ``directions`` (D, 3) unit vectors. Returns (labels (T*D,) uint8, depths (T*D,) float32
+    metres), origin-major, on ``labels``' device. ``rays``: only these rays (int indices into the
+    T*D origin-major rays, or a (T*D,) bool mask), results in that order. ``jump=1`` steps voxel by
+    voxel everywhere (slower, same result); ``slab=1`` turns the one-layer boxes off."""
+    lab = _as_tensor(labels)
+    dev = lab.device
+    lab = lab.to(torch.uint8)
+    if tuple(lab.shape) != GRID_SHAPE:
+        raise ValueError(f"labels have shape {tuple(lab.shape)}, expected {GRID_SHAPE}")
+    jump = max(1, int(jump))
+    slab = max(1, int(slab)) if jump > 1 else 1
+    o, d = _rays(_as_tensor(origins, torch.float64, dev).reshape(-1, 3), _as_tensor(directions, torch.float64, dev).reshape(-1, 3))
+    if rays is not None:
+        sel = _as_tensor(rays, device=dev).reshape(-1)
+        if sel.dtype == torch.bool:
+            if sel.numel() != o.shape[0]:
+                raise ValueError(f"ray mask has {sel.numel()} entries, expected {o.shape[0]}")
+            sel = sel.nonzero()[:, 0]
+        sel = sel.long()
+        o, d = o[sel], d[sel]
+    # Columns are kept in (z, y, x) order from here on: argmin's first-minimum rule then is the
+    # kernel's tie rule (z before y before x when next boundaries are equal).
+    o, d = o.flip(1).contiguous(), d.flip(1).contiguous()
+    shape = GRID_SHAPE[::-1]
+    n_rays = o.shape[0]
+    f64 = dict(dtype=torch.float64, device=dev)
+    size = torch.tensor(shape, **f64)
+    flat_lab = lab.permute(2, 1, 0).reshape(-1)
+    out_lab = flat_lab[0].expand(n_rays).clone()  # the kernel's values for a ray that never enters
+    out_d = torch.full((n_rays,), -1.0, **f64)
+    PASSES[:] = [0, 0, n_rays]
+    if n_rays == 0:
+        return out_lab, out_d.float()
+    # empty radii, padded by `pad` voxels of "outside" (255) so that any voxel a jump reaches can be
+    # looked up: cubes (all axes) and one-layer slabs (x and y only)
+    pad = max(jump, slab)
+    occ = lab != free
+    if slab >= jump:
+        flat_r = empty_radius(occ, slab, axes=(0, 1))
+        code, scode = _padded(empty_radius(occ, jump, axes=(2,), start=flat_r), pad), _padded(flat_r, pad)
+    else:
+        code = _padded(empty_radius(occ, jump), pad)
+        scode = _padded(empty_radius(occ, slab, axes=(0, 1)), pad) if slab > 1 else None
+    pshape = [n + 2 * pad for n in shape]
+    strides = torch.tensor([pshape[1] * pshape[2], pshape[2], 1], **f64)
+    lo = torch.full((3,), -pad, **f64).expand(n_rays, 3)
+    hi = (size + (pad - 1)).expand(n_rays, 3)
+    offset = float(pad * (pshape[1] * pshape[2] + pshape[2] + 1))
+    lab_strides = torch.tensor([shape[1] * shape[2], shape[2], 1], **f64)
+    zero_d = d == 0
+    step = torch.where(d >= 0, 1.0, -1.0).to(torch.float64)
+    pos = (step > 0).to(torch.float64)
+    flat_axes = torch.tensor([0.0, 1.0, 1.0], **f64)  # a slab spans y and x, not z
+    # Distances to boundaries are (b - o) / d, as the kernel computes its first ones: rays symmetric
+    # about an axis then tie exactly where the kernel's do. An axis the ray does not move along has
+    # d = +0.0 and b - o > 0 (b is above trunc(o)), so its distance is +inf.
+    t_grid = torch.where(zero_d, math.inf, (pos * size - o) / d).amin(1)  # where each ray leaves the grid
+    v = torch.trunc(o)
+    exact = ((o >= 0) & (o < size)).all(1)
+    all_exact = bool(exact.all())
+    # rays from outside the grid (or from the sliver that int() truncation maps onto its first layer)
+    # take single steps, as the kernel does, until they enter or cannot any more
+    hcap = torch.where(exact, math.inf, 0.0)[:, None].to(torch.float64) if not all_exact else None
+    idx = torch.arange(n_rays, device=dev)
+    was = exact.clone()
+    alive = torch.ones(n_rays, dtype=torch.bool, device=dev)
+    n_dead = 0
+    axes = torch.arange(3, device=dev)
+    for it in range(MAX_STEPS + 1):
+        PASSES[0] = it + 1
+        PASSES[1] += len(v)
+        # finished rays keep moving until the next compaction; their lookups are clamped to the volume
+        flat = (torch.mv(torch.clamp(v, lo[: len(v)], hi[: len(v)]), strides) + offset).long()
+        kc = code[flat]
+        inside = kc != 255
+        hit = kc == 0
+        h = torch.where(inside, kc.to(torch.float64) - 1, 0.0).clamp_(min=0)[:, None]
+        if not all_exact:
+            h = torch.minimum(h, hcap)
+        base = v + pos
+        t = (torch.addcmul(base, step, h) - o) / d  # leaving the box v +- h
+        t_next, ax = t.min(1)
+        if scode is not None:
+            ks = torch.where(inside, scode[flat].to(torch.float64) - 1, 0.0).clamp_(min=0)[:, None] * flat_axes
+            if not all_exact:
+                ks = torch.minimum(ks, hcap)
+            ts = (torch.addcmul(base, step, ks) - o) / d  # leaving the slab
+            ts_next, ax_s = ts.min(1)
+            use = ts_next > t_next
+            t_next = torch.where(use, ts_next, t_next)
+            ax = torch.where(use, ax_s, ax)
+            h = torch.where(use[:, None], ks, h)
+        left = ~inside if all_exact else ~inside & was
+        fin = hit | left
+        if not all_exact:
+            fin |= ~inside & ~was & (((v < 0) & (step < 0)) | ((v >= size) & (step > 0))).any(1)
+            if it == MAX_STEPS:
+                fin[:] = True
+        fin &= alive
+        f = fin.nonzero()[:, 0]
+        if len(f):
+            fh = hit[f]
+            flat = torch.mv(v[f].clamp(min=0), lab_strides).long().clamp_(max=flat_lab.numel() - 1)
+            out_lab[idx[f]] = torch.where(fh, flat_lab[flat], torch.where(left[f], free, flat_lab[0]))
+            out_d[idx[f]] = torch.where(fh, t_next[f], torch.where(left[f], t_grid[f], -1.0))
+            alive[f] = False
+            n_dead += len(f)
+            if n_dead == len(idx):
+                break
+            if n_dead * 4 >= len(idx):  # compact
+                keep = alive.nonzero()[:, 0]
+                idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax, alive = (
+                    x[keep] for x in (idx, v, o, d, zero_d, step, pos, t_grid, h, t_next, ax, alive))
+                if not all_exact:
+                    hcap, was, inside, exact = hcap[keep], was[keep], inside[keep], exact[keep]
+                n_dead = 0
+        if not all_exact:
+            was = was | inside
+        # advance: the exit axis moves past the box, the others to where the ray then is (a one-voxel box: unchanged)
+        # Another axis' boundary B crossed at the same distance counts as crossed when the kernel's tie
+        # rule steps that axis first (z before y before x), its distance computed as the kernel's are.
+        at = torch.addcmul(o, d, t_next[:, None])
+        b = torch.round(at)
+        tb = (b - o) / d
+        crossed = (tb < t_next[:, None]) | ((tb == t_next[:, None]) & (axes < ax[:, None]))
+        p = b - (crossed != (step > 0)).to(torch.float64)
+        p = torch.minimum(torch.maximum(torch.where(zero_d, v, p), v - h), v + h)
+        v = torch.where(axes == ax[:, None], torch.addcmul(v, step, h + 1), p)
+    return out_lab, (out_d * VOXEL_SIZE).float()
+
+
+def cast_per_ray(labels, origins, directions, free: int = FREE) -> tuple[np.ndarray, np.ndarray]:
+    """The same cast, one ray at a time in plain Python, stepping voxel by voxel as the kernel does:
+    the baseline the vectorised :func:`cast` is timed against (slow: for a few hundred rays)."""
+    lab = np.asarray(labels.cpu() if isinstance(labels, torch.Tensor) else labels)
+    o_all, d_all = _rays(_as_tensor(origins, torch.float64).reshape(-1, 3).cpu(),
+                         _as_tensor(directions, torch.float64).reshape(-1, 3).cpu())
+    nx, ny, nz = GRID_SHAPE
+    out_lab = np.empty(len(o_all), np.uint8)
+    out_d = np.empty(len(o_all), np.float32)
+    for i, (o, dvec) in enumerate(zip(o_all.tolist(), d_all.tolist())):
+        vx, vy, vz = (int(c) for c in o)
+        s = [1 if c >= 0 else -1 for c in dvec]
+        tm = [((v + (st > 0)) - oc) / dc if dc != 0 else math.inf for v, st, oc, dc in zip((vx, vy, vz), s, o, dvec)]
+        td = [st / dc if dc != 0 else math.inf for st, dc in zip(s, dvec)]
+        was, last, found = False, None, None
+        for _ in range(MAX_STEPS + 1):
+            inside = 0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz
+            if inside:
+                was = True
+            elif was:
+                break
+            if tm[0] < tm[1] and tm[0] < tm[2]:
+                dist = tm[0]; vxo, vyo, vzo = vx, vy, vz; vx += s[0]; tm[0] += td[0]
+            elif tm[1] < tm[2]:
+                dist = tm[1]; vxo, vyo, vzo = vx, vy, vz; vy += s[1]; tm[1] += td[1]
+            else:
+                dist = tm[2]; vxo, vyo, vzo = vx, vy, vz; vz += s[2]; tm[2] += td[2]
+            if inside:
+                last = (int(lab[vxo, vyo, vzo]), dist)
+                if lab[vxo, vyo, vzo] != free:
+                    found = last
+                    break
+        res = found or last or (int(lab[0, 0, 0]), -1.0)
+        out_lab[i], out_d[i] = res[0], res[1] * VOXEL_SIZE
+    return out_lab, out_d
+
+
+# --- scoring ----------------------------------------------------------------------------------
+def _np(x) -> np.ndarray:
+    return x.cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def ray_counts(gt_label, gt_depth, pred_label, pred_depth) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """One frame's counts over its kept rays (ground truth not free): GT (17,), PRED (17,), TP
+    (3, 17) per threshold, and the number of kept rays."""
+    gl, gd, pl, pd = (_np(x) for x in (gt_label, gt_depth, pred_label, pred_depth))
+    if not (gl.shape == gd.shape == pl.shape == pd.shape):
+        raise ValueError(f"ray arrays differ in shape: {gl.shape}, {gd.shape}, {pl.shape}, {pd.shape}")
+    keep = gl != FREE
+    return _kept_counts(gl[keep], gd[keep], pl[keep], pd[keep])
+
+
+def _kept_counts(gl, gd, pl, pd) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    gl, pl = gl.astype(np.int64), pl.astype(np.int64)
+    err = np.abs(pd.astype(np.float64) - gd.astype(np.float64))
+    gt = np.bincount(gl, minlength=FREE + 1)[:NUM_SEMANTIC]
+    pred = np.bincount(pl, minlength=FREE + 1)[:NUM_SEMANTIC]
+    same = gl == pl
+    tp = np.stack([np.bincount(gl[same & (err < t)], minlength=FREE + 1)[:NUM_SEMANTIC] for t in THRESHOLDS])
+    return gt, pred, tp, int(len(gl))
+
+
+def score_prediction(pred_labels, gt_label, gt_depth, origins, directions=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """:func:`ray_counts` of a predicted label volume against a frame's ground-truth rays (e.g. from
+    :func:`occmodel.eval.ray_cache.gt_rays`), casting the prediction only along the rays scoring
+    keeps (ground truth not free): the same counts as casting every ray, for a fraction of the time.
+    ``origins`` and ``directions`` (default :func:`ray_directions`) those the ground truth was cast
+    with. Feed the result to :meth:`RayIoU.add_counts`."""
+    gl, gd = _np(gt_label).reshape(-1), _np(gt_depth).reshape(-1)
+    dirs = ray_directions() if directions is None else directions
+    n = len(np.asarray(_np(origins)).reshape(-1, 3)) * len(np.asarray(_np(dirs)).reshape(-1, 3))
+    if gl.shape != (n,) or gd.shape != (n,):
+        raise ValueError(f"ground-truth rays have shapes {gl.shape}, {gd.shape}, expected ({n},) for these origins")
+    keep = np.flatnonzero(gl != FREE)
+    pl, pd = cast(pred_labels, origins, dirs, rays=keep)
+    return _kept_counts(gl[keep], gd[keep], _np(pl), _np(pd))
+
+
+def _key(t: float) -> str:
+    return f"{t:g}"
+
+
+class RayIoU:
+    """RayIoU over many frames: counts summed, IoU taken at the end (as the reference does).
+
+    ``result()``: ``{"mean": x, "at": {"1": x, "2": x, "4": x}, "class": {name: {"1": x, "2": x,
+    "4": x} or None}, "frames": n, "rays": n}``, fractions 0..1. A class that neither the ground
+    truth nor the prediction shows on any kept ray (0/0) is None and left out of the means; "mean"
+    and the "at" values are None when every class is. "rays": the rays scored (ground truth not free).
+    """
+
+    def __init__(self) -> None:
+        self.gt = np.zeros(NUM_SEMANTIC, np.int64)
+        self.pred = np.zeros(NUM_SEMANTIC, np.int64)
+        self.tp = np.zeros((len(THRESHOLDS), NUM_SEMANTIC), np.int64)
+        self.frames = 0
+        self.rays = 0
+
+    def add(self, gt_label, gt_depth, pred_label, pred_depth) -> None:
+        self.add_counts(*ray_counts(gt_label, gt_depth, pred_label, pred_depth))
+
+    def add_counts(self, gt, pred, tp, n) -> None:
+        """One frame's counts as :func:`ray_counts` or :func:`score_prediction` return them."""
+        self.gt += gt
+        self.pred += pred
+        self.tp += tp
+        self.frames += 1
+        self.rays += n
+
+    def iou(self) -> np.ndarray:
+        """(3, 17) float64, NaN where GT + PRED is 0."""
+        union = self.gt + self.pred - self.tp
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(union > 0, self.tp / np.maximum(union, 1), np.nan)
+
+    def result(self) -> dict:
+        iou = self.iou()
+        valid = ~np.isnan(iou[0])
+        at = {_key(t): (float(iou[j][valid].mean()) if valid.any() else None) for j, t in enumerate(THRESHOLDS)}
+        mean = float(np.mean(list(at.values()))) if valid.any() else None
+        classes = {CLASS_NAMES[c]: ({_key(t): float(iou[j, c]) for j, t in enumerate(THRESHOLDS)} if valid[c] else None)
+                   for c in range(NUM_SEMANTIC)}
+        return {"mean": mean, "at": at, "class": classes, "frames": self.frames, "rays": self.rays}
+
+
+def frame_rayiou(gt_label, gt_depth, pred_label, pred_depth) -> dict:
+    """:meth:`RayIoU.result` of one frame (the viewer's per-frame metrics/rayiou scalars)."""
+    acc = RayIoU()
+    acc.add(gt_label, gt_depth, pred_label, pred_depth)
+    return acc.result()
+
+
+# --- the viewer's rays layer ------------------------------------------------------------------
+def ray_outcomes(gt_label, gt_depth, pred_label, pred_depth, threshold: float = 2.0) -> dict[str, np.ndarray]:
+    """Where each ray whose ground truth hits a surface went wrong or right: name -> int64 indices.
+
+    Rays taken: ground-truth label not free (a ray that leaves the grid without a hit has the free
+    label, so these are exactly the rays that hit) and depth >= 0 (the kernel's never-entered rays
+    are left out). Disjoint sets, taken in this order: ``missed`` the prediction hits nothing along
+    the ray (free label); ``tp`` same class within ``threshold`` metres; ``wrong_class`` within it,
+    another class; ``early`` the predicted surface at least ``threshold`` before the ground truth's;
+    ``late`` at least ``threshold`` behind it."""
+    gl, gd, pl, pd = (_np(x) for x in (gt_label, gt_depth, pred_label, pred_depth))
+    hit = (gl != FREE) & (gd >= 0)
+    missed = hit & (pl == FREE)
+    rest = hit & ~missed
+    diff = pd.astype(np.float64) - gd.astype(np.float64)
+    near = rest & (np.abs(diff) < threshold)
+    sets = {
+        "missed": missed,
+        "tp": near & (pl == gl),
+        "wrong_class": near & (pl != gl),
+        "early": rest & ~near & (diff < 0),
+        "late": rest & ~near & (diff > 0),
+    }
+    return {k: np.flatnonzero(m) for k, m in sets.items()}
+
+
+def hit_points(origins, directions, depth, index=None) -> np.ndarray:
+    """(M, 3) float32 ego-frame points origin + depth * direction of the rays ``index`` (all when
+    None), rays numbered origin-major as :func:`cast` numbers them."""
+    o = np.asarray(_np(origins), np.float64).reshape(-1, 3)
+    dirs = np.asarray(_np(directions), np.float64).reshape(-1, 3)
+    depth = np.asarray(_np(depth), np.float64).reshape(-1)
+    index = np.arange(len(depth)) if index is None else np.asarray(index, np.int64)
+    n = len(dirs)
+    return (o[index // n] + depth[index, None] * dirs[index % n]).astype(np.float32)
