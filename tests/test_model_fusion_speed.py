@@ -79,3 +79,16 @@ def test_a_camera_no_point_falls_into_is_never_decoded():
     assert len(fused) == 2 and all(tuple(c) == (255, 0, 0) for c in fused.rgb.tolist())
     with pytest.raises(AssertionError, match="decoded"):
         cams["CAM_BACK"].image  # the loader was there, and would have run
+
+
+def test_voxel_groups_are_numpys_unique_of_the_linear_index():
+    from occmodel.model.fusion import voxel_groups
+
+    rng = np.random.default_rng(0)
+    ijk = np.stack([rng.integers(0, 200, 5000), rng.integers(0, 200, 5000), rng.integers(0, 16, 5000)], 1)
+    ijk = np.concatenate([ijk, ijk[:1000]])  # voxels with several points
+    coords, inv, counts = voxel_groups(ijk)
+    uniq, want_inv, want_counts = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
+    np.testing.assert_array_equal(coords, uniq)
+    np.testing.assert_array_equal(inv, want_inv.ravel())
+    np.testing.assert_array_equal(counts, want_counts)
