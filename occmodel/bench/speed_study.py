@@ -3,11 +3,12 @@
     python -m occmodel.bench.speed_study STUDY.json --svg docs/speed-study.svg
 
 STUDY.json: ``{"variants": [{"name", "flags", "eval": EVAL.json of `occmodel eval --json`, "latency":
-{"360 fp32": ms, "360 bf16": ms, "front fp32": ms, "kept": [voxels kept per decoder level]},
-"train_min": minutes, "reference": bool (today's model: marked in the plot)}, ...], "baseline": name}``.
+{"360 fp32": ms, "360 bf16": ms, "front fp32": ms, "kept": [voxels kept per decoder level]} (or "lat": [LAT.json,
+key]: one run's figures of several checkpoints, keyed by checkpoint, whose "bundled" entry gives that row's
+ratios), "train_min": minutes, "reference": bool (today's model: marked in the plot)}, ...], "baseline": name}``.
 Prints the markdown table (speed-up = the baseline's ms / the variant's, same run) and writes the plot:
-latency (360 whole frame, fp32) against mIoU, one point per variant, drawn as a hand-made SVG (no
-plotting library is a dependency).
+speed-up of the 360 whole frame (fp32, against today's model in the same run) against mIoU, one point per
+variant, drawn as a hand-made SVG (no plotting library is a dependency).
 """
 
 from __future__ import annotations
@@ -24,8 +25,12 @@ def _pct(x) -> str:
 
 
 def load_rows(spec: dict, root: Path) -> list[dict]:
+    """The variants with their scores and latencies (speed-ups against the baseline timed in the same run)."""
     rows = []
     for v in spec["variants"]:
+        if "lat" in v:  # [latency file, key]: that run's figures, with its own baseline's for the ratios
+            run = json.loads((root / v["lat"][0]).read_text())
+            v = {**v, "latency": run[v["lat"][1]], "run_base": run[spec.get("run_baseline_key", "bundled")]}
         ev = json.loads((root / v["eval"]).read_text()) if v.get("eval") else None
         bands = (ev or {}).get("bands", {})
         rows.append({**v, "iou": ev and ev["iou"], "miou": ev and ev["miou"],
@@ -34,12 +39,12 @@ def load_rows(spec: dict, root: Path) -> list[dict]:
 
 
 def table(rows: list[dict], baseline: str) -> str:
-    base = next(r for r in rows if r["name"] == baseline)["latency"]
+    ref = next(r for r in rows if r["name"] == baseline)["latency"]
     out = ["| variant | flags | IoU | mIoU | 0-20 m IoU / mIoU | 20-40 m IoU / mIoU | 360 fp32 ms (speed-up) | "
            "360 bf16 ms (speed-up) | front fp32 ms (speed-up) | kept voxels per level | train min |",
            "|---|---|---:|---:|---|---|---:|---:|---:|---|---:|"]
     for r in rows:
-        lat = r["latency"]
+        lat, base = r["latency"], r.get("run_base", ref)
         cells = []
         for key in ("360 fp32", "360 bf16", "front fp32"):
             cells.append(f"{lat[key]:.0f} ({base[key] / lat[key]:.2f}x)" if key in lat else "")
@@ -51,11 +56,13 @@ def table(rows: list[dict], baseline: str) -> str:
 
 
 def svg(rows: list[dict], title: str) -> str:
-    """Latency (x, ms) against mIoU (y, %): one labelled point per variant, today's model as a square."""
-    pts = [(r["latency"]["360 fp32"], 100 * r["miou"], r) for r in rows if r.get("miou") is not None]
+    """Speed-up (x, against today's model in the same run) against mIoU (y, %): one labelled point per
+    variant, today's model as a square; a dashed line at the 3x target."""
+    pts = [(r["run_base"]["360 fp32"] / r["latency"]["360 fp32"] if "run_base" in r else 1.0, 100 * r["miou"], r)
+           for r in rows if r.get("miou") is not None]
     W, H, L, R, T, B = 640, 420, 70, 30, 40, 60
     xs, ys = [p[0] for p in pts], [p[1] for p in pts]
-    x0, x1 = 0.0, max(xs) * 1.15
+    x0, x1 = 0.0, max(max(xs) * 1.25, 3.2)
     y0, y1 = 0.0, max(max(ys) * 1.2, 10.0)
     sx = lambda x: L + (x - x0) / (x1 - x0) * (W - L - R)  # noqa: E731
     sy = lambda y: H - B - (y - y0) / (y1 - y0) * (H - T - B)  # noqa: E731
@@ -64,17 +71,19 @@ def svg(rows: list[dict], title: str) -> str:
           f'<text x="{W / 2}" y="22" text-anchor="middle" font-size="14">{escape(title)}</text>',
           f'<line x1="{L}" y1="{H - B}" x2="{W - R}" y2="{H - B}" stroke="black"/>',
           f'<line x1="{L}" y1="{T}" x2="{L}" y2="{H - B}" stroke="black"/>',
-          f'<text x="{(L + W - R) / 2}" y="{H - 18}" text-anchor="middle">360 whole frame, fp32, CPU ms per frame '
-          '(1 thread, same run)</text>',
+          f'<text x="{(L + W - R) / 2}" y="{H - 18}" text-anchor="middle">speed-up of the 360 whole frame, fp32, '
+          'against today\'s model in the same run (CPU time)</text>',
           f'<text x="18" y="{(T + H - B) / 2}" text-anchor="middle" transform="rotate(-90 18 {(T + H - B) / 2})">'
           'mIoU % (seed-1 val, whole grid)</text>']
     for i in range(6):
         xv, yv = x0 + i * (x1 - x0) / 5, y0 + i * (y1 - y0) / 5
         el.append(f'<line x1="{sx(xv):.1f}" y1="{H - B}" x2="{sx(xv):.1f}" y2="{H - B + 5}" stroke="black"/>'
-                  f'<text x="{sx(xv):.1f}" y="{H - B + 18}" text-anchor="middle">{xv:.0f}</text>')
+                  f'<text x="{sx(xv):.1f}" y="{H - B + 18}" text-anchor="middle">{xv:.1f}x</text>')
         el.append(f'<line x1="{L - 5}" y1="{sy(yv):.1f}" x2="{L}" y2="{sy(yv):.1f}" stroke="black"/>'
                   f'<line x1="{L}" y1="{sy(yv):.1f}" x2="{W - R}" y2="{sy(yv):.1f}" stroke="#ddd"/>'
                   f'<text x="{L - 8}" y="{sy(yv) + 4:.1f}" text-anchor="end">{yv:.0f}</text>')
+    el.append(f'<line x1="{sx(3.0):.1f}" y1="{T}" x2="{sx(3.0):.1f}" y2="{H - B}" stroke="#888" stroke-dasharray="5,4"/>'
+              f'<text x="{sx(3.0) + 4:.1f}" y="{T + 12}" fill="#555">3x target</text>')
     for x, y, r in pts:
         cx, cy = sx(x), sy(y)
         if r.get("reference"):
@@ -90,7 +99,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m occmodel.bench.speed_study", description=__doc__.split("\n")[0])
     ap.add_argument("study", type=Path)
     ap.add_argument("--svg", type=Path, default=None)
-    ap.add_argument("--title", default="Speed/accuracy study: latency against mIoU (square: today's model)")
+    ap.add_argument("--title", default="Speed/accuracy study: speed-up against mIoU (square: today's model)")
     a = ap.parse_args(argv)
     spec = json.loads(a.study.read_text())
     rows = load_rows(spec, a.study.parent)
