@@ -63,7 +63,7 @@ def test_model_bench_times_a_360_checkpoint_on_its_own_input_beside_its_dense_tw
     text = format_report(res)
     row = next(ln for ln in text.splitlines() if ln.startswith("| cpu | 360 | 1 |"))
     assert "6 cams, 3 sweeps, own" in row and row.rstrip(" |").split("|")[-2].strip() != "-"  # dense figures present
-    assert "(issue 9)" in text and "(cameras 6, sweeps 3)" in text
+    assert "(four frames a second)" in text and "(cameras 6, sweeps 3)" in text
     assert any(ln.startswith("| cpu | 360 | 1 |") and "**bf16**" in ln for ln in text.splitlines())
     assert "At bf16 (--precision bf16" in text
 

@@ -30,7 +30,7 @@ from occmodel.sparse.tensor import INDEX_PAD
 
 from .machine import describe, machine
 
-# targets of issue 11 (2 CPU threads): the subm 3x3x3 32->32 forward at 50k voxels
+# the engine's targets (2 CPU threads): the subm 3x3x3 32->32 forward at 50k voxels
 SUBM_TARGET_MS = 12.0
 SUBM_TARGET_SPEEDUP = 2.0
 GROWTH_SIZES = (10_000, 25_000, 50_000, 100_000, 150_000, 200_000)

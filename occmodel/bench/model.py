@@ -43,12 +43,12 @@ from occmodel.model.predictor import Predictor, to_sparse
 from occmodel.runtime.precision import fp32_precision_as
 from occmodel.sparse.backend import ReferenceBackend, use_backend
 
-# targets of issue 11, batch 1 per frame
+# the real-time targets, batch 1 per frame
 FRONT_CPU_MS = 50.0  # 2 CPU cores
 ALL_CPU_MS = 150.0
 ALL_CUDA_FPS = 100.0  # one H100, the network alone (the fusion runs on the CPU whatever the GPU does)
 ALL_CUDA_PEAK_MB = 600.0  # one predictor loaded, weights included
-# issue 9: the 360-degree model (six-camera fusion + sweeps), the whole frame at batch 1 on 2 CPU cores
+# the 360-degree model (six-camera fusion + sweeps): its whole frame at batch 1 on 2 CPU cores
 MODEL360_CPU_MS = 250.0
 INPUTS = ("front", "360")
 # the earlier bundled checkpoint (the paper-shaped 360-degree network), kept as the default baseline
@@ -518,7 +518,7 @@ def format_report(res: dict) -> str:
             lines.append(f"Targets (cpu, batch 1, {res['machine']['threads']} threads): front <= {FRONT_CPU_MS:.0f} ms: "
                          f"{b1['total']:.0f} ms, {'met' if b1['total'] <= FRONT_CPU_MS else 'NOT met'}; 360 <= "
                          f"{ALL_CPU_MS:.0f} ms: {a['total']:.0f} ms, {'met' if a['total'] <= ALL_CPU_MS else 'NOT met'}; "
-                         f"the 360-degree model's whole frame <= {MODEL360_CPU_MS:.0f} ms (issue 9): {a['total']:.0f} ms, "
+                         f"the 360-degree model's whole frame <= {MODEL360_CPU_MS:.0f} ms (four frames a second): {a['total']:.0f} ms, "
                          f"{'met' if a['total'] <= MODEL360_CPU_MS else 'NOT met'}"
                          + ("" if a["own"] else " (a cost figure: this checkpoint is front-only)") + "."
                          + _bf16_targets(r))
