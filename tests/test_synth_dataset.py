@@ -187,7 +187,7 @@ def test_lidar_sweeps_chain_between_keyframes_at_20_hz_with_ego_motion(db):
             pose = index["ego_pose"][r["ego_pose_token"]]
             assert pose["timestamp"] == r["timestamp"]
             if not r["is_key_frame"]:
-                # nuScenes links a sweep to the next keyframe's sample (nuscenes-devkit issue #995).
+                # nuScenes links a sweep to the next keyframe's sample, as the real tables do.
                 nxt = next(t for t in samples if index["sample"][t]["timestamp"] > r["timestamp"])
                 assert r["sample_token"] == nxt
         moved = [np.linalg.norm(np.subtract(index["ego_pose"][b["token"]]["translation"],

@@ -97,8 +97,8 @@ def build(seed: int, plans: list[ScenePlan], rigs: list[Rig], poses: list[list[F
         for k, fp in enumerate(frames):
             lidar.append((_sd_token(seed, plan, k, "LIDAR_TOP"), samples[k], fp.lidar_ts, fp.ego_lidar,
                           lidar_filename(plan, fp.lidar_ts), True))
-            # A sweep belongs to the next keyframe's sample, as nuScenes links them
-            # (nutonomy/nuscenes-devkit issue #995).
+            # A sweep belongs to the next keyframe's sample, as the real nuScenes tables link them
+            # (a sweep's sample_token names the keyframe that follows it).
             for m, (ts, ego) in enumerate(fp.sweeps):
                 lidar.append((_sd_token(seed, plan, k, "LIDAR_TOP", m), samples[min(k + 1, n - 1)], ts, ego,
                               lidar_filename(plan, ts, key=False), False))
