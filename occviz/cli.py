@@ -25,6 +25,8 @@ OccRoot = typer.Option(None, "--occ-root", help="folder holding Occ3D's gts/ (de
 Pred = typer.Option(None, "--pred", help="predictions from a folder instead of the model: <dir>/<sample_token>.npz or "
                     "<dir>/<scene>/<sample_token>/labels.npz; twice to compare A and B")
 PredName = typer.Option(None, "--pred-name", help="a label for each --pred folder, in order (default: the folder name)")
+Checkpoint = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)")
+Device = typer.Option("cpu", "--device", help="torch device for inference")
 Region = typer.Option(DEFAULT_REGION, "--region", help=REGION_HELP + " (the metrics, errors and ranking)")
 Precision = typer.Option("fp32", "--precision", help="the model's arithmetic: fp32 (the trained numbers) | bf16 "
                          "(several times faster GEMMs on CPUs with AMX and on GPUs; occmodel's BENCHMARKS.md gives what it changes)")
@@ -120,8 +122,8 @@ def scene(
     backend: str = typer.Option("rerun", "--backend", help="rerun (native or web viewer, .rrd) or viser (browser app)"),
     frames: Optional[int] = typer.Option(None, "--frames", min=1, help="log at most this many keyframes"),
     no_model: bool = typer.Option(False, "--no-model", help="browse data and ground truth only"),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
-    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    checkpoint: Optional[Path] = Checkpoint,
+    device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
@@ -165,8 +167,8 @@ def export(
     occ_root: Optional[Path] = OccRoot,
     frames: Optional[int] = typer.Option(None, "--frames", min=1, help="at most this many keyframes per scene"),
     no_model: bool = typer.Option(False, "--no-model", help="data and ground truth only"),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
-    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    checkpoint: Optional[Path] = Checkpoint,
+    device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
@@ -196,8 +198,8 @@ def worst(
     dataroot: Optional[Path] = DataRoot,
     version: Optional[str] = Version,
     occ_root: Optional[Path] = OccRoot,
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
-    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    checkpoint: Optional[Path] = Checkpoint,
+    device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
@@ -289,8 +291,8 @@ def render(
     version: Optional[str] = Version,
     occ_root: Optional[Path] = OccRoot,
     no_model: bool = typer.Option(False, "--no-model", help="ground truth and cameras only"),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
-    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    checkpoint: Optional[Path] = Checkpoint,
+    device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
@@ -351,8 +353,8 @@ def bench_scene(
     occ_root: Optional[Path] = OccRoot,
     frames: int = typer.Option(20, "--frames", min=1, help="keyframes to export"),
     viser_frames: int = typer.Option(5, "--viser-frames", min=0, help="keyframes to switch between in Viser (0: skip)"),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)"),
-    device: str = typer.Option("cpu", "--device", help="torch device for inference"),
+    checkpoint: Optional[Path] = Checkpoint,
+    device: str = Device,
     save: Optional[Path] = typer.Option(None, "--save", help="keep the exported .rrd here"),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch intra-op threads (default: torch's choice)"),
     attribution_cost: int = typer.Option(0, "--attribution-cost", min=0,
