@@ -56,6 +56,35 @@ PALETTE = np.array(
 CLASS_INDEX = {name: i for i, name in enumerate(CLASS_NAMES)}
 
 
+# OpenOcc v2 (the CVPR 2024 occupancy-and-flow track): Occ3D's classes less "others", free = 16.
+OPENOCC_V2_NAMES: tuple[str, ...] = (
+    "car",
+    "truck",
+    "trailer",
+    "bus",
+    "construction_vehicle",
+    "bicycle",
+    "motorcycle",
+    "pedestrian",
+    "traffic_cone",
+    "barrier",
+    "driveable_surface",
+    "other_flat",
+    "sidewalk",
+    "terrain",
+    "manmade",
+    "vegetation",
+    "free",
+)
+OPENOCC_V2_FREE = 16
+# Occ3D id -> OpenOcc v2 id, by name. Occ3D's "others" (nuScenes' noise, animals, debris, racks, ...)
+# has no OpenOcc v2 class: it becomes free, as OpenOcc v2 leaves those points unlabelled.
+OCC3D_TO_OPENOCC_V2 = np.array(
+    [OPENOCC_V2_NAMES.index(n) if n in OPENOCC_V2_NAMES else OPENOCC_V2_FREE for n in CLASS_NAMES], dtype=np.uint8
+)
+OPENOCC_V2_PALETTE = PALETTE[[CLASS_NAMES.index(n) for n in OPENOCC_V2_NAMES]]
+
+
 def class_id(name: str) -> int:
     """Index of a class name; raises ValueError naming the valid names."""
     try:

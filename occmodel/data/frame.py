@@ -27,16 +27,46 @@ class OccupancyGT:
     semantics:   (200,200,16) uint8, class ids 0..17 (17 = free)
     mask_lidar:  (200,200,16) bool, voxels observed by LiDAR rays (traversed or hit)
     mask_camera: (200,200,16) bool, voxels visible from the cameras
+    flow:        (200,200,16,2) float32 or None: OpenOcc v2's per-voxel velocity over the ground (m/s,
+                 along the keyframe's ego x and y axes; 0 for the static world), where the dataset has it
     """
 
     semantics: np.ndarray
     mask_lidar: np.ndarray
     mask_camera: np.ndarray
+    flow: np.ndarray | None = None
 
     @property
     def occupied(self) -> np.ndarray:
         """(200,200,16) bool, label != free."""
         return self.semantics != 17
+
+
+@dataclass(frozen=True)
+class Box:
+    """One 3D box of a keyframe (a nuScenes ``sample_annotation``), in the keyframe's ego frame at the
+    LiDAR timestamp.
+
+    - ``center`` (3,) metres; ``size`` (3,) width, length, height as nuScenes stores ``size`` (wlh);
+      ``yaw`` radians about ego z (0 = the box's length along ego x).
+    - ``velocity`` (2,) m/s along ego x, y, as the devkit's ``box_velocity`` rotated into the ego axes
+      (NaN where the devkit's is NaN: an annotation with neither neighbour).
+    - ``category``: the nuScenes category name (e.g. ``vehicle.car``); ``instance_token``, ``token``
+      (the annotation's); ``attributes``: attribute names; ``visibility``: the visibility token
+      ('1'..'4'); ``num_lidar_pts``, ``num_radar_pts``.
+    """
+
+    token: str
+    instance_token: str
+    category: str
+    center: np.ndarray
+    size: np.ndarray
+    yaw: float
+    velocity: np.ndarray
+    attributes: tuple[str, ...] = ()
+    visibility: str = ""
+    num_lidar_pts: int = 0
+    num_radar_pts: int = 0
 
 
 class CameraView:
@@ -170,6 +200,7 @@ class Frame:
       as stored in ``.pcd.bin``; non-finite rows already dropped (``dropped_points`` counts them).
     - ``sweeps``: earlier LiDAR sweeps, newest first, when read with ``sweeps=N`` (else empty).
     - ``gt``: Occ3D labels in the ego frame at the LiDAR timestamp, or None.
+    - ``boxes``: the keyframe's 3D boxes (:class:`Box`, ego frame), empty where the tables have none.
     - ``timestamp``: µs (LiDAR sample_data of the keyframe).
     """
 
@@ -187,6 +218,7 @@ class Frame:
     lidar_path: str
     sweeps: list[Sweep]
     meta: dict
+    boxes: list[Box]
 
     def __init__(
         self,
@@ -205,6 +237,7 @@ class Frame:
         sweeps: list[Sweep] | None = None,
         meta: dict | None = None,
         *,
+        boxes: list[Box] | None = None,
         image: np.ndarray | None = None,
         intrinsics: np.ndarray | None = None,
         cam_to_ego: np.ndarray | None = None,
@@ -227,6 +260,7 @@ class Frame:
         self.lidar_to_ego, self.ego_to_global_lidar = lidar_to_ego, ego_to_global_lidar
         self.points, self.gt, self.dropped_points, self.lidar_path = points, gt, dropped_points, lidar_path
         self.sweeps = list(sweeps or [])
+        self.boxes = list(boxes or [])
         # set by the reader: n -> the n sweeps before this keyframe, so multisweep() can read on demand
         self.sweep_reader = None
         self.meta = dict(meta or {})

@@ -36,6 +36,8 @@ class Prediction:
     fused: FusedInput
     levels: list[LevelRecord]
     timings: dict[str, float]  # seconds: fusion, completion, semantic, total
+    # (200,200,16,2) float32 velocity (m/s, ego x/y) per voxel where the source predicts flow, else None
+    flow: np.ndarray | None = None
 
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}

@@ -190,6 +190,7 @@ class FilePrediction:
     fused: None = None
     levels: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
+    flow: np.ndarray | None = None  # (200,200,16,2) float32 m/s where the file holds `flow`
 
 
 class DirectorySource:
