@@ -143,8 +143,11 @@ def train(
 @app.command("eval")
 def eval_cmd(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the bundled checkpoint"),
-    pred: Optional[Path] = typer.Option(None, "--pred", help="score a folder of predictions instead of running a model "
-                                        "(<dir>/<sample_token>.npz or <dir>/<scene>/<sample_token>/labels.npz)"),
+    pred: Optional[list[Path]] = typer.Option(None, "--pred", help="score a folder of predictions instead of running a model "
+                                              "(<dir>/<sample_token>.npz or <dir>/<scene>/<sample_token>/labels.npz); "
+                                              "twice to compare A and B (A, B and B - A)"),
+    pred_name: Optional[list[str]] = typer.Option(None, "--pred-name", help="a label for each --pred folder, in order "
+                                                  "(default: the folder name)"),
     allow_missing: bool = typer.Option(False, "--allow-missing", help="with --pred: score the keyframes that have a prediction"),
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root; default: the embedded synthetic set"),
     split: str = typer.Option("val", "--split"),
@@ -155,34 +158,63 @@ def eval_cmd(
     precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
     rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also SparseOcc's RayIoU (ground-truth rays are cast once per dataset and cached)"),
 ) -> None:
-    """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1,
-    and RayIoU."""
+    """Evaluate a checkpoint or a prediction folder: per-class IoU (and what each class was taken for) + mIoU,
+    completion IoU / precision / recall / F1, and RayIoU. Two --pred folders: A, B and B - A."""
     from rich.markdown import Markdown
 
     from occmodel.pipeline.evaluate import evaluate, report_lines, tables, write_json
+    from occmodel.runtime.console import print_table
 
+    preds, names = list(pred or ()), list(pred_name or ())
     try:
-        if pred is not None and checkpoint is not None:
+        if preds and checkpoint is not None:
             raise ValueError("--pred and --checkpoint: give one (a folder of predictions, or a model to run)")
-        if pred is not None and precision != "fp32":
+        if preds and precision != "fp32":
             raise ValueError("--precision applies to a model that runs here; --pred scores files as they are")
         _check_precision(precision)  # before the embedded dataset is prepared
         if json_out:  # before the work, not after scoring the whole split
             from occmodel.runtime.atomic import check_writable
 
             check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
-        res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console, pred=pred,
-                       allow_missing=allow_missing, precision=precision, rayiou=rayiou)
+        if not preds and names:
+            raise ValueError("--pred-name labels a --pred folder; give --pred DIR")
+        if len(preds) == 2:
+            from occmodel.predictions.sources import folder_sources
+
+            sources = folder_sources(preds, names)  # both folders opened before either is scored
+            labels = (sources[0].name, sources[1].name)
+            results = [evaluate(_data(data), None, split, region, device, limit, console=console, source=s,
+                                allow_missing=allow_missing, rayiou=rayiou) for s in sources]
+        else:
+            results = [evaluate(_data(data), checkpoint, split, region, device, limit, console=console,
+                                pred=preds[0] if preds else None, allow_missing=allow_missing, precision=precision,
+                                rayiou=rayiou)]
     except _errors() as e:
         _fail(e)
-    for t in tables(res):
-        console.print(t)
-    for line in report_lines(res):
-        console.print(line)
-    console.print(Markdown(res["attribution"].markdown()))
+    if len(results) == 2:
+        from occmodel.pipeline import compare
+
+        for t in compare.tables(*results, labels):
+            print_table(console, t)
+        for k, res in enumerate(results):
+            for line in report_lines(res):
+                console.print(f"{'AB'[k]}: {line}", highlight=False, markup=False)
+    else:
+        res = results[0]
+        for t in tables(res):
+            print_table(console, t)
+        for line in report_lines(res):
+            console.print(line)
+        console.print(Markdown(res["attribution"].markdown()))
     if json_out:
         try:
-            write_json(res, json_out)
+            if len(results) == 2:
+                from occmodel.pipeline import compare
+                from occmodel.runtime.console import write_json as write_doc
+
+                write_doc(compare.to_json(*results, labels), json_out)
+            else:
+                write_json(results[0], json_out)
         except _errors() as e:
             _fail(e)
         console.print(f"wrote {json_out}")
@@ -222,7 +254,9 @@ def predict_cmd(
         raise typer.Exit(130) from None
     except _errors() as e:
         _fail(e)
-    console.print(f"wrote {stats.written} predictions to {out} ({stats.layout} layout), "
+    from occmodel.runtime.console import count
+
+    console.print(f"wrote {count(stats.written, 'prediction')} to {out} ({stats.layout} layout), "
                   f"{stats.skipped_existing} already there, in {stats.seconds:.1f} s")
 
 

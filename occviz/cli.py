@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import os
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -75,21 +76,40 @@ def announce(sources, ds) -> None:
                           f"(ignored; e.g. {unknown[0]})", highlight=False, soft_wrap=True, markup=False)
 
 
+JsonOut = typer.Option(None, "--json", help="also write the rows as JSON to this file ('-': stdout, instead of the table)")
+
+
+def check_json(json_out: Optional[Path]) -> None:
+    """A --json file that cannot be written fails before any work."""
+    if json_out is not None and str(json_out) != "-":
+        from occmodel.runtime.atomic import check_writable
+
+        check_writable(json_out, f"--json {json_out}", example="list.json")
+
+
+def show_listing(listing, json_out: Optional[Path]) -> None:
+    """A listing as a table (never truncated, also in a pipe) and, with --json, as JSON; --json - prints the
+    JSON alone so that stdout parses."""
+    from occmodel.runtime.console import print_table, write_json
+
+    if json_out is None or str(json_out) != "-":
+        print_table(out, listing.table())
+    if json_out is not None:
+        write_json(listing.to_json(), json_out)
+
+
 @app.command("list")
 @friendly
-def list_scenes(dataroot: Optional[Path] = DataRoot, version: Optional[str] = Version, occ_root: Optional[Path] = OccRoot):
-    """Print the scenes: token, name, keyframes, whether Occ3D ground truth is present."""
-    from occviz.pipeline.dataset import open_dataset
+def list_scenes(dataroot: Optional[Path] = DataRoot, version: Optional[str] = Version, occ_root: Optional[Path] = OccRoot,
+                split: Optional[str] = typer.Option(None, "--split", help="only the scenes of this split: train or val"),
+                json_out: Optional[Path] = JsonOut):
+    """Print the scenes: token, name, split, keyframes, whether Occ3D ground truth is present."""
+    from occviz.pipeline.dataset import open_dataset, scene_listing
 
-    ds = open_dataset(dataroot, version, occ_root)
-    table = Table(title=f"{ds.shown_root} ({ds.version})")
-    for col in ("token", "name", "keyframes", "gt", "description"):
-        table.add_column(col)
-    for s in ds.scenes:
-        tokens = ds.sample_tokens(s.token)
-        n_gt = sum(ds.has_gt(t) for t in tokens)
-        table.add_row(s.token, s.name, str(s.nbr_samples), f"{n_gt}/{len(tokens)}", s.description)
-    out.print(table)
+    if split is not None and split not in ("train", "val"):
+        raise DataError(f"--split {split}: expected train or val")
+    check_json(json_out)
+    show_listing(scene_listing(open_dataset(dataroot, version, occ_root), split), json_out)
 
 
 @app.command()
@@ -175,6 +195,7 @@ def export(
     precision: str = Precision,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
+    from occmodel.runtime.console import count
     from occviz.pipeline.export import export_scenes
     from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources
@@ -184,7 +205,8 @@ def export(
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(predictor, ds)
     for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames, region):
-        out.print(f"wrote {stats.frames} keyframes of {name} to {path}{stats.note}")
+        out.print(f"wrote {count(stats.frames, 'keyframe')} of {name} to {path}{stats.note}", soft_wrap=True, highlight=False,
+                  markup=False)
 
 
 @app.command()
@@ -204,24 +226,32 @@ def worst(
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
     precision: str = Precision,
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the ranking as JSON to this file ('-': stdout, instead of the table)"),
 ):
     """Score every frame of a split, print the ranking, record the N worst frames (rank timeline).
     With two --pred folders the frames are ranked by A and recorded with the comparison."""
-    from occviz.pipeline.ranking import Criterion, rank_split, ranking_table, write_worst
+    from occmodel.runtime.console import count, print_table, write_json
+    from occviz.pipeline.ranking import Criterion, rank_split, ranking_json, ranking_table, write_worst
     from occviz.system.outputs import check_writable
     from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources
 
     check_writable(out_file)
+    check_json(json_out)
     check_region(region, precision)
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(False, checkpoint, device, pred, pred_name, precision)
     announce(predictor, ds)
     ranking = rank_split(ds, split, predictor, by, night, region, keep=top)
-    out.print(ranking_table(ranking, top))
+    to_stdout = json_out is not None and str(json_out) == "-"
+    if not to_stdout:
+        print_table(out, ranking_table(ranking, top))
     stats = write_worst(ds, ranking, top, out_file, predictor, region)
-    out.print(f"wrote the {stats.frames} worst frames to {out_file} (rank timeline)")
+    if json_out is not None:
+        write_json(ranking_json(ranking, top), json_out)
+    (err if to_stdout else out).print(f"wrote the {count(stats.frames, 'worst frame')} to {out_file} (rank timeline)", soft_wrap=True,
+                                      highlight=False, markup=False)
 
 
 @app.command()
@@ -300,8 +330,10 @@ def render(
 ):
     """Draw pictures or a video on the CPU, with no display: the six cameras, 3D ground truth | prediction |
     errors, BEV and the frame's scores, with a JSON sidecar describing every panel's camera."""
+    from occmodel.runtime.console import count, rate
     from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.render import MASKS, output_kind, render as render_frames, render_items
+    from occviz.pipeline.run import comparison_text
     from occviz.pipeline.sources import open_sources
     from occviz.sinks.render import camera_spec, parse_size
     from occviz.sinks.render.sink import OVERLAYS
@@ -323,9 +355,14 @@ def render(
     rec_scene, items = render_items(ds, token, frame, frames, kind)
     sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
+    t0 = time.perf_counter()
     stats = render_frames(ds, rec_scene.name, items, out_path, sources, size=wh, fps=fps, camera=spec, overlay=overlay,
                           mask=mask, region=region)
-    out.print(f"wrote {stats.frames} keyframes of {rec_scene.name} to {out_path}{stats.note}")
+    out.print(f"wrote {count(stats.frames, 'keyframe')} of {rec_scene.name} to {out_path} in "
+              f"{rate(stats.frames, time.perf_counter() - t0)}{stats.note}", soft_wrap=True, highlight=False, markup=False)
+    text = comparison_text(rec_scene.name, sources, stats)
+    if text:  # a comparison: the A, B and B − A summary a recording of these frames holds
+        out.print(text, soft_wrap=True, highlight=False, markup=False)
 
 
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Viewer benchmarks.")

@@ -97,7 +97,7 @@ def test_predict_resumes_and_leaves_no_partial_files(small_dataset, tiny_checkpo
     assert sorted(first) == sorted(f"{t}.npz" for t in val_tokens)
     (out / f"{val_tokens[0]}.npz").unlink()
     r = run_cli("occmodel", *args)
-    assert r.returncode == 0 and f"wrote 1 predictions" in r.stdout and f"{len(val_tokens) - 1} already there" in r.stdout
+    assert r.returncode == 0 and "wrote 1 prediction to" in r.stdout and f"{len(val_tokens) - 1} already there" in r.stdout
     assert {p.name: p.read_bytes() for p in out.iterdir()} == first  # same bytes: resumed, not redone differently
     assert not list(out.glob(".*"))
     r = run_cli("occmodel", *args[:-2], "--out", out, "--format", "per-scene")

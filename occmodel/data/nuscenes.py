@@ -188,6 +188,9 @@ class NuScenes:
     def _unknown(self, token: str) -> DataError:
         names = [s.name for s in self.scenes]
         close = difflib.get_close_matches(token, names, n=3, cutoff=0.5)
+        if not close and len(token) >= 16:  # a mistyped or cut token: the nearest scene or sample token
+            tokens = [s.token for s in self.scenes] + list(self.index.meta["samples"])
+            close = difflib.get_close_matches(token, tokens, n=1, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else f"; scenes are {', '.join(names[:5])}{' ...' if len(names) > 5 else ''}"
         return DataError(
             f"{token!r} is not a scene token, scene name or sample token of {self.shown_root} ({self.version}){hint} (occviz list shows them)"

@@ -19,6 +19,7 @@ from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, check_region, n
 from occmodel.pipeline import frames
 from occmodel.pipeline.frames import Scoring, split_items
 from occmodel.predictions.folders import DirectorySource
+from occmodel.runtime.console import pct
 
 REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera within CAM_FRONT: the paper's"}
 
@@ -151,8 +152,22 @@ def report_lines(res: dict) -> list[str]:
     return lines
 
 
-def _fmt(v: float) -> str:
-    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:.1f}"
+_fmt = pct  # every table in percent, '-' where undefined
+
+
+def top_confusions(confusion, c: int, n: int = 2, floor: float = 0.01) -> list[tuple[str, float]]:
+    """What class ``c``'s ground-truth voxels were predicted as, other than ``c``: the ``n`` largest shares
+    of them (at least ``floor``), largest first; "free" is a miss."""
+    row = np.asarray(confusion, dtype=np.float64)[c]
+    total = row.sum()
+    if total == 0:
+        return []
+    order = [k for k in np.argsort(-row, kind="stable") if k != c and row[k] / total >= floor]
+    return [(CLASS_NAMES[k], float(row[k] / total)) for k in order[:n]]
+
+
+def _confusions(confusion, c: int) -> str:
+    return ", ".join(f"{name} {100 * share:.0f} %" for name, share in top_confusions(confusion, c))
 
 
 def tables(res: dict) -> list[Table]:
@@ -162,9 +177,10 @@ def tables(res: dict) -> list[Table]:
     t1 = Table(title=f"Semantic IoU (%) — {res['split']}, region {res['region']} ({where}), {res['frames']} frames")
     t1.add_column("class")
     t1.add_column("IoU", justify="right")
-    for name, v in zip(CLASS_NAMES[:NUM_SEMANTIC], res["class_iou"]):
-        t1.add_row(name, _fmt(v))
-    t1.add_row("[bold]mIoU[/bold]", f"[bold]{_fmt(res['miou'])}[/bold]")
+    t1.add_column("predicted instead (% of the class's voxels)")
+    for c, (name, v) in enumerate(zip(CLASS_NAMES[:NUM_SEMANTIC], res["class_iou"])):
+        t1.add_row(name, _fmt(v), _confusions(res["confusion"], c))
+    t1.add_row("[bold]mIoU[/bold]", f"[bold]{_fmt(res['miou'])}[/bold]", "")
     t3 = Table(title="Completion (%)")
     for col in ("IoU", "Precision", "Recall", "F1"):
         t3.add_column(col, justify="right")

@@ -165,6 +165,11 @@ def check_coverage(sources, tokens: Sequence[str], what: str, hint: str = "choos
     absent: set[str] = set()
     for src in directory_sources(sources):
         missing = [t for t in tokens if t not in src.dir]
+        if missing and len(missing) == len(tokens) and tokens:
+            # nothing to score: not a case for --allow-missing, but a folder of another split, scene or dataset
+            raise DataError(f"{src.dir.shown}: {len(missing)} of {what.format(n=len(tokens))} have no prediction "
+                            f"(first: {missing[0]}); its {len(src.dir)} files are all for other keyframes: check that it "
+                            "was written for this dataset and split (occviz list --split shows each scene's)")
         if missing and not allow_missing:
             raise DataError(f"{src.dir.shown}: {len(missing)} of {what.format(n=len(tokens))} have no prediction "
                             f"(first: {missing[0]}); {hint.format(present=len(tokens) - len(missing))}")
@@ -240,6 +245,8 @@ def frame_results(ds, items: Sequence[Item], sources=(), region: str = DEFAULT_R
     items = list(items)
     if coverage is not None:
         check_coverage(sources, [it.sample_token for it in items], coverage)
+    for src in directory_sources(sources):  # a damaged file stops the run before the first frame, not at its own
+        src.dir.check_headers(it.sample_token for it in items)
     if with_image is None:
         with_image = needs_image(sources)
     if prefetch is None:

@@ -40,17 +40,36 @@ def safe_name(name: str, what: str) -> str:
     return name
 
 
+def _check_layout(shape: tuple, dtype: np.dtype, shown: str) -> None:
+    if tuple(shape) != GRID_SHAPE:
+        raise DataError(f"{shown}: prediction has shape {tuple(shape)}, expected {GRID_SHAPE} (the Occ3D-nuScenes grid)")
+    if dtype.kind not in "ui":
+        raise DataError(f"{shown}: prediction has dtype {dtype}, expected integer class ids (uint8)")
+
+
 def check_labels(arr: np.ndarray, shown: str) -> np.ndarray:
     """A prediction volume -> uint8 (200,200,16) class ids, or one-line DataError naming ``shown``."""
-    if arr.shape != GRID_SHAPE:
-        raise DataError(f"{shown}: prediction has shape {arr.shape}, expected {GRID_SHAPE} (the Occ3D-nuScenes grid)")
-    if arr.dtype.kind not in "ui":
-        raise DataError(f"{shown}: prediction has dtype {arr.dtype}, expected integer class ids (uint8)")
+    _check_layout(arr.shape, arr.dtype, shown)
     if arr.size:
         lo, hi = int(arr.min()), int(arr.max())
         if lo < 0 or hi >= NUM_CLASSES:
             raise DataError(f"{shown}: prediction has class ids {lo}..{hi}, expected 0..{NUM_CLASSES - 1} (17 = free)")
     return arr.astype(np.uint8, copy=False)
+
+
+def labels_key(keys: list[str], shown: str) -> str:
+    """Which array of an .npz holds the labels: ``semantics``, else ``pred`` (what SparseOcc's test script
+    saves), else ``arr_0`` (``np.savez(path, labels)``) or the only array."""
+    for key in ("semantics", "pred", "arr_0"):
+        if key in keys:
+            return key
+    if len(keys) == 1:
+        return keys[0]
+    raise DataError(f"{shown}: no 'semantics' (or 'pred', 'arr_0') array (has {', '.join(keys) or 'nothing'}); "
+                    "save the prediction as semantics=<uint8 (200,200,16)>")
+
+
+_UNREADABLE = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
 
 
 def read_prediction(path: str | Path, shown: str | None = None) -> np.ndarray:
@@ -59,28 +78,42 @@ def read_prediction(path: str | Path, shown: str | None = None) -> np.ndarray:
     shown = shown or str(path)
     try:
         with np.load(path, allow_pickle=False) as z:
-            if isinstance(z, np.ndarray):  # a .npy
-                arr = z
-            elif "semantics" in z.files:
-                arr = z["semantics"]
-            elif "pred" in z.files:  # what SparseOcc's test script saves
-                arr = z["pred"]
-            elif "arr_0" in z.files or len(z.files) == 1:
-                arr = z["arr_0" if "arr_0" in z.files else z.files[0]]
-            else:
-                raise DataError(f"{shown}: no 'semantics' (or 'pred', 'arr_0') array (has {', '.join(z.files) or 'nothing'}); "
-                                "save the prediction as semantics=<uint8 (200,200,16)>")
+            arr = z if isinstance(z, np.ndarray) else z[labels_key(list(z.files), shown)]  # a .npy is the array
     except DataError:
         raise
     except FileNotFoundError:
         raise DataError(f"{shown}: prediction file not found") from None
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+    except _UNREADABLE as e:
         raise DataError(f"{shown}: not a readable .npz prediction ({e})") from None
     return check_labels(arr, shown)
 
 
+def check_header(path: str | Path, shown: str | None = None) -> None:
+    """An .npz prediction's labels array has the right key, shape and dtype, read from the archive's index
+    and the array's header alone (no array is decompressed): a truncated or wrong file is found before any
+    work, not when its frame comes. The class ids are checked when the file is read."""
+    shown = shown or str(path)
+    try:
+        with zipfile.ZipFile(path) as zf:
+            keys = [n[:-4] for n in zf.namelist() if n.endswith(".npy")]
+            key = labels_key(keys, shown)
+            with zf.open(f"{key}.npy") as f:
+                version = np.lib.format.read_magic(f)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read(f)
+    except DataError:
+        raise
+    except FileNotFoundError:
+        raise DataError(f"{shown}: prediction file not found") from None
+    except _UNREADABLE as e:
+        raise DataError(f"{shown}: not a readable .npz prediction ({e})") from None
+    _check_layout(shape, dtype, shown)
+
+
 def detect_layout(root: Path, shown: str) -> str:
     """Which layout ``root`` holds; a DataError naming both when it is neither (or not a folder)."""
+    if root.is_file():
+        raise DataError(f"{shown}: is a file; --pred takes the folder of predictions ({LAYOUT_HELP})")
     if not root.is_dir():
         raise DataError(f"{shown}: prediction folder not found; expected {LAYOUT_HELP}")
     with os.scandir(root) as it:
@@ -153,6 +186,13 @@ class PredictionDir:
             raise DataError(f"{self.shown}: no prediction for sample {token} ({self.layout} layout); "
                             "write one, or choose frames that have one")
         return read_prediction(path, self.relative(path))
+
+    def check_headers(self, tokens) -> None:
+        """``check_header`` of the files of ``tokens`` (those the folder holds), in order."""
+        for token in tokens:
+            path = self.files.get(token)
+            if path is not None:
+                check_header(path, self.relative(path))
 
     def describe(self) -> str:
         skipped = f"; {len(self.skipped)} entries ignored (not plain sample tokens)" if self.skipped else ""

@@ -14,7 +14,7 @@ from typing import Protocol
 
 from occmodel.predictions.folders import DirectorySource
 
-__all__ = ["DirectorySource", "ModelSource", "PredictionSource", "as_source", "load_model"]
+__all__ = ["DirectorySource", "ModelSource", "PredictionSource", "as_source", "folder_sources", "load_model"]
 
 
 class PredictionSource(Protocol):
@@ -54,6 +54,23 @@ def load_model(checkpoint: str | Path | None = None, device: str = "cpu", name: 
     from occmodel.model.predictor import Predictor
 
     return ModelSource(Predictor(checkpoint, device=device, precision=precision), checkpoint, name)
+
+
+def folder_sources(preds, names=()) -> list[DirectorySource]:
+    """One source per prediction folder (at most two: A and B), labelled by ``names`` in order, else by the
+    folder's name; two equal labels become "<label> (A)" and "<label> (B)". Bad choices raise DataError."""
+    from occmodel.runtime.errors import DataError
+
+    preds, names = list(preds or ()), list(names or ())
+    if len(preds) > 2:
+        raise DataError(f"--pred given {len(preds)} times: compare at most two folders (A and B)")
+    if len(names) > len(preds):
+        raise DataError(f"--pred-name given {len(names)} times for {len(preds)} --pred folders")
+    names += [None] * (len(preds) - len(names))
+    sources = [DirectorySource(p, n) for p, n in zip(preds, names)]
+    if len(sources) == 2 and sources[0].name == sources[1].name:
+        sources[0].name, sources[1].name = f"{sources[0].name} (A)", f"{sources[1].name} (B)"
+    return sources
 
 
 def as_source(obj):

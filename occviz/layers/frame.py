@@ -236,12 +236,14 @@ def sensor_layers(frame: Frame) -> FrameLayers:
 
 
 # --- model layers ------------------------------------------------------------------------------
-# Error colours: chosen apart from the class palette's dominant hues so errors read as errors.
+# Error colours: none is near a class colour (CIEDE2000 >= 20 from every one of the palette, so an error never
+# reads as a class), and they stay apart for protan, deutan and tritan readers too (>= 25 under Machado et al.'s
+# simulation); the palette's saturated hues leave muted ones, told apart by lightness as well as hue.
 ERROR_COLORS = {
-    "tp": np.array([90, 200, 90], np.uint8),  # occupied in both
-    "fp": np.array([240, 40, 40], np.uint8),  # predicted occupied, free in GT
-    "fn": np.array([40, 110, 255], np.uint8),  # occupied in GT, predicted free
-    "wrong_class": np.array([255, 170, 0], np.uint8),  # occupied in both, labels differ
+    "tp": np.array([150, 195, 165], np.uint8),  # occupied in both: sage
+    "fp": np.array([210, 165, 255], np.uint8),  # predicted occupied, free in GT: light violet
+    "fn": np.array([75, 105, 0], np.uint8),  # occupied in GT, predicted free: olive
+    "wrong_class": np.array([120, 90, 120], np.uint8),  # occupied in both, labels differ: mauve
 }
 
 

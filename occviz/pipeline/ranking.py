@@ -153,20 +153,34 @@ def _pct(v: float) -> str:
     return "—" if not np.isfinite(v) else f"{100 * v:.1f}"
 
 
-def ranking_table(ranking: Ranking, top: int) -> Table:
-    """The ranking as a table that fits 80 columns with whole sample tokens (what one copies into
-    ``occviz scene``): no vertical rules, night scenes marked with * after the name."""
+def ranking_listing(ranking: Ranking, top: int):
+    """The ranking's worst ``top`` frames as a listing (a table and its JSON): rank, scene, frame, the whole
+    sample token (what one copies into ``occviz scene``), the criterion and the frame's mIoU and IoU in percent.
+    Night scenes are marked with * after the name in the table and by ``night`` in the JSON."""
+    from occmodel.runtime.console import Column, Listing
+
     c = ranking.criterion
-    night = any(r.night for r in ranking.worst(top))
-    t = Table(title=f"{min(top, len(ranking.frames))} worst of {len(ranking.frames)} {ranking.split} frames by {c.label}",
-              caption="* night scene" if night else None, box=box.SIMPLE_HEAD)
-    cols = ["rank", "scene", "frame", "sample token", f"{c.label} %", *(["mIoU %"] if c.text != "miou" else []), "IoU %"]
-    for col in cols:
-        t.add_column(col, no_wrap=col in ("sample token", "scene"), min_width=32 if col == "sample token" else None)
-    for r in ranking.worst(top):
-        extra = [_pct(r.miou)] if c.text != "miou" else []
-        t.add_row(str(r.rank), r.scene + ("*" if r.night else ""), str(r.index), r.sample_token, _pct(r.score), *extra, _pct(r.iou))
-    return t
+    rows = [{"rank": r.rank, "scene": r.scene, "night": r.night, "frame": r.index, "sample_token": r.sample_token,
+             "score": r.score, "miou": r.miou, "iou": r.iou} for r in ranking.worst(top)]
+    night = any(r["night"] for r in rows)
+    cols = [Column("rank", right=True), Column("scene", cell=lambda r: r["scene"] + ("*" if r["night"] else "")), Column("frame", right=True), Column("sample_token", "sample token"),
+            Column("score", f"{c.label} %", _pct, right=True), *([Column("miou", "mIoU %", _pct, right=True)] if c.text != "miou" else []),
+            Column("iou", "IoU %", _pct, right=True)]
+    return Listing(f"{len(rows)} worst of {len(ranking.frames)} {ranking.split} frames by {c.label}", cols, rows,
+                   caption="* night scene" if night else None, box=box.SIMPLE_HEAD)
+
+
+def ranking_json(ranking: Ranking, top: int) -> dict:
+    """What ``occviz worst --json`` writes: the criterion, counts and the ranked frames (fractions, not percent)."""
+    doc = ranking_listing(ranking, top).to_json()
+    return {"split": ranking.split, "by": ranking.criterion.text, "label": ranking.criterion.label,
+            "frames_scored": len(ranking.frames), "skipped_no_gt": ranking.skipped_no_gt, "unscored": ranking.unscored,
+            **doc}
+
+
+def ranking_table(ranking: Ranking, top: int) -> Table:
+    """The ranking as a table (``ranking_listing``): no vertical rules, night scenes marked with *."""
+    return ranking_listing(ranking, top).table()
 
 
 def ranking_markdown(ranking: Ranking, top: int) -> str:

@@ -105,6 +105,13 @@ def summarise(title: str, sources, stats: RecordStats) -> str:
     return scene_summary(title, stats.per_frame, sources=sources, per_model=stats.per_model)
 
 
+def comparison_text(title: str, sources, stats: RecordStats) -> str | None:
+    """With two sources, the summary document a recording of the run holds (A, B and B − A), to print too;
+    else None."""
+    sources = source_list(sources)
+    return summarise(title, sources, stats) if len(sources) == 2 else None
+
+
 def blueprint_for(sources, timeline: str | None = None):
     from occviz.layers.frame import model_keys
     from occviz.sinks.rerun.blueprint import default_blueprint

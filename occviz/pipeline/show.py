@@ -67,18 +67,28 @@ def show_rerun(ds, scene, start: int, stop: int | None, sources, out, *, save: P
                host: str = "127.0.0.1", port: int = 9090, region: str = DEFAULT_REGION) -> None:
     """Record ``scene`` to ``save``, to the web viewer (``web``), or to the native viewer; without a
     screen, to recordings/<scene>.rrd, saying so."""
+    from occmodel.runtime.console import count, rate
     from occviz.pipeline.recordings import record_to_file, record_to_viewer, recording_path, serve_web
+    from occviz.pipeline.run import comparison_text
     from occviz.sinks.rerun.sink import has_display
 
+    t0 = time.perf_counter()
     if save is not None:
         stats = record_to_file(ds, scene.token, save, start, stop, sources, region)
-        out.print(f"wrote {stats.frames} keyframes of {scene.name} to {save}{stats.note}")
+        out.print(f"wrote {count(stats.frames, 'keyframe')} of {scene.name} to {save} in {rate(stats.frames, time.perf_counter() - t0)}"
+                  f"{stats.note}", soft_wrap=True, highlight=False, markup=False)
     elif web:
         serve_web(ds, scene, start, stop, host, port, sources, region)
+        return
     elif not has_display():
         path = recording_path(ds, scene)
         stats = record_to_file(ds, scene.token, path, start, stop, sources, region)
-        out.print(f"no display here: wrote {stats.frames} keyframes of {scene.name} to {path}{stats.note}; "
-                  f"open it with `rerun {path}` on a machine with a screen, or use --web", soft_wrap=True)
+        out.print(f"no display here: wrote {count(stats.frames, 'keyframe')} of {scene.name} to {path} in "
+                  f"{rate(stats.frames, time.perf_counter() - t0)}{stats.note}; open it with `rerun {path}` on a machine "
+                  "with a screen, or use --web", soft_wrap=True, highlight=False, markup=False)
     else:
-        record_to_viewer(ds, scene.token, start, stop, sources, region)
+        record_to_viewer(ds, scene.token, start, stop, sources, region)  # the viewer shows the summary
+        return
+    text = comparison_text(scene.name, sources, stats)
+    if text:  # a comparison: the summary the recording holds, printed too
+        out.print(text, soft_wrap=True, highlight=False, markup=False)

@@ -45,8 +45,6 @@ def load_predictor(checkpoint: Optional[Path], device: str, precision: str = "fp
 def open_sources(no_model: bool = False, checkpoint: Optional[Path] = None, device: str = "cpu",
                  preds: Sequence[Path] = (), pred_names: Sequence[str] = (), precision: str = "fp32") -> list:
     """[] (no model), [the model], or one source per prediction folder (at most two: A and B)."""
-    from occmodel.predictions.folders import DirectorySource
-
     preds, pred_names = list(preds or ()), list(pred_names or ())
     if precision != "fp32" and (no_model or preds):
         raise DataError(f"--precision {precision} sets the model the viewer runs; with "
@@ -59,15 +57,9 @@ def open_sources(no_model: bool = False, checkpoint: Optional[Path] = None, devi
         raise DataError("--no-model and --pred: choose one (data only, or predictions from a folder)")
     if checkpoint is not None:
         raise DataError("--checkpoint and --pred: choose one (a model to run, or folders of predictions)")
-    if len(preds) > 2:
-        raise DataError(f"--pred given {len(preds)} times: compare at most two folders (A and B)")
-    if len(pred_names) > len(preds):
-        raise DataError(f"--pred-name given {len(pred_names)} times for {len(preds)} --pred folders")
-    names = pred_names + [None] * (len(preds) - len(pred_names))
-    sources = [DirectorySource(p, n) for p, n in zip(preds, names)]
-    if len(sources) == 2 and sources[0].name == sources[1].name:
-        sources[0].name, sources[1].name = f"{sources[0].name} (A)", f"{sources[1].name} (B)"
-    return sources
+    from occmodel.predictions.sources import folder_sources
+
+    return folder_sources(preds, pred_names)
 
 
 def unknown_tokens(source, ds) -> list[str]:
