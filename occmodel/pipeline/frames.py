@@ -161,7 +161,9 @@ def check_coverage(sources, tokens: Sequence[str], what: str, hint: str = "choos
     folder that does not: "<folder>: <n> of <what> have no prediction (first: <token>); <hint>".
     ``what`` holds ``{n}``, the number of tokens (e.g. "the {n} keyframes of scene-0001"), ``hint``
     may hold ``{present}``, the number the folder has. With
-    ``allow_missing`` nothing is raised; returns the tokens some folder lacks, in order."""
+    ``allow_missing`` nothing is raised; returns the tokens some folder lacks, in order. The files the
+    folders hold for ``tokens`` are checked too, by their headers (key, shape, dtype): one damaged file
+    stops the run before any work."""
     absent: set[str] = set()
     for src in directory_sources(sources):
         missing = [t for t in tokens if t not in src.dir]
@@ -174,6 +176,8 @@ def check_coverage(sources, tokens: Sequence[str], what: str, hint: str = "choos
             raise DataError(f"{src.dir.shown}: {len(missing)} of {what.format(n=len(tokens))} have no prediction "
                             f"(first: {missing[0]}); {hint.format(present=len(tokens) - len(missing))}")
         absent.update(missing)
+        # a damaged or wrong file stops the run now, before the first frame is scored, not when its own comes
+        src.dir.check_headers(t for t in tokens if t in src.dir)
     return [t for t in tokens if t in absent]
 
 
@@ -245,8 +249,6 @@ def frame_results(ds, items: Sequence[Item], sources=(), region: str = DEFAULT_R
     items = list(items)
     if coverage is not None:
         check_coverage(sources, [it.sample_token for it in items], coverage)
-    for src in directory_sources(sources):  # a damaged file stops the run before the first frame, not at its own
-        src.dir.check_headers(it.sample_token for it in items)
     if with_image is None:
         with_image = needs_image(sources)
     if prefetch is None:
