@@ -5,6 +5,7 @@ token and figure whole, listings come as JSON too, and splits are shown. Oracles
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -75,3 +76,37 @@ def test_piped_worst_holds_whole_tokens_and_headers_and_json_ranks_the_frames(sm
     assert doc["rows"][0]["sample_token"] == bad and doc["rows"][0]["miou"] == 0.0 and doc["rows"][0]["score"] == 0.0
     assert all(x["miou"] == 1.0 and x["iou"] == 1.0 for x in doc["rows"][1:])
     assert sorted(x["sample_token"] for x in doc["rows"]) == sorted(val)
+
+
+@pytest.fixture(scope="module")
+def two_folders(ds, tmp_path_factory):
+    """A = GT of the val scene, B = GT with its most common class set free."""
+    scene = ds.split_scenes("val")[0]
+    root = tmp_path_factory.mktemp("two")
+    a, b = root / "a", root / "b"
+    a.mkdir()
+    b.mkdir()
+    for t in ds.sample_tokens(scene):
+        gt = ds.occ.load(scene, t).semantics
+        np.savez_compressed(a / f"{t}.npz", semantics=gt)
+        common = np.bincount(gt[gt != FREE]).argmax()
+        np.savez_compressed(b / f"{t}.npz", semantics=np.where(gt == common, FREE, gt).astype(np.uint8))
+    return scene, a, b
+
+
+def test_scene_and_render_with_two_folders_print_the_summary_a_recording_holds(small_dataset, ds, two_folders, tmp_path):
+    from rrdutil import Recording
+
+    scene, a, b = two_folders
+    token = ds.sample_tokens(scene)[1]
+    rrd = tmp_path / "cmp.rrd"
+    pred = ["--pred", a, "--pred", b, "--pred-name", "gt", "--pred-name", "erased"]
+    r = run_cli("occviz", "scene", token, "--dataroot", small_dataset, *pred, "--frames", 1, "--save", rrd, env=PIPED)
+    assert r.returncode == 0, r.stderr
+    text = Recording(rrd).rows("summary", "TextDocument:text")[0][1]
+    summary = text[0] if isinstance(text, list) else text
+    assert "B − A" in summary and summary.strip() in r.stdout
+    assert re.search(r"wrote 1 keyframe of \S+ to .* in \d+\.\d s, [\d.]+ frames/s", r.stdout), r.stdout
+    r = run_cli("occviz", "render", token, "--dataroot", small_dataset, *pred, "--out", tmp_path / "f.png", env=PIPED)
+    assert r.returncode == 0, r.stderr
+    assert summary.strip() in r.stdout  # the same frame, the same summary

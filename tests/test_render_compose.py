@@ -130,7 +130,7 @@ def test_missing_cameras_and_second_model():
     assert "3d/models/b/pred" in names and "3d/compare" in names and "bev/models/b/pred" in names
     missing = [p for p in panels if p["name"].startswith("cam/")]
     assert len(missing) == 6 and all(p["K"] is None for p in missing)
-    assert "mIoU 0.250" in strip_text(frame) and "b -" in strip_text(frame)
+    assert "mIoU 25.0 %" in strip_text(frame) and "b -" in strip_text(frame)
 
 
 def test_orbit_views_change_over_the_video():
@@ -144,7 +144,12 @@ def test_orbit_views_change_over_the_video():
 
 def test_strip_text_fields():
     t = strip_text(a_frame(with_cams=False, rayiou=0.3125))
-    assert "scene-0061" in t and "frame 4" in t and "1532402927.647951" in t and "IoU 0.500" in t and "RayIoU 0.312" in t
+    assert "scene-0061" in t and "frame 4" in t and "1532402927.647951" in t and "IoU 50.0 %" in t and "RayIoU 31.2 %" in t
+
+
+def test_a_comparison_strip_gives_both_models_scores_in_percent():
+    t = strip_text(a_frame(with_cams=False, model_b="b", iou_b=0.375, miou_b=0.125, rayiou=0.5, rayiou_b=0.0625))
+    assert "IoU 50.0 % | b 37.5 %" in t and "mIoU 25.0 % | b 12.5 %" in t and "RayIoU 50.0 % | b 6.2 %" in t
 
 
 def test_bev_from_voxels_matches_the_viewer_bev():

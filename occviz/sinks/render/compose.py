@@ -77,6 +77,7 @@ class RenderFrame:
     compare: Voxels | None = None  # one colour per voxel (COMPARE_COLORS)
     iou_b: float | None = None
     miou_b: float | None = None
+    rayiou_b: float | None = None
 
 
 def parse_size(text: str | tuple, even: bool = False) -> tuple[int, int]:
@@ -152,17 +153,16 @@ def _message(img: np.ndarray, rect, text: str, scale: float) -> None:
 
 
 def _fmt(v: float | None) -> str:
-    return "-" if v is None or not math.isfinite(v) else f"{v:.3f}"
+    return "-" if v is None or not math.isfinite(v) else f"{100 * v:.1f} %"  # percent, as every table prints it
 
 
 def strip_text(frame: RenderFrame) -> str:
+    """The strip's scores in percent; in a comparison each score as "A | <B's name> B"."""
     parts = [frame.scene or "scene ?", f"frame {frame.index}", f"t {frame.timestamp_us / 1e6:.6f} s"]
-    b = f" | {frame.model_b} {_fmt(frame.iou_b)}" if frame.model_b is not None else ""
-    parts.append(f"IoU {_fmt(frame.iou)}{b}")
-    b = f" | {frame.model_b} {_fmt(frame.miou_b)}" if frame.model_b is not None else ""
-    parts.append(f"mIoU {_fmt(frame.miou)}{b}")
-    if frame.rayiou is not None:
-        parts.append(f"RayIoU {_fmt(frame.rayiou)}")
+    for label, a, b in (("IoU", frame.iou, frame.iou_b), ("mIoU", frame.miou, frame.miou_b), ("RayIoU", frame.rayiou, frame.rayiou_b)):
+        if label == "RayIoU" and a is None and b is None:
+            continue
+        parts.append(f"{label} {_fmt(a)}" + (f" | {frame.model_b} {_fmt(b)}" if frame.model_b is not None else ""))
     return "   ".join(parts)
 
 
@@ -332,6 +332,7 @@ def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None
         bev_pred_b=layers.images.get(prefixed("bev/pred", kb)) if kb else None,
         compare=compare() if kb else None,
         iou_b=s.get(prefixed("metrics/iou", kb)) if kb else None, miou_b=s.get(prefixed("metrics/miou", kb)) if kb else None,
+        rayiou_b=s.get(prefixed("metrics/rayiou", kb)) if kb else None,
     )
 
 
