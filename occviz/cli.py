@@ -195,7 +195,7 @@ def export(
     precision: str = Precision,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
-    from occmodel.runtime.console import count
+    from occmodel.runtime.console import count, rate
     from occviz.pipeline.export import export_scenes
     from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources
@@ -205,8 +205,9 @@ def export(
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(predictor, ds)
     for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames, region):
-        out.print(f"wrote {count(stats.frames, 'keyframe')} of {name} to {path}{stats.note}", soft_wrap=True, highlight=False,
-                  markup=False)
+        spent = sum(stats.seconds.values())  # reading, the model and scores, logging: the scene's time
+        out.print(f"wrote {count(stats.frames, 'keyframe')} of {name} to {path} in {rate(stats.frames, spent)}{stats.note}",
+                  soft_wrap=True, highlight=False, markup=False)
 
 
 @app.command()
