@@ -77,7 +77,7 @@ def test_every_table_file_and_record_is_well_formed(root, db):
     for name, records in tabs.items():
         for r in records:
             # nuScenes' visibility tokens are its four levels' numbers, "1" ... "4".
-            assert HEX32.match(r["token"]) or (name == "visibility" and r["token"] in "1234"), (name, r["token"])
+            assert HEX32.match(r["token"]) or (name == "visibility" and r["token"] in ("1", "2", "3", "4")), (name, r["token"])
     assert all("data" not in s for s in tabs["sample"])  # the raw table has no "data" field
     assert [s["name"] for s in tabs["scene"]] == ["scene-0001", "scene-0002"]
     for r in tabs["sample_data"]:

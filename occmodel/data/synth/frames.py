@@ -73,9 +73,14 @@ class SweepSim:
     point_obj: np.ndarray  # (N,) int32 object each return hit (0 = ground); not written, for tests
 
 
+def scene_rig(seed: int, index: int) -> Rig:
+    """Scene ``index``'s sensor calibration (a stream of its own: no world needs building)."""
+    return make_rig(np.random.default_rng([int(seed), index, 0xCA1]))
+
+
 def make_scene(seed: int, plan: ScenePlan, frames: int) -> SceneSim:
     world = build_world(seed, plan.index, frames, plan.night)
-    rig = make_rig(np.random.default_rng([int(seed), plan.index, 0xCA1]))
+    rig = scene_rig(seed, plan.index)
     if plan.night:
         shadow = camera.lamp_raster(world.ground, world.lamps)  # what lights the ground at night
     else:

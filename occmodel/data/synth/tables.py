@@ -38,6 +38,26 @@ class FramePoses:
     sweeps: list = field(default_factory=list)  # [(timestamp, 4x4 ego -> world)] after this keyframe
     annotations: list = field(default_factory=list)  # the keyframe's sample_annotation rows
 
+    def to_json(self) -> dict:
+        """Plain JSON (floats round-trip exactly, so tables built from it are byte-identical)."""
+        return {"lidar_ts": int(self.lidar_ts), "cam_ts": {ch: int(t) for ch, t in self.cam_ts.items()},
+                "ego_lidar": np.asarray(self.ego_lidar).tolist(),
+                "ego_cam": {ch: np.asarray(T).tolist() for ch, T in self.ego_cam.items()},
+                "sweeps": [[int(ts), np.asarray(T).tolist()] for ts, T in self.sweeps], "annotations": self.annotations}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "FramePoses":
+        return cls(int(d["lidar_ts"]), {str(ch): int(t) for ch, t in d["cam_ts"].items()}, _matrix(d["ego_lidar"]),
+                   {str(ch): _matrix(T) for ch, T in d["ego_cam"].items()},
+                   [(int(ts), _matrix(T)) for ts, T in d["sweeps"]], list(d["annotations"]))
+
+
+def _matrix(v) -> np.ndarray:
+    m = np.array(v, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError("not a 4x4 pose")
+    return m
+
 
 def lidar_filename(plan: ScenePlan, ts: int, key: bool = True) -> str:
     return f"{'samples' if key else 'sweeps'}/LIDAR_TOP/{plan.logfile}__LIDAR_TOP__{ts}.pcd.bin"
