@@ -14,6 +14,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from occmodel.data.labelsets import LABELS_HELP
 from occmodel.eval.regions import DEFAULT_REGION, REGION_HELP
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="occmodel: train, evaluate and benchmark the occupancy model.")
@@ -154,9 +155,10 @@ def eval_cmd(
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
     precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
     rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also SparseOcc's RayIoU (ground-truth rays are cast once per dataset and cached)"),
+    labels: Optional[str] = typer.Option(None, "--labels", help=LABELS_HELP),
 ) -> None:
     """Evaluate a checkpoint or a prediction folder: per-class IoU + mIoU, completion IoU / precision / recall / F1,
-    and RayIoU."""
+    and RayIoU; on OpenOcc v2 RayIoU, mAVE and Occ Score."""
     from rich.markdown import Markdown
 
     from occmodel.pipeline.evaluate import evaluate, report_lines, tables, write_json
@@ -172,14 +174,15 @@ def eval_cmd(
 
             check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
         res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console, pred=pred,
-                       allow_missing=allow_missing, precision=precision, rayiou=rayiou)
+                       allow_missing=allow_missing, precision=precision, rayiou=rayiou, labels=labels)
     except _errors() as e:
         _fail(e)
     for t in tables(res):
         console.print(t)
     for line in report_lines(res):
         console.print(line)
-    console.print(Markdown(res["attribution"].markdown()))
+    if "miou" in res:
+        console.print(Markdown(res["attribution"].markdown()))
     if json_out:
         try:
             write_json(res, json_out)
@@ -205,17 +208,22 @@ def predict_cmd(
     device: str = typer.Option("cpu", "--device"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
     precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
+    labels: Optional[str] = typer.Option(None, "--labels", help="label set to write: occ3d (the model's own classes) | "
+                                         "openocc-v2 (mapped by name, Occ3D's 'others' as free; flow only from a model with a flow head)"),
 ) -> None:
     """Write the model's prediction for every keyframe of a split: one file each, atomic, resumable."""
+    from occmodel.data.labelsets import OCC3D, label_set
     from occmodel.data.nuscenes import NuScenes
     from occmodel.predictions.sources import load_model
     from occmodel.pipeline.write import check_out, write_split
 
     try:
+        target = label_set(labels) or OCC3D
         check_out(out, fmt)  # before loading a model: a wrong --out fails at once
         _check_precision(precision)
         ds = NuScenes(_data(data))
-        stats = write_split(ds, load_model(checkpoint, device, precision=precision), split, out, fmt, limit, console=console)
+        stats = write_split(ds, load_model(checkpoint, device, precision=precision), split, out, fmt, limit, console=console,
+                            labels=target)
     except KeyboardInterrupt:
         # every file already there is whole (written under a temporary name, then renamed)
         err.print("interrupted; the predictions written so far are complete: run the same command to resume", soft_wrap=True)
@@ -224,6 +232,56 @@ def predict_cmd(
         _fail(e)
     console.print(f"wrote {stats.written} predictions to {out} ({stats.layout} layout), "
                   f"{stats.skipped_existing} already there, in {stats.seconds:.1f} s")
+
+
+@app.command("submit")
+def submit_cmd(
+    pred: Optional[Path] = typer.Option(None, "--pred", help="prediction folder to turn into a submission "
+                                        "(<dir>/<sample_token>.npz or <dir>/<scene>/<sample_token>/labels.npz, semantics + flow)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="the submission file to write (FILE.gz)"),
+    check: Optional[Path] = typer.Option(None, "--check", help="validate a submission file made by any tool, and score "
+                                         "it against the local ground truth where there is one"),
+    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root; default: the embedded synthetic set"),
+    split: str = typer.Option("val", "--split"),
+    labels: Optional[str] = typer.Option(None, "--labels", help=LABELS_HELP),
+    limit: Optional[int] = typer.Option(None, "--limit", help="only the first N keyframes (quick checks; the track needs all)"),
+    method: str = typer.Option("", "--method"),
+    team: str = typer.Option("", "--team"),
+    authors: str = typer.Option("", "--authors"),
+    email: str = typer.Option("", "--email"),
+    institution: str = typer.Option("", "--institution"),
+    country: str = typer.Option("", "--country"),
+) -> None:
+    """The occupancy-and-flow track's submission file: write one from a prediction folder (per ray: class,
+    distance, flow), or --check one before uploading it."""
+    from occmodel.data.nuscenes import NuScenes
+    from occmodel.pipeline.evaluate import _fmt
+    from occmodel.pipeline.submit import check_submission, write_submission
+
+    try:
+        if (check is None) == (pred is None):
+            raise ValueError("give --pred DIR --out FILE.gz to write a submission, or --check FILE.gz to validate one")
+        if pred is not None and out is None:
+            raise ValueError("--pred needs --out FILE.gz: where to write the submission")
+        ds = NuScenes(_data(data), labels=labels)
+        if pred is not None:
+            header = {"method": method, "team": team, "authors": authors, "e-mail": email,
+                      "institution / company": institution, "country / region": country}
+            got = write_submission(ds, pred, out, header, split, limit, say=lambda line: err.print(line, soft_wrap=True, markup=False))
+            console.print(f"wrote {out}: {got['frames']} keyframes, {got['rays']:,} rays ({ds.occ.labels.title})")
+            return
+        got = check_submission(ds, check, split, limit)
+    except _errors() as e:
+        _fail(e)
+    console.print(f"{check}: valid for the {got['frames']} {split} keyframes of {ds.shown_root} ({got['rays']:,} rays, "
+                  f"{ds.occ.labels.title})" + (f"; {got['extra']} entries for other tokens ignored" if got["extra"] else ""))
+    if got["rayiou"] is not None:
+        mave = got["mave"]["mave"] if got["mave"] else None
+        console.print(f"against the local ground truth ({got['scored']} keyframes): RayIoU {_fmt(got['rayiou']['mean'])}"
+                      + ("" if not ds.occ.labels.has_flow else
+                         f", mAVE {'-' if mave is None else f'{mave:.3f}'}, Occ Score {_fmt(got['occscore'])}"))
+    else:
+        console.print("no local ground truth for these keyframes: not scored")
 
 
 def _threads(threads: Optional[int]) -> None:

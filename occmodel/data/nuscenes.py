@@ -27,7 +27,7 @@ import numpy as np
 from occmodel.runtime.errors import DataError
 from occmodel.data.frame import CAMERAS, CameraView, Frame, Sweep
 from occmodel.data.index import CHANNELS, DANGLING, LIDAR, LIDAR_COL, NO_ROW, TableIndex, open_index
-from occmodel.data.occ3d import Occ3D
+from occmodel.data.openocc import open_ground_truth
 from occmodel.geometry import make_transform
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
@@ -128,15 +128,17 @@ def read_bytes(path: Path, shown: str) -> bytes:
 
 
 class NuScenes:
-    """Reader of one nuScenes version plus its Occ3D ground truth.
+    """Reader of one nuScenes version plus its occupancy ground truth (Occ3D's or OpenOcc v2's).
 
-    ``occ_root``: folder holding Occ3D's ``gts/`` (and ``annotations.json``); defaults to the dataroot.
+    ``occ_root``: folder holding Occ3D's ``gts/`` or OpenOcc v2's ``openocc_v2/`` (and ``annotations.json``);
+    defaults to the dataroot. ``labels``: which of the two (``occmodel.data.labelsets``; default: the one
+    the folder holds, a DataError when it holds both).
     ``cache``: keep the table index in the user cache (True), never (False), or when the tables are
     large (None, the default; see :mod:`occmodel.data.index`).
     """
 
     def __init__(self, dataroot: str | Path, version: str | None = None, occ_root: str | Path | None = None,
-                 cache: bool | None = None):
+                 cache: bool | None = None, labels=None):
         self.shown_root = str(dataroot)
         self.dataroot = Path(dataroot)
         if not self.dataroot.is_dir():
@@ -147,7 +149,7 @@ class NuScenes:
         if not (self.dataroot / self.version).is_dir():
             raise DataError(f"{self._shown(self.version)}: table folder not found; is {self.shown_root} the nuScenes root?")
         occ = occ_root if occ_root is not None else self.dataroot
-        self.occ = Occ3D(occ, shown_root=str(occ))
+        self.occ = open_ground_truth(occ, str(occ), labels)
         self._cache = cache
 
     # --- tables -----------------------------------------------------------------------------

@@ -18,6 +18,7 @@ import numpy as np
 
 from occmodel.runtime.errors import DataError
 from occmodel.data.frame import OccupancyGT
+from occmodel.data.labelsets import OCC3D, LabelSet
 from occmodel.geometry import GRID_SHAPE
 
 KEYS = ("semantics", "mask_lidar", "mask_camera")
@@ -83,18 +84,23 @@ def load_labels(path: str | Path, shown: str | None = None) -> OccupancyGT:
 
 
 class Occ3D:
-    """Index of an Occ3D ground-truth folder: ``root/gts/...`` and optionally ``root/annotations.json``."""
+    """Index of an Occ3D ground-truth folder: ``root/gts/...`` and optionally ``root/annotations.json``.
+    Another label set's reader is a subclass with its own ``labels`` (whose ``folder`` replaces
+    ``gts``), ``path`` and ``load``."""
+
+    labels: LabelSet = OCC3D
 
     def __init__(self, root: str | Path, shown_root: str | None = None):
         self.root = Path(root)
-        # accept the gts/ folder itself as well as its parent
-        if self.root.name == "gts" and not (self.root / "gts").is_dir():
+        # accept the labels folder itself as well as its parent
+        folder = self.labels.folder
+        if self.root.name == folder and not (self.root / folder).is_dir():
             self.root = self.root.parent
         self.shown_root = shown_root if shown_root is not None else str(root)
 
     @property
     def gts(self) -> Path:
-        return self.root / "gts"
+        return self.root / self.labels.folder
 
     def exists(self) -> bool:
         return self.gts.is_dir()

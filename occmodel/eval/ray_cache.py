@@ -87,7 +87,9 @@ def _labels_path(dataset, sample_token: str) -> Path:
     scene, _ = dataset.resolve(sample_token)
     p = dataset.occ.path(scene.name, sample_token)
     if p is None:
-        raise DataError(f"{dataset.occ.shown_root}: no Occ3D ground truth for sample {sample_token} of {scene.name} (expected gts/{scene.name}/{sample_token}/labels.npz)")
+        labels = dataset.occ.labels
+        raise DataError(f"{dataset.occ.shown_root}: no {labels.title} ground truth for sample {sample_token} of {scene.name} "
+                        f"(expected {labels.folder}/{scene.name}/{sample_token}/labels.npz)")
     return p
 
 
@@ -110,7 +112,7 @@ def _gt_rays(dataset, sample_token: str, cache: bool) -> tuple[np.ndarray, np.nd
             return hit[0], hit[1], True
     scene, _ = dataset.resolve(sample_token)
     gt = dataset.occ.load(scene.name, sample_token)
-    lab, dep = rayiou.cast(gt.semantics, origins, rayiou.ray_directions())
+    lab, dep = rayiou.cast(gt.semantics, origins, rayiou.ray_directions(), free=dataset.occ.labels.free)
     lab, dep = lab.cpu().numpy(), dep.cpu().numpy()
     if cache and label_stats(labels_path) == key["labels"]:  # the labels changed meanwhile: do not cache
         try:

@@ -42,11 +42,14 @@ outside the grid take single steps throughout, like the kernel.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
+from occmodel.classes import FREE
+from occmodel.data.labelsets import OCC3D, LabelSet
+from occmodel.eval.occscore import MAVE_THRESHOLD, flow_counts
 from occmodel.geometry import GRID_MIN, GRID_SHAPE, VOXEL_SIZE, invert
 
 THRESHOLDS: tuple[float, ...] = (1.0, 2.0, 4.0)
@@ -165,14 +168,17 @@ PASSES = [0, 0, 0]  # passes, ray-passes (working set summed over passes) and ra
 
 
 def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, rays=None,
-         slab: int = SLAB_MAX) -> tuple[torch.Tensor, torch.Tensor]:
+         slab: int = SLAB_MAX, index: bool = False) -> tuple[torch.Tensor, ...]:
     """Cast every direction from every origin through a label volume.
 
     ``labels`` (200, 200, 16) class ids indexed [x, y, z]; ``origins`` (T, 3) metres in the ego
     frame; ``directions`` (D, 3) unit vectors. Returns (labels (T*D,) uint8, depths (T*D,) float32
     metres), origin-major, on ``labels``' device. ``rays``: only these rays (int indices into the
     T*D origin-major rays, or a (T*D,) bool mask), results in that order. ``jump=1`` steps voxel by
-    voxel everywhere (slower, same result); ``slab=1`` turns the one-layer boxes off."""
+    voxel everywhere (slower, same result); ``slab=1`` turns the one-layer boxes off.
+    ``index``: also (T*D,) int64, the flat [x, y, z] index (x * 3200 + y * 16 + z) of the voxel that
+    gave each ray its label (the kernel's ``coord_index``, where per-voxel values such as flow are read;
+    unspecified for rays that hit nothing, whose label is free)."""
     lab = _as_tensor(labels)
     dev = lab.device
     lab = lab.to(torch.uint8)
@@ -199,9 +205,10 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
     flat_lab = lab.permute(2, 1, 0).reshape(-1)
     out_lab = flat_lab[0].expand(n_rays).clone()  # the kernel's values for a ray that never enters
     out_d = torch.full((n_rays,), -1.0, **f64)
+    out_i = torch.zeros(n_rays, dtype=torch.int64, device=dev)  # (z, y, x)-flat until the end
     PASSES[:] = [0, 0, n_rays]
     if n_rays == 0:
-        return out_lab, out_d.float()
+        return (out_lab, out_d.float(), out_i) if index else (out_lab, out_d.float())
     # empty radii, padded by `pad` voxels of "outside" (255) so that any voxel a jump reaches can be
     # looked up: cubes (all axes) and one-layer slabs (x and y only)
     pad = max(jump, slab)
@@ -274,6 +281,8 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
             flat = torch.mv(v[f].clamp(min=0), lab_strides).long().clamp_(max=flat_lab.numel() - 1)
             out_lab[idx[f]] = torch.where(fh, flat_lab[flat], torch.where(left[f], free, flat_lab[0]))
             out_d[idx[f]] = torch.where(fh, t_next[f], torch.where(left[f], t_grid[f], -1.0))
+            if index:
+                out_i[idx[f]] = flat
             alive[f] = False
             n_dead += len(f)
             if n_dead == len(idx):
@@ -297,6 +306,10 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
         p = b - (crossed != (step > 0)).to(torch.float64)
         p = torch.minimum(torch.maximum(torch.where(zero_d, v, p), v - h), v + h)
         v = torch.where(axes == ax[:, None], torch.addcmul(v, step, h + 1), p)
+    if index:
+        nx, ny, nz = GRID_SHAPE
+        out_i = (out_i % nx) * (ny * nz) + ((out_i // nx) % ny) * nz + out_i // (nx * ny)
+        return out_lab, (out_d * VOXEL_SIZE).float(), out_i
     return out_lab, (out_d * VOXEL_SIZE).float()
 
 
@@ -342,40 +355,90 @@ def _np(x) -> np.ndarray:
     return x.cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
-def ray_counts(gt_label, gt_depth, pred_label, pred_depth) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """One frame's counts over its kept rays (ground truth not free): GT (17,), PRED (17,), TP
-    (3, 17) per threshold, and the number of kept rays."""
+def ray_counts(gt_label, gt_depth, pred_label, pred_depth, labels: LabelSet = OCC3D) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """One frame's counts over its kept rays (ground truth not free): GT (C,), PRED (C,), TP (3, C)
+    per threshold, C the label set's non-free classes, and the number of kept rays."""
     gl, gd, pl, pd = (_np(x) for x in (gt_label, gt_depth, pred_label, pred_depth))
     if not (gl.shape == gd.shape == pl.shape == pd.shape):
         raise ValueError(f"ray arrays differ in shape: {gl.shape}, {gd.shape}, {pl.shape}, {pd.shape}")
-    keep = gl != FREE
-    return _kept_counts(gl[keep], gd[keep], pl[keep], pd[keep])
+    keep = gl != labels.free
+    return _kept_counts(gl[keep], gd[keep], pl[keep], pd[keep], labels)
 
 
-def _kept_counts(gl, gd, pl, pd) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def true_positives(gl, gd, pl, pd, threshold: float) -> np.ndarray:
+    """bool per ray: the same class and |depth_pred - depth_gt| < ``threshold`` metres."""
+    err = np.abs(np.asarray(pd, np.float64) - np.asarray(gd, np.float64))
+    return (np.asarray(gl) == np.asarray(pl)) & (err < threshold)
+
+
+def _kept_counts(gl, gd, pl, pd, labels: LabelSet = OCC3D) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     gl, pl = gl.astype(np.int64), pl.astype(np.int64)
-    err = np.abs(pd.astype(np.float64) - gd.astype(np.float64))
-    gt = np.bincount(gl, minlength=FREE + 1)[:NUM_SEMANTIC]
-    pred = np.bincount(pl, minlength=FREE + 1)[:NUM_SEMANTIC]
-    same = gl == pl
-    tp = np.stack([np.bincount(gl[same & (err < t)], minlength=FREE + 1)[:NUM_SEMANTIC] for t in THRESHOLDS])
+    n, c = len(labels.names), labels.num_semantic
+    gt = np.bincount(gl, minlength=n)[:c]
+    pred = np.bincount(pl, minlength=n)[:c]
+    tp = np.stack([np.bincount(gl[true_positives(gl, gd, pl, pd, t)], minlength=n)[:c] for t in THRESHOLDS])
     return gt, pred, tp, int(len(gl))
 
 
-def score_prediction(pred_labels, gt_label, gt_depth, origins, directions=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+@dataclass
+class FrameRays:
+    """One frame's ray scores: ``counts`` as :func:`ray_counts` returns them; ``flow`` the mAVE sums
+    (``occmodel.eval.occscore.flow_counts``) where both the prediction and the ground truth carry flow."""
+
+    counts: tuple
+    flow: tuple | None = None
+
+
+def score_prediction(pred_labels, gt_label, gt_depth, origins, directions=None, labels: LabelSet = OCC3D) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """:func:`ray_counts` of a predicted label volume against a frame's ground-truth rays (e.g. from
     :func:`occmodel.eval.ray_cache.gt_rays`), casting the prediction only along the rays scoring
     keeps (ground truth not free): the same counts as casting every ray, for a fraction of the time.
     ``origins`` and ``directions`` (default :func:`ray_directions`) those the ground truth was cast
     with. Feed the result to :meth:`RayIoU.add_counts`."""
+    return score_frame(pred_labels, gt_label, gt_depth, origins, directions, labels).counts
+
+
+def score_frame(pred_labels, gt_label, gt_depth, origins, directions=None, labels: LabelSet = OCC3D,
+                pred_flow=None, gt_volume=None, gt_flow=None) -> FrameRays:
+    """:func:`score_prediction`, and with ``pred_flow`` and ``gt_flow`` ((200,200,16,2) volumes) and the
+    ground-truth label volume ``gt_volume`` also the frame's mAVE sums (:func:`score_rays`)."""
     gl, gd = _np(gt_label).reshape(-1), _np(gt_depth).reshape(-1)
     dirs = ray_directions() if directions is None else directions
     n = len(np.asarray(_np(origins)).reshape(-1, 3)) * len(np.asarray(_np(dirs)).reshape(-1, 3))
     if gl.shape != (n,) or gd.shape != (n,):
         raise ValueError(f"ground-truth rays have shapes {gl.shape}, {gd.shape}, expected ({n},) for these origins")
-    keep = np.flatnonzero(gl != FREE)
-    pl, pd = cast(pred_labels, origins, dirs, rays=keep)
-    return _kept_counts(gl[keep], gd[keep], _np(pl), _np(pd))
+    keep = np.flatnonzero(gl != labels.free)
+    with_flow = pred_flow is not None and gt_flow is not None and gt_volume is not None and labels.has_flow
+    out = cast(pred_labels, origins, dirs, free=labels.free, rays=keep, index=with_flow)
+    pl, pd = _np(out[0]), _np(out[1])
+    if not with_flow:
+        return FrameRays(_kept_counts(gl[keep], gd[keep], pl, pd, labels))
+    pf = np.asarray(pred_flow, np.float32).reshape(-1, 2)[_np(out[2])]
+    return score_rays(gl, gd, keep, pl, pd, labels, pf, gt_flow_lookup(gt_volume, gt_flow, origins, dirs, labels))
+
+
+def gt_flow_lookup(gt_volume, gt_flow, origins, directions, labels: LabelSet):
+    """ray indices -> (M, 2) ground-truth flow of the voxel each of those rays hits (the ground truth
+    cast again along them only)."""
+    flat = np.asarray(gt_flow, np.float32).reshape(-1, 2)
+
+    def at(rays: np.ndarray) -> np.ndarray:
+        return flat[_np(cast(gt_volume, origins, directions, free=labels.free, rays=rays, index=True)[2])]
+
+    return at
+
+
+def score_rays(gl, gd, keep, pl, pd, labels: LabelSet = OCC3D, pred_flow=None, gt_flow_at=None) -> FrameRays:
+    """One frame's scores from its rays: ``gl``, ``gd`` every ground-truth ray, ``keep`` the indices of
+    those scored (ground truth not free), ``pl``, ``pd`` (and ``pred_flow`` (M, 2)) the prediction along
+    them. mAVE sums (with ``pred_flow`` and ``gt_flow_at``, see :func:`gt_flow_lookup`): each ray of a
+    flow class that is a true positive at 2 m, its flow error between the voxels hit."""
+    counts = _kept_counts(gl[keep], gd[keep], pl, pd, labels)
+    if pred_flow is None or gt_flow_at is None or not labels.has_flow:
+        return FrameRays(counts)
+    tp = true_positives(gl[keep], gd[keep], pl, pd, MAVE_THRESHOLD) & np.isin(gl[keep], labels.flow_ids)
+    rays = keep[tp]
+    return FrameRays(counts, flow_counts(gl[rays], gt_flow_at(rays), np.asarray(pred_flow)[tp], labels))
 
 
 def _key(t: float) -> str:
@@ -391,15 +454,16 @@ class RayIoU:
     and the "at" values are None when every class is. "rays": the rays scored (ground truth not free).
     """
 
-    def __init__(self) -> None:
-        self.gt = np.zeros(NUM_SEMANTIC, np.int64)
-        self.pred = np.zeros(NUM_SEMANTIC, np.int64)
-        self.tp = np.zeros((len(THRESHOLDS), NUM_SEMANTIC), np.int64)
+    def __init__(self, labels: LabelSet = OCC3D) -> None:
+        self.labels = labels
+        self.gt = np.zeros(labels.num_semantic, np.int64)
+        self.pred = np.zeros(labels.num_semantic, np.int64)
+        self.tp = np.zeros((len(THRESHOLDS), labels.num_semantic), np.int64)
         self.frames = 0
         self.rays = 0
 
     def add(self, gt_label, gt_depth, pred_label, pred_depth) -> None:
-        self.add_counts(*ray_counts(gt_label, gt_depth, pred_label, pred_depth))
+        self.add_counts(*ray_counts(gt_label, gt_depth, pred_label, pred_depth, self.labels))
 
     def add_counts(self, gt, pred, tp, n) -> None:
         """One frame's counts as :func:`ray_counts` or :func:`score_prediction` return them."""
@@ -410,7 +474,7 @@ class RayIoU:
         self.rays += n
 
     def iou(self) -> np.ndarray:
-        """(3, 17) float64, NaN where GT + PRED is 0."""
+        """(3, C) float64, NaN where GT + PRED is 0."""
         union = self.gt + self.pred - self.tp
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(union > 0, self.tp / np.maximum(union, 1), np.nan)
@@ -420,20 +484,21 @@ class RayIoU:
         valid = ~np.isnan(iou[0])
         at = {_key(t): (float(iou[j][valid].mean()) if valid.any() else None) for j, t in enumerate(THRESHOLDS)}
         mean = float(np.mean(list(at.values()))) if valid.any() else None
-        classes = {CLASS_NAMES[c]: ({_key(t): float(iou[j, c]) for j, t in enumerate(THRESHOLDS)} if valid[c] else None)
-                   for c in range(NUM_SEMANTIC)}
+        names = self.labels.names
+        classes = {names[c]: ({_key(t): float(iou[j, c]) for j, t in enumerate(THRESHOLDS)} if valid[c] else None)
+                   for c in range(self.labels.num_semantic)}
         return {"mean": mean, "at": at, "class": classes, "frames": self.frames, "rays": self.rays}
 
 
-def frame_rayiou(gt_label, gt_depth, pred_label, pred_depth) -> dict:
+def frame_rayiou(gt_label, gt_depth, pred_label, pred_depth, labels: LabelSet = OCC3D) -> dict:
     """:meth:`RayIoU.result` of one frame (the viewer's per-frame metrics/rayiou scalars)."""
-    acc = RayIoU()
+    acc = RayIoU(labels)
     acc.add(gt_label, gt_depth, pred_label, pred_depth)
     return acc.result()
 
 
 # --- the viewer's rays layer ------------------------------------------------------------------
-def ray_outcomes(gt_label, gt_depth, pred_label, pred_depth, threshold: float = 2.0) -> dict[str, np.ndarray]:
+def ray_outcomes(gt_label, gt_depth, pred_label, pred_depth, threshold: float = 2.0, free: int = FREE) -> dict[str, np.ndarray]:
     """Where each ray whose ground truth hits a surface went wrong or right: name -> int64 indices.
 
     Rays taken: ground-truth label not free (a ray that leaves the grid without a hit has the free
@@ -443,8 +508,8 @@ def ray_outcomes(gt_label, gt_depth, pred_label, pred_depth, threshold: float = 
     another class; ``early`` the predicted surface at least ``threshold`` before the ground truth's;
     ``late`` at least ``threshold`` behind it."""
     gl, gd, pl, pd = (_np(x) for x in (gt_label, gt_depth, pred_label, pred_depth))
-    hit = (gl != FREE) & (gd >= 0)
-    missed = hit & (pl == FREE)
+    hit = (gl != free) & (gd >= 0)
+    missed = hit & (pl == free)
     rest = hit & ~missed
     diff = pd.astype(np.float64) - gd.astype(np.float64)
     near = rest & (np.abs(diff) < threshold)

@@ -56,6 +56,7 @@ def evaluate(
     source=None,
     precision: str = "fp32",
     rayiou: bool = True,
+    labels: str | None = None,
 ) -> dict:
     """Score ``split`` of the dataset at ``data``: the predictions of a checkpoint (run here), or of a
     prediction folder ``pred`` (either layout, see ``occmodel.predictions.folders``). Returns the metrics dict
@@ -64,16 +65,31 @@ def evaluate(
     were lost; predictions from a folder have no decoder levels and are counted as not traced).
     ``region``: ``all`` (Occ3D's protocol: ``mask_camera`` over the whole grid) or ``front`` (within
     CAM_FRONT too, the paper's setting), the same for a checkpoint and a folder. ``rayiou``: also
-    SparseOcc's RayIoU (``res["rayiou"]``, ``RayIoU.result()``; ground-truth rays cached per dataset)."""
+    SparseOcc's RayIoU (``res["rayiou"]``, ``RayIoU.result()``; ground-truth rays cached per dataset).
+    ``labels``: the label set (``occmodel.data.labelsets``; default: the one the dataset holds). OpenOcc
+    v2 is scored by rays alone: RayIoU over its 16 classes, ``res["mave"]`` (``FlowErrors.result()``,
+    its "mave" None where the predictions carry no flow) and ``res["occscore"]``; no voxel tables."""
     from occmodel.data.nuscenes import NuScenes
 
     check_region(region)  # before a model is loaded or a frame read
 
-    ds = data if isinstance(data, NuScenes) else NuScenes(data)
+    if not isinstance(data, NuScenes):
+        ds = NuScenes(data, labels=labels)
+    elif labels is not None and labels != data.occ.labels.key:
+        ds = NuScenes(data.dataroot, data.version, occ_root=data.occ.root, labels=labels)
+    else:
+        ds = data
+    label_set = ds.occ.labels
+    voxels = "miou" in label_set.scores
+    if not voxels and not rayiou:
+        raise ValueError(f"{label_set.title} is scored by rays alone (RayIoU, mAVE, Occ Score); drop --no-rayiou")
     if source is None:
         from occmodel.predictions.sources import load_model  # torch is imported only when a model runs
 
-        source = DirectorySource(pred) if pred is not None else load_model(checkpoint, device, precision=precision)
+        if pred is None and not voxels:
+            raise ValueError(f"the model predicts Occ3D classes; score it on {label_set.title} from a folder: "
+                             f"occmodel predict --labels {label_set.key} --out DIR, then occmodel eval --pred DIR")
+        source = DirectorySource(pred, labels=label_set) if pred is not None else load_model(checkpoint, device, precision=precision)
     items = split_items(ds, split, limit)
     missing, unknown = [], []
     if source.kind == "directory":
@@ -82,11 +98,14 @@ def evaluate(
         items = [it for it in items if it.sample_token not in absent]
     acc, skipped, latency = BandedMetrics(), 0, []
     attribution = AttributionSummary()  # where the missed voxels were lost (occmodel.eval.attribution)
-    rays = None
+    rays = flows = None
     if rayiou:
+        from occmodel.eval.occscore import FlowErrors
         from occmodel.eval.rayiou import RayIoU
 
-        rays = RayIoU()
+        rays = RayIoU(label_set)
+        flows = FlowErrors(label_set) if label_set.has_flow else None
+    without_flow = 0
     seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}  # summed over workers
 
     # the frame pipeline sums the same in any order: a folder is read on two threads, a model on one
@@ -102,13 +121,22 @@ def evaluate(
                 continue
             scores = r.scores[0]
             latency.append(r.predictions[0].timings["total"])
-            acc.band_confusion += scores.bands
             acc.frames += 1
-            attribution = attribution + scores.attribution
+            if voxels:
+                acc.band_confusion += scores.bands
+                attribution = attribution + scores.attribution
             if rays is not None:
                 rays.add_counts(*scores.rays)
-    res = acc.compute()
+            if flows is not None:
+                if scores.flow is None:
+                    without_flow += 1
+                else:
+                    flows.add_counts(*scores.flow)
+    res = acc.compute() if voxels else {}
     res.update(
+        labels=label_set.key,
+        labels_title=label_set.title,
+        labels_folder=label_set.folder,
         frames=acc.frames,
         skipped_no_gt=skipped,
         missing=len(missing),
@@ -125,6 +153,13 @@ def evaluate(
     )
     if rays is not None:
         res["rayiou"] = rays.result()
+    if flows is not None:
+        from occmodel.eval.occscore import occ_score
+
+        # a score over part of the frames is not the split's: mAVE needs flow in every prediction
+        res["mave"] = flows.result() if without_flow == 0 else FlowErrors(label_set).result()
+        res["mave"]["without_flow"] = without_flow
+        res["occscore"] = occ_score(res["rayiou"]["mean"], res["mave"]["mave"])
     cameras = getattr(getattr(source, "predictor", None), "cameras", None)
     if cameras is not None:  # the region a model's own cameras cover (a front-only one: CAM_FRONT's)
         res["model_region"] = native_region(cameras)
@@ -135,7 +170,7 @@ def evaluate(
 
 def report_lines(res: dict) -> list[str]:
     """The lines printed under the tables: what was scored, what was missing or unknown."""
-    lines = []
+    lines = [f"ground truth: {res.get('labels_title', 'Occ3D-nuScenes')} ({res.get('labels_folder', 'gts')}/)"]
     if res["source"] == "directory":
         lines.append(f"{res['pred']}: {res['layout']} layout")
     lines.append(f"{res['frames']} frames scored, {res['skipped_no_gt']} skipped without GT, "
@@ -143,6 +178,10 @@ def report_lines(res: dict) -> list[str]:
     if res.get("unknown_tokens"):
         lines.append(f"{res['pred']}: {res['unknown_tokens']} predictions for sample tokens the dataset does not know "
                      f"(ignored; e.g. {', '.join(res['unknown_examples'])})")
+    if res.get("mave") is not None and res["mave"]["without_flow"]:
+        n = res["mave"]["without_flow"]
+        lines.append(f"{n} of {res['frames']} predictions hold no flow: mAVE and Occ Score are absent "
+                     "(write flow=<float (200,200,16,2) m/s> beside semantics to score them)")
     if res["source"] == "model":
         lines.append(f"median latency {res['median_latency_s'] * 1000:.0f} ms/frame")
     if res.get("model_region") == "front" and res["region"] == "all":
@@ -156,7 +195,35 @@ def _fmt(v: float) -> str:
 
 
 def tables(res: dict) -> list[Table]:
-    """Rich tables: per-class IoU + mIoU (Table I shape) and completion figures (Table III shape)."""
+    """Rich tables: per-class IoU + mIoU (Table I shape) and completion figures (Table III shape), where
+    the label set has voxel scores; RayIoU, and mAVE / Occ Score where it has flow."""
+    out = _voxel_tables(res) if "miou" in res else []
+    ray = res.get("rayiou")
+    if ray is not None:
+        note = "mask_camera not used" if "miou" in res else "no visibility mask"
+        tr = Table(title=f"RayIoU (%) — SparseOcc's protocol, {ray['rays']:,} rays of {ray['frames']} frames ({note})")
+        flow = res.get("mave")
+        for col in ("class", "@1 m", "@2 m", "@4 m") + (("AVE (m/s)",) if flow is not None else ()):
+            tr.add_column(col, justify="right" if col != "class" else "left")
+        for name, c in ray["class"].items():
+            ave = () if flow is None else (_fmt_ms(flow["class"].get(name)) if name in flow["class"] else "",)
+            tr.add_row(name, *(_fmt(c[t]) if c else "-" for t in THRESHOLDS), *ave)
+        mave = () if flow is None else (f"[bold]{_fmt_ms(flow['mave'])}[/bold]",)
+        tr.add_row("[bold]RayIoU[/bold]" + (" / mAVE" if flow is not None else ""),
+                   *(f"[bold]{_fmt(ray['at'][t])}[/bold]" for t in THRESHOLDS), *mave)
+        tr.caption = f"RayIoU (mean of the three): {_fmt(ray['mean'])}"
+        if flow is not None:
+            tr.caption += (f"; mAVE over {flow['rays']:,} true-positive rays at 2 m: {_fmt_ms(flow['mave'])} m/s; "
+                           f"Occ Score (0.9 RayIoU + 0.1 max(1 - mAVE, 0)): {_fmt(res.get('occscore'))}")
+        out.append(tr)
+    return out
+
+
+def _fmt_ms(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def _voxel_tables(res: dict) -> list[Table]:
     # one row per class: 17 columns do not fit a terminal (markdown() keeps the paper's wide layout)
     where = REGION_TITLES.get(res["region"], res["region"])
     t1 = Table(title=f"Semantic IoU (%) — {res['split']}, region {res['region']} ({where}), {res['frames']} frames")
@@ -177,17 +244,6 @@ def tables(res: dict) -> list[Table]:
         for name, b in res["bands"].items():
             tb.add_row(name, _fmt(b["iou"]), _fmt(b["miou"]), _fmt(b["precision"]), _fmt(b["recall"]))
         out.append(tb)
-    ray = res.get("rayiou")
-    if ray is not None:
-        tr = Table(title=f"RayIoU (%) — SparseOcc's protocol, {ray['rays']:,} rays of {ray['frames']} frames (mask_camera not used)")
-        for col in ("class", "@1 m", "@2 m", "@4 m"):
-            tr.add_column(col, justify="right" if col != "class" else "left")
-        for name in CLASS_NAMES[:NUM_SEMANTIC]:
-            c = ray["class"].get(name)
-            tr.add_row(name, *(_fmt(c[t]) if c else "-" for t in THRESHOLDS))
-        tr.add_row("[bold]RayIoU[/bold]", *(f"[bold]{_fmt(ray['at'][t])}[/bold]" for t in THRESHOLDS))
-        tr.caption = f"RayIoU (mean of the three): {_fmt(ray['mean'])}"
-        out.append(tr)
     return out
 
 
@@ -195,7 +251,14 @@ THRESHOLDS = ("1", "2", "4")  # RayIoU's, in metres (the JSON's keys)
 
 
 def markdown(res: dict) -> str:
-    """The same two tables in Markdown (for BENCHMARKS.md)."""
+    """The same two tables in Markdown (for BENCHMARKS.md); for a label set scored by rays alone, the
+    track's row: RayIoU, its three thresholds, mAVE and Occ Score."""
+    ray = res.get("rayiou")
+    if "miou" not in res:
+        mave = (res.get("mave") or {}).get("mave")
+        return "\n".join(["| RayIoU | RayIoU@1 | RayIoU@2 | RayIoU@4 | mAVE | Occ Score |", "|---:|---:|---:|---:|---:|---:|",
+                          f"| {_fmt(ray['mean'])} | {' | '.join(_fmt(ray['at'][t]) for t in THRESHOLDS)} | "
+                          f"{_fmt_ms(mave)} | {_fmt(res.get('occscore'))} |"])
     names = list(CLASS_NAMES[:NUM_SEMANTIC])
     lines = ["| " + " | ".join(names + ["**mIoU**"]) + " |", "|" + "---:|" * (len(names) + 1),
              "| " + " | ".join([_fmt(v) for v in res["class_iou"]] + [f"**{_fmt(res['miou'])}**"]) + " |", "",
@@ -213,9 +276,12 @@ def markdown(res: dict) -> str:
 
 
 def to_json(res: dict) -> dict:
+    from occmodel.data.labelsets import LABEL_SETS
+
     out = dict(res)
-    out["confusion"] = np.asarray(res["confusion"]).tolist()
-    out["class_names"] = list(CLASS_NAMES)
+    if "confusion" in res:
+        out["confusion"] = np.asarray(res["confusion"]).tolist()
+    out["class_names"] = list(LABEL_SETS[res.get("labels", "occ3d")].names)
     if res.get("attribution") is not None:
         out["attribution"] = res["attribution"].to_dict()
 

@@ -72,7 +72,13 @@ class FrameScores:
       is counted as not traced), ``trace``: the ``Attribution`` itself (None without levels);
     - ``rays``: this frame's RayIoU counts ``(gt (17,), pred (17,), tp (3, 17), rays scored)`` for
       ``RayIoU.add_counts``; the frame's own RayIoU is ``metrics["rayiou"]`` (``RayIoU.result`` shape), the
-      counts also ``metrics["ray_counts"]`` (what a consumer of the metrics alone sums over frames).
+      counts also ``metrics["ray_counts"]`` (what a consumer of the metrics alone sums over frames);
+    - ``flow``: this frame's mAVE sums ``(error sum (C,), rays (C,))`` for ``FlowErrors.add_counts``
+      (``occmodel.eval.occscore``), None where the prediction or the ground truth has no flow or the
+      label set none; the frame's own mAVE and Occ Score are ``metrics["mave"]``, ``metrics["occscore"]``.
+
+    A label set without voxel scores (OpenOcc v2: no visibility mask) leaves ``bands`` None and
+    ``metrics`` holding only the ray scores.
     """
 
     bands: np.ndarray | None = None
@@ -80,6 +86,7 @@ class FrameScores:
     attribution: object | None = None
     trace: object | None = None
     rays: tuple | None = None
+    flow: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -99,15 +106,22 @@ def ground_truth_rays(ds, sample_token: str) -> GroundTruthRays:
 
 
 def fill_scores(scores: FrameScores, prediction, gt: np.ndarray, mask: np.ndarray, scoring: Scoring,
-                rays: GroundTruthRays | None = None) -> FrameScores:
+                rays: GroundTruthRays | None = None, labels=None, gt_flow: np.ndarray | None = None) -> FrameScores:
     """Compute the scores ``scoring`` asks for that ``scores`` does not hold yet (RayIoU needs the
-    frame's ground-truth ``rays``)."""
-    if scoring.metrics and scores.metrics is None:
+    frame's ground-truth ``rays``) and ``labels`` (``occmodel.data.labelsets``; default Occ3D's)
+    applies; mAVE where the prediction and ``gt_flow`` both carry flow."""
+    from occmodel.data.labelsets import OCC3D
+
+    labels = labels or OCC3D
+    voxels = "miou" in labels.scores
+    if not voxels and scores.metrics is None:
+        scores.metrics = {}
+    if scoring.metrics and voxels and scores.metrics is None:
         from occmodel.eval.metrics import banded_confusion, metrics_from_confusion
 
         scores.bands = banded_confusion(prediction.labels, gt, mask)
         scores.metrics = metrics_from_confusion(scores.bands.sum(0))
-    if scoring.attribution and scores.attribution is None:
+    if scoring.attribution and voxels and scores.attribution is None:
         from occmodel.eval.attribution import AttributionUnavailable, attribute
         from occmodel.eval.attribution_summary import AttributionSummary
 
@@ -121,13 +135,20 @@ def fill_scores(scores: FrameScores, prediction, gt: np.ndarray, mask: np.ndarra
         if scores.metrics is not None:
             scores.metrics["attribution"] = summary
     if scoring.rayiou and scores.rays is None and rays is not None:
-        from occmodel.eval.rayiou import RayIoU, score_prediction
+        from occmodel.eval.occscore import frame_flow, occ_score
+        from occmodel.eval.rayiou import RayIoU, score_frame
 
-        scores.rays = score_prediction(prediction.labels, rays.labels, rays.depths, rays.origins)
+        got = score_frame(prediction.labels, rays.labels, rays.depths, rays.origins, labels=labels,
+                          pred_flow=getattr(prediction, "flow", None), gt_volume=gt, gt_flow=gt_flow)
+        scores.rays, scores.flow = got.counts, got.flow
         if scores.metrics is not None:
-            one = RayIoU()
+            one = RayIoU(labels)
             one.add_counts(*scores.rays)
             scores.metrics["rayiou"], scores.metrics["ray_counts"] = one.result(), scores.rays  # counts: scene sums
+            if labels.has_flow:
+                mave = frame_flow(scores.flow, labels)["mave"] if scores.flow is not None else None
+                scores.metrics["mave"] = mave
+                scores.metrics["occscore"] = occ_score(scores.metrics["rayiou"]["mean"], mave)
     return scores
 
 
@@ -204,9 +225,10 @@ def evaluate_frame(item: Item, frame, sources, region: str = DEFAULT_REGION, sco
         rays = None
         if scoring.rayiou and ds is not None and any(s.rays is None for s in res.scores):
             rays = ground_truth_rays(ds, item.sample_token)
+        labels = ds.occ.labels if ds is not None else None
         for p, s in zip(res.predictions, res.scores):
             t = time.perf_counter()
-            fill_scores(s, p, gt, res.mask, scoring, rays)
+            fill_scores(s, p, gt, res.mask, scoring, rays, labels, frame.gt.flow)
             if scoring.attribution:
                 res.seconds["attribution"] = res.seconds.get("attribution", 0.0) + time.perf_counter() - t
         res.seconds["score"] += time.perf_counter() - t1

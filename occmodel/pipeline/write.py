@@ -22,6 +22,7 @@ from occmodel.predictions.folders import LAYOUTS, detect_layout, prediction_path
 @dataclass
 class WriteStats:
     written: int = 0
+    without_flow: int = 0
     skipped_existing: int = 0
     seconds: float = 0.0
     layout: str = ""
@@ -49,9 +50,18 @@ def check_out(out: Path, layout: str, shown: str | None = None) -> None:
 
 
 def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int | None = None,
-                progress: bool = True, console: Console | None = None) -> WriteStats:
-    """Predict every keyframe of ``split`` with ``source`` and write it under ``out`` in ``layout``."""
+                progress: bool = True, console: Console | None = None, labels=None) -> WriteStats:
+    """Predict every keyframe of ``split`` with ``source`` and write it under ``out`` in ``layout``.
+    ``labels``: the label set written (``occmodel.data.labelsets``; default Occ3D's, the model's own);
+    OpenOcc v2 maps the classes by name (Occ3D's ``others`` becomes free) and writes ``flow`` where the
+    model predicts it; a model without a flow head gets that said once, and files without flow."""
+    from occmodel.classes import OCC3D_TO_OPENOCC_V2
+    from occmodel.data.labelsets import OCC3D, OPENOCC_V2
     from occmodel.pipeline.frames import frame_results, split_items
+
+    labels = labels or OCC3D
+    if labels not in (OCC3D, OPENOCC_V2):
+        raise DataError(f"--labels {labels.key}: the model's classes map onto occ3d and openocc-v2 only")
 
     out = Path(out)
     check_out(out, layout)
@@ -69,7 +79,16 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
                   console=console, disable=not progress) as prog:
         task = prog.add_task("predict", total=len(items), completed=stats.skipped_existing)
         for r in frame_results(ds, todo, [source], scoring=None, coverage=None, on_frame=lambda n, t: prog.advance(task)):
-            write_prediction(paths[r.item.sample_token], r.predictions[0].labels)
+            pred = r.predictions[0]
+            sem, flow = pred.labels, None
+            if labels is OPENOCC_V2:
+                sem, flow = OCC3D_TO_OPENOCC_V2[sem], getattr(pred, "flow", None)
+                if flow is None and not stats.without_flow:
+                    (console or Console(stderr=True)).print(
+                        f"{source.description} has no flow head: the predictions hold semantics only, no flow "
+                        "(mAVE and Occ Score will be absent)", soft_wrap=True, markup=False)
+                stats.without_flow += flow is None
+            write_prediction(paths[r.item.sample_token], sem, labels, flow)
             stats.written += 1
     stats.seconds = time.perf_counter() - t0
     return stats

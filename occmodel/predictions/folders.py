@@ -4,10 +4,14 @@
   ``semantics``, uint8 (200,200,16); SparseOcc's key ``pred``, the key ``arr_0`` (``np.savez(path,
   labels)``) or any single array is accepted too.
 - ``per-scene`` (what FlashOcc / BEVDet-style tools save, mirroring Occ3D's ``gts/``):
-  ``<dir>/<scene_name>/<sample_token>/labels.npz`` holding ``semantics`` (other keys ignored).
+  ``<dir>/<scene_name>/<sample_token>/labels.npz`` holding ``semantics`` (or ``pred``; other keys ignored).
 
-The volume is indexed [x, y, z] on the Occ3D-nuScenes grid, class ids 0..17 (17 = free), exactly as
-the ground truth. Names found in a directory are tokens, never paths: only plain names are indexed.
+Either file may also hold ``flow``, float (200,200,16,2): each voxel's predicted velocity in m/s along
+ego x and y, scored by mAVE where the label set has flow (OpenOcc v2).
+
+The volume is indexed [x, y, z] on the grid of the label set it is scored in, with that set's class
+ids (Occ3D-nuScenes: 0..17, 17 = free; OpenOcc v2: 0..16, 16 = free), exactly as the ground truth.
+Names found in a directory are tokens, never paths: only plain names are indexed.
 """
 
 from __future__ import annotations
@@ -21,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from occmodel.classes import NUM_CLASSES
+from occmodel.data.labelsets import OCC3D, LabelSet
+from occmodel.data.openocc import check_flow, check_semantics
 from occmodel.runtime.errors import DataError
-from occmodel.geometry import GRID_SHAPE
 
 LAYOUTS = ("occ3d", "per-scene")
 LAYOUT_HELP = ("the Occ3D challenge layout <dir>/<sample_token>.npz, or the per-scene layout "
@@ -40,27 +44,27 @@ def safe_name(name: str, what: str) -> str:
     return name
 
 
-def check_labels(arr: np.ndarray, shown: str) -> np.ndarray:
+def check_labels(arr: np.ndarray, shown: str, labels: LabelSet = OCC3D) -> np.ndarray:
     """A prediction volume -> uint8 (200,200,16) class ids, or one-line DataError naming ``shown``."""
-    if arr.shape != GRID_SHAPE:
-        raise DataError(f"{shown}: prediction has shape {arr.shape}, expected {GRID_SHAPE} (the Occ3D-nuScenes grid)")
-    if arr.dtype.kind not in "ui":
-        raise DataError(f"{shown}: prediction has dtype {arr.dtype}, expected integer class ids (uint8)")
-    if arr.size:
-        lo, hi = int(arr.min()), int(arr.max())
-        if lo < 0 or hi >= NUM_CLASSES:
-            raise DataError(f"{shown}: prediction has class ids {lo}..{hi}, expected 0..{NUM_CLASSES - 1} (17 = free)")
-    return arr.astype(np.uint8, copy=False)
+    return check_semantics(arr, shown, labels, "prediction")
 
 
-def read_prediction(path: str | Path, shown: str | None = None) -> np.ndarray:
+def read_prediction(path: str | Path, shown: str | None = None, labels: LabelSet = OCC3D) -> np.ndarray:
     """One prediction file (.npz with ``semantics``, ``pred``, ``arr_0`` or a single array; or a .npy) -> labels."""
+    return read_prediction_file(path, shown, labels)[0]
+
+
+def read_prediction_file(path: str | Path, shown: str | None = None, labels: LabelSet = OCC3D) -> tuple[np.ndarray, np.ndarray | None]:
+    """One prediction file -> (labels, flow (200,200,16,2) float32 or None where it holds no ``flow``)."""
     path = Path(path)
     shown = shown or str(path)
+    flow = None
     try:
         with np.load(path, allow_pickle=False) as z:
             if isinstance(z, np.ndarray):  # a .npy
                 arr = z
+            elif "flow" in z.files and len(z.files) == 2 and not {"semantics", "pred"} & set(z.files):
+                arr = z[next(f for f in z.files if f != "flow")]
             elif "semantics" in z.files:
                 arr = z["semantics"]
             elif "pred" in z.files:  # what SparseOcc's test script saves
@@ -70,13 +74,15 @@ def read_prediction(path: str | Path, shown: str | None = None) -> np.ndarray:
             else:
                 raise DataError(f"{shown}: no 'semantics' (or 'pred', 'arr_0') array (has {', '.join(z.files) or 'nothing'}); "
                                 "save the prediction as semantics=<uint8 (200,200,16)>")
+            if not isinstance(z, np.ndarray) and "flow" in z.files:
+                flow = z["flow"]
     except DataError:
         raise
     except FileNotFoundError:
         raise DataError(f"{shown}: prediction file not found") from None
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise DataError(f"{shown}: not a readable .npz prediction ({e})") from None
-    return check_labels(arr, shown)
+    return check_labels(arr, shown, labels), (None if flow is None else check_flow(flow, shown))
 
 
 def detect_layout(root: Path, shown: str) -> str:
@@ -102,16 +108,17 @@ class PredictionDir:
     root: Path
     layout: str
     shown: str
+    labels: LabelSet = OCC3D  # the label set its files are read in
     files: dict[str, Path] = field(default_factory=dict)
     scenes: dict[str, str] = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)  # entries that are not plain names (never read)
 
     @classmethod
-    def open(cls, root: str | Path, shown: str | None = None) -> "PredictionDir":
+    def open(cls, root: str | Path, shown: str | None = None, labels: LabelSet = OCC3D) -> "PredictionDir":
         root = Path(root)
         shown = shown if shown is not None else str(root)
         layout = detect_layout(root, shown)
-        d = cls(root, layout, shown)
+        d = cls(root, layout, shown, labels)
         if layout == "occ3d":
             with os.scandir(root) as it:
                 for e in it:
@@ -148,11 +155,15 @@ class PredictionDir:
         return len(self.files)
 
     def load(self, token: str) -> np.ndarray:
+        return self.read(token)[0]
+
+    def read(self, token: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """(labels, flow or None) of ``token``'s file."""
         path = self.files.get(token)
         if path is None:
             raise DataError(f"{self.shown}: no prediction for sample {token} ({self.layout} layout); "
                             "write one, or choose frames that have one")
-        return read_prediction(path, self.relative(path))
+        return read_prediction_file(path, self.relative(path), self.labels)
 
     def describe(self) -> str:
         skipped = f"; {len(self.skipped)} entries ignored (not plain sample tokens)" if self.skipped else ""
@@ -170,14 +181,17 @@ def prediction_path(root: Path, layout: str, scene_name: str, token: str) -> Pat
     raise DataError(f"--format {layout}: expected one of {', '.join(LAYOUTS)}")
 
 
-def write_prediction(path: Path, labels: np.ndarray) -> None:
-    """Write ``semantics`` atomically (``occmodel.runtime.atomic``: a temporary name, renamed when complete)."""
+def write_prediction(path: Path, labels: np.ndarray, label_set: LabelSet = OCC3D, flow: np.ndarray | None = None) -> None:
+    """Write ``semantics`` (and ``flow`` when given) atomically (``occmodel.runtime.atomic``: a temporary
+    name, renamed when complete)."""
     from occmodel.runtime import atomic
 
-    labels = check_labels(np.asarray(labels), str(path))
+    arrays = {"semantics": check_labels(np.asarray(labels), str(path), label_set)}
+    if flow is not None:
+        arrays["flow"] = check_flow(np.asarray(flow), str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic.atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, semantics=labels)
+        np.savez_compressed(f, **arrays)
 
 
 # --- a directory as a prediction source ----------------------------------------------------------
@@ -202,8 +216,8 @@ class DirectorySource:
     decoder_depth = 0
     needs_image = False  # scoring a directory never decodes a JPEG
 
-    def __init__(self, root: str | Path, name: str | None = None, shown: str | None = None):
-        self.dir = PredictionDir.open(root, shown)
+    def __init__(self, root: str | Path, name: str | None = None, shown: str | None = None, labels: LabelSet = OCC3D):
+        self.dir = PredictionDir.open(root, shown, labels)
         self.name = name or Path(root).name or str(root)
 
     @property
@@ -212,6 +226,6 @@ class DirectorySource:
 
     def predict(self, frame) -> FilePrediction:
         t0 = time.perf_counter()
-        labels = self.dir.load(frame.sample_token)
+        labels, flow = self.dir.read(frame.sample_token)
         dt = time.perf_counter() - t0
-        return FilePrediction(labels, timings={"read": dt, "total": dt})
+        return FilePrediction(labels, timings={"read": dt, "total": dt}, flow=flow)
