@@ -193,7 +193,7 @@ def worst(
     out_file: Path = typer.Option(..., "--out", help="the .rrd to write (the N worst frames in rank order)"),
     split: str = typer.Option("val", "--split", help="train or val"),
     top: int = typer.Option(10, "--top", min=1, help="how many of the worst frames to record"),
-    by: str = typer.Option("miou", "--by", help="miou, rayiou (the frame's own RayIoU), or class:<name> for one class's IoU (e.g. class:car)"),
+    by: str = typer.Option("miou", "--by", help="miou, rayiou (the frame's own RayIoU), mave or occscore (OpenOcc v2 ground truth, predictions with flow), or class:<name> for one class's IoU (e.g. class:car)"),
     night: bool = typer.Option(False, "--night", help="rank night scenes only"),
     dataroot: Optional[Path] = DataRoot,
     version: Optional[str] = Version,

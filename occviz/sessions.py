@@ -8,7 +8,7 @@
     scenes = ["scene-0001"]            # names or tokens, or "first" / "all"
     samples = ["<sample token>", ...]  # these keyframes, in this order (the rank timeline)
     frames = 10                        # at most this many keyframes per scene (scenes only)
-    worst = { split = "val", top = 8, by = "miou", night_only = true }   # by: miou | rayiou | class:<name>
+    worst = { split = "val", top = 8, by = "miou", night_only = true }   # by: miou | rayiou | mave | occscore | class:<name>
     [model]
     enabled = true
     checkpoint = "bundled"             # or a path
@@ -312,8 +312,8 @@ def _check(s: Session) -> None:
         _one_of(p, "select.worst.split", w.split, SPLITS)
         if w.top < 1:
             raise SessionError(f"{p}: select.worst.top = {w.top} must be at least 1")
-        if not (w.by in ("miou", "rayiou") or (w.by.startswith("class:") and w.by[6:] in CLASS_NAMES[:NUM_SEMANTIC])):
-            raise SessionError(f"{p}: select.worst.by = {w.by!r} must be miou, rayiou or class:<name> (e.g. class:car)")
+        if not (w.by in ("miou", "rayiou", "mave", "occscore") or (w.by.startswith("class:") and w.by[6:] in CLASS_NAMES[:NUM_SEMANTIC])):
+            raise SessionError(f"{p}: select.worst.by = {w.by!r} must be miou, rayiou or class:<name> (e.g. class:car), or with OpenOcc v2 ground truth mave or occscore")
         if not s.model:
             raise SessionError(f"{p}: select.worst ranks frames by the model's IoU; it needs model.enabled = true")
         if s.frames is not None:

@@ -136,3 +136,45 @@ def test_eval_of_a_wrong_folder_equals_the_per_ray_definition_over_the_split(ds,
     assert res["rayiou"]["mean"] == pytest.approx(want["rayiou"], abs=1e-12)
     assert res["mave"]["mave"] == pytest.approx(want["mave"], abs=1e-9)
     assert res["occscore"] == pytest.approx(want["occscore"], abs=1e-9)
+
+
+def test_worst_by_mave_puts_the_largest_flow_error_first(ds, tmp_path):
+    from occmodel.predictions.folders import DirectorySource
+    from occviz.pipeline.ranking import rank_split
+
+    order = [tok for _, tok, _ in frames_of(ds)]
+    vals = [0.25 * (k + 1) for k in range(len(order))]
+    shift = dict(zip(order, vals[1::2] + vals[0::2]))  # a known mAVE per frame, not in the split's order
+    assert len(order) >= 3
+
+    folder = tmp_path / "ranked"
+    folder.mkdir()
+    for _, tok, gt in frames_of(ds):
+        flow = gt.flow.copy()
+        flow[..., 1] += shift[tok]
+        np.savez_compressed(folder / f"{tok}.npz", semantics=gt.semantics, flow=flow)
+    ranking = rank_split(ds, "val", DirectorySource(folder, labels=OPENOCC_V2), by="mave", progress=False)
+    assert [r.sample_token for r in ranking.frames] == sorted(order, key=lambda t: -shift[t])
+    assert [r.score for r in ranking.frames] == sorted(shift.values(), reverse=True)
+    by_occ = rank_split(ds, "val", DirectorySource(folder, labels=OPENOCC_V2), by="occscore", progress=False)
+    assert [r.score for r in by_occ.frames] == pytest.approx([0.9 + 0.1 * max(1 - v, 0) for v in sorted(shift.values(), reverse=True)], abs=1e-12)
+
+
+def test_predict_openocc_v2_maps_the_models_classes_by_name_and_says_once_it_writes_no_flow(small_dataset, tiny_checkpoint, tmp_path):
+    from occmodel.classes import CLASS_NAMES
+
+    runner = CliRunner()
+    outs = {}
+    for labels in ("occ3d", "openocc-v2"):
+        outs[labels] = tmp_path / labels
+        r = runner.invoke(app, ["predict", "--checkpoint", str(tiny_checkpoint), "--data", str(small_dataset), "--split", "val",
+                                "--limit", "2", "--out", str(outs[labels]), "--labels", labels])
+        assert r.exit_code == 0, r.output
+    assert r.output.count("has no flow head") == 1
+    by_name = np.array([OPENOCC_V2_NAMES.index(n) if n in OPENOCC_V2_NAMES else 16 for n in CLASS_NAMES])
+    files = sorted(outs["occ3d"].glob("*.npz"))
+    assert len(files) == 2
+    for f in files:
+        with np.load(f) as a, np.load(outs["openocc-v2"] / f.name) as b:
+            assert b.files == ["semantics"]
+            assert (b["semantics"] == by_name[a["semantics"]]).all()

@@ -418,14 +418,16 @@ def metric_scalars(m: dict) -> dict[str, float]:
     """The per-frame scalars logged under metrics/; classes scored NaN (absent from both) are left out."""
     from occmodel.classes import CLASS_NAMES
 
-    out = {names.metric(k): float(m[k]) for k in names.METRICS if np.isfinite(m[k])}
-    for name, v in zip(CLASS_NAMES, m["class_iou"]):
+    # a label set scored by rays alone (OpenOcc v2) has no voxel metrics; mAVE / Occ Score only with flow
+    out = {names.metric(k): float(m[k]) for k in names.METRICS if k in m and np.isfinite(m[k])}
+    for name, v in zip(CLASS_NAMES, m.get("class_iou", ())):
         if np.isfinite(v):
             out[names.class_metric(name)] = float(v)
     ray = m.get("rayiou")
     if ray is not None and ray["mean"] is not None:  # None: no ray of this frame saw a scored class
         out[names.rayiou_metric()] = float(ray["mean"])
         out.update({names.rayiou_metric(t): float(ray["at"][t]) for t in names.RAYIOU_THRESHOLDS})
+    out.update({names.metric(k): float(m[k]) for k in names.FLOW_METRICS if m.get(k) is not None})
     return out
 
 

@@ -71,6 +71,9 @@ def rayiou_metric(threshold: str | None = None) -> str:
     return metric("rayiou" if threshold is None else f"rayiou/{threshold}")
 
 
+FLOW_METRICS = ("mave", "occscore")  # OpenOcc v2's per-frame mAVE and Occ Score (occmodel.eval.occscore)
+
+
 def ray(outcome: str) -> str:
     """The layer id of one ray outcome: ``rays/<outcome>``."""
     return f"rays/{outcome}"
@@ -267,7 +270,7 @@ def _templates() -> tuple[str, ...]:
             *(camera_entity(cam, overlay(o)) for o in CAMERA_OVERLAYS), LIDAR, *occ,
             *(points_path(r) for r in RAY_LAYERS),
             bev("pred"), bev("gt"), *(metric(m) for m in METRICS), class_metric("<name>"), level_recall(k),
-            rayiou_metric(), *(rayiou_metric(t) for t in RAYIOU_THRESHOLDS),
+            rayiou_metric(), *(rayiou_metric(t) for t in RAYIOU_THRESHOLDS), *(metric(m) for m in FLOW_METRICS),
             *second, SUMMARY)
 
 

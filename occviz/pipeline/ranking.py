@@ -36,46 +36,64 @@ def _progress(label: str, enabled: bool = True) -> Progress:
 
 
 # --- ranking -----------------------------------------------------------------------------------
+RAY_CRITERIA = ("rayiou", "mave", "occscore")
+
+
 @dataclass(frozen=True)
 class Criterion:
-    """What a frame is ranked by: ``miou``, one class's IoU (``class:<name>``) or the frame's own
-    RayIoU (``rayiou``, the mean over the 1, 2 and 4 m thresholds); lower = worse."""
+    """What a frame is ranked by: ``miou``, one class's IoU (``class:<name>``), the frame's own
+    RayIoU (``rayiou``, the mean over the 1, 2 and 4 m thresholds), or on OpenOcc v2 ground truth its
+    ``mave`` (higher = worse) or ``occscore``; lower = worse for all but mAVE."""
 
     text: str
     class_id: int | None = None
 
     @classmethod
     def parse(cls, by: str) -> "Criterion":
-        if by in ("miou", "rayiou"):
+        if by in ("miou",) + RAY_CRITERIA:
             return cls(by)
         if by.startswith("class:"):
             name = by[len("class:"):]
             if name in CLASS_NAMES[:NUM_SEMANTIC]:
                 return cls(by, CLASS_NAMES.index(name))
             raise DataError(f"--by {by}: unknown class {name!r}; classes are {', '.join(CLASS_NAMES[:NUM_SEMANTIC])}")
-        raise DataError(f"--by {by}: expected miou, rayiou or class:<name> (e.g. class:car)")
+        raise DataError(f"--by {by}: expected miou, rayiou or class:<name> (e.g. class:car), or with OpenOcc v2 ground truth mave or occscore")
 
     @property
     def rayiou(self) -> bool:
-        return self.text == "rayiou"
+        """Ranked by a score of the rays (RayIoU, mAVE, Occ Score): the pipeline casts them."""
+        return self.text in RAY_CRITERIA
 
     @property
     def label(self) -> str:
-        if self.rayiou:
-            return "RayIoU"
+        if self.text in RAY_CRITERIA:
+            return {"rayiou": "RayIoU", "mave": "mAVE", "occscore": "Occ Score"}[self.text]
         return "mIoU" if self.class_id is None else f"IoU {CLASS_NAMES[self.class_id]}"
 
     @property
+    def unit(self) -> str:
+        return "m/s" if self.text == "mave" else "%"
+
+    def shown(self, v: float) -> str:
+        return ("—" if not np.isfinite(v) else f"{v:.3f}") if self.text == "mave" else _pct(v)
+
+    def worse_first(self, score: float) -> float:
+        """A sort key that puts the worst frame first (mAVE: the largest error)."""
+        return -score if self.text == "mave" else score
+
+    @property
     def scoring(self) -> Scoring:
-        """What the ranking's pipeline scores per frame: the metrics, and RayIoU when ranked by it."""
+        """What the ranking's pipeline scores per frame: the metrics, and the rays when ranked by them."""
         return Scoring(rayiou=self.rayiou)
 
     def score(self, m: dict) -> float:
         """NaN when the frame cannot be scored (the class is in neither prediction nor GT; no ray of
-        the frame scored a class)."""
-        if self.rayiou:
+        the frame scored a class; no flow in the prediction or the ground truth)."""
+        if self.text == "rayiou":
             ray = m.get("rayiou")
             return float("nan") if ray is None or ray["mean"] is None else float(ray["mean"])
+        if self.text in ("mave", "occscore"):
+            return float("nan") if m.get(self.text) is None else float(m[self.text])
         return float(m["miou"] if self.class_id is None else m["class_iou"][self.class_id])
 
 
@@ -139,11 +157,12 @@ def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = F
             order = len(rows)
             rows.append((s, order, r.frame.scene_name, r.frame.index, r.frame.sample_token, night[scene_of[r.frame.sample_token]], m))
             if keep:
-                heapq.heappush(worst, (-s, -order, r))
+                heapq.heappush(worst, (-crit.worse_first(s), -order, r))
                 if len(worst) > keep:
                     heapq.heappop(worst)
-    rows.sort(key=lambda r: (r[0], r[1]))
-    ranked = [RankedFrame(k, sc, i, tok, night, s, float(m["miou"]), float(m["iou"]))
+    rows.sort(key=lambda r: (crit.worse_first(r[0]), r[1]))
+    nan = float("nan")  # a label set scored by rays alone has no voxel figures
+    ranked = [RankedFrame(k, sc, i, tok, night, s, float(m.get("miou", nan)), float(m.get("iou", nan)))
               for k, (s, _, sc, i, tok, night, m) in enumerate(rows, 1)]
     kept = {r.item.sample_token: r for _, _, r in worst}
     return Ranking(crit, split, ranked, skipped, unscored, time.perf_counter() - t0, kept)
@@ -160,23 +179,26 @@ def ranking_table(ranking: Ranking, top: int) -> Table:
     night = any(r.night for r in ranking.worst(top))
     t = Table(title=f"{min(top, len(ranking.frames))} worst of {len(ranking.frames)} {ranking.split} frames by {c.label}",
               caption="* night scene" if night else None, box=box.SIMPLE_HEAD)
-    cols = ["rank", "scene", "frame", "sample token", f"{c.label} %", *(["mIoU %"] if c.text != "miou" else []), "IoU %"]
+    voxels = any(np.isfinite(r.iou) for r in ranking.worst(top))  # OpenOcc v2 has no voxel figures
+    cols = ["rank", "scene", "frame", "sample token", f"{c.label} {c.unit}",
+            *(["mIoU %"] if c.text != "miou" and voxels else []), *(["IoU %"] if voxels else [])]
     for col in cols:
         t.add_column(col, no_wrap=col in ("sample token", "scene"), min_width=32 if col == "sample token" else None)
     for r in ranking.worst(top):
-        extra = [_pct(r.miou)] if c.text != "miou" else []
-        t.add_row(str(r.rank), r.scene + ("*" if r.night else ""), str(r.index), r.sample_token, _pct(r.score), *extra, _pct(r.iou))
+        extra = ([_pct(r.miou)] if c.text != "miou" else []) + [_pct(r.iou)] if voxels else []
+        t.add_row(str(r.rank), r.scene + ("*" if r.night else ""), str(r.index), r.sample_token, c.shown(r.score), *extra)
     return t
 
 
 def ranking_markdown(ranking: Ranking, top: int) -> str:
     """The recording's summary document: what was ranked, how, and the ranked frames."""
-    c = ranking.criterion.label
+    crit = ranking.criterion
+    c = crit.label
     lines = [f"# {min(top, len(ranking.frames))} worst {ranking.split} frames by {c}", "",
              f"{len(ranking.frames)} frames scored; {ranking.skipped_no_gt} without ground truth, "
              f"{ranking.unscored} where {c} is undefined. Use the `rank` timeline.", "",
-             f"| rank | scene | frame | sample token | {c} % | mIoU % | IoU % |", "|---|---|---|---|---|---|---|"]
-    lines += [f"| {r.rank} | {r.scene}{' (night)' if r.night else ''} | {r.index} | {r.sample_token} | {_pct(r.score)} | "
+             f"| rank | scene | frame | sample token | {c} {crit.unit} | mIoU % | IoU % |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r.rank} | {r.scene}{' (night)' if r.night else ''} | {r.index} | {r.sample_token} | {crit.shown(r.score)} | "
               f"{_pct(r.miou)} | {_pct(r.iou)} |" for r in ranking.worst(top)]
     return "\n".join(lines)
 
