@@ -178,3 +178,25 @@ def test_predict_openocc_v2_maps_the_models_classes_by_name_and_says_once_it_wri
         with np.load(f) as a, np.load(outs["openocc-v2"] / f.name) as b:
             assert b.files == ["semantics"]
             assert (b["semantics"] == by_name[a["semantics"]]).all()
+
+
+def test_two_folders_compared_give_each_ones_mave_and_occscore_and_the_difference(ds, tmp_path):
+    from occmodel.pipeline.frames import Scoring, frame_results, scene_items
+    from occmodel.predictions.folders import DirectorySource
+    from occviz.layers.summary import scene_summary
+
+    def shifted(sem, flow):
+        flow[..., 0] -= 0.5
+        return sem, flow
+
+    a = DirectorySource(write_preds(tmp_path / "a", ds), "gt", labels=OPENOCC_V2)
+    b = DirectorySource(write_preds(tmp_path / "b", ds, shifted), "shifted", labels=OPENOCC_V2)
+    scene = ds.split_scenes("val")[0]
+    per_model = [[], []]
+    for r in frame_results(ds, scene_items(ds, scene), [a, b], scoring=Scoring(rayiou=True)):
+        for k in (0, 1):
+            per_model[k].append((r.item.index, r.item.sample_token, r.scores[k].metrics))
+    assert all(m["mave"] == 0.5 and abs(m["occscore"] - 0.95) < 1e-12 for _, _, m in per_model[1])
+    text = scene_summary(scene, per_model[0], sources=[a, b], per_model=per_model)
+    assert "| mAVE (m/s) | 0.000 | 0.500 | +0.500 |" in text
+    assert "| Occ Score | 100.0 | 95.0 | -5.0 |" in text

@@ -22,6 +22,7 @@ from occmodel.runtime.errors import DataError
 class LabelSet:
     key: str  # what --labels takes
     title: str
+    short: str  # in running text ("no Occ3D ground truth")
     folder: str  # the ground truth's folder: <root>/<folder>/<scene name>/<sample token>/labels.npz
     names: tuple[str, ...]  # class names by id, free last
     palette: np.ndarray = field(repr=False, compare=False)  # (len(names), 3) uint8 RGB
@@ -48,13 +49,13 @@ class LabelSet:
 
 
 OCC3D = LabelSet(
-    key="occ3d", title="Occ3D-nuScenes", folder="gts", names=CLASS_NAMES, palette=PALETTE, free=FREE,
+    key="occ3d", title="Occ3D-nuScenes", short="Occ3D", folder="gts", names=CLASS_NAMES, palette=PALETTE, free=FREE,
     masks=("mask_lidar", "mask_camera"), scores=("miou", "rayiou"),
 )
 # The CVPR 2024 occupancy-and-flow track: no visibility mask, scored by rays alone; mAVE over the
 # movable classes (OccNet's ray_metrics.py flow_class_names).
 OPENOCC_V2 = LabelSet(
-    key="openocc-v2", title="OpenOcc v2", folder="openocc_v2", names=OPENOCC_V2_NAMES, palette=OPENOCC_V2_PALETTE,
+    key="openocc-v2", title="OpenOcc v2", short="OpenOcc v2", folder="openocc_v2", names=OPENOCC_V2_NAMES, palette=OPENOCC_V2_PALETTE,
     free=OPENOCC_V2_FREE, masks=(), scores=("rayiou", "mave", "occscore"),
     flow_classes=("car", "truck", "trailer", "bus", "construction_vehicle", "bicycle", "motorcycle", "pedestrian"),
 )

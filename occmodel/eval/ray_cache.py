@@ -88,7 +88,7 @@ def _labels_path(dataset, sample_token: str) -> Path:
     p = dataset.occ.path(scene.name, sample_token)
     if p is None:
         labels = dataset.occ.labels
-        raise DataError(f"{dataset.occ.shown_root}: no {labels.title} ground truth for sample {sample_token} of {scene.name} "
+        raise DataError(f"{dataset.occ.shown_root}: no {labels.short} ground truth for sample {sample_token} of {scene.name} "
                         f"(expected {labels.folder}/{scene.name}/{sample_token}/labels.npz)")
     return p
 

@@ -19,11 +19,14 @@ Protocol:
   voxel) and the label of voxel (0, 0, 0). Endpoints are rounded to float32 before the direction is
   formed, as the kernel receives them.
 - **Scoring** (:class:`RayIoU`): rays whose ground-truth label is free are dropped. For each class
-  c of 0..16 and threshold t of 1, 2, 4 m: GT_c = kept rays with ground-truth label c, PRED_c = kept
+  c below the label set's free id (``occmodel.data.labelsets``: Occ3D 0..16, OpenOcc v2 0..15) and
+  threshold t of 1, 2, 4 m: GT_c = kept rays with ground-truth label c, PRED_c = kept
   rays with predicted label c, TP_c = kept rays with both labels c and |depth_pred - depth_gt| < t;
   counts are summed over all frames; IoU = TP / (GT + PRED - TP). RayIoU@t is the mean over the
   classes whose GT + PRED is not 0 (0/0 classes are skipped, numpy.nanmean in the reference), and
-  RayIoU the mean of the three. ``mask_camera`` is not used.
+  RayIoU the mean of the three. ``mask_camera`` is not used. Where the label set has flow,
+  :func:`score_frame` also sums mAVE's flow errors over the true positives at 2 m
+  (``occmodel.eval.occscore``).
 
 How :func:`cast` is fast without a compiled kernel: all rays advance together, one torch operation
 per step for every ray still going. Each step jumps across the largest box around the current voxel

@@ -86,10 +86,11 @@ def evaluate(
     if source is None:
         from occmodel.predictions.sources import load_model  # torch is imported only when a model runs
 
-        if pred is None and not voxels:
-            raise ValueError(f"the model predicts Occ3D classes; score it on {label_set.title} from a folder: "
-                             f"occmodel predict --labels {label_set.key} --out DIR, then occmodel eval --pred DIR")
         source = DirectorySource(pred, labels=label_set) if pred is not None else load_model(checkpoint, device, precision=precision)
+    if source.kind == "model" and label_set.key == "openocc-v2":
+        from occmodel.predictions.sources import RelabelledSource
+
+        source = RelabelledSource(source)
     items = split_items(ds, split, limit)
     missing, unknown = [], []
     if source.kind == "directory":

@@ -145,7 +145,9 @@ def fill_scores(scores: FrameScores, prediction, gt: np.ndarray, mask: np.ndarra
             one = RayIoU(labels)
             one.add_counts(*scores.rays)
             scores.metrics["rayiou"], scores.metrics["ray_counts"] = one.result(), scores.rays  # counts: scene sums
+            scores.metrics["labels"] = labels.key
             if labels.has_flow:
+                scores.metrics["flow_counts"] = scores.flow
                 mave = frame_flow(scores.flow, labels)["mave"] if scores.flow is not None else None
                 scores.metrics["mave"] = mave
                 scores.metrics["occscore"] = occ_score(scores.metrics["rayiou"]["mean"], mave)

@@ -55,13 +55,15 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
     ``labels``: the label set written (``occmodel.data.labelsets``; default Occ3D's, the model's own);
     OpenOcc v2 maps the classes by name (Occ3D's ``others`` becomes free) and writes ``flow`` where the
     model predicts it; a model without a flow head gets that said once, and files without flow."""
-    from occmodel.classes import OCC3D_TO_OPENOCC_V2
     from occmodel.data.labelsets import OCC3D, OPENOCC_V2
     from occmodel.pipeline.frames import frame_results, split_items
+    from occmodel.predictions.sources import RelabelledSource
 
     labels = labels or OCC3D
     if labels not in (OCC3D, OPENOCC_V2):
         raise DataError(f"--labels {labels.key}: the model's classes map onto occ3d and openocc-v2 only")
+    if labels is OPENOCC_V2:
+        source = RelabelledSource(source)
 
     out = Path(out)
     check_out(out, layout)
@@ -82,7 +84,7 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
             pred = r.predictions[0]
             sem, flow = pred.labels, None
             if labels is OPENOCC_V2:
-                sem, flow = OCC3D_TO_OPENOCC_V2[sem], getattr(pred, "flow", None)
+                flow = getattr(pred, "flow", None)
                 if flow is None and not stats.without_flow:
                     (console or Console(stderr=True)).print(
                         f"{source.description} has no flow head: the predictions hold semantics only, no flow "

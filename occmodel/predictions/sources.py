@@ -14,7 +14,7 @@ from typing import Protocol
 
 from occmodel.predictions.folders import DirectorySource
 
-__all__ = ["DirectorySource", "ModelSource", "PredictionSource", "as_source", "load_model"]
+__all__ = ["DirectorySource", "ModelSource", "PredictionSource", "RelabelledSource", "as_source", "load_model"]
 
 
 class PredictionSource(Protocol):
@@ -47,6 +47,28 @@ class ModelSource:
 
     def predict(self, frame):
         return self.predictor.predict(frame)
+
+
+class RelabelledSource:
+    """A model source whose Occ3D classes are mapped by name into OpenOcc v2 (Occ3D's ``others``, which
+    OpenOcc v2 does not label, as free); its flow passes through where the model predicts one."""
+
+    def __init__(self, source):
+        self.source = source
+        self.kind, self.name, self.needs_image = source.kind, source.name, source.needs_image
+        self.decoder_depth = source.decoder_depth
+
+    @property
+    def description(self) -> str:
+        return f"{self.source.description}, classes mapped to OpenOcc v2"
+
+    def predict(self, frame):
+        import dataclasses
+
+        from occmodel.classes import OCC3D_TO_OPENOCC_V2
+
+        p = self.source.predict(frame)
+        return dataclasses.replace(p, labels=OCC3D_TO_OPENOCC_V2[p.labels])
 
 
 def load_model(checkpoint: str | Path | None = None, device: str = "cpu", name: str | None = None,

@@ -32,6 +32,12 @@ def _scene_metrics(per_frame) -> dict:
 RAYIOU_ROWS = (("RayIoU", None), ("RayIoU@1", "1"), ("RayIoU@2", "2"), ("RayIoU@4", "4"))
 
 
+def _labels(per_frame):
+    from occmodel.data.labelsets import LABEL_SETS
+
+    return LABEL_SETS[next((fm["labels"] for _, _, fm in per_frame if "labels" in fm), "occ3d")]
+
+
 def scene_rayiou(per_frame) -> dict | None:
     """``RayIoU.result()`` of the scene: its frames' ray counts (``metrics["ray_counts"]``) summed, as
     the metric is defined (not a mean of per-frame values). None where no frame has counts."""
@@ -40,10 +46,41 @@ def scene_rayiou(per_frame) -> dict | None:
     counts = [fm["ray_counts"] for _, _, fm in per_frame if fm.get("ray_counts") is not None]
     if not counts:
         return None
-    acc = RayIoU()
+    acc = RayIoU(_labels(per_frame))
     for c in counts:
         acc.add_counts(*c)
     return acc.result()
+
+
+def scene_flow(per_frame) -> tuple[float, float] | None:
+    """(mAVE, Occ Score) of the scene from its frames' mAVE sums summed, NaN where a frame's prediction
+    has no flow (absent, not 0); None where the label set has no flow."""
+    from occmodel.eval.occscore import FlowErrors, occ_score
+
+    labels = _labels(per_frame)
+    if not labels.has_flow or not per_frame:
+        return None
+    counts = [fm.get("flow_counts") for _, _, fm in per_frame]
+    if any(c is None for c in counts):
+        return float("nan"), float("nan")
+    acc = FlowErrors(labels)
+    for c in counts:
+        acc.add_counts(*c)
+    mave = acc.result()["mave"]
+    score = occ_score((scene_rayiou(per_frame) or {}).get("mean"), mave)
+    return (float("nan") if mave is None else mave), (float("nan") if score is None else score)
+
+
+def _flow_lines(a: tuple | None, b: tuple | None = None) -> list[str]:
+    if a is None and b is None:
+        return []
+    a = a or (float("nan"),) * 2
+    ms = lambda v: "—" if not np.isfinite(v) else f"{v:.3f}"  # noqa: E731
+    if b is None:
+        return [f"| mAVE (m/s) | {ms(a[0])} |", f"| Occ Score | {_fmt(a[1])} |"]
+    b = b or (float("nan"),) * 2
+    d = "—" if not (np.isfinite(a[0]) and np.isfinite(b[0])) else f"{b[0] - a[0]:+.3f}"
+    return [f"| mAVE (m/s) | {ms(a[0])} | {ms(b[0])} | {d} |", f"| Occ Score | {_fmt(a[1])} | {_fmt(b[1])} | {_diff(a[1], b[1])} |"]
 
 
 def rayiou_value(result: dict | None, threshold: str | None) -> float:
@@ -83,6 +120,8 @@ def scene_summary(scene_name: str, per_frame: list[tuple[int, str, dict]], worst
     head = [f"# {scene_name}", "", *source_lines(sources)]
     if not per_frame:
         return "\n".join(head + ["", "No frame with ground truth: nothing to score."])
+    if "confusion" not in per_frame[0][2]:
+        return _ray_summary(head, per_frame, worst, sources, per_model)
     m = _scene_metrics(per_frame)
     lines = head + ["", f"{len(per_frame)} frames scored (confusion summed over the scene).", ""]
     if per_model is not None and len(per_model) == 2 and sources is not None and len(sources) == 2:
@@ -111,6 +150,25 @@ def scene_summary(scene_name: str, per_frame: list[tuple[int, str, dict]], worst
     attribution = scene_attribution(per_frame)
     if attribution is not None:
         lines += ["", attribution.markdown()]
+    return "\n".join(lines)
+
+
+def _ray_summary(head, per_frame, worst, sources, per_model) -> str:
+    """A label set scored by rays alone (OpenOcc v2): RayIoU, mAVE and Occ Score, worst frames by RayIoU."""
+    two = per_model is not None and len(per_model) == 2 and sources is not None and len(sources) == 2
+    ray_a = scene_rayiou(per_frame)
+    if two:
+        ray_b = scene_rayiou(per_model[1])
+        lines = head + _rayiou_lines(ray_a, ray_b, (sources[0].name, sources[1].name))
+        lines += _flow_lines(scene_flow(per_frame), scene_flow(per_model[1]))
+    else:
+        lines = head + (_rayiou_lines(ray_a) if ray_a is not None else []) + _flow_lines(scene_flow(per_frame))
+    value = lambda fm: rayiou_value(fm.get("rayiou"), None)  # noqa: E731
+    ranked = sorted(per_frame, key=lambda t: (np.nan_to_num(value(t[2]), nan=-1.0), t[0]))[:worst]
+    lines += ["", f"## Worst {len(ranked)} frames by RayIoU{' of A' if two else ''}", "",
+              "| frame | sample token | RayIoU | mAVE (m/s) |", "|---|---|---|---|"]
+    lines += [f"| {i} | {tok} | {_fmt(value(fm))} | {'—' if fm.get('mave') is None else format(fm['mave'], '.3f')} |"
+              for i, tok, fm in ranked]
     return "\n".join(lines)
 
 
