@@ -11,9 +11,12 @@ import pytest
 import torch
 
 from occmodel.classes import CLASS_NAMES, FREE
+from occmodel.eval import ray_kernel
 from occmodel.eval import rayiou as R
 
 X, Y, Z = 200, 200, 16
+# both casts: the compiled per-ray loop (the CPU default) and the torch one (CUDA, and without numba)
+ENGINES = [pytest.param("compiled", marks=pytest.mark.skipif(not ray_kernel.AVAILABLE, reason="numba not installed")), "torch"]
 CAR, BUS, DRIVEABLE, MANMADE, VEGETATION = 4, 3, 11, 15, 16
 
 
@@ -96,8 +99,8 @@ def pick_dirs(rng, n):
     return d[rng.choice(len(d), n, replace=False)]
 
 
-def assert_same(sem, origins, dirs):
-    lab, dep = R.cast(sem, origins, dirs)
+def assert_same(sem, origins, dirs, engine="auto"):
+    lab, dep = R.cast(sem, origins, dirs, engine=engine)
     rl, rd = reference_rays(sem, origins, dirs)
     lab, dep = lab.numpy(), dep.numpy()
     bad = np.flatnonzero(lab != rl)
@@ -105,31 +108,35 @@ def assert_same(sem, origins, dirs):
     np.testing.assert_allclose(dep, rd, atol=1e-4, rtol=0)
 
 
+@pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("density", [0.01, 0.03, 0.1])
-def test_cast_matches_the_reference_loop_on_random_grids(density):
+def test_cast_matches_the_reference_loop_on_random_grids(density, engine):
     rng = np.random.default_rng(int(density * 1000))
     sem = random_grid(rng, density)
     origins = np.stack([rng.uniform(-38.9, 38.9, 2), rng.uniform(-38.9, 38.9, 2), rng.uniform(-0.9, 5.3, 2)], 1)
-    assert_same(sem, origins, pick_dirs(rng, 250))
+    assert_same(sem, origins, pick_dirs(rng, 250), engine)
 
 
-def test_cast_matches_the_reference_loop_on_a_street():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_cast_matches_the_reference_loop_on_a_street(engine):
     rng = np.random.default_rng(5)
     origins = np.array([[0.9858, 0.0, 1.8402], [-12.3, 3.7, 1.9], [25.1, -30.2, 2.2]])
-    assert_same(street_grid(), origins, pick_dirs(rng, 200))
+    assert_same(street_grid(), origins, pick_dirs(rng, 200), engine)
 
 
-def test_cast_matches_the_reference_from_origins_outside_the_grid():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_cast_matches_the_reference_from_origins_outside_the_grid(engine):
     """Above the grid, and below it (within the 0.4 m that int() truncation folds onto layer 0)."""
     rng = np.random.default_rng(9)
     sem = street_grid()
     sem[:, :, :3] = FREE
     sem[:, :, 0] = DRIVEABLE
     origins = np.array([[3.0, -2.0, 6.3], [1.0, 2.0, -1.2], [0.5, 0.5, -3.0]])
-    assert_same(sem, origins, pick_dirs(rng, 150))
+    assert_same(sem, origins, pick_dirs(rng, 150), engine)
 
 
-def test_cast_matches_the_reference_on_exact_ties():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_cast_matches_the_reference_on_exact_ties(engine):
     """Origins on voxel centres and corners, azimuths a multiple of 45 degrees: the ray crosses x and
     y boundaries at the same distance, and the kernel's tie rule decides which voxel comes first."""
     rng = np.random.default_rng(2)
@@ -137,29 +144,31 @@ def test_cast_matches_the_reference_on_exact_ties():
     origins = np.array([[1.0, -3.0, 2.0], [0.0, 0.0, 2.2], [-10.2, 6.2, 1.0]])  # centre, corner, centre
     d = R.ray_directions().reshape(39, 360, 3)
     dirs = d[::3, ::45].reshape(-1, 3)
-    assert_same(sem, origins, dirs)
-    for jump in (1, 3):
-        lab, dep = R.cast(sem, origins, dirs, jump=jump)
+    assert_same(sem, origins, dirs, engine)
+    for jump in (1, 3):  # the torch cast's jumps
+        lab, dep = R.cast(sem, origins, dirs, jump=jump, engine="torch")
         rl, rd = reference_rays(sem, origins, dirs)
         assert (lab.numpy() == rl).all()
 
 
-def test_cast_no_hit_ray_takes_free_and_the_distance_out():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_cast_no_hit_ray_takes_free_and_the_distance_out(engine):
     sem = np.full((X, Y, Z), FREE, np.uint8)
     d = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], np.float32)
-    lab, dep = R.cast(sem, np.array([[0.2, 0.2, 1.0]]), d)
+    lab, dep = R.cast(sem, np.array([[0.2, 0.2, 1.0]]), d, engine=engine)
     assert lab.tolist() == [FREE, FREE]
     np.testing.assert_allclose(dep.numpy(), [39.8, 40.2], atol=1e-4)
 
 
-def test_depth_is_where_the_ray_leaves_the_hit_voxel():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_depth_is_where_the_ray_leaves_the_hit_voxel(engine):
     """Just before the depth the ray is in a voxel of its label, just after it in another voxel (the
     ray as the kernel sees it: from its float32 grid coordinates)."""
     sem = street_grid()
     rng = np.random.default_rng(3)
     dirs = pick_dirs(rng, 2000)
     origin = np.array([0.9858, 0.0, 1.8402])
-    lab, dep = R.cast(sem, origin[None], dirs)
+    lab, dep = R.cast(sem, origin[None], dirs, engine=engine)
     lab, dep = lab.numpy(), dep.numpy().astype(np.float64)
     hit = np.flatnonzero(lab != FREE)
     assert len(hit) > 500
@@ -176,12 +185,13 @@ def test_depth_is_where_the_ray_leaves_the_hit_voxel():
     np.testing.assert_allclose(pts, origin + dirs[hit] * dep[hit, None], atol=1e-4)
 
 
-def test_cast_on_torch_tensors_and_the_per_ray_baseline_agree():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_cast_on_torch_tensors_and_the_per_ray_baseline_agree(engine):
     rng = np.random.default_rng(11)
     sem = random_grid(rng, 0.05)
     origins = np.array([[1.0, -3.0, 2.0]])
     dirs = pick_dirs(rng, 120)
-    lab, dep = R.cast(torch.from_numpy(sem), torch.from_numpy(origins), torch.from_numpy(dirs))
+    lab, dep = R.cast(torch.from_numpy(sem), torch.from_numpy(origins), torch.from_numpy(dirs), engine=engine)
     bl, bd = R.cast_per_ray(sem, origins, dirs)
     assert (lab.numpy() == bl).all()
     np.testing.assert_allclose(dep.numpy(), bd, atol=1e-4)
@@ -375,20 +385,21 @@ def test_ray_outcomes_disjoint_and_cover_every_hit():
 
 
 # --- casting a subset, scoring against cached ground truth ------------------------------------------
-def test_cast_of_selected_rays_equals_the_full_cast_there():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_cast_of_selected_rays_equals_the_full_cast_there(engine):
     rng = np.random.default_rng(21)
     sem = street_grid()
     origins = np.array([[0.9858, 0.0, 1.8402], [-12.3, 3.7, 1.9]])
     dirs = pick_dirs(rng, 300)
-    lab, dep = R.cast(sem, origins, dirs)
+    lab, dep = R.cast(sem, origins, dirs, engine=engine)
     sel = np.sort(rng.choice(len(lab), 250, replace=False))
-    sl, sd = R.cast(sem, origins, dirs, rays=sel)
+    sl, sd = R.cast(sem, origins, dirs, rays=sel, engine=engine)
     assert (sl.numpy() == lab.numpy()[sel]).all() and (sd.numpy() == dep.numpy()[sel]).all()
     mask = np.zeros(len(lab), bool)
     mask[sel] = True
-    ml, md = R.cast(sem, origins, dirs, rays=torch.from_numpy(mask))
+    ml, md = R.cast(sem, origins, dirs, rays=torch.from_numpy(mask), engine=engine)
     assert (ml.numpy() == sl.numpy()).all() and (md.numpy() == sd.numpy()).all()
-    el, ed = R.cast(sem, origins, dirs, rays=np.array([], np.int64))
+    el, ed = R.cast(sem, origins, dirs, rays=np.array([], np.int64), engine=engine)
     assert el.shape == ed.shape == (0,)
 
 
@@ -399,7 +410,7 @@ def test_cast_without_or_with_narrow_slabs_matches_the_reference(slab):
     sem[:, :, :3] = DRIVEABLE
     origins = np.array([[0.9858, 0.0, 1.8402], [10.2, -6.2, 2.0]])
     dirs = pick_dirs(rng, 150)
-    lab, dep = R.cast(sem, origins, dirs, slab=slab)
+    lab, dep = R.cast(sem, origins, dirs, slab=slab, engine="torch")
     rl, rd = reference_rays(sem, origins, dirs)
     assert (lab.numpy() == rl).all()
     np.testing.assert_allclose(dep.numpy(), rd, atol=1e-4, rtol=0)

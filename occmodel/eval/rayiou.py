@@ -41,7 +41,10 @@ outside the grid take single steps throughout, like the kernel.
 
 from __future__ import annotations
 
+import functools
 import math
+import weakref
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -69,6 +72,11 @@ def pitch_angles() -> np.ndarray:
 
 def ray_directions() -> np.ndarray:
     """(14040, 3) float32 unit vectors, pitch-major, azimuth 0..359 degrees within each pitch."""
+    return _directions().copy()
+
+
+@functools.lru_cache(maxsize=1)
+def _directions() -> np.ndarray:  # computed once: every frame scored asks for them
     p = pitch_angles()[:, None]
     a = np.deg2rad(np.arange(0, 360, 1))[None, :]
     xyz = np.stack([np.cos(p) * np.cos(a), np.cos(p) * np.sin(a), np.sin(p) + 0 * a], -1)
@@ -88,16 +96,38 @@ def keyframe_origins(lidar_positions: np.ndarray, ego_to_global: np.ndarray) -> 
     return kept
 
 
+def _scene_poses(dataset, scene_token: str) -> tuple[list[str], np.ndarray, list[np.ndarray]]:
+    """A scene's keyframe tokens, their global LiDAR positions (ego pose @ LiDAR calibration
+    translation) and their ego poses, in time order."""
+    tokens = dataset.sample_tokens(scene_token)
+    poses = [dataset.lidar_pose(tok) for tok in tokens]
+    positions = np.array([e2g[:3, :3] @ l2e[:3, 3] + e2g[:3, 3] for e2g, l2e in poses])
+    return tokens, positions, [e2g for e2g, _ in poses]
+
+
+def scene_origins(dataset, scene_token: str) -> dict[str, np.ndarray]:
+    """sample token -> :func:`keyframe_origins` for every keyframe of a scene, its poses read once."""
+    tokens, positions, e2g = _scene_poses(dataset, scene_token)
+    return {tok: keyframe_origins(positions, pose) for tok, pose in zip(tokens, e2g)}
+
+
+# dataset -> scene token -> sample token -> origins: a scene's origins are found once, not once per keyframe
+_SCENE_ORIGINS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_PER_KEYFRAME = [False]  # the baseline's way (reference_path): each keyframe walks its scene again
+
+
 def dataset_origins(dataset, sample_token: str) -> np.ndarray:
     """:func:`keyframe_origins` of a keyframe of a :class:`occmodel.data.nuscenes.NuScenes`: its
-    scene's keyframes' LiDAR positions (ego pose @ LiDAR calibration translation)."""
+    scene's keyframes' LiDAR positions (ego pose @ LiDAR calibration translation). The scene's
+    origins are computed on its first keyframe and kept while the dataset lives."""
     scene, _ = dataset.resolve(sample_token)
-    positions = []
-    for tok in dataset.sample_tokens(scene.token):
-        e2g, l2e = dataset.lidar_pose(tok)
-        positions.append(e2g[:3, :3] @ l2e[:3, 3] + e2g[:3, 3])
-    e2g, _ = dataset.lidar_pose(sample_token)
-    return keyframe_origins(np.array(positions), e2g)
+    if _PER_KEYFRAME[0]:
+        _, positions, _ = _scene_poses(dataset, scene.token)
+        return keyframe_origins(positions, dataset.lidar_pose(sample_token)[0])
+    scenes = _SCENE_ORIGINS.setdefault(dataset, {})
+    if scene.token not in scenes:
+        scenes[scene.token] = scene_origins(dataset, scene.token)
+    return scenes[scene.token][sample_token]
 
 
 # --- casting ----------------------------------------------------------------------------------
@@ -164,15 +194,21 @@ def _padded(field: torch.Tensor, pad: int) -> torch.Tensor:
 PASSES = [0, 0, 0]  # passes, ray-passes (working set summed over passes) and rays of the last cast(): diagnostics
 
 
+ENGINES: tuple[str, ...] = ("auto", "compiled", "torch")
+
+
 def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, rays=None,
-         slab: int = SLAB_MAX) -> tuple[torch.Tensor, torch.Tensor]:
+         slab: int = SLAB_MAX, engine: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Cast every direction from every origin through a label volume.
 
     ``labels`` (200, 200, 16) class ids indexed [x, y, z]; ``origins`` (T, 3) metres in the ego
     frame; ``directions`` (D, 3) unit vectors. Returns (labels (T*D,) uint8, depths (T*D,) float32
     metres), origin-major, on ``labels``' device. ``rays``: only these rays (int indices into the
-    T*D origin-major rays, or a (T*D,) bool mask), results in that order. ``jump=1`` steps voxel by
-    voxel everywhere (slower, same result); ``slab=1`` turns the one-layer boxes off."""
+    T*D origin-major rays, or a (T*D,) bool mask), results in that order. ``engine``: ``compiled``
+    (:mod:`occmodel.eval.ray_kernel`, one ray after another, CPU), ``torch`` (every ray at once,
+    the jumps below; CPU or CUDA) or ``auto`` (None: :func:`default_engine`), the same results.
+    With ``torch``, ``jump=1`` steps voxel by voxel everywhere (slower, same result); ``slab=1`` turns
+    the one-layer boxes off."""
     lab = _as_tensor(labels)
     dev = lab.device
     lab = lab.to(torch.uint8)
@@ -189,6 +225,8 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
             sel = sel.nonzero()[:, 0]
         sel = sel.long()
         o, d = o[sel], d[sel]
+    if _engine(engine, dev) == "compiled":
+        return _cast_compiled(lab, o, d, free)
     # Columns are kept in (z, y, x) order from here on: argmin's first-minimum rule then is the
     # kernel's tie rule (z before y before x when next boundaries are equal).
     o, d = o.flip(1).contiguous(), d.flip(1).contiguous()
@@ -298,6 +336,63 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
         p = torch.minimum(torch.maximum(torch.where(zero_d, v, p), v - h), v + h)
         v = torch.where(axes == ax[:, None], torch.addcmul(v, step, h + 1), p)
     return out_lab, (out_d * VOXEL_SIZE).float()
+
+
+_ENGINE = ["auto"]  # what engine=None means: set_engine()
+
+
+def set_engine(engine: str) -> str:
+    """Make ``engine`` what :func:`cast` uses when not told (the benchmark's baseline runs ``torch``);
+    returns the one it replaces."""
+    if engine not in ENGINES:
+        raise ValueError(f"cast engine {engine!r}: expected one of {', '.join(ENGINES)}")
+    before, _ENGINE[0] = _ENGINE[0], engine
+    return before
+
+
+@contextmanager
+def reference_path():
+    """Within: RayIoU the way it was computed before the compiled cast, the baseline ``occmodel bench
+    scoring`` times in the same run: the torch cast, and each keyframe's origins found by walking its
+    scene's keyframes again (twice per frame scored). The same results, slower."""
+    before, _PER_KEYFRAME[0] = _PER_KEYFRAME[0], True
+    engine = set_engine("torch")
+    try:
+        yield
+    finally:
+        _PER_KEYFRAME[0] = before
+        set_engine(engine)
+
+
+def default_engine(device: torch.device | str = "cpu") -> str:
+    """``compiled`` for a CPU volume when numba is installed, else ``torch``."""
+    from occmodel.eval import ray_kernel
+
+    return "compiled" if torch.device(device).type == "cpu" and ray_kernel.AVAILABLE else "torch"
+
+
+def _engine(engine: str | None, device: torch.device) -> str:
+    engine = _ENGINE[0] if engine is None else engine
+    if engine not in ENGINES:
+        raise ValueError(f"cast engine {engine!r}: expected one of {', '.join(ENGINES)}")
+    if engine == "auto":
+        return default_engine(device)
+    if engine == "compiled":
+        from occmodel.eval import ray_kernel
+
+        if not ray_kernel.AVAILABLE:
+            raise ValueError("cast engine 'compiled' needs numba: pip install numba, or use engine 'torch'")
+        if device.type != "cpu":
+            raise ValueError(f"cast engine 'compiled' runs on the CPU; the labels are on {device}: use engine 'torch'")
+    return engine
+
+
+def _cast_compiled(lab: torch.Tensor, o: torch.Tensor, d: torch.Tensor, free: int) -> tuple[torch.Tensor, torch.Tensor]:
+    from occmodel.eval import ray_kernel
+
+    PASSES[:] = [0, 0, o.shape[0]]
+    out_lab, out_t, _ = ray_kernel.traverse(lab.numpy(), o.numpy(), d.numpy(), free, MAX_STEPS)
+    return torch.from_numpy(out_lab), torch.from_numpy(out_t * VOXEL_SIZE).float()
 
 
 def cast_per_ray(labels, origins, directions, free: int = FREE) -> tuple[np.ndarray, np.ndarray]:

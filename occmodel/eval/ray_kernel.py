@@ -1,0 +1,88 @@
+"""RayIoU's cast as a compiled per-ray loop (numba): SparseOcc's ``dvr`` traversal, voxel by voxel,
+one ray after another, stopping at the first voxel that is not free.
+
+Every distance is computed as the vectorised cast (:func:`occmodel.eval.rayiou.cast`) computes it,
+``(boundary - origin) / direction`` in float64 from the ray's float32-rounded grid coordinates, and
+the tie rule is the kernel's: x steps only when its next boundary is strictly nearest, else y when
+strictly nearer than z, else z. A ray whose origin lies outside the grid steps until it enters, or
+until it moves away from the grid along an axis (it never enters: the kernel's initial values), or
+for ``MAX_STEPS`` steps. Without numba :data:`AVAILABLE` is False and the torch cast runs instead.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # numba is a dependency; a checkout without it still casts, on torch
+    from numba import njit
+except ImportError:  # pragma: no cover - exercised only where numba is absent
+    njit = None
+
+AVAILABLE = njit is not None
+
+
+def _traverse(lab, nx, ny, nz, o, d, free, max_steps, out_lab, out_t, out_idx):
+    """``lab`` flat [x, y, z] uint8 labels; ``o``, ``d`` (N, 3) float64 origins and unit directions
+    in voxel units; fills ``out_lab`` (label), ``out_t`` (depth in voxels, -1 for a ray that never
+    enters) and ``out_idx`` (flat index of the voxel hit, -1 for none)."""
+    inf = math.inf
+    size = (nx, ny, nz)
+    for i in range(o.shape[0]):
+        ox, oy, oz = o[i, 0], o[i, 1], o[i, 2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        sx = 1 if dx >= 0 else -1
+        sy = 1 if dy >= 0 else -1
+        sz = 1 if dz >= 0 else -1
+        px = 1.0 if sx > 0 else 0.0
+        py = 1.0 if sy > 0 else 0.0
+        pz = 1.0 if sz > 0 else 0.0
+        # where the ray leaves the grid (the depth of a ray that hits nothing)
+        gx = (px * size[0] - ox) / dx if dx != 0 else inf
+        gy = (py * size[1] - oy) / dy if dy != 0 else inf
+        gz = (pz * size[2] - oz) / dz if dz != 0 else inf
+        t_grid = min(gz, min(gy, gx))
+        vx, vy, vz = int(ox), int(oy), int(oz)  # int() truncates, as the kernel's cast does
+        # distance to each axis' next boundary; only the axis stepped changes, the others are kept
+        tx = (vx + px - ox) / dx if dx != 0 else inf
+        ty = (vy + py - oy) / dy if dy != 0 else inf
+        tz = (vz + pz - oz) / dz if dz != 0 else inf
+        res_lab, res_t, res_idx = lab[0], -1.0, -1
+        was = False
+        for it in range(max_steps + 1):
+            if 0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz:
+                k = (vx * ny + vy) * nz + vz
+                if lab[k] != free:
+                    res_lab, res_t, res_idx = lab[k], min(tz, min(ty, tx)), k
+                    break
+                was = True
+            elif was:
+                res_lab, res_t = free, t_grid
+                break
+            elif (vx < 0 and sx < 0) or (vx >= nx and sx > 0) or (vy < 0 and sy < 0) or (vy >= ny and sy > 0) \
+                    or (vz < 0 and sz < 0) or (vz >= nz and sz > 0):
+                break  # outside and moving away: never enters
+            if tx < ty and tx < tz:
+                vx += sx
+                tx = (vx + px - ox) / dx
+            elif ty < tz:
+                vy += sy
+                ty = (vy + py - oy) / dy
+            else:
+                vz += sz
+                tz = (vz + pz - oz) / dz if dz != 0 else inf
+        out_lab[i], out_t[i], out_idx[i] = res_lab, res_t, res_idx
+
+
+_compiled = njit(cache=True, nogil=True)(_traverse) if AVAILABLE else None
+
+
+def traverse(labels: np.ndarray, o: np.ndarray, d: np.ndarray, free: int, max_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(labels (N,) uint8, depths (N,) float64 in voxels, hit voxel flat [x, y, z] index (N,) int64)."""
+    nx, ny, nz = labels.shape
+    n = o.shape[0]
+    out_lab, out_t, out_idx = np.empty(n, np.uint8), np.empty(n, np.float64), np.empty(n, np.int64)
+    _compiled(np.ascontiguousarray(labels, np.uint8).reshape(-1), nx, ny, nz, np.ascontiguousarray(o, np.float64),
+              np.ascontiguousarray(d, np.float64), np.uint8(free), max_steps, out_lab, out_t, out_idx)
+    return out_lab, out_t, out_idx
