@@ -171,10 +171,13 @@ def eval_cmd(
             from occmodel.runtime.atomic import check_writable
 
             check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
-        res = evaluate(_data(data), checkpoint, split, region, device, limit, console=console, pred=pred,
-                       allow_missing=allow_missing, precision=precision, rayiou=rayiou)
+        d, dev = _ranks(device)
+        res = evaluate(_data(data), checkpoint, split, region, str(dev), limit, console=console, pred=pred,
+                       allow_missing=allow_missing, precision=precision, rayiou=rayiou, ranks=d, progress=d.main)
     except _errors() as e:
         _fail(e)
+    if not _main_rank(d):  # under torchrun: the first process prints and writes the split's figures
+        return
     for t in tables(res):
         console.print(t)
     for line in report_lines(res):
@@ -186,6 +189,23 @@ def eval_cmd(
         except _errors() as e:
             _fail(e)
         console.print(f"wrote {json_out}")
+
+
+def _ranks(device: str):
+    """Under ``torchrun`` (eval, predict): this process's ``Dist`` and device (each takes a share of the
+    keyframes); else one process's, on ``device``."""
+    from occmodel.pipeline.ranks import start
+
+    return start(device)
+
+
+def _main_rank(d) -> bool:
+    """True for the one process that reports (the only one outside ``torchrun``); the process group
+    is closed here."""
+    from occmodel.pipeline.ranks import stop
+
+    stop(d)
+    return d.main
 
 
 def _check_precision(precision: str) -> None:
@@ -214,14 +234,18 @@ def predict_cmd(
     try:
         check_out(out, fmt)  # before loading a model: a wrong --out fails at once
         _check_precision(precision)
+        d, dev = _ranks(device)
         ds = NuScenes(_data(data))
-        stats = write_split(ds, load_model(checkpoint, device, precision=precision), split, out, fmt, limit, console=console)
+        stats = write_split(ds, load_model(checkpoint, str(dev), precision=precision), split, out, fmt, limit,
+                            console=console, ranks=d, progress=d.main)
     except KeyboardInterrupt:
         # every file already there is whole (written under a temporary name, then renamed)
         err.print("interrupted; the predictions written so far are complete: run the same command to resume", soft_wrap=True)
         raise typer.Exit(130) from None
     except _errors() as e:
         _fail(e)
+    if not _main_rank(d):
+        return
     console.print(f"wrote {stats.written} predictions to {out} ({stats.layout} layout), "
                   f"{stats.skipped_existing} already there, in {stats.seconds:.1f} s")
 
@@ -309,12 +333,15 @@ def bench_scoring(
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="source frames; default: the embedded synthetic set"),
     tmp: Optional[Path] = typer.Option(None, "--tmp", help="where to build the bench dataset (default: the system temp folder)"),
     rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also time RayIoU, cold and warm ray cache, and its per-ray baseline"),
+    baseline_frames: int = typer.Option(300, "--baseline-frames", min=0, help="the first N keyframes also scored the way "
+                                        "RayIoU was computed before (torch cast, origins per keyframe), cold and warm, "
+                                        "for the same-run ratio (0: not)"),
 ) -> None:
     """Score a generated prediction folder at val size: voxels beyond reading the ground truth, then voxels + RayIoU."""
     from occmodel.bench.scoring import format_report, run_scoring_bench
 
     try:
-        res = run_scoring_bench(data, frames, fmt, tmp, console=console, rays=rayiou)
+        res = run_scoring_bench(data, frames, fmt, tmp, console=console, rays=rayiou, baseline_frames=baseline_frames)
     except _errors() as e:
         _fail(e)
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)

@@ -11,8 +11,12 @@ read). Then, in the same run:
 2. voxel scoring (``evaluate(pred=..., rayiou=False)``), wall time and thread time;
 3. voxels + RayIoU with an empty ground-truth ray cache (cold: every ground-truth ray cast too);
 4. the same again (warm: the ground truth's rays read from the cache);
-5. RayIoU's baseline: the straightforward per-ray loop (``rayiou.cast_per_ray``) on a few hundred rays
-   of a few frames, extrapolated to a keyframe's rays, beside the vectorised cast of the same frames.
+5. RayIoU the way it was computed before (``rayiou.reference_path``: the torch cast, and every
+   keyframe's origins found by walking its scene again) on the first ``--baseline-frames`` keyframes,
+   cold and warm, beside the default path on the same keyframes: the same-run ratio, and whether the
+   scores are identical;
+6. the casts alone: the straightforward per-ray loop (``rayiou.cast_per_ray``) on a few hundred rays of
+   a few frames, extrapolated to a keyframe's rays, beside the torch and the compiled casts of them.
 
 Targets for 6,019 keyframes on 2 cores (scaled for other ``--frames``): voxel scoring beyond the
 baseline <= 2 minutes; voxels + rays <= 10 minutes warm and <= 20 minutes cold.
@@ -113,12 +117,13 @@ def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str 
 
 def _ray_baseline(ds, items, rays_per_frame: int = 300) -> dict:
     """ms per keyframe of the per-ray loop (extrapolated from ``rays_per_frame`` rays) and of the
-    vectorised cast of every ray, on the same frames, one after the other."""
+    vectorised cast of every ray, on the same frames, one after the other; and the compiled cast's."""
     from occmodel.eval import rayiou
 
     dirs = rayiou.ray_directions()
-    loop_s, vec_s, rays = 0.0, 0.0, 0
+    loop_s, vec_s, comp_s, rays = 0.0, 0.0, 0.0, 0
     rng = np.random.default_rng(0)
+    compiled = rayiou.default_engine() == "compiled"
     for it in items:
         labels = ds.occ.load(ds.resolve(it.sample_token)[0].name, it.sample_token).semantics
         origins = rayiou.dataset_origins(ds, it.sample_token)
@@ -128,15 +133,39 @@ def _ray_baseline(ds, items, rays_per_frame: int = 300) -> dict:
         rayiou.cast_per_ray(labels, origins[:1], dirs[pick])
         loop_s += (time.perf_counter() - t0) * n / rays_per_frame
         t0 = time.perf_counter()
-        rayiou.cast(labels, origins, dirs)
+        rayiou.cast(labels, origins, dirs, engine="torch")
         vec_s += time.perf_counter() - t0
+        if compiled:
+            t0 = time.perf_counter()
+            rayiou.cast(labels, origins, dirs, engine="compiled")
+            comp_s += time.perf_counter() - t0
         rays += n
     k = max(len(items), 1)
-    return {"frames": len(items), "rays_per_frame": rays / k, "loop_ms": 1000 * loop_s / k, "vectorised_ms": 1000 * vec_s / k}
+    return {"frames": len(items), "rays_per_frame": rays / k, "loop_ms": 1000 * loop_s / k, "vectorised_ms": 1000 * vec_s / k,
+            "compiled_ms": 1000 * comp_s / k if compiled else None}
+
+
+def _cold_warm(timed, cache: Path, **kw) -> tuple[dict, float, float]:
+    """``timed(rayiou=True)`` twice with the ground-truth ray cache in ``cache`` (empty at first):
+    (the second's result, cold seconds, warm seconds)."""
+    before = os.environ.get("XDG_CACHE_HOME")
+    os.environ["XDG_CACHE_HOME"] = str(cache)
+    try:
+        _, cold = timed(rayiou=True, **kw)
+        res, warm = timed(rayiou=True, **kw)
+    finally:
+        if before is None:
+            os.environ.pop("XDG_CACHE_HOME", None)
+        else:
+            os.environ["XDG_CACHE_HOME"] = before
+    return res, cold, warm
 
 
 def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: str = "occ3d", tmp_root: Path | None = None,
-                      console=None, rays: bool = True) -> dict:
+                      console=None, rays: bool = True, baseline_frames: int = 300) -> dict:
+    """The figures of the module's docstring; ``baseline_frames``: the first that many keyframes are
+    also scored the way RayIoU was computed before (``rayiou.reference_path``) and by the default path,
+    cold and warm each, for the same-run ratio (0: not)."""
     from occmodel.data.nuscenes import NuScenes
     from occmodel.pipeline.evaluate import evaluate
     from occmodel.pipeline.frames import frame_results, split_items
@@ -171,18 +200,21 @@ def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: 
         sec = res["seconds"]
         out.update(frames=res["frames"], eval_read_s=sec["read"], pred_read_s=sec["predict"], mask_confusion_s=sec["score"],
                    scoring_s=out["eval_s"] - out["gt_read_s"], miou=res["miou"])
-        if rays:  # the ground-truth ray cache in the bench's own folder: cold, then warm
-            before = os.environ.get("XDG_CACHE_HOME")
-            os.environ["XDG_CACHE_HOME"] = str(Path(tmp) / "cache")
-            try:
-                res, out["rays_cold_s"] = timed(rayiou=True)
-                res, out["rays_warm_s"] = timed(rayiou=True)
-            finally:
-                if before is None:
-                    os.environ.pop("XDG_CACHE_HOME", None)
-                else:
-                    os.environ["XDG_CACHE_HOME"] = before
+        if rays:  # each path its own ground-truth ray cache in the bench's folder: cold, then warm
+            from occmodel.eval import rayiou
+
+            rayiou.cast(np.zeros((200, 200, 16), np.uint8), np.zeros((1, 3)), rayiou.ray_directions()[:1])  # compiled once, outside the timings
+            res, out["rays_cold_s"], out["rays_warm_s"] = _cold_warm(timed, Path(tmp) / "cache")
             out["rayiou"] = res["rayiou"]["mean"]
+            if baseline_frames:
+                nb = min(baseline_frames, res["frames"])
+                with rayiou.reference_path():
+                    ref, ref_cold, ref_warm = _cold_warm(timed, Path(tmp) / "cache-baseline", limit=nb)
+                same = (res, out["rays_cold_s"], out["rays_warm_s"]) if nb == res["frames"] else \
+                    _cold_warm(timed, Path(tmp) / "cache-same", limit=nb)
+                out["baseline"] = {"frames": nb, "cold_s": ref_cold, "warm_s": ref_warm, "new_cold_s": same[1],
+                                   "new_warm_s": same[2], "identical": same[0]["rayiou"] == ref["rayiou"],
+                                   "rayiou": ref["rayiou"]["mean"]}
             out["ray_baseline"] = _ray_baseline(ds, items[:3])
     return out
 
@@ -213,10 +245,19 @@ def format_report(r: dict) -> str:
             f"({1000 * r['rays_cold_s'] / n:.0f} ms/frame; {verdict(r['rays_cold_s'], cold_budget)})",
             f"  voxels + RayIoU, warm ray cache:                           {r['rays_warm_s']:.1f} s "
             f"({1000 * r['rays_warm_s'] / n:.0f} ms/frame; {verdict(r['rays_warm_s'], warm_budget)})",
-            f"  one keyframe's {b['rays_per_frame']:,.0f} rays: per-ray loop {b['loop_ms'] / 1000:.1f} s (extrapolated), "
-            f"vectorised cast {b['vectorised_ms']:.0f} ms: {b['loop_ms'] / max(b['vectorised_ms'], 1e-9):.0f}x, "
-            f"same run, {b['frames']} frames",
         ]
+        ref = r.get("baseline")
+        if ref:
+            k = ref["frames"]
+            for what in ("cold", "warm"):
+                old, new = ref[f"{what}_s"], ref[f"new_{what}_s"]
+                lines.append(f"  {what}, first {k} keyframes: before (torch cast, origins per keyframe) {1000 * old / k:.0f} ms/frame, "
+                             f"now {1000 * new / k:.0f} ms/frame: {old / max(new, 1e-9):.1f}x (target >= 2x: "
+                             f"{'met' if old >= 2 * new else 'NOT met'})")
+            lines.append(f"  scores before and now on those keyframes: {'identical' if ref['identical'] else 'DIFFERENT'}")
+        comp = f", compiled cast {b['compiled_ms']:.0f} ms" if b.get("compiled_ms") is not None else ""
+        lines.append(f"  one keyframe's {b['rays_per_frame']:,.0f} rays: per-ray Python loop {b['loop_ms'] / 1000:.1f} s "
+                     f"(extrapolated), torch cast {b['vectorised_ms']:.0f} ms{comp}; same run, {b['frames']} frames")
     lines.append(f"  (building the bench dataset took {r['build_s']:.1f} s; mIoU of the 10 %-relabelled predictions "
                  f"{100 * r['miou']:.1f} %" + (f", RayIoU {100 * r['rayiou']:.1f} %)" if "rayiou" in r else ")"))
     return "\n".join(lines)

@@ -100,6 +100,21 @@ class AttributionSummary:
             out.frames_without_levels += part.frames_without_levels
         return out
 
+    def state(self) -> dict:
+        """Everything the summary counts, as plain numbers and lists (what ``from_state`` rebuilds)."""
+        return {"strides": [list(t) for t in self.strides], "frames": self.frames,
+                "frames_without_levels": self.frames_without_levels,
+                **{name: getattr(self, name).tolist() for name in ("by_class", "by_band", "gt_cells", "gt_cells_kept")}}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "AttributionSummary":
+        out = cls([tuple(t) for t in state["strides"]])
+        out.frames, out.frames_without_levels = int(state["frames"]), int(state["frames_without_levels"])
+        for name in ("by_class", "by_band", "gt_cells", "gt_cells_kept"):
+            value = np.asarray(state[name], np.int64).reshape(getattr(out, name).shape)
+            setattr(out, name, value)
+        return out
+
     # --- figures -------------------------------------------------------------------------------
     @property
     def counts(self) -> dict[str, int]:

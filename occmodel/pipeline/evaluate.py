@@ -18,6 +18,7 @@ from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, check_region, native_region
 from occmodel.pipeline import frames
 from occmodel.pipeline.frames import Scoring, split_items
+from occmodel.pipeline.ranks import gather_json, share
 from occmodel.predictions.folders import DirectorySource
 
 REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera within CAM_FRONT: the paper's"}
@@ -56,6 +57,7 @@ def evaluate(
     source=None,
     precision: str = "fp32",
     rayiou: bool = True,
+    ranks=None,
 ) -> dict:
     """Score ``split`` of the dataset at ``data``: the predictions of a checkpoint (run here), or of a
     prediction folder ``pred`` (either layout, see ``occmodel.predictions.folders``). Returns the metrics dict
@@ -64,7 +66,9 @@ def evaluate(
     were lost; predictions from a folder have no decoder levels and are counted as not traced).
     ``region``: ``all`` (Occ3D's protocol: ``mask_camera`` over the whole grid) or ``front`` (within
     CAM_FRONT too, the paper's setting), the same for a checkpoint and a folder. ``rayiou``: also
-    SparseOcc's RayIoU (``res["rayiou"]``, ``RayIoU.result()``; ground-truth rays cached per dataset)."""
+    SparseOcc's RayIoU (``res["rayiou"]``, ``RayIoU.result()``; ground-truth rays cached per dataset).
+    ``ranks``: under ``torchrun``, this process's ``Dist`` (``occmodel.pipeline.ranks.start``): it scores
+    its share of the keyframes and every process returns the whole split's figures."""
     from occmodel.data.nuscenes import NuScenes
 
     check_region(region)  # before a model is loaded or a frame read
@@ -92,8 +96,9 @@ def evaluate(
     # the frame pipeline sums the same in any order: a folder is read on two threads, a model on one
     with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=not progress) as prog:
-        task = prog.add_task("eval", total=len(items))
-        for r in frames.frame_results(ds, items, [source], region, scoring=Scoring(attribution=True, rayiou=rayiou),
+        mine = items if ranks is None or ranks.world <= 1 else share(items, ranks.rank, ranks.world)
+        task = prog.add_task("eval", total=len(mine))
+        for r in frames.frame_results(ds, mine, [source], region, scoring=Scoring(attribution=True, rayiou=rayiou),
                                       predict_without_gt=False, coverage=None, on_frame=lambda n, t: prog.advance(task)):
             for k, key in zip(seconds, ("load", "predict", "score")):
                 seconds[k] += r.seconds[key]
@@ -107,7 +112,13 @@ def evaluate(
             attribution = attribution + scores.attribution
             if rays is not None:
                 rays.add_counts(*scores.rays)
+    shares = None
+    if ranks is not None and ranks.world > 1:
+        shares = gather_json(len(mine), ranks)
+        acc, skipped, latency, seconds, attribution, rays = _gathered(ranks, acc, skipped, latency, seconds, attribution, rays)
     res = acc.compute()
+    if shares is not None:
+        res["processes"] = shares  # keyframes each torchrun process took
     res.update(
         frames=acc.frames,
         skipped_no_gt=skipped,
@@ -131,6 +142,33 @@ def evaluate(
     if unknown:
         res["unknown_examples"] = unknown[:5]
     return res
+
+
+def _gathered(ranks, acc: BandedMetrics, skipped: int, latency: list, seconds: dict, attribution: AttributionSummary, rays):
+    """Every rank's sums added up in rank order: integer counts, so the same as one process's."""
+    from occmodel.eval.rayiou import RayIoU
+
+    mine = {"confusion": acc.band_confusion.tolist(), "frames": acc.frames, "skipped": skipped, "latency": latency,
+            "seconds": seconds, "attribution": attribution.state(),
+            "rays": None if rays is None else [rays.gt.tolist(), rays.pred.tolist(), rays.tp.tolist(), rays.frames, rays.rays]}
+    total, skipped, latency, attribution = BandedMetrics(), 0, [], AttributionSummary()
+    seconds = dict.fromkeys(seconds, 0.0)
+    out_rays = None if rays is None else RayIoU()
+    for part in gather_json(mine, ranks):
+        total.band_confusion += np.asarray(part["confusion"], np.int64).reshape(total.band_confusion.shape)
+        total.frames += part["frames"]
+        skipped += part["skipped"]
+        latency += part["latency"]
+        seconds = {k: v + part["seconds"][k] for k, v in seconds.items()}
+        attribution = attribution + AttributionSummary.from_state(part["attribution"])
+        if out_rays is not None:
+            gt, pred, tp, n_frames, n_rays = part["rays"]
+            out_rays.gt += np.asarray(gt, np.int64)
+            out_rays.pred += np.asarray(pred, np.int64)
+            out_rays.tp += np.asarray(tp, np.int64)
+            out_rays.frames += n_frames
+            out_rays.rays += n_rays
+    return total, skipped, latency, seconds, attribution, out_rays
 
 
 def report_lines(res: dict) -> list[str]:

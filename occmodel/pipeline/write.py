@@ -49,9 +49,13 @@ def check_out(out: Path, layout: str, shown: str | None = None) -> None:
 
 
 def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int | None = None,
-                progress: bool = True, console: Console | None = None) -> WriteStats:
-    """Predict every keyframe of ``split`` with ``source`` and write it under ``out`` in ``layout``."""
+                progress: bool = True, console: Console | None = None, ranks=None) -> WriteStats:
+    """Predict every keyframe of ``split`` with ``source`` and write it under ``out`` in ``layout``.
+    ``ranks``: under ``torchrun``, this process's ``Dist`` (``occmodel.pipeline.ranks.start``): it
+    writes its share of the keyframes (disjoint files), and every process returns the whole split's
+    counts (seconds: the slowest process's)."""
     from occmodel.pipeline.frames import frame_results, split_items
+    from occmodel.pipeline.ranks import gather_json, share
 
     out = Path(out)
     check_out(out, layout)
@@ -63,6 +67,12 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
     t0 = time.perf_counter()
     ensure_dir(out, f"--out {out}")  # a read-only folder: one line now, before the model runs
     paths = {it.sample_token: prediction_path(out, layout, scene_of[it.sample_token], it.sample_token) for it in items}
+    many = ranks is not None and ranks.world > 1
+    if many:  # every process has checked the folder before any writes into it
+        import torch.distributed as dist
+
+        dist.barrier()
+        items = share(items, ranks.rank, ranks.world)
     todo = [it for it in items if not paths[it.sample_token].is_file()]  # a file that exists is whole: resume
     stats.skipped_existing = len(items) - len(todo)
     with Progress(TextColumn(f"[bold]predict {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -72,4 +82,8 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
             write_prediction(paths[r.item.sample_token], r.predictions[0].labels)
             stats.written += 1
     stats.seconds = time.perf_counter() - t0
+    if many:
+        parts = gather_json([stats.written, stats.skipped_existing, stats.seconds], ranks)
+        stats.written, stats.skipped_existing = sum(p[0] for p in parts), sum(p[1] for p in parts)
+        stats.seconds = max(p[2] for p in parts)
     return stats
