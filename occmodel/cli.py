@@ -181,19 +181,23 @@ def eval_cmd(
             check_writable(json_out, f"--json {json_out}", create_parent=True, example="eval.json")
         if not preds and names:
             raise ValueError("--pred-name labels a --pred folder; give --pred DIR")
+        d, dev = _ranks(device)
         if len(preds) == 2:
             from occmodel.predictions.sources import folder_sources
 
             sources = folder_sources(preds, names)  # both folders opened before either is scored
             shown = (sources[0].name, sources[1].name)
-            results = [evaluate(_data(data), None, split, region, device, limit, console=console, source=s,
-                                allow_missing=allow_missing, rayiou=rayiou, labels=labels) for s in sources]
+            results = [evaluate(_data(data), None, split, region, str(dev), limit, console=console, source=s,
+                                allow_missing=allow_missing, rayiou=rayiou, labels=labels, ranks=d, progress=d.main)
+                       for s in sources]
         else:
-            results = [evaluate(_data(data), checkpoint, split, region, device, limit, console=console,
+            results = [evaluate(_data(data), checkpoint, split, region, str(dev), limit, console=console,
                                 pred=preds[0] if preds else None, allow_missing=allow_missing, precision=precision,
-                                rayiou=rayiou, labels=labels)]
+                                rayiou=rayiou, labels=labels, ranks=d, progress=d.main)]
     except _errors() as e:
         _fail(e)
+    if not _main_rank(d):  # under torchrun: the first process prints and writes the split's figures
+        return
     if len(results) == 2:
         from occmodel.pipeline import compare
 
@@ -222,6 +226,23 @@ def eval_cmd(
         except _errors() as e:
             _fail(e)
         console.print(f"wrote {json_out}")
+
+
+def _ranks(device: str):
+    """Under ``torchrun`` (eval, predict): this process's ``Dist`` and device (each takes a share of the
+    keyframes); else one process's, on ``device``."""
+    from occmodel.pipeline.ranks import start
+
+    return start(device)
+
+
+def _main_rank(d) -> bool:
+    """True for the one process that reports (the only one outside ``torchrun``); the process group
+    is closed here."""
+    from occmodel.pipeline.ranks import stop
+
+    stop(d)
+    return d.main
 
 
 def _check_precision(precision: str) -> None:
@@ -254,15 +275,18 @@ def predict_cmd(
         target = label_set(labels) or OCC3D
         check_out(out, fmt)  # before loading a model: a wrong --out fails at once
         _check_precision(precision)
+        d, dev = _ranks(device)
         ds = NuScenes(_data(data))
-        stats = write_split(ds, load_model(checkpoint, device, precision=precision), split, out, fmt, limit, console=console,
-                            labels=target)
+        stats = write_split(ds, load_model(checkpoint, str(dev), precision=precision), split, out, fmt, limit,
+                            console=console, labels=target, ranks=d, progress=d.main)
     except KeyboardInterrupt:
         # every file already there is whole (written under a temporary name, then renamed)
         err.print("interrupted; the predictions written so far are complete: run the same command to resume", soft_wrap=True)
         raise typer.Exit(130) from None
     except _errors() as e:
         _fail(e)
+    if not _main_rank(d):
+        return
     from occmodel.runtime.console import count
 
     console.print(f"wrote {count(stats.written, 'prediction')} to {out} ({stats.layout} layout), "
@@ -402,12 +426,15 @@ def bench_scoring(
     data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="source frames; default: the embedded synthetic set"),
     tmp: Optional[Path] = typer.Option(None, "--tmp", help="where to build the bench dataset (default: the system temp folder)"),
     rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also time RayIoU, cold and warm ray cache, and its per-ray baseline"),
+    baseline_frames: int = typer.Option(300, "--baseline-frames", min=0, help="the first N keyframes also scored the way "
+                                        "RayIoU was computed before (torch cast, origins per keyframe), cold and warm, "
+                                        "for the same-run ratio (0: not)"),
 ) -> None:
     """Score a generated prediction folder at val size: voxels beyond reading the ground truth, then voxels + RayIoU."""
     from occmodel.bench.scoring import format_report, run_scoring_bench
 
     try:
-        res = run_scoring_bench(data, frames, fmt, tmp, console=console, rays=rayiou)
+        res = run_scoring_bench(data, frames, fmt, tmp, console=console, rays=rayiou, baseline_frames=baseline_frames)
     except _errors() as e:
         _fail(e)
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)

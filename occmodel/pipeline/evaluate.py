@@ -18,6 +18,7 @@ from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, check_region, native_region
 from occmodel.pipeline import frames
 from occmodel.pipeline.frames import Scoring, split_items
+from occmodel.pipeline.ranks import gather_json, share
 from occmodel.predictions.folders import DirectorySource
 from occmodel.runtime.console import pct
 
@@ -58,6 +59,7 @@ def evaluate(
     precision: str = "fp32",
     rayiou: bool = True,
     labels: str | None = None,
+    ranks=None,
 ) -> dict:
     """Score ``split`` of the dataset at ``data``: the predictions of a checkpoint (run here), or of a
     prediction folder ``pred`` (either layout, see ``occmodel.predictions.folders``). Returns the metrics dict
@@ -69,7 +71,9 @@ def evaluate(
     SparseOcc's RayIoU (``res["rayiou"]``, ``RayIoU.result()``; ground-truth rays cached per dataset).
     ``labels``: the label set (``occmodel.data.labelsets``; default: the one the dataset holds). OpenOcc
     v2 is scored by rays alone: RayIoU over its 16 classes, ``res["mave"]`` (``FlowErrors.result()``,
-    its "mave" None where the predictions carry no flow) and ``res["occscore"]``; no voxel tables."""
+    its "mave" None where the predictions carry no flow) and ``res["occscore"]``; no voxel tables.
+    ``ranks``: under ``torchrun``, this process's ``Dist`` (``occmodel.pipeline.ranks.start``): it scores
+    its share of the keyframes and every process returns the whole split's figures."""
     from occmodel.data.nuscenes import NuScenes
 
     check_region(region)  # before a model is loaded or a frame read
@@ -107,14 +111,15 @@ def evaluate(
 
         rays = RayIoU(label_set)
         flows = FlowErrors(label_set) if label_set.has_flow else None
-    without_flow = 0
+    without_flow, flow_frames = 0, []  # each frame's flow counts, for a sum in frame order across processes
     seconds = {"read": 0.0, "predict": 0.0, "score": 0.0}  # summed over workers
 
     # the frame pipeline sums the same in any order: a folder is read on two threads, a model on one
     with Progress(TextColumn(f"[bold]eval {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, disable=not progress) as prog:
-        task = prog.add_task("eval", total=len(items))
-        for r in frames.frame_results(ds, items, [source], region, scoring=Scoring(attribution=True, rayiou=rayiou),
+        mine = items if ranks is None or ranks.world <= 1 else share(items, ranks.rank, ranks.world)
+        task = prog.add_task("eval", total=len(mine))
+        for r in frames.frame_results(ds, mine, [source], region, scoring=Scoring(attribution=True, rayiou=rayiou),
                                       predict_without_gt=False, coverage=None, on_frame=lambda n, t: prog.advance(task)):
             for k, key in zip(seconds, ("load", "predict", "score")):
                 seconds[k] += r.seconds[key]
@@ -134,7 +139,15 @@ def evaluate(
                     without_flow += 1
                 else:
                     flows.add_counts(*scores.flow)
+                    flow_frames.append(scores.flow)
+    shares = None
+    if ranks is not None and ranks.world > 1:
+        shares = gather_json(len(mine), ranks)
+        acc, skipped, latency, seconds, attribution, rays, flows, without_flow = _gathered(
+            ranks, acc, skipped, latency, seconds, attribution, rays, flows, flow_frames, without_flow)
     res = acc.compute() if voxels else {}
+    if shares is not None:
+        res["processes"] = shares  # keyframes each torchrun process took
     res.update(
         labels=label_set.key,
         labels_title=label_set.title,
@@ -168,6 +181,44 @@ def evaluate(
     if unknown:
         res["unknown_examples"] = unknown[:5]
     return res
+
+
+def _gathered(ranks, acc: BandedMetrics, skipped: int, latency: list, seconds: dict, attribution: AttributionSummary, rays,
+              flows, flow_frames: list, without_flow: int):
+    """Every rank's sums added up in rank order: integer counts, so the same as one process's; the flow
+    errors (floats) frame by frame in the split's order (the shares are contiguous), so the same to the bit."""
+    from occmodel.eval.occscore import FlowErrors
+    from occmodel.eval.rayiou import RayIoU
+
+    mine = {"confusion": acc.band_confusion.tolist(), "frames": acc.frames, "skipped": skipped, "latency": latency,
+            "seconds": seconds, "attribution": attribution.state(),
+            "rays": None if rays is None else [rays.gt.tolist(), rays.pred.tolist(), rays.tp.tolist(), rays.frames, rays.rays],
+            "flow": [[np.asarray(e, np.float64).tolist(), np.asarray(c, np.int64).tolist()] for e, c in flow_frames],
+            "without_flow": without_flow}
+    total, skipped, latency, attribution = BandedMetrics(), 0, [], AttributionSummary()
+    seconds = dict.fromkeys(seconds, 0.0)
+    out_rays = None if rays is None else RayIoU(rays.labels)
+    out_flows = None if flows is None else FlowErrors(flows.labels)
+    without_flow = 0
+    for part in gather_json(mine, ranks):
+        total.band_confusion += np.asarray(part["confusion"], np.int64).reshape(total.band_confusion.shape)
+        total.frames += part["frames"]
+        skipped += part["skipped"]
+        latency += part["latency"]
+        seconds = {k: v + part["seconds"][k] for k, v in seconds.items()}
+        attribution = attribution + AttributionSummary.from_state(part["attribution"])
+        if out_rays is not None:
+            gt, pred, tp, n_frames, n_rays = part["rays"]
+            out_rays.gt += np.asarray(gt, np.int64)
+            out_rays.pred += np.asarray(pred, np.int64)
+            out_rays.tp += np.asarray(tp, np.int64)
+            out_rays.frames += n_frames
+            out_rays.rays += n_rays
+        without_flow += part["without_flow"]
+        if out_flows is not None:
+            for e, c in part["flow"]:
+                out_flows.add_counts(np.asarray(e, np.float64), np.asarray(c, np.int64))
+    return total, skipped, latency, seconds, attribution, out_rays, out_flows, without_flow
 
 
 def report_lines(res: dict) -> list[str]:

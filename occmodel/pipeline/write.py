@@ -50,13 +50,17 @@ def check_out(out: Path, layout: str, shown: str | None = None) -> None:
 
 
 def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int | None = None,
-                progress: bool = True, console: Console | None = None, labels=None) -> WriteStats:
+                progress: bool = True, console: Console | None = None, labels=None, ranks=None) -> WriteStats:
     """Predict every keyframe of ``split`` with ``source`` and write it under ``out`` in ``layout``.
     ``labels``: the label set written (``occmodel.data.labelsets``; default Occ3D's, the model's own);
     OpenOcc v2 maps the classes by name (Occ3D's ``others`` becomes free) and writes ``flow`` where the
-    model predicts it; a model without a flow head gets that said once, and files without flow."""
+    model predicts it; a model without a flow head gets that said once, and files without flow.
+    ``ranks``: under ``torchrun``, this process's ``Dist`` (``occmodel.pipeline.ranks.start``): it
+    writes its share of the keyframes (disjoint files), and every process returns the whole split's
+    counts (seconds: the slowest process's)."""
     from occmodel.data.labelsets import OCC3D, OPENOCC_V2
     from occmodel.pipeline.frames import frame_results, split_items
+    from occmodel.pipeline.ranks import gather_json, share
     from occmodel.predictions.sources import RelabelledSource
 
     labels = labels or OCC3D
@@ -75,6 +79,12 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
     t0 = time.perf_counter()
     ensure_dir(out, f"--out {out}")  # a read-only folder: one line now, before the model runs
     paths = {it.sample_token: prediction_path(out, layout, scene_of[it.sample_token], it.sample_token) for it in items}
+    many = ranks is not None and ranks.world > 1
+    if many:  # every process has checked the folder before any writes into it
+        import torch.distributed as dist
+
+        dist.barrier()
+        items = share(items, ranks.rank, ranks.world)
     todo = [it for it in items if not paths[it.sample_token].is_file()]  # a file that exists is whole: resume
     stats.skipped_existing = len(items) - len(todo)
     with Progress(TextColumn(f"[bold]predict {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -93,4 +103,8 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
             write_prediction(paths[r.item.sample_token], sem, labels, flow)
             stats.written += 1
     stats.seconds = time.perf_counter() - t0
+    if many:
+        parts = gather_json([stats.written, stats.skipped_existing, stats.seconds], ranks)
+        stats.written, stats.skipped_existing = sum(p[0] for p in parts), sum(p[1] for p in parts)
+        stats.seconds = max(p[2] for p in parts)
     return stats
