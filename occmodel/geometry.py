@@ -194,3 +194,40 @@ def project_to_image(
     inside = front & (uv[:, 0] > 1) & (uv[:, 0] < w - 1) & (uv[:, 1] > 1) & (uv[:, 1] < h - 1)
     idx = np.nonzero(inside)[0]
     return Projection(uv=uv[idx], depth=depth[idx], index=idx)
+
+
+# --- 3D boxes ------------------------------------------------------------------------------------
+# The devkit's Box.corners() order: the four corners of the front face (+x, the box's heading), then
+# the four of the back face; each face's corners go (+y,+z), (-y,+z), (-y,-z), (+y,-z).
+_BOX_UNIT = np.array([[1, 1, 1, 1, -1, -1, -1, -1], [1, -1, -1, 1, 1, -1, -1, 1], [1, 1, -1, -1, 1, 1, -1, -1]], np.float64).T / 2
+# the 12 edges as the devkit's Box.render draws them: front face, back face, the four joining them
+BOX_EDGES = np.array([(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)])
+
+
+def box_corners(center, size_wlh, yaw: float) -> np.ndarray:
+    """(8,3) corners of a box (``center`` (3,), nuScenes' ``size`` width, length, height, ``yaw`` about
+    +z, 0 = length along +x), in the devkit's corner order."""
+    w, l, h = (float(v) for v in size_wlh)
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return (_BOX_UNIT * (l, w, h)) @ R.T + np.asarray(center, np.float64)
+
+
+def clip_segments(a: np.ndarray, b: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame segments a[i]-b[i] (N,3) cut to the part with depth z >= ``near``: (a', b', kept (N,)
+    bool). A segment wholly behind the plane is not kept; one crossing it ends on it."""
+    a, b = np.asarray(a, np.float64).reshape(-1, 3), np.asarray(b, np.float64).reshape(-1, 3)
+    za, zb = a[:, 2], b[:, 2]
+    kept = (za >= near) | (zb >= near)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(za != zb, (near - za) / (zb - za), 0.0)[:, None]
+    cut = a + t * (b - a)
+    a2 = np.where((za < near)[:, None], cut, a)
+    b2 = np.where((zb < near)[:, None], cut, b)
+    return a2, b2, kept
+
+
+def pinhole(xyz_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,3) camera-frame points with depth > 0 -> (N,2) pixels (K @ p, divided by depth)."""
+    uvw = np.asarray(xyz_cam, np.float64).reshape(-1, 3) @ np.asarray(K, np.float64).T
+    return uvw[:, :2] / uvw[:, 2:3]

@@ -2,7 +2,8 @@
 
 What it holds: the scenes and their keyframe chains (``sample.next``, checked for loops and
 dangling tokens), each keyframe's sample_data row per channel (six cameras and LIDAR_TOP), every
-LIDAR_TOP row (the sweeps' ``prev`` chains), the ego pose of each kept row and all calibrations.
+LIDAR_TOP row (the sweeps' ``prev`` chains), the ego pose of each kept row, all calibrations, and
+each keyframe's 3D boxes with their velocities (``occmodel.data.boxes``).
 Camera sweeps, radars and the other 2M sample_data rows of trainval are dropped while indexing.
 
 Cache: ``$XDG_CACHE_HOME/occviz/index/<hash of the table folder>.idx`` (``~/.cache`` without
@@ -26,14 +27,15 @@ import numpy as np
 
 from occmodel.runtime import checked_file
 from occmodel.runtime.errors import DataError
+from occmodel.data import boxes
 from occmodel.data.frame import CAMERAS
 from occmodel.data.rows import iter_rows, raw_poses, raw_strings
 
 LIDAR = "LIDAR_TOP"
 CHANNELS: tuple[str, ...] = CAMERAS + (LIDAR,)
 LIDAR_COL = len(CAMERAS)
-TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")
-FORMAT = 1  # bump whenever what the index holds or means changes: older cache files are then rebuilt
+TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", *boxes.TABLES)
+FORMAT = 2  # bump whenever what the index holds or means changes: older cache files are then rebuilt
 MAGIC = b"OCCVIDX\x01"
 AUTO_CACHE_BYTES = 16 << 20  # below this, indexing takes well under a second: no cache file
 NO_ROW, DANGLING = -1, -2  # sd_prev values besides a row number
@@ -87,10 +89,21 @@ class TableIndex:
     sd_wh: np.ndarray  # (R, 2) int32 width, height (0 for LiDAR)
     calib_pose: np.ndarray  # (C, 7) float64
     calib_K: np.ndarray  # (C, 3, 3) float64, NaN where camera_intrinsic is not 3x3
+    # the 3D boxes (occmodel.data.boxes), grouped by sample: sample i's are rows ann_offsets[i]:ann_offsets[i+1]
+    ann_offsets: np.ndarray  # (S + 1,) int64
+    ann_category: np.ndarray  # (A,) int32 position in meta["categories"]
+    ann_attr_offsets: np.ndarray  # (A + 1,) int64 into ann_attrs
+    ann_attrs: np.ndarray  # int32 positions in meta["attributes"]
+    ann_box: np.ndarray  # (A, 10) float64 global translation, size (wlh), rotation (w,x,y,z)
+    ann_velocity: np.ndarray  # (A, 3) float64 the devkit's box_velocity (global frame), NaN where none
+    ann_pts: np.ndarray  # (A, 2) int32 num_lidar_pts, num_radar_pts
+    ann_token: Strings
+    ann_instance: Strings
+    ann_visibility: Strings
 
     ARRAYS = ("sample_scene", "sample_sd", "scene_chain", "scene_chain_offsets", "sd_timestamp", "sd_calib",
-              "sd_pose", "sd_prev", "sd_key", "sd_wh", "calib_pose", "calib_K")
-    STRINGS = ("sd_token", "sd_filename")
+              "sd_pose", "sd_prev", "sd_key", "sd_wh", "calib_pose", "calib_K", *boxes.ARRAYS)
+    STRINGS = ("sd_token", "sd_filename", *boxes.STRINGS)
 
     def parts(self) -> dict[str, np.ndarray]:
         out = {k: getattr(self, k) for k in self.ARRAYS}
@@ -241,6 +254,11 @@ def _build(table_dir: Path, shown: str, say: _Progress) -> TableIndex:
             for p, v in zip(hit, vals):
                 sd_pose[want[p.token]] = v
     say.step("ego poses")
+    ann, ann_meta = boxes.build(table_dir, shown, sample_pos, [s.timestamp for s in samples])
+    for k in boxes.STRINGS:
+        ann[k] = Strings.of(ann[k])
+    if len(ann["ann_box"]):
+        say.step(f"{len(ann['ann_box'])} boxes")
     index = TableIndex(
         meta={
             "scenes": [[s.token, s.name, s.description, s.nbr_samples, s.first_sample_token, s.log_token] for s in scenes],
@@ -249,6 +267,7 @@ def _build(table_dir: Path, shown: str, say: _Progress) -> TableIndex:
             "calib_tokens": [c.token for c in calib],
             "calib_channels": [sensors.get(c.sensor_token, "") for c in calib],
             "dangling_prev": dangling_prev,
+            **ann_meta,
         },
         sample_scene=sample_scene,
         sample_sd=sample_sd,
@@ -264,6 +283,7 @@ def _build(table_dir: Path, shown: str, say: _Progress) -> TableIndex:
         sd_wh=np.array(cols["wh"], np.int32).reshape(-1, 2),
         calib_pose=calib_pose,
         calib_K=calib_K,
+        **ann,
     )
     return index
 

@@ -1,7 +1,8 @@
 """nuScenes tables (v1.0-mini, v1.0-trainval) read straight from ``<dataroot>/<version>/*.json``.
 
 Only the tables this tool needs are read: scene, sample, sample_data, calibrated_sensor, sensor,
-ego_pose. :mod:`occmodel.data.index` turns them into a compact index on first use (cached for large
+ego_pose, and the annotation tables where they exist (sample_annotation, instance, category,
+attribute, visibility: ``Frame.boxes``, see :mod:`occmodel.data.boxes`). :mod:`occmodel.data.index` turns them into a compact index on first use (cached for large
 tables), keeping each keyframe's six cameras and LIDAR_TOP and every LIDAR_TOP sweep. The raw
 ``sample`` table has no ``data`` field: sample -> keyframe sample_data per channel is built there,
 the channel coming from calibrated_sensor -> sensor. Quaternions are (w, x, y, z); timestamps are µs.
@@ -25,7 +26,8 @@ import cv2
 import numpy as np
 
 from occmodel.runtime.errors import DataError
-from occmodel.data.frame import CAMERAS, CameraView, Frame, Sweep
+from occmodel.data.boxes import frame_boxes
+from occmodel.data.frame import CAMERAS, Box, CameraView, Frame, Sweep
 from occmodel.data.index import CHANNELS, DANGLING, LIDAR, LIDAR_COL, NO_ROW, TableIndex, open_index
 from occmodel.data.occ3d import Occ3D
 from occmodel.geometry import make_transform
@@ -259,6 +261,15 @@ class NuScenes:
         row = int(rows[LIDAR_COL])
         return self._pose(row), self._extrinsic(row)
 
+    def boxes(self, sample_token: str) -> list[Box]:
+        """The keyframe's 3D boxes in its ego frame at the LiDAR timestamp (empty where the tables have
+        none); a reference in its annotations that does not resolve is a DataError naming the row."""
+        i, _, rows = self._keyframe_rows(sample_token)
+        problem = self.index.meta["box_problems"].get(str(i))
+        if problem:
+            raise DataError(problem)
+        return frame_boxes(self.index, i, self._pose(int(rows[LIDAR_COL])))
+
     # --- sample_data rows -------------------------------------------------------------------
     def _file(self, row: int) -> tuple[Path, str]:
         """(path, shown) of a sample_data row's file, refusing names that would leave the dataroot."""
@@ -360,7 +371,8 @@ class NuScenes:
         """Read one keyframe: its cameras, LIDAR_TOP, poses, calibration and Occ3D ground truth.
 
         ``cameras``: the channels to read (default: every camera the dataset has for it; CAM_FRONT
-        is always read). Images other than CAM_FRONT's are decoded when first used. ``sweeps``: how many earlier LiDAR sweeps to read into ``Frame.sweeps``."""
+        is always read). Images other than CAM_FRONT's are decoded when first used. ``sweeps``: how many earlier LiDAR sweeps to read into ``Frame.sweeps``.
+        ``Frame.boxes``: :meth:`boxes`."""
         _, scene, rows = self._keyframe_rows(sample_token)
         wanted = set(CAMERAS if cameras is None else cameras) | {CAMERA}
         unknown = wanted - set(CAMERAS)
@@ -388,6 +400,7 @@ class NuScenes:
             lidar_path=self.index.sd_filename[lidar],
             sweeps=self.sweeps(sample_token, sweeps) if sweeps > 0 else [],
             meta={"night": scene.is_night, "camera_timestamp": views[CAMERA].timestamp, "sweeps_requested": sweeps},
+            boxes=self.boxes(sample_token),
         )
         # a consumer that needs more sweeps than were read (a multi-sweep model) reads them on demand
         # (the sweeps there are: a model is not refused a frame whose older sweeps were not downloaded)

@@ -40,6 +40,7 @@ class SampleRow(msgspec.Struct, gc=False):
     token: str
     scene_token: str
     next: str
+    timestamp: int | None = None  # only box velocities need it (the devkit's box_velocity times samples)
 
 
 class SampleDataRow(msgspec.Struct, gc=False):
@@ -84,6 +85,38 @@ class SensorRow(msgspec.Struct, gc=False):
     channel: str
 
 
+class SampleAnnotationRow(msgspec.Struct, gc=False):
+    token: str
+    sample_token: str
+    instance_token: str
+    attribute_tokens: list[str]
+    visibility_token: str
+    translation: Vec3
+    size: Vec3
+    rotation: Quat
+    prev: str
+    next: str
+    num_lidar_pts: int
+    num_radar_pts: int
+
+
+class InstanceRow(msgspec.Struct, gc=False):
+    token: str
+    category_token: str
+
+
+class NamedRow(msgspec.Struct, gc=False):
+    """category and attribute rows: a token and its name."""
+
+    token: str
+    name: str
+
+
+class VisibilityRow(msgspec.Struct, gc=False):
+    token: str
+    level: str = ""
+
+
 ROW_TYPES: dict[str, type] = {
     "scene": SceneRow,
     "sample": SampleRow,
@@ -91,6 +124,11 @@ ROW_TYPES: dict[str, type] = {
     "calibrated_sensor": CalibratedSensorRow,
     "ego_pose": EgoPoseRow,
     "sensor": SensorRow,
+    "sample_annotation": SampleAnnotationRow,
+    "instance": InstanceRow,
+    "category": NamedRow,
+    "attribute": NamedRow,
+    "visibility": VisibilityRow,
 }
 T = TypeVar("T")
 

@@ -25,6 +25,9 @@ from occmodel.classes import FREE, PALETTE
 from occmodel.data.frame import FRONT, Frame
 from occviz.layers import names
 from occviz.layers.attribution import stage_layers
+from occviz.layers.boxes import BoxSet, box_set, wireframes
+from occviz.layers.flow import bev_flow, flow_arrows, flow_error
+from occviz.layers.shapes import Arrows, Lines2D
 from occviz.layers.names import (  # noqa: F401 (the vocabulary, importable from here)
     CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR_SETS, LABELS, LAYER_GROUPS, LAYER_NAMES, LEVEL_SETS, MODEL_LAYERS,
     is_masked, is_model_layer, known_layer, layer_label, layer_names, layer_predicate, model_key, prefixed, unprefixed)
@@ -71,7 +74,9 @@ class CameraLayers:
       size its calibration is for); ``image_hw``: (H, W), the size ``intrinsics`` are for;
     - ``encoded()``: the image file's bytes as stored (JPEG), or None (a frame built by hand);
     - ``overlays``: "overlay/pred", "overlay/errors" (and ``overlay/models/<b>/...`` for a second
-      model) -> (H,W,3) uint8 images, the prediction / errors drawn over this camera's image.
+      model) -> (H,W,3) uint8 images, the prediction / errors drawn over this camera's image;
+    - ``lines``: "boxes" -> the frame's 3D boxes as wireframes on this image (where it has boxes);
+      drawn with the boxes layer (a frame whose ``FrameLayers.boxes`` is None shows none).
     """
 
     def __init__(self, channel: str, cam_to_ego: np.ndarray, intrinsics: np.ndarray, image: np.ndarray | Callable[[], np.ndarray],
@@ -81,6 +86,7 @@ class CameraLayers:
         self._load = image if callable(image) else None
         self._encoded = encoded
         self.overlays: dict[str, np.ndarray] = {}
+        self.lines: dict[str, Lines2D] = {}
 
     @property
     def image(self) -> np.ndarray:
@@ -112,6 +118,8 @@ class FrameLayers:
     lidar_3d: Points  # LiDAR in the ego frame, coloured by distance
     voxels: dict[str, Voxels] = field(default_factory=dict)  # "gt", "mask_camera", "pred", "levels/0/kept", ...
     points: dict[str, Points] = field(default_factory=dict)  # 3D points layers in the ego frame: "rays/tp", ...
+    arrows: dict[str, Arrows] = field(default_factory=dict)  # 3D arrows in the ego frame: "flow/gt", "flow/pred"
+    boxes: BoxSet | None = None  # the keyframe's 3D boxes (None: it has none)
     images: dict[str, np.ndarray] = field(default_factory=dict)  # "bev/gt", "bev/pred", ... (overlays: per camera)
     scalars: dict[str, float] = field(default_factory=dict)  # "metrics/iou", ...
     night: bool = False
@@ -171,7 +179,9 @@ def filter_layers(layers: "FrameLayers", keep: Callable[[str], bool] | None, mas
     if mask is not None:
         voxels = {k: (in_mask(v, mask) if is_masked(k) else v) for k, v in voxels.items()}
     points = {k: v for k, v in layers.points.items() if keep is None or keep(k)}  # rays: not voxels, not masked
-    return dataclasses.replace(layers, voxels=voxels, points=points)
+    arrows = {k: v for k, v in layers.arrows.items() if keep is None or keep(k)}
+    boxes = layers.boxes if keep is None or keep(names.BOXES) else None  # the cameras' wireframes go with it
+    return dataclasses.replace(layers, voxels=voxels, points=points, arrows=arrows, boxes=boxes)
 
 
 # --- building blocks ---------------------------------------------------------------------------
@@ -232,6 +242,13 @@ def sensor_layers(frame: Frame) -> FrameLayers:
         # would put ~10^5 boxes per frame on screen and hide the scene.
         layers.voxels["mask_camera"] = label_voxels(gt.semantics, gt.mask_camera)
         layers.voxels["mask_lidar"] = label_voxels(gt.semantics, gt.mask_lidar)
+        if gt.flow is not None:
+            arrows = layers.arrows[names.FLOW_GT] = flow_arrows(gt.occupied, gt.flow)
+            layers.images[names.bev("flow")] = bev_flow(gt.semantics, arrows)
+    if frame.boxes:
+        layers.boxes = box_set(frame.boxes)
+        for cam in layers.cameras.values():
+            cam.lines[names.BOXES] = wireframes(layers.boxes, geometry.invert(cam.cam_to_ego), cam.intrinsics, cam.image_hw)
     return layers
 
 
@@ -359,6 +376,9 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
     layers.images[key(names.bev("pred"))] = bev_image(pred)
     occ = np.argwhere(pred != FREE)
     draw_overlays(layers, key(names.overlay("pred")), occ, PALETTE[pred[pred != FREE]])
+    flow = getattr(prediction, "flow", None)
+    if flow is not None:
+        layers.arrows[key(names.FLOW_PRED)] = flow_arrows(pred != FREE, flow)
     if frame.gt is None or mask is None or scores is None:
         return None
     gt = frame.gt.semantics
@@ -373,6 +393,8 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
         err_ijk.append(np.argwhere(vol))
         err_col.append(np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)))
     draw_overlays(layers, key(names.overlay("errors")), np.concatenate(err_ijk), np.concatenate(err_col))
+    if flow is not None and frame.gt.flow is not None:
+        layers.voxels[key(names.FLOW_ERROR)] = flow_error(sets["tp"], flow, frame.gt.flow)
     m = scores.metrics
     layers.scalars.update({key(k): v for k, v in metric_scalars(m).items()})
     add_stage_layers(layers, stage_layers(scores), key)

@@ -24,6 +24,9 @@ METRICS = ("iou", "miou", "precision", "recall")
 RAYIOU_THRESHOLDS = ("1", "2", "4")  # metres, SparseOcc's
 RAY_OUTCOMES = ("tp", "early", "late", "wrong_class", "missed")  # decided in this order (occmodel.eval.rayiou)
 CAMERA_OVERLAYS = ("pred", "errors")
+BOXES = "boxes"  # the keyframe's 3D boxes (with their velocity arrows and their wireframes on every camera)
+FLOW_GT, FLOW_PRED, FLOW_ERROR = "flow/gt", "flow/pred", "flow/error"
+FLOW_ARROWS = (FLOW_GT, FLOW_PRED)  # arrow layers; flow/error is a voxel layer
 
 
 def error(name: str) -> str:
@@ -80,10 +83,10 @@ RAY_LAYERS = tuple(ray(o) for o in RAY_OUTCOMES)
 
 
 COMPARE_LAYERS = tuple(compare(c) for c in COMPARE_SETS)
-DATA_LAYERS = ("camera", "lidar", "gt", "mask_camera", "mask_lidar")
-MODEL_LAYERS = ("input", "pred", *(error(e) for e in ERROR_SETS), *RAY_LAYERS)
+DATA_LAYERS = ("camera", "lidar", "gt", "mask_camera", "mask_lidar", BOXES, FLOW_GT)
+MODEL_LAYERS = ("input", "pred", *(error(e) for e in ERROR_SETS), *RAY_LAYERS, FLOW_PRED, FLOW_ERROR)
 LAYER_NAMES = (*DATA_LAYERS, *MODEL_LAYERS)  # fixed names; levels/<k>/<set>, errors/fn/<stage> and compare/<set> besides
-LAYER_GROUPS = ("all", "errors", "levels", "compare")
+LAYER_GROUPS = ("all", "errors", "levels", "compare", "flow")
 CAMERA_IMAGES = ("camera", *(overlay(o) for o in CAMERA_OVERLAYS))
 _LEVEL = re.compile(r"^levels/(\d+)/(generated|kept|pruned)$")
 _FN_STAGE = re.compile(r"^errors/fn/(not_generated|head_free|pruned/\d+)$")
@@ -135,6 +138,7 @@ LABELS = {
     "compare/a_right_b_wrong": "A right, B wrong", "compare/b_right_a_wrong": "B right, A wrong",
     "compare/both_wrong": "both wrong", "rays/tp": "rays: right (2 m)", "rays/early": "rays: surface early",
     "rays/late": "rays: surface late", "rays/wrong_class": "rays: wrong class", "rays/missed": "rays: missed",
+    BOXES: "3D boxes", FLOW_GT: "flow: ground truth", FLOW_PRED: "flow: prediction", FLOW_ERROR: "flow: error (true positives)",
 }
 
 
@@ -206,7 +210,8 @@ def is_model_layer(name: str) -> bool:
     errors, decoder levels, its camera overlays, its BEV and its metrics. GT, masks, sensors and the
     comparison sets are shared."""
     head = name.split("/")[0]
-    return name != bev("gt") and (name in ("input", "pred") or head in ("errors", "levels", "overlay", "bev", "metrics"))
+    return name not in (bev("gt"), bev("flow")) and (name in ("input", "pred", FLOW_PRED, FLOW_ERROR)
+                                                     or head in ("errors", "levels", "overlay", "bev", "metrics"))
 
 
 def layer_predicate(names: Iterable[str] | None) -> Callable[[str], bool] | None:
@@ -249,8 +254,12 @@ def voxel_path(layer: str) -> str:
 
 
 def points_path(layer: str) -> str:
-    """Where a 3D points layer (``rays/<outcome>``) is logged: under the ego, beside ``occ``."""
+    """Where a 3D points or arrows layer (``rays/<outcome>``, ``flow/gt``) is logged: under the ego, beside ``occ``."""
     return f"{EGO}/{layer}"
+
+
+BOXES_PATH = f"{EGO}/{BOXES}"
+BOX_VELOCITY_PATH = f"{BOXES_PATH}/velocity"
 
 
 def _templates() -> tuple[str, ...]:
@@ -266,6 +275,8 @@ def _templates() -> tuple[str, ...]:
     return (WORLD, EGO, camera_path(cam), camera_entity(cam, "image"), camera_entity(cam, "lidar"),
             *(camera_entity(cam, overlay(o)) for o in CAMERA_OVERLAYS), LIDAR, *occ,
             *(points_path(r) for r in RAY_LAYERS),
+            BOXES_PATH, BOX_VELOCITY_PATH, camera_entity(cam, BOXES), *(points_path(f) for f in FLOW_ARROWS), voxel_path(FLOW_ERROR),
+            points_path(prefixed(FLOW_PRED, b)), voxel_path(prefixed(FLOW_ERROR, b)), bev("flow"),
             bev("pred"), bev("gt"), *(metric(m) for m in METRICS), class_metric("<name>"), level_recall(k),
             rayiou_metric(), *(rayiou_metric(t) for t in RAYIOU_THRESHOLDS),
             *second, SUMMARY)
@@ -298,6 +309,8 @@ def node_name(layer: str) -> str:
     ``/occ/<layer>`` for voxel layers."""
     if layer == "lidar":
         return "/lidar"
+    if layer == BOXES:
+        return "/boxes"
     if layer == "camera":
         return "/cam_front"
     if layer.startswith("camera/"):  # a nuScenes channel name (the reader knows only those six), not data

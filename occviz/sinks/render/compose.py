@@ -26,12 +26,16 @@ import cv2
 import numpy as np
 
 from occmodel.runtime.errors import DataError
+from occviz.layers.boxes import BoxSet
 from occviz.layers.frame import COMPARE_COLORS, ERROR_COLORS, Voxels
+from occviz.layers.shapes import Lines2D
 from occviz.sinks.render.bev import fit_bev
+from occviz.sinks.render.boxes import draw_boxes_3d, draw_footprints, draw_segments
 from occviz.sinks.render.camera import Camera, CameraSpec, bev_camera, scaled_intrinsics
 from occviz.sinks.render.raster import BACKGROUND, render_voxels
 
 DEFAULT_SIZE = (1920, 1080)
+BOX_PANELS = ("3d/gt", "3d/pred")  # the 3D panels the boxes are drawn over (errors stay uncluttered)
 MIN_SIZE = (1280, 720)
 CAMERA_GRID = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 PANEL_BG = (40, 42, 46)
@@ -48,6 +52,7 @@ class CameraView:
     image: np.ndarray
     K: np.ndarray
     ego_from_camera: np.ndarray
+    lines: Lines2D | None = None  # the boxes' wireframes on this picture (its pixels), drawn over it
 
 
 @dataclass
@@ -77,6 +82,8 @@ class RenderFrame:
     compare: Voxels | None = None  # one colour per voxel (COMPARE_COLORS)
     iou_b: float | None = None
     miou_b: float | None = None
+    boxes: BoxSet | None = None  # drawn over the 3D panels and the BEV panels
+    bev_flow: np.ndarray | None = None  # the ground truth's flow arrows over its BEV: a panel of its own
 
 
 def parse_size(text: str | tuple, even: bool = False) -> tuple[int, int]:
@@ -103,16 +110,17 @@ def panel_names_3d(model_b: str | None = None) -> list[str]:
     return ["3d/gt", "3d/pred", f"3d/models/{model_b}/pred", "3d/errors", "3d/compare"]
 
 
-def bev_names(model_b: str | None = None) -> list[str]:
-    return ["bev/gt", "bev/pred"] + ([f"bev/models/{model_b}/pred"] if model_b is not None else [])
+def bev_names(model_b: str | None = None, flow: bool = False) -> list[str]:
+    return ["bev/gt", "bev/pred"] + ([f"bev/models/{model_b}/pred"] if model_b is not None else []) + (["bev/flow"] if flow else [])
 
 
 def strip_height(size) -> int:
     return max(28, round(size[1] * 0.04))
 
 
-def layout(size=DEFAULT_SIZE, model_b: str | None = None) -> dict[str, list[int]]:
-    """Panel name -> [x, y, w, h] cell in a picture of ``size``; deterministic, non-overlapping."""
+def layout(size=DEFAULT_SIZE, model_b: str | None = None, flow: bool = False) -> dict[str, list[int]]:
+    """Panel name -> [x, y, w, h] cell in a picture of ``size``; deterministic, non-overlapping.
+    ``flow``: a BEV flow panel beside the other BEV panels."""
     W, H = size
     sh = strip_height(size)
     cw = (2 * W) // 9
@@ -126,7 +134,7 @@ def layout(size=DEFAULT_SIZE, model_b: str | None = None) -> dict[str, list[int]
     for r, row in enumerate(CAMERA_GRID):
         for c, channel in enumerate(row):
             rects[f"cam/{channel.lower()}"] = [c * cw, y0 + r * ch, cw, ch]
-    bnames = bev_names(model_b)
+    bnames = bev_names(model_b, flow)
     ax, aw, ah = 3 * cw, W - 3 * cw, 2 * ch
     gap = max(4, aw // 40)
     side = min((aw - gap * (len(bnames) + 1)) // len(bnames), ah - 2 * gap)
@@ -221,7 +229,8 @@ def compose(
     Returns the (H, W, 3) uint8 RGB picture and the panels' sidecar descriptions."""
     W, H = int(size[0]), int(size[1])
     camera = camera or CameraSpec()
-    rects = layout((W, H), frame.model_b)
+    rects = layout((W, H), frame.model_b, frame.bev_flow is not None)
+    line = max(1, round(W / 1280))
     img = np.empty((H, W, 3), np.uint8)
     img[:] = PANEL_BG
     scale = strip_height((W, H)) / 75.0
@@ -249,6 +258,8 @@ def compose(
             render_voxels(vox.indices, vox.colors, vcam, voxel_size=vox.size, out=view)
         elif vox is None:
             _message(img, rects[name], missing, scale)
+        if frame.boxes is not None and name in BOX_PANELS:
+            draw_boxes_3d(view, frame.boxes, vcam, line)
         _caption(img, caption, x + 4, y + 4, scale)
         cv2.rectangle(img, (x, y), (x + w - 1, y + h - 1), PANEL_BG, 1)  # a thin frame between views
         panels.append(_panel(name, rects[name], vcam))
@@ -263,6 +274,8 @@ def compose(
                 panels.append(_panel(name, rects[name], None))
                 continue
             small, r, sx, sy = _fit(view.image, rects[name])
+            if view.lines is not None:
+                draw_segments(small, view.lines, sx, sy, line)
             x, y, w, h = r
             img[y:y + h, x:x + w] = small
             _caption(img, channel.removeprefix("CAM_").replace("_", " ").lower(), x + 2, y + 2, scale * 0.8)
@@ -273,12 +286,16 @@ def compose(
     bevs = {"bev/gt": (frame.bev_gt, "BEV ground truth"), "bev/pred": (frame.bev_pred, f"BEV {a}")}
     if b is not None:
         bevs[f"bev/models/{b}/pred"] = (frame.bev_pred_b, f"BEV {b}")
+    if frame.bev_flow is not None:
+        bevs["bev/flow"] = (frame.bev_flow, "BEV flow")
     for name, (bev, caption) in bevs.items():
         x, y, w, h = rects[name]
         if bev is None:
             _message(img, rects[name], "no " + caption, scale)
         else:
             img[y:y + h, x:x + w] = fit_bev(bev, w)
+            if frame.boxes is not None:
+                draw_footprints(img[y:y + h, x:x + w], frame.boxes, bev_camera(w), line)
         _caption(img, caption, x + 2, y + 2, scale * 0.8)
         panels.append(_panel(name, rects[name], bev_camera(w)))
     return img, panels
@@ -317,9 +334,11 @@ def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None
         return Voxels(np.concatenate([p.indices for p in parts]), parts[0].size, np.concatenate([p.colors for p in parts]))
 
     cams = {}
+    boxes = getattr(layers, "boxes", None)
     for ch, cam in layers.cameras.items():
         image = cam.overlays.get(camera_image) if camera_image != "camera" else None
-        cams[ch] = CameraView(cam.image if image is None else image, cam.intrinsics, cam.cam_to_ego)
+        lines = cam.lines.get("boxes") if boxes is not None else None
+        cams[ch] = CameraView(cam.image if image is None else image, cam.intrinsics, cam.cam_to_ego, lines)
     s = layers.scalars
     models = list(getattr(layers, "models", []) or [])
     kb = model_key(models[1]) if len(models) > 1 else None
@@ -332,6 +351,7 @@ def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None
         bev_pred_b=layers.images.get(prefixed("bev/pred", kb)) if kb else None,
         compare=compare() if kb else None,
         iou_b=s.get(prefixed("metrics/iou", kb)) if kb else None, miou_b=s.get(prefixed("metrics/miou", kb)) if kb else None,
+        boxes=boxes, bev_flow=layers.images.get("bev/flow"),
     )
 
 

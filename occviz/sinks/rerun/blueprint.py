@@ -42,13 +42,13 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
     ``has_input``: the source has a fused input (a prediction folder has not); ``compare``: the second
     source's layer key (its layers under models/<key>/), adding a comparison tab."""
     timeline = timeline or "frame"
-    camera = _cameras("Cameras + LiDAR", ["image", "lidar"])
-    # the frustums (the camera entities alone, not their images) in every 3D view
-    sensors = [n.LIDAR, *CAMERA_PATHS]
+    camera = _cameras("Cameras + LiDAR", ["image", "lidar", n.BOXES])
+    # the frustums (the camera entities alone, not their images) in every 3D view, and the 3D boxes
+    sensors = [n.LIDAR, *CAMERA_PATHS, n.BOXES_PATH, n.BOX_VELOCITY_PATH]
     if not with_model:
         main = rrb.Horizontal(
             _view3d("LiDAR", sensors),
-            _view3d("Ground truth", [n.voxel_path("gt"), *sensors[1:]]),
+            _view3d("Ground truth", [n.voxel_path("gt"), n.points_path(n.FLOW_GT), *sensors[1:]]),
         )
         return rrb.Blueprint(rrb.Vertical(camera, main, row_shares=[1, 1]), rrb.TimePanel(state="expanded", timeline=timeline), collapse_panels=False)
 
@@ -56,6 +56,13 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
         _view3d("Prediction", [n.voxel_path("pred"), *sensors[1:]]),
         _view3d("Ground truth", [n.voxel_path("gt"), *sensors[1:]]),
         _view3d("Errors", [n.voxel_path(n.error(e)) for e in n.ERROR_SETS] + sensors[1:]),
+    )
+    # motion: the ground truth's and the prediction's flow arrows, and the flow error on the true positives
+    flow = rrb.Horizontal(
+        _view3d("Flow: ground truth", [n.points_path(n.FLOW_GT), *sensors[1:]]),
+        _view3d("Flow: prediction", [n.points_path(n.FLOW_PRED), *sensors[1:]]),
+        _view3d("Flow error", [n.voxel_path(n.FLOW_ERROR), *sensors[1:]]),
+        name="Flow",
     )
     # the false negatives again, split by the decoder stage that lost them (occviz.layers.attribution);
     # only a model with decoder levels has them
@@ -79,13 +86,14 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
         series += [n.prefixed(n.metric("iou"), compare), n.prefixed(n.metric("miou"), compare)]
         cameras = rrb.Tabs(camera, *overlays, _cameras(f"Errors {compare} on images", [n.prefixed(n.overlay("errors"), compare)], f" errors {compare}"),
                            name="Camera")
-    tabs = rrb.Tabs(views3d, *why, *compared, *inputs, *levels, name="3D")
+    tabs = rrb.Tabs(views3d, *why, flow, *compared, *inputs, *levels, name="3D")
     side = rrb.Vertical(
         rrb.Tabs(
             rrb.TimeSeriesView(name="IoU", origin=n.METRICS_ROOT, contents=series),
             rrb.TimeSeriesView(name="Level recall", origin=n.metric("levels")),
         ),
-        rrb.Horizontal(rrb.Spatial2DView(name="BEV prediction", origin=n.bev("pred")), rrb.Spatial2DView(name="BEV ground truth", origin=n.bev("gt"))),
+        rrb.Horizontal(rrb.Spatial2DView(name="BEV prediction", origin=n.bev("pred")), rrb.Spatial2DView(name="BEV ground truth", origin=n.bev("gt")),
+                       rrb.Spatial2DView(name="BEV flow", origin=n.bev("flow"))),
         rrb.TextDocumentView(name="Summary", origin=n.SUMMARY),
     )
     return rrb.Blueprint(

@@ -70,6 +70,18 @@ class RerunSink:
     def __init__(self, recording: rr.RecordingStream):
         self.rec = recording
         self.rec.log(names.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._optional: set[str] = set()  # paths of layers a frame may lack (boxes, arrows), logged last frame
+        self._now: set[str] = set()
+
+    def _log_optional(self, path: str, archetype) -> None:
+        """Log a layer that some frames lack; ``log_frame`` clears it on the frames that do."""
+        self.rec.log(path, archetype)
+        self._now.add(path)
+
+    def _clear_stale(self) -> None:
+        for path in sorted(self._optional - self._now):
+            self.rec.log(path, rr.Clear(recursive=False))
+        self._optional, self._now = self._now, set()
 
     # --- one function per thing logged ----------------------------------------------------
     def log_time(self, layers: FrameLayers, rank: int | None = None) -> None:
@@ -81,7 +93,7 @@ class RerunSink:
     def log_ego(self, layers: FrameLayers) -> None:
         self.rec.log(names.EGO, _transform(layers.ego_to_global))
 
-    def log_camera(self, cam: CameraLayers) -> None:
+    def log_camera(self, cam: CameraLayers, boxes_on: bool = True) -> None:
         path = camera_path(cam.channel)
         h, w = cam.image_hw
         self.rec.log(path, _transform(cam.cam_to_ego))
@@ -90,10 +102,14 @@ class RerunSink:
         self.rec.log(names.camera_entity(cam.channel, "lidar"), rr.Points2D(cam.lidar_2d.positions, colors=cam.lidar_2d.colors, radii=2.0))
         for name, img in cam.overlays.items():
             self.rec.log(names.camera_entity(cam.channel, name), _jpeg(img))
+        lines = cam.lines.get(names.BOXES)
+        if boxes_on and lines is not None:
+            self._log_optional(names.camera_entity(cam.channel, names.BOXES),
+                               rr.LineStrips2D(lines.segments, colors=lines.colors, radii=rr.Radius.ui_points(1.5)))
 
     def log_cameras(self, layers: FrameLayers) -> None:
         for cam in layers.cameras.values():
-            self.log_camera(cam)
+            self.log_camera(cam, layers.boxes is not None)
 
     def log_lidar(self, layers: FrameLayers) -> None:
         self.rec.log(names.LIDAR, rr.Points3D(layers.lidar_3d.positions, colors=layers.lidar_3d.colors, radii=0.04))
@@ -105,6 +121,21 @@ class RerunSink:
     def log_points(self, layers: FrameLayers) -> None:
         for name, pts in layers.points.items():
             self.rec.log(names.points_path(name), rr.Points3D(pts.positions, colors=pts.colors, radii=0.06))
+
+    def log_boxes(self, layers: FrameLayers) -> None:
+        """The 3D boxes (class colours, category + instance labels) and their velocity arrows."""
+        b = layers.boxes
+        if b is None:
+            return
+        quats = [rr.Quaternion(xyzw=[0.0, 0.0, float(np.sin(y / 2)), float(np.cos(y / 2))]) for y in b.yaws]
+        self._log_optional(names.BOXES_PATH, rr.Boxes3D(centers=b.centers, half_sizes=b.sizes / 2, quaternions=quats,
+                                                        colors=b.colors, labels=b.labels))
+        arrows = b.arrows()
+        self._log_optional(names.BOX_VELOCITY_PATH, rr.Arrows3D(origins=arrows.origins, vectors=arrows.vectors, colors=arrows.colors))
+
+    def log_arrows(self, layers: FrameLayers) -> None:
+        for name, a in layers.arrows.items():
+            self._log_optional(names.points_path(name), rr.Arrows3D(origins=a.origins, vectors=a.vectors, colors=a.colors))
 
     def log_images(self, layers: FrameLayers) -> None:
         for name, img in layers.images.items():
@@ -121,8 +152,11 @@ class RerunSink:
         self.log_lidar(layers)
         self.log_voxels(layers)
         self.log_points(layers)
+        self.log_boxes(layers)
+        self.log_arrows(layers)
         self.log_images(layers)
         self.log_scalars(layers)
+        self._clear_stale()
 
     def log_summary(self, markdown: str) -> None:
         self.rec.log(names.SUMMARY, rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN), static=True)

@@ -28,7 +28,8 @@ from occviz.layers.names import (CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR
                                  layer_label, layer_names, layer_predicate, prefixed)
 from occviz.layers.summary import RAYIOU_ROWS, rayiou_value, scene_attribution, scene_rayiou
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
-from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_points, add_voxels, camera_node, node_name
+from occviz.sinks.viser.scene import (LayerNodes, add_arrows, add_boxes, add_camera, add_lidar, add_points, add_voxels, camera_node,
+                                      node_name)
 
 __all__ = ["ViserApp", "layer_label", "layer_names"]
 METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
@@ -71,7 +72,7 @@ class ViserApp:
         if mask_mode not in MASK_MODES:
             raise ValueError(f"unknown mask mode {mask_mode!r}; expected one of: {', '.join(MASK_MODES)}")
         # Layers ticked when the page opens (names or the groups "errors", "levels"; None = a default set).
-        default = {"camera", "pred"} if predictor is not None else {"camera", "gt", "lidar"}
+        default = {"camera", "pred", vocab.BOXES} if predictor is not None else {"camera", "gt", "lidar", vocab.BOXES}
         keep = layer_predicate(show) if show is not None else default.__contains__
         self.initially_shown = {layer for layer in self.layers if keep is None or keep(layer)}
         self.initial_mask_mode = mask_mode
@@ -198,6 +199,9 @@ class ViserApp:
                 with gui.add_folder("Errors"):
                     for e in ERROR_SETS:
                         checkbox(vocab.error(e))
+                with gui.add_folder("Flow", expand_by_default=False):
+                    for layer in (vocab.FLOW_PRED, vocab.FLOW_ERROR):
+                        checkbox(layer)
                 with gui.add_folder("Rays (RayIoU, first model)", expand_by_default=False):
                     # where each ray from the keyframe's own LiDAR hit the ground truth, by its outcome at 2 m
                     for layer in self.layers:
@@ -358,6 +362,17 @@ class ViserApp:
             return
         if layer == "lidar":
             key, draw = (i,), lambda scene, name: add_lidar(scene, name, L)
+        elif layer == vocab.BOXES:
+            if L.boxes is None:
+                self.nodes.drop(layer)  # a frame without boxes
+                return
+            key, draw = (i,), lambda scene, name: add_boxes(scene, name, L.boxes)
+        elif layer in vocab.FLOW_ARROWS:
+            arrows = L.arrows.get(self.key(layer))
+            if arrows is None:
+                self.nodes.drop(layer)  # no flow in the ground truth / this source's prediction
+                return
+            key, draw = (i, self.key(layer)), lambda scene, name: add_arrows(scene, name, arrows) if len(arrows) else None
         elif layer in vocab.RAY_LAYERS:  # points, not voxels: no mask or class filter applies
             pts = L.points.get(layer)
             if pts is None:

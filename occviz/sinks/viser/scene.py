@@ -17,7 +17,9 @@ import trimesh
 
 from occmodel import geometry
 from occmodel.data.frame import FRONT
+from occviz.layers.boxes import BoxSet
 from occviz.layers.frame import CameraLayers, FrameLayers, Points, Voxels
+from occviz.layers.shapes import Arrows
 from occviz.layers.names import camera_node, node_name  # noqa: F401 (camera_node: importable from here)
 
 # Voxel boxes are shrunk a little so neighbouring voxels keep a visible seam: a solid wall of
@@ -58,6 +60,29 @@ def add_points(scene, name: str, points: Points, point_size: float = 0.15):
     """A 3D points layer (``rays/<outcome>``: ray hit points in their outcome's colour)."""
     return scene.add_point_cloud(name, np.ascontiguousarray(points.positions, np.float32), np.ascontiguousarray(points.colors, np.uint8),
                                  point_size=point_size, point_shape="circle")
+
+
+def _segments(scene, name: str, a: np.ndarray, b: np.ndarray, colors: np.ndarray, line_width: float):
+    pts = np.ascontiguousarray(np.stack([a, b], axis=1), np.float32)  # (N, 2, 3)
+    cols = np.ascontiguousarray(np.repeat(np.asarray(colors, np.uint8)[:, None], 2, axis=1))
+    return scene.add_line_segments(name, pts, cols, line_width=line_width)
+
+
+def add_boxes(scene, name: str, boxes: BoxSet):
+    """The boxes' 12 edges each and their velocity arrows (a line from the centre), one line-segment node."""
+    from occmodel.geometry import BOX_EDGES
+
+    corners = boxes.corners()
+    a, b = corners[:, BOX_EDGES[:, 0]].reshape(-1, 3), corners[:, BOX_EDGES[:, 1]].reshape(-1, 3)
+    colors = np.repeat(boxes.colors, len(BOX_EDGES), axis=0)
+    v = boxes.arrows()
+    a, b = np.concatenate([a, v.origins]), np.concatenate([b, v.origins + v.vectors])
+    return _segments(scene, name, a, b, np.concatenate([colors, v.colors]), line_width=2.0)
+
+
+def add_arrows(scene, name: str, arrows: Arrows):
+    """Flow arrows as segments from each voxel centre, in their speed colours."""
+    return _segments(scene, name, arrows.origins, arrows.origins + arrows.vectors, arrows.colors, line_width=1.5)
 
 
 def add_camera(scene, name: str, cam: CameraLayers, image: np.ndarray, scale: float = 2.0):
