@@ -129,7 +129,7 @@ def test_every_layer_has_a_checkbox(app, tiny_predictor):
     want = {"camera", "lidar", "gt", "mask_camera", "mask_lidar", "input", "pred", "errors/tp", "errors/fp", "errors/fn",
             "errors/wrong_class", *(f"levels/{k}/{s}" for k in range(depth) for s in ("generated", "kept", "pruned")),
             "errors/fn/not_generated", *(f"errors/fn/pruned/{k}" for k in range(depth)), "errors/fn/head_free",
-            *names.RAY_LAYERS}
+            *names.RAY_LAYERS, "boxes", "flow/gt", "flow/pred", "flow/error"}
     assert set(app.toggles) == want
     assert len({layer_label(x) for x in want}) == len(want)  # labels unique: a client can address each one
 

@@ -7,7 +7,8 @@ arrows, and the error of a predicted flow.
   handful of arrows, not hundreds. Each arrow is ``ARROW_SECONDS`` of the motion, from the voxel's centre.
 - ``flow/error``: the true-positive voxels (occupied in both, inside the evaluation mask) coloured by
   |predicted flow - ground-truth flow| (m/s, ``ERROR_RANGE``), for a source whose prediction has flow.
-- ``bev/flow``: the ground truth's BEV, dimmed, with the ground-truth arrows over it.
+- ``bev/flow``: the ground truth's BEV, dimmed, with the ground-truth arrows over it, thinned again to one
+  per ``BEV_BLOCK`` square and ``BEV_SECONDS`` long (a BEV panel is a few hundred pixels wide).
 """
 
 from __future__ import annotations
@@ -23,14 +24,16 @@ BLOCK = 2  # arrows: one per BLOCK x BLOCK columns
 ARROW_SECONDS = 0.25  # an arrow shows this much motion: at 10 m/s 2.5 m, readable between blocks
 SPEED_RANGE = (0.0, 15.0)  # m/s, the colour scale (urban traffic)
 ERROR_RANGE = (0.0, 2.0)  # m/s
-BEV_SCALE = 4  # pixels per voxel of the BEV flow picture (arrows need room)
+BEV_SCALE = 2  # pixels per voxel of the BEV flow picture (bev_image's)
+BEV_BLOCK = 1.6  # metres: the BEV keeps one arrow per square this wide (its panel is a few hundred pixels)
+BEV_SECONDS = 1.0  # a BEV arrow shows this much motion
 
 
 def _speed_colors(speed: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Fast / large is warm: the viewer's turbo map, run from ``hi`` down to ``lo``."""
+    """Fast / large is warm: the viewer's turbo map (which puts small values at its warm end) on minus the speed."""
     from occviz.layers.frame import colormap
 
-    return colormap(speed, hi, lo)
+    return colormap(-np.asarray(speed, np.float64), -hi, -lo)
 
 
 def moving_voxels(occupied: np.ndarray, flow: np.ndarray) -> np.ndarray:
@@ -86,8 +89,11 @@ def bev_flow(labels: np.ndarray, arrows: Arrows) -> np.ndarray:
         row = n - (xy[:, 0] - geometry.GRID_MIN[0]) * per_m
         return np.stack([col, row], axis=1)
 
-    a = pixel(arrows.origins[:, :2].astype(np.float64))
-    b = pixel((arrows.origins[:, :2] + arrows.vectors[:, :2]).astype(np.float64))
-    for p, q, c in zip(np.rint(a).astype(int), np.rint(b).astype(int), arrows.colors):
-        cv2.arrowedLine(img, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), tuple(int(x) for x in c), 1, cv2.LINE_AA, tipLength=0.3)
+    xy = arrows.origins[:, :2].astype(np.float64)
+    _, first = np.unique(np.floor((xy - geometry.GRID_MIN[:2]) / BEV_BLOCK).astype(np.int64), axis=0, return_index=True)
+    keep = np.sort(first)
+    a = pixel(xy[keep])
+    b = pixel(xy[keep] + arrows.vectors[keep, :2] * (BEV_SECONDS / ARROW_SECONDS))
+    for p, q, c in zip(np.rint(a).astype(int), np.rint(b).astype(int), arrows.colors[keep]):
+        cv2.arrowedLine(img, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), tuple(int(x) for x in c), 2, cv2.LINE_AA, tipLength=0.3)
     return img
