@@ -208,3 +208,22 @@ def test_the_render_has_the_box_colour_on_the_projected_edges(scene):
     x0, y0 = p3["rect"][:2]
     patch = picture[int(round(v)) + y0 - 1:int(round(v)) + y0 + 2, int(round(u)) + x0 - 1:int(round(u)) + x0 + 2]
     assert (np.abs(patch.reshape(-1, 3).astype(int) - CAR).sum(1) < 60).any()
+
+
+def test_a_session_switches_the_boxes_and_their_wireframes_off(scene, tmp_path):
+    from rrdutil import Recording
+
+    from occviz.layers.names import layer_predicate
+    from occviz.sessions import parse_session
+    from occviz.sinks.filtered import FilteredSink
+    from occviz.sinks.rerun.sink import RerunSink, open_recording
+
+    _, layers, _ = scene
+    s = parse_session('[select]\nscenes = ["first"]\n[view]\nbackend = "rerun"\nlayers = ["camera", "lidar"]\n')
+    path = tmp_path / "off.rrd"
+    sink = FilteredSink(RerunSink(open_recording("off", save=path)), layer_predicate(s.layers))
+    sink.log_frame(layers)
+    sink.close()
+    paths = Recording(path).paths
+    assert "world/ego/cam_front/image" in paths and not [p for p in paths if p.endswith("boxes") or "boxes/" in p]
+    assert parse_session('[select]\nscenes = ["first"]\n[view]\nlayers = ["boxes", "flow"]\n').layers == ("boxes", "flow")  # names a session may list

@@ -55,38 +55,34 @@ def build(table_dir: Path, shown: str, sample_pos: dict[str, int], sample_time: 
     attributes = _rows(table_dir, shown, "attribute")
     attr_pos = {r.token: i for i, r in enumerate(attributes)}
     visibilities = {r.token for r in _rows(table_dir, shown, "visibility")}
-    ann_pos = {a.token: i for i, a in enumerate(anns)}
 
-    def problem(a, text: str) -> None:
-        s = sample_pos.get(a.sample_token)
-        if s is not None:
-            problems.setdefault(str(s), f"{where}: row {a.token} {text}")
+    def problem(i: int, text: str) -> None:
+        s = int(owner[i])
+        if s >= 0:
+            problems.setdefault(str(s), f"{where}: row {anns[i].token} {text}")
 
-    owner = np.full(len(anns), -1, np.int64)
-    category = np.full(len(anns), -1, np.int32)
-    attr_lists: list[list[int]] = []
-    box = np.empty((len(anns), 10), np.float64)
-    velocity = np.full((len(anns), 3), np.nan)
-    pts = np.empty((len(anns), 2), np.int32)
-    for i, a in enumerate(anns):
-        s = sample_pos.get(a.sample_token)
-        owner[i] = -1 if s is None else s
-        box[i] = (*a.translation, *a.size, *a.rotation)
-        pts[i] = (a.num_lidar_pts, a.num_radar_pts)
-        cat = instances.get(a.instance_token)
-        if cat is None:
-            problem(a, f"has instance_token {a.instance_token}, which is not in instance.json")
-        elif cat not in cat_pos:
-            problem(a, f"'s instance {a.instance_token} has category_token {cat}, which is not in category.json")
+    # Column by column (list comprehensions and numpy), not row by row: trainval has 1.2M annotations.
+    n = len(anns)
+    owner = np.array([sample_pos.get(a.sample_token, -1) for a in anns], np.int64)
+    box = np.array([(*a.translation, *a.size, *a.rotation) for a in anns], np.float64).reshape(n, 10)
+    pts = np.array([(a.num_lidar_pts, a.num_radar_pts) for a in anns], np.int32).reshape(n, 2)
+    cat_token = [instances.get(a.instance_token) for a in anns]
+    category = np.array([cat_pos.get(c, -1) if c is not None else -1 for c in cat_token], np.int32)
+    for i in np.flatnonzero(category < 0):
+        a = anns[i]
+        if cat_token[i] is None:
+            problem(i, f"has instance_token {a.instance_token}, which is not in instance.json")
         else:
-            category[i] = cat_pos[cat]
-        bad = [t for t in a.attribute_tokens if t not in attr_pos]
-        if bad:
-            problem(a, f"has attribute token {bad[0]}, which is not in attribute.json")
-        attr_lists.append([attr_pos[t] for t in a.attribute_tokens if t in attr_pos])
-        if visibilities and a.visibility_token not in visibilities:
-            problem(a, f"has visibility_token {a.visibility_token!r}, which is not in visibility.json")
-        velocity[i] = _velocity(a, anns, ann_pos, sample_pos, sample_time, problem)
+            problem(i, f"'s instance {a.instance_token} has category_token {cat_token[i]}, which is not in category.json")
+    attr_lists = [[attr_pos.get(t, -1) for t in a.attribute_tokens] for a in anns]
+    for i, lst in enumerate(attr_lists):
+        if -1 in lst:
+            problem(i, f"has attribute token {anns[i].attribute_tokens[lst.index(-1)]}, which is not in attribute.json")
+    if visibilities:
+        for i, a in enumerate(anns):
+            if a.visibility_token not in visibilities:
+                problem(i, f"has visibility_token {a.visibility_token!r}, which is not in visibility.json")
+    velocity = _velocities(anns, owner, box[:, :3], sample_pos, sample_time, problem)
     kept = np.flatnonzero(owner >= 0)  # an annotation of an unknown sample belongs to no keyframe
     order = kept[np.argsort(owner[kept], kind="stable")]
     counts = np.bincount(owner[order], minlength=n_samples)
@@ -110,34 +106,36 @@ def build(table_dir: Path, shown: str, sample_pos: dict[str, int], sample_time: 
     return arrays, meta
 
 
-def _velocity(a, anns, ann_pos, sample_pos, sample_time, problem) -> np.ndarray:
-    """The devkit's ``box_velocity`` (global frame, m/s) of annotation ``a``."""
-    nan = np.full(3, np.nan)
+def _velocities(anns, owner, translation, sample_pos, sample_time, problem) -> np.ndarray:
+    """The devkit's ``box_velocity`` (global frame, m/s) of every annotation: (A,3), NaN where none."""
+    n = len(anns)
+    ann_pos = {a.token: i for i, a in enumerate(anns)}
+    here = np.arange(n)
     ends = []
-    for link in (a.prev, a.next):
-        if not link:
-            ends.append(a)
-            continue
-        j = ann_pos.get(link)
-        if j is None:
-            problem(a, f"has prev/next {link}, which is not a sample_annotation token")
-            return nan
-        ends.append(anns[j])
-    if not a.prev and not a.next:
-        return nan
-    times = []
-    for e in ends:
-        s = sample_pos.get(e.sample_token)
-        t = None if s is None else sample_time[s]
-        if t is None:
-            problem(a, f"needs the timestamp of sample {e.sample_token} for its velocity, and sample.json has none")
-            return nan
-        times.append(t * 1e-6)
-    dt = times[1] - times[0]
-    limit = MAX_TIME_DIFF * (2 if a.prev and a.next else 1)
-    if dt > limit or dt <= 0:  # too far apart for an estimate (the devkit's rule); <= 0: no estimate either
-        return nan
-    return (np.asarray(ends[1].translation, np.float64) - np.asarray(ends[0].translation, np.float64)) / dt
+    for field in ("prev", "next"):
+        links = [getattr(a, field) for a in anns]
+        pos = np.array([ann_pos.get(t, -1) if t else i for i, t in enumerate(links)], np.int64)
+        for i in np.flatnonzero(pos < 0):
+            problem(i, f"has {field} {links[i]}, which is not a sample_annotation token")
+        ends.append(pos)
+    first, last = ends
+    has_prev, has_next = first != here, last != here
+    bad = (first < 0) | (last < 0)
+    first, last = np.where(bad, here, first), np.where(bad, here, last)
+    times = np.array([np.nan if t is None else t * 1e-6 for t in sample_time], np.float64)
+    end_owner = [np.array([sample_pos.get(anns[j].sample_token, -1) for j in e], np.int64) for e in (first, last)]
+    t0, t1 = (np.where(o >= 0, times[np.maximum(o, 0)], np.nan) for o in end_owner)
+    linked = (has_prev | has_next) & ~bad
+    for i in np.flatnonzero(linked & ~(np.isfinite(t0) & np.isfinite(t1))):
+        e = anns[first[i]] if not np.isfinite(t0[i]) else anns[last[i]]
+        problem(i, f"needs the timestamp of sample {e.sample_token} for its velocity, and sample.json has none")
+    dt = t1 - t0
+    limit = MAX_TIME_DIFF * np.where(has_prev & has_next, 2.0, 1.0)
+    # the devkit's rule: no estimate when the two annotations are too far apart; none either for dt <= 0
+    ok = linked & np.isfinite(dt) & (dt > 0) & (dt <= limit)
+    out = np.full((n, 3), np.nan)
+    out[ok] = (translation[last[ok]] - translation[first[ok]]) / dt[ok, None]
+    return out
 
 
 def empty(n_samples: int) -> dict:
