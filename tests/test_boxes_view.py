@@ -13,6 +13,7 @@ import pytest
 
 from occmodel.data.frame import Box
 from occmodel.data.nuscenes import NuScenes
+from test_boxes_reader import annotated, root  # noqa: F401 (fixtures: the real keyframe with hand-written annotations)
 
 SAMPLE = "ca9a282c9e77460f8360f564131a8af5"
 CAR = np.array([0, 150, 245])  # Occ3D's car colour (the palette), what vehicle.car boxes are drawn in
@@ -164,7 +165,7 @@ def test_viser_draws_every_edge_and_the_velocity(scene):
     frame, layers, tables = scene
 
     class Scene:
-        def add_line_segments(self, name, points, colors, line_width):
+        def add_line_segments(self, name, points, colors, **style):
             self.got = (name, points, colors)
             return self
 
@@ -227,3 +228,25 @@ def test_a_session_switches_the_boxes_and_their_wireframes_off(scene, tmp_path):
     paths = Recording(path).paths
     assert "world/ego/cam_front/image" in paths and not [p for p in paths if p.endswith("boxes") or "boxes/" in p]
     assert parse_session('[select]\nscenes = ["first"]\n[view]\nlayers = ["boxes", "flow"]\n').layers == ("boxes", "flow")  # names a session may list
+
+
+def test_the_viser_page_shows_the_tables_boxes_and_its_checkbox_hides_them(annotated):
+    from test_boxes_reader import SAMPLE as KEY
+
+    from occviz.pipeline.show import viser_app
+
+    root, rows, _ = annotated
+    ds = NuScenes(root)
+    app = viser_app(ds, "scene-0061", None, port=0)
+    app.serve()
+    try:
+        shown = app.nodes._shown["boxes"]
+        assert "/boxes" in app.nodes.names() and shown.handle.visible  # ticked by default
+        on_key = [r for r in rows if r["sample_token"] == KEY]
+        assert len(app.frame(0).layers.boxes) == len(on_key) == 4
+        app.toggles["boxes"].value = False
+        app.refresh()
+        assert not app.nodes._shown["boxes"].handle.visible
+        assert app.errors == []
+    finally:
+        app.stop()

@@ -137,7 +137,7 @@ def test_viser_draws_the_arrows_from_each_voxel(layer):
     layers = sensor_layers(flow_frame())
 
     class Scene:
-        def add_line_segments(self, name, points, colors, line_width):
+        def add_line_segments(self, name, points, colors, **style):
             self.points = points
             return self
 

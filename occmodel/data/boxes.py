@@ -128,7 +128,7 @@ def _velocities(anns, owner, translation, sample_pos, sample_time, problem) -> n
     linked = (has_prev | has_next) & ~bad
     for i in np.flatnonzero(linked & ~(np.isfinite(t0) & np.isfinite(t1))):
         e = anns[first[i]] if not np.isfinite(t0[i]) else anns[last[i]]
-        problem(i, f"needs the timestamp of sample {e.sample_token} for its velocity, and sample.json has none")
+        problem(i, f"needs the timestamp of sample {e.sample_token} for its velocity; sample.json has none for it")
     dt = t1 - t0
     limit = MAX_TIME_DIFF * np.where(has_prev & has_next, 2.0, 1.0)
     # the devkit's rule: no estimate when the two annotations are too far apart; none either for dt <= 0

@@ -257,7 +257,8 @@ class ViserApp:
                 self.iou_table = gui.add_markdown("")
             with gui.add_folder("Bird's-eye view", expand_by_default=False):
                 blank = np.zeros((8, 8, 3), np.uint8)
-                self.bev = {vocab.bev("pred"): gui.add_image(blank, label="BEV prediction"), vocab.bev("gt"): gui.add_image(blank, label="BEV ground truth")}
+                self.bev = {vocab.bev("pred"): gui.add_image(blank, label="BEV prediction"), vocab.bev("gt"): gui.add_image(blank, label="BEV ground truth"),
+                            vocab.bev("flow"): gui.add_image(blank, label="BEV flow (ground truth)")}
 
     # --- the model selector ---------------------------------------------------------------------------
     def model_index(self) -> int:

@@ -62,10 +62,11 @@ def add_points(scene, name: str, points: Points, point_size: float = 0.15):
                                  point_size=point_size, point_shape="circle")
 
 
-def _segments(scene, name: str, a: np.ndarray, b: np.ndarray, colors: np.ndarray, line_width: float):
+def _segments(scene, name: str, a: np.ndarray, b: np.ndarray, colors: np.ndarray, pixels: float):
+    """Segments a[i]-b[i] (N,3), ``pixels`` wide on screen whatever the zoom."""
     pts = np.ascontiguousarray(np.stack([a, b], axis=1), np.float32)  # (N, 2, 3)
     cols = np.ascontiguousarray(np.repeat(np.asarray(colors, np.uint8)[:, None], 2, axis=1))
-    return scene.add_line_segments(name, pts, cols, line_width=line_width)
+    return scene.add_line_segments(name, pts, cols, thickness=pixels, thickness_units="screen")
 
 
 def add_boxes(scene, name: str, boxes: BoxSet):
@@ -77,12 +78,12 @@ def add_boxes(scene, name: str, boxes: BoxSet):
     colors = np.repeat(boxes.colors, len(BOX_EDGES), axis=0)
     v = boxes.arrows()
     a, b = np.concatenate([a, v.origins]), np.concatenate([b, v.origins + v.vectors])
-    return _segments(scene, name, a, b, np.concatenate([colors, v.colors]), line_width=2.0)
+    return _segments(scene, name, a, b, np.concatenate([colors, v.colors]), pixels=2.0)
 
 
 def add_arrows(scene, name: str, arrows: Arrows):
     """Flow arrows as segments from each voxel centre, in their speed colours."""
-    return _segments(scene, name, arrows.origins, arrows.origins + arrows.vectors, arrows.colors, line_width=1.5)
+    return _segments(scene, name, arrows.origins, arrows.origins + arrows.vectors, arrows.colors, pixels=1.5)
 
 
 def add_camera(scene, name: str, cam: CameraLayers, image: np.ndarray, scale: float = 2.0):
