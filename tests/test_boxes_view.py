@@ -13,7 +13,7 @@ import pytest
 
 from occmodel.data.frame import Box
 from occmodel.data.nuscenes import NuScenes
-from test_boxes_reader import annotated, root  # noqa: F401 (fixtures: the real keyframe with hand-written annotations)
+from test_boxes_reader import annotated, root, tok  # noqa: F401 (fixtures: the real keyframe with hand-written annotations)
 
 SAMPLE = "ca9a282c9e77460f8360f564131a8af5"
 CAR = np.array([0, 150, 245])  # Occ3D's car colour (the palette), what vehicle.car boxes are drawn in
@@ -250,3 +250,32 @@ def test_the_viser_page_shows_the_tables_boxes_and_its_checkbox_hides_them(annot
         assert app.errors == []
     finally:
         app.stop()
+
+
+def test_occviz_render_draws_the_tables_boxes_on_the_cameras(annotated, tmp_path):
+    """The whole path: tables -> reader -> layers -> ``occviz render``; the car's edges, projected here from
+    its sample_annotation row by the devkit's chain, are car-coloured in the picture's CAM_FRONT panel."""
+    import cv2
+    from typer.testing import CliRunner
+
+    from occviz.cli import app
+
+    root, rows, _ = annotated
+    out = tmp_path / "frame.png"
+    r = CliRunner().invoke(app, ["render", SAMPLE, "--dataroot", str(root), "--no-model", "--overlay", "none", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    picture = cv2.cvtColor(cv2.imread(str(out)), cv2.COLOR_BGR2RGB)
+    panel = next(p for p in json.loads(out.with_suffix(".json").read_text())["frames"][0]["panels"] if p["name"] == "cam/cam_front")
+    x0, y0, w, _ = panel["rect"]
+    t = Tables(root)
+    a1 = next(r for r in rows if r["token"] == tok("A1"))  # car A on the keyframe
+    cam = t.in_camera("CAM_FRONT", devkit_corners(a1["translation"], a1["size"], quat_matrix(a1["rotation"])))
+    assert (cam[2] > 1).all()  # wholly in front: every edge drawn uncut
+    uv = view_points(cam, t.sd["CAM_FRONT"][1]["camera_intrinsic"])[:2].T
+    s = w / 1600
+    hits = 0
+    for i, j in EDGES:
+        u, v = ((uv[i] + uv[j]) / 2 + 0.5) * s - 0.5
+        patch = picture[int(round(v)) + y0 - 1:int(round(v)) + y0 + 2, int(round(u)) + x0 - 1:int(round(u)) + x0 + 2]
+        hits += bool((np.abs(patch.reshape(-1, 3).astype(int) - CAR).sum(1) < 60).any())
+    assert hits >= 11
