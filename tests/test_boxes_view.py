@@ -279,3 +279,21 @@ def test_occviz_render_draws_the_tables_boxes_on_the_cameras(annotated, tmp_path
         patch = picture[int(round(v)) + y0 - 1:int(round(v)) + y0 + 2, int(round(u)) + x0 - 1:int(round(u)) + x0 + 2]
         hits += bool((np.abs(patch.reshape(-1, 3).astype(int) - CAR).sum(1) < 60).any())
     assert hits >= 11
+
+
+def test_a_frame_without_boxes_clears_the_previous_frames(scene, tmp_path):
+    import dataclasses
+
+    from rrdutil import Recording
+
+    from occviz.sinks.rerun.sink import RerunSink, open_recording
+
+    _, layers, _ = scene
+    path = tmp_path / "two.rrd"
+    sink = RerunSink(open_recording("two", save=path))
+    sink.log_frame(layers)
+    sink.log_frame(dataclasses.replace(layers, index=1, boxes=None))  # the next keyframe has no boxes
+    sink.close()
+    rec = Recording(path)
+    for p in ("world/ego/boxes", "world/ego/boxes/velocity", "world/ego/cam_front/boxes"):
+        assert rec.frames(p, "Clear:is_recursive") == [1], p  # not left on screen from frame 0
