@@ -145,3 +145,35 @@ def test_viser_draws_the_arrows_from_each_voxel(layer):
     add_arrows(s, "/occ/flow/gt", layers.arrows[layer])
     assert s.points.shape == (4, 2, 3)
     np.testing.assert_allclose(s.points[:, 1] - s.points[:, 0], [[0.75, 1.0, 0.0]] * 4, atol=1e-6)
+
+
+def test_a_prediction_with_flow_gets_arrows_and_an_error_layer_on_its_true_positives():
+    from types import SimpleNamespace
+
+    from occmodel.eval.metrics import frame_metrics
+    from occmodel.pipeline.frames import FrameScores
+    from occviz.layers.frame import add_model_layers, sensor_layers
+
+    frame = flow_frame()
+    gt = frame.gt
+    labels = gt.semantics.copy()
+    labels[100:104, 50:53, 4] = FREE  # the car's top layer missed: those voxels are no true positives
+    labels[150, 150, 3] = 4  # a false positive, moving in the prediction
+    flow = gt.flow.copy()
+    flow[150, 150, 3] = (2.0, 0.0)
+    flow[100:104, 50:53, 2:4] += (0.5, 0.0)  # the car's flow 0.5 m/s off
+    pred = SimpleNamespace(labels=labels, flow=flow, fused=None, levels=[])
+    mask = np.ones(labels.shape, bool)
+    layers = sensor_layers(frame)
+    add_model_layers(layers, frame, pred, mask, FrameScores(metrics=frame_metrics(labels, gt.semantics, mask)))
+    tp = (labels != FREE) & (gt.semantics != FREE) & mask
+    err = layers.voxels["flow/error"]
+    assert {tuple(i) for i in err.indices} == {tuple(i) for i in np.argwhere(tp)}
+    car = {tuple(c) for i, c in zip(err.indices, err.colors) if 100 <= i[0] < 104 and 50 <= i[1] < 53}
+    still = {tuple(c) for i, c in zip(err.indices, err.colors) if not (100 <= i[0] < 104 and 50 <= i[1] < 53)}
+    assert len(car) == 1 and len(still) == 1 and car != still  # 0.5 m/s off vs exact
+    arrows = layers.arrows["flow/pred"]
+    # the car's 4 blocks (their highest moving voxel now at z 3) and the false positive's block
+    want = hand_count(labels, flow)
+    assert len(want) == 5 and len(arrows) == 5
+
