@@ -113,7 +113,7 @@ def test_only_cam_back_draws_the_block_behind_the_ego(block_recording):
 def test_default_layout_is_a_2x3_grid_of_the_six_cameras(block_recording):
     _, _, path, _ = block_recording
     layout = Layout(path)
-    for grid, layers in (("Cameras + LiDAR", ["image", "lidar"]), ("Prediction on images", ["overlay/pred"]),
+    for grid, layers in (("Cameras + LiDAR", ["image", "lidar", "boxes"]), ("Prediction on images", ["overlay/pred"]),
                          ("Errors on images", ["overlay/errors"])):
         columns, views = layout.grid(grid)
         assert columns == 3, grid
