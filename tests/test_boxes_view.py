@@ -244,6 +244,17 @@ def test_the_viser_page_shows_the_tables_boxes_and_its_checkbox_hides_them(annot
         assert "/boxes" in app.nodes.names() and shown.handle.visible  # ticked by default
         on_key = [r for r in rows if r["sample_token"] == KEY]
         assert len(app.frame(0).layers.boxes) == len(on_key) == 4
+        # the camera images (frustums, camera panel) carry the wireframes: car A's edges, projected here
+        vf = app.frame(0)
+        drawn, plain = vf.camera_image("CAM_FRONT", None, True), vf.camera_image("CAM_FRONT", None, False)
+        t = Tables(root)
+        a1 = next(r for r in rows if r["token"] == tok("A1"))
+        cam = t.in_camera("CAM_FRONT", devkit_corners(a1["translation"], a1["size"], quat_matrix(a1["rotation"])))
+        uv = view_points(cam, t.sd["CAM_FRONT"][1]["camera_intrinsic"])[:2].T
+        s = drawn.shape[1] / 1600
+        near_car = lambda img, u, v: (np.abs(img[v - 1:v + 2, u - 1:u + 2].reshape(-1, 3).astype(int) - CAR).sum(1) < 60).any()  # noqa: E731
+        mids = [tuple(int(round(c)) for c in ((uv[i] + uv[j]) / 2 + 0.5) * s - 0.5) for i, j in EDGES]
+        assert sum(near_car(drawn, u, v) for u, v in mids) >= 11 and sum(near_car(plain, u, v) for u, v in mids) <= 2
         app.toggles["boxes"].value = False
         app.refresh()
         assert not app.nodes._shown["boxes"].handle.visible

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from occmodel import geometry
@@ -115,3 +116,12 @@ def wireframes(boxes: BoxSet, ego_to_cam: np.ndarray, K: np.ndarray, image_hw: t
     if not segs:
         return Lines2D.empty()
     return Lines2D(np.concatenate(segs).astype(np.float32), np.concatenate(cols).astype(np.uint8))
+
+
+def draw_wireframes(img: np.ndarray, lines: Lines2D, sx: float = 1.0, sy: float = 1.0, thickness: int = 1) -> None:
+    """Image segments drawn over ``img`` (in place), their coordinates scaled by (sx, sy) for a resized
+    picture, pixel centres kept (u' = (u + 0.5) sx - 0.5)."""
+    for (p, q), c in zip(lines.segments.astype(np.float64), lines.colors):
+        a = (int(round((p[0] + 0.5) * sx - 0.5)), int(round((p[1] + 0.5) * sy - 0.5)))
+        b = (int(round((q[0] + 0.5) * sx - 0.5)), int(round((q[1] + 0.5) * sy - 0.5)))
+        cv2.line(img, a, b, tuple(int(x) for x in c), thickness, cv2.LINE_AA)

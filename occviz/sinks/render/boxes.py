@@ -1,6 +1,6 @@
-"""Boxes and flow in the rendered pictures: box wireframes over a 3D panel (its virtual camera), box
-footprints over a BEV panel (its orthographic camera), and a camera's wireframes (``CameraLayers.lines``)
-over that camera's picture at the panel's scale."""
+"""Boxes in the rendered pictures: box wireframes over a 3D panel (its virtual camera) and box footprints
+with velocity arrows over a BEV panel (its orthographic camera). The camera panels' wireframes are the
+viewer's (``occviz.layers.boxes.draw_wireframes``)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import numpy as np
 
 from occmodel import geometry
 from occviz.layers.boxes import BoxSet
-from occviz.layers.shapes import Lines2D
 from occviz.sinks.render.camera import Camera
 
 NEAR = 0.1  # metres: edges are cut at this depth in front of a panel's camera
@@ -18,13 +17,6 @@ NEAR = 0.1  # metres: edges are cut at this depth in front of a panel's camera
 def _line(img: np.ndarray, p, q, color, thickness: int) -> None:
     cv2.line(img, (int(round(p[0])), int(round(p[1]))), (int(round(q[0])), int(round(q[1]))),
              tuple(int(c) for c in color), thickness, cv2.LINE_AA)
-
-
-def draw_segments(img: np.ndarray, lines: Lines2D, sx: float = 1.0, sy: float = 1.0, thickness: int = 1) -> None:
-    """Image segments drawn over ``img`` (in place), their coordinates scaled by (sx, sy) with pixel
-    centres kept (u' = (u + 0.5) sx - 0.5, as ``scaled_intrinsics``)."""
-    for (p, q), c in zip(lines.segments.astype(np.float64), lines.colors):
-        _line(img, ((p[0] + 0.5) * sx - 0.5, (p[1] + 0.5) * sy - 0.5), ((q[0] + 0.5) * sx - 0.5, (q[1] + 0.5) * sy - 0.5), c, thickness)
 
 
 def draw_boxes_3d(view: np.ndarray, boxes: BoxSet, camera: Camera, thickness: int = 1) -> None:

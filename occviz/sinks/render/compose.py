@@ -26,11 +26,11 @@ import cv2
 import numpy as np
 
 from occmodel.runtime.errors import DataError
-from occviz.layers.boxes import BoxSet
+from occviz.layers.boxes import BoxSet, draw_wireframes
 from occviz.layers.frame import COMPARE_COLORS, ERROR_COLORS, Voxels
 from occviz.layers.shapes import Lines2D
 from occviz.sinks.render.bev import fit_bev
-from occviz.sinks.render.boxes import draw_boxes_3d, draw_footprints, draw_segments
+from occviz.sinks.render.boxes import draw_boxes_3d, draw_footprints
 from occviz.sinks.render.camera import Camera, CameraSpec, bev_camera, scaled_intrinsics
 from occviz.sinks.render.raster import BACKGROUND, render_voxels
 
@@ -275,7 +275,7 @@ def compose(
                 continue
             small, r, sx, sy = _fit(view.image, rects[name])
             if view.lines is not None:
-                draw_segments(small, view.lines, sx, sy, line)
+                draw_wireframes(small, view.lines, sx, sy, line)
             x, y, w, h = r
             img[y:y + h, x:x + w] = small
             _caption(img, channel.removeprefix("CAM_").replace("_", " ").lower(), x + 2, y + 2, scale * 0.8)

@@ -354,12 +354,13 @@ class ViserApp:
         on = self.toggles[layer].value
         if layer == "camera":  # one frustum per camera, all under the one checkbox
             wanted = self.key(image) if image != "camera" else None
+            boxes = self.toggles[vocab.BOXES].value  # the boxes layer brings their wireframes on the images
             for ch in dict.fromkeys([*self.channels, *L.cameras]):
                 if ch not in L.cameras:
                     self.nodes.drop(camera_node(ch))  # a frame without this camera
                     continue
-                self._show(camera_node(ch), on, i, (i, wanted),
-                           lambda scene, name, ch=ch: add_camera(scene, name, L.cameras[ch], vf.camera_image(ch, wanted)))
+                self._show(camera_node(ch), on, i, (i, wanted, boxes),
+                           lambda scene, name, ch=ch: add_camera(scene, name, L.cameras[ch], vf.camera_image(ch, wanted, boxes)))
             return
         if layer == "lidar":
             key, draw = (i,), lambda scene, name: add_lidar(scene, name, L)
@@ -410,10 +411,11 @@ class ViserApp:
         """The panel camera's image, with the overlay "camera image" picks (for the selected model)."""
         ch = self.panel_camera.value
         wanted = self.key(image) if image != "camera" else None
-        key = (i, ch, wanted)
+        boxes = self.toggles[vocab.BOXES].value
+        key = (i, ch, wanted, boxes)
         if key == self._camera_panel_key:
             return
-        img = vf.camera_image(ch, wanted)
+        img = vf.camera_image(ch, wanted, boxes)
         self.camera_panel.image = img if img is not None else np.zeros((9, 16, 3), np.uint8)  # None: this frame lacks that camera
         self._camera_panel_key = key
 

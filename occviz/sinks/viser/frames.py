@@ -15,8 +15,9 @@ import numpy as np
 
 from occmodel import geometry
 from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
+from occviz.layers.boxes import draw_wireframes
 from occviz.layers.frame import MASK_MODES, FrameLayers, Voxels, is_masked
-from occviz.layers.names import model_of, prefixed
+from occviz.layers.names import BOXES, model_of, prefixed
 
 ALL_CLASSES = "all classes"
 CLASS_CHOICES = (ALL_CLASSES, *CLASS_NAMES[:NUM_SEMANTIC])
@@ -47,14 +48,21 @@ class ViewFrame:
     seconds: dict[str, float] = field(default_factory=dict)  # load / describe (inference included)
     overlays: dict[tuple[str, str], Picture] = field(default_factory=dict)  # (channel, "overlay/pred") -> image
 
-    def camera_image(self, channel: str, overlay: str | None = None) -> np.ndarray | None:
+    def camera_image(self, channel: str, overlay: str | None = None, boxes: bool = False) -> np.ndarray | None:
         """What a camera shows: its image, or ``overlay`` over it where the frame has that overlay
-        (a frame without ground truth has no error overlay: the image then). None: no such camera."""
+        (a frame without ground truth has no error overlay: the image then), with the 3D boxes'
+        wireframes drawn over it when ``boxes`` (and the frame has boxes). None: no such camera."""
         cam = self.layers.cameras.get(channel)
         if cam is None:
             return None
         pic = self.overlays.get((channel, overlay)) if overlay else None
-        return pic.array() if pic is not None else cam.image
+        img = pic.array() if pic is not None else cam.image
+        lines = cam.lines.get(BOXES)
+        if boxes and self.layers.boxes is not None and lines is not None and len(lines):
+            img = np.ascontiguousarray(img).copy()  # the cached picture stays as it is
+            h, w = cam.image_hw  # the lines are in the original image's pixels; the shown one is smaller
+            draw_wireframes(img, lines, img.shape[1] / w, img.shape[0] / h, 2)
+        return img
 
 
 def shrink(image: np.ndarray, width: int = IMAGE_WIDTH) -> np.ndarray:
