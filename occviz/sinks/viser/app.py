@@ -28,7 +28,8 @@ from occviz.layers.names import (CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR
                                  layer_label, layer_names, layer_predicate, prefixed)
 from occviz.layers.summary import RAYIOU_ROWS, rayiou_value, scene_attribution, scene_rayiou
 from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
-from occviz.sinks.viser.scene import LayerNodes, add_camera, add_lidar, add_points, add_voxels, camera_node, node_name
+from occviz.sinks.viser.scene import (LayerNodes, add_arrows, add_boxes, add_camera, add_lidar, add_points, add_voxels, camera_node,
+                                      node_name)
 
 __all__ = ["ViserApp", "layer_label", "layer_names"]
 METRIC_LABELS = {"miou": "mIoU", "iou": "IoU", "precision": "precision", "recall": "recall"}
@@ -71,7 +72,7 @@ class ViserApp:
         if mask_mode not in MASK_MODES:
             raise ValueError(f"unknown mask mode {mask_mode!r}; expected one of: {', '.join(MASK_MODES)}")
         # Layers ticked when the page opens (names or the groups "errors", "levels"; None = a default set).
-        default = {"camera", "pred"} if predictor is not None else {"camera", "gt", "lidar"}
+        default = {"camera", "pred", vocab.BOXES} if predictor is not None else {"camera", "gt", "lidar", vocab.BOXES}
         keep = layer_predicate(show) if show is not None else default.__contains__
         self.initially_shown = {layer for layer in self.layers if keep is None or keep(layer)}
         self.initial_mask_mode = mask_mode
@@ -198,6 +199,9 @@ class ViserApp:
                 with gui.add_folder("Errors"):
                     for e in ERROR_SETS:
                         checkbox(vocab.error(e))
+                with gui.add_folder("Flow", expand_by_default=False):
+                    for layer in (vocab.FLOW_PRED, vocab.FLOW_ERROR):
+                        checkbox(layer)
                 with gui.add_folder("Rays (RayIoU, first model)", expand_by_default=False):
                     # where each ray from the keyframe's own LiDAR hit the ground truth, by its outcome at 2 m
                     for layer in self.layers:
@@ -253,7 +257,8 @@ class ViserApp:
                 self.iou_table = gui.add_markdown("")
             with gui.add_folder("Bird's-eye view", expand_by_default=False):
                 blank = np.zeros((8, 8, 3), np.uint8)
-                self.bev = {vocab.bev("pred"): gui.add_image(blank, label="BEV prediction"), vocab.bev("gt"): gui.add_image(blank, label="BEV ground truth")}
+                self.bev = {vocab.bev("pred"): gui.add_image(blank, label="BEV prediction"), vocab.bev("gt"): gui.add_image(blank, label="BEV ground truth"),
+                            vocab.bev("flow"): gui.add_image(blank, label="BEV flow (ground truth)")}
 
     # --- the model selector ---------------------------------------------------------------------------
     def model_index(self) -> int:
@@ -349,15 +354,27 @@ class ViserApp:
         on = self.toggles[layer].value
         if layer == "camera":  # one frustum per camera, all under the one checkbox
             wanted = self.key(image) if image != "camera" else None
+            boxes = self.toggles[vocab.BOXES].value  # the boxes layer brings their wireframes on the images
             for ch in dict.fromkeys([*self.channels, *L.cameras]):
                 if ch not in L.cameras:
                     self.nodes.drop(camera_node(ch))  # a frame without this camera
                     continue
-                self._show(camera_node(ch), on, i, (i, wanted),
-                           lambda scene, name, ch=ch: add_camera(scene, name, L.cameras[ch], vf.camera_image(ch, wanted)))
+                self._show(camera_node(ch), on, i, (i, wanted, boxes),
+                           lambda scene, name, ch=ch: add_camera(scene, name, L.cameras[ch], vf.camera_image(ch, wanted, boxes)))
             return
         if layer == "lidar":
             key, draw = (i,), lambda scene, name: add_lidar(scene, name, L)
+        elif layer == vocab.BOXES:
+            if L.boxes is None:
+                self.nodes.drop(layer)  # a frame without boxes
+                return
+            key, draw = (i,), lambda scene, name: add_boxes(scene, name, L.boxes)
+        elif layer in vocab.FLOW_ARROWS:
+            arrows = L.arrows.get(self.key(layer))
+            if arrows is None:
+                self.nodes.drop(layer)  # no flow in the ground truth / this source's prediction
+                return
+            key, draw = (i, self.key(layer)), lambda scene, name: add_arrows(scene, name, arrows) if len(arrows) else None
         elif layer in vocab.RAY_LAYERS:  # points, not voxels: no mask or class filter applies
             pts = L.points.get(layer)
             if pts is None:
@@ -394,10 +411,11 @@ class ViserApp:
         """The panel camera's image, with the overlay "camera image" picks (for the selected model)."""
         ch = self.panel_camera.value
         wanted = self.key(image) if image != "camera" else None
-        key = (i, ch, wanted)
+        boxes = self.toggles[vocab.BOXES].value
+        key = (i, ch, wanted, boxes)
         if key == self._camera_panel_key:
             return
-        img = vf.camera_image(ch, wanted)
+        img = vf.camera_image(ch, wanted, boxes)
         self.camera_panel.image = img if img is not None else np.zeros((9, 16, 3), np.uint8)  # None: this frame lacks that camera
         self._camera_panel_key = key
 
