@@ -42,11 +42,14 @@ def relabelled(sem: np.ndarray, seed: int, fraction: float = 0.1) -> np.ndarray:
 
 
 def assert_identical(sem, origins, dirs, rays=None):
-    a_lab, a_dep = R.cast(sem, origins, dirs, rays=rays, engine="torch")
-    b_lab, b_dep = R.cast(sem, origins, dirs, rays=rays, engine="compiled")
+    a_lab, a_dep, a_idx = R.cast(sem, origins, dirs, rays=rays, engine="torch", index=True)
+    b_lab, b_dep, b_idx = R.cast(sem, origins, dirs, rays=rays, engine="compiled", index=True)
     assert a_lab.dtype == b_lab.dtype == R.torch.uint8 and a_dep.dtype == b_dep.dtype == R.torch.float32
     bad = np.flatnonzero((a_lab != b_lab).numpy() | (a_dep != b_dep).numpy())
     assert len(bad) == 0, f"{len(bad)} of {len(a_lab)} rays differ, first {bad[:5]}"
+    hit = ((a_lab != FREE) & (a_dep >= 0)).numpy()  # a surface hit (not a ray that never enters the grid)
+    assert (a_idx.numpy()[hit] == b_idx.numpy()[hit]).all()  # the same voxel hit
+    assert (sem.reshape(-1)[b_idx.numpy()[hit]] == b_lab.numpy()[hit]).all()  # and it holds the label returned
     return a_lab.numpy(), a_dep.numpy()
 
 

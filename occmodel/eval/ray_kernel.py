@@ -26,7 +26,8 @@ AVAILABLE = njit is not None
 def _traverse(lab, nx, ny, nz, o, d, free, max_steps, out_lab, out_t, out_idx):
     """``lab`` flat [x, y, z] uint8 labels; ``o``, ``d`` (N, 3) float64 origins and unit directions
     in voxel units; fills ``out_lab`` (label), ``out_t`` (depth in voxels, -1 for a ray that never
-    enters) and ``out_idx`` (flat index of the voxel hit, -1 for none)."""
+    enters) and ``out_idx`` (flat index of the voxel hit; -1 for a ray that leaves the grid without
+    a hit, 0 for one that never enters)."""
     inf = math.inf
     size = (nx, ny, nz)
     for i in range(o.shape[0]):
@@ -48,7 +49,7 @@ def _traverse(lab, nx, ny, nz, o, d, free, max_steps, out_lab, out_t, out_idx):
         tx = (vx + px - ox) / dx if dx != 0 else inf
         ty = (vy + py - oy) / dy if dy != 0 else inf
         tz = (vz + pz - oz) / dz if dz != 0 else inf
-        res_lab, res_t, res_idx = lab[0], -1.0, -1
+        res_lab, res_t, res_idx = lab[0], -1.0, 0  # the kernel's initial values: voxel (0, 0, 0), depth -1
         was = False
         for it in range(max_steps + 1):
             if 0 <= vx < nx and 0 <= vy < ny and 0 <= vz < nz:
@@ -58,7 +59,7 @@ def _traverse(lab, nx, ny, nz, o, d, free, max_steps, out_lab, out_t, out_idx):
                     break
                 was = True
             elif was:
-                res_lab, res_t = free, t_grid
+                res_lab, res_t, res_idx = free, t_grid, -1
                 break
             elif (vx < 0 and sx < 0) or (vx >= nx and sx > 0) or (vy < 0 and sy < 0) or (vy >= ny and sy > 0) \
                     or (vz < 0 and sz < 0) or (vz >= nz and sz > 0):
@@ -75,7 +76,14 @@ def _traverse(lab, nx, ny, nz, o, d, free, max_steps, out_lab, out_t, out_idx):
         out_lab[i], out_t[i], out_idx[i] = res_lab, res_t, res_idx
 
 
-_compiled = njit(cache=True, nogil=True)(_traverse) if AVAILABLE else None
+def _compile(fn):
+    try:  # compiled once per installation, then loaded from numba's cache
+        return njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # no writable cache folder anywhere: compiled in each process instead
+        return njit(nogil=True)(fn)
+
+
+_compiled = _compile(_traverse) if AVAILABLE else None
 
 
 def traverse(labels: np.ndarray, o: np.ndarray, d: np.ndarray, free: int, max_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -25,7 +25,13 @@ Protocol:
   classes whose GT + PRED is not 0 (0/0 classes are skipped, numpy.nanmean in the reference), and
   RayIoU the mean of the three. ``mask_camera`` is not used.
 
-How :func:`cast` is fast without a compiled kernel: all rays advance together, one torch operation
+Engines: on a CPU :func:`cast` runs :mod:`occmodel.eval.ray_kernel` (numba): one ray after another,
+voxel by voxel, each stopping at its first surface, the distances computed as below. Where numba is
+missing, and on CUDA, the torch cast runs; both give the same labels and depths bit for bit.
+:func:`reference_path` runs RayIoU as it was before the compiled cast (torch, and each keyframe's origins
+found by walking its scene again), the benchmark's same-run baseline.
+
+How the torch cast is fast without a compiled kernel: all rays advance together, one torch operation
 per step for every ray still going. Each step jumps across the largest box around the current voxel
 that a capped Chebyshev distance transform of the occupancy proves empty, leaving it where the ray
 does (a box of one voxel is exactly the kernel's single step, tie rule included). Near surfaces the
@@ -198,7 +204,7 @@ ENGINES: tuple[str, ...] = ("auto", "compiled", "torch")
 
 
 def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, rays=None,
-         slab: int = SLAB_MAX, engine: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+         slab: int = SLAB_MAX, index: bool = False, engine: str | None = None) -> tuple[torch.Tensor, ...]:
     """Cast every direction from every origin through a label volume.
 
     ``labels`` (200, 200, 16) class ids indexed [x, y, z]; ``origins`` (T, 3) metres in the ego
@@ -208,7 +214,10 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
     (:mod:`occmodel.eval.ray_kernel`, one ray after another, CPU), ``torch`` (every ray at once,
     the jumps below; CPU or CUDA) or ``auto`` (None: :func:`default_engine`), the same results.
     With ``torch``, ``jump=1`` steps voxel by voxel everywhere (slower, same result); ``slab=1`` turns
-    the one-layer boxes off."""
+    the one-layer boxes off.
+    ``index``: also (T*D,) int64, the flat [x, y, z] index (x * 3200 + y * 16 + z) of the voxel that
+    gave each ray its label (the kernel's ``coord_index``, where per-voxel values such as flow are read;
+    unspecified for rays that hit nothing, whose label is free)."""
     lab = _as_tensor(labels)
     dev = lab.device
     lab = lab.to(torch.uint8)
@@ -226,7 +235,8 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
         sel = sel.long()
         o, d = o[sel], d[sel]
     if _engine(engine, dev) == "compiled":
-        return _cast_compiled(lab, o, d, free)
+        out = _cast_compiled(lab, o, d, free)
+        return out if index else out[:2]
     # Columns are kept in (z, y, x) order from here on: argmin's first-minimum rule then is the
     # kernel's tie rule (z before y before x when next boundaries are equal).
     o, d = o.flip(1).contiguous(), d.flip(1).contiguous()
@@ -237,9 +247,10 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
     flat_lab = lab.permute(2, 1, 0).reshape(-1)
     out_lab = flat_lab[0].expand(n_rays).clone()  # the kernel's values for a ray that never enters
     out_d = torch.full((n_rays,), -1.0, **f64)
+    out_i = torch.zeros(n_rays, dtype=torch.int64, device=dev)  # (z, y, x)-flat until the end
     PASSES[:] = [0, 0, n_rays]
     if n_rays == 0:
-        return out_lab, out_d.float()
+        return (out_lab, out_d.float(), out_i) if index else (out_lab, out_d.float())
     # empty radii, padded by `pad` voxels of "outside" (255) so that any voxel a jump reaches can be
     # looked up: cubes (all axes) and one-layer slabs (x and y only)
     pad = max(jump, slab)
@@ -312,6 +323,8 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
             flat = torch.mv(v[f].clamp(min=0), lab_strides).long().clamp_(max=flat_lab.numel() - 1)
             out_lab[idx[f]] = torch.where(fh, flat_lab[flat], torch.where(left[f], free, flat_lab[0]))
             out_d[idx[f]] = torch.where(fh, t_next[f], torch.where(left[f], t_grid[f], -1.0))
+            if index:
+                out_i[idx[f]] = flat
             alive[f] = False
             n_dead += len(f)
             if n_dead == len(idx):
@@ -335,6 +348,10 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
         p = b - (crossed != (step > 0)).to(torch.float64)
         p = torch.minimum(torch.maximum(torch.where(zero_d, v, p), v - h), v + h)
         v = torch.where(axes == ax[:, None], torch.addcmul(v, step, h + 1), p)
+    if index:
+        nx, ny, nz = GRID_SHAPE
+        out_i = (out_i % nx) * (ny * nz) + ((out_i // nx) % ny) * nz + out_i // (nx * ny)
+        return out_lab, (out_d * VOXEL_SIZE).float(), out_i
     return out_lab, (out_d * VOXEL_SIZE).float()
 
 
@@ -387,12 +404,12 @@ def _engine(engine: str | None, device: torch.device) -> str:
     return engine
 
 
-def _cast_compiled(lab: torch.Tensor, o: torch.Tensor, d: torch.Tensor, free: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _cast_compiled(lab: torch.Tensor, o: torch.Tensor, d: torch.Tensor, free: int) -> tuple[torch.Tensor, ...]:
     from occmodel.eval import ray_kernel
 
     PASSES[:] = [0, 0, o.shape[0]]
-    out_lab, out_t, _ = ray_kernel.traverse(lab.numpy(), o.numpy(), d.numpy(), free, MAX_STEPS)
-    return torch.from_numpy(out_lab), torch.from_numpy(out_t * VOXEL_SIZE).float()
+    out_lab, out_t, out_i = ray_kernel.traverse(lab.numpy(), o.numpy(), d.numpy(), free, MAX_STEPS)
+    return torch.from_numpy(out_lab), torch.from_numpy(out_t * VOXEL_SIZE).float(), torch.from_numpy(out_i)
 
 
 def cast_per_ray(labels, origins, directions, free: int = FREE) -> tuple[np.ndarray, np.ndarray]:
