@@ -23,16 +23,18 @@ except ImportError:  # pragma: no cover - exercised only where numba is absent
 AVAILABLE = njit is not None
 
 
-def _traverse(lab, nx, ny, nz, o, d, free, max_steps, out_lab, out_t, out_idx):
-    """``lab`` flat [x, y, z] uint8 labels; ``o``, ``d`` (N, 3) float64 origins and unit directions
-    in voxel units; fills ``out_lab`` (label), ``out_t`` (depth in voxels, -1 for a ray that never
+def _traverse(lab, nx, ny, nz, o, d, rays, n_dirs, free, max_steps, out_lab, out_t, out_idx):
+    """``lab`` flat [x, y, z] uint8 labels; ray ``rays[i]`` leaves origin ``o[rays[i] // n_dirs]``
+    along ``d[rays[i]]`` (float64, voxel units); fills ``out_lab`` (label), ``out_t`` (depth in voxels, -1 for a ray that never
     enters) and ``out_idx`` (flat index of the voxel hit; -1 for a ray that leaves the grid without
     a hit, 0 for one that never enters)."""
     inf = math.inf
     size = (nx, ny, nz)
-    for i in range(o.shape[0]):
-        ox, oy, oz = o[i, 0], o[i, 1], o[i, 2]
-        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+    for i in range(rays.shape[0]):
+        r = rays[i]
+        t = r // n_dirs
+        ox, oy, oz = o[t, 0], o[t, 1], o[t, 2]
+        dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
         sx = 1 if dx >= 0 else -1
         sy = 1 if dy >= 0 else -1
         sz = 1 if dz >= 0 else -1
@@ -45,10 +47,14 @@ def _traverse(lab, nx, ny, nz, o, d, free, max_steps, out_lab, out_t, out_idx):
         gz = (pz * size[2] - oz) / dz if dz != 0 else inf
         t_grid = min(gz, min(gy, gx))
         vx, vy, vz = int(ox), int(oy), int(oz)  # int() truncates, as the kernel's cast does
-        # distance to each axis' next boundary; only the axis stepped changes, the others are kept
+        # distance to each axis' next boundary, and to the one after it: the division for an axis'
+        # following step is done ahead, while the ray walks on, not on the path of its next decision
         tx = (vx + px - ox) / dx if dx != 0 else inf
         ty = (vy + py - oy) / dy if dy != 0 else inf
         tz = (vz + pz - oz) / dz if dz != 0 else inf
+        ux = (vx + sx + px - ox) / dx if dx != 0 else inf
+        uy = (vy + sy + py - oy) / dy if dy != 0 else inf
+        uz = (vz + sz + pz - oz) / dz if dz != 0 else inf
         res_lab, res_t, res_idx = lab[0], -1.0, 0  # the kernel's initial values: voxel (0, 0, 0), depth -1
         was = False
         for it in range(max_steps + 1):
@@ -66,13 +72,16 @@ def _traverse(lab, nx, ny, nz, o, d, free, max_steps, out_lab, out_t, out_idx):
                 break  # outside and moving away: never enters
             if tx < ty and tx < tz:
                 vx += sx
-                tx = (vx + px - ox) / dx
+                tx = ux
+                ux = (vx + sx + px - ox) / dx
             elif ty < tz:
                 vy += sy
-                ty = (vy + py - oy) / dy
+                ty = uy
+                uy = (vy + sy + py - oy) / dy
             else:
                 vz += sz
-                tz = (vz + pz - oz) / dz if dz != 0 else inf
+                tz = uz
+                uz = (vz + sz + pz - oz) / dz if dz != 0 else inf
         out_lab[i], out_t[i], out_idx[i] = res_lab, res_t, res_idx
 
 
@@ -86,11 +95,15 @@ def _compile(fn):
 _compiled = _compile(_traverse) if AVAILABLE else None
 
 
-def traverse(labels: np.ndarray, o: np.ndarray, d: np.ndarray, free: int, max_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(labels (N,) uint8, depths (N,) float64 in voxels, hit voxel flat [x, y, z] index (N,) int64)."""
+def traverse(labels: np.ndarray, o: np.ndarray, d: np.ndarray, rays: np.ndarray, n_dirs: int, free: int,
+             max_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rays ``rays`` (origin-major indices: origin ``o[ray // n_dirs]`` (T, 3), direction
+    ``d[ray]`` (T * n_dirs, 3), voxel units) through ``labels`` (X, Y, Z): (labels (N,) uint8, depths
+    (N,) float64 in voxels, hit voxel flat [x, y, z] index (N,) int64)."""
     nx, ny, nz = labels.shape
-    n = o.shape[0]
+    n = len(rays)
     out_lab, out_t, out_idx = np.empty(n, np.uint8), np.empty(n, np.float64), np.empty(n, np.int64)
     _compiled(np.ascontiguousarray(labels, np.uint8).reshape(-1), nx, ny, nz, np.ascontiguousarray(o, np.float64),
-              np.ascontiguousarray(d, np.float64), np.uint8(free), max_steps, out_lab, out_t, out_idx)
+              np.ascontiguousarray(d, np.float64), np.ascontiguousarray(rays, np.int64), int(n_dirs), np.uint8(free),
+              max_steps, out_lab, out_t, out_idx)
     return out_lab, out_t, out_idx

@@ -148,12 +148,18 @@ def _as_tensor(x, dtype=None, device=None) -> torch.Tensor:
 def _rays(origins: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Origins and unit directions in voxel units, float64, as the kernel receives them: origin and
     endpoint (origin + direction) rounded to float32 grid coordinates, the direction their difference."""
+    o, d = _ray_parts(origins, directions)
+    return o[:, None].expand(-1, len(directions), 3).reshape(-1, 3), d
+
+
+def _ray_parts(origins: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_rays` as (T, 3) origins, one per origin, and (T*D, 3) directions."""
     off = torch.as_tensor(GRID_MIN, dtype=torch.float64, device=origins.device)
     o = ((origins.double() - off) / VOXEL_SIZE).float().double()  # (T, 3)
     e = ((origins.double()[:, None] + directions.double()[None]) - off) / VOXEL_SIZE  # (T, D, 3)
     r = e.float().double() - o[:, None]
     d = r / torch.linalg.vector_norm(r, dim=-1, keepdim=True)
-    return o[:, None].expand_as(d).reshape(-1, 3), d.reshape(-1, 3)
+    return o, d.reshape(-1, 3)
 
 
 def _dilate(c: torch.Tensor, axes=(0, 1, 2)) -> torch.Tensor:
@@ -225,18 +231,22 @@ def cast(labels, origins, directions, free: int = FREE, jump: int = JUMP_MAX, ra
         raise ValueError(f"labels have shape {tuple(lab.shape)}, expected {GRID_SHAPE}")
     jump = max(1, int(jump))
     slab = max(1, int(slab)) if jump > 1 else 1
-    o, d = _rays(_as_tensor(origins, torch.float64, dev).reshape(-1, 3), _as_tensor(directions, torch.float64, dev).reshape(-1, 3))
+    dirs = _as_tensor(directions, torch.float64, dev).reshape(-1, 3)
+    o, d = _ray_parts(_as_tensor(origins, torch.float64, dev).reshape(-1, 3), dirs)
+    sel = None
     if rays is not None:
         sel = _as_tensor(rays, device=dev).reshape(-1)
         if sel.dtype == torch.bool:
-            if sel.numel() != o.shape[0]:
-                raise ValueError(f"ray mask has {sel.numel()} entries, expected {o.shape[0]}")
+            if sel.numel() != d.shape[0]:
+                raise ValueError(f"ray mask has {sel.numel()} entries, expected {d.shape[0]}")
             sel = sel.nonzero()[:, 0]
         sel = sel.long()
-        o, d = o[sel], d[sel]
-    if _engine(engine, dev) == "compiled":
-        out = _cast_compiled(lab, o, d, free)
+    if _engine(engine, dev) == "compiled":  # it picks each ray's origin and direction itself
+        out = _cast_compiled(lab, o, d, sel, len(dirs), free)
         return out if index else out[:2]
+    o = o[:, None].expand(-1, len(dirs), 3).reshape(-1, 3)
+    if sel is not None:
+        o, d = o[sel], d[sel]
     # Columns are kept in (z, y, x) order from here on: argmin's first-minimum rule then is the
     # kernel's tie rule (z before y before x when next boundaries are equal).
     o, d = o.flip(1).contiguous(), d.flip(1).contiguous()
@@ -404,11 +414,13 @@ def _engine(engine: str | None, device: torch.device) -> str:
     return engine
 
 
-def _cast_compiled(lab: torch.Tensor, o: torch.Tensor, d: torch.Tensor, free: int) -> tuple[torch.Tensor, ...]:
+def _cast_compiled(lab: torch.Tensor, o: torch.Tensor, d: torch.Tensor, sel: torch.Tensor | None, n_dirs: int,
+                   free: int) -> tuple[torch.Tensor, ...]:
     from occmodel.eval import ray_kernel
 
-    PASSES[:] = [0, 0, o.shape[0]]
-    out_lab, out_t, out_i = ray_kernel.traverse(lab.numpy(), o.numpy(), d.numpy(), free, MAX_STEPS)
+    rays = np.arange(d.shape[0]) if sel is None else sel.numpy()
+    PASSES[:] = [0, 0, len(rays)]
+    out_lab, out_t, out_i = ray_kernel.traverse(lab.numpy(), o.numpy(), d.numpy(), rays, n_dirs, free, MAX_STEPS)
     return torch.from_numpy(out_lab), torch.from_numpy(out_t * VOXEL_SIZE).float(), torch.from_numpy(out_i)
 
 
