@@ -25,9 +25,9 @@ AVAILABLE = njit is not None
 
 def _traverse(lab, nx, ny, nz, o, d, rays, n_dirs, free, max_steps, out_lab, out_t, out_idx):
     """``lab`` flat [x, y, z] uint8 labels; ray ``rays[i]`` leaves origin ``o[rays[i] // n_dirs]``
-    along ``d[rays[i]]`` (float64, voxel units); fills ``out_lab`` (label), ``out_t`` (depth in voxels, -1 for a ray that never
-    enters) and ``out_idx`` (flat index of the voxel hit; -1 for a ray that leaves the grid without
-    a hit, 0 for one that never enters)."""
+    along ``d[rays[i]]`` (float64, voxel units); fills ``out_lab`` (label), ``out_t`` (depth in
+    voxels, -1 for a ray that never enters) and ``out_idx`` (flat index of the voxel hit; -1 for a
+    ray that leaves the grid without a hit, 0 for one that never enters)."""
     inf = math.inf
     size = (nx, ny, nz)
     for i in range(rays.shape[0]):
