@@ -200,3 +200,15 @@ def test_two_folders_compared_give_each_ones_mave_and_occscore_and_the_differenc
     text = scene_summary(scene, per_model[0], sources=[a, b], per_model=per_model)
     assert "| mAVE (m/s) | 0.000 | 0.500 | +0.500 |" in text
     assert "| Occ Score | 100.0 | 95.0 | -5.0 |" in text
+
+
+def test_an_occ3d_prediction_scored_on_openocc_v2_is_one_line_naming_the_other_label_set(ds, tmp_path):
+    def occ3d_free(sem, flow):
+        sem[sem == 16] = 17  # Occ3D's free id
+        return sem, None
+
+    folder = write_preds(tmp_path / "o3", ds, occ3d_free)
+    r = CliRunner().invoke(app, ["eval", "--data", str(ds.dataroot), "--pred", str(folder)])
+    lines = r.output.strip().splitlines()
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert "class ids 0..17, expected 0..16 (OpenOcc v2, 16 = free); is it occ3d? pass --labels occ3d" in lines[-1]

@@ -241,7 +241,8 @@ class NuScenes:
         if split not in ("train", "val"):
             raise DataError(f"unknown split {split!r}; expected train or val")
         names = {s.name for s in self.scenes}
-        listed = self.occ.split(split) if self.occ.exists() else None
+        # annotations.json splits every label set's folder alike: read it even where that folder is absent
+        listed = self.occ.split(split) if self.occ.exists() or (self.occ.root / "annotations.json").is_file() else None
         if listed is None:
             if self.version != "v1.0-mini":
                 raise DataError(f"{self.occ.shown_root}: no annotations.json to take the {split} split from (Occ3D ships one beside gts/)")

@@ -32,6 +32,7 @@ CLS_DTYPES = (np.dtype(np.uint8), np.dtype(np.int8))
 # What numpy's own pickles name: an array is rebuilt by _reconstruct(ndarray, shape, dtype code) and
 # its state; a scalar by scalar(dtype, bytes); protocol 2 pickles spell bytes as _codecs.encode(str).
 _ALLOWED = {
+    ("builtins", "dict"),  # how write() streams 'results' (an empty dict, then its items)
     ("numpy", "ndarray"), ("numpy", "dtype"),
     ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
     ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
@@ -57,13 +58,28 @@ def frame_entry(pred_labels, pred_flow, origins, labels: LabelSet) -> dict:
     return {"pcd_cls": lab.astype(np.uint8), "pcd_dist": dep.astype(np.float16), "pcd_flow": flow.astype(np.float16)}
 
 
-def write(path: str | Path, header: dict, results: dict) -> None:
-    """The submission file at ``path``, atomically (a temporary name renamed when complete)."""
-    obj = {**{k: str(header.get(k) or "") for k in FIELDS}, "results": results}
+class _Streamed:
+    """Pickles as a dict whose items come from an iterator as they are written: val's 6,019 entries
+    (~0.8 MB each) are never all in memory. Loads as a plain dict with any unpickler."""
+
+    def __init__(self, items):
+        self.items = items
+
+    def __reduce__(self):
+        return dict, (), None, None, self.items
+
+
+def write(path: str | Path, header: dict, results) -> None:
+    """The submission file at ``path``, atomically (a temporary name renamed when complete).
+    ``results``: a dict, or an iterator of (sample token, entry) consumed while the file is written."""
+    items = iter(results.items()) if isinstance(results, dict) else iter(results)
+    obj = {**{k: str(header.get(k) or "") for k in FIELDS}, "results": _Streamed(items)}
 
     def dump(tmp: Path) -> None:
-        with gzip.open(tmp, "wb") as f:
-            pickle.dump(obj, f, protocol=4)
+        with gzip.open(tmp, "wb", compresslevel=6) as f:
+            p = pickle.Pickler(f, protocol=4)
+            p.fast = True  # no memo: written entries are not kept alive (the data holds no cycles)
+            p.dump(obj)
 
     atomic.write_with(path, dump, str(path))
 

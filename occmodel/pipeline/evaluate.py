@@ -13,6 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from occmodel.runtime import atomic
+from occmodel.runtime.errors import DataError
 from occmodel.eval.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, check_region, native_region
@@ -80,6 +81,9 @@ def evaluate(
     else:
         ds = data
     label_set = ds.occ.labels
+    if labels is not None and not ds.occ.exists():
+        raise DataError(f"{ds.occ.shown_root}: no {label_set.folder}/ folder: no {label_set.short} ground truth to score against "
+                        f"(--labels {labels})")
     voxels = "miou" in label_set.scores
     if not voxels and not rayiou:
         raise ValueError(f"{label_set.title} is scored by rays alone (RayIoU, mAVE, Occ Score); drop --no-rayiou")

@@ -37,17 +37,20 @@ def write_submission(ds, pred: str | Path, out: str | Path, header: dict, split:
     if absent:
         raise DataError(f"{folder.shown}: {len(absent)} of the {len(tokens)} {split} keyframes have no prediction "
                         f"(first: {absent[0]}); the track needs every one")
-    results, rays, without_flow = {}, 0, 0
-    for token in tokens:
-        sem, flow = folder.read(token)
-        without_flow += flow is None
-        results[token] = submission.frame_entry(sem, flow, rayiou.dataset_origins(ds, token), labels)
-        rays += len(results[token]["pcd_cls"])
-    if without_flow:
-        say(f"{folder.shown}: {without_flow} of {len(tokens)} predictions hold no flow; their pcd_flow is written as 0 "
-            "(every voxel static)")
-    submission.write(out, header, results)
-    return {"frames": len(tokens), "rays": rays, "without_flow": without_flow}
+    stats = {"frames": len(tokens), "rays": 0, "without_flow": 0}
+
+    def entries():  # cast while the file is written: one keyframe's rays in memory at a time
+        for token in tokens:
+            sem, flow = folder.read(token)
+            if flow is None and not stats["without_flow"]:
+                say(f"{folder.shown}: predictions without flow (first: {token}); their pcd_flow is written as 0 (every voxel static)")
+            stats["without_flow"] += flow is None
+            entry = submission.frame_entry(sem, flow, rayiou.dataset_origins(ds, token), labels)
+            stats["rays"] += len(entry["pcd_cls"])
+            yield token, entry
+
+    submission.write(out, header, entries())
+    return stats
 
 
 def check_submission(ds, path: str | Path, split: str = "val", limit: int | None = None) -> dict:
