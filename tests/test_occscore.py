@@ -13,11 +13,10 @@ from typer.testing import CliRunner
 
 from occmodel.cli import app
 from occmodel.classes import OPENOCC_V2_NAMES
-from occmodel.data.labelsets import OPENOCC_V2
+from occmodel.data.labelsets import OCC3D, OPENOCC_V2
 from occmodel.data.nuscenes import NuScenes
 from occmodel.eval import rayiou
 from occmodel.pipeline.evaluate import evaluate
-from occmodel.runtime.errors import DataError
 from openocc_util import add_openocc, oracle_scores
 
 CAR = OPENOCC_V2_NAMES.index("car")
@@ -73,8 +72,9 @@ def test_the_root_is_read_as_openocc_v2_and_says_so(ds, root, tmp_path):
     both = tmp_path / "both"
     shutil.copytree(root, both)
     (both / "gts").mkdir()
-    with pytest.raises(DataError, match=r"holds both gts/ \(Occ3D-nuScenes\) and openocc_v2/ \(OpenOcc v2\); pass --labels occ3d or --labels openocc-v2"):
-        NuScenes(both)
+    # both label sets side by side (as the releases are): Occ3D's unless --labels says otherwise, and the
+    # reader knows the other is there so a command can say how to choose it
+    assert NuScenes(both).occ.labels is OCC3D and NuScenes(both).occ.also == (OPENOCC_V2,)
     assert NuScenes(both, labels="openocc-v2").occ.labels is OPENOCC_V2
 
 

@@ -134,7 +134,7 @@ class NuScenes:
 
     ``occ_root``: folder holding Occ3D's ``gts/`` or OpenOcc v2's ``openocc_v2/`` (and ``annotations.json``);
     defaults to the dataroot. ``labels``: which of the two (``occmodel.data.labelsets``; default: the one
-    the folder holds, a DataError when it holds both).
+    the folder holds; Occ3D's where it holds both).
     ``cache``: keep the table index in the user cache (True), never (False), or when the tables are
     large (None, the default; see :mod:`occmodel.data.index`).
     """

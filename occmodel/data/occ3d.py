@@ -89,6 +89,7 @@ class Occ3D:
     ``gts``), ``path`` and ``load``."""
 
     labels: LabelSet = OCC3D
+    also: tuple = ()  # the other label sets the same root holds (set by open_ground_truth)
 
     def __init__(self, root: str | Path, shown_root: str | None = None):
         self.root = Path(root)

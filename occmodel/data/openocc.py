@@ -92,16 +92,14 @@ READERS: dict[str, type[Occ3D]] = {OCC3D.key: Occ3D, OPENOCC_V2.key: OpenOccV2}
 
 def open_ground_truth(root: str | Path, shown_root: str | None = None, labels: str | LabelSet | None = None) -> Occ3D:
     """The ground-truth reader of ``root``: the label set asked for, else the one whose folder ``root``
-    holds (Occ3D when it holds none, so a dataroot without ground truth still reads). Both folders and
-    no choice: one DataError saying so."""
+    holds (Occ3D when it holds none, so a dataroot without ground truth still reads). A root that holds
+    both (the embedded set does, as the real Occ3D-nuScenes and OpenOcc v2 releases do side by side) is
+    read as the first of :data:`LABEL_SETS`, Occ3D-nuScenes; the reader's ``also`` names the others, so
+    that a command can say which it scored and how to choose another."""
     shown = shown_root if shown_root is not None else str(root)
-    chosen = label_set(labels)
-    if chosen is None:
-        base = Path(root)
-        found = [s for s in LABEL_SETS.values() if (base / s.folder).is_dir() or base.name == s.folder]
-        if len(found) > 1:
-            listed = " and ".join(f"{s.folder}/ ({s.title})" for s in found)
-            raise DataError(f"{shown}: holds both {listed}; pass --labels "
-                            f"{' or --labels '.join(s.key for s in found)} to choose one")
-        chosen = found[0] if found else OCC3D
-    return READERS[chosen.key](root, shown_root=shown)
+    base = Path(root)
+    found = [s for s in LABEL_SETS.values() if (base / s.folder).is_dir() or base.name == s.folder]
+    chosen = label_set(labels) or (found[0] if found else OCC3D)
+    reader = READERS[chosen.key](root, shown_root=shown)
+    reader.also = tuple(s for s in found if s is not chosen)
+    return reader

@@ -155,6 +155,7 @@ def evaluate(
     res.update(
         labels=label_set.key,
         labels_title=label_set.title,
+        labels_also=[s.key for s in getattr(ds.occ, "also", ())],
         labels_folder=label_set.folder,
         frames=acc.frames,
         skipped_no_gt=skipped,
@@ -227,7 +228,8 @@ def _gathered(ranks, acc: BandedMetrics, skipped: int, latency: list, seconds: d
 
 def report_lines(res: dict) -> list[str]:
     """The lines printed under the tables: what was scored, what was missing or unknown."""
-    lines = [f"ground truth: {res.get('labels_title', 'Occ3D-nuScenes')} ({res.get('labels_folder', 'gts')}/)"]
+    also = "".join(f"; --labels {k} scores the other label set here" for k in res.get("labels_also", ()))
+    lines = [f"ground truth: {res.get('labels_title', 'Occ3D-nuScenes')} ({res.get('labels_folder', 'gts')}/){also}"]
     if res["source"] == "directory":
         lines.append(f"{res['pred']}: {res['layout']} layout")
     lines.append(f"{res['frames']} frames scored, {res['skipped_no_gt']} skipped without GT, "
