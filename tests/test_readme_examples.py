@@ -59,6 +59,8 @@ def _alternatives(words: list[str]) -> list[list[str]]:
 def runnable(cmd: str, place: dict) -> tuple[str, list[list[str]]] | None:
     """(how it runs: 'run' | 'help' | 'serve', argument lists after the program) of a README command, or None
     for a command that is not one of the two programs (the Quickstart's install and test lines)."""
+    for name, value in place.items():  # placeholders first: `<sample token>` is one argument
+        cmd = cmd.replace(name, shlex.quote(value))
     words = shlex.split(cmd)
     while words and re.match(r"^[A-Z_]+=", words[0]):  # OMP_NUM_THREADS=1 occmodel ...
         words = words[1:]
@@ -67,7 +69,6 @@ def runnable(cmd: str, place: dict) -> tuple[str, list[list[str]]] | None:
     words[0] = Path(words[0]).name
     words = [w.strip("[]") for w in words]  # [--allow-missing]: run with it
     words = [w.split("|")[0] if "|" in w and w != "|" else w for w in words]  # --format occ3d|per-scene: the first
-    words = [place.get(w, w) for w in words]
     if len(words) > 1 and words[1] == "bench":
         return "help", [w[:3] + ["--help"] for w in _alternatives(words)]
     if "|" in words:
