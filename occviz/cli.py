@@ -124,7 +124,9 @@ def synth(
     from occmodel.data.synth import generate
 
     generate(out_dir, scenes=scenes, frames=frames, seed=seed, progress=True)
-    out.print(f"wrote {scenes} scenes x {frames} keyframes to {out_dir}")
+    from occmodel.runtime.console import count
+
+    out.print(f"wrote {count(scenes, 'scene')} x {count(frames, 'keyframe')} to {out_dir}")
 
 
 @app.command()

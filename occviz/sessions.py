@@ -433,5 +433,7 @@ def render_session(s: Session, ds, sources, out) -> Path:
                            "give an .mp4 or a folder")
     stats = render(ds, s.name, items, r.out, sources, size=parse_size(r.size, even=kind == "mp4"), fps=r.fps,
                    camera=camera_spec(r.view, r.eye, r.look_at, r.fov), overlay=r.overlay, mask=r.mask, region=s.region)
-    out.print(f"wrote {stats.frames} keyframes to {r.out}")
+    from occmodel.runtime.console import count
+
+    out.print(f"wrote {count(stats.frames, 'keyframe')} to {r.out}")
     return r.out
