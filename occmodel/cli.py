@@ -160,10 +160,8 @@ def eval_cmd(
 ) -> None:
     """Evaluate a checkpoint or a prediction folder: per-class IoU (and what each class was taken for) + mIoU,
     completion IoU / precision / recall / F1, and RayIoU. Two --pred folders: A, B and B - A."""
-    from rich.markdown import Markdown
-
     from occmodel.pipeline.evaluate import evaluate, report_lines, tables, write_json
-    from occmodel.runtime.console import print_table
+    from occmodel.runtime.console import print_markdown, print_table
 
     preds, names = list(pred or ()), list(pred_name or ())
     try:
@@ -205,7 +203,7 @@ def eval_cmd(
             print_table(console, t)
         for line in report_lines(res):
             console.print(line)
-        console.print(Markdown(res["attribution"].markdown()))
+        print_markdown(console, res["attribution"].markdown())
     if json_out:
         try:
             if len(results) == 2:

@@ -110,3 +110,13 @@ def test_scene_and_render_with_two_folders_print_the_summary_a_recording_holds(s
     r = run_cli("occviz", "render", token, "--dataroot", small_dataset, *pred, "--out", tmp_path / "f.png", env=PIPED)
     assert r.returncode == 0, r.stderr
     assert summary.strip() in r.stdout  # the same frame, the same summary
+
+
+def test_piped_eval_of_a_model_keeps_every_table_whole(small_dataset, tiny_checkpoint):
+    # the why-missed tables are Markdown: piped, they come as their source, not rendered into 80 columns and cut
+    r = run_cli("occmodel", "eval", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--split", "train",
+                "--limit", 1, "--no-rayiou", env=PIPED)
+    assert r.returncode == 0, r.stderr
+    assert "…" not in r.stdout
+    assert "| stage |" in r.stdout and "predicted instead" in r.stdout
+    assert "1 frame scored" in r.stdout

@@ -19,7 +19,7 @@ from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, check_region, n
 from occmodel.pipeline import frames
 from occmodel.pipeline.frames import Scoring, split_items
 from occmodel.predictions.folders import DirectorySource
-from occmodel.runtime.console import pct
+from occmodel.runtime.console import count, pct
 
 REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera within CAM_FRONT: the paper's"}
 
@@ -139,7 +139,7 @@ def report_lines(res: dict) -> list[str]:
     lines = []
     if res["source"] == "directory":
         lines.append(f"{res['pred']}: {res['layout']} layout")
-    lines.append(f"{res['frames']} frames scored, {res['skipped_no_gt']} skipped without GT, "
+    lines.append(f"{count(res['frames'], 'frame')} scored, {res['skipped_no_gt']} skipped without GT, "
                  f"{res['missing']} without a prediction")
     if res.get("unknown_tokens"):
         lines.append(f"{res['pred']}: {res['unknown_tokens']} predictions for sample tokens the dataset does not know "

@@ -39,6 +39,17 @@ def print_table(console: Console, table) -> None:
         console.width = before
 
 
+def print_markdown(console: Console, text: str) -> None:
+    """Markdown rendered on a terminal; elsewhere its source as is (whole lines, tables readable and pasteable),
+    since rendered tables are fitted to 80 columns there and cut."""
+    if console.is_terminal:
+        from rich.markdown import Markdown
+
+        console.print(Markdown(text))
+    else:
+        console.print(text, soft_wrap=True, markup=False, highlight=False)
+
+
 def pct(v) -> str:
     """A fraction as a percent with one decimal; '-' for an undefined figure (None or NaN)."""
     if v is None or (isinstance(v, float) and math.isnan(v)):
