@@ -11,7 +11,6 @@ from typing import Optional
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.table import Table
 
 from occmodel.runtime.errors import DataError
 from occmodel.eval.regions import DEFAULT_REGION, REGION_HELP, REGIONS, region_error

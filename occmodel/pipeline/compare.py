@@ -59,8 +59,9 @@ def _sub(a, b):
 
 
 def _three(t: Table, label: str, names: tuple[str, str]) -> None:
-    for side in (f"{label} A ({names[0]})" if label else f"A ({names[0]})", f"{label} B ({names[1]})" if label else f"B ({names[1]})",
-                 f"{label} B − A" if label else "B − A"):
+    """The A, B and B − A columns of one figure (``label``; "" for a table of figures)."""
+    head = f"{label} " if label else ""
+    for side in (f"{head}A ({names[0]})", f"{head}B ({names[1]})", f"{head}B − A"):
         t.add_column(side, justify="right")
 
 
