@@ -92,7 +92,10 @@ def runnable(cmd: str, place: dict) -> tuple[str, list[list[str]]] | None:
         if "--save" not in words:
             words += ["--save", "scene-example.rrd"]
     if prog == "occviz" and sub == "session":
-        words += ["--frames", "2", "--top", "2"]
+        from occviz.sessions import load_session
+
+        worst = load_session(REPO / words[2]).worst is not None  # a worst-N session is cut by --top, a scene list by --frames
+        words += ["--top", "2"] if worst else ["--frames", "2"]
     if prog == "occviz" and sub == "synth":
         opt("--scenes", "1")
         opt("--frames", "2")

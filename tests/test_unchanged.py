@@ -24,6 +24,13 @@ SPELLED = {("summary", "TextDocument:text")}
 ADDED = {"metrics/rayiou", "metrics/rayiou/1", "metrics/rayiou/2", "metrics/rayiou/4",
          "metrics/models/b/rayiou", "metrics/models/b/rayiou/1", "metrics/models/b/rayiou/2", "metrics/models/b/rayiou/4",
          *(f"world/ego/rays/{o}" for o in ("tp", "early", "late", "wrong_class", "missed"))}
+# What was recoloured since: the error colours (occviz.layers.frame.ERROR_COLORS, chosen apart from every class
+# colour and for colour-blind readers), so the error voxels' colours and the error overlays' pixels differ; the
+# voxels themselves are compared as before, and each error layer's colour is checked against the palette below.
+ERROR_LAYERS = [f"world/ego/occ/{m}errors/{e}" for m in ("", "models/b/") for e in ("tp", "fp", "fn", "wrong_class")]
+RECOLOURED = {(p, "VoxelGridMap:colors") for p in ERROR_LAYERS} | {
+    (f"world/ego/{cam}/overlay/{m}errors", "EncodedImage:blob") for m in ("", "models/b/")
+    for cam in ("cam_front", "cam_front_left", "cam_front_right", "cam_back", "cam_back_left", "cam_back_right")}
 
 
 def test_comparison_recording_is_unchanged(small_dataset, tmp_path, monkeypatch):
@@ -39,13 +46,25 @@ def test_comparison_recording_is_unchanged(small_dataset, tmp_path, monkeypatch)
     for entity, components in want.items():
         assert sorted(got[entity]) == sorted(components), entity
         for comp, frames in components.items():
-            if (entity, comp) not in SPELLED:
+            if (entity, comp) not in SPELLED | RECOLOURED:
                 assert got[entity][comp] == frames, f"{entity} {comp}"
+    import numpy as np
+
+    from occviz.layers.frame import ERROR_COLORS
     from occviz.layers.names import entity_template
     from rrdutil import Recording
 
+    rec = Recording(tmp_path / "scene-0001.rrd")
+    coloured = 0
+    for path in ERROR_LAYERS:  # rerun packs colours as 0xRRGGBBAA
+        want_colour = int.from_bytes(bytes([*map(int, ERROR_COLORS[path.rsplit("/", 1)[1]]), 255]), "big")
+        cols = {c for _, v in rec.rows(path, "VoxelGridMap:colors") for c in np.asarray(v).reshape(-1).tolist()}
+        assert cols <= {want_colour}, path
+        coloured += bool(cols)
+    assert coloured >= 4  # tp at least, for both models, and some error of each
+
     assert [e for e in got if entity_template(e) is None] == []  # every path is one occviz.layers.names defines
-    (_, text), = Recording(tmp_path / "scene-0001.rrd").rows("summary", "TextDocument:text")
+    (_, text), = rec.rows("summary", "TextDocument:text")
     text = text[0]
     assert f"A = a: predictions from {PREDS}" in text and f"B = b: predictions from {PREDS}" in text
     assert "| miou | 57.2 | 57.2 | +0.0 |" in text and "3 frames scored" in text
