@@ -163,10 +163,8 @@ def eval_cmd(
     """Evaluate a checkpoint or a prediction folder: per-class IoU (and what each class was taken for) + mIoU,
     completion IoU / precision / recall / F1, and RayIoU; on OpenOcc v2 RayIoU, mAVE and Occ Score. Two --pred
     folders: A, B and B - A."""
-    from rich.markdown import Markdown
-
     from occmodel.pipeline.evaluate import evaluate, report_lines, tables, write_json
-    from occmodel.runtime.console import print_table
+    from occmodel.runtime.console import print_markdown, print_table
 
     preds, names = list(pred or ()), list(pred_name or ())
     try:
@@ -213,7 +211,7 @@ def eval_cmd(
         for line in report_lines(res):
             console.print(line)
         if "miou" in res:
-            console.print(Markdown(res["attribution"].markdown()))
+            print_markdown(console, res["attribution"].markdown())
     if json_out:
         try:
             if len(results) == 2:

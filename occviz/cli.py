@@ -11,7 +11,6 @@ from typing import Optional
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.table import Table
 
 from occmodel.runtime.errors import DataError
 from occmodel.eval.regions import DEFAULT_REGION, REGION_HELP, REGIONS, region_error
@@ -124,7 +123,9 @@ def synth(
     from occmodel.data.synth import generate
 
     generate(out_dir, scenes=scenes, frames=frames, seed=seed, progress=True)
-    out.print(f"wrote {scenes} scenes x {frames} keyframes to {out_dir}")
+    from occmodel.runtime.console import count
+
+    out.print(f"wrote {count(scenes, 'scene')} x {count(frames, 'keyframe')} to {out_dir}")
 
 
 @app.command()
