@@ -212,3 +212,21 @@ def test_an_occ3d_prediction_scored_on_openocc_v2_is_one_line_naming_the_other_l
     lines = r.output.strip().splitlines()
     assert r.exit_code == 2 and "Traceback" not in r.output
     assert "class ids 0..17, expected 0..16 (OpenOcc v2, 16 = free); is it occ3d? pass --labels occ3d" in lines[-1]
+
+
+def test_eval_of_two_openocc_folders_prints_and_writes_a_b_and_their_difference(root, ds, tmp_path):
+    # `occmodel eval --pred A --pred B` on OpenOcc v2: ray figures only, mAVE in m/s beside them; the JSON's
+    # sides are single evals of each folder, its difference B - A
+    def shifted(sem, flow):
+        flow[..., 0] -= 0.5
+        return sem, flow
+
+    a, b = write_preds(tmp_path / "a", ds), write_preds(tmp_path / "b", ds, shifted)
+    js = tmp_path / "ab.json"
+    r = CliRunner().invoke(app, ["eval", "--data", str(root), "--pred", str(a), "--pred", str(b), "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    assert "0.000 m/s" in r.output and "0.500 m/s" in r.output and "+0.500 m/s" in r.output
+    doc = json.loads(js.read_text())
+    assert doc["a"]["mave"]["mave"] == 0.0 and doc["b"]["mave"]["mave"] == 0.5
+    assert doc["difference"]["occscore"] == pytest.approx(-0.05, abs=1e-12)
+    assert "miou" not in doc["a"]  # no voxel figures on a label set scored by rays alone

@@ -10,7 +10,7 @@ import math
 
 from rich.table import Table
 
-from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.data.labelsets import OCC3D, label_set
 from occmodel.runtime.console import pct
 
 # not scores: what was run, how long it took, counts (integers are counts and are skipped anyway)
@@ -72,23 +72,37 @@ def tables(a: dict, b: dict, names: tuple[str, str]) -> list[Table]:
     head = Table(title=f"A = {names[0]}, B = {names[1]}: {a['split']}, region {a['region']}, {a['frames']} frames (%, B − A in points)")
     head.add_column("figure")
     _three(head, "", names)
-    rows = [(k, a[k], b[k]) for k in ("miou", "iou", "precision", "recall", "f1")]
+    # voxel figures where the label set has them (OpenOcc v2 is scored by rays alone)
+    rows = [(k, a[k], b[k]) for k in ("miou", "iou", "precision", "recall", "f1") if k in a and k in b]
     if ray_a is not None and ray_b is not None:
         rows += [("RayIoU", ray_a["mean"], ray_b["mean"])]
         rows += [(f"RayIoU@{t}", ray_a["at"][t], ray_b["at"][t]) for t in THRESHOLDS]
-    labels = {"miou": "mIoU", "iou": "IoU (completion)", "precision": "Precision", "recall": "Recall", "f1": "F1"}
+    if "occscore" in a and "occscore" in b:
+        rows += [("occscore", a["occscore"], b["occscore"])]
+    labels = {"miou": "mIoU", "iou": "IoU (completion)", "precision": "Precision", "recall": "Recall", "f1": "F1",
+              "occscore": "Occ Score"}
     for key, va, vb in rows:
         head.add_row(labels.get(key, key), pct(va), pct(vb), _points(_sub(va, vb)))
+    if a.get("mave") is not None and b.get("mave") is not None:  # m/s, lower is better: not a percent
+        ma, mb = a["mave"]["mave"], b["mave"]["mave"]
+        shown = [("-" if v is None else f"{v:.3f} m/s") for v in (ma, mb)]
+        head.add_row("mAVE", *shown, "-" if ma is None or mb is None else f"{mb - ma:+.3f} m/s")
 
-    per = Table(title="Per class (%, B − A in points)" + ("; RayIoU: the mean of @1, @2, @4 m" if ray_a and ray_b else ""))
+    voxels = "class_iou" in a and "class_iou" in b
+    rays = ray_a is not None and ray_b is not None
+    per = Table(title="Per class (%, B − A in points)" + ("; RayIoU: the mean of @1, @2, @4 m" if rays else ""))
     per.add_column("class")
-    _three(per, "IoU", names)
-    if ray_a is not None and ray_b is not None:
+    if voxels:
+        _three(per, "IoU", names)
+    if rays:
         _three(per, "RayIoU", names)
-    for c, name in enumerate(CLASS_NAMES[:NUM_SEMANTIC]):
-        ia, ib = a["class_iou"][c], b["class_iou"][c]
-        cells = [pct(ia), pct(ib), _points(_sub(ia, ib))]
-        if ray_a is not None and ray_b is not None:
+    classes = label_set(a.get("labels")) or OCC3D
+    for c, name in enumerate(classes.names[:classes.num_semantic]):
+        cells = []
+        if voxels:
+            ia, ib = a["class_iou"][c], b["class_iou"][c]
+            cells += [pct(ia), pct(ib), _points(_sub(ia, ib))]
+        if rays:
             ra, rb = _ray_class(ray_a, name), _ray_class(ray_b, name)
             cells += [pct(ra), pct(rb), _points(_sub(ra, rb))]
         per.add_row(name, *cells)
