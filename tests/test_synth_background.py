@@ -76,14 +76,7 @@ print(root.name)
 """
 
 
-_SCRIPT_REST = """
-from occmodel.data import cache
-cache.DEFAULT_SCENES, cache.DEFAULT_FRAMES = 3, 1
-print(cache.embedded_dataroot(progress=False).name)
-"""
-
-
-def test_a_process_that_ends_first_keeps_the_finished_scenes_and_the_next_run_makes_only_the_rest(tmp_path):
+def test_a_process_that_ends_first_finishes_the_set_at_exit_and_leaves_no_temporaries(tmp_path):
     import os
     import subprocess
     import sys
@@ -95,23 +88,10 @@ def test_a_process_that_ends_first_keeps_the_finished_scenes_and_the_next_run_ma
     r = subprocess.run([sys.executable, "-c", _SCRIPT], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith(".synth.preview-")  # it returned before the set was complete
-    # It did not wait for the other scenes: no worker is left, the finished scenes wait beside the cache.
-    assert not cache.is_complete(target)
-    resume = target.parent / ".synth.resume"
-    assert [p.name for p in target.parent.iterdir()] == [".synth.resume"]
-    first = resume / "gts" / "scene-0001"
-    kept = {p: p.stat().st_ino for p in first.rglob("*.npz")}
-    assert kept
-    r = subprocess.run([sys.executable, "-c", _SCRIPT_REST], capture_output=True, text=True, env=env, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert cache.is_complete(target) and [p.name for p in target.parent.iterdir()] == ["synth"]
-    # The kept scene was not made again (the same files, moved), and the set is the one a run in one go writes.
-    assert all((target / p.relative_to(resume)).stat().st_ino == ino for p, ino in kept.items())
-    whole = generate(tmp_path / "one-go", scenes=3, frames=1, seed=cache.DEFAULT_SEED, progress=False)
-    every = ("samples", "sweeps", "gts", "openocc_v2", "v1.0-mini")
-    assert _files(target, every) == _files(whole, every)
-    assert (target / "annotations.json").read_bytes() == (whole / "annotations.json").read_bytes()
-    assert not (target / ".progress").exists()
+    assert cache.is_complete(target)
+    assert [p.name for p in target.parent.iterdir()] == ["synth"]
+    scenes = json.loads((target / "v1.0-mini" / "scene.json").read_text())
+    assert [s["name"] for s in scenes] == ["scene-0001", "scene-0002", "scene-0003"]
 
 
 _SCRIPT_TERM = """

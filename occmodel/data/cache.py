@@ -9,11 +9,9 @@ place only when complete: an interrupted run never leaves a half dataset behind.
 ``occviz scene`` uses) returns as soon as the one scene it needs is written: that scene's files are
 hard-linked into a private one-scene dataset (same bytes, same tokens), the other scenes go on in
 the worker processes, and the complete set is renamed into place when they are done. When the
-process ends first, it does not wait: its workers are stopped (none outlives it), and the scenes
-finished so far are kept in ``.<name>.resume`` beside the cache folder, each with a record of what
-the tables need of it; the next use of the cache takes that folder over and makes only the scenes
-missing (asked to stop by SIGTERM/SIGHUP, a process keeps nothing). Temporaries left by a killed
-process are removed by the next run (their names carry the owner's pid).
+process ends first, it waits for them (Ctrl-C abandons them); the workers never outlive it and the
+temporary folders are removed either way. Temporaries left by a killed process are removed by the
+next run (their names carry the owner's pid).
 """
 
 from __future__ import annotations
@@ -30,7 +28,7 @@ from pathlib import Path
 
 from occmodel.runtime.errors import OutputExistsError
 from occmodel.data.synth import GENERATOR_VERSION, generate
-from occmodel.data.synth.generate import PROGRESS, Run, _Bar
+from occmodel.data.synth.generate import Run, _Bar
 from occmodel.data.synth.plan import plan_scenes
 
 DEFAULT_SCENES = 10
@@ -87,35 +85,8 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def _resume_dir(root: Path) -> Path:
-    return root.parent / f".{root.name}.resume"
-
-
-def _claim(root: Path) -> Path:
-    """A private partial folder for a run: the scenes an earlier process left (renamed to this
-    process's name, so no two runs share them), else an empty one."""
-    tmp = _temp(root, "partial")
-    try:
-        os.replace(_resume_dir(root), tmp)  # onto the empty folder: atomic, and only one claimant wins
-    except OSError:
-        pass
-    return tmp
-
-
-def _keep(run: Run, full: Path, root: Path) -> None:
-    """Leave the scenes ``run`` finished for the next process (nothing if another left some)."""
-    if any(run.scene_done(p.index) for p in run.plans) and not _resume_dir(root).exists():
-        try:
-            os.replace(full, _resume_dir(root))
-            return
-        except OSError:
-            pass
-    shutil.rmtree(full, ignore_errors=True)
-
-
 def _install(tmp: Path, root: Path) -> Path:
     """Rename a complete dataset in ``tmp`` into place at ``root``."""
-    shutil.rmtree(tmp / PROGRESS, ignore_errors=True)
     if root.exists() and not any(root.iterdir()):
         root.rmdir()  # an empty folder (checked before generating) is in the way of the rename
     try:
@@ -134,22 +105,12 @@ def embedded_dataroot(progress: bool = True) -> Path:
     if is_complete(root):
         return root
     _check_target(root)
-    tmp = _claim(root)
-    run = Run(tmp, DEFAULT_SEED, plan_scenes(DEFAULT_SEED, DEFAULT_SCENES, DEFAULT_FRAMES), DEFAULT_FRAMES, resume=True)
+    tmp = _temp(root, "partial")
     try:
-        run.start()
-        left = len([p for p in run.plans if not run.scene_done(p.index)])
-        with _Bar(progress, run.total, f"synthesising {left} scenes x {DEFAULT_FRAMES} frames") as bar:
-            for _ in run.results():
-                bar.advance()
-        run.write_tables()
+        generate(tmp, scenes=DEFAULT_SCENES, frames=DEFAULT_FRAMES, seed=DEFAULT_SEED, progress=progress)
         return _install(tmp, root)
     except BaseException:
-        run.close()
-        if _TERMINATING:
-            shutil.rmtree(tmp, ignore_errors=True)
-        else:
-            _keep(run, tmp, root)
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 
@@ -170,18 +131,18 @@ def embedded_for_scene(name: str | None = None, progress: bool = True) -> Path:
     want = scene_index(name)
     plans = plan_scenes(DEFAULT_SEED, DEFAULT_SCENES, DEFAULT_FRAMES)
     plans = [plans[want]] + [p for p in plans if p.index != want]  # the wanted scene's keyframes go first
-    full = _claim(root)
+    full = _temp(root, "partial")
     preview = _temp(root, "preview")
-    job = _Background(Run(full, DEFAULT_SEED, plans, DEFAULT_FRAMES, resume=True), root, full, preview, progress)
+    job = _Background(Run(full, DEFAULT_SEED, plans, DEFAULT_FRAMES), root, full, preview, progress)
     try:
         job.start(want)
     except BaseException:
         job.abandon()
         raise
     _JOBS.append(job)
-    # Registered now, after the workers: atexit runs last-in first-out, so this stops them and
-    # keeps the finished scenes before multiprocessing's own exit hook terminates them.
-    atexit.register(_at_exit)
+    # Registered now, after the workers: atexit runs last-in first-out, so this waits for them
+    # before multiprocessing's own exit hook terminates them.
+    atexit.register(finish_background)
     _note_termination()
     return preview
 
@@ -218,15 +179,11 @@ def _note_termination() -> None:
 _JOBS: list["_Background"] = []
 
 
-def finish_background(wait: bool = True) -> None:
-    """Wait for the background generation this process started (``wait``), else stop it and keep
-    the scenes it finished for the next run; then remove its temporaries. At exit: no waiting."""
+def finish_background() -> None:
+    """Wait for the background generation this process started, then remove its temporaries
+    (also run at exit)."""
     while _JOBS:
-        _JOBS.pop().finish(wait)
-
-
-def _at_exit() -> None:
-    finish_background(wait=False)
+        _JOBS.pop().finish()
 
 
 class _Background:
@@ -269,15 +226,14 @@ class _Background:
         except BaseException as e:  # noqa: BLE001 - reported by finish()
             self.failed = e
 
-    def finish(self, wait: bool = True) -> None:
-        """Wait for the background scenes (``wait``; Ctrl-C stops waiting), then stop the workers,
-        keep the finished scenes for the next run and clean up."""
+    def finish(self) -> None:
+        """At exit: wait for the background scenes (Ctrl-C abandons them), then clean up."""
         try:
-            if wait and self.thread is not None and self.thread.is_alive() and not _TERMINATING:
+            if self.thread is not None and self.thread.is_alive() and not _TERMINATING:
                 left = self.run.total - self.count
                 if self.progress:
-                    print(f"finishing the embedded dataset ({left} keyframes left; Ctrl-C leaves them for the "
-                          "next run)", flush=True)
+                    print(f"finishing the embedded dataset ({left} keyframes left; Ctrl-C abandons it, "
+                          "the next run starts again)", flush=True)
                 with _Bar(self.progress, self.run.total, "synthesising the other scenes") as bar:
                     done = 0
                     while self.thread.is_alive() and self.run.alive():
@@ -288,18 +244,10 @@ class _Background:
         except KeyboardInterrupt:
             pass
         finally:
-            if self.progress and not _TERMINATING and self.thread is not None and self.thread.is_alive():
-                left = sum(not self.run.scene_done(p.index) for p in self.run.plans)
-                print(f"{left} scenes of the embedded dataset are left for the next run to make", flush=True)
             self.abandon()
 
     def abandon(self) -> None:
         self.run.close(wait=2.0 if _TERMINATING else 10.0)  # asked to stop: promptly
-        if self.thread is not None:
-            self.thread.join(5.0)  # its workers are gone: it ends (or finishes installing the set)
         shutil.rmtree(self.preview, ignore_errors=True)
         if self.full.exists():
-            if _TERMINATING:
-                shutil.rmtree(self.full, ignore_errors=True)
-            else:
-                _keep(self.run, self.full, self.root)
+            shutil.rmtree(self.full, ignore_errors=True)

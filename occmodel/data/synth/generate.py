@@ -8,7 +8,6 @@ bytes depend only on the seed, never on timing, order or the worker count.
 from __future__ import annotations
 
 import io
-import json
 import os
 import threading
 import zipfile
@@ -16,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from occmodel.classes import OCC3D_TO_OPENOCC_V2
 from occmodel.runtime.errors import OutputExistsError
 from occmodel.geometry import numpy_products
 
@@ -50,17 +48,13 @@ def write_frame(out: Path, seed: int, plan: ScenePlan, k: int, f: frames.FrameSi
         out / tables.gt_path(seed, plan, k),
         npz_bytes(semantics=f.semantics, mask_lidar=f.mask_lidar, mask_camera=f.mask_camera),
     )
-    tables.atomic_write(
-        out / tables.openocc_path(seed, plan, k),
-        npz_bytes(semantics=OCC3D_TO_OPENOCC_V2[f.semantics], flow=f.flow.astype(np.float32)),
-    )
 
 
 _SCENES: dict = {}  # per process: the scene being worked on (a world takes ~0.5 s to build)
 
 
 def _scene(seed: int, plan: ScenePlan, n_frames: int) -> frames.SceneSim:
-    key = (seed, plan.index, n_frames, plan.lidar_ts)  # a scene's plan depends on the set's size too
+    key = (seed, plan.index, n_frames)
     if key not in _SCENES:
         _SCENES.clear()
         _SCENES[key] = frames.make_scene(seed, plan, n_frames)
@@ -77,7 +71,7 @@ def _frame_job(args) -> tuple:
         sw = frames.sweeps(sc, k)
         write_frame(Path(out), seed, plan, k, f, sw)
     poses = tables.FramePoses(f.lidar_ts, f.cam_ts, f.ego_to_world_lidar, f.ego_to_world_cam,
-                              [(s.ts, s.ego_to_world) for s in sw], f.annotations)
+                              [(s.ts, s.ego_to_world) for s in sw])
     return plan.index, k, poses, sc.rig, sc.world.description
 
 
@@ -123,58 +117,22 @@ def generate(out_dir, scenes: int = 10, frames: int = 20, seed: int = 0, progres
     return out
 
 
-PROGRESS = ".progress"  # inside a run's output: one record per finished scene (Run(resume=True))
-
-
 class Run:
     """One generation: keyframe jobs in scene order, over a pool of worker processes (or inline
-    with one worker); results() yields as keyframes finish, scene_done() says when a scene's are in.
+    with one worker); results() yields as keyframes finish, scene_done() says when a scene's are in."""
 
-    With ``resume``, each finished scene leaves a record in ``out/.progress/`` (what the tables need
-    of it), and scenes recorded there by an earlier run over the same folder are not generated again:
-    their files are already in place, byte for byte what a run in one go writes."""
-
-    def __init__(self, out: Path, seed: int, plans: list[ScenePlan], n_frames: int, workers: int | None = None,
-                 resume: bool = False):
+    def __init__(self, out: Path, seed: int, plans: list[ScenePlan], n_frames: int, workers: int | None = None):
         self.out, self.seed, self.plans, self.n_frames = Path(out), seed, plans, n_frames
-        self.resume = resume
+        self.total = len(plans) * n_frames
+        self.n_workers = default_workers(self.total) if workers is None else max(1, min(int(workers), self.total))
         self.done: dict[int, dict] = {p.index: {} for p in plans}
         self.meta: dict[int, tuple] = {}
-        if resume:
-            for p in plans:
-                self._load(p)
-        self.total = sum(n_frames for p in plans if not self.scene_done(p.index))  # keyframes left to make
-        self.n_workers = default_workers(max(self.total, 1)) if workers is None else max(1, min(int(workers), max(self.total, 1)))
         self.pool = None
         self.complete = False  # every keyframe's result is in
         self._closing = threading.Lock()
 
     def _jobs(self):
-        return [(str(self.out), self.seed, p, self.n_frames, k) for p in self.plans if not self.scene_done(p.index)
-                for k in range(self.n_frames)]
-
-    def _record_path(self, index: int) -> Path:
-        return self.out / PROGRESS / f"scene-{index}.json"
-
-    def _save(self, index: int) -> None:
-        rec = {"seed": int(self.seed), "frames": self.n_frames, "index": index, "description": self.meta[index][1],
-               "poses": [self.done[index][k].to_json() for k in range(self.n_frames)]}
-        tables.atomic_write(self._record_path(index), json.dumps(rec).encode())
-
-    def _load(self, plan: ScenePlan) -> None:
-        """A finished scene's record, if an earlier run left a sound one (else the scene is made again)."""
-        try:
-            rec = json.loads(self._record_path(plan.index).read_text())
-            if (rec["seed"], rec["frames"], rec["index"]) != (int(self.seed), self.n_frames, plan.index):
-                return
-            poses = [tables.FramePoses.from_json(r) for r in rec["poses"]]
-            desc = str(rec["description"])
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            return
-        if len(poses) != self.n_frames:
-            return
-        self.done[plan.index] = dict(enumerate(poses))
-        self.meta[plan.index] = (frames.scene_rig(self.seed, plan.index), desc)
+        return [(str(self.out), self.seed, p, self.n_frames, k) for p in self.plans for k in range(self.n_frames)]
 
     def start(self) -> "Run":
         """Start the worker processes (before any thread is: a progress bar's would be forked too)."""
@@ -190,8 +148,6 @@ class Run:
             for index, k, poses, rig, desc in it:
                 self.done[index][k] = poses
                 self.meta[index] = (rig, desc)
-                if self.resume and self.scene_done(index):
-                    self._save(index)
                 yield index, k
             self.complete = True
         finally:
@@ -240,7 +196,6 @@ class Run:
             out += [tables.lidar_filename(plan, ts, key=False) for ts, _ in fp.sweeps]
             out += [tables.cam_filename(plan, ts, ch) for ch, ts in fp.cam_ts.items()]
             out.append(tables.gt_path(self.seed, plan, k))
-            out.append(tables.openocc_path(self.seed, plan, k))
         return out
 
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from occmodel.classes import CLASS_INDEX as C
 from occmodel.data.synth import materials as M
-from occmodel.data.synth import models, objects
+from occmodel.data.synth import models
 from occmodel.data.synth.ground import GroundMap, draw_markings, draw_roads
 from occmodel.data.synth.primitives import Prims, concat, place
 from occmodel.data.synth.roads import Road, integrate
@@ -38,7 +38,6 @@ class _Builder:
         self.static: list[Prims] = []
         self.agents: list[Agent] = []
         self.lamps: list[np.ndarray] = []
-        self.objects: list[objects.SceneObject] = []
         self._next = 1
         self.counts: dict[str, int] = {}
 
@@ -46,11 +45,10 @@ class _Builder:
         self._next += 1
         return self._next - 1
 
-    def put(self, parts: Prims, x, y, yaw, size, allowed, margin=0.15, tag: str = "", state: str = "parked") -> bool:
+    def put(self, parts: Prims, x, y, yaw, size, allowed, margin=0.15, tag: str = "") -> bool:
         corners = _rect(x, y, yaw, size[0] + 2 * margin, size[1] + 2 * margin)
         if not self.gm.footprint_free(corners, allowed):
             return False
-        self.objects += objects.from_parts(parts, pose=(x, y, yaw), state=state)
         placed = place(parts, x, y, yaw)
         placed.tex = np.where(placed.tex == M.TEX_BODY, M.TEX_BODY_PARKED, placed.tex).astype(np.int8)
         self.static.append(placed)
@@ -59,7 +57,6 @@ class _Builder:
         return True
 
     def move(self, parts: Prims, road: Road, lateral, s0, speed, direction, tag: str = "") -> None:
-        self.objects += objects.from_parts(parts, agent=len(self.agents))
         self.agents.append(Agent(parts, road, lateral, s0, speed, direction))
         if tag:
             self.counts[tag] = self.counts.get(tag, 0) + 1
@@ -67,7 +64,7 @@ class _Builder:
 
 # --- roads ---------------------------------------------------------------------------------------
 def _main_road(rng, travel: float) -> Road:
-    lanes = int(rng.choice([1, 2, 3], p=[0.25, 0.5, 0.25]))
+    lanes = int(rng.choice([1, 2], p=[0.45, 0.55]))
     median = float(rng.uniform(2.0, 3.5)) if lanes == 2 and rng.random() < 0.5 else 0.0
     slots = tuple(str(rng.choice(["parking", "bike", "none"], p=[0.55, 0.3, 0.15])) for _ in range(2))
     total = EGO_S0 + travel + 260.0
@@ -176,29 +173,6 @@ def _hedges(b: _Builder, road: Road, side: int, a: float, c: float, lateral_gap:
         s += length + rng.uniform(1.0, 8.0)
 
 
-def _bushes(b: _Builder, road: Road, side: int, a: float, c: float, density: float) -> None:
-    """Shrubs scattered over the verge behind the sidewalk (``density`` per metre of street)."""
-    rng = b.rng
-    edge = road.half(side) + road.sidewalk
-    for _ in range(rng.poisson(density * (c - a))):
-        px, py, _ = road.at(rng.uniform(a, c), side * (edge + rng.uniform(0.6, 9.0)))
-        r = rng.uniform(0.5, 1.1)
-        b.put(models.bush(rng, b.new_id(), r), px, py, 0.0, (2 * r, 2 * r), (TERRAIN,), 0.05, "bush")
-
-
-def _walls(b: _Builder, road: Road, side: int, a: float, c: float, lateral_gap: float) -> None:
-    """Walls and fences along the property line, with gateways between them."""
-    rng = b.rng
-    edge = road.half(side) + road.sidewalk
-    s = a + rng.uniform(0.0, 3.0)
-    while s < c - 3.0:
-        length = min(rng.uniform(6.0, 20.0), c - s)
-        height = rng.uniform(1.0, 2.4)
-        px, py, hd = road.at(s + length / 2, side * (edge + lateral_gap + 0.15))
-        b.put(models.wall(rng, b.new_id(), length, height), px, py, hd, (length, 0.3), (TERRAIN,), 0.05, "wall")
-        s += length + rng.uniform(1.5, 6.0)
-
-
 def _parking_lot(b: _Builder, road: Road, side: int, a: float, c: float) -> None:
     rng, gm = b.rng, b.gm
     if c - a < 20.0:
@@ -209,7 +183,7 @@ def _parking_lot(b: _Builder, road: Road, side: int, a: float, c: float) -> None
     poly = np.concatenate([road.line(a + 1, c - 1, side * inner, 1.0), road.line(a + 1, c - 1, side * outer, 1.0)[::-1]])
     if not gm.footprint_free(poly, (TERRAIN,), mark=False):
         return
-    cv2.fillPoly(gm.cls, [gm.px(poly)], ROAD, cv2.LINE_8, 3)
+    cv2.fillPoly(gm.cls, [gm.px(poly)], FLAT, cv2.LINE_8, 3)
     b.counts["parking_lot"] = b.counts.get("parking_lot", 0) + 1
     for row_lat in (inner + 2.6, outer - 2.6):
         for st in np.arange(a + 2.5, c - 2.5, 2.6):
@@ -220,7 +194,7 @@ def _parking_lot(b: _Builder, road: Road, side: int, a: float, c: float) -> None
                 px, py, hd = road.at(st, side * row_lat)
                 yaw = hd + np.pi / 2 * rng.choice([-1, 1])
                 parts, size = models.car(rng, b.new_id())
-                b.put(parts, px, py, yaw, size, (ROAD,), 0.1, "car")
+                b.put(parts, px, py, yaw, size, (FLAT,), 0.1, "car")
 
 
 def _construction_zone(b: _Builder, road: Road, lo: float, hi: float) -> bool:
@@ -277,10 +251,9 @@ def _furniture(b: _Builder, road: Road, side: int, a: float, c: float) -> None:
             b.lamps.append(np.array([head[0], head[1], lamp_h - 0.45]))
         mid = s + rng.uniform(12.0, 16.0)
         # Street trees in pits on most sidewalks: the canopy over the kerb that real streets have.
-        if sw >= 2.4:
-            for st in np.arange(s + rng.uniform(4.0, 7.0), min(s + 30.0, c), rng.uniform(7.0, 11.0)):
-                px, py, _ = road.at(st, side * (half + 0.9))
-                b.put(models.tree(rng, b.new_id()), px, py, 0.0, (0.6, 0.6), (SIDEWALK,), 0.1, "tree")
+        if sw >= 2.6 and mid < c and rng.random() < 0.9:
+            px, py, _ = road.at(mid, side * (half + 0.9))
+            b.put(models.tree(rng, b.new_id()), px, py, 0.0, (0.6, 0.6), (SIDEWALK,), 0.1, "tree")
         s += rng.uniform(26.0, 36.0)
     s = a + rng.uniform(0.0, 10.0)
     while s < c:
@@ -323,7 +296,7 @@ def _parked(b: _Builder, road: Road, side: int, a: float, c: float) -> None:
     s = a + rng.uniform(0.0, 4.0)
     while s < c:
         r = rng.random()
-        if r < 0.15:
+        if r < 0.25:
             s += rng.uniform(3.0, 9.0)
             continue
         oid = b.new_id()
@@ -396,9 +369,7 @@ def _traffic(b: _Builder, main: Road, speed: float, travel: float, duration: flo
             # the first vehicle placed beyond each target arc length is made one.
             forced = []
             if direction == -1 and lane == main.lanes - 1:
-                for frac, kind, p_kind in ((0.35, "semi", 0.35), (0.75, "bus", 0.6)):
-                    if rng.random() >= p_kind:
-                        continue
+                for frac, kind in ((0.35, "semi"), (0.75, "bus")):
                     tm = frac * duration
                     forced.append([EGO_S0 + speed * tm + rng.uniform(15.0, 35.0) + v * tm, kind])
             while s < s_end:
@@ -432,7 +403,7 @@ def _waiting(b: _Builder, cross: Road) -> None:
             for _ in range(rng.integers(0, 4)):
                 parts, length, tag = _vehicle(b, rng)
                 px, py, hd = cross.at(s - direction * length / 2, cross.lane_lateral(direction, 0))
-                b.put(parts, px, py, hd + (0.0 if direction > 0 else np.pi), (length, 2.6), (ROAD,), 0.0, tag, "stopped")
+                b.put(parts, px, py, hd + (0.0 if direction > 0 else np.pi), (length, 2.6), (ROAD,), 0.0, tag)
                 s -= direction * (length + rng.uniform(1.5, 3.0))
 
 
@@ -458,7 +429,7 @@ def _bus_stop(b: _Builder, main: Road, lo: float, hi: float) -> bool:
             continue
         parts, size = models.bus(rng, b.new_id())
         px, py, hd = main.at(s, main.slot_lateral(side))
-        if not b.put(parts, px, py, hd + (0.0 if side < 0 else np.pi), size, (ROAD,), 0.2, "bus", "stopped"):
+        if not b.put(parts, px, py, hd + (0.0 if side < 0 else np.pi), size, (ROAD,), 0.2, "bus"):
             continue
         px, py, hd = main.at(s, side * (main.half(side) + main.sidewalk - 1.0))
         b.put(models.bus_shelter(rng, b.new_id()), px, py, hd + (0.0 if side > 0 else np.pi), (4.0, 1.8),
@@ -515,31 +486,25 @@ def _roadside(b: _Builder, road: Road, lo: float, hi: float, main: bool) -> None
             _furniture(b, road, side, a, c)
             if road.slot[0 if side < 0 else 1] == "parking":
                 _parked(b, road, side, *(_shrink(a, c, 5.0)))
-            _walkers(b, road, side, a, c, 0.1 if main else 0.06)
+            _walkers(b, road, side, a, c, 0.05 if main else 0.03)
         s = lo
         while s < hi:
             length = rng.uniform(35.0, 85.0)
-            kind = rng.choice(["urban", "park", "parking", "open"], p=[0.55, 0.2, 0.1, 0.15])
+            kind = rng.choice(["urban", "park", "parking", "open"], p=[0.56, 0.17, 0.12, 0.15])
             for a, c in road.free_ranges(s, min(s + length, hi), 2.0):
                 if kind == "urban":
                     _buildings(b, road, side, a, c)
-                    _hedges(b, road, side, a, c, 0.05)
-                    _trees(b, road, side, a, c, (5.0, 10.0), (1.5, 4.0))
-                    _bushes(b, road, side, a, c, 0.3)
+                    _trees(b, road, side, a, c, (14.0, 30.0), (20.0, 28.0))
                 elif kind == "park":
                     _hedges(b, road, side, a, c, 0.6)
-                    _trees(b, road, side, a, c, (3.0, 6.0), (2.5, 16.0))
-                    _bushes(b, road, side, a, c, 0.6)
+                    _trees(b, road, side, a, c, (4.0, 9.0), (3.5, 24.0))
                 elif kind == "parking":
                     _parking_lot(b, road, side, a, c)
-                    _walls(b, road, side, a, c, 0.05)
                     _hedges(b, road, side, a, c, 0.05)
                 else:
-                    _walls(b, road, side, a, c, 0.3)
                     _hedges(b, road, side, a, c, 1.5)
-                    _trees(b, road, side, a, c, (4.0, 9.0), (2.5, 12.0))
+                    _trees(b, road, side, a, c, (8.0, 20.0), (3.0, 14.0))
                     _buildings(b, road, side, a, c)
-                    _bushes(b, road, side, a, c, 0.5)
             s += length
 
 
@@ -618,7 +583,6 @@ def build_world(seed: int, index: int, frames: int, night: bool) -> World:
         ego_speed=speed,
         sun=sun,
         lamps=np.array(b.lamps).reshape(-1, 3),
-        objects=b.objects,
         description=_describe(b.counts, len(crosses), night, rng),
         tags=dict(b.counts),
     )

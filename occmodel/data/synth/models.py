@@ -231,17 +231,3 @@ def hedge(rng, obj_id: int, length: float, width: float, height: float) -> Prims
     p.box(0, 0, 0.0, length, width, height, C["vegetation"], _tint(rng, M.rgb(C["vegetation"]), 0.12),
           M.TEX_FOLIAGE)
     return p.build(obj_id, M.REFLECTIVITY)
-
-
-def bush(rng, obj_id: int, r: float) -> Prims:
-    p = PartList()
-    rz = r * rng.uniform(0.6, 0.9)
-    p.ell(0, 0, rz * 0.8, r, rz, C["vegetation"], _tint(rng, M.rgb(C["vegetation"]), 0.15), M.TEX_FOLIAGE)
-    return p.build(obj_id, M.REFLECTIVITY)
-
-
-def wall(rng, obj_id: int, length: float, height: float) -> Prims:
-    """A garden wall or fence: one thin box, object x along it."""
-    p = PartList()
-    p.box(0, 0, 0.0, length, 0.3, height, C["manmade"], _tint(rng, M.rgb(C["manmade"]), 0.1), M.TEX_FACADE)
-    return p.build(obj_id, M.REFLECTIVITY)
