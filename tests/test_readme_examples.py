@@ -7,9 +7,10 @@ A README line is an example for a reader, so a few rules make it runnable here, 
   (the web viewer serves that very recording), and the Viser page is started on a free port and stopped
   once it serves;
 - placeholders get real values: `<sample token>` a val keyframe, `LABELS.npz` an Occ3D labels file,
-  `/data/nuscenes` and `/data/occ3d` a small synthetic dataset in the nuScenes + Occ3D layout, `my.safetensors`
-  and `model.safetensors` the bundled checkpoint (until an example trains one), `preds/`, `a/` and `b/`
-  prediction folders (the val split's ground truth, as the README's Python snippet writes them);
+  `/data/nuscenes` and `/data/occ3d` a small synthetic dataset in the nuScenes + Occ3D layout, `/data/openocc`
+  the same with OpenOcc v2 ground truth (flow included), `my.safetensors` and `model.safetensors` the bundled
+  checkpoint (until an example trains one), `preds/`, `a/` and `b/` prediction folders (the val split's ground
+  truth, as the README's Python snippet writes them), `oo-preds/` the OpenOcc set's val ground truth with its flow;
 - `x|y` runs `x`, `[--opt]` runs with `--opt`; `cmd a | b | c` lists subcommands, each checked with --help, as
   is every benchmark (minutes each, BENCHMARKS.md's job).
 Quickstart's two lines are the install and the whole suite: CI runs those itself."""
@@ -28,6 +29,7 @@ import numpy as np
 import pytest
 
 from conftest import ENV, REPO
+from openocc_util import add_openocc
 
 pytestmark = pytest.mark.slow
 
@@ -131,8 +133,17 @@ def workdir(tmp_path_factory, small_dataset):
     shutil.copytree(REPO / "sessions", work / "sessions")
     scene0 = ds.scenes[0].name
     labels = ds.occ.path(scene0, ds.sample_tokens(scene0)[0])
+    openocc = work / "openocc"
+    shutil.copytree(small_dataset, openocc, ignore=shutil.ignore_patterns("sweeps"))
+    add_openocc(openocc)
+    oo = NuScenes(openocc)
+    (work / "oo-preds").mkdir()
+    for s in oo.split_scenes("val"):
+        for t in oo.sample_tokens(s):
+            gt = oo.occ.load(s, t)
+            np.savez_compressed(work / "oo-preds" / f"{t}.npz", semantics=gt.semantics, flow=gt.flow)
     place = {"<sample token>": val[0], "LABELS.npz": str(labels), "/data/nuscenes": str(small_dataset),
-             "/data/occ3d": str(small_dataset)}
+             "/data/occ3d": str(small_dataset), "/data/openocc": str(openocc)}
     return work, place
 
 
