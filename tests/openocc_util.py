@@ -24,6 +24,14 @@ def hand_flow(semantics: np.ndarray) -> np.ndarray:
     return flow
 
 
+def openocc_copy(src: Path, dst: Path) -> Path:
+    """A copy of the synthetic dataset ``src`` at ``dst`` (without its sweeps) whose ground truth is OpenOcc v2's
+    (:func:`add_openocc`) instead of gts/."""
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("sweeps"))
+    add_openocc(dst)
+    return dst
+
+
 def add_openocc(root: Path, keep_gts: bool = False) -> dict[str, Path]:
     """openocc_v2/<scene>/<token>/labels.npz beside ``root``'s gts/, converted from it by class name with
     :func:`hand_flow`; gts/ removed unless ``keep_gts``. Returns token -> the file written."""

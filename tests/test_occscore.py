@@ -17,7 +17,7 @@ from occmodel.data.labelsets import OCC3D, OPENOCC_V2
 from occmodel.data.nuscenes import NuScenes
 from occmodel.eval import rayiou
 from occmodel.pipeline.evaluate import evaluate
-from openocc_util import add_openocc, oracle_scores
+from openocc_util import openocc_copy, oracle_scores
 
 CAR = OPENOCC_V2_NAMES.index("car")
 
@@ -25,10 +25,7 @@ CAR = OPENOCC_V2_NAMES.index("car")
 @pytest.fixture(scope="module")
 def root(small_dataset, tmp_path_factory):
     """The small synthetic set with OpenOcc v2 ground truth (converted by name, hand-made flow) instead of gts/."""
-    out = tmp_path_factory.mktemp("openocc") / "data"
-    shutil.copytree(small_dataset, out, ignore=shutil.ignore_patterns("sweeps"))
-    add_openocc(out)
-    return out
+    return openocc_copy(small_dataset, tmp_path_factory.mktemp("openocc") / "data")
 
 
 @pytest.fixture(scope="module")

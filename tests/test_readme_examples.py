@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 from conftest import ENV, REPO
-from openocc_util import add_openocc
+from openocc_util import openocc_copy
 
 pytestmark = pytest.mark.slow
 
@@ -133,9 +133,7 @@ def workdir(tmp_path_factory, small_dataset):
     shutil.copytree(REPO / "sessions", work / "sessions")
     scene0 = ds.scenes[0].name
     labels = ds.occ.path(scene0, ds.sample_tokens(scene0)[0])
-    openocc = work / "openocc"
-    shutil.copytree(small_dataset, openocc, ignore=shutil.ignore_patterns("sweeps"))
-    add_openocc(openocc)
+    openocc = openocc_copy(small_dataset, work / "openocc")
     oo = NuScenes(openocc)
     (work / "oo-preds").mkdir()
     for s in oo.split_scenes("val"):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import gzip
 import pickle
-import shutil
 
 import numpy as np
 import pytest
@@ -14,17 +13,14 @@ from typer.testing import CliRunner
 from occmodel.cli import app
 from occmodel.data.nuscenes import NuScenes
 from occmodel.eval import rayiou
-from openocc_util import add_openocc, directions, trace
+from openocc_util import openocc_copy, directions, trace
 
 N_DIRS = 14040
 
 
 @pytest.fixture(scope="module")
 def root(small_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("openocc-sub") / "data"
-    shutil.copytree(small_dataset, out, ignore=shutil.ignore_patterns("sweeps"))
-    add_openocc(out)
-    return out
+    return openocc_copy(small_dataset, tmp_path_factory.mktemp("openocc-sub") / "data")
 
 
 @pytest.fixture(scope="module")

@@ -72,6 +72,13 @@ def labels_key(keys: list[str], shown: str) -> str:
 _UNREADABLE = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
 
 
+def _unreadable(e: Exception, shown: str) -> DataError:
+    """The one line for a prediction file that cannot be read."""
+    if isinstance(e, FileNotFoundError):
+        return DataError(f"{shown}: prediction file not found")
+    return DataError(f"{shown}: not a readable .npz prediction ({e})")
+
+
 def read_prediction(path: str | Path, shown: str | None = None, labels: LabelSet = OCC3D) -> np.ndarray:
     """One prediction file (.npz with ``semantics``, ``pred``, ``arr_0`` or a single array; or a .npy) -> labels."""
     return read_prediction_file(path, shown, labels)[0]
@@ -90,12 +97,8 @@ def read_prediction_file(path: str | Path, shown: str | None = None, labels: Lab
                 arr = z[labels_key(list(z.files), shown)]
                 if "flow" in z.files:
                     flow = z["flow"]
-    except DataError:
-        raise
-    except FileNotFoundError:
-        raise DataError(f"{shown}: prediction file not found") from None
     except _UNREADABLE as e:
-        raise DataError(f"{shown}: not a readable .npz prediction ({e})") from None
+        raise _unreadable(e, shown) from None
     return check_labels(arr, shown, labels), (None if flow is None else check_flow(flow, shown))
 
 
@@ -112,12 +115,8 @@ def check_header(path: str | Path, shown: str | None = None, labels: LabelSet = 
                 version = np.lib.format.read_magic(f)
                 read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
                 shape, _, dtype = read(f)
-    except DataError:
-        raise
-    except FileNotFoundError:
-        raise DataError(f"{shown}: prediction file not found") from None
     except _UNREADABLE as e:
-        raise DataError(f"{shown}: not a readable .npz prediction ({e})") from None
+        raise _unreadable(e, shown) from None
     _check_layout(shape, dtype, shown, labels)
 
 
