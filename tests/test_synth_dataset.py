@@ -68,7 +68,7 @@ def _frames(db):
 def test_every_table_file_and_record_is_well_formed(root, db):
     tabs, index, ann = db
     for name in ("category", "attribute", "visibility", "instance", "sample_annotation"):
-        assert tabs[name] == []
+        assert tabs[name], name  # the boxes (tests/test_synth_v4_boxes.py checks them)
     assert len(tabs["scene"]) == SCENES and len(tabs["sample"]) == SCENES * FRAMES
     # Six cameras and LIDAR_TOP per keyframe, and nine LiDAR sweeps between two keyframes.
     n_sd = 7 * SCENES * FRAMES + 9 * SCENES * (FRAMES - 1)
@@ -76,7 +76,8 @@ def test_every_table_file_and_record_is_well_formed(root, db):
     assert sorted(r["channel"] for r in tabs["sensor"]) == sorted(CAMS + ("LIDAR_TOP",))
     for name, records in tabs.items():
         for r in records:
-            assert HEX32.match(r["token"]), (name, r["token"])
+            # nuScenes' visibility tokens are its four levels' numbers, "1" ... "4".
+            assert HEX32.match(r["token"]) or (name == "visibility" and r["token"] in ("1", "2", "3", "4")), (name, r["token"])
     assert all("data" not in s for s in tabs["sample"])  # the raw table has no "data" field
     assert [s["name"] for s in tabs["scene"]] == ["scene-0001", "scene-0002"]
     for r in tabs["sample_data"]:

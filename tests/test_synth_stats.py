@@ -64,6 +64,17 @@ def test_the_command_prints_the_table(tmp_path):
     r = _cli("--dataroot", str(_dataset(tmp_path, [_volume()])))
     assert r.returncode == 0, r.stderr
     assert "| occupied voxels | 39,092 | 40,005 | 1.02 |" in r.stdout
+    # Beside Occ3D's train-split means (../shared/notes/occ3d-statistics.md: 31,170 occupied per frame,
+    # 19,531 of them inside mask_camera, 86,808 voxels in it; driveable_surface 32.0 % of the in-mask
+    # occupied, vegetation 21.2 %), with the ratio and the bound the embedded set is held to.
+    assert "| occupied voxels | 31,170 | 40,005 | 1.28 | yes |" in r.stdout
+    assert "| occupied and camera-visible | 19,531 | 102 | 0.01 | no (bound 1.5x) |" in r.stdout
+    assert "| camera-visible (mask_camera) | 86,808 | 202 | 0.00 | no (bound 1.5x) |" in r.stdout
+    assert "| share of occupied that is camera-visible | 63 % | 0 % | 0.00 | no (at least 50 %) |" in r.stdout
+    # 100 of 102 in-mask voxels are road (98.04 % against 32.01 %), 2 are vegetation (1.96 % against 21.19 %).
+    assert "| in-mask share: driveable_surface | 32.01 % | 98.04 % | 3.06 | no (bound 1.5x) |" in r.stdout
+    assert "| in-mask share: vegetation | 21.19 % | 1.96 % | 0.09 | no (bound 1.5x) |" in r.stdout
+    assert "| in-mask share: bicycle | 0.03 % | 0.00 % | 0.00 | no (absent) |" in r.stdout  # below 0.1 %: present or not
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path):

@@ -1,10 +1,13 @@
-"""Occ3D label statistics of a dataset, beside the real Occ3D frame's.
+"""Occ3D label statistics of a dataset, beside Occ3D-nuScenes' train-split means and a real frame's.
 
 Per frame: occupied voxels, occupied and inside mask_camera, mask_camera and mask_lidar sizes,
 driveable_surface inside mask_camera, class shares among the occupied voxels inside mask_camera,
 and the z-profile (occupied voxels per layer k). The dataset's figures are means over its frames.
 
-The reference is ../shared/data/occ3d-real/labels.npz when present (computed from it), else the
+The first reference is the train split's per-frame means, from the per-class voxel counts published
+in models' configurations (OCC3D_TRAIN_*): what "like Occ3D" means. Beside each figure, the ratio
+and whether it lies within the bound a dataset is held to (``BOUND``). The second reference is
+../shared/data/occ3d-real/labels.npz when present (computed from it), else the
 four counts its SOURCE.md states. Its ground lies in layer k = 0 (an early file; see that
 SOURCE.md), while nuScenes' ego frame puts the ground in layer k = 2: compare z-profiles with that
 two-layer shift in mind.
@@ -25,6 +28,24 @@ from occmodel.geometry import GRID_SHAPE
 # ../shared/data/occ3d-real/SOURCE.md, for when the file itself is not there.
 REAL_SOURCE_FIGURES = {"occupied": 39_092, "occupied_in_camera": 22_864, "mask_camera": 43_355, "mask_lidar": 56_601}
 COUNTS = ("occupied", "occupied_in_camera", "mask_camera", "mask_lidar", "driveable_in_camera")
+
+# Occ3D-nuScenes train split: 28,130 keyframes; voxels per class (0 others ... 16 vegetation, 17 free)
+# inside mask_camera (FB-OCC's, FlashOcc's and SparseOcc's class-balanced losses) and over all voxels
+# (SuperOcc's "womask" configuration).
+OCC3D_TRAIN_FRAMES = 28_130
+OCC3D_TRAIN_IN_MASK = (944004, 1897170, 152386, 2391677, 16957802, 724139, 189027, 2074468, 413451, 2384460,
+                       5916653, 175883646, 4275424, 51393615, 61411620, 105975596, 116424404, 1892500630)
+OCC3D_TRAIN_ALL = (2082349, 3012970, 234046, 5385402, 34146494, 2044124, 325765, 3330253, 543815, 5785079,
+                   13521112, 198278651, 4895895, 56540471, 66504617, 227803562, 252374615, 17126390780)
+# How near a dataset's per-frame figures must be to be called Occ3D-like (a ratio either way): the
+# three counts 1.5x; class shares 1.5x from 1 % up, 2x from 0.1 %, and present below that.
+BOUND_COUNTS = 1.5
+MIN_VISIBLE_SHARE = 0.5  # of the occupied voxels, inside mask_camera
+
+
+def class_bound(occ3d_share: float) -> float | None:
+    """The ratio bound of a class whose Occ3D in-mask share is ``occ3d_share`` (None: present only)."""
+    return 1.5 if occ3d_share >= 0.01 else 2.0 if occ3d_share >= 0.001 else None
 DRIVEABLE = CLASS_NAMES.index("driveable_surface")
 
 
@@ -101,6 +122,41 @@ def of_dataset(dataroot: Path, shown: str | None = None) -> Stats:
     return of_files(paths)
 
 
+def occ3d_train() -> Stats:
+    """Occ3D-nuScenes' train-split means per frame (mask_lidar's is not published)."""
+    n = OCC3D_TRAIN_FRAMES
+    mask, full = np.array(OCC3D_TRAIN_IN_MASK, np.float64), np.array(OCC3D_TRAIN_ALL, np.float64)
+    counts = {"occupied": full[:FREE].sum() / n, "occupied_in_camera": mask[:FREE].sum() / n,
+              "mask_camera": mask.sum() / n, "mask_lidar": np.nan, "driveable_in_camera": mask[DRIVEABLE] / n}
+    return Stats(n, counts, mask[:FREE] / mask[:FREE].sum(), None, {"source": "train split"})
+
+
+def _within(ratio: float, bound: float | None, present: bool) -> str:
+    if bound is None:
+        return "yes" if present else "no (absent)"
+    return "yes" if 1 / bound <= ratio <= bound else f"no (bound {bound:g}x)"
+
+
+def train_rows(ds: Stats) -> list[tuple[str, str, str, str, str]]:
+    """Rows (figure, Occ3D train mean, dataset, ratio, within the bound) for printing."""
+    ref = occ3d_train()
+    rows = []
+    for k, name in (("occupied", "occupied voxels"), ("occupied_in_camera", "occupied and camera-visible"),
+                    ("mask_camera", "camera-visible (mask_camera)")):
+        r, d = ref.counts[k], ds.counts[k]
+        rows.append((name, f"{r:,.0f}", f"{d:,.0f}", f"{d / r:.2f}", _within(d / r, BOUND_COUNTS, True)))
+    r = ref.counts["occupied_in_camera"] / ref.counts["occupied"]
+    d = ds.counts["occupied_in_camera"] / max(ds.counts["occupied"], 1)
+    rows.append(("share of occupied that is camera-visible", f"{100 * r:.0f} %", f"{100 * d:.0f} %", f"{d / r:.2f}",
+                 "yes" if d >= MIN_VISIBLE_SHARE else f"no (at least {100 * MIN_VISIBLE_SHARE:.0f} %)"))
+    if ds.class_share is not None:
+        for i in range(FREE):
+            r, d = ref.class_share[i], ds.class_share[i]
+            rows.append((f"in-mask share: {CLASS_NAMES[i]}", f"{100 * r:.2f} %", f"{100 * d:.2f} %", f"{d / r:.2f}",
+                         _within(d / r, class_bound(r), d > 0)))
+    return rows
+
+
 def real_frame(labels: Path | None) -> Stats:
     """The real Occ3D frame's figures: from its labels.npz when there, else from its SOURCE.md."""
     if labels is not None and Path(labels).is_file():
@@ -130,7 +186,11 @@ def default_real_labels() -> Path:
 def report(ds: Stats, real: Stats, what: str) -> str:
     """The comparison as Markdown tables (the same text goes into BENCHMARKS.md)."""
     src = "SOURCE.md's figures" if real.extra.get("source") else "its labels.npz"
-    lines = [f"{what}: {ds.frames} frames (means per frame) beside the real Occ3D frame ({src})", "",
+    lines = [f"{what}: {ds.frames} frames (means per frame) beside Occ3D-nuScenes' train split "
+             f"({OCC3D_TRAIN_FRAMES:,} keyframes)", "",
+             "| per frame | Occ3D train | this dataset | ratio | within |", "|---|---:|---:|---:|---|"]
+    lines += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in train_rows(ds)]
+    lines += ["", f"Beside the real Occ3D frame ({src}):", "",
              "| per frame | real Occ3D frame | this dataset | ratio |", "|---|---:|---:|---:|"]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in table(ds, real)]
     if ds.class_share is not None:

@@ -11,12 +11,13 @@ Layout written (exactly the real one)::
     samples/LIDAR_TOP/<logfile>__LIDAR_TOP__<us>.pcd.bin   float32 (N,5) x,y,z,intensity,ring (sensor frame)
     sweeps/LIDAR_TOP/<logfile>__LIDAR_TOP__<us>.pcd.bin    the nine 20 Hz sweeps between two keyframes
     gts/<scene>/<sample_token>/labels.npz                  semantics, mask_lidar, mask_camera (uint8 200x200x16)
+    openocc_v2/<scene>/<sample_token>/labels.npz           OpenOcc v2 semantics (uint8) and flow (float32 200x200x16x2)
     annotations.json                                       Occ3D train_split / val_split / scene_infos
 
 Conventions worth knowing when reading it:
 - map.json holds one record per location with its ``log_tokens`` (the devkit indexes ``map[0]`` while
   loading, so an empty table would not load) and ``filename: ""`` (no map raster ships);
-  category/attribute/visibility/instance/sample_annotation are empty.
+  category/attribute/visibility/instance/sample_annotation hold the boxes (see boxes.py).
 - annotations.json follows Occ3D: prev/next of a scene's first/last keyframe are ``"EOF"``, camera
   ``img_path`` is relative to the dataset root (the same path as the sample_data filename),
   ``timestamp`` and ``ego_pose`` are the LiDAR keyframe's.
@@ -29,7 +30,9 @@ Conventions worth knowing when reading it:
 - Labels: the ground (z = 0) occupies layer k = 2 and takes the ground-map class at each column's
   centre; an object labels every voxel it intersects (exactly) except those wholly inside it
   (surfaces only, as Occ3D's accumulated LiDAR sees them); shared voxels go to the smaller
-  class (see labels.PRIORITY). The masks follow Occ3D's rules (occmodel.data.visibility):
+  class (see labels.PRIORITY). Of the static world (everything no box holds) only what some
+  sensor measured stays: the keyframe's cameras and LiDAR, and the LiDAR 1 and 2 s before and
+  after (frames.ACCUMULATE_S); boxed objects keep all their surfaces. The masks follow Occ3D's rules (occmodel.data.visibility):
   mask_lidar from the keyframe's returns inside the grid, mask_camera from all six cameras. Returns therefore land in a voxel of their class when nudged 5 cm
   further along their ray (a return sits on the surface, i.e. on the face between a free voxel
   and the object's); boundary voxels between two classes are the only misses.
@@ -41,7 +44,7 @@ Internal API (what the tests use): ``frames.scene(seed, scenes, frames, index)``
 ``frames.simulate(scene, k)`` the whole keyframe as written, ``frames.sweeps(scene, k)`` the sweeps
 after it.
 
-Modules: ``layout`` (streets, objects, traffic) over ``roads``/``ground``/``models``/``primitives``;
+Modules: ``objects`` (what gets a box) and ``boxes`` (annotations, flow); ``layout`` (streets, objects, traffic) over ``roads``/``ground``/``models``/``primitives``;
 ``lidar`` and ``camera`` (sensors, via ``raycast``); ``labels`` (semantics and masks);
 ``plan``/``rig``/``tables`` (metadata and the JSON tables); ``frames`` (one keyframe);
 ``generate`` (files, worker processes, progress; keyframes are the unit of work, scene by scene).
@@ -49,6 +52,6 @@ Modules: ``layout`` (streets, objects, traffic) over ``roads``/``ground``/``mode
 
 from occmodel.data.synth.generate import generate
 
-GENERATOR_VERSION = 3  # bump when the output for a given seed changes, so caches regenerate (3: six cameras, sweeps, Occ3D masks, surface labels)
+GENERATOR_VERSION = 4  # bump when the output for a given seed changes, so caches regenerate (4: boxes and OpenOcc v2 flow; labels as 3)
 
 __all__ = ["generate", "GENERATOR_VERSION"]

@@ -12,12 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from occmodel.classes import FREE
-from occmodel.geometry import invert, make_transform, transform_points, yaw_quat
+from occmodel.geometry import GRID_SHAPE
+from occmodel.geometry import invert, make_transform, points_to_voxels, transform_points, yaw_quat
 from occmodel.data import visibility
-from occmodel.data.synth import camera, labels, lidar
+from occmodel.data.synth import boxes, camera, labels, lidar
 from occmodel.data.synth.layout import build_world
 from occmodel.data.synth.plan import ScenePlan, plan_scenes
 from occmodel.data.synth.rig import CAMERAS, Rig, make_rig
+from occmodel.data.synth.tables import sample_token
 from occmodel.data.synth.world import World
 
 PRIM_RADIUS = 120.0  # metres around the ego: everything a sensor can see
@@ -30,6 +32,7 @@ class SceneSim:
     rig: Rig
     ground_light: np.ndarray  # day: shadows of the static objects; night: lamp light on the ground
     seed: int
+    tracks: dict  # index into world.objects -> the keyframes where it is annotated (boxes.tracks)
 
 
 @dataclass
@@ -45,6 +48,10 @@ class FrameSim:
     semantics: np.ndarray  # (200,200,16) uint8
     mask_lidar: np.ndarray  # (200,200,16) uint8 0/1
     mask_camera: np.ndarray  # (200,200,16) uint8 0/1
+    objects: np.ndarray  # (200,200,16) int32 object each voxel's label came from (0: ground, free)
+    flow: np.ndarray  # (200,200,16,2) float32 OpenOcc v2 flow, m/s along the ego's x and y
+    boxes: list  # boxes.BoxSim of the keyframe's annotations
+    annotations: list  # their sample_annotation rows
 
     @property
     def image(self) -> np.ndarray:
@@ -62,14 +69,19 @@ class SweepSim:
     point_obj: np.ndarray  # (N,) int32 object each return hit (0 = ground); not written, for tests
 
 
+def scene_rig(seed: int, index: int) -> Rig:
+    """Scene ``index``'s sensor calibration (a stream of its own: no world needs building)."""
+    return make_rig(np.random.default_rng([int(seed), index, 0xCA1]))
+
+
 def make_scene(seed: int, plan: ScenePlan, frames: int) -> SceneSim:
     world = build_world(seed, plan.index, frames, plan.night)
-    rig = make_rig(np.random.default_rng([int(seed), plan.index, 0xCA1]))
+    rig = scene_rig(seed, plan.index)
     if plan.night:
         shadow = camera.lamp_raster(world.ground, world.lamps)  # what lights the ground at night
     else:
         shadow = camera.shadow_raster(world.ground, world.static, world.sun)
-    return SceneSim(plan, world, rig, shadow, seed)
+    return SceneSim(plan, world, rig, shadow, seed, boxes.tracks(world, plan))
 
 
 def scene(seed: int, n_scenes: int, frames: int, index: int) -> SceneSim:
@@ -139,7 +151,7 @@ def simulate(sc: SceneSim, k: int) -> FrameSim:
     for ch in CAMERAS:
         cam_ts[ch], ego_c[ch], images[ch] = render_camera(sc, k, ch)
 
-    sem = labels.semantics(prims_l, world.ground, ego_l)
+    sem, obj = labels.semantics_and_objects(prims_l, world.ground, ego_l)
     pts_ego = transform_points(rig.lidar_to_ego, sw.points[:, :3].astype(np.float64))
     mask_lidar = visibility.lidar_mask(rig.lidar_to_ego[:3, 3], pts_ego)
     # Each camera where it was when it fired, in the ego frame at the LiDAR timestamp (the labels').
@@ -147,6 +159,10 @@ def simulate(sc: SceneSim, k: int) -> FrameSim:
     cams = [(world_to_ego @ ego_c[ch] @ rig.cameras[ch].to_ego, rig.cameras[ch].K, (camera.HEIGHT, camera.WIDTH))
             for ch in CAMERAS]
     mask_camera = visibility.camera_mask(sem != FREE, cams)
+    bx = boxes.keyframe_boxes(world, plan, sc.tracks, k)
+    pts_world = transform_points(ego_l @ rig.lidar_to_ego, sw.points[:, :3].astype(np.float64))
+    rows = boxes.records(sc.seed, plan, world, sc.tracks, bx, pts_world, obj, mask_camera, sample_token(sc.seed, plan, k))
+    ego_yaw = float(np.arctan2(ego_l[1, 0], ego_l[0, 0]))
     return FrameSim(
         lidar_ts=plan.lidar_ts[k],
         ego_to_world_lidar=ego_l,
@@ -159,4 +175,9 @@ def simulate(sc: SceneSim, k: int) -> FrameSim:
         semantics=sem,
         mask_lidar=mask_lidar,
         mask_camera=mask_camera,
+        objects=obj,
+        flow=boxes.flow(world, bx, obj, ego_yaw),
+        boxes=bx,
+        annotations=rows,
     )
+

@@ -8,6 +8,7 @@ bytes depend only on the seed, never on timing, order or the worker count.
 from __future__ import annotations
 
 import io
+import json
 import os
 import threading
 import zipfile
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from occmodel.classes import OCC3D_TO_OPENOCC_V2
 from occmodel.runtime.errors import OutputExistsError
 from occmodel.geometry import numpy_products
 
@@ -48,13 +50,17 @@ def write_frame(out: Path, seed: int, plan: ScenePlan, k: int, f: frames.FrameSi
         out / tables.gt_path(seed, plan, k),
         npz_bytes(semantics=f.semantics, mask_lidar=f.mask_lidar, mask_camera=f.mask_camera),
     )
+    tables.atomic_write(
+        out / tables.openocc_path(seed, plan, k),
+        npz_bytes(semantics=OCC3D_TO_OPENOCC_V2[f.semantics], flow=f.flow.astype(np.float32)),
+    )
 
 
 _SCENES: dict = {}  # per process: the scene being worked on (a world takes ~0.5 s to build)
 
 
 def _scene(seed: int, plan: ScenePlan, n_frames: int) -> frames.SceneSim:
-    key = (seed, plan.index, n_frames)
+    key = (seed, plan.index, n_frames, plan.lidar_ts)  # a scene's plan depends on the set's size too
     if key not in _SCENES:
         _SCENES.clear()
         _SCENES[key] = frames.make_scene(seed, plan, n_frames)
@@ -71,7 +77,7 @@ def _frame_job(args) -> tuple:
         sw = frames.sweeps(sc, k)
         write_frame(Path(out), seed, plan, k, f, sw)
     poses = tables.FramePoses(f.lidar_ts, f.cam_ts, f.ego_to_world_lidar, f.ego_to_world_cam,
-                              [(s.ts, s.ego_to_world) for s in sw])
+                              [(s.ts, s.ego_to_world) for s in sw], f.annotations)
     return plan.index, k, poses, sc.rig, sc.world.description
 
 
@@ -196,6 +202,7 @@ class Run:
             out += [tables.lidar_filename(plan, ts, key=False) for ts, _ in fp.sweeps]
             out += [tables.cam_filename(plan, ts, ch) for ch, ts in fp.cam_ts.items()]
             out.append(tables.gt_path(self.seed, plan, k))
+            out.append(tables.openocc_path(self.seed, plan, k))
         return out
 
 

@@ -47,13 +47,20 @@ _ZC = _axis_centres(GRID_SHAPE[2], GRID_MIN[2])
 
 def semantics(prims: Prims, ground: GroundMap, ego_to_world: np.ndarray) -> np.ndarray:
     """(200,200,16) uint8 labels, 17 = free."""
+    return semantics_and_objects(prims, ground, ego_to_world)[0]
+
+
+def semantics_and_objects(prims: Prims, ground: GroundMap, ego_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(200,200,16) uint8 labels (17 = free) and int32 object ids: the object whose class each
+    voxel took (0: the ground, or free)."""
     sem = np.full(GRID_SHAPE, FREE, np.uint8)
+    obj = np.zeros(GRID_SHAPE, np.int32)
     R, t = ego_to_world[:3, :3], ego_to_world[:3, 3]
     gx = t[0] + R[0, 0] * _XC[:, None] + R[0, 1] * _YC[None, :]
     gy = t[1] + R[1, 0] * _XC[:, None] + R[1, 1] * _YC[None, :]
     sem[:, :, GROUND_K] = ground.class_at(gx, gy)
     if len(prims) == 0:
-        return sem
+        return sem, obj
     ego_yaw = np.arctan2(R[1, 0], R[0, 0])
     ctr = (prims.center - t) @ R  # ego frame
     yaw = prims.yaw - ego_yaw
@@ -82,9 +89,11 @@ def semantics(prims: Prims, ground: GroundMap, ego_to_world: np.ndarray) -> np.n
         pblock = prio_grid[sl]
         w = m & (pblock <= p)
         block[w] = prims.cls[n]
+        obj[sl][w] = prims.obj[n]
         pblock[w] = p
     sem[hidden] = FREE
-    return sem
+    obj[hidden] = 0
+    return sem, obj
 
 
 def _contains(kind, half, ctr, yaw, xc, yc, zc) -> np.ndarray:

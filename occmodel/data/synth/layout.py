@@ -13,7 +13,7 @@ import numpy as np
 
 from occmodel.classes import CLASS_INDEX as C
 from occmodel.data.synth import materials as M
-from occmodel.data.synth import models
+from occmodel.data.synth import models, objects
 from occmodel.data.synth.ground import GroundMap, draw_markings, draw_roads
 from occmodel.data.synth.primitives import Prims, concat, place
 from occmodel.data.synth.roads import Road, integrate
@@ -38,6 +38,7 @@ class _Builder:
         self.static: list[Prims] = []
         self.agents: list[Agent] = []
         self.lamps: list[np.ndarray] = []
+        self.objects: list[objects.SceneObject] = []
         self._next = 1
         self.counts: dict[str, int] = {}
 
@@ -45,10 +46,11 @@ class _Builder:
         self._next += 1
         return self._next - 1
 
-    def put(self, parts: Prims, x, y, yaw, size, allowed, margin=0.15, tag: str = "") -> bool:
+    def put(self, parts: Prims, x, y, yaw, size, allowed, margin=0.15, tag: str = "", state: str = "parked") -> bool:
         corners = _rect(x, y, yaw, size[0] + 2 * margin, size[1] + 2 * margin)
         if not self.gm.footprint_free(corners, allowed):
             return False
+        self.objects += objects.from_parts(parts, pose=(x, y, yaw), state=state)
         placed = place(parts, x, y, yaw)
         placed.tex = np.where(placed.tex == M.TEX_BODY, M.TEX_BODY_PARKED, placed.tex).astype(np.int8)
         self.static.append(placed)
@@ -57,6 +59,7 @@ class _Builder:
         return True
 
     def move(self, parts: Prims, road: Road, lateral, s0, speed, direction, tag: str = "") -> None:
+        self.objects += objects.from_parts(parts, agent=len(self.agents))
         self.agents.append(Agent(parts, road, lateral, s0, speed, direction))
         if tag:
             self.counts[tag] = self.counts.get(tag, 0) + 1
@@ -403,7 +406,7 @@ def _waiting(b: _Builder, cross: Road) -> None:
             for _ in range(rng.integers(0, 4)):
                 parts, length, tag = _vehicle(b, rng)
                 px, py, hd = cross.at(s - direction * length / 2, cross.lane_lateral(direction, 0))
-                b.put(parts, px, py, hd + (0.0 if direction > 0 else np.pi), (length, 2.6), (ROAD,), 0.0, tag)
+                b.put(parts, px, py, hd + (0.0 if direction > 0 else np.pi), (length, 2.6), (ROAD,), 0.0, tag, "stopped")
                 s -= direction * (length + rng.uniform(1.5, 3.0))
 
 
@@ -429,7 +432,7 @@ def _bus_stop(b: _Builder, main: Road, lo: float, hi: float) -> bool:
             continue
         parts, size = models.bus(rng, b.new_id())
         px, py, hd = main.at(s, main.slot_lateral(side))
-        if not b.put(parts, px, py, hd + (0.0 if side < 0 else np.pi), size, (ROAD,), 0.2, "bus"):
+        if not b.put(parts, px, py, hd + (0.0 if side < 0 else np.pi), size, (ROAD,), 0.2, "bus", "stopped"):
             continue
         px, py, hd = main.at(s, side * (main.half(side) + main.sidewalk - 1.0))
         b.put(models.bus_shelter(rng, b.new_id()), px, py, hd + (0.0 if side > 0 else np.pi), (4.0, 1.8),
@@ -583,6 +586,7 @@ def build_world(seed: int, index: int, frames: int, night: bool) -> World:
         ego_speed=speed,
         sun=sun,
         lamps=np.array(b.lamps).reshape(-1, 3),
+        objects=b.objects,
         description=_describe(b.counts, len(crosses), night, rng),
         tags=dict(b.counts),
     )

@@ -13,11 +13,16 @@ from pathlib import Path
 import numpy as np
 
 from occmodel.geometry import matrix_to_quat
+from occmodel.data.synth import boxes
+from occmodel.data.synth.objects import CATEGORY
 from occmodel.data.synth.plan import ScenePlan, token
 from occmodel.data.synth.rig import CHANNEL_ORDER, Rig
 
 VERSION = "v1.0-mini"
-EMPTY_TABLES = ("category", "attribute", "visibility", "instance", "sample_annotation")
+# nuScenes-lidarseg's index of each category the generator boxes (category.json's "index").
+LIDARSEG_INDEX = {"human.pedestrian.adult": 2, "movable_object.barrier": 9, "movable_object.pushable_pullable": 11,
+                  "movable_object.trafficcone": 12, "vehicle.bicycle": 14, "vehicle.bus.rigid": 16, "vehicle.car": 17,
+                  "vehicle.construction": 18, "vehicle.motorcycle": 21, "vehicle.trailer": 22, "vehicle.truck": 23}
 SENSORS = tuple((ch, "camera") for ch in CHANNEL_ORDER) + (("LIDAR_TOP", "lidar"),)
 OCC3D_END = "EOF"  # Occ3D's annotations.json marks a scene's first/last keyframe's prev/next so
 
@@ -31,6 +36,27 @@ class FramePoses:
     ego_lidar: np.ndarray  # 4x4 ego -> world at the LiDAR timestamp
     ego_cam: dict  # channel -> 4x4 ego -> world at that camera's timestamp
     sweeps: list = field(default_factory=list)  # [(timestamp, 4x4 ego -> world)] after this keyframe
+    annotations: list = field(default_factory=list)  # the keyframe's sample_annotation rows
+
+    def to_json(self) -> dict:
+        """Plain JSON (floats round-trip exactly, so tables built from it are byte-identical)."""
+        return {"lidar_ts": int(self.lidar_ts), "cam_ts": {ch: int(t) for ch, t in self.cam_ts.items()},
+                "ego_lidar": np.asarray(self.ego_lidar).tolist(),
+                "ego_cam": {ch: np.asarray(T).tolist() for ch, T in self.ego_cam.items()},
+                "sweeps": [[int(ts), np.asarray(T).tolist()] for ts, T in self.sweeps], "annotations": self.annotations}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "FramePoses":
+        return cls(int(d["lidar_ts"]), {str(ch): int(t) for ch, t in d["cam_ts"].items()}, _matrix(d["ego_lidar"]),
+                   {str(ch): _matrix(T) for ch, T in d["ego_cam"].items()},
+                   [(int(ts), _matrix(T)) for ts, T in d["sweeps"]], list(d["annotations"]))
+
+
+def _matrix(v) -> np.ndarray:
+    m = np.array(v, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError("not a 4x4 pose")
+    return m
 
 
 def lidar_filename(plan: ScenePlan, ts: int, key: bool = True) -> str:
@@ -47,6 +73,10 @@ def sample_token(seed: int, plan: ScenePlan, k: int) -> str:
 
 def gt_path(seed: int, plan: ScenePlan, k: int) -> str:
     return f"gts/{plan.name}/{sample_token(seed, plan, k)}/labels.npz"
+
+
+def openocc_path(seed: int, plan: ScenePlan, k: int) -> str:
+    return f"openocc_v2/{plan.name}/{sample_token(seed, plan, k)}/labels.npz"
 
 
 def _pose(T: np.ndarray, plan: ScenePlan) -> tuple[list, list]:
@@ -122,9 +152,31 @@ def build(seed: int, plans: list[ScenePlan], rigs: list[Rig], poses: list[list[F
     # No map raster ships with the synthetic data, hence the empty filename.
     tab["map"] = [{"category": "semantic_prior", "token": token(seed, "map", loc), "filename": "",
                    "log_tokens": logs} for loc, logs in sorted(by_location.items())]
-    for name in EMPTY_TABLES:
-        tab[name] = []
+    tab.update(_annotation_tables(seed, [a for frames in poses for fp in frames for a in fp.annotations]))
     return tab
+
+
+def _annotation_tables(seed: int, anns: list[dict]) -> dict[str, list]:
+    """category, attribute, visibility and instance, around the keyframes' sample_annotation rows."""
+    names = sorted(set(CATEGORY.values()))
+    category = [{"token": boxes.category_token(seed, n), "name": n, "description": "", "index": LIDARSEG_INDEX[n]}
+                for n in names]
+    attribute = [{"token": boxes.attribute_token(seed, n), "name": n, "description": ""} for n in boxes.ATTRIBUTES]
+    visibility = [{"token": tok, "level": level, "description": f"visibility of whole object is between "
+                   f"{level[1:].split('-')[0]} and {level.split('-')[1]}%"} for tok, level, _ in boxes.VISIBILITY]
+    by_instance: dict[str, list[dict]] = {}
+    for a in anns:
+        by_instance.setdefault(a["instance_token"], []).append(a)
+    instance = []
+    for tok, rows in by_instance.items():
+        first = next(a for a in rows if a["prev"] == "")
+        last = next(a for a in rows if a["next"] == "")
+        instance.append({"token": tok, "category_token": boxes.category_token(seed, rows[0]["category"]),
+                         "nbr_annotations": len(rows), "first_annotation_token": first["token"],
+                         "last_annotation_token": last["token"]})
+    sample_annotation = [{k: v for k, v in a.items() if k != "category"} for a in anns]
+    return {"category": category, "attribute": attribute, "visibility": visibility, "instance": instance,
+            "sample_annotation": sample_annotation}
 
 
 def annotations(seed: int, plans: list[ScenePlan], rigs: list[Rig], poses: list[list[FramePoses]]) -> dict:
