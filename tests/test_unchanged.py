@@ -23,7 +23,11 @@ SPELLED = {("summary", "TextDocument:text")}
 # first model's rays layer. Everything the recording held before is still there with the same data.
 ADDED = {"metrics/rayiou", "metrics/rayiou/1", "metrics/rayiou/2", "metrics/rayiou/4",
          "metrics/models/b/rayiou", "metrics/models/b/rayiou/1", "metrics/models/b/rayiou/2", "metrics/models/b/rayiou/4",
-         *(f"world/ego/rays/{o}" for o in ("tp", "early", "late", "wrong_class", "missed"))}
+         *(f"world/ego/rays/{o}" for o in ("tp", "early", "late", "wrong_class", "missed")),
+         # and the 3D boxes the dataset's annotation tables now hold, with their wireframes on every camera
+         "world/ego/boxes", "world/ego/boxes/velocity",
+         *(f"world/ego/{cam}/boxes" for cam in ("cam_front", "cam_front_left", "cam_front_right", "cam_back",
+                                                "cam_back_left", "cam_back_right"))}
 # What was recoloured since: the error colours (occviz.layers.frame.ERROR_COLORS, chosen apart from every class
 # colour and for colour-blind readers), so the error voxels' colours and the error overlays' pixels differ; the
 # voxels themselves are compared as before, and each error layer's colour is checked against the palette below.
