@@ -250,7 +250,7 @@ def test_tokens_the_dataset_does_not_know_are_reported(small_dataset, frames, tm
 
 
 def test_the_layer_vocabulary_treats_the_second_model_like_the_first():
-    from occviz.layers.frame import is_masked, is_model_layer, known_layer, layer_predicate, prefixed
+    from occviz.layers.names import is_masked, is_model_layer, known_layer, layer_predicate, prefixed
 
     assert prefixed("pred", "b") == "models/b/pred" and prefixed("bev/pred", "b") == "bev/models/b/pred"
     assert prefixed("metrics/class/car", "b") == "metrics/models/b/class/car" and prefixed("pred", None) == "pred"

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from occmodel.eval.regions import DEFAULT_REGION
+from occviz.layers import names
 
 BUDGET_S, BUDGET_FRAMES = 60.0, 20  # the target: a 20-frame scene with inference and all layers to .rrd on 2 cores
 
@@ -113,7 +114,7 @@ def _client_latency(app, probe, i: int) -> tuple[float, float]:
     vf = app.frame(i)
     # voxel layers that are on and non-empty must arrive re-created (their content changes per frame)
     want = [n for k, box in app.toggles.items()
-            if box.value and (k in ("camera", "lidar") or (k in vf.layers.voxels and len(select(vf, k, app.mask_mode.value, app.class_filter.value))))
+            if box.value and (k in (names.CAMERA, names.LIDAR_POINTS) or (k in vf.layers.voxels and len(select(vf, k, app.mask_mode.value, app.class_filter.value))))
             for n in app.layer_nodes(k, vf)]
 
     def arrived(pb) -> bool:

@@ -13,6 +13,7 @@ import rerun as rr
 from occmodel import geometry
 from occmodel.classes import PALETTE
 from occmodel.data.occ3d import load_labels
+from occviz.layers import names
 
 
 def voxel_archetypes(ijk: np.ndarray, colors: np.ndarray) -> dict[str, object]:
@@ -42,7 +43,7 @@ def bench_voxel_logging(labels_path: str | Path, frames: int = 20) -> list[dict]
             for i in range(frames):
                 rec.set_time("frame", sequence=i)
                 t0 = time.perf_counter()
-                rec.log("world/ego/occ/gt", make())
+                rec.log(names.voxel_path(names.GT), make())
                 times.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             rec.flush()

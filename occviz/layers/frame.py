@@ -28,9 +28,6 @@ from occviz.layers.attribution import stage_layers
 from occviz.layers.boxes import BoxSet, box_set, wireframes
 from occviz.layers.flow import bev_flow, flow_arrows, flow_error
 from occviz.layers.shapes import Arrows, Lines2D
-from occviz.layers.names import (  # noqa: F401 (the vocabulary, importable from here)
-    CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR_SETS, LABELS, LAYER_GROUPS, LAYER_NAMES, LEVEL_SETS, MODEL_LAYERS,
-    is_masked, is_model_layer, known_layer, layer_label, layer_names, layer_predicate, model_key, prefixed, unprefixed)
 
 
 @dataclass
@@ -152,7 +149,7 @@ class FrameLayers:
         return self.front.lidar_2d
 
 
-# --- the layer vocabulary: occviz.layers.names (importable from here too) -------------------------
+# --- the mask modes and the layer filter --------------------------------------------------------
 MASK_MODES = ("all", "camera-visible", "LiDAR-visible")
 
 
@@ -177,7 +174,7 @@ def filter_layers(layers: "FrameLayers", keep: Callable[[str], bool] | None, mas
     voxels = {k: v for k, v in layers.voxels.items() if keep is None or keep(k)}
     mask = mode_mask(gt, mask_mode)
     if mask is not None:
-        voxels = {k: (in_mask(v, mask) if is_masked(k) else v) for k, v in voxels.items()}
+        voxels = {k: (in_mask(v, mask) if names.is_masked(k) else v) for k, v in voxels.items()}
     points = {k: v for k, v in layers.points.items() if keep is None or keep(k)}  # rays: not voxels, not masked
     arrows = {k: v for k, v in layers.arrows.items() if keep is None or keep(k)}
     boxes = layers.boxes if keep is None or keep(names.BOXES) else None  # the cameras' wireframes go with it
@@ -237,11 +234,11 @@ def sensor_layers(frame: Frame) -> FrameLayers:
     )
     if frame.gt is not None:
         gt = frame.gt
-        layers.voxels["gt"] = label_voxels(gt.semantics)
+        layers.voxels[names.GT] = label_voxels(gt.semantics)
         # The visible sets are drawn as the occupied voxels each sensor sees: drawing the free ones too
         # would put ~10^5 boxes per frame on screen and hide the scene.
-        layers.voxels["mask_camera"] = label_voxels(gt.semantics, gt.mask_camera)
-        layers.voxels["mask_lidar"] = label_voxels(gt.semantics, gt.mask_lidar)
+        layers.voxels[names.MASK_CAMERA] = label_voxels(gt.semantics, gt.mask_camera)
+        layers.voxels[names.MASK_LIDAR] = label_voxels(gt.semantics, gt.mask_lidar)
         if gt.flow is not None:
             arrows = layers.arrows[names.FLOW_GT] = flow_arrows(gt.occupied, gt.flow)
             layers.images[names.bev("flow")] = bev_flow(gt.semantics, arrows)
@@ -363,38 +360,38 @@ def add_model_layers(layers: FrameLayers, frame: Frame, prediction, mask: np.nda
     Returns the frame's metrics or None."""
 
     def key(layer: str) -> str:
-        return prefixed(layer, model)
+        return names.prefixed(layer, model)
 
     fused = prediction.fused
     if fused is not None:  # a prediction folder holds labels only: no input, no levels
-        layers.voxels[key("input")] = Voxels(np.asarray(fused.coords, np.int32).reshape(-1, 3), (geometry.VOXEL_SIZE,) * 3, np.asarray(fused.rgb, np.uint8).reshape(-1, 3))
+        layers.voxels[key(names.INPUT)] = Voxels(np.asarray(fused.coords, np.int32).reshape(-1, 3), (geometry.VOXEL_SIZE,) * 3, np.asarray(fused.rgb, np.uint8).reshape(-1, 3))
     for k, level in enumerate(prediction.levels):
         kept = np.asarray(level.kept, bool)
         layers.voxels[key(names.level(k, "generated"))] = level_voxels(level.coords, level.stride, LEVEL_COLORS["generated"])
         layers.voxels[key(names.level(k, "kept"))] = level_voxels(level.coords[kept], level.stride, LEVEL_COLORS["kept"])
         layers.voxels[key(names.level(k, "pruned"))] = level_voxels(level.coords[~kept], level.stride, LEVEL_COLORS["pruned"])
     pred = prediction.labels
-    layers.voxels[key("pred")] = label_voxels(pred)
-    layers.images[key(names.bev("pred"))] = bev_image(pred)
+    layers.voxels[key(names.PRED)] = label_voxels(pred)
+    layers.images[key(names.bev(names.PRED))] = bev_image(pred)
     occ = np.argwhere(pred != FREE)
-    draw_overlays(layers, key(names.overlay("pred")), occ, PALETTE[pred[pred != FREE]])
+    draw_overlays(layers, key(names.overlay(names.PRED)), occ, PALETTE[pred[pred != FREE]])
     flow = getattr(prediction, "flow", None)
     if flow is not None:
         layers.arrows[key(names.FLOW_PRED)] = flow_arrows(pred != FREE, flow)
     if frame.gt is None or mask is None or scores is None:
         return None
     gt = frame.gt.semantics
-    layers.images[names.bev("gt")] = bev_image(gt)
+    layers.images[names.bev(names.GT)] = bev_image(gt)
     sets = error_sets(pred, gt, mask)
     for name, vol in sets.items():
         layers.voxels[key(names.error(name))] = Voxels(np.argwhere(vol).astype(np.int32), (geometry.VOXEL_SIZE,) * 3, np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)).copy())
     # one colour per voxel for the overlay: class errors drawn over the plain true positives
     err_ijk, err_col = [], []
-    for name in ERROR_SETS:
+    for name in names.ERROR_SETS:
         vol = sets[name] if name != "tp" else sets["tp"] & ~sets["wrong_class"]
         err_ijk.append(np.argwhere(vol))
         err_col.append(np.broadcast_to(ERROR_COLORS[name], (int(vol.sum()), 3)))
-    draw_overlays(layers, key(names.overlay("errors")), np.concatenate(err_ijk), np.concatenate(err_col))
+    draw_overlays(layers, key(names.overlay(names.ERRORS)), np.concatenate(err_ijk), np.concatenate(err_col))
     if flow is not None and frame.gt.flow is not None:
         layers.voxels[key(names.FLOW_ERROR)] = flow_error(sets["tp"], flow, frame.gt.flow)
     m = scores.metrics
@@ -470,7 +467,7 @@ def model_keys(sources: list) -> list[str | None]:
     """How each source's layers are named: the first unprefixed, the others by their (path-safe) names."""
     keys: list[str | None] = [None]
     for s in sources[1:]:
-        k = model_key(s.name)
+        k = names.model_key(s.name)
         while k in keys:
             k += "_"
         keys.append(k)

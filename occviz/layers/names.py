@@ -14,6 +14,15 @@ from __future__ import annotations
 import re
 from typing import Callable, Iterable
 
+# --- the fixed layers, by name (code spells these, never the strings) ----------------------------------
+CAMERA = "camera"  # the frustums, one per camera; also what a camera panel shows without an overlay
+LIDAR_POINTS = "lidar"  # the LiDAR in 3D (and, under each camera, projected onto its image)
+GT = "gt"
+MASK_CAMERA, MASK_LIDAR = "mask_camera", "mask_lidar"
+INPUT = "input"  # the model's fused sparse input
+PRED = "pred"
+ERRORS, LEVELS, COMPARE = "errors", "levels", "compare"  # groups (and the all-errors / comparison render panels)
+
 # --- the sets -------------------------------------------------------------------------------------
 ERROR_SETS = ("tp", "fp", "fn", "wrong_class")
 LEVEL_SETS = ("generated", "kept", "pruned")
@@ -30,11 +39,11 @@ FLOW_ARROWS = (FLOW_GT, FLOW_PRED)  # arrow layers; flow/error is a voxel layer
 
 
 def error(name: str) -> str:
-    return f"errors/{name}"
+    return f"{ERRORS}/{name}"
 
 
 def level(k, name: str) -> str:
-    return f"levels/{k}/{name}"
+    return f"{LEVELS}/{k}/{name}"
 
 
 def fn_stage(stage: str) -> str:
@@ -43,7 +52,7 @@ def fn_stage(stage: str) -> str:
 
 
 def compare(name: str) -> str:
-    return f"compare/{name}"
+    return f"{COMPARE}/{name}"
 
 
 def bev(name: str) -> str:
@@ -86,11 +95,11 @@ RAY_LAYERS = tuple(ray(o) for o in RAY_OUTCOMES)
 
 
 COMPARE_LAYERS = tuple(compare(c) for c in COMPARE_SETS)
-DATA_LAYERS = ("camera", "lidar", "gt", "mask_camera", "mask_lidar", BOXES, FLOW_GT)
-MODEL_LAYERS = ("input", "pred", *(error(e) for e in ERROR_SETS), *RAY_LAYERS, FLOW_PRED, FLOW_ERROR)
+DATA_LAYERS = (CAMERA, LIDAR_POINTS, GT, MASK_CAMERA, MASK_LIDAR, BOXES, FLOW_GT)
+MODEL_LAYERS = (INPUT, PRED, *(error(e) for e in ERROR_SETS), *RAY_LAYERS, FLOW_PRED, FLOW_ERROR)
 LAYER_NAMES = (*DATA_LAYERS, *MODEL_LAYERS)  # fixed names; levels/<k>/<set>, errors/fn/<stage> and compare/<set> besides
-LAYER_GROUPS = ("all", "errors", "levels", "compare", "flow")
-CAMERA_IMAGES = ("camera", *(overlay(o) for o in CAMERA_OVERLAYS))
+LAYER_GROUPS = ("all", ERRORS, LEVELS, COMPARE, "flow")
+CAMERA_IMAGES = (CAMERA, *(overlay(o) for o in CAMERA_OVERLAYS))
 _LEVEL = re.compile(r"^levels/(\d+)/(generated|kept|pruned)$")
 _FN_STAGE = re.compile(r"^errors/fn/(not_generated|head_free|pruned/\d+)$")
 
@@ -127,6 +136,11 @@ def is_level(name: str) -> bool:
 
 def is_fn_stage(name: str) -> bool:
     return name.startswith(FN_PREFIX)
+
+
+def is_compare(name: str) -> bool:
+    """A comparison set (``compare/<set>``)."""
+    return name.startswith(COMPARE + "/")
 
 
 def is_error(name: str) -> bool:
@@ -242,6 +256,9 @@ LIDAR = "world/ego/lidar"
 SUMMARY = "summary"
 
 
+IMAGE = "image"  # under a camera's path: its picture (beside its projected LiDAR and its overlays)
+
+
 def camera_path(channel: str) -> str:
     """``CAM_FRONT_LEFT`` -> ``world/ego/cam_front_left`` (CAM_FRONT keeps ``world/ego/cam_front``)."""
     return f"{EGO}/{channel.lower()}"
@@ -275,7 +292,7 @@ def _templates() -> tuple[str, ...]:
     second = [voxel_path(prefixed("pred", b)), voxel_path(prefixed("errors/...", b)),
               *(camera_entity(cam, prefixed(overlay(o), b)) for o in CAMERA_OVERLAYS),
               prefixed(bev("pred"), b), prefixed(metric("..."), b)]
-    return (WORLD, EGO, camera_path(cam), camera_entity(cam, "image"), camera_entity(cam, "lidar"),
+    return (WORLD, EGO, camera_path(cam), camera_entity(cam, IMAGE), camera_entity(cam, LIDAR_POINTS),
             *(camera_entity(cam, overlay(o)) for o in CAMERA_OVERLAYS), LIDAR, *occ,
             *(points_path(r) for r in RAY_LAYERS),
             BOXES_PATH, BOX_VELOCITY_PATH, camera_entity(cam, BOXES), *(points_path(f) for f in FLOW_ARROWS), voxel_path(FLOW_ERROR),
@@ -298,6 +315,33 @@ def template_regex(template: str) -> re.Pattern:
 def entity_template(path: str) -> str | None:
     """The template of ``ENTITY_TEMPLATES`` a logged path is an instance of (None: none)."""
     return next((t for t in ENTITY_TEMPLATES if template_regex(t).match(path)), None)
+
+
+# --- the rendered picture's panels (``occviz render``'s sidecar names them) ---------------------------
+STRIP = "strip"  # the scores along the top
+
+
+def panel_3d(layer: str) -> str:
+    """The 3D view of a layer (``gt``, ``pred``, ``models/<B>/pred``) or group (``errors``, ``compare``)."""
+    return f"3d/{layer}"
+
+
+def camera_panel(channel: str) -> str:
+    """``CAM_FRONT_LEFT`` -> ``cam/cam_front_left``."""
+    return f"cam/{channel.lower()}"
+
+
+def panels_3d(model_b: str | None = None) -> list[str]:
+    """The 3D views left to right: GT | prediction | errors (with B: GT | A | B | A's errors | comparison)."""
+    if model_b is None:
+        return [panel_3d(GT), panel_3d(PRED), panel_3d(ERRORS)]
+    return [panel_3d(GT), panel_3d(PRED), panel_3d(prefixed(PRED, model_b)), panel_3d(ERRORS), panel_3d(COMPARE)]
+
+
+def bev_panels(model_b: str | None = None, flow: bool = False) -> list[str]:
+    """The BEV panels left to right; each is named by the BEV image layer it shows."""
+    return ([bev(GT), bev(PRED)] + ([prefixed(bev(PRED), model_b)] if model_b is not None else [])
+            + ([bev("flow")] if flow else []))
 
 
 # --- Viser nodes -----------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from occmodel.runtime.errors import DataError
+from occviz.layers import names
 from occviz.layers.boxes import BoxSet, draw_wireframes
 from occviz.layers.frame import COMPARE_COLORS, ERROR_COLORS, Voxels
 from occviz.layers.shapes import Lines2D
@@ -35,7 +36,7 @@ from occviz.sinks.render.camera import Camera, CameraSpec, bev_camera, scaled_in
 from occviz.sinks.render.raster import BACKGROUND, render_voxels
 
 DEFAULT_SIZE = (1920, 1080)
-BOX_PANELS = ("3d/gt", "3d/pred")  # the 3D panels the boxes are drawn over (errors stay uncluttered)
+BOX_PANELS = (names.panel_3d(names.GT), names.panel_3d(names.PRED))  # the 3D panels the boxes are drawn over (errors stay uncluttered)
 MIN_SIZE = (1280, 720)
 CAMERA_GRID = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 PANEL_BG = (40, 42, 46)
@@ -105,16 +106,6 @@ def parse_size(text: str | tuple, even: bool = False) -> tuple[int, int]:
     return w, h
 
 
-def panel_names_3d(model_b: str | None = None) -> list[str]:
-    if model_b is None:
-        return ["3d/gt", "3d/pred", "3d/errors"]
-    return ["3d/gt", "3d/pred", f"3d/models/{model_b}/pred", "3d/errors", "3d/compare"]
-
-
-def bev_names(model_b: str | None = None, flow: bool = False) -> list[str]:
-    return ["bev/gt", "bev/pred"] + ([f"bev/models/{model_b}/pred"] if model_b is not None else []) + (["bev/flow"] if flow else [])
-
-
 def strip_height(size) -> int:
     return max(28, round(size[1] * 0.04))
 
@@ -126,16 +117,16 @@ def layout(size=DEFAULT_SIZE, model_b: str | None = None, flow: bool = False) ->
     sh = strip_height(size)
     cw = (2 * W) // 9
     ch = (cw * 9) // 16
-    rects: dict[str, list[int]] = {"strip": [0, 0, W, sh]}
-    names3d = panel_names_3d(model_b)
+    rects: dict[str, list[int]] = {names.STRIP: [0, 0, W, sh]}
+    names3d = names.panels_3d(model_b)
     w3, h3 = W // len(names3d), H - sh - 2 * ch
     for n, name in enumerate(names3d):
         rects[name] = [n * w3, sh, w3, h3]
     y0 = H - 2 * ch
     for r, row in enumerate(CAMERA_GRID):
         for c, channel in enumerate(row):
-            rects[f"cam/{channel.lower()}"] = [c * cw, y0 + r * ch, cw, ch]
-    bnames = bev_names(model_b, flow)
+            rects[names.camera_panel(channel)] = [c * cw, y0 + r * ch, cw, ch]
+    bnames = names.bev_panels(model_b, flow)
     ax, aw, ah = 3 * cw, W - 3 * cw, 2 * ch
     gap = max(4, aw // 40)
     side = min((aw - gap * (len(bnames) + 1)) // len(bnames), ah - 2 * gap)
@@ -235,20 +226,22 @@ def compose(
     img[:] = PANEL_BG
     scale = strip_height((W, H)) / 75.0
     panels: list[dict] = []
-    _draw_strip(img, rects["strip"], frame)
+    _draw_strip(img, rects[names.STRIP], frame)
 
     # 3D views: one virtual camera, the same for every panel
-    names3d = panel_names_3d(frame.model_b)
+    names3d = names.panels_3d(frame.model_b)
     _, _, w3, h3 = rects[names3d[0]]
     vcam = camera.camera((w3, h3), video_index, video_count)
     a, b = frame.model or "prediction", frame.model_b
+    panel = names.panel_3d
     sets = {
-        "3d/gt": (frame.gt, "ground truth", "no ground truth"),
-        "3d/pred": (frame.pred, a if frame.model else "prediction", "no prediction"),
-        "3d/errors": (frame.errors, "errors", "no errors (needs ground truth and a prediction)"),
-        f"3d/models/{b}/pred": (frame.pred_b, str(b), "no prediction"),
-        "3d/compare": (frame.compare, f"{a} vs {b}", "no comparison (needs ground truth)"),
+        panel(names.GT): (frame.gt, "ground truth", "no ground truth"),
+        panel(names.PRED): (frame.pred, a if frame.model else "prediction", "no prediction"),
+        panel(names.ERRORS): (frame.errors, "errors", "no errors (needs ground truth and a prediction)"),
     }
+    if b is not None:
+        sets[panel(names.prefixed(names.PRED, b))] = (frame.pred_b, str(b), "no prediction")
+        sets[panel(names.COMPARE)] = (frame.compare, f"{a} vs {b}", "no comparison (needs ground truth)")
     for name in names3d:
         x, y, w, h = rects[name]
         vox, caption, missing = sets[name]
@@ -267,7 +260,7 @@ def compose(
     # the six cameras
     for row in CAMERA_GRID:
         for channel in row:
-            name = f"cam/{channel.lower()}"
+            name = names.camera_panel(channel)
             view = frame.cameras.get(channel)
             if view is None:
                 _message(img, rects[name], f"{channel}: no image", scale)
@@ -283,12 +276,10 @@ def compose(
             panels.append(_panel(name, r, Camera(K, np.asarray(view.ego_from_camera, np.float64), (w, h))))
 
     # BEV
-    bevs = {"bev/gt": (frame.bev_gt, "BEV ground truth"), "bev/pred": (frame.bev_pred, f"BEV {a}")}
-    if b is not None:
-        bevs[f"bev/models/{b}/pred"] = (frame.bev_pred_b, f"BEV {b}")
-    if frame.bev_flow is not None:
-        bevs["bev/flow"] = (frame.bev_flow, "BEV flow")
-    for name, (bev, caption) in bevs.items():
+    captions = [(frame.bev_gt, "BEV ground truth"), (frame.bev_pred, f"BEV {a}")]
+    captions += [(frame.bev_pred_b, f"BEV {b}")] if b is not None else []
+    captions += [(frame.bev_flow, "BEV flow")] if frame.bev_flow is not None else []
+    for name, (bev, caption) in zip(names.bev_panels(b, frame.bev_flow is not None), captions):
         x, y, w, h = rects[name]
         if bev is None:
             _message(img, rects[name], "no " + caption, scale)
@@ -307,16 +298,16 @@ def sidecar_frame(frame: RenderFrame, panels: list[dict], **extra) -> dict:
             "index": int(frame.index), **extra, "panels": panels}
 
 
-def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None = None) -> RenderFrame:
+def frame_from_layers(layers, camera_image: str = names.CAMERA, rayiou: float | None = None) -> RenderFrame:
     """The viewer's ``occviz.layers.FrameLayers`` -> a RenderFrame. ``camera_image``: "camera",
     "overlay/pred" or "overlay/errors" (what the six camera panels show; the image where a camera
     lacks that overlay)."""
-    from occviz.layers.frame import ERROR_SETS, model_key, prefixed
+    from occviz.layers.names import ERROR_SETS, bev, error, metric, model_key, prefixed, rayiou_metric
 
     def errors(key):
         parts = []
         for name in ERROR_SETS:  # wrong_class drawn over (after) the plain true positives
-            v = layers.voxels.get(prefixed(f"errors/{name}", key))
+            v = layers.voxels.get(prefixed(error(name), key))
             if v is not None:
                 parts.append(v)
         if not parts:
@@ -328,7 +319,7 @@ def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None
         return Voxels(np.concatenate([p.indices for p in parts]), parts[0].size, np.concatenate([p.colors for p in parts]))
 
     def compare():
-        parts = [v for k, v in layers.voxels.items() if k.startswith("compare/")]
+        parts = [v for k, v in layers.voxels.items() if names.is_compare(k)]
         if not parts:
             return None
         return Voxels(np.concatenate([p.indices for p in parts]), parts[0].size, np.concatenate([p.colors for p in parts]))
@@ -336,23 +327,23 @@ def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None
     cams = {}
     boxes = getattr(layers, "boxes", None)
     for ch, cam in layers.cameras.items():
-        image = cam.overlays.get(camera_image) if camera_image != "camera" else None
-        lines = cam.lines.get("boxes") if boxes is not None else None
+        image = cam.overlays.get(camera_image) if camera_image != names.CAMERA else None
+        lines = cam.lines.get(names.BOXES) if boxes is not None else None
         cams[ch] = CameraView(cam.image if image is None else image, cam.intrinsics, cam.cam_to_ego, lines)
     s = layers.scalars
     models = list(getattr(layers, "models", []) or [])
     kb = model_key(models[1]) if len(models) > 1 else None
     return RenderFrame(
         sample_token=layers.sample_token, timestamp_us=int(layers.timestamp_us), scene=layers.scene_name, index=int(layers.index),
-        cameras=cams, gt=layers.voxels.get("gt"), pred=layers.voxels.get("pred"), errors=errors(None),
-        bev_gt=layers.images.get("bev/gt"), bev_pred=layers.images.get("bev/pred"),
-        iou=s.get("metrics/iou"), miou=s.get("metrics/miou"), rayiou=rayiou, model=models[0] if models else None,
-        model_b=kb, pred_b=layers.voxels.get(prefixed("pred", kb)) if kb else None,
-        bev_pred_b=layers.images.get(prefixed("bev/pred", kb)) if kb else None,
+        cameras=cams, gt=layers.voxels.get(names.GT), pred=layers.voxels.get(names.PRED), errors=errors(None),
+        bev_gt=layers.images.get(bev(names.GT)), bev_pred=layers.images.get(bev(names.PRED)),
+        iou=s.get(metric("iou")), miou=s.get(metric("miou")), rayiou=rayiou, model=models[0] if models else None,
+        model_b=kb, pred_b=layers.voxels.get(prefixed(names.PRED, kb)) if kb else None,
+        bev_pred_b=layers.images.get(prefixed(bev(names.PRED), kb)) if kb else None,
         compare=compare() if kb else None,
-        iou_b=s.get(prefixed("metrics/iou", kb)) if kb else None, miou_b=s.get(prefixed("metrics/miou", kb)) if kb else None,
-        rayiou_b=s.get(prefixed("metrics/rayiou", kb)) if kb else None,
-        boxes=boxes, bev_flow=layers.images.get("bev/flow"),
+        iou_b=s.get(prefixed(metric("iou"), kb)) if kb else None, miou_b=s.get(prefixed(metric("miou"), kb)) if kb else None,
+        rayiou_b=s.get(prefixed(rayiou_metric(), kb)) if kb else None,
+        boxes=boxes, bev_flow=layers.images.get(bev("flow")),
     )
 
 

@@ -11,6 +11,7 @@ import time
 import cv2
 import numpy as np
 
+from occviz.layers import names
 from occviz.sinks.render.camera import CameraSpec
 from occviz.sinks.render.compose import compose, frame_from_layers, sidecar_frame
 
@@ -42,8 +43,8 @@ class RenderSink:
 
     def log_frame(self, layers, rank: int | None = None) -> None:
         t0 = time.perf_counter()
-        image = {"pred": "overlay/pred", "errors": "overlay/errors"}.get(self.overlay, "camera")
-        frame = frame_from_layers(layers, camera_image=image, rayiou=layers.scalars.get("metrics/rayiou"))
+        image = names.overlay(self.overlay) if self.overlay in names.CAMERA_OVERLAYS else names.CAMERA
+        frame = frame_from_layers(layers, camera_image=image, rayiou=layers.scalars.get(names.rayiou_metric()))
         if self.overlay == "lidar":
             for channel, view in frame.cameras.items():
                 pts = layers.cameras[channel].lidar_2d

@@ -42,19 +42,19 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
     ``has_input``: the source has a fused input (a prediction folder has not); ``compare``: the second
     source's layer key (its layers under models/<key>/), adding a comparison tab."""
     timeline = timeline or "frame"
-    camera = _cameras("Cameras + LiDAR", ["image", "lidar", n.BOXES])
+    camera = _cameras("Cameras + LiDAR", [n.IMAGE, n.LIDAR_POINTS, n.BOXES])
     # the frustums (the camera entities alone, not their images) in every 3D view, and the 3D boxes
     sensors = [n.LIDAR, *CAMERA_PATHS, n.BOXES_PATH, n.BOX_VELOCITY_PATH]
     if not with_model:
         main = rrb.Horizontal(
             _view3d("LiDAR", sensors),
-            _view3d("Ground truth", [n.voxel_path("gt"), n.points_path(n.FLOW_GT), *sensors[1:]]),
+            _view3d("Ground truth", [n.voxel_path(n.GT), n.points_path(n.FLOW_GT), *sensors[1:]]),
         )
         return rrb.Blueprint(rrb.Vertical(camera, main, row_shares=[1, 1]), rrb.TimePanel(state="expanded", timeline=timeline), collapse_panels=False)
 
     views3d = rrb.Horizontal(
-        _view3d("Prediction", [n.voxel_path("pred"), *sensors[1:]]),
-        _view3d("Ground truth", [n.voxel_path("gt"), *sensors[1:]]),
+        _view3d("Prediction", [n.voxel_path(n.PRED), *sensors[1:]]),
+        _view3d("Ground truth", [n.voxel_path(n.GT), *sensors[1:]]),
         _view3d("Errors", [n.voxel_path(n.error(e)) for e in n.ERROR_SETS] + sensors[1:]),
     )
     # motion: the ground truth's and the prediction's flow arrows, and the flow error on the true positives
@@ -73,13 +73,13 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
     ]
     overlays = [_cameras("Prediction on images", [n.overlay("pred")], " prediction"), _cameras("Errors on images", [n.overlay("errors")], " errors")]
     cameras = rrb.Tabs(camera, *overlays, name="Camera")
-    inputs = [_view3d("Fused input", [n.voxel_path("input"), n.LIDAR, *sensors[1:]])] if has_input else []
+    inputs = [_view3d("Fused input", [n.voxel_path(n.INPUT), n.LIDAR, *sensors[1:]])] if has_input else []
     series = [n.metric(m) for m in n.METRICS]
     compared = []
     if compare is not None:
         compared = [rrb.Horizontal(
-            _view3d("Comparison", [n.voxel_path("compare/**"), *sensors[1:]]),
-            _view3d(f"Prediction {compare}", [n.voxel_path(n.prefixed("pred", compare)), *sensors[1:]]),
+            _view3d("Comparison", [n.voxel_path(n.compare("**")), *sensors[1:]]),
+            _view3d(f"Prediction {compare}", [n.voxel_path(n.prefixed(n.PRED, compare)), *sensors[1:]]),
             _view3d(f"Errors {compare}", [n.voxel_path(n.prefixed(n.error(e), compare)) for e in n.ERROR_SETS] + sensors[1:]),
             name="Compare",
         )]

@@ -98,8 +98,8 @@ class RerunSink:
         h, w = cam.image_hw
         self.rec.log(path, _transform(cam.cam_to_ego))
         self.rec.log(path, rr.Pinhole(image_from_camera=cam.intrinsics, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=2.0))
-        self.rec.log(names.camera_entity(cam.channel, "image"), camera_image(cam))
-        self.rec.log(names.camera_entity(cam.channel, "lidar"), rr.Points2D(cam.lidar_2d.positions, colors=cam.lidar_2d.colors, radii=2.0))
+        self.rec.log(names.camera_entity(cam.channel, names.IMAGE), camera_image(cam))
+        self.rec.log(names.camera_entity(cam.channel, names.LIDAR_POINTS), rr.Points2D(cam.lidar_2d.positions, colors=cam.lidar_2d.colors, radii=2.0))
         for name, img in cam.overlays.items():
             self.rec.log(names.camera_entity(cam.channel, name), _jpeg(img))
         lines = cam.lines.get(names.BOXES)

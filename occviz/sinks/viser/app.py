@@ -25,9 +25,9 @@ from occmodel.eval.metrics import metrics_from_confusion
 from occviz.layers import names as vocab
 from occviz.layers.frame import model_keys, source_list
 from occviz.layers.names import (CAMERA_IMAGES, COMPARE_SETS, DATA_LAYERS, ERROR_SETS, is_fn_stage, is_level, is_model_layer,
-                                 layer_label, layer_names, layer_predicate, prefixed)
+                                 is_masked, layer_label, layer_names, layer_predicate, prefixed)
 from occviz.layers.summary import RAYIOU_ROWS, rayiou_value, scene_attribution, scene_rayiou
-from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, is_masked, select
+from occviz.sinks.viser.frames import ALL_CLASSES, CLASS_CHOICES, MASK_MODES, ViewFrame, build_view_frame, select
 from occviz.sinks.viser.scene import (LayerNodes, add_arrows, add_boxes, add_camera, add_lidar, add_points, add_voxels, camera_node,
                                       node_name)
 
@@ -72,7 +72,8 @@ class ViserApp:
         if mask_mode not in MASK_MODES:
             raise ValueError(f"unknown mask mode {mask_mode!r}; expected one of: {', '.join(MASK_MODES)}")
         # Layers ticked when the page opens (names or the groups "errors", "levels"; None = a default set).
-        default = {"camera", "pred", vocab.BOXES} if predictor is not None else {"camera", "gt", "lidar", vocab.BOXES}
+        default = ({vocab.CAMERA, vocab.PRED, vocab.BOXES} if predictor is not None
+                   else {vocab.CAMERA, vocab.GT, vocab.LIDAR_POINTS, vocab.BOXES})
         keep = layer_predicate(show) if show is not None else default.__contains__
         self.initially_shown = {layer for layer in self.layers if keep is None or keep(layer)}
         self.initial_mask_mode = mask_mode
@@ -183,10 +184,10 @@ class ViserApp:
             self.toggles[layer] = box
 
         with gui.add_folder("Layers"):
-            for layer in (*DATA_LAYERS, "input", "pred"):
+            for layer in (*DATA_LAYERS, vocab.INPUT, vocab.PRED):
                 if layer in self.layers:
                     checkbox(layer)
-            self.camera_image = gui.add_dropdown("camera image", [c for c in CAMERA_IMAGES if c == "camera" or self.predictor is not None],
+            self.camera_image = gui.add_dropdown("camera image", [c for c in CAMERA_IMAGES if c == vocab.CAMERA or self.predictor is not None],
                                                  hint="what every camera frustum and the camera panel show: the image, or the prediction / errors over it")
             self.camera_image.on_update(lambda _: self._schedule())
             self.model_choice = None
@@ -257,7 +258,7 @@ class ViserApp:
                 self.iou_table = gui.add_markdown("")
             with gui.add_folder("Bird's-eye view", expand_by_default=False):
                 blank = np.zeros((8, 8, 3), np.uint8)
-                self.bev = {vocab.bev("pred"): gui.add_image(blank, label="BEV prediction"), vocab.bev("gt"): gui.add_image(blank, label="BEV ground truth"),
+                self.bev = {vocab.bev(vocab.PRED): gui.add_image(blank, label="BEV prediction"), vocab.bev(vocab.GT): gui.add_image(blank, label="BEV ground truth"),
                             vocab.bev("flow"): gui.add_image(blank, label="BEV flow (ground truth)")}
 
     # --- the model selector ---------------------------------------------------------------------------
@@ -352,8 +353,8 @@ class ViserApp:
     def _sync_layer(self, layer: str, i: int, vf: ViewFrame, mode: str, cls: str, image: str) -> None:
         L = vf.layers
         on = self.toggles[layer].value
-        if layer == "camera":  # one frustum per camera, all under the one checkbox
-            wanted = self.key(image) if image != "camera" else None
+        if layer == vocab.CAMERA:  # one frustum per camera, all under the one checkbox
+            wanted = self.key(image) if image != vocab.CAMERA else None
             boxes = self.toggles[vocab.BOXES].value  # the boxes layer brings their wireframes on the images
             for ch in dict.fromkeys([*self.channels, *L.cameras]):
                 if ch not in L.cameras:
@@ -362,7 +363,7 @@ class ViserApp:
                 self._show(camera_node(ch), on, i, (i, wanted, boxes),
                            lambda scene, name, ch=ch: add_camera(scene, name, L.cameras[ch], vf.camera_image(ch, wanted, boxes)))
             return
-        if layer == "lidar":
+        if layer == vocab.LIDAR_POINTS:
             key, draw = (i,), lambda scene, name: add_lidar(scene, name, L)
         elif layer == vocab.BOXES:
             if L.boxes is None:
@@ -403,14 +404,14 @@ class ViserApp:
 
     def layer_nodes(self, layer: str, vf: ViewFrame) -> list[str]:
         """The scene nodes that ``layer`` draws for a frame (the "camera" layer: one per camera)."""
-        if layer == "camera":
+        if layer == vocab.CAMERA:
             return [node_name(camera_node(ch)) for ch in vf.layers.cameras]
         return [node_name(layer)]
 
     def _sync_camera_panel(self, i: int, vf: ViewFrame, image: str) -> None:
         """The panel camera's image, with the overlay "camera image" picks (for the selected model)."""
         ch = self.panel_camera.value
-        wanted = self.key(image) if image != "camera" else None
+        wanted = self.key(image) if image != vocab.CAMERA else None
         boxes = self.toggles[vocab.BOXES].value
         key = (i, ch, wanted, boxes)
         if key == self._camera_panel_key:
@@ -428,7 +429,7 @@ class ViserApp:
         L = vf.layers
         lines = [f"**{L.scene_name}** · keyframe {i} of {self.indices[0]}..{self.indices[-1]}{' · night' if L.night else ''}",
                  f"`{L.sample_token}`", ""]
-        counts = ", ".join(f"{k} {len(v)}" for k, v in L.voxels.items() if k in ("gt", "pred"))
+        counts = ", ".join(f"{k} {len(v)}" for k, v in L.voxels.items() if k in (vocab.GT, vocab.PRED))
         lines.append(f"voxels: {counts or 'none'}; load {vf.seconds['load']:.2f} s, describe {vf.seconds['describe']:.2f} s")
         if L.dropped_points:
             lines.append(f"{L.dropped_points} non-finite LiDAR points dropped by the reader")

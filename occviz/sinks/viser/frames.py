@@ -16,8 +16,8 @@ import numpy as np
 from occmodel import geometry
 from occmodel.classes import CLASS_NAMES, FREE, NUM_SEMANTIC
 from occviz.layers.boxes import draw_wireframes
-from occviz.layers.frame import MASK_MODES, FrameLayers, Voxels, is_masked
-from occviz.layers.names import BOXES, model_of, prefixed
+from occviz.layers.frame import MASK_MODES, FrameLayers, Voxels
+from occviz.layers.names import BOXES, PRED, is_compare, is_error, is_masked, model_of, prefixed, unprefixed
 
 ALL_CLASSES = "all classes"
 CLASS_CHOICES = (ALL_CLASSES, *CLASS_NAMES[:NUM_SEMANTIC])
@@ -95,16 +95,16 @@ def build_view_frame(layers: FrameLayers, gt=None, seconds: dict | None = None) 
         overlays.update({(ch, k): Picture(shrink(v)) for k, v in cam.overlays.items()})
         cam.overlays = {}
     vf = ViewFrame(layers, metrics, gt is not None, seconds=dict(seconds or {"load": 0.0, "describe": 0.0}), overlays=overlays)
-    dense = {k: _dense(v) for k, v in layers.voxels.items() if k.split("/")[-1] == "pred" and v.labels is not None}
+    dense = {k: _dense(v) for k, v in layers.voxels.items() if unprefixed(k) == PRED and v.labels is not None}
     for name, v in layers.voxels.items():
-        pred_key = prefixed("pred", model_of(name))
+        pred_key = prefixed(PRED, model_of(name))
         if v.labels is not None:
             vf.classes[name] = np.asarray(v.labels, np.uint8).reshape(-1, 1)
-        elif gt is not None and "/errors/" in f"/{name}" and pred_key in dense:
+        elif gt is not None and is_error(name) and pred_key in dense:
             # An error voxel "involves" a class when GT or the prediction says it: filtering on "car"
             # shows the cars that were missed, the voxels wrongly called car, and class swaps with car.
             vf.classes[name] = np.stack([_lookup(gt.semantics, v.indices), _lookup(dense[pred_key], v.indices)], 1).astype(np.uint8)
-        elif gt is not None and name.startswith("compare/"):
+        elif gt is not None and is_compare(name):
             # a comparison voxel involves the class GT or either model says
             cols = [_lookup(gt.semantics, v.indices)] + [_lookup(d, v.indices) for d in dense.values()]
             vf.classes[name] = np.stack(cols, 1).astype(np.uint8)
