@@ -30,7 +30,8 @@ def test_eval_json_attribution_matches_the_confusion(small_eval):
 
 def test_eval_of_a_prediction_folder_says_it_cannot_be_traced(small_dataset, tmp_path):
     from occmodel.data.nuscenes import NuScenes
-    from occmodel.pipeline.evaluate import evaluate, split_tokens, to_json
+    from occmodel.data.keyframes import split_tokens
+    from occmodel.pipeline.evaluate import evaluate, to_json
 
     ds = NuScenes(small_dataset)
     tokens = split_tokens(ds, "val")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from occmodel.data.nuscenes import NuScenes
-from occmodel.pipeline.evaluate import split_tokens
+from occmodel.data.keyframes import split_tokens
 from occmodel.pipeline.frames import Item, frame_results
 from occmodel.predictions.folders import DirectorySource
 from occmodel.runtime.errors import DataError

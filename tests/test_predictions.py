@@ -10,7 +10,8 @@ import pytest
 
 from occmodel.classes import FREE
 from occmodel.data.nuscenes import NuScenes
-from occmodel.pipeline.evaluate import evaluate, split_tokens
+from occmodel.data.keyframes import split_tokens
+from occmodel.pipeline.evaluate import evaluate
 from conftest import run_cli
 
 

@@ -25,7 +25,7 @@ import torch
 
 from occmodel import geometry
 from occmodel.bench.machine import describe, machine
-from occmodel.bench.model import _tokens, fuse_for
+from occmodel.bench.model import bench_tokens, fuse_for
 from occmodel.runtime.errors import DataError
 from occmodel.model.fusion import fuse
 from occmodel.model.predictor import Predictor, to_sparse
@@ -41,7 +41,7 @@ def _ms(t0: float) -> float:
 def run(data, n_frames: int = 6, rounds: int = 4, kind: str = "own") -> dict:
     """``kind``: ``own`` (the bundled model's input: six cameras, 3 sweeps) or ``front`` (the paper's input
     laid out in its channels, as ``bench model`` times it)."""
-    ds, tokens = _tokens(data, n_frames)
+    ds, tokens = bench_tokens(data, n_frames)
     pred = Predictor()
     cfg = pred.model.cfg
 

@@ -170,7 +170,7 @@ def _items(data, n: int) -> tuple[object, list]:
     from occmodel.pipeline.frames import split_items
 
     ds = NuScenes(data)
-    split = "val" if ds.split_scenes("val") else "train"
+    split = "val" if split_items(ds, "val") else "train"
     # a scene's first keyframe has no previous sweeps: the 360-degree input is timed with all of them
     items = split_items(ds, split)
     items = [it for it in items if it.index > 0] or items
@@ -179,7 +179,9 @@ def _items(data, n: int) -> tuple[object, list]:
     return ds, [items[i * len(items) // n] for i in range(min(n, len(items)))]
 
 
-def _tokens(data, n: int) -> tuple[object, list[str]]:
+def bench_tokens(data, n: int) -> tuple[object, list[str]]:
+    """(the dataset, the sample tokens of ``n`` keyframes spread over its val split, else train): the frames
+    the one-off studies time (tools/), chosen as the benches choose theirs."""
     ds, items = _items(data, n)
     return ds, [it.sample_token for it in items]
 

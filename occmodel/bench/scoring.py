@@ -57,6 +57,7 @@ def _bar(label: str, console, total: int):
 
 def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str = "occ3d", console=None) -> tuple[Path, Path]:
     """Write the bench dataset under ``out`` from the NuScenes ``src``; returns (dataroot, prediction folder)."""
+    from occmodel.data.keyframes import scene_items
     from occmodel.predictions.folders import prediction_path, write_prediction
 
     version = src.version
@@ -67,7 +68,7 @@ def build_dataset(src, out: Path, frames: int, per_scene: int = 40, layout: str 
     for sd in tabs["sample_data"]:
         if sd.get("is_key_frame") and cs_channel.get(sd["calibrated_sensor_token"]) in (CAMERA, LIDAR):
             keyframes.setdefault(sd["sample_token"], {})[cs_channel[sd["calibrated_sensor_token"]]] = sd
-    sources = [(s.name, t) for s in src.scenes for t in src.sample_tokens(s.token) if src.has_gt(t)]
+    sources = [(s.name, it.sample_token) for s in src.scenes for it in scene_items(src, s.token) if src.has_gt(it.sample_token)]
     if not sources:
         raise ValueError(f"{src.shown_root}: no keyframe with ground truth to build the bench from")
     root, preds = out / "data", out / "pred"

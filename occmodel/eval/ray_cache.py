@@ -27,6 +27,7 @@ import numpy as np
 
 from occmodel.runtime import checked_file
 from occmodel.runtime.errors import DataError
+from occmodel.data.keyframes import split_tokens
 from occmodel.data.occ3d import KEYS
 from occmodel.eval import rayiou
 
@@ -122,15 +123,10 @@ def _gt_rays(dataset, sample_token: str, cache: bool) -> tuple[np.ndarray, np.nd
     return lab, dep, False
 
 
-def split_tokens(dataset, split: str) -> list[str]:
-    """The keyframes of a split that have ground truth, scene after scene."""
-    return [t for name in dataset.split_scenes(split) for t in dataset.sample_tokens(name) if dataset.has_gt(t)]
-
-
 def warm(dataset, split: str | None = None, tokens: Iterable[str] | None = None, progress: bool = True) -> dict:
     """Cast and cache the ground-truth rays of every keyframe of ``split`` (or of ``tokens``) not
     cached yet. Progress goes to stderr. Returns {"frames": n, "cast": n, "cached": n, "seconds": s}."""
-    todo = list(tokens) if tokens is not None else split_tokens(dataset, split)
+    todo = list(tokens) if tokens is not None else split_tokens(dataset, split, with_gt=True)
     t0, cast_n = time.perf_counter(), 0
     last = t0
     for i, tok in enumerate(todo, 1):

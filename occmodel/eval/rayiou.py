@@ -60,6 +60,7 @@ import numpy as np
 import torch
 
 from occmodel.classes import FREE
+from occmodel.data.keyframes import scene_items
 from occmodel.data.labelsets import OCC3D, LabelSet
 from occmodel.eval.occscore import MAVE_THRESHOLD, flow_counts
 from occmodel.geometry import GRID_MIN, GRID_SHAPE, VOXEL_SIZE, invert
@@ -111,7 +112,7 @@ def keyframe_origins(lidar_positions: np.ndarray, ego_to_global: np.ndarray) -> 
 def _scene_poses(dataset, scene_token: str) -> tuple[list[str], np.ndarray, list[np.ndarray]]:
     """A scene's keyframe tokens, their global LiDAR positions (ego pose @ LiDAR calibration
     translation) and their ego poses, in time order."""
-    tokens = dataset.sample_tokens(scene_token)
+    tokens = [it.sample_token for it in scene_items(dataset, scene_token)]
     poses = [dataset.lidar_pose(tok) for tok in tokens]
     positions = np.array([e2g[:3, :3] @ l2e[:3, 3] + e2g[:3, 3] for e2g, l2e in poses])
     return tokens, positions, [e2g for e2g, _ in poses]

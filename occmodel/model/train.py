@@ -367,10 +367,11 @@ def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console,
                  workers: int = 0) -> tuple[list[Sample], int, int]:
     """This rank's preprocessed frames, plus (frames skipped without GT, frames skipped as too sparse);
     read and fused by ``workers`` DataLoader processes (0: in this one), kept in token order."""
+    from occmodel.data.keyframes import split_tokens
     from occmodel.data.nuscenes import NuScenes
 
     ds = NuScenes(cfg.data)
-    tokens = [t for scene in ds.split_scenes(cfg.split) for t in ds.sample_tokens(scene)]
+    tokens = split_tokens(ds, cfg.split)
     if cfg.limit_frames:
         tokens = tokens[: cfg.limit_frames]
     mine = tokens[d.rank :: d.world]

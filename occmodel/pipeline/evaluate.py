@@ -18,6 +18,7 @@ from occmodel.eval.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, check_region, native_region
 from occmodel.pipeline import frames
+from occmodel.data.keyframes import dataset_tokens
 from occmodel.pipeline.frames import Scoring, split_items
 from occmodel.pipeline.ranks import gather_json, share
 from occmodel.predictions.folders import DirectorySource
@@ -26,21 +27,13 @@ from occmodel.runtime.console import count, pct
 REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera within CAM_FRONT: the paper's"}
 
 
-def split_tokens(ds, split: str, limit: int | None = None) -> list[str]:
-    return [it.sample_token for it in split_items(ds, split, limit)]
-
-
-def _known_tokens(ds) -> set[str]:
-    return {t for s in ds.scenes for t in ds.sample_tokens(s.token)}
-
-
 def check_coverage(ds, source, tokens: list[str], split: str, allow_missing: bool) -> tuple[list[str], list[str]]:
     """(tokens of ``split`` with no prediction, tokens in the folder the dataset does not know).
     Missing predictions are an error unless ``allow_missing``: a score over part of a split is not
     the split's score."""
     missing = frames.check_coverage([source], tokens, f"{{n}} {split} keyframes", allow_missing=allow_missing,
                                     hint="write them, or pass --allow-missing to score the {present} present")
-    known = _known_tokens(ds)
+    known = dataset_tokens(ds)
     unknown = sorted(t for t in source.dir.files if t not in known)
     return missing, unknown
 

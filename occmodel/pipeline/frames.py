@@ -23,30 +23,10 @@ from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
+# which keyframes: decided once, below the pipeline (the ray cache and training ask the same question)
+from occmodel.data.keyframes import Item, scene_items, split_items  # noqa: F401 (the pipeline's items)
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.runtime.errors import DataError
-
-
-@dataclass(frozen=True)
-class Item:
-    """A keyframe to process: its sample token, its index in its scene, and its rank (ranked lists)."""
-
-    sample_token: str
-    index: int
-    rank: int | None = None
-
-
-def scene_items(ds, scene: str, start: int = 0, stop: int | None = None) -> list[Item]:
-    """Keyframes ``start``..``stop`` (exclusive) of ``scene`` (name or token)."""
-    tokens = ds.sample_tokens(scene)
-    stop = len(tokens) if stop is None else min(stop, len(tokens))
-    return [Item(tokens[i], i) for i in range(start, stop)]
-
-
-def split_items(ds, split: str, limit: int | None = None) -> list[Item]:
-    """Every keyframe of ``split``, scene by scene (at most ``limit``)."""
-    items = [it for scene in ds.split_scenes(split) for it in scene_items(ds, scene)]
-    return items[:limit] if limit else items
 
 
 # --- what is scored per frame ----------------------------------------------------------------------

@@ -59,7 +59,8 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
     writes its share of the keyframes (disjoint files), and every process returns the whole split's
     counts (seconds: the slowest process's)."""
     from occmodel.data.labelsets import OCC3D, OPENOCC_V2
-    from occmodel.pipeline.frames import frame_results, split_items
+    from occmodel.data.keyframes import split_scene_items
+    from occmodel.pipeline.frames import frame_results
     from occmodel.pipeline.ranks import gather_json, share
     from occmodel.predictions.sources import RelabelledSource
 
@@ -71,10 +72,11 @@ def write_split(ds, source, split: str, out: str | Path, layout: str, limit: int
 
     out = Path(out)
     check_out(out, layout)
-    items = split_items(ds, split, limit)
+    by_scene = split_scene_items(ds, split)
+    items = [it for scene in by_scene.values() for it in scene][:limit or None]
     if not items:
         raise DataError(f"split {split} of {ds.shown_root} has no keyframes")
-    scene_of = {tok: scene for scene in ds.split_scenes(split) for tok in ds.sample_tokens(scene)}
+    scene_of = {it.sample_token: scene for scene, its in by_scene.items() for it in its}
     stats = WriteStats(layout=layout)
     t0 = time.perf_counter()
     ensure_dir(out, f"--out {out}")  # a read-only folder: one line now, before the model runs

@@ -9,6 +9,7 @@ Layers (``nn``) call functions (``functional``) that reach kernels only through 
 """
 
 from . import functional, nn
+from .backend import kmap  # noqa: F401 (the kernel maps: the backend's, importable as occmodel.sparse.kmap)
 from .backend import Backend, ReferenceBackend, TableBackend, TableSettings, get_backend, set_backend, use_backend
 from .tensor import CoordinateCache, SparseTensor
 

@@ -5,7 +5,7 @@ kernel-map cache and biases, and reach arithmetic only through the backend
 (:mod:`occmodel.sparse.backend`: typed kernel-map builders + differentiable kernels).
 
 Weights of every convolution are stored (K, Cin, Cout), K running over kernel offsets with x slowest
-and z fastest (:func:`occmodel.sparse.kmap.kernel_offsets`); the modules in ``nn`` convert them to the
+and z fastest (:func:`occmodel.sparse.backend.kmap.kernel_offsets`); the modules in ``nn`` convert them to the
 layout of torch.nn.functional.conv3d / conv_transpose3d with ``dense_weight()``.
 
 Determinism: inside one kernel offset every output row receives at most one input row (and every input
@@ -16,10 +16,9 @@ a fixed order; results do not depend on the thread count (see tests).
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as TF
 
 from .backend import get_backend
-from .kmap import as_stride, building
+from .backend.kmap import as_stride, building
 from .tensor import INDEX_PAD, SparseTensor
 
 __all__ = [
@@ -40,12 +39,7 @@ __all__ = [
 
 # --- convolutions on SparseTensors --------------------------------------------------------------
 def _add_bias(out: torch.Tensor, bias):
-    # ``out`` is the backend's fresh output: without autograd the bias goes in place (no new tensor)
-    if bias is None:
-        return out
-    if torch.is_grad_enabled():
-        return out + bias
-    return get_backend().add_row_(out, bias)
+    return get_backend().add_bias(out, bias)
 
 
 def _check_weight(x: SparseTensor, weight: torch.Tensor, k_vol: int) -> None:
@@ -60,7 +54,7 @@ def subm_conv3d(x: SparseTensor, weight, bias=None, kernel_size=3) -> SparseTens
         raise ValueError(f"submanifold kernels must be odd on every axis, got {kernel}")
     _check_weight(x, weight, kernel[0] * kernel[1] * kernel[2])
     if kernel == (1, 1, 1):  # no neighbours: one matmul
-        return x.replace(_add_bias(x.feats @ weight[0], bias))
+        return x.replace(_add_bias(get_backend().pointwise(x.feats, weight[0]), bias))
     be, cache = get_backend(), x.cache
     pad = tuple(max(p, k // 2) for p, k in zip(INDEX_PAD, kernel))
     kmap = cache.get(
@@ -194,10 +188,7 @@ def add(a: SparseTensor, b: SparseTensor) -> SparseTensor:
         return coords, idx_b
 
     coords, idx_b = cache.get("union", (cache.key_of(a.coords), cache.key_of(b.coords), a.stride), build)
-    base = a.feats
-    if coords.shape[0] > len(a):
-        base = TF.pad(base, (0, 0, 0, coords.shape[0] - len(a)))
-    out = base.index_add(0, idx_b, b.feats if b.feats.dtype == base.dtype else b.feats.to(base.dtype))
+    out = get_backend().union_feats(a.feats, b.feats, idx_b, coords.shape[0])
     if coords is a.coords:
         return a.replace(out)
     bs = a._batch_size if a._batch_size is not None else b._batch_size
@@ -276,23 +267,16 @@ def global_avg_pool(x: SparseTensor) -> torch.Tensor:
     if bs == 1:  # one sample: a plain mean (the site count is known on the host)
         if not len(x):
             return x.feats.new_zeros((1, x.feats.shape[1]))
-        return x.feats.mean(0, keepdim=True, dtype=torch.promote_types(x.feats.dtype, torch.float32)).to(x.feats.dtype)
+        return get_backend().mean(x.feats)
     be, cache = get_backend(), x.cache
     # once per coordinate set: its rows by sample in key order, and 1 / sites per sample
     seg = cache.get("segments", (cache.key_of(x.coords), x.stride, bs),
                     lambda: be.batch_segments(cache.index(x.coords, x.stride), x.coords[:, 0], bs))
-    # summed in float32 at least: a bf16 running sum over thousands of sites loses its low bits
-    acc = torch.promote_types(x.feats.dtype, torch.float32)
-    sums = be.segment_sums(x.feats, seg, acc)
-    return (sums * seg.inverse_counts.to(acc)).to(x.feats.dtype)
+    return be.segment_means(x.feats, seg)
 
 
 def broadcast_mul(x: SparseTensor, s: torch.Tensor) -> SparseTensor:
     """Multiply each site's features by its sample's row of ``s`` (B,C)."""
     if s.dim() != 2 or s.shape[1] != x.feats.shape[1]:
         raise ValueError(f"broadcast_mul: expected (B,{x.feats.shape[1]}) scales, got {tuple(s.shape)}")
-    if s.shape[0] == 1:  # one sample: a broadcast
-        if not torch.is_grad_enabled() and x.feats.dtype in (torch.bfloat16, torch.float16):
-            return x.replace(get_backend().mul_row_(x.feats.clone(), s[0]))
-        return x.replace(x.feats * s)
-    return x.replace(x.feats * s.index_select(0, x.coords[:, 0]))
+    return x.replace(get_backend().scale_rows(x.feats, s, x.coords[:, 0]))

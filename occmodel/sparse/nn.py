@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from . import functional as F
-from .kmap import as_stride
+from .backend.kmap import as_stride
 from .tensor import SparseTensor
 
 __all__ = [

@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING, Callable
 import torch
 
 from .backend import get_backend
-from .kmap import as_stride, building
+from .backend.kmap import as_stride, building
 
 if TYPE_CHECKING:
-    from .kmap import CoordIndex
+    from .backend.kmap import CoordIndex
 
 # Neighbour lookups of kernels up to 3 per axis stay inside a box padded by 1 cell.
 INDEX_PAD = (1, 1, 1)

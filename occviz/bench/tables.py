@@ -140,7 +140,8 @@ else:
     from occmodel.data.nuscenes import NuScenes, CHANNELS
     ds = NuScenes(root, cache=True)
     rec, _ = ds.resolve(scene)
-    for tok in ds.sample_tokens(rec.token):
+    from occmodel.data.keyframes import scene_items
+    for tok in (it.sample_token for it in scene_items(ds, rec.token)):
         _, _, rows = ds._keyframe_rows(tok)
         for r in rows:
             if r >= 0:

@@ -24,18 +24,9 @@ def open_dataset(dataroot: str | Path | None = None, version: str | None = None,
     return NuScenes(dataroot, version=version, occ_root=occ_root)
 
 
-def scene_splits(ds: NuScenes) -> dict[str, str]:
-    """Scene name -> its split (train / val); empty when the dataset names no splits."""
-    from occmodel.runtime.errors import DataError
-
-    try:
-        return {name: split for split in ("train", "val") for name in ds.split_scenes(split)}
-    except DataError:  # no annotations.json and not v1.0-mini: the scenes have no split
-        return {}
-
-
 def scene_listing(ds: NuScenes, split: str | None = None):
     """The scenes as a listing (``occviz list``): token, name, split, keyframes, ground truth present."""
+    from occmodel.data.keyframes import scene_items, scene_splits
     from occmodel.runtime.console import Column, Listing, count
 
     splits = scene_splits(ds)
@@ -47,9 +38,9 @@ def scene_listing(ds: NuScenes, split: str | None = None):
     for s in ds.scenes:
         if split is not None and splits.get(s.name) != split:
             continue
-        tokens = ds.sample_tokens(s.token)
+        items = scene_items(ds, s.token)
         rows.append({"token": s.token, "name": s.name, "split": splits.get(s.name), "keyframes": s.nbr_samples,
-                     "gt": sum(ds.has_gt(t) for t in tokens), "description": s.description})
+                     "gt": sum(ds.has_gt(it.sample_token) for it in items), "description": s.description})
     cols = [Column("token"), Column("name"), Column("split", fmt=lambda v: v or "-"), Column("keyframes", right=True),
             Column("gt", "GT", fmt=str, right=True), Column("description")]
     title = f"{ds.shown_root} ({ds.version})" + (f", {split} split: {count(len(rows), 'scene')}" if split else "")

@@ -21,6 +21,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.data.keyframes import split_scene_items
 from occmodel.runtime.errors import DataError
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.pipeline.frames import FrameResult, Scoring, frame_results
@@ -130,14 +131,15 @@ def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = F
     ``keep``: how many of the worst frames' pipeline results to keep (``Ranking.kept``) for recording."""
     crit = Criterion.parse(by)
     source = source_list(predictor)[0]
-    scenes = ds.split_scenes(split)
+    by_scene = split_scene_items(ds, split)
+    scenes = list(by_scene)
     if night_only:
         scenes = [s for s in scenes if ds.scene(s).is_night]
     if not scenes:
         raise DataError(f"split {split} of {ds.shown_root} has no {'night ' if night_only else ''}scenes to rank")
     night = {s: ds.scene(s).is_night for s in scenes}
-    items = [it for s in scenes for it in scene_items(ds, s)]
-    scene_of = {it.sample_token: s for s in scenes for it in scene_items(ds, s)}
+    items = [it for s in scenes for it in by_scene[s]]
+    scene_of = {it.sample_token: s for s in scenes for it in by_scene[s]}
     check_coverage(source, items, f"the {split} split")
     rows, skipped, unscored = [], 0, 0
     worst: list = []  # max-heap by (score, order) of the ``keep`` worst: (-score, -order, result)
@@ -256,7 +258,7 @@ def listed_frames(ds, sample_tokens: list[str]) -> list[RankedFrame]:
     out = []
     for k, tok in enumerate(sample_tokens, 1):
         scene, index = ds.resolve(tok)
-        if ds.sample_tokens(scene.token)[index] != tok:
+        if scene_items(ds, scene.token, index, index + 1)[0].sample_token != tok:
             raise DataError(f"{tok!r} is a scene, not a sample token; list sample tokens (occviz list shows scenes)")
         nan = float("nan")
         out.append(RankedFrame(k, scene.name, index, tok, scene.is_night, nan, nan, nan))

@@ -32,7 +32,7 @@ def render_items(ds, token: str | None, frame: int | None, frames: int | None, k
     """The keyframes to draw: a sample token is that keyframe for a .png and the scene from it otherwise;
     a scene is all its keyframes, or ``--frame N`` alone."""
     scene, start = ds.resolve(token)
-    tokens = ds.sample_tokens(scene.token)
+    tokens = [it.sample_token for it in scene_items(ds, scene.token)]
     is_sample = token is not None and start < len(tokens) and tokens[start] == token and token != scene.token \
         and token != scene.name
     if frame is not None:

@@ -24,13 +24,13 @@ def viser_describe(ds, scene: str, sources, region: str = DEFAULT_REGION):
     """The Viser app's frames from the pipeline: ``describe(indices)`` yields (index, FrameLayers,
     OccupancyGT or None, {load, describe} seconds) for keyframes of ``scene``, in order."""
     from occviz.layers.frame import describe_frame, source_list
-    from occviz.pipeline.run import Item, check_coverage, results
+    from occviz.pipeline.run import check_coverage, results, scene_items
 
     sources = source_list(sources)
-    name, tokens = ds.scene(scene).name, ds.sample_tokens(scene)
+    name, every = ds.scene(scene).name, scene_items(ds, scene)
 
     def describe(indices):
-        items = [Item(tokens[i], i) for i in indices]
+        items = [every[i] for i in indices]
         check_coverage(sources, items, name)  # a folder without the frame: said on the page, not a traceback
         for r in results(ds, items, sources, region):
             t0 = time.perf_counter()

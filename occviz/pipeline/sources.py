@@ -64,5 +64,7 @@ def open_sources(no_model: bool = False, checkpoint: Optional[Path] = None, devi
 
 def unknown_tokens(source, ds) -> list[str]:
     """Sample tokens a prediction folder holds that the dataset ``ds`` has no keyframe for."""
-    known = {t for s in ds.scenes for t in ds.sample_tokens(s.token)}
+    from occmodel.data.keyframes import dataset_tokens
+
+    known = dataset_tokens(ds)
     return sorted(t for t in source.dir.files if t not in known)

@@ -1,9 +1,10 @@
 """The one seam between the functional layer and the kernels.
 
-``occmodel.sparse.functional`` (SparseTensor plumbing, caching, bias) only calls the methods of
-:class:`Backend`: coordinate indexes and typed kernel-map builders, the differentiable convolution
-kernels (the generative "children" fast path included) and the row kernels (bias, per-sample scales and
-sums). Two backends ship, both on :class:`~occmodel.sparse.backend.base.BaseBackend` (the shared map
+``occmodel.sparse.functional`` (SparseTensor plumbing, caching, checks) only calls the methods of
+:class:`Backend`: coordinate indexes and typed kernel-map builders (``kmap``, which the backend owns), the
+differentiable convolution kernels (the generative "children" fast path included), the row kernels and
+the feature arithmetic (bias, 1x1 convs, union sums, per-sample means and scales). Nothing here imports
+from the layers above it. Two backends ship, both on :class:`~occmodel.sparse.backend.base.BaseBackend` (the shared map
 builders and row kernels):
 
 - :class:`~occmodel.sparse.backend.table.TableBackend` (the default): gather-GEMM over the neighbour
@@ -23,7 +24,7 @@ from typing import Iterator, Protocol
 
 import torch
 
-from .. import kmap as _km
+from . import kmap as _km
 
 
 class Backend(Protocol):
@@ -70,6 +71,22 @@ class Backend(Protocol):
 
     def segment_sums(self, feats: torch.Tensor, seg: _km.BatchSegments, dtype: torch.dtype) -> torch.Tensor:
         """(B, C) per-sample sums, in an order fixed by the coordinates alone (differentiable)."""
+
+    # --- the functional layer's feature arithmetic ------------------------------------------------
+    def add_bias(self, out: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor: ...
+
+    def pointwise(self, feats: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """A 1x1x1 convolution."""
+
+    def union_feats(self, a: torch.Tensor, b: torch.Tensor, rows: torch.Tensor, n: int) -> torch.Tensor:
+        """(n, C): ``a``'s rows (then zeros) with ``b``'s rows added at ``rows``."""
+
+    def mean(self, feats: torch.Tensor) -> torch.Tensor: ...
+
+    def segment_means(self, feats: torch.Tensor, seg: _km.BatchSegments) -> torch.Tensor: ...
+
+    def scale_rows(self, feats: torch.Tensor, scales: torch.Tensor, batch: torch.Tensor) -> torch.Tensor:
+        """Each row times its sample's row of ``scales`` (B, C)."""
 
 
 from .base import BaseBackend  # noqa: E402

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .. import kmap as _km
+from . import kmap as _km
 from .settings import TableSettings
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from .. import kmap as _km
+from . import kmap as _km
 from .base import BaseBackend
 
 

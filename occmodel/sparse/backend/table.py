@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import torch
 
-from .. import kmap as _km
+from . import kmap as _km
 from .autograd import DownFn, SubmFn, UpFn, needs_grad
 from .base import BaseBackend
 from .kernels import as_dtype, gather_gemm, pick, up

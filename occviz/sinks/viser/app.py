@@ -19,6 +19,7 @@ import numpy as np
 import viser
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
+from occmodel.data.keyframes import scene_items
 from occmodel.data.frame import FRONT
 from occmodel.runtime.errors import DataError
 from occmodel.eval.metrics import metrics_from_confusion
@@ -56,7 +57,7 @@ class ViserApp:
                  mask_mode: str = "all"):
         self.ds = ds
         self.scene = ds.scene(scene)
-        self.tokens = ds.sample_tokens(self.scene.token)
+        self.tokens = [it.sample_token for it in scene_items(ds, self.scene.token)]
         stop = len(self.tokens) if stop is None else min(stop, len(self.tokens))
         if not 0 <= start < stop:
             raise DataError(f"{self.scene.name} has {len(self.tokens)} keyframes; no frames in {start}..{stop - 1}")
