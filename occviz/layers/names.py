@@ -5,8 +5,11 @@ A layer id is what ``FrameLayers`` keys its voxels, images and scalars by (``pre
 voxel layers under ``world/ego/occ/``, overlays under their camera's ``world/ego/<cam>/`` and the rest
 at the root; the Viser app draws each under ``node_name``. The second model of a comparison has the
 same ids with ``models/<B>/`` after the first component of bev/overlay/metrics ids, before the
-others (``prefixed``). ``ENTITY_TEMPLATES`` lists every Rerun path (the README's table, checked by
-a test). Everything that builds or parses these names asks this module.
+others (``prefixed``). ``ENTITY_TEMPLATES`` lists every Rerun path (docs/entities.md, checked by a
+test); ``occviz render``'s sidecar names its picture's panels by ``panels_3d``, ``camera_panel`` and
+``bev_panels``. Everything that builds or parses these names asks this module, and code spells the
+fixed layers by their constants (``GT``, ``PRED`` ...): tests/test_vocabulary.py fails on a name
+spelled anywhere else.
 """
 
 from __future__ import annotations

@@ -302,17 +302,15 @@ def frame_from_layers(layers, camera_image: str = names.CAMERA, rayiou: float | 
     """The viewer's ``occviz.layers.FrameLayers`` -> a RenderFrame. ``camera_image``: "camera",
     "overlay/pred" or "overlay/errors" (what the six camera panels show; the image where a camera
     lacks that overlay)."""
-    from occviz.layers.names import ERROR_SETS, bev, error, metric, model_key, prefixed, rayiou_metric
-
     def errors(key):
         parts = []
-        for name in ERROR_SETS:  # wrong_class drawn over (after) the plain true positives
-            v = layers.voxels.get(prefixed(error(name), key))
+        for name in names.ERROR_SETS:  # wrong_class drawn over (after) the plain true positives
+            v = layers.voxels.get(names.prefixed(names.error(name), key))
             if v is not None:
                 parts.append(v)
         if not parts:
             return None
-        if len(parts) == len(ERROR_SETS):  # tp includes wrong_class: keep the class error colour
+        if len(parts) == len(names.ERROR_SETS):  # tp includes wrong_class: keep the class error colour
             tp, wrong = parts[0], parts[-1]
             keep = ~_isin(tp.indices, wrong.indices)
             parts[0] = Voxels(tp.indices[keep], tp.size, tp.colors[keep])
@@ -332,18 +330,18 @@ def frame_from_layers(layers, camera_image: str = names.CAMERA, rayiou: float | 
         cams[ch] = CameraView(cam.image if image is None else image, cam.intrinsics, cam.cam_to_ego, lines)
     s = layers.scalars
     models = list(getattr(layers, "models", []) or [])
-    kb = model_key(models[1]) if len(models) > 1 else None
+    kb = names.model_key(models[1]) if len(models) > 1 else None
     return RenderFrame(
         sample_token=layers.sample_token, timestamp_us=int(layers.timestamp_us), scene=layers.scene_name, index=int(layers.index),
         cameras=cams, gt=layers.voxels.get(names.GT), pred=layers.voxels.get(names.PRED), errors=errors(None),
-        bev_gt=layers.images.get(bev(names.GT)), bev_pred=layers.images.get(bev(names.PRED)),
-        iou=s.get(metric("iou")), miou=s.get(metric("miou")), rayiou=rayiou, model=models[0] if models else None,
-        model_b=kb, pred_b=layers.voxels.get(prefixed(names.PRED, kb)) if kb else None,
-        bev_pred_b=layers.images.get(prefixed(bev(names.PRED), kb)) if kb else None,
+        bev_gt=layers.images.get(names.bev(names.GT)), bev_pred=layers.images.get(names.bev(names.PRED)),
+        iou=s.get(names.metric("iou")), miou=s.get(names.metric("miou")), rayiou=rayiou, model=models[0] if models else None,
+        model_b=kb, pred_b=layers.voxels.get(names.prefixed(names.PRED, kb)) if kb else None,
+        bev_pred_b=layers.images.get(names.prefixed(names.bev(names.PRED), kb)) if kb else None,
         compare=compare() if kb else None,
-        iou_b=s.get(prefixed(metric("iou"), kb)) if kb else None, miou_b=s.get(prefixed(metric("miou"), kb)) if kb else None,
-        rayiou_b=s.get(prefixed(rayiou_metric(), kb)) if kb else None,
-        boxes=boxes, bev_flow=layers.images.get(bev("flow")),
+        iou_b=s.get(names.prefixed(names.metric("iou"), kb)) if kb else None, miou_b=s.get(names.prefixed(names.metric("miou"), kb)) if kb else None,
+        rayiou_b=s.get(names.prefixed(names.rayiou_metric(), kb)) if kb else None,
+        boxes=boxes, bev_flow=layers.images.get(names.bev("flow")),
     )
 
 
