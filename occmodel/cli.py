@@ -14,8 +14,8 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from occmodel.data.labelsets import LABELS_HELP
-from occmodel.eval.regions import DEFAULT_REGION, REGION_HELP
+from occmodel.runtime import options as opt
+from occmodel.runtime.choices import Labels, Layout, Precision, Region, Split
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="occmodel: train, evaluate and benchmark the occupancy model.")
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Benchmarks (engine layers, whole model).")
@@ -31,10 +31,6 @@ def _fail(e: Exception) -> None:
     raise typer.Exit(2)
 
 
-PRECISION_HELP = ("fp32 (the trained numbers) | bf16 (weights and features in bfloat16, GEMMs accumulating in "
-                  "float32: several times faster GEMMs on CPUs with AMX and on GPUs; BENCHMARKS.md gives what it changes)")
-
-
 def _errors() -> tuple[type[BaseException], ...]:
     from occmodel.model.checkpoint import CheckpointError
     from occmodel.runtime.errors import DataError
@@ -43,12 +39,11 @@ def _errors() -> tuple[type[BaseException], ...]:
     return (DataError, CheckpointError, MetricsError, ValueError, FileNotFoundError, NotADirectoryError)
 
 
-def _data(data: Optional[Path]) -> Path:
-    if data is not None:
-        return data
-    from occmodel.data.cache import embedded_dataroot
+def _dataset(data: Optional[Path], version: Optional[str], occ_root: Optional[Path], labels: Optional[Labels] = None):
+    """The dataset the options name (the embedded set by default), opened the way occviz opens it."""
+    from occmodel.data.dataroot import open_dataset
 
-    return embedded_dataroot()
+    return open_dataset(data, version, occ_root, labels=labels)
 
 
 def _channels(**given: Optional[str]) -> dict:
@@ -83,7 +78,9 @@ def _cameras(text: str) -> list[str]:
 @app.command()
 def train(
     out: Path = typer.Option(..., "--out", help="checkpoint to write: NAME.safetensors (+ NAME.json, NAME.state.pt)"),
-    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root (nuScenes layout); default: the embedded synthetic set"),
+    data: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     epochs: int = typer.Option(20, "--epochs", min=1),
     batch_size: int = typer.Option(2, "--batch-size", min=1),
     lr: float = typer.Option(1e-4, "--lr", help="Adam learning rate (cosine-annealed to 0)"),
@@ -128,8 +125,9 @@ def train(
             raise ValueError(f"unknown --arch {arch!r}; expected one of: {', '.join(ARCHS)}")
         shape = {**ARCHS[arch], **_channels(enc_channels=enc_channels, sem_channels=sem_channels),
                  **_fine(dec_fine_kernel, sem_fine_kernel, no_fine_se)}
+        ds = _dataset(data, version, occ_root)
         cfg = TrainConfig(
-            data=_data(data), out=out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
+            data=ds.dataroot, version=ds.version, occ_root=ds.occ.root, out=out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
             resume=resume, max_minutes=max_minutes, limit_frames=limit_frames,
             model=ModelConfig.for_input(_cameras(cameras), SWEEPS_360 if sweeps is None else sweeps, use_se=not no_se, loss=loss, lam=lam,
                                         image_features=image_features, **shape),
@@ -150,15 +148,17 @@ def eval_cmd(
     pred_name: Optional[list[str]] = typer.Option(None, "--pred-name", help="a label for each --pred folder, in order "
                                                   "(default: the folder name)"),
     allow_missing: bool = typer.Option(False, "--allow-missing", help="with --pred: score the keyframes that have a prediction"),
-    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root; default: the embedded synthetic set"),
-    split: str = typer.Option("val", "--split"),
-    region: str = typer.Option(DEFAULT_REGION, "--region", help=REGION_HELP),
+    data: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
+    split: Split = opt.split(),
+    region: Region = opt.region(),
     device: str = typer.Option("cpu", "--device"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the figures (and confusion) here"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
-    precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
+    precision: Precision = opt.precision(),
     rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also SparseOcc's RayIoU (ground-truth rays are cast once per dataset and cached)"),
-    labels: Optional[str] = typer.Option(None, "--labels", help=LABELS_HELP),
+    labels: Optional[Labels] = opt.labels(),
 ) -> None:
     """Evaluate a checkpoint or a prediction folder: per-class IoU (and what each class was taken for) + mIoU,
     completion IoU / precision / recall / F1, and RayIoU; on OpenOcc v2 RayIoU, mAVE and Occ Score. Two --pred
@@ -170,9 +170,8 @@ def eval_cmd(
     try:
         if preds and checkpoint is not None:
             raise ValueError("--pred and --checkpoint: give one (a folder of predictions, or a model to run)")
-        if preds and precision != "fp32":
+        if preds and precision != Precision.fp32:
             raise ValueError("--precision applies to a model that runs here; --pred scores files as they are")
-        _check_precision(precision)  # before the embedded dataset is prepared
         if json_out:  # before the work, not after scoring the whole split
             from occmodel.runtime.atomic import check_writable
 
@@ -180,16 +179,17 @@ def eval_cmd(
         if not preds and names:
             raise ValueError("--pred-name labels a --pred folder; give --pred DIR")
         d, dev = _ranks(device)
+        ds = _dataset(data, version, occ_root, labels)
         if len(preds) == 2:
             from occmodel.predictions.sources import folder_sources
 
             sources = folder_sources(preds, names)  # both folders opened before either is scored
             shown = (sources[0].name, sources[1].name)
-            results = [evaluate(_data(data), None, split, region, str(dev), limit, console=console, source=s,
+            results = [evaluate(ds, None, split, region, str(dev), limit, console=console, source=s,
                                 allow_missing=allow_missing, rayiou=rayiou, labels=labels, ranks=d, progress=d.main)
                        for s in sources]
         else:
-            results = [evaluate(_data(data), checkpoint, split, region, str(dev), limit, console=console,
+            results = [evaluate(ds, checkpoint, split, region, str(dev), limit, console=console,
                                 pred=preds[0] if preds else None, allow_missing=allow_missing, precision=precision,
                                 rayiou=rayiou, labels=labels, ranks=d, progress=d.main)]
     except _errors() as e:
@@ -243,38 +243,31 @@ def _main_rank(d) -> bool:
     return d.main
 
 
-def _check_precision(precision: str) -> None:
-    from occmodel.model.predictor import PRECISIONS
-
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
-
-
 @app.command("predict")
 def predict_cmd(
     out: Path = typer.Option(..., "--out", help="folder to write the predictions into (created; resumed if present)"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the bundled checkpoint"),
-    fmt: str = typer.Option("occ3d", "--format", help="occ3d (<out>/<sample_token>.npz) | per-scene (<out>/<scene>/<sample_token>/labels.npz)"),
-    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root; default: the embedded synthetic set"),
-    split: str = typer.Option("val", "--split"),
+    fmt: Layout = typer.Option(Layout.occ3d, "--format", help="occ3d (<out>/<sample_token>.npz) | per-scene (<out>/<scene>/<sample_token>/labels.npz)"),
+    data: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
+    split: Split = opt.split(),
     device: str = typer.Option("cpu", "--device"),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N frames"),
-    precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
-    labels: Optional[str] = typer.Option(None, "--labels", help="label set to write: occ3d (the model's own classes) | "
+    precision: Precision = opt.precision(),
+    labels: Optional[Labels] = opt.labels(help="label set to write: occ3d (the model's own classes) | "
                                          "openocc-v2 (mapped by name, Occ3D's 'others' as free; flow only from a model with a flow head)"),
 ) -> None:
     """Write the model's prediction for every keyframe of a split: one file each, atomic, resumable."""
     from occmodel.data.labelsets import OCC3D, label_set
-    from occmodel.data.nuscenes import NuScenes
     from occmodel.predictions.sources import load_model
     from occmodel.pipeline.write import check_out, write_split
 
     try:
         target = label_set(labels) or OCC3D
         check_out(out, fmt)  # before loading a model: a wrong --out fails at once
-        _check_precision(precision)
         d, dev = _ranks(device)
-        ds = NuScenes(_data(data))
+        ds = _dataset(data, version, occ_root)
         stats = write_split(ds, load_model(checkpoint, str(dev), precision=precision), split, out, fmt, limit,
                             console=console, labels=target, ranks=d, progress=d.main)
     except KeyboardInterrupt:
@@ -298,9 +291,11 @@ def submit_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="the submission file to write (FILE.gz)"),
     check: Optional[Path] = typer.Option(None, "--check", help="validate a submission file made by any tool, and score "
                                          "it against the local ground truth where there is one"),
-    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="dataset root; default: the embedded synthetic set"),
-    split: str = typer.Option("val", "--split"),
-    labels: Optional[str] = typer.Option(None, "--labels", help=LABELS_HELP),
+    data: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
+    split: Split = opt.split(),
+    labels: Optional[Labels] = opt.labels(),
     limit: Optional[int] = typer.Option(None, "--limit", help="only the first N keyframes (quick checks; the track needs all)"),
     method: str = typer.Option("", "--method"),
     team: str = typer.Option("", "--team"),
@@ -311,7 +306,6 @@ def submit_cmd(
 ) -> None:
     """The occupancy-and-flow track's submission file: write one from a prediction folder (per ray: class,
     distance, flow), or --check one before uploading it."""
-    from occmodel.data.nuscenes import NuScenes
     from occmodel.pipeline.evaluate import _fmt
     from occmodel.pipeline.submit import check_submission, write_submission
 
@@ -320,7 +314,7 @@ def submit_cmd(
             raise ValueError("give --pred DIR --out FILE.gz to write a submission, or --check FILE.gz to validate one")
         if pred is not None and out is None:
             raise ValueError("--pred needs --out FILE.gz: where to write the submission")
-        ds = NuScenes(_data(data), labels=labels)
+        ds = _dataset(data, version, occ_root, labels)
         if pred is not None:
             header = {"method": method, "team": team, "authors": authors, "e-mail": email,
                       "institution / company": institution, "country / region": country}
@@ -371,7 +365,9 @@ def bench_engine(
 @bench_app.command("model")
 def bench_model(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="default: the bundled checkpoint"),
-    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to time; default: the embedded synthetic set"),
+    data: Optional[Path] = opt.dataroot("frames to time; default: the embedded synthetic set"),
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     device: Optional[str] = typer.Option(None, "--device", help="default: cpu, and cuda when available"),
     repeats: int = typer.Option(20, "--repeats", min=1),
     frames: int = typer.Option(6, "--frames", min=1, help="frames of the split to use (batch 6 repeats them)"),
@@ -389,7 +385,7 @@ def bench_model(
     _threads(threads)
     try:
         base = None if (baseline or "").lower() == "none" else (Path(baseline) if baseline else default_baseline())
-        res = run_model_bench(_data(data), checkpoint, devices=[device] if device else None, repeats=repeats,
+        res = run_model_bench(_dataset(data, version, occ_root), checkpoint, devices=[device] if device else None, repeats=repeats,
                               dense=dense, frames=frames, console=console, bf16=bf16, baseline=base)
     except _errors() as e:
         _fail(e)
@@ -398,7 +394,9 @@ def bench_model(
 
 @bench_app.command("train")
 def bench_train(
-    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to train on; default: the embedded synthetic set"),
+    data: Optional[Path] = opt.dataroot("frames to train on; default: the embedded synthetic set"),
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     device: str = typer.Option("cpu", "--device"),
     batch_size: int = typer.Option(8, "--batch-size", min=1),
     steps: int = typer.Option(4, "--steps", min=1, help="timed steps (after one warm-up step)"),
@@ -411,7 +409,7 @@ def bench_train(
 
     _threads(threads)
     try:
-        res = run_train_bench(_data(data), device, batch_size, steps, workers=workers, limit_frames=limit_frames)
+        res = run_train_bench(_dataset(data, version, occ_root), device, batch_size, steps, workers=workers, limit_frames=limit_frames)
     except _errors() as e:
         _fail(e)
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
@@ -420,8 +418,10 @@ def bench_train(
 @bench_app.command("scoring")
 def bench_scoring(
     frames: int = typer.Option(6019, "--frames", min=1, help="keyframes to score (6019 = Occ3D-nuScenes val)"),
-    fmt: str = typer.Option("occ3d", "--format", help="prediction layout: occ3d | per-scene"),
-    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="source frames; default: the embedded synthetic set"),
+    fmt: Layout = typer.Option(Layout.occ3d, "--format", help="prediction layout: occ3d | per-scene"),
+    data: Optional[Path] = opt.dataroot("source frames; default: the embedded synthetic set"),
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     tmp: Optional[Path] = typer.Option(None, "--tmp", help="where to build the bench dataset (default: the system temp folder)"),
     rayiou: bool = typer.Option(True, "--rayiou/--no-rayiou", help="also time RayIoU, cold and warm ray cache, and its per-ray baseline"),
     baseline_frames: int = typer.Option(300, "--baseline-frames", min=0, help="the first N keyframes also scored the way "
@@ -432,7 +432,7 @@ def bench_scoring(
     from occmodel.bench.scoring import format_report, run_scoring_bench
 
     try:
-        res = run_scoring_bench(data, frames, fmt, tmp, console=console, rays=rayiou, baseline_frames=baseline_frames)
+        res = run_scoring_bench(_dataset(data, version, occ_root), frames, fmt, tmp, console=console, rays=rayiou, baseline_frames=baseline_frames)
     except _errors() as e:
         _fail(e)
     console.print(format_report(res), markup=False, highlight=False, soft_wrap=True)
@@ -440,7 +440,9 @@ def bench_scoring(
 
 @bench_app.command("gpu")
 def bench_gpu(
-    data: Optional[Path] = typer.Option(None, "--data", "--dataroot", help="frames to time; default: the embedded synthetic set"),
+    data: Optional[Path] = opt.dataroot("frames to time; default: the embedded synthetic set"),
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     repeats: int = typer.Option(30, "--repeats", min=1),
     report: Path = typer.Option(Path("bench-gpu-report.md"), "--report", help="the report file written (Markdown)"),
 ) -> None:
@@ -449,7 +451,7 @@ def bench_gpu(
     from occmodel.bench.gpu import run_gpu_check
 
     try:
-        code = run_gpu_check(_data(data), repeats, console, report=report)
+        code = run_gpu_check(_dataset(data, version, occ_root), repeats, console, report=report)
     except _errors() as e:
         _fail(e)
     raise typer.Exit(code)

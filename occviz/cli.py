@@ -12,35 +12,21 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from occmodel.runtime import options as opt
+from occmodel.runtime.choices import Backend, Precision, Region, Split
 from occmodel.runtime.errors import DataError
-from occmodel.eval.regions import DEFAULT_REGION, REGION_HELP, REGIONS, region_error
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Look inside 3D semantic occupancy: sensors, model, errors.")
 err = Console(stderr=True)
 out = Console()
 
-DataRoot = typer.Option(None, "--dataroot", help="nuScenes root (default: the embedded synthetic dataset)")
-Version = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-mini (detected when only one is present)")
-OccRoot = typer.Option(None, "--occ-root", help="folder holding Occ3D's gts/ (default: the dataroot)")
 Pred = typer.Option(None, "--pred", help="predictions from a folder instead of the model: <dir>/<sample_token>.npz or "
                     "<dir>/<scene>/<sample_token>/labels.npz; twice to compare A and B")
 PredName = typer.Option(None, "--pred-name", help="a label for each --pred folder, in order (default: the folder name)")
 Checkpoint = typer.Option(None, "--checkpoint", help="model checkpoint (default: the bundled one)")
 Device = typer.Option("cpu", "--device", help="torch device for inference")
-Region = typer.Option(DEFAULT_REGION, "--region", help=REGION_HELP + " (the metrics, errors and ranking)")
-Precision = typer.Option("fp32", "--precision", help="the model's arithmetic: fp32 (the trained numbers) | bf16 "
-                         "(several times faster GEMMs on CPUs with AMX and on GPUs; occmodel's BENCHMARKS.md gives what it changes)")
-
-
-def check_region(region: str, precision: str = "fp32") -> str:
-    """A wrong --region or --precision fails before any data is read or prepared, in one line."""
-    from occviz.pipeline.sources import PRECISIONS
-
-    if region not in REGIONS:
-        raise DataError(region_error(region))
-    if precision not in PRECISIONS:
-        raise DataError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
-    return region
+RegionOption = opt.region(opt.REGION_HELP + " (the metrics, errors and ranking)")
+PrecisionOption = opt.precision()
 
 
 def friendly(fn):
@@ -63,13 +49,13 @@ def friendly(fn):
 def announce(sources, ds) -> None:
     """Say which layout each prediction folder was found in (people check they gave the right one),
     and how many of its files name sample tokens this dataset does not know (another split or dataset)."""
-    from occviz.pipeline.sources import unknown_tokens
+    from occmodel.pipeline.frames import unknown_tokens
 
     for src in sources or []:
         if src.kind == "directory":
             label = "" if src.name == Path(src.dir.shown).name else f" (labelled {src.name})"
             err.print(f"{src.dir.describe()}{label}", highlight=False, soft_wrap=True, markup=False)
-            unknown = unknown_tokens(src, ds)
+            unknown = unknown_tokens(ds, src)
             if unknown:
                 err.print(f"{src.dir.shown}: {len(unknown)} predictions for sample tokens {ds.shown_root} does not know "
                           f"(ignored; e.g. {unknown[0]})", highlight=False, soft_wrap=True, markup=False)
@@ -99,14 +85,13 @@ def show_listing(listing, json_out: Optional[Path]) -> None:
 
 @app.command("list")
 @friendly
-def list_scenes(dataroot: Optional[Path] = DataRoot, version: Optional[str] = Version, occ_root: Optional[Path] = OccRoot,
-                split: Optional[str] = typer.Option(None, "--split", help="only the scenes of this split: train or val"),
+def list_scenes(dataroot: Optional[Path] = opt.DataRoot, version: Optional[str] = opt.Version, occ_root: Optional[Path] = opt.OccRoot,
+                split: Optional[Split] = opt.split(None, "only the scenes of this split: train or val"),
                 json_out: Optional[Path] = JsonOut):
     """Print the scenes: token, name, split, keyframes, whether Occ3D ground truth is present."""
-    from occviz.pipeline.dataset import open_dataset, scene_listing
+    from occmodel.data.dataroot import open_dataset
+    from occviz.pipeline.dataset import scene_listing
 
-    if split is not None and split not in ("train", "val"):
-        raise DataError(f"--split {split}: expected train or val")
     check_json(json_out)
     show_listing(scene_listing(open_dataset(dataroot, version, occ_root), split), json_out)
 
@@ -132,34 +117,31 @@ def synth(
 @friendly
 def scene(
     token: Optional[str] = typer.Argument(None, help="scene token, scene name (scene-0061) or sample token; default: the first scene"),
-    dataroot: Optional[Path] = DataRoot,
-    version: Optional[str] = Version,
-    occ_root: Optional[Path] = OccRoot,
+    dataroot: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     save: Optional[Path] = typer.Option(None, "--save", help="write a .rrd recording instead of opening a viewer"),
     web: bool = typer.Option(False, "--web", help="serve the Rerun web viewer"),
     host: str = typer.Option("127.0.0.1", "--host", help="address the viewer servers bind to"),
     port: Optional[int] = typer.Option(None, "--port", min=0, max=65535,
                                        help="rerun --web: web viewer port, gRPC the next one (default 9090); viser: page port (default 8080)"),
-    backend: str = typer.Option("rerun", "--backend", help="rerun (native or web viewer, .rrd) or viser (browser app)"),
+    backend: Backend = typer.Option(Backend.rerun, "--backend", help="rerun (native or web viewer, .rrd) or viser (browser app)"),
     frames: Optional[int] = typer.Option(None, "--frames", min=1, help="log at most this many keyframes"),
     no_model: bool = typer.Option(False, "--no-model", help="browse data and ground truth only"),
     checkpoint: Optional[Path] = Checkpoint,
     device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
-    region: str = Region,
-    precision: str = Precision,
+    region: Region = RegionOption,
+    precision: Precision = PrecisionOption,
 ):
     """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
     input, decoder levels, prediction, errors and IoU. --backend viser serves the browser inspection app."""
     from occviz.system.outputs import check_writable
-    from occviz.pipeline.dataset import open_dataset
+    from occmodel.data.dataroot import open_dataset
 
-    if backend not in ("rerun", "viser"):
-        raise DataError(f"--backend {backend}: expected rerun or viser")
-    if backend == "viser" and (save is not None or web):
+    if backend == Backend.viser and (save is not None or web):
         raise DataError("--save and --web are Rerun options; the viser backend serves a page (use --host/--port)")
-    check_region(region, precision)
 
     if save is not None:
         check_writable(save)
@@ -171,7 +153,7 @@ def scene(
 
     sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
-    if backend == "viser":
+    if backend == Backend.viser:
         serve_viser(ds, rec_scene, start, stop, sources, out, region=region, host=host, port=8080 if port is None else port)
     else:
         show_rerun(ds, rec_scene, start, stop, sources, out, save=save, web=web, host=host, port=9090 if port is None else port,
@@ -183,25 +165,24 @@ def scene(
 def export(
     scenes: Optional[list[str]] = typer.Argument(None, help="scene names or tokens (default: every scene)"),
     out_dir: Path = typer.Option(..., "--out", help="folder for the recordings (<scene>.rrd each; created if missing)"),
-    dataroot: Optional[Path] = DataRoot,
-    version: Optional[str] = Version,
-    occ_root: Optional[Path] = OccRoot,
+    dataroot: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     frames: Optional[int] = typer.Option(None, "--frames", min=1, help="at most this many keyframes per scene"),
     no_model: bool = typer.Option(False, "--no-model", help="data and ground truth only"),
     checkpoint: Optional[Path] = Checkpoint,
     device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
-    region: str = Region,
-    precision: str = Precision,
+    region: Region = RegionOption,
+    precision: Precision = PrecisionOption,
 ):
     """Write one .rrd per scene with every layer (inference included)."""
     from occmodel.runtime.console import count, rate
+    from occmodel.data.dataroot import open_dataset
     from occviz.pipeline.export import export_scenes
-    from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources
 
-    check_region(region, precision)
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(predictor, ds)
@@ -215,32 +196,31 @@ def export(
 @friendly
 def worst(
     out_file: Path = typer.Option(..., "--out", help="the .rrd to write (the N worst frames in rank order)"),
-    split: str = typer.Option("val", "--split", help="train or val"),
+    split: Split = opt.split(),
     top: int = typer.Option(10, "--top", min=1, help="how many of the worst frames to record"),
     by: str = typer.Option("miou", "--by", help="miou, rayiou (the frame's own RayIoU), mave or occscore (OpenOcc v2 ground truth, predictions with flow), or class:<name> for one class's IoU (e.g. class:car)"),
     night: bool = typer.Option(False, "--night", help="rank night scenes only"),
-    dataroot: Optional[Path] = DataRoot,
-    version: Optional[str] = Version,
-    occ_root: Optional[Path] = OccRoot,
+    dataroot: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     checkpoint: Optional[Path] = Checkpoint,
     device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
-    region: str = Region,
-    precision: str = Precision,
+    region: Region = RegionOption,
+    precision: Precision = PrecisionOption,
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the ranking as JSON to this file ('-': stdout, instead of the table)"),
 ):
     """Score every frame of a split, print the ranking, record the N worst frames (rank timeline).
     With two --pred folders the frames are ranked by A and recorded with the comparison."""
     from occmodel.runtime.console import count, print_table, write_json
     from occviz.pipeline.ranking import Criterion, rank_split, ranking_json, ranking_table, write_worst
+    from occmodel.data.dataroot import open_dataset
     from occviz.system.outputs import check_writable
-    from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources
 
     check_writable(out_file)
     check_json(json_out)
-    check_region(region, precision)
     Criterion.parse(by)  # a typo fails now, not after scoring the whole split
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(False, checkpoint, device, pred, pred_name, precision)
@@ -261,18 +241,18 @@ def worst(
 def session(
     path: Path = typer.Argument(..., help="a session file, e.g. sessions/demo.toml"),
     dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="override the session's data source with this nuScenes root"),
-    version: Optional[str] = Version,
-    occ_root: Optional[Path] = OccRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     frames: Optional[int] = typer.Option(None, "--frames", min=1, help="override select.frames"),
     top: Optional[int] = typer.Option(None, "--top", min=1, help="override select.worst.top"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="override output.dir"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="override model.checkpoint"),
     pred: Optional[list[Path]] = typer.Option(None, "--pred", help="override model.pred (prediction folders; twice to compare)"),
-    backend: Optional[str] = typer.Option(None, "--backend", help="override view.backend (rerun or viser)"),
+    backend: Optional[Backend] = typer.Option(None, "--backend", help="override view.backend (rerun or viser)"),
     host: Optional[str] = typer.Option(None, "--host", help="override view.host"),
     port: Optional[int] = typer.Option(None, "--port", help="override view.port (0 = any free port)"),
-    region: Optional[str] = typer.Option(None, "--region", help="override model.region: " + REGION_HELP),
-    precision: Optional[str] = typer.Option(None, "--precision", help="override model.precision (fp32 | bf16)"),
+    region: Optional[Region] = typer.Option(None, "--region", help="override model.region: " + opt.REGION_HELP),
+    precision: Optional[Precision] = typer.Option(None, "--precision", help="override model.precision (fp32 | bf16)"),
 ):
     """Run an inspection described by a session file (sessions/*.toml)."""
     from occviz.sessions import load_session, run_session
@@ -286,7 +266,7 @@ def session(
 @app.command()
 @friendly
 def stats(
-    dataroot: Optional[Path] = DataRoot,
+    dataroot: Optional[Path] = opt.DataRoot,
     real: Optional[Path] = typer.Option(None, "--real", help="the real Occ3D labels.npz to compare with "
                                         "(default: ../shared/data/occ3d-real/labels.npz beside the checkout, else its SOURCE.md figures)"),
 ):
@@ -319,21 +299,21 @@ def render(
     mask: str = typer.Option("none", "--mask", help="cut prediction, GT and errors to the camera | lidar visibility mask, or none"),
     size: str = typer.Option("1920x1080", "--size", help="WxH of each picture (at least 1280x720; even for .mp4)"),
     fps: Optional[float] = typer.Option(None, "--fps", min=0.1, help="video frame rate (default: the keyframe rate, 2 Hz)"),
-    dataroot: Optional[Path] = DataRoot,
-    version: Optional[str] = Version,
-    occ_root: Optional[Path] = OccRoot,
+    dataroot: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     no_model: bool = typer.Option(False, "--no-model", help="ground truth and cameras only"),
     checkpoint: Optional[Path] = Checkpoint,
     device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
-    region: str = Region,
-    precision: str = Precision,
+    region: Region = RegionOption,
+    precision: Precision = PrecisionOption,
 ):
     """Draw pictures or a video on the CPU, with no display: the six cameras, 3D ground truth | prediction |
     errors, BEV and the frame's scores, with a JSON sidecar describing every panel's camera."""
+    from occmodel.data.dataroot import open_dataset
     from occmodel.runtime.console import count, rate
-    from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.render import MASKS, output_kind, render as render_frames, render_items
     from occviz.pipeline.run import comparison_text
     from occviz.pipeline.sources import open_sources
@@ -341,7 +321,6 @@ def render(
     from occviz.sinks.render.sink import OVERLAYS
 
     # every option is checked before data is prepared or a model loaded
-    check_region(region, precision)
     kind = output_kind(out_path)
     spec = camera_spec(view, eye, look_at, fov)
     wh = parse_size(size, even=kind == "mp4")
@@ -387,9 +366,9 @@ def bench_voxels(
 @friendly
 def bench_scene(
     token: Optional[str] = typer.Argument(None, help="scene token or name (default: the first scene)"),
-    dataroot: Optional[Path] = DataRoot,
-    version: Optional[str] = Version,
-    occ_root: Optional[Path] = OccRoot,
+    dataroot: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     frames: int = typer.Option(20, "--frames", min=1, help="keyframes to export"),
     viser_frames: int = typer.Option(5, "--viser-frames", min=0, help="keyframes to switch between in Viser (0: skip)"),
     checkpoint: Optional[Path] = Checkpoint,
@@ -404,8 +383,8 @@ def bench_scene(
     import torch
 
     from occviz.bench.scene import bench_export, bench_viser, format_scene_bench
+    from occmodel.data.dataroot import open_dataset
     from occviz.pipeline.sources import load_predictor
-    from occviz.pipeline.dataset import open_dataset
 
     if threads is not None:
         from occmodel.runtime.threads import set_threads
@@ -429,15 +408,15 @@ def bench_scene(
 @friendly
 def bench_render_cmd(
     token: Optional[str] = typer.Argument(None, help="scene name or token (default: the first scene)"),
-    dataroot: Optional[Path] = DataRoot,
+    dataroot: Optional[Path] = opt.DataRoot,
     frames: int = typer.Option(20, "--frames", min=1, help="keyframes to render"),
     size: str = typer.Option("1920x1080", "--size", help="WxH of each picture"),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads (default: the viewer's)"),
 ):
     """A scene with the bundled model to an H.264 MP4: wall time, split into reading, model, layers, drawing, encoding."""
     from occmodel.bench.machine import describe, machine
+    from occmodel.data.dataroot import open_dataset
     from occviz.bench.render import bench_render, format_render_bench
-    from occviz.pipeline.dataset import open_dataset
     from occviz.pipeline.sources import open_sources
     from occviz.sinks.render import parse_size
 

@@ -49,18 +49,16 @@ from typing import Any
 
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
 from occmodel.runtime.errors import DataError
-from occmodel.eval.regions import DEFAULT_REGION, REGIONS
+from occmodel.eval.regions import DEFAULT_REGION
+from occmodel.runtime.choices import Backend, Precision, Region, Split
 from occviz.layers.frame import MASK_MODES
 from occviz.layers.names import LAYER_GROUPS, LAYER_NAMES, known_layer
-from occviz.pipeline.sources import PRECISIONS
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - 3.10
     import tomli as tomllib
 
-BACKENDS = ("rerun", "viser")
-SPLITS = ("train", "val")
 
 
 class SessionError(DataError):
@@ -285,10 +283,10 @@ def _render_section(path: str, r: dict) -> Render:
 def _check(s: Session) -> None:
     """Value rules that hold after reading and after command-line overrides."""
     p = s.path
-    _one_of(p, "view.backend", s.backend, BACKENDS)
+    _one_of(p, "view.backend", s.backend, Backend.values())
     _one_of(p, "view.mask_mode", s.mask_mode, MASK_MODES)
-    _one_of(p, "model.region", s.region, REGIONS)
-    _one_of(p, "model.precision", s.precision, PRECISIONS)
+    _one_of(p, "model.region", s.region, Region.values())
+    _one_of(p, "model.precision", s.precision, Precision.values())
     if s.precision != "fp32" and (s.pred is not None or not s.model):
         raise SessionError(f"{p}: model.precision sets the model the session runs; with "
                            f"{'model.pred' if s.pred is not None else 'model.enabled = false'} none runs")
@@ -309,7 +307,7 @@ def _check(s: Session) -> None:
         raise SessionError(f"{p}: model.pred_names has {len(s.pred_names)} names for {len(s.pred or ())} model.pred folders")
     if s.worst is not None:
         w = s.worst
-        _one_of(p, "select.worst.split", w.split, SPLITS)
+        _one_of(p, "select.worst.split", w.split, Split.values())
         if w.top < 1:
             raise SessionError(f"{p}: select.worst.top = {w.top} must be at least 1")
         if not (w.by in ("miou", "rayiou", "mave", "occscore") or (w.by.startswith("class:") and w.by[6:] in CLASS_NAMES[:NUM_SEMANTIC])):
@@ -348,8 +346,9 @@ def run_session(s: Session, out=None, block: bool = True):
     from occviz.pipeline.export import export_scenes
     from occviz.layers.names import layer_predicate
     from occviz.sinks.filtered import FilteredSink
-    from occviz.pipeline.dataset import open_dataset
-    from occviz.pipeline.sources import open_sources, unknown_tokens
+    from occmodel.data.dataroot import open_dataset
+    from occmodel.pipeline.frames import unknown_tokens
+    from occviz.pipeline.sources import open_sources
 
     out = out or Console()
     ds = open_dataset(s.dataroot, s.version, s.occ_root)
@@ -357,7 +356,7 @@ def run_session(s: Session, out=None, block: bool = True):
                              s.pred_names or (), s.precision) or None
     for src in predictor or []:
         if src.kind == "directory":
-            unknown = unknown_tokens(src, ds)
+            unknown = unknown_tokens(ds, src)
             out.print(f"{src.dir.describe()}" + (f"; {len(unknown)} sample tokens the dataset does not know (ignored)" if unknown else ""))
 
     if s.render is not None:

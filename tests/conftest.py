@@ -31,6 +31,15 @@ def run_cli(program: str, *args, cwd=None, timeout: float = 600, env: dict | Non
                           cwd=cwd, timeout=timeout, env=env or ENV)
 
 
+def refused_choice(r, option: str, value: str, *choices: str) -> None:
+    """A value outside an option's choices is refused by the command line's parser before any work: exit 2,
+    the option, the value and every choice named, no traceback (``r``: a ``run_cli`` or CliRunner result)."""
+    code, text = (r.returncode, r.stderr) if hasattr(r, "returncode") else (r.exit_code, r.output)
+    assert code == 2, text
+    assert f"Invalid value for '{option}'" in text and repr(value) in text, text
+    assert all(repr(c) in text for c in choices) and "Traceback" not in text, text
+
+
 # Three levels -> decoder depth 2. Occupancy biases at 0 make each decoder level keep some generated
 # voxels and prune others, so every levels/<k>/{generated,kept,pruned} set is non-empty.
 TINY = dict(enc_channels=[8, 16, 16], sem_channels=[8, 16, 32])

@@ -12,7 +12,7 @@ import pytest
 
 from occmodel.classes import FREE
 from occmodel.data.nuscenes import NuScenes
-from conftest import ENV, run_cli
+from conftest import ENV, refused_choice, run_cli
 
 PIPED = {k: v for k, v in ENV.items() if k != "COLUMNS"}  # stdout is a pipe and no width is given: rich's 80
 
@@ -49,8 +49,7 @@ def test_list_split_shows_only_that_splits_scenes_and_json_holds_the_rows(small_
         expected = [s for s in scenes if split[s["name"]] == want]
         assert [(x["token"], x["name"], x["split"], x["keyframes"]) for x in rows] == \
                [(s["token"], s["name"], want, s["nbr_samples"]) for s in expected]
-    r = run_cli("occviz", "list", "--dataroot", small_dataset, "--split", "test")
-    assert r.returncode == 2 and "expected train or val" in r.stderr
+    refused_choice(run_cli("occviz", "list", "--dataroot", small_dataset, "--split", "test"), "--split", "test", "train", "val")
 
 
 def test_piped_worst_holds_whole_tokens_and_headers_and_json_ranks_the_frames(small_dataset, ds, tmp_path):

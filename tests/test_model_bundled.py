@@ -13,6 +13,7 @@ from occmodel.model import checkpoint as ckpt
 from occmodel.data import synth  # the project's own module: a broken import must fail, never skip
 from occmodel.eval.metrics import OccMetrics, evaluation_mask, frame_metrics, native_region
 from occmodel.model.predictor import Predictor
+from conftest import refused_choice
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 FREE = 17  # Occ3D's free label (README, "Conventions")
@@ -143,6 +144,5 @@ def test_an_unknown_precision_is_one_line_before_any_data_is_prepared(tmp_path, 
     monkeypatch.setenv("OCCVIZ_DATA_DIR", str(tmp_path / "data"))  # an empty cache: nothing may be generated
     for cmd in (["eval"], ["predict", "--out", str(tmp_path / "p")]):
         r = CliRunner().invoke(app, [*cmd, "--precision", "fp16", "--limit", "1"])
-        assert r.exit_code == 2 and "precision 'fp16': expected one of fp32, bf16" in r.output
-        assert "Traceback" not in r.output
+        refused_choice(r, "--precision", "fp16", "fp32", "bf16")
     assert not (tmp_path / "data").exists() and not (tmp_path / "p").exists()

@@ -22,7 +22,7 @@ from occviz.sinks.viser.probe import ViserProbe
 from occviz.sinks.viser.scene import node_name
 from netutil import own_non_loopback_ipv4, refused
 from viewer_support import start_serving, stop, torch_threads
-from conftest import run_cli
+from conftest import refused_choice, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -381,8 +381,8 @@ def test_scene_command_serves_viser_and_stops_on_ctrl_c(small_dataset):
 def test_scene_command_rejects_rerun_options_for_viser(small_dataset, tmp_path):
     r = run_cli("occviz", "scene", "--backend", "viser", "--dataroot", small_dataset, "--no-model", "--save", tmp_path / "x.rrd")
     assert r.returncode == 2 and "Rerun options" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    r = run_cli("occviz", "scene", "--backend", "vizer", "--dataroot", small_dataset, "--no-model")
-    assert r.returncode == 2 and "expected rerun or viser" in r.stderr, r.stderr
+    refused_choice(run_cli("occviz", "scene", "--backend", "vizer", "--dataroot", small_dataset, "--no-model"),
+                   "--backend", "vizer", "rerun", "viser")
 
 
 # --- RayIoU ----------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ from occmodel.data.nuscenes import NuScenes
 from occmodel.eval.metrics import evaluation_mask
 from rrdutil import Layout, Recording
 from viewer_support import rank_rows
-from conftest import run_cli
+from conftest import refused_choice, run_cli
 
 VAL = "scene-0002"  # the small dataset's val scene (annotations.json of the synthetic generator)
 
@@ -172,21 +172,24 @@ def test_pred_options_that_contradict_are_refused(small_dataset, dirs, tmp_path)
 
 def test_precision_options_that_cannot_apply_are_refused(small_dataset, dirs, tmp_path):
     for extra, what in ((["--no-model"], "with --no-model none runs"), (["--pred", dirs[0]], "with --pred none runs"),
-                        ([], "--precision fp16: expected one of fp32, bf16")):
+                        ([], None)):
         prec = "fp16" if not extra else "bf16"
         r = run_cli("occviz", "scene", VAL, "--dataroot", small_dataset, "--precision", prec, *extra, "--save", tmp_path / "x.rrd")
-        assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
+        if what is None:
+            refused_choice(r, "--precision", prec, "fp32", "bf16")
+        else:
+            assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert not (tmp_path / "x.rrd").exists()
 
 
 def test_the_viewer_runs_the_model_at_the_precision_asked_for():
     import torch
 
-    from occmodel.model.predictor import PRECISIONS
-    from occviz.pipeline.sources import PRECISIONS as VIEWER_PRECISIONS
+    from occmodel.model.predictor import DTYPES
+    from occmodel.runtime.choices import Precision
     from occviz.pipeline.sources import open_sources
 
-    assert VIEWER_PRECISIONS == tuple(PRECISIONS)  # the viewer's list (no torch import) is the model's
+    assert set(DTYPES) == set(Precision)  # every choice the command lines offer has its arithmetic
     (src,) = open_sources(precision="bf16")
     assert src.predictor.net.semantic.head.weight.dtype == torch.bfloat16
 

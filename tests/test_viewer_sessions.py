@@ -12,7 +12,7 @@ from occviz.sessions import SessionError, load_session, parse_session, run_sessi
 from occviz.sinks.viser.probe import ViserProbe
 from rrdutil import Recording
 from viewer_support import rank_rows, start_session, stop
-from conftest import run_cli
+from conftest import refused_choice, run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "sessions" / "demo.toml"
@@ -97,12 +97,12 @@ def test_cli_reports_a_broken_session_in_one_line(tmp_path):
     for args, message in [([bad], "view.backend = 'vizer' is not one of rerun, viser"),
                           ([tmp_path / "missing.toml"], "session file not found"),
                           ([REVIEW, "--frames", 3], "select.frames applies to scenes"),
-                          ([DEMO, "--top", 3], "--top applies to [select] worst"),
-                          ([DEMO, "--precision", "fp8"], "model.precision = 'fp8' is not one of fp32, bf16")]:
+                          ([DEMO, "--top", 3], "--top applies to [select] worst")]:
         r = run_cli("occviz", "session", *args)
         assert r.returncode == 2, (args, r.stderr)
         assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    refused_choice(run_cli("occviz", "session", DEMO, "--precision", "fp8"), "--precision", "fp8", "fp32", "bf16")
 
 
 def test_a_samples_session_records_those_frames_with_its_layers_and_mask(small_dataset, tmp_path):

@@ -109,9 +109,13 @@ def run_ddp(data, nproc: int = 2, timeout_s: int = DDP_TIMEOUT_S) -> dict:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
+    from occmodel.data.dataroot import as_dataset
+
+    ds = as_dataset(data)
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc), "--master_port", str(port),
-               "-m", "occmodel.cli", "train", "--data", str(data), "--out", str(Path(tmp) / "ddp.safetensors"),
+               "-m", "occmodel.cli", "train", "--data", str(ds.dataroot), "--version", ds.version,
+               "--occ-root", str(ds.occ.root), "--out", str(Path(tmp) / "ddp.safetensors"),
                "--epochs", "1", "--batch-size", "2", "--limit-frames", str(8 * nproc), "--device", "cuda"]
         t0 = time.perf_counter()
         try:

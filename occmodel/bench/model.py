@@ -166,16 +166,16 @@ class DenseTwin(nn.Module):
 
 # --- measurements -------------------------------------------------------------------------------
 def _items(data, n: int) -> tuple[object, list]:
-    from occmodel.data.nuscenes import NuScenes
+    from occmodel.data.dataroot import as_dataset
     from occmodel.pipeline.frames import split_items
 
-    ds = NuScenes(data)
+    ds = as_dataset(data)
     split = "val" if ds.split_scenes("val") else "train"
     # a scene's first keyframe has no previous sweeps: the 360-degree input is timed with all of them
     items = split_items(ds, split)
     items = [it for it in items if it.index > 0] or items
     if not items:
-        raise ValueError(f"no frames in {data} to benchmark on")
+        raise ValueError(f"no frames in {ds.shown_root} to benchmark on")
     return ds, [items[i * len(items) // n] for i in range(min(n, len(items)))]
 
 

@@ -170,11 +170,9 @@ def run_scoring_bench(src_root: Path | None = None, frames: int = 6019, layout: 
     from occmodel.pipeline.evaluate import evaluate
     from occmodel.pipeline.frames import frame_results, split_items
 
-    if src_root is None:
-        from occmodel.data.cache import embedded_dataroot
+    from occmodel.data.dataroot import as_dataset, open_dataset
 
-        src_root = embedded_dataroot()
-    src = NuScenes(src_root)
+    src = open_dataset() if src_root is None else as_dataset(src_root)
     out: dict = {"layout": layout, "cpus": os.cpu_count(),
                  "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
     with tempfile.TemporaryDirectory(dir=tmp_root) as tmp:

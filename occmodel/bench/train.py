@@ -19,6 +19,7 @@ from occmodel.model.losses import OccupancyLoss, class_balanced_weights
 from occmodel.model.network import ModelConfig, OccupancyNet
 from occmodel.model.train import (Dist, TrainConfig, batch_loader, bn_weight_touch, class_counts, default_workers,
                                   load_samples, scaled_lr, to_device, train_step)
+from occmodel.data.dataroot import as_dataset
 from occmodel.runtime.device import check_device
 from occmodel.runtime.precision import set_fp32_precision
 
@@ -30,7 +31,8 @@ def run_train_bench(data, device: str = "cpu", batch_size: int = 8, steps: int =
     if dev.type == "cuda":
         set_fp32_precision("tf32" if tf32 else "fp32")
     model_cfg = model or ModelConfig.for_input(list(CHANNELS), SWEEPS_360)  # occmodel train's default input
-    cfg = TrainConfig(data=Path(data), out=Path("unused.safetensors"), batch_size=batch_size, device=str(dev),
+    ds = as_dataset(data)
+    cfg = TrainConfig(data=ds.dataroot, version=ds.version, occ_root=ds.occ.root, out=Path("unused.safetensors"), batch_size=batch_size, device=str(dev),
                       limit_frames=limit_frames, model=model_cfg, progress=False, workers=workers)
     d = Dist(device=dev)
     n_workers = default_workers(dev) if workers is None else workers
@@ -40,7 +42,7 @@ def run_train_bench(data, device: str = "cpu", batch_size: int = 8, steps: int =
     samples, _, _ = load_samples(cfg, d, net.image_encoder, console or Console(quiet=True), n_workers)
     prep_s = time.perf_counter() - t0
     if not samples:
-        raise ValueError(f"no usable training frames in {data}")
+        raise ValueError(f"no usable training frames in {ds.shown_root}")
     bs = min(batch_size, len(samples))
     loss_fn = OccupancyLoss(model_cfg.loss, model_cfg.lam, class_balanced_weights(class_counts(samples)),
                             model_cfg.focal_gamma).to(dev)

@@ -60,7 +60,6 @@ OPENOCC_V2 = LabelSet(
     flow_classes=("car", "truck", "trailer", "bus", "construction_vehicle", "bicycle", "motorcycle", "pedestrian"),
 )
 LABEL_SETS: dict[str, LabelSet] = {s.key: s for s in (OCC3D, OPENOCC_V2)}
-LABELS_HELP = "label set of the ground truth and predictions: occ3d (gts/) | openocc-v2 (openocc_v2/); default: the one the dataroot holds"
 
 
 def label_set(key: str | LabelSet | None) -> LabelSet | None:

@@ -1,16 +1,14 @@
-"""Which voxels a score counts: the evaluation regions, their default and how the commands describe them.
-
-Kept free of imports so the command lines can show their help without loading numpy or torch.
+"""Which voxels a score counts: the evaluation regions (``occmodel.runtime.choices.Region``) and their default.
 
 - ``all``: Occ3D's protocol, ``mask_camera`` over the whole 200x200x16 grid (the default everywhere:
   ``occmodel eval``, the viewer's metrics, ``occviz worst``, sessions).
 - ``front``: ``mask_camera`` within CAM_FRONT's view, the setting of Sze & Kunze's front-camera model.
 """
 
-REGIONS = ("all", "front")
-DEFAULT_REGION = "all"
-REGION_HELP = ("voxels scored: all (Occ3D's protocol: mask_camera over the whole grid; the default) | "
-               "front (mask_camera within CAM_FRONT: the paper's front-camera setting)")
+from occmodel.runtime.choices import Region
+
+REGIONS = Region.values()
+DEFAULT_REGION = Region.all.value
 
 
 def region_error(region: str) -> str:

@@ -15,6 +15,7 @@ import torch
 from occmodel.model import checkpoint as ckpt
 from occmodel import geometry
 from occmodel.classes import FREE
+from occmodel.runtime.choices import Precision
 from occmodel.runtime.device import check_device
 from occmodel.model.fusion import FusedInput, fuse
 from occmodel.sparse import SparseTensor
@@ -40,7 +41,7 @@ class Prediction:
     flow: np.ndarray | None = None
 
 
-PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+DTYPES = {Precision.fp32: torch.float32, Precision.bf16: torch.bfloat16}
 
 
 def _host(t: torch.Tensor) -> np.ndarray:
@@ -74,15 +75,14 @@ class Predictor:
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
                  notify: Callable[[str], None] | None = None, precision: str = "fp32"):
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+        precision = Precision(precision)  # a member or its value
         self.device = check_device(device)  # "cuda" without CUDA: one line listing what the machine has
         self.model, self.meta = ckpt.load(checkpoint, self.device)
         # what runs (``model`` stays the trained network): the BatchNorms folded into the convolutions
         # (same outputs up to rounding, faster); bf16: that copy's weights and every feature in bfloat16
         # (GEMMs accumulate in float32; on CPUs with AMX several times faster than float32; what it
         # changes is measured in BENCHMARKS.md)
-        self.precision, self.dtype = precision, PRECISIONS[precision]
+        self.precision, self.dtype = precision, DTYPES[precision]
         self.net = self.model.for_inference().to(self.dtype)
         self.decoder_depth: int = self.model.decoder_depth
         # what a frame must carry for this model: read frames with ``sweeps=predictor.sweeps_to_read``

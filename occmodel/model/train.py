@@ -72,6 +72,8 @@ class Sample:
 class TrainConfig:
     data: Path
     out: Path
+    version: str | None = None  # nuScenes version folder (None: the one the dataroot holds)
+    occ_root: Path | None = None  # where the ground truth lives (None: the dataroot)
     epochs: int = 20
     batch_size: int = 2
     lr: float = 1e-4
@@ -193,6 +195,12 @@ def collate(samples: list[Sample], device) -> tuple[SparseTensor, Targets]:
 
 
 # --- the data path: DataLoader datasets (module level, so that spawned workers can unpickle them) ---
+def open_training_data(cfg: TrainConfig):
+    from occmodel.data.nuscenes import NuScenes
+
+    return NuScenes(cfg.data, cfg.version, occ_root=cfg.occ_root)
+
+
 def _as_list(items):
     return list(items)
 
@@ -201,8 +209,8 @@ class FrameDataset(torch.utils.data.Dataset):
     """Preprocessing: item i = (i, ``prepare`` of token i, or None without GT). The dataset is opened
     lazily in each worker; the image encoder (if any) runs where it is (a CPU copy in workers)."""
 
-    def __init__(self, data, tokens, image_encoder, cameras, sweeps: int):
-        self.data, self.tokens, self.encoder, self.cameras, self.sweeps = data, list(tokens), image_encoder, cameras, sweeps
+    def __init__(self, cfg: TrainConfig, tokens, image_encoder, cameras, sweeps: int):
+        self.cfg, self.tokens, self.encoder, self.cameras, self.sweeps = cfg, list(tokens), image_encoder, cameras, sweeps
         self._ds = None
 
     def __len__(self) -> int:
@@ -210,9 +218,7 @@ class FrameDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int):
         if self._ds is None:
-            from occmodel.data.nuscenes import NuScenes
-
-            self._ds = NuScenes(self.data)
+            self._ds = open_training_data(self.cfg)
         frame = self._ds.frame(self.tokens[i], sweeps=self.sweeps - 1)
         return i, prepare(frame, self.encoder, self.cameras, self.sweeps)
 
@@ -367,9 +373,7 @@ def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console,
                  workers: int = 0) -> tuple[list[Sample], int, int]:
     """This rank's preprocessed frames, plus (frames skipped without GT, frames skipped as too sparse);
     read and fused by ``workers`` DataLoader processes (0: in this one), kept in token order."""
-    from occmodel.data.nuscenes import NuScenes
-
-    ds = NuScenes(cfg.data)
+    ds = open_training_data(cfg)
     tokens = [t for scene in ds.split_scenes(cfg.split) for t in ds.sample_tokens(scene)]
     if cfg.limit_frames:
         tokens = tokens[: cfg.limit_frames]
@@ -378,7 +382,7 @@ def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console,
         # workers are CPU processes: they run a CPU copy of the fixed encoder, never the GPU's
         image_encoder = copy.deepcopy(image_encoder).cpu()
     loader = torch.utils.data.DataLoader(
-        FrameDataset(cfg.data, mine, image_encoder, cfg.model.cameras, cfg.model.sweeps), batch_size=1,
+        FrameDataset(cfg, mine, image_encoder, cfg.model.cameras, cfg.model.sweeps), batch_size=1,
         collate_fn=_as_list, num_workers=min(workers, len(mine)),
     )
     found: dict[int, Sample | None] = {}

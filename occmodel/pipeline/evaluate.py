@@ -16,7 +16,7 @@ from occmodel.runtime import atomic
 from occmodel.runtime.errors import DataError
 from occmodel.eval.attribution_summary import AttributionSummary
 from occmodel.classes import CLASS_NAMES, NUM_SEMANTIC
-from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, check_region, native_region
+from occmodel.eval.metrics import DEFAULT_REGION, BandedMetrics, native_region
 from occmodel.pipeline import frames
 from occmodel.pipeline.frames import Scoring, split_items
 from occmodel.pipeline.ranks import gather_json, share
@@ -28,21 +28,6 @@ REGION_TITLES = {"all": "mask_camera, whole grid: Occ3D", "front": "mask_camera 
 
 def split_tokens(ds, split: str, limit: int | None = None) -> list[str]:
     return [it.sample_token for it in split_items(ds, split, limit)]
-
-
-def _known_tokens(ds) -> set[str]:
-    return {t for s in ds.scenes for t in ds.sample_tokens(s.token)}
-
-
-def check_coverage(ds, source, tokens: list[str], split: str, allow_missing: bool) -> tuple[list[str], list[str]]:
-    """(tokens of ``split`` with no prediction, tokens in the folder the dataset does not know).
-    Missing predictions are an error unless ``allow_missing``: a score over part of a split is not
-    the split's score."""
-    missing = frames.check_coverage([source], tokens, f"{{n}} {split} keyframes", allow_missing=allow_missing,
-                                    hint="write them, or pass --allow-missing to score the {present} present")
-    known = _known_tokens(ds)
-    unknown = sorted(t for t in source.dir.files if t not in known)
-    return missing, unknown
 
 
 def evaluate(
@@ -75,16 +60,10 @@ def evaluate(
     its "mave" None where the predictions carry no flow) and ``res["occscore"]``; no voxel tables.
     ``ranks``: under ``torchrun``, this process's ``Dist`` (``occmodel.pipeline.ranks.start``): it scores
     its share of the keyframes and every process returns the whole split's figures."""
+    from occmodel.data.dataroot import reopen
     from occmodel.data.nuscenes import NuScenes
 
-    check_region(region)  # before a model is loaded or a frame read
-
-    if not isinstance(data, NuScenes):
-        ds = NuScenes(data, labels=labels)
-    elif labels is not None and labels != data.occ.labels.key:
-        ds = NuScenes(data.dataroot, data.version, occ_root=data.occ.root, labels=labels)
-    else:
-        ds = data
+    ds = reopen(data, labels) if isinstance(data, NuScenes) else NuScenes(data, labels=labels)
     label_set = ds.occ.labels
     if labels is not None and not ds.occ.exists():
         raise DataError(f"{ds.occ.shown_root}: no {label_set.folder}/ folder: no {label_set.short} ground truth to score against "
@@ -103,7 +82,10 @@ def evaluate(
     items = split_items(ds, split, limit)
     missing, unknown = [], []
     if source.kind == "directory":
-        missing, unknown = check_coverage(ds, source, [it.sample_token for it in items], split, allow_missing)
+        # missing predictions are an error unless allow_missing: a score over part of a split is not the split's score
+        missing = frames.check_coverage(source, items, f"{{n}} {split} keyframes", allow_missing=allow_missing,
+                                        hint="write them, or pass --allow-missing to score the {present} present")
+        unknown = frames.unknown_tokens(ds, source)
         absent = set(missing)
         items = [it for it in items if it.sample_token not in absent]
     acc, skipped, latency = BandedMetrics(), 0, []

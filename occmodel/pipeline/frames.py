@@ -175,18 +175,24 @@ class FrameResult:
 
 # --- prediction folders must cover the frames ----------------------------------------------------
 def directory_sources(sources) -> list:
+    """The prediction folders among ``sources`` (None, one source or a list)."""
+    if sources is None:
+        return []
+    if not isinstance(sources, (list, tuple)):
+        sources = [sources]
     return [s for s in sources if getattr(s, "kind", None) == "directory"]
 
 
-def check_coverage(sources, tokens: Sequence[str], what: str, hint: str = "choose frames the folder covers",
-                   allow_missing: bool = False) -> list[str]:
-    """Every prediction folder among ``sources`` holds every token, or a DataError names the first
-    folder that does not: "<folder>: <n> of <what> have no prediction (first: <token>); <hint>".
-    ``what`` holds ``{n}``, the number of tokens (e.g. "the {n} keyframes of scene-0001"), ``hint``
-    may hold ``{present}``, the number the folder has. With
-    ``allow_missing`` nothing is raised; returns the tokens some folder lacks, in order. The files the
-    folders hold for ``tokens`` are checked too, by their headers (key, shape, dtype): one damaged file
-    stops the run before any work."""
+def check_coverage(sources, items: Sequence[Item], what: str = "the {n} keyframes",
+                   hint: str = "choose frames the folder covers", allow_missing: bool = False) -> list[str]:
+    """Every prediction folder among ``sources`` (None, one source or a list) holds every item, or a
+    DataError names the first folder that does not: "<folder>: <n> of <what> have no prediction (first:
+    <token>); <hint>". ``what`` holds ``{n}``, the number of items (e.g. "the {n} keyframes of
+    scene-0001"), ``hint`` may hold ``{present}``, the number the folder has. With ``allow_missing``
+    nothing is raised; returns the tokens some folder lacks, in order. The files the folders hold for
+    ``items`` are checked too, by their headers (key, shape, dtype): one damaged file stops the run
+    before any work."""
+    tokens = [it.sample_token for it in items]
     absent: set[str] = set()
     for src in directory_sources(sources):
         missing = [t for t in tokens if t not in src.dir]
@@ -202,6 +208,13 @@ def check_coverage(sources, tokens: Sequence[str], what: str, hint: str = "choos
         # a damaged or wrong file stops the run now, before the first frame is scored, not when its own comes
         src.dir.check_headers(t for t in tokens if t in src.dir)
     return [t for t in tokens if t in absent]
+
+
+def unknown_tokens(ds, source) -> list[str]:
+    """Sample tokens a prediction folder holds that the dataset ``ds`` has no keyframe for (another
+    split's or dataset's files), sorted."""
+    known = {it.sample_token for s in ds.scenes for it in scene_items(ds, s.token)}
+    return sorted(t for t in source.dir.files if t not in known)
 
 
 def needs_image(sources) -> bool:
@@ -272,7 +285,7 @@ def frame_results(ds, items: Sequence[Item], sources=(), region: str = DEFAULT_R
     sources = list(sources)
     items = list(items)
     if coverage is not None:
-        check_coverage(sources, [it.sample_token for it in items], coverage)
+        check_coverage(sources, items, coverage)
     if with_image is None:
         with_image = needs_image(sources)
     if prefetch is None:

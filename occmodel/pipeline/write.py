@@ -16,7 +16,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from occmodel.runtime.atomic import ensure_dir
 from occmodel.runtime.errors import DataError
-from occmodel.predictions.folders import LAYOUTS, detect_layout, prediction_path, write_prediction
+from occmodel.predictions.folders import detect_layout, prediction_path, write_prediction
 
 
 @dataclass
@@ -31,8 +31,6 @@ class WriteStats:
 def check_out(out: Path, layout: str, shown: str | None = None) -> None:
     """``out`` can take predictions in ``layout``: new, empty, or already holding that layout (resume)."""
     shown = shown or str(out)
-    if layout not in LAYOUTS:
-        raise DataError(f"--format {layout}: expected one of {', '.join(LAYOUTS)}")
     if out.exists() and not out.is_dir():
         raise DataError(f"{shown}: is a file; --out takes a folder")
     # hidden entries (a .partial left by a killed run) do not make a folder "not empty"

@@ -27,9 +27,9 @@ import numpy as np
 
 from occmodel.data.labelsets import OCC3D, LabelSet
 from occmodel.data.openocc import check_flow, check_semantics
+from occmodel.runtime.choices import Layout
 from occmodel.runtime.errors import DataError
 
-LAYOUTS = ("occ3d", "per-scene")
 LAYOUT_HELP = ("the Occ3D challenge layout <dir>/<sample_token>.npz, or the per-scene layout "
                "<dir>/<scene_name>/<sample_token>/labels.npz")
 # nuScenes tokens are 32 hex digits and scene names like scene-0061; anything with a separator,
@@ -218,11 +218,9 @@ class PredictionDir:
 def prediction_path(root: Path, layout: str, scene_name: str, token: str) -> Path:
     """Where ``token``'s prediction goes in ``layout`` (names checked: data never becomes a path)."""
     token = safe_name(token, "sample token")
-    if layout == "occ3d":
+    if Layout(layout) is Layout.occ3d:
         return root / f"{token}.npz"
-    if layout == "per-scene":
-        return root / safe_name(scene_name, "scene name") / token / "labels.npz"
-    raise DataError(f"--format {layout}: expected one of {', '.join(LAYOUTS)}")
+    return root / safe_name(scene_name, "scene name") / token / "labels.npz"
 
 
 def write_prediction(path: Path, labels: np.ndarray, label_set: LabelSet = OCC3D, flow: np.ndarray | None = None) -> None:

@@ -8,7 +8,8 @@ from pathlib import Path
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.runtime.errors import DataError
 from occviz.pipeline.ranking import _progress
-from occviz.pipeline.run import RecordStats, check_coverage, scene_items, summarise, write_recording
+from occmodel.pipeline.frames import check_coverage
+from occviz.pipeline.run import RecordStats, scene_items, summarise, write_recording
 from occviz.system.outputs import ensure_dir
 from occviz.system.safe_paths import output_file
 
@@ -27,7 +28,7 @@ def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, fr
     targets = {r.token: output_file(out_dir, r.name, source=f"{ds.version}/scene.json scene {r.token}") for r in records}
     plan = [(rec, scene_items(ds, rec.token, 0, frames)) for rec in records]
     for rec, items in plan:  # every folder covers every frame, or nothing is written
-        check_coverage(predictor, items, rec.name)
+        check_coverage(predictor, items, f"the {{n}} keyframes of {rec.name}")
     ensure_dir(out_dir)  # a read-only parent or folder: one line now, before any work
     written = []
     with _progress("export", progress) as bar:

@@ -25,7 +25,8 @@ from occmodel.runtime.errors import DataError
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.pipeline.frames import FrameResult, Scoring, frame_results
 from occviz.layers.frame import source_list
-from occviz.pipeline.run import Item, RecordStats, check_coverage, scene_items, write_recording
+from occmodel.pipeline.frames import check_coverage
+from occviz.pipeline.run import Item, RecordStats, scene_items, write_recording
 
 err = Console(stderr=True)
 
@@ -138,7 +139,7 @@ def rank_split(ds, split: str, predictor, by: str = "miou", night_only: bool = F
     night = {s: ds.scene(s).is_night for s in scenes}
     items = [it for s in scenes for it in scene_items(ds, s)]
     scene_of = {it.sample_token: s for s in scenes for it in scene_items(ds, s)}
-    check_coverage(source, items, f"the {split} split")
+    check_coverage(source, items, f"the {{n}} keyframes of the {split} split")
     rows, skipped, unscored = [], 0, 0
     worst: list = []  # max-heap by (score, order) of the ``keep`` worst: (-score, -order, result)
     t0 = time.perf_counter()

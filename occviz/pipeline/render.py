@@ -9,7 +9,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.runtime.errors import DataError
-from occviz.pipeline.run import Item, RecordStats, check_coverage, results, run, scene_items
+from occmodel.pipeline.frames import check_coverage
+from occviz.pipeline.run import Item, RecordStats, results, run, scene_items
 
 # --mask as the viewer's mask modes (what pred, GT and errors are cut to)
 MASKS = {"camera": "camera-visible", "lidar": "LiDAR-visible", "none": "all"}
@@ -62,7 +63,7 @@ def render(ds, title: str, items: list[Item], out: Path, sources=None, *, size=(
 
     if mask not in MASKS:
         raise DataError(f"--mask {mask}: expected one of {', '.join(MASKS)}")
-    check_coverage(sources, items, title)
+    check_coverage(sources, items, f"the {{n}} keyframes of {title}")
     with open_output(out, size, fps or KEYFRAME_FPS) as output:
         pictures = sink = RenderSink(output, size, camera or CameraSpec(), overlay, count=len(items))
         if MASKS[mask] != "all":

@@ -44,11 +44,6 @@ class RecordStats:
         return dropped_note(self.dropped_points)
 
 
-def check_coverage(sources, items: list[Item], what: str) -> None:
-    """A prediction folder must hold every frame to show: say so before anything is written."""
-    pipeline.check_coverage(source_list(sources), [it.sample_token for it in items], f"the {{n}} keyframes of {what}")
-
-
 def scoring() -> Scoring:
     """What the viewer scores per frame: the metrics, RayIoU, and the attribution unless it is switched off."""
     return Scoring(metrics=True, attribution=attribution.wanted(), rayiou=True)
@@ -137,7 +132,7 @@ def record(ds, items: list[Item], sources=None, region: str = DEFAULT_REGION, *,
 
     if not items:
         raise DataError(f"{save or name}: no frames to record")
-    check_coverage(sources, items, name)
+    pipeline.check_coverage(sources, items, f"the {{n}} keyframes of {name}")  # before anything is written
 
     def stream(sink) -> RecordStats:
         sink = wrap(sink) if wrap else sink

@@ -24,14 +24,15 @@ def viser_describe(ds, scene: str, sources, region: str = DEFAULT_REGION):
     """The Viser app's frames from the pipeline: ``describe(indices)`` yields (index, FrameLayers,
     OccupancyGT or None, {load, describe} seconds) for keyframes of ``scene``, in order."""
     from occviz.layers.frame import describe_frame, source_list
-    from occviz.pipeline.run import Item, check_coverage, results
+    from occmodel.pipeline.frames import check_coverage
+    from occviz.pipeline.run import Item, results
 
     sources = source_list(sources)
     name, tokens = ds.scene(scene).name, ds.sample_tokens(scene)
 
     def describe(indices):
         items = [Item(tokens[i], i) for i in indices]
-        check_coverage(sources, items, name)  # a folder without the frame: said on the page, not a traceback
+        check_coverage(sources, items, f"the {{n}} keyframes of {name}")  # a folder without the frame: said on the page, not a traceback
         for r in results(ds, items, sources, region):
             t0 = time.perf_counter()
             layers, _ = describe_frame(r, sources)
@@ -52,8 +53,10 @@ def serve_viser(ds, scene, start: int, stop: int | None, sources, out, *, region
                 port: int = 8080, layers=None, mask_mode: str = "all", label: str | None = None, block: bool = True):
     """Serve the Viser page for ``scene`` (a SceneRecord) frames start..stop; with ``block`` until Ctrl-C.
     Returns the ViserApp."""
-    from occviz.pipeline.run import check_coverage, scene_items
-    check_coverage(sources, scene_items(ds, scene.token, start, stop), scene.name)  # before serving, not on the page
+    from occmodel.pipeline.frames import check_coverage
+    from occviz.pipeline.run import scene_items
+
+    check_coverage(sources, scene_items(ds, scene.token, start, stop), f"the {{n}} keyframes of {scene.name}")  # before serving, not on the page
     app = viser_app(ds, scene.token, sources, start=start, stop=stop, region=region, host=host, port=port,
                     show=layers, mask_mode=mask_mode)
     url = app.serve()

@@ -24,17 +24,12 @@ def set_cpu_threads(device: str) -> None:
         default_threads(int(threads))  # a default: an explicit --threads N stays in force
 
 
-PRECISIONS = ("fp32", "bf16")  # occmodel.model.predictor.PRECISIONS, named here without importing torch
-
-
 def load_predictor(checkpoint: Optional[Path], device: str, precision: str = "fp32"):
     """The model the viewer runs on the fly (a checkpoint file or the bundled default) as a source.
     A bad checkpoint or a device this machine lacks is bad input (one line from the CLI), not a crash."""
     from occmodel.model.checkpoint import CheckpointError
     from occmodel.predictions.sources import load_model
 
-    if precision not in PRECISIONS:
-        raise DataError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
     set_cpu_threads(device)
     try:
         return load_model(checkpoint, device, precision=precision)
@@ -60,9 +55,3 @@ def open_sources(no_model: bool = False, checkpoint: Optional[Path] = None, devi
     from occmodel.predictions.sources import folder_sources
 
     return folder_sources(preds, pred_names)
-
-
-def unknown_tokens(source, ds) -> list[str]:
-    """Sample tokens a prediction folder holds that the dataset ``ds`` has no keyframe for."""
-    known = {t for s in ds.scenes for t in ds.sample_tokens(s.token)}
-    return sorted(t for t in source.dir.files if t not in known)
