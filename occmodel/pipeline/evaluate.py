@@ -80,6 +80,10 @@ def evaluate(
 
         source = RelabelledSource(source)
     items = split_items(ds, split, limit)
+    if not items:  # nothing to score is not a score of 0 frames
+        where = ("" if ds.occ.exists() else f"; {ds.occ.shown_root} holds no {label_set.folder}/: pass --occ-root "
+                 "where the ground truth lives")
+        raise DataError(f"{ds.shown_root}: the {split} split has no keyframes{where}")
     missing, unknown = [], []
     if source.kind == "directory":
         # missing predictions are an error unless allow_missing: a score over part of a split is not the split's score
