@@ -91,8 +91,3 @@ def class_id(name: str) -> int:
         return CLASS_INDEX[name]
     except KeyError:
         raise ValueError(f"unknown class {name!r}; expected one of: {', '.join(CLASS_NAMES)}") from None
-
-
-def colorize(labels: np.ndarray) -> np.ndarray:
-    """uint8 labels of any shape -> RGB uint8 of shape labels.shape + (3,)."""
-    return PALETTE[np.asarray(labels, dtype=np.intp)]

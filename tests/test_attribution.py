@@ -181,12 +181,11 @@ def test_real_predictor_stage_counts_sum_to_the_false_negatives(small_dataset):
 def test_a_summary_takes_the_strides_of_its_first_traced_frame_and_counts_untraced_ones():
     pred, gt, mask, levels = hand_built()
 
-    class Pred:  # a prediction as read from files: labels only
-        labels, levels = pred, None
-
+    with pytest.raises(AttributionUnavailable):  # a prediction as read from files: labels only
+        attribute(pred, None, gt, mask)
     s = AttributionSummary()
-    assert not s.add_prediction(Pred, gt, mask)
-    assert s.add_prediction(type("P", (), {"labels": pred, "levels": levels}), gt, mask)
+    s.frames_without_levels = 1  # as the frame pipeline counts such a frame
+    s = s + AttributionSummary.of(attribute(pred, levels, gt, mask))
     assert s.strides == STRIDES and s.counts["pruned/2"] == 1 and (s.frames, s.frames_without_levels) == (1, 1)
     d = s.to_dict()
     assert d["frames_without_levels"] == 1 and "loaded from a directory" in d["note"]

@@ -13,7 +13,8 @@ import pytest
 from occmodel.classes import FREE
 from occmodel.data.nuscenes import NuScenes
 from occmodel.eval.metrics import evaluation_mask
-from occviz.layers.attribution import attribution_enabled, fn_layer_names
+from occviz.layers.attribution import attribution_enabled
+from occviz.layers.names import fn_stage_names as fn_layer_names
 from occviz.layers.frame import ERROR_COLORS
 from viewer_support import describe
 from rrdutil import Recording

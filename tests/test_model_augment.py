@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from occmodel.classes import FREE
-from occmodel.model.train import Sample, TrainConfig, augment, collate, shift_volume
+from occmodel.model.train import Sample, TrainConfig, augment, collate_host, shift_volume, to_device
 
 
 def _sample():
@@ -50,7 +50,7 @@ def test_augment_drops_a_tenth_of_the_region():
 def test_collate_batches_targets_inside_the_region():
     cfg = TrainConfig(data=".", out="x", max_shift=0, drop_fraction=0.0)
     s = augment(_sample(), np.random.default_rng(0), cfg)
-    x, t = collate([s, s], "cpu")
+    x, t = to_device(collate_host([s, s]), "cpu")
     assert x.batch_size == 2 and len(x) == 6
     assert t.occupied.shape == (6, 4)  # the 3 car voxels lie inside the region, in both samples
     assert t.labels.shape == (2, 200, 200, 16) and t.region_dense.dtype.is_floating_point is False

@@ -11,7 +11,7 @@ import torch
 from occmodel.model import checkpoint as ckpt
 from occmodel import geometry
 from occmodel.bench.engine import _fit, format_table, run_engine_bench
-from occmodel.bench.model import SWEEPS_360, DenseTwin, format_report, fuse_all_points, fuse_for, run_model_bench
+from occmodel.bench.model import SWEEPS_360, DenseTwin, format_report, fuse_for, run_model_bench
 from occmodel.model.fusion import CHANNELS, FRONT_ONLY, fuse
 from occmodel.model.network import ModelConfig, OccupancyNet
 
@@ -90,7 +90,7 @@ def test_360_input_holds_every_in_grid_lidar_point(small_dataset):
 
     ds = NuScenes(small_dataset)
     frame = ds.frame(ds.sample_tokens(ds.scenes[0].token)[0])
-    front, full = fuse(frame), fuse_all_points(frame)
+    front, full = fuse(frame), fuse_for(frame, ModelConfig(), CHANNELS, 1)  # six cameras, one sweep, 4 channels
     ijk, inside = geometry.points_to_voxels(geometry.transform_points(frame.lidar_to_ego, frame.points[:, :3]))
     assert full.feats.shape[1] == fuse(frame).feats.shape[1]  # the bundled network's channels
     assert {tuple(c) for c in full.coords} == {tuple(c) for c in ijk[inside]}

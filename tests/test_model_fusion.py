@@ -14,9 +14,16 @@ from occmodel.model.fusion import (
     TinyImageEncoder,
     bilinear_sample,
     fuse,
+    group_mean,
     sample_feature_maps,
-    voxel_mean,
+    voxel_groups,
 )
+
+def voxel_mean(ijk: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The fusion's voxel averaging: its point groups, then the mean of each group's values."""
+    coords, inv, counts = voxel_groups(ijk)
+    return coords, group_mean(inv, counts, values)
+
 
 K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]])
 CAM = geometry.make_transform([1.7, 0.0, 1.5], [0.5, -0.5, 0.5, -0.5])  # camera z = ego x

@@ -19,6 +19,12 @@ from occmodel.sparse import SparseTensor
 from conftest import TINY  # noqa: E402
 
 
+def focal_loss(logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.0) -> torch.Tensor:
+    """Lin et al.'s focal loss, mean over voxels: -(1 - p_t)^gamma log p_t."""
+    logp = torch.nn.functional.log_softmax(logits, dim=1).gather(1, labels[:, None])[:, 0]
+    return (-((1 - logp.exp()) ** gamma) * logp).mean()
+
+
 # --- collectives ---------------------------------------------------------------------------------
 def test_every_collective_gets_a_tensor_on_the_training_device(monkeypatch):
     seen = []
@@ -134,7 +140,7 @@ def test_loss_and_iou_counts_read_nothing_back_and_equal_the_masked_formulas(kin
     elif kind == "ce":
         ref = F.cross_entropy(lg, lb)
     else:
-        ref = losses.focal_loss(lg, lb)
+        ref = focal_loss(lg, lb)
     torch.testing.assert_close(terms["sem"], ref, rtol=1e-5, atol=1e-6)
     lv = out.levels[-1]
     inr = real_lookup(lv.tensor, t.region)

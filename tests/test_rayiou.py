@@ -14,6 +14,13 @@ from occmodel.classes import CLASS_NAMES, FREE
 from occmodel.eval import ray_kernel
 from occmodel.eval import rayiou as R
 
+
+def frame_rayiou(gt_label, gt_depth, pred_label, pred_depth) -> dict:
+    """One frame's RayIoU: its rays alone through the accumulator."""
+    acc = R.RayIoU()
+    acc.add(gt_label, gt_depth, pred_label, pred_depth)
+    return acc.result()
+
 X, Y, Z = 200, 200, 16
 # both casts: the compiled per-ray loop (the CPU default) and the torch one (CUDA, and without numba)
 ENGINES = [pytest.param("compiled", marks=pytest.mark.skipif(not ray_kernel.AVAILABLE, reason="numba not installed")), "torch"]
@@ -274,7 +281,7 @@ def test_hand_counted_case_and_sums_over_frames():
     gd = np.array([10, 10, 5, 50, 3, 20], np.float32)
     pl = np.array([CAR, CAR, DRIVEABLE, CAR, FREE, BUS], np.uint8)
     pd = np.array([10.5, 13, 7.5, 12, 80, 20], np.float32)
-    r = R.frame_rayiou(gl, gd, pl, pd)
+    r = frame_rayiou(gl, gd, pl, pd)
     # car: GT 3, PRED 2, TP 1 / 1 / 2; bus: GT 0 PRED 1; driveable: TP only at 4 m; vegetation: GT 1 only.
     # Ray 3 (free ground truth) is dropped, so its car prediction counts nowhere.
     car = [Fraction(1, 4), Fraction(1, 4), Fraction(2, 3)]
@@ -298,12 +305,12 @@ def test_hand_counted_case_and_sums_over_frames():
 
 
 def test_threshold_is_strict():
-    r = R.frame_rayiou(np.array([CAR]), np.array([10.0]), np.array([CAR]), np.array([12.0]))
+    r = frame_rayiou(np.array([CAR]), np.array([10.0]), np.array([CAR]), np.array([12.0]))
     assert r["at"] == {"1": 0.0, "2": 0.0, "4": 1.0}
 
 
 def test_no_scored_ray_gives_none():
-    r = R.frame_rayiou(np.array([FREE]), np.array([10.0]), np.array([CAR]), np.array([10.0]))
+    r = frame_rayiou(np.array([FREE]), np.array([10.0]), np.array([CAR]), np.array([10.0]))
     assert r["mean"] is None and r["at"] == {"1": None, "2": None, "4": None} and r["rays"] == 0
 
 
@@ -314,7 +321,7 @@ def test_ground_truth_as_its_prediction_scores_one():
     sem = street_grid()
     d = R.ray_directions()
     gl, gd = R.cast(sem, ORIGINS, d)
-    r = R.frame_rayiou(gl, gd, gl, gd)
+    r = frame_rayiou(gl, gd, gl, gd)
     assert r["mean"] == 1.0 and set(r["at"].values()) == {1.0}
     present = {CLASS_NAMES[c] for c in np.unique(gl.numpy()) if c != FREE}
     assert {k for k, v in r["class"].items() if v is not None} == present
@@ -334,7 +341,7 @@ def test_voxels_no_ground_truth_ray_reaches_are_not_penalised():
     gl, gd = R.cast(sem, ORIGINS, d)
     pl, pd = R.cast(pred, ORIGINS, d)
     assert (pred != sem).sum() > 100_000
-    r = R.frame_rayiou(gl, gd, pl, pd)
+    r = frame_rayiou(gl, gd, pl, pd)
     assert r["mean"] == 1.0 and r["class"]["barrier"] is None
 
 
@@ -347,7 +354,7 @@ def test_a_surface_shifted_by_1_2_m_fails_at_1_m_not_at_4_m():
     origin = np.array([[0.5, 0.3, 1.8]])
     gl, gd = R.cast(sem, origin, d)
     pl, pd = R.cast(pred, origin, d)
-    r = R.frame_rayiou(gl, gd, pl, pd)
+    r = frame_rayiou(gl, gd, pl, pd)
     m = r["class"]["manmade"]
     # the surface moves >= 1.2 m along every ray; the depth (where the ray leaves the hit voxel) can
     # come back up to a voxel's crossing, so a few rays stay within 1 m

@@ -9,7 +9,6 @@ from occmodel import geometry
 from occmodel.classes import FREE, PALETTE, class_id
 from occmodel.runtime.errors import DataError
 from occviz.layers.frame import Voxels, bev_image
-from occviz.sinks.render.bev import bev_from_voxels
 from occviz.sinks.render.camera import camera_spec
 from occviz.sinks.render.compose import (CAMERA_GRID, CameraView, RenderFrame, compose, frame_from_layers, layout,
                                          parse_size, sidecar_frame, strip_text)
@@ -152,7 +151,21 @@ def test_a_comparison_strip_gives_both_models_scores_in_percent():
     assert "IoU 50.0 % | b 37.5 %" in t and "mIoU 25.0 % | b 12.5 %" in t and "RayIoU 50.0 % | b 6.2 %" in t
 
 
-def test_bev_from_voxels_matches_the_viewer_bev():
+def bev_from_voxels(ijk: np.ndarray, colors: np.ndarray, scale: int = 2) -> np.ndarray:
+    """The colour of the topmost voxel of each column, ego +x up and +y left, each cell scale x scale pixels,
+    written from a voxel list (the viewer's bev_image works on the dense labels)."""
+    nx, ny = geometry.GRID_SHAPE[:2]
+    img = np.full((nx, ny, 3), 30, np.uint8)  # an empty column's grey
+    top = {}
+    for (i, j, k), c in zip(ijk.tolist(), np.asarray(colors, np.uint8).tolist()):
+        if (i, j) not in top or k > top[(i, j)][0]:
+            top[(i, j)] = (k, c)
+    for (i, j), (_, c) in top.items():
+        img[nx - 1 - i, ny - 1 - j] = c
+    return np.repeat(np.repeat(img, scale, 0), scale, 1)
+
+
+def test_the_viewer_bev_is_the_topmost_voxel_of_each_column():
     rng = np.random.default_rng(1)
     lab = np.full(geometry.GRID_SHAPE, FREE, np.uint8)
     m = rng.random(lab.shape) < 0.05

@@ -50,7 +50,6 @@ ALL_CUDA_FPS = 100.0  # one H100, the network alone (the fusion runs on the CPU 
 ALL_CUDA_PEAK_MB = 600.0  # one predictor loaded, weights included
 # the 360-degree model (six-camera fusion + sweeps): its whole frame at batch 1 on 2 CPU cores
 MODEL360_CPU_MS = 250.0
-INPUTS = ("front", "360")
 # the earlier bundled checkpoint (the paper-shaped 360-degree network), kept as the default baseline
 BASELINE_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "baseline-360.safetensors"
 
@@ -87,14 +86,6 @@ def fuse_for(frame, cfg: ModelConfig, cameras=FRONT_ONLY, sweeps: int = 1, image
     if extra:
         parts.append(np.zeros((n, extra), np.float32))
     return FusedInput(fused.coords, np.ascontiguousarray(np.concatenate(parts, 1)), fused.rgb, fused.n_points_in_image)
-
-
-def fuse_all_points(frame, image_features=None) -> FusedInput:
-    """The 360-degree input of the frame (one sweep) for a front-only network: every in-grid LiDAR point
-    painted by the six cameras, cut to the 4 base channels (+ image-feature channels at 0)."""
-    extra = sum(image_features.out_channels) if image_features is not None else 0
-    cfg = ModelConfig(image_features=bool(extra))
-    return fuse_for(frame, cfg, CHANNELS, 1)
 
 
 # --- dense twin ---------------------------------------------------------------------------------
@@ -182,12 +173,6 @@ def _items(data, n: int) -> tuple[object, list]:
 def _tokens(data, n: int) -> tuple[object, list[str]]:
     ds, items = _items(data, n)
     return ds, [it.sample_token for it in items]
-
-
-def _frames(data, n: int) -> list:
-    from occmodel.pipeline.frames import frames_of
-
-    return frames_of(*_items(data, n))
 
 
 def _subset(f: FusedInput, frac: float, seed: int = 0) -> FusedInput:

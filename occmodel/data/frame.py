@@ -314,11 +314,6 @@ class Frame:
         cam = self._camera(channel)
         return geometry.lidar_to_camera(self.lidar_to_ego, self.ego_to_global_lidar, cam.ego_to_global, cam.cam_to_ego)
 
-    @property
-    def lidar_to_cam(self) -> np.ndarray:
-        """4x4 LiDAR sensor -> CAM_FRONT."""
-        return self.lidar_to_camera(FRONT)
-
     def points_ego(self) -> np.ndarray:
         """(N,3) float64 LiDAR points in the ego frame at the LiDAR timestamp."""
         return geometry.transform_points(self.lidar_to_ego, self.points[:, :3])

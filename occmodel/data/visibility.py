@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from occmodel.classes import FREE
 from occmodel.geometry import GRID_MIN, GRID_SHAPE, VOXEL_SIZE, grid_centers
 
 
@@ -143,8 +142,3 @@ def camera_mask(occupied: np.ndarray, cameras) -> np.ndarray:
         dist = np.linalg.norm(v, axis=1)
         seen |= traverse(o, v / np.maximum(dist, 1e-9)[:, None], dist, occ)
     return seen.astype(np.uint8)
-
-
-def camera_mask_of_labels(semantics: np.ndarray, cameras) -> np.ndarray:
-    """:func:`camera_mask` of a label volume (occupied = not free)."""
-    return camera_mask(np.asarray(semantics) != FREE, cameras)

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from occmodel import geometry
-from occmodel.eval.attribution import NO_LEVELS_MESSAGE, Attribution, AttributionUnavailable, attribute, stage_names
+from occmodel.eval.attribution import NO_LEVELS_MESSAGE, Attribution, stage_names
 from occmodel.classes import CLASS_NAMES, NUM_CLASSES
 from occmodel.eval.metrics import DISTANCE_BANDS
 
@@ -74,17 +74,6 @@ class AttributionSummary:
         self.gt_cells += att.gt_cells
         self.gt_cells_kept += att.gt_cells_kept
         self.frames += 1
-
-    def add_prediction(self, prediction, gt: np.ndarray, mask: np.ndarray) -> bool:
-        """Trace one frame's ``Prediction`` against its GT inside ``mask`` and add it; a prediction
-        without decoder levels is counted in ``frames_without_levels`` instead (returns False)."""
-        try:
-            att = attribute(prediction.labels, getattr(prediction, "levels", None), gt, mask)
-        except AttributionUnavailable:
-            self.frames_without_levels += 1
-            return False
-        self.add(att)
-        return True
 
     def __add__(self, other: "AttributionSummary") -> "AttributionSummary":
         if self.frames and other.frames and other.strides != self.strides:

@@ -70,7 +70,6 @@ MAX_ORIGINS = 8
 MAX_STEPS = 1000  # the kernel's cap on traversal steps per ray
 JUMP_MAX = 8  # cap of the distance transform: jumps cross at most 2 * JUMP_MAX - 1 voxels
 SLAB_MAX = 16  # cap of the one-layer (x-y) distance transform
-OUTCOMES: tuple[str, ...] = ("missed", "tp", "wrong_class", "early", "late")
 
 
 # --- directions and origins -------------------------------------------------------------------
@@ -166,18 +165,6 @@ def _ray_parts(origins: torch.Tensor, directions: torch.Tensor) -> tuple[torch.T
     r = e.float().double() - o[:, None]
     d = r / torch.linalg.vector_norm(r, dim=-1, keepdim=True)
     return o, d.reshape(-1, 3)
-
-
-def _dilate(c: torch.Tensor, axes=(0, 1, 2)) -> torch.Tensor:
-    """One step of Chebyshev dilation of a 3D bool volume along ``axes`` (all three: 26-neighbour),
-    outside counting as empty."""
-    for axis in axes:
-        n = c.shape[axis]
-        out = c.clone()
-        out.narrow(axis, 1, n - 1).logical_or_(c.narrow(axis, 0, n - 1))
-        out.narrow(axis, 0, n - 1).logical_or_(c.narrow(axis, 1, n - 1))
-        c = out
-    return c
 
 
 def empty_radius(occupied: torch.Tensor, cap: int = JUMP_MAX, axes=(0, 1, 2), start: torch.Tensor | None = None) -> torch.Tensor:
@@ -605,13 +592,6 @@ class RayIoU:
         classes = {names[c]: ({_key(t): float(iou[j, c]) for j, t in enumerate(THRESHOLDS)} if valid[c] else None)
                    for c in range(self.labels.num_semantic)}
         return {"mean": mean, "at": at, "class": classes, "frames": self.frames, "rays": self.rays}
-
-
-def frame_rayiou(gt_label, gt_depth, pred_label, pred_depth, labels: LabelSet = OCC3D) -> dict:
-    """:meth:`RayIoU.result` of one frame (the viewer's per-frame metrics/rayiou scalars)."""
-    acc = RayIoU(labels)
-    acc.add(gt_label, gt_depth, pred_label, pred_depth)
-    return acc.result()
 
 
 # --- the viewer's rays layer ------------------------------------------------------------------

@@ -196,13 +196,6 @@ def sample_feature_maps(maps: Sequence[torch.Tensor], uv: np.ndarray, image_hw: 
     return np.concatenate(out, axis=1) if out else np.zeros((len(uv), 0), np.float32)
 
 
-def normalise_features(rgb: np.ndarray, intensity: np.ndarray) -> np.ndarray:
-    """(M,3) float RGB 0..255 and (M,) intensity 0..255 -> (M,4) float32 normalised features."""
-    rgbn = (rgb / 255.0 - RGB_MEAN) / RGB_STD
-    inten = (np.asarray(intensity, np.float32) / 255.0 - INTENSITY_MEAN) / INTENSITY_STD
-    return np.concatenate([rgbn, inten[:, None]], axis=1).astype(np.float32)
-
-
 def voxel_groups(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """In-grid voxel indices (M,3) -> (coords (N,3) int64 of the distinct voxels in x,y,z order, the
     group of each point (M,) int64, points per voxel (N,)): ``np.unique`` of the linear index, by one
@@ -223,14 +216,6 @@ def group_mean(inv: np.ndarray, counts: np.ndarray, values: np.ndarray) -> np.nd
     sums = np.stack([np.bincount(inv, weights=values[:, c], minlength=len(counts))
                      for c in range(values.shape[1])], axis=1) if values.shape[1] else np.zeros((len(counts), 0))
     return (sums / counts[:, None]).astype(np.float32)
-
-
-def voxel_mean(ijk: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Average ``values`` (M,C) over points sharing a voxel. Returns (coords (N,3) int64, means (N,C))."""
-    if len(ijk) == 0:
-        return np.zeros((0, 3), np.int64), np.zeros((0, values.shape[1]), np.float32)
-    coords, inv, counts = voxel_groups(ijk)
-    return coords, group_mean(inv, counts, values)
 
 
 CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -323,21 +308,6 @@ def _pick(p: _Projections) -> CameraChoice:
     uv[hit, 0] = p.u[best[hit], hit]
     uv[hit, 1] = p.v[best[hit], hit]
     return CameraChoice(cam, uv)
-
-
-def choose_cameras(xyz_ego: np.ndarray, frame, cameras: Sequence[str], min_depth: float = 1.0) -> CameraChoice:
-    """Project ego-frame points (keyframe LiDAR time) into every camera with the devkit chain (each
-    camera at its own ego pose) and pick, for each point, the camera where it lies nearest the image
-    centre. "Nearest" is measured in normalised image coordinates ((u-cx)/fx, (v-cy)/fy), i.e. by the
-    angle off the optical axis, so CAM_BACK's wider lens is compared fairly with the others.
-
-    A point counts as seen where ``geometry.project_to_image`` keeps it (depth > ``min_depth``, a
-    one-pixel margin). All cameras at once: one (3C,3) x (3,M) product with each camera's intrinsics
-    folded into its chain, then contiguous (C,M) float32 rows, one pass per step instead of one
-    projection per camera (float32: positions to ~1e-4 pixel); ties go to the earlier camera."""
-    if len(xyz_ego) == 0:
-        return CameraChoice(np.full(0, -1, np.int64), np.zeros((0, 2)))
-    return _pick(_project_all(xyz_ego, frame, cameras, min_depth))
 
 
 def lidar_points(frame, sweeps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

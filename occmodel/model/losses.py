@@ -58,11 +58,6 @@ class Targets:
     region_dense: torch.Tensor  # (B,200,200,16) bool loss region
 
 
-def focal_loss(logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.0) -> torch.Tensor:
-    logp = F.log_softmax(logits, dim=1).gather(1, labels[:, None])[:, 0]
-    return (-((1 - logp.exp()) ** gamma) * logp).mean()
-
-
 class OccupancyLoss(torch.nn.Module):
     """``loss(out: NetworkOutput, targets: Targets) -> dict`` with ``total`` and each term."""
 

@@ -190,10 +190,6 @@ def to_device(h: HostBatch, device) -> tuple[SparseTensor, Targets]:
                       region_dense=mv(h.region_dense))
 
 
-def collate(samples: list[Sample], device) -> tuple[SparseTensor, Targets]:
-    return to_device(collate_host(samples), device)
-
-
 # --- the data path: DataLoader datasets (module level, so that spawned workers can unpickle them) ---
 def open_training_data(cfg: TrainConfig):
     from occmodel.data.nuscenes import NuScenes

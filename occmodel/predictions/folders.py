@@ -79,11 +79,6 @@ def _unreadable(e: Exception, shown: str) -> DataError:
     return DataError(f"{shown}: not a readable .npz prediction ({e})")
 
 
-def read_prediction(path: str | Path, shown: str | None = None, labels: LabelSet = OCC3D) -> np.ndarray:
-    """One prediction file (.npz with ``semantics``, ``pred``, ``arr_0`` or a single array; or a .npy) -> labels."""
-    return read_prediction_file(path, shown, labels)[0]
-
-
 def read_prediction_file(path: str | Path, shown: str | None = None, labels: LabelSet = OCC3D) -> tuple[np.ndarray, np.ndarray | None]:
     """One prediction file -> (labels, flow (200,200,16,2) float32 or None where it holds no ``flow``)."""
     path = Path(path)

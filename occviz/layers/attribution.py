@@ -23,7 +23,7 @@ import numpy as np
 from occmodel.eval.attribution import stage_names
 from occmodel.eval.attribution_summary import AttributionSummary
 
-from occviz.layers.names import FN_PREFIX, fn_stage, fn_stage_names, level_recall, stage_label  # noqa: F401 (FN_PREFIX, stage_label: importable from here)
+from occviz.layers.names import FN_PREFIX, fn_stage, level_recall, stage_label  # noqa: F401 (FN_PREFIX, stage_label: importable from here)
 
 # Apart from the error colours (tp green, fp red, fn blue, wrong_class amber) and from each other.
 NOT_GENERATED_COLOR = (175, 60, 230)  # purple: no parent site
@@ -43,11 +43,6 @@ def stage_color(stage: str, n_levels: int) -> tuple[int, int, int]:
     if stage == "head_free":
         return HEAD_FREE_COLOR
     return pruned_color(int(stage.split("/")[1]), n_levels)
-
-
-def fn_layer_names(n_levels: int) -> list[str]:
-    """The stage layers of a model with ``n_levels`` decoder levels, in pipeline order."""
-    return fn_stage_names(n_levels)
 
 
 # The attribution is on by default. The scene benchmark switches it off to measure its cost in the

@@ -19,7 +19,6 @@ ERROR_SETS = ("tp", "fp", "fn", "wrong_class")
 LEVEL_SETS = ("generated", "kept", "pruned")
 COMPARE_SETS = ("a_right_b_wrong", "b_right_a_wrong", "both_wrong")
 FN_PREFIX = "errors/fn/"
-FN_FIXED_STAGES = ("not_generated", "head_free")  # and pruned/<k>, one per decoder level
 METRICS = ("iou", "miou", "precision", "recall")
 RAYIOU_THRESHOLDS = ("1", "2", "4")  # metres, SparseOcc's
 RAY_OUTCOMES = ("tp", "early", "late", "wrong_class", "missed")  # decided in this order (occmodel.eval.rayiou)
@@ -127,11 +126,6 @@ def is_level(name: str) -> bool:
 
 def is_fn_stage(name: str) -> bool:
     return name.startswith(FN_PREFIX)
-
-
-def is_error(name: str) -> bool:
-    """A layer of the errors group: errors/<set> and the false-negative stages (of any model)."""
-    return unprefixed(name).startswith("errors/")
 
 
 LABELS = {

@@ -47,11 +47,6 @@ CAMERAS = tuple(REAL_CAMERAS)  # firing order
 CHANNEL_ORDER = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 FIRE_JITTER_US = 300  # each keyframe's camera offsets vary by up to this much
 
-# CAM_FRONT's values, kept by name for the code that knows only the front camera.
-CAM_T = np.array(REAL_CAMERAS["CAM_FRONT"][0])
-CAM_R = quat_to_matrix(REAL_CAMERAS["CAM_FRONT"][1])
-FX, CX, CY = REAL_CAMERAS["CAM_FRONT"][2]
-
 
 def _small_rotation(rng: np.random.Generator, deg: float) -> np.ndarray:
     a = np.radians(rng.uniform(-deg, deg, 3))
@@ -86,15 +81,6 @@ class Rig:
     @property
     def lidar_to_ego(self) -> np.ndarray:
         return make_transform(self.lidar_translation, self.lidar_rotation)
-
-    # CAM_FRONT, by the names the single-camera code used.
-    @property
-    def cam_translation(self) -> tuple:
-        return self.cameras["CAM_FRONT"].translation
-
-    @property
-    def cam_rotation(self) -> tuple:
-        return self.cameras["CAM_FRONT"].rotation
 
     @property
     def intrinsic(self) -> tuple:
