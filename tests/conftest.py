@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -29,6 +30,21 @@ def run_cli(program: str, *args, cwd=None, timeout: float = 600, env: dict | Non
     """``occviz ARGS`` or ``occmodel ARGS`` in a child process, as a user runs it (each argument str()-ed)."""
     return subprocess.run([sys.executable, "-m", f"{program}.cli", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, timeout=timeout, env=env or ENV)
+
+
+def _default_sigint() -> None:
+    # a suite started from a background shell (`pytest &`, nohup) has SIGINT ignored, and children inherit
+    # that: a test's Ctrl-C would never arrive; a user's terminal starts occviz with the default
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def start_cli(program: str, *args, cwd=None, env: dict | None = None, stdout=subprocess.PIPE,
+              stderr=subprocess.STDOUT) -> subprocess.Popen:
+    """``occviz ARGS`` or ``occmodel ARGS`` started as a user starts it, for a test that talks to it or stops
+    it while it runs (a server, a run to interrupt): ``run_cli``'s environment, Ctrl-C delivered, text output
+    (stdout and stderr piped and merged unless given)."""
+    return subprocess.Popen([sys.executable, "-m", f"{program}.cli", *map(str, args)], cwd=cwd, env=env or ENV, text=True,
+                            stdout=stdout, stderr=stderr, preexec_fn=_default_sigint)
 
 
 def refused_choice(r, option: str, value: str, *choices: str) -> None:

@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -16,8 +13,8 @@ import pytest
 from occmodel.runtime.errors import DataError
 from occmodel.data.nuscenes import NuScenes
 from occmodel.data.occ3d import load_labels
+from conftest import run_cli
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture()
@@ -187,9 +184,7 @@ def test_an_empty_labels_file_is_named(tmp_path):
 def test_an_empty_labels_file_is_one_line_and_exit_2_from_the_cli(tmp_path):
     path = tmp_path / "labels.npz"
     path.write_bytes(b"")
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    p = subprocess.run([sys.executable, "-m", "occviz.cli", "bench", "voxels", str(path)], capture_output=True,
-                       text=True, env=env, timeout=120)
+    p = run_cli("occviz", "bench", "voxels", path, timeout=120)
     assert p.returncode == 2, p.stderr
     assert str(path) in p.stderr and "Traceback" not in p.stderr and "Aborted" not in p.stderr
 

@@ -22,13 +22,12 @@ import shlex
 import shutil
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import ENV, REPO
+from conftest import ENV, REPO, run_cli, start_cli
 from openocc_util import openocc_copy
 
 pytestmark = pytest.mark.slow
@@ -149,8 +148,7 @@ def _serve_then_stop(args: list[str], cwd: Path, timeout: float = 300) -> tuple[
     """Start a server, wait until it says where it serves, then stop it as Ctrl-C would (SIGINT)."""
     import threading
 
-    proc = subprocess.Popen([sys.executable, "-m", f"{args[0]}.cli", *args[1:]], cwd=cwd, env={**ENV, "PYTHONUNBUFFERED": "1"},
-                            text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = start_cli(args[0], *args[1:], cwd=cwd, env={**ENV, "PYTHONUNBUFFERED": "1"})
     watchdog = threading.Timer(timeout, proc.kill)  # a server that never says where it serves fails, not hangs
     watchdog.start()
     seen = []
@@ -183,8 +181,7 @@ def test_every_readme_command_runs(workdir):
             if kind == "serve":
                 code, text = _serve_then_stop(args, work)
             else:
-                r = subprocess.run([sys.executable, "-m", f"{args[0]}.cli", *args[1:]], cwd=work, env=ENV,
-                                   capture_output=True, text=True, timeout=900)
+                r = run_cli(args[0], *args[1:], cwd=work, timeout=900)
                 code, text = r.returncode, r.stdout + r.stderr
             ran.append(cmd)
             if code != 0:

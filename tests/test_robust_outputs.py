@@ -9,7 +9,6 @@ import shutil
 import signal
 import stat
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import pytest
 
 from occmodel.runtime import atomic
 from occmodel.runtime.errors import DataError
-from conftest import run_cli
+from conftest import run_cli, start_cli
 
 ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
 ENV.update(OMP_NUM_THREADS="1", COLUMNS="200")
@@ -163,8 +162,8 @@ def test_a_failure_in_the_middle_of_a_recording_leaves_the_old_file(small_datase
 
 def test_sigterm_during_an_export_leaves_no_partial_file(small_dataset, tmp_path):
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "occviz.cli", "export", "--dataroot", str(small_dataset), "--out", str(out)],
-                            env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = start_cli("occviz", "export", "--dataroot", small_dataset, "--out", out, env=ENV, stdout=subprocess.DEVNULL,
+                     stderr=subprocess.PIPE)
     deadline, seen = time.monotonic() + 300, None
     try:
         while time.monotonic() < deadline and proc.poll() is None and seen is None:

@@ -3,12 +3,10 @@ line and exit 2 (or, for Viser's own fallback, said), and the servers answer on 
 
 from __future__ import annotations
 
-import os
 import queue
 import re
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -16,21 +14,16 @@ from pathlib import Path
 
 import pytest
 
+from conftest import run_cli, start_cli
 from netutil import connects, free_port_pair, own_non_loopback_ipv4, refused
 
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "200"}
-
-
-def _default_sigint() -> None:  # a background shell starts children with SIGINT ignored; a user's terminal does not
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 class Served:
     """An `occviz ...` process that serves, with its output read on a thread."""
 
     def __init__(self, *args, cwd: Path):
-        self.proc = subprocess.Popen([sys.executable, "-m", "occviz.cli", *map(str, args)], cwd=cwd, env=ENV,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=_default_sigint)
+        self.proc = start_cli("occviz", *args, cwd=cwd)
         self.lines: list[str] = []
         self._q: queue.Queue = queue.Queue()
         threading.Thread(target=lambda: [self._q.put(ln) for ln in self.proc.stdout], daemon=True).start()
@@ -137,9 +130,8 @@ def test_web_port_in_use_is_one_line_and_exit_2(small_dataset, web_cwd, busy):
     with socket.socket() as holder:
         holder.bind(("127.0.0.1", port + busy))
         holder.listen()
-        r = subprocess.run([sys.executable, "-m", "occviz.cli", "scene", "--web", "--dataroot", str(small_dataset),
-                            "--no-model", "--frames", "1", "--port", str(port)], cwd=web_cwd, env=ENV,
-                           capture_output=True, text=True, timeout=300)
+        r = run_cli("occviz", "scene", "--web", "--dataroot", small_dataset, "--no-model", "--frames", 1, "--port", port,
+                    cwd=web_cwd, timeout=300)
     assert r.returncode == 2, r.stdout + r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and f"127.0.0.1:{port + busy} is in use" in lines[0], r.stderr

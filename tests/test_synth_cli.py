@@ -2,16 +2,11 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
-REPO = Path(__file__).resolve().parents[1]
+from conftest import run_cli
 
 
 def _synth(*args):
-    return subprocess.run([sys.executable, "-m", "occviz.cli", "synth", *args], capture_output=True, text=True,
-                          cwd=REPO, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"}, timeout=120)
+    return run_cli("occviz", "synth", *args, timeout=120)
 
 
 def test_a_folder_that_is_not_empty_is_refused_and_left_alone(tmp_path):

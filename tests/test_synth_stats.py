@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from occmodel.data import stats as S
 from occmodel.data.synth.generate import npz_bytes
+from conftest import run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -56,8 +55,7 @@ def test_the_real_frame_s_figures_match_its_source_md(real_labels_path):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "occviz.cli", "stats", *args], capture_output=True, text=True,
-                          cwd=REPO, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+    return run_cli("occviz", "stats", *args, cwd=REPO)
 
 
 def test_the_command_prints_the_table(tmp_path):

@@ -282,14 +282,8 @@ def test_occviz_scene_serves_a_comparison_in_viser(small_dataset, dirs):
 
 
 def test_a_folder_written_by_predict_records_what_the_checkpoint_records(small_dataset, tiny_checkpoint, tmp_path):
-    import subprocess
-    import sys
-
-    from viewer_support import ENV
-
     out = tmp_path / "pred"
-    r = subprocess.run([sys.executable, "-m", "occmodel.cli", "predict", "--checkpoint", str(tiny_checkpoint), "--data",
-                        str(small_dataset), "--out", str(out), "--format", "per-scene"], capture_output=True, text=True, env=ENV)
+    r = run_cli("occmodel", "predict", "--checkpoint", tiny_checkpoint, "--data", small_dataset, "--out", out, "--format", "per-scene")
     assert r.returncode == 0, r.stderr
     recs = {}
     for how, args in (("model", ["--checkpoint", tiny_checkpoint]), ("folder", ["--pred", out])):

@@ -7,14 +7,13 @@ import queue
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 
 import rerun.chunk as rrc
 import torch
 
-from conftest import ENV
+from conftest import start_cli
 
 @contextlib.contextmanager
 def torch_threads(n: int = 1):
@@ -33,16 +32,9 @@ def start_session(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]
     return start_serving("session", *args, timeout_s=timeout_s)
 
 
-def _default_sigint() -> None:
-    # a suite started from a background shell (`pytest &`, nohup) has SIGINT ignored, and children inherit
-    # that: stop()'s Ctrl-C would never arrive; a user's terminal starts occviz with the default
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def start_serving(*args, timeout_s: float = 300) -> tuple[subprocess.Popen, int]:
     """Start an `occviz ...` command that serves Viser; returns the process and the port it printed."""
-    proc = subprocess.Popen([sys.executable, "-m", "occviz.cli", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, env=ENV, preexec_fn=_default_sigint)
+    proc = start_cli("occviz", *args)
     lines: queue.Queue = queue.Queue()
     # Read on a thread: keeps the pipe drained while the server runs, and lets the wait time out.
     threading.Thread(target=lambda: [lines.put(ln) for ln in proc.stdout], daemon=True).start()
