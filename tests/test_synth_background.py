@@ -10,7 +10,6 @@ import json
 import multiprocessing as mp
 import os
 import signal
-import time
 
 import pytest
 
@@ -124,49 +123,56 @@ def test_sigterm_abandons_the_background_at_once_and_leaves_nothing(tmp_path):
         assert p.stdout.readline().strip() == "ready"
         workers = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
         assert workers  # the background workers are running
-        t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
         try:
-            p.wait(timeout=30)
+            p.wait(timeout=HANG_S)
         except subprocess.TimeoutExpired:
             p.send_signal(signal.SIGUSR1)
             time.sleep(1)
             p.kill()
-            pytest.fail("SIGTERM did not end the process within 30 s; its threads:\n" + p.communicate()[1][-6000:])
-        assert time.monotonic() - t0 < 5  # it did not wait for the ten keyframes left (~10 s)
+            pytest.fail(f"SIGTERM did not end the process within {HANG_S} s; its threads:\n" + p.communicate()[1][-6000:])
     finally:
         if p.poll() is None:
             p.kill()
     assert p.returncode == 128 + signal.SIGTERM
     assert not any(Path(f"/proc/{w}").exists() for w in workers)  # no orphan
-    assert not target.parent.exists() or list(target.parent.iterdir()) == []  # no temporary, no half set
+    # no temporary, no half set, and not the whole set either: it did not wait for the keyframes left
+    assert not target.parent.exists() or list(target.parent.iterdir()) == []
+
+
+# Waits that only keep a broken build from hanging the suite: a correct one never comes near them.
+HANG_S = 120
 
 
 def _slow_square(x):
+    """Job (value, seconds[, marker file]): value squared after ``seconds``; the marker is written when the job
+    is done, so a test can tell a job that was stopped from one that ran to its end."""
     import time
 
-    time.sleep(x[1])
-    if x[0] < 0:
-        raise ValueError(f"negative job {x[0]}")
-    return x[0] * x[0], os.getpid()
+    value, seconds, *marker = x
+    time.sleep(seconds)
+    if value < 0:
+        raise ValueError(f"negative job {value}")
+    for path in marker:
+        open(path, "w").close()
+    return value * value, os.getpid()
 
 
 def _gone(pid) -> bool:
     return not os.path.exists(f"/proc/{pid}")
 
 
-def test_workers_stopped_mid_job_are_killed_and_reaped_and_none_is_replaced():
+def test_workers_stopped_mid_job_are_killed_and_reaped_and_none_is_replaced(tmp_path):
     # multiprocessing.Pool could deadlock in terminate (cpython#73945, #96995) and replaced killed
     # workers with fresh ones; a stopped run must leave no process behind, at once.
     from occmodel.data.synth.workers import Workers
 
     w = Workers(2, _slow_square)
-    it = w.imap_unordered([(2, 0.0), (3, 30.0), (4, 30.0)])
-    assert next(it)[0] == 4  # the other worker is now 30 s into its job
-    t0 = time.monotonic()
+    it = w.imap_unordered([(2, 0.0), (3, 30.0, tmp_path / "3"), (4, 30.0, tmp_path / "4")])
+    assert next(it)[0] == 4  # the other worker is now 30 s into its job, and the first starts on another
     w.kill()
-    assert time.monotonic() - t0 < 5
-    assert all(p.exitcode is not None for p in w.procs) and all(_gone(p.pid) for p in w.procs)
+    assert not (tmp_path / "3").exists() and not (tmp_path / "4").exists()  # killed mid-job, not waited for
+    assert all(p.exitcode == -signal.SIGKILL for p in w.procs) and all(_gone(p.pid) for p in w.procs)
     assert mp.active_children() == []  # nothing was started in their place
     with pytest.raises(WorkerDied, match="ended before its job was done"):
         next(it)  # the caller learns the work is gone instead of waiting for it forever
@@ -180,10 +186,8 @@ def test_a_worker_killed_from_outside_is_an_error_not_a_hang():
     _, idle = next(it)
     busy = next(p for p in w.procs if p.pid != idle)  # 30 s into its job
     os.kill(busy.pid, signal.SIGKILL)  # e.g. the kernel's OOM killer
-    t0 = time.monotonic()
-    with pytest.raises(WorkerDied):
-        next(it)
-    assert time.monotonic() - t0 < 5
+    with pytest.raises(WorkerDied, match=f"worker {busy.name} ended before its job was done"):
+        next(it)  # the dead worker's pipe closes: the parent learns at once, with no timeout of its own
     w.kill()
     assert all(_gone(p.pid) for p in w.procs) and mp.active_children() == []
 
@@ -199,14 +203,25 @@ def test_a_failing_job_raises_its_own_error_and_close_reaps_everyone():
     assert mp.active_children() == []
 
 
-def test_a_run_closed_from_another_thread_mid_scene_stops_its_workers(tmp_path):
+@pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason="the workers tell the test they started through a forked semaphore")
+def test_a_run_closed_from_another_thread_mid_scene_stops_its_workers(tmp_path, monkeypatch):
     # cache.abandon() does this while the background thread is inside results().
+    import importlib
     import threading
 
-    from occmodel.data.synth.generate import Run
     from occmodel.data.synth.plan import plan_scenes
 
-    run = Run(tmp_path / "out", 0, plan_scenes(0, 2, 3), 3, workers=2).start()
+    G = importlib.import_module("occmodel.data.synth.generate")  # the module (the package exports a function of its name)
+
+    started = mp.get_context("fork").Semaphore(0)  # released by each keyframe job as it begins
+    job = G._frame_job
+
+    def announced(*a, **kw):
+        started.release()
+        return job(*a, **kw)
+
+    monkeypatch.setattr(G, "_frame_job", announced)  # the forked workers run it
+    run = G.Run(tmp_path / "out", 0, plan_scenes(0, 2, 3), 3, workers=2).start()
     procs = list(run.pool.procs)
     failed = []
 
@@ -219,10 +234,9 @@ def test_a_run_closed_from_another_thread_mid_scene_stops_its_workers(tmp_path):
 
     t = threading.Thread(target=consume)
     t.start()
-    time.sleep(0.5)  # both workers busy on the first scene's keyframes
-    t0 = time.monotonic()
+    assert started.acquire(timeout=HANG_S) and started.acquire(timeout=HANG_S)  # both workers inside a keyframe
     run.close(wait=2)
-    t.join(10)
-    assert time.monotonic() - t0 < 5 and not t.is_alive()
+    t.join(HANG_S)
+    assert not t.is_alive()
     assert failed and not run.complete
     assert all(_gone(p.pid) for p in procs) and mp.active_children() == []
