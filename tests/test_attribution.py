@@ -130,18 +130,26 @@ def test_an_empty_input_loses_everything_at_the_coarsest_level():
     assert att.gt_cells_kept.tolist() == [0, 0, 0]
 
 
-def brute_force_stage(v, levels):
-    """The definition, one voxel at a time with Python sets."""
+def brute_stages(fn_ijk: np.ndarray, levels) -> dict[str, set]:
+    """Where each false negative was lost, by the definition in numpy over the level coordinates: at the first
+    decoder level whose cell (the voxel's coordinates floored to that level's stride) was never generated, or
+    generated and pruned; a voxel whose cells were kept at every level was lost by the head (predicted free)."""
+    def keys(c: np.ndarray) -> np.ndarray:
+        c = np.asarray(c, np.int64).reshape(-1, 3)
+        return (c[:, 0] * 1024 + c[:, 1]) * 1024 + c[:, 2]
+
+    out: dict[str, set] = {"not_generated": set()}
+    left = np.asarray(fn_ijk, np.int64)
     for k, lv in enumerate(levels):
-        s = np.asarray(lv.stride)
-        cell = tuple((np.asarray(v) // s * s).tolist())
-        gen = {tuple(c) for c in lv.coords.tolist()}
-        kept = {tuple(c) for c, keep in zip(lv.coords.tolist(), lv.kept) if keep}
-        if cell not in gen:
-            return NOT_GENERATED, k
-        if cell not in kept:
-            return PRUNED, k
-    return HEAD_FREE, NO_LEVEL
+        stride = np.asarray(lv.stride, np.int64)
+        cell = keys(left // stride * stride)
+        generated = np.isin(cell, keys(lv.coords))
+        kept = np.isin(cell, keys(np.asarray(lv.coords)[np.asarray(lv.kept, bool)]))
+        out["not_generated"] |= set(map(tuple, left[~generated].tolist()))
+        out[f"pruned/{k}"] = set(map(tuple, left[generated & ~kept].tolist()))
+        left = left[kept]
+    out["head_free"] = set(map(tuple, left.tolist()))
+    return out
 
 
 def test_real_predictor_stage_counts_sum_to_the_false_negatives(small_dataset):
@@ -169,11 +177,9 @@ def test_real_predictor_stage_counts_sum_to_the_false_negatives(small_dataset):
     assert fn.sum() > 0
     assert s.false_negatives == int(fn.sum()) and s.counts["wrong_class"] == int(wrong.sum())
     assert sum(s.counts.values()) == int(fn.sum() + wrong.sum())
-    # every FN voxel's stage agrees with the definition applied one voxel at a time (a sample, for time)
-    fn_rows = np.flatnonzero(att.stage != WRONG_CLASS)
-    sample = np.random.default_rng(0).choice(fn_rows, size=min(300, len(fn_rows)), replace=False)
-    for r in sample:
-        assert brute_force_stage(att.ijk[r], pred.levels) == (int(att.stage[r]), int(att.level[r]))
+    # every FN voxel is lost where the definition, applied over the level coordinates, loses it
+    want = brute_stages(np.argwhere(fn), pred.levels)
+    assert {name: set(map(tuple, att.ijk[att.select(name)].tolist())) for name in want} == want
     assert len(att.strides) == predictor.decoder_depth and att.strides[-1] == (1, 1, 1)
     assert ((att.recall >= 0) & (att.recall <= 1)).all()
 

@@ -16,6 +16,7 @@ from occmodel.eval.metrics import evaluation_mask
 from occviz.layers.attribution import attribution_enabled
 from occviz.layers.names import fn_stage_names as fn_layer_names
 from occviz.layers.frame import ERROR_COLORS
+from test_attribution import brute_stages
 from viewer_support import describe
 from rrdutil import Recording
 from viewer_support import torch_threads
@@ -42,16 +43,18 @@ def voxel_set(rows, t) -> set:
     return set(map(tuple, np.asarray(dict(rows)[t]).reshape(-1, 3).tolist()))
 
 
-def test_stage_layers_partition_the_false_negatives(recorded, tiny_predictor):
-    rec, frames, _ = recorded
+def test_stage_layers_hold_each_false_negative_where_a_brute_force_trace_loses_it(recorded, tiny_predictor):
+    rec, frames, preds = recorded
     names = fn_layer_names(tiny_predictor.decoder_depth)
     assert [n.split("errors/fn/")[1] for n in names] == ["not_generated", *(f"pruned/{k}" for k in range(tiny_predictor.decoder_depth)), "head_free"]
-    for t in range(FRAMES):
-        fn = voxel_set(rec.rows(OCC + "errors/fn", "VoxelGridMap:voxel_indices"), t)
-        parts = [voxel_set(rec.rows(OCC + n, "VoxelGridMap:voxel_indices"), t) for n in names]
-        assert sum(len(p) for p in parts) == len(fn) > 0  # disjoint ...
-        assert set().union(*parts) == fn  # ... and together exactly the false negatives
-        assert sum(1 for p in parts if p) >= 2  # the tiny model loses voxels at more than one stage
+    for t, (frame, pred) in enumerate(zip(frames, preds)):
+        gt, mask = frame.gt.semantics, evaluation_mask(frame)
+        fn = np.argwhere((gt != FREE) & (pred.labels == FREE) & mask)
+        want = brute_stages(fn, pred.levels)
+        assert voxel_set(rec.rows(OCC + "errors/fn", "VoxelGridMap:voxel_indices"), t) == set(map(tuple, fn.tolist()))
+        got = {n.split("errors/fn/")[1]: voxel_set(rec.rows(OCC + n, "VoxelGridMap:voxel_indices"), t) for n in names}
+        assert got == want
+        assert sum(1 for v in want.values() if v) >= 2  # the tiny model loses voxels at more than one stage
 
 
 def test_each_stage_has_its_own_colour_at_the_finest_size(recorded, tiny_predictor):
