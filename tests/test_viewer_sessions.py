@@ -85,10 +85,46 @@ def test_a_broken_session_names_the_file_and_the_problem(text, message):
     assert "\n" not in str(e.value)
 
 
-@pytest.mark.parametrize("by", ["miou", "rayiou", "class:car"])
-def test_worst_may_rank_by_miou_rayiou_or_a_class(by):
-    s = parse_session(f'[select]\nworst = {{ split = "val", by = "{by}" }}\n[view]\nbackend = "rerun"\n', "sessions/w.toml")
-    assert s.worst.by == by
+def test_a_worst_session_by_a_class_records_the_frames_in_the_order_of_that_class_s_iou(small_dataset, tmp_path):
+    import numpy as np
+
+    from occmodel.classes import FREE, class_id
+
+    road = class_id("driveable_surface")
+    ds = NuScenes(small_dataset)
+    tokens = [t for s in ds.split_scenes("val") for t in ds.sample_tokens(s)]
+    folder = tmp_path / "pred"
+    folder.mkdir()
+    rng = np.random.default_rng(3)
+    iou, occupied = {}, {}
+    for tok, share in zip(tokens, rng.permutation(len(tokens)) / (len(tokens) + 1)):
+        gt = ds.frame(tok).gt
+        pred = gt.semantics.copy()
+        cells = np.flatnonzero(pred == road)
+        pred.flat[rng.choice(cells, int(share * len(cells)), replace=False)] = FREE  # a share of the road erased
+        np.savez_compressed(folder / f"{tok}.npz", semantics=pred)
+        seen = gt.mask_camera.astype(bool)  # Occ3D's region: mask_camera over the whole grid
+        tp = int(((pred == road) & (gt.semantics == road) & seen).sum())
+        iou[tok] = tp / int((((pred == road) | (gt.semantics == road)) & seen).sum())
+        occupied[int((pred != FREE).sum())] = tok
+    assert len(occupied) == len(tokens)  # each recorded frame is told apart by its voxel count
+    text = f"""
+[data]
+source = "folder"
+dataroot = "{small_dataset}"
+[select]
+worst = {{ split = "val", top = {len(tokens)}, by = "class:driveable_surface" }}
+[model]
+pred = "{folder}"
+[view]
+backend = "rerun"
+layers = ["pred"]
+[output]
+dir = "{tmp_path / "rec"}"
+"""
+    (path,) = run_session(parse_session(text, "worst.toml"))
+    rows = rank_rows(path, "world/ego/occ/pred", "VoxelGridMap:voxel_indices")
+    assert [occupied[len(np.asarray(v).reshape(-1, 3))] for _, v in rows] == sorted(tokens, key=iou.get)  # worst first
 
 
 def test_cli_reports_a_broken_session_in_one_line(tmp_path):
