@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -29,6 +30,30 @@ def run_cli(program: str, *args, cwd=None, timeout: float = 600, env: dict | Non
     """``occviz ARGS`` or ``occmodel ARGS`` in a child process, as a user runs it (each argument str()-ed)."""
     return subprocess.run([sys.executable, "-m", f"{program}.cli", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, timeout=timeout, env=env or ENV)
+
+
+def _default_sigint() -> None:
+    # a suite started from a background shell (`pytest &`, nohup) has SIGINT ignored, and children inherit
+    # that: a test's Ctrl-C would never arrive; a user's terminal starts occviz with the default
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def start_cli(program: str, *args, cwd=None, env: dict | None = None, stdout=subprocess.PIPE,
+              stderr=subprocess.STDOUT) -> subprocess.Popen:
+    """``occviz ARGS`` or ``occmodel ARGS`` started as a user starts it, for a test that talks to it or stops
+    it while it runs (a server, a run to interrupt): ``run_cli``'s environment, Ctrl-C delivered, text output
+    (stdout and stderr piped and merged unless given)."""
+    return subprocess.Popen([sys.executable, "-m", f"{program}.cli", *map(str, args)], cwd=cwd, env=env or ENV, text=True,
+                            stdout=stdout, stderr=stderr, preexec_fn=_default_sigint)
+
+
+def refused_choice(r, option: str, value: str, *choices: str) -> None:
+    """A value outside an option's choices is refused by the command line's parser before any work: exit 2,
+    the option, the value and every choice named, no traceback (``r``: a ``run_cli`` or CliRunner result)."""
+    code, text = (r.returncode, r.stderr) if hasattr(r, "returncode") else (r.exit_code, r.output)
+    assert code == 2, text
+    assert f"Invalid value for '{option}'" in text and repr(value) in text, text
+    assert all(repr(c) in text for c in choices) and "Traceback" not in text, text
 
 
 # Three levels -> decoder depth 2. Occupancy biases at 0 make each decoder level keep some generated
