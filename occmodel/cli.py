@@ -88,7 +88,10 @@ def train(
     batch_size: int = typer.Option(2, "--batch-size", min=1),
     lr: float = typer.Option(1e-4, "--lr", help="Adam learning rate (cosine-annealed to 0)"),
     device: str = typer.Option("cpu", "--device"),
-    resume: bool = typer.Option(False, "--resume", help="continue from OUT and its .state.pt"),
+    resume: bool = typer.Option(False, "--resume", help="continue from OUT and its .state.pt, at the step it reached "
+                                "(a finished run: nothing to do, exit 0)"),
+    save_every: int = typer.Option(0, "--save-every", min=0, help="also write the resume state every N steps "
+                                   "(0: every 5 minutes; under torchrun only at epoch ends)"),
     seed: int = typer.Option(0, "--seed"),
     threads: Optional[int] = typer.Option(None, "--threads", min=1,
                                           help="torch CPU threads (1 is fastest when other jobs share the CPU)"),
@@ -130,7 +133,7 @@ def train(
                  **_fine(dec_fine_kernel, sem_fine_kernel, no_fine_se)}
         cfg = TrainConfig(
             data=_data(data), out=out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, seed=seed,
-            resume=resume, max_minutes=max_minutes, limit_frames=limit_frames,
+            resume=resume, max_minutes=max_minutes, limit_frames=limit_frames, save_every=save_every,
             model=ModelConfig.for_input(_cameras(cameras), SWEEPS_360 if sweeps is None else sweeps, use_se=not no_se, loss=loss, lam=lam,
                                         image_features=image_features, **shape),
             command=shlex.join(["occmodel", *sys.argv[1:]]),
@@ -138,7 +141,8 @@ def train(
         summary = run_train(cfg, console)
     except _errors() as e:
         _fail(e)
-    console.print(f"wrote {out} ({summary['epochs_done']} epochs, {summary['duration_s'] / 60:.1f} min)")
+    if not summary.get("already_done"):
+        console.print(f"wrote {out} ({summary['epochs_done']} epochs, {summary['duration_s'] / 60:.1f} min)")
 
 
 @app.command("eval")

@@ -26,6 +26,7 @@ import threading
 import time
 from pathlib import Path
 
+from occmodel.runtime.caches import cache_root
 from occmodel.runtime.errors import OutputExistsError
 from occmodel.data.synth import GENERATOR_VERSION, generate
 from occmodel.data.synth.generate import Run, _Bar
@@ -42,8 +43,7 @@ def default_dataroot() -> Path:
     env = os.environ.get("OCCVIZ_DATA_DIR")
     if env:
         return Path(env).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "occviz" / f"synth-v{GENERATOR_VERSION}"
+    return cache_root() / f"synth-v{GENERATOR_VERSION}"
 
 
 def is_complete(root: Path) -> bool:

@@ -9,8 +9,10 @@ Camera sweeps, radars and the other 2M sample_data rows of trainval are dropped 
 Cache: ``$XDG_CACHE_HOME/occviz/index/<hash of the table folder>.idx`` (``~/.cache`` without
 XDG_CACHE_HOME). Its header records each table file's size and mtime; a cache whose tables differ
 is rebuilt. The body carries a SHA-256 digest, so a truncated or garbled file is rebuilt too, never
-read. Writes go to a temporary file renamed into place. Small tables (v1.0-mini, the synthetic
-data) are indexed in memory each time: that takes milliseconds and leaves no files behind.
+read. Writes go to a temporary file renamed into place (two processes indexing the same tables both
+finish, one whole copy stays); one that cannot be written is said once and the run goes on. Entries
+of table folders that are gone are pruned (``occmodel.runtime.caches``). Small tables (v1.0-mini, the
+synthetic data) are indexed in memory each time: that takes milliseconds and leaves no files behind.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from occmodel.runtime import checked_file
+from occmodel.runtime import caches, checked_file
 from occmodel.runtime.errors import DataError
 from occmodel.data import boxes
 from occmodel.data.frame import CAMERAS
@@ -42,8 +44,7 @@ NO_ROW, DANGLING = -1, -2  # sd_prev values besides a row number
 
 
 def cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "occviz" / "index"
+    return caches.cache_root() / "index"
 
 
 class Strings:
@@ -317,8 +318,9 @@ def save(path: Path, index: TableIndex, stats: dict, table_dir: Path) -> None:
         body.append(arr.tobytes())
         offset += arr.nbytes
     blob = b"".join(body)
-    checked_file.write(path, MAGIC, {"format": FORMAT, "tables": stats, "table_dir": str(table_dir.resolve()),
-                                     "arrays": arrays, "meta": index.meta}, blob)
+    source = str(table_dir.resolve())
+    checked_file.write(path, MAGIC, {"format": FORMAT, "tables": stats, "table_dir": source, "source": source,
+                                     "dataset": str(Path(source).parent), "arrays": arrays, "meta": index.meta}, blob)
 
 
 def load(path: Path, stats: dict, table_dir: Path) -> TableIndex | None:
@@ -348,11 +350,13 @@ def open_index(table_dir: Path, shown: str, cache: bool | None = None) -> TableI
     if path is not None:
         index = load(path, stats, table_dir)
         if index is not None:
+            caches.touch(path)
             return index
     index = build_index(table_dir, shown, progress=size >= AUTO_CACHE_BYTES, cached=path is not None)
     if path is not None and table_stats(table_dir) == stats:  # tables changed meanwhile: do not cache
+        caches.prune_once()
         try:
             save(path, index, stats, table_dir)
-        except (OSError, DataError):  # DataError: occmodel.runtime.atomic could not create the temporary file
-            pass  # a read-only cache folder only costs the next open its speed
+        except (OSError, DataError) as e:  # DataError: occmodel.runtime.atomic could not write (full disk, read-only)
+            caches.warn_unwritable("table index", path, e)  # it only costs the next open its speed
     return index

@@ -7,8 +7,10 @@ keyframe's 8 x 14,040 rays). The header records the format, the labels file's pa
 mtime (each of the three files of the older three-file layout), the ray origins the tables give
 now, and a SHA-256 digest of the body. A cache whose labels file or origins differ is recomputed,
 and so is a truncated or garbled one: never trusted. Writes go through :mod:`occmodel.runtime.atomic`, so an
-interrupted write leaves no file; a cache folder that cannot be written only costs the next run
-the cast.
+interrupted write leaves no file (a killed run's keyframes already cached stay, the next run casts
+only the others) and two processes casting the same keyframe both finish with one whole file; a cache
+folder that cannot be written is said once and only costs the next run the cast. Files of labels
+that are gone are pruned, and the cache is bounded (``occmodel.runtime.caches``).
 
 Depths are stored as float32: the cast's own depths are float32 (float16 would round a 60 m depth
 to 3 cm, enough to move a ray across the 1 m threshold).
@@ -25,7 +27,7 @@ from typing import Iterable
 
 import numpy as np
 
-from occmodel.runtime import checked_file
+from occmodel.runtime import caches, checked_file
 from occmodel.runtime.errors import DataError
 from occmodel.data.occ3d import KEYS
 from occmodel.eval import rayiou
@@ -35,8 +37,7 @@ MAGIC = b"OCCRAYS\x01"
 
 
 def cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "occviz" / "rays"
+    return caches.cache_root() / "rays"
 
 
 def cache_path(labels_path: Path) -> Path:
@@ -63,9 +64,9 @@ def _header_key(labels_path: Path, origins: np.ndarray) -> dict:
             "origins": np.asarray(origins, np.float64).tolist(), "directions": len(rayiou.ray_directions())}
 
 
-def save(path: Path, key: dict, labels: np.ndarray, depths: np.ndarray) -> None:
+def save(path: Path, key: dict, labels: np.ndarray, depths: np.ndarray, dataset: str = "") -> None:
     body = np.ascontiguousarray(labels, np.uint8).tobytes() + np.ascontiguousarray(depths, np.float32).tobytes()
-    checked_file.write(path, MAGIC, {**key, "rays": int(len(labels))}, body)
+    checked_file.write(path, MAGIC, {**key, "rays": int(len(labels)), "source": key["path"], "dataset": dataset}, body)
 
 
 def load(path: Path, key: dict) -> tuple[np.ndarray, np.ndarray] | None:
@@ -109,16 +110,18 @@ def _gt_rays(dataset, sample_token: str, cache: bool) -> tuple[np.ndarray, np.nd
     if cache:
         hit = load(path, key)
         if hit is not None:
+            caches.touch(path)
             return hit[0], hit[1], True
     scene, _ = dataset.resolve(sample_token)
     gt = dataset.occ.load(scene.name, sample_token)
     lab, dep = rayiou.cast(gt.semantics, origins, rayiou.ray_directions(), free=dataset.occ.labels.free)
     lab, dep = lab.cpu().numpy(), dep.cpu().numpy()
     if cache and label_stats(labels_path) == key["labels"]:  # the labels changed meanwhile: do not cache
+        caches.prune_once()
         try:
-            save(path, key, lab, dep)
-        except (OSError, DataError):  # DataError: occmodel.runtime.atomic could not create the temporary file
-            pass
+            save(path, key, lab, dep, str(Path(dataset.occ.root).resolve()))
+        except (OSError, DataError) as e:  # DataError: occmodel.runtime.atomic could not write (full disk, read-only)
+            caches.warn_unwritable("ground-truth ray", path, e)
     return lab, dep, False
 
 

@@ -19,6 +19,11 @@ FORMAT = "occmodel-checkpoint-v1"
 from occmodel import BUNDLED_CHECKPOINT as BUNDLED
 
 
+# the config fields that shape tensors; the others (loss kind, lambda) may differ: fine-tuning with another loss
+SHAPE_KEYS = ("in_channels", "enc_channels", "sem_channels", "max_z_stride", "use_se", "bottleneck_dilation",
+              "image_features")
+
+
 class CheckpointError(ValueError):
     """A checkpoint is missing, unreadable or does not match the configuration asked for."""
 
@@ -102,11 +107,8 @@ def load_weights(model: OccupancyNet, path: str | Path, meta: dict | None = None
     naming what differs."""
     wpath, _ = paths(path)
     meta = meta or read_config(path)
-    # switches that do not change any tensor (loss kind, lambda) may differ: fine-tuning with another loss
-    shape_keys = ("in_channels", "enc_channels", "sem_channels", "max_z_stride", "use_se", "bottleneck_dilation",
-                  "image_features")
     have, want = meta["model"], model.cfg.to_dict()
-    hard = config_differences({k: have.get(k) for k in shape_keys}, {k: want.get(k) for k in shape_keys})
+    hard = config_differences({k: have.get(k) for k in SHAPE_KEYS}, {k: want.get(k) for k in SHAPE_KEYS})
     if hard:
         raise CheckpointError(f"{wpath}: " + "; ".join(hard))
     if not wpath.is_file():

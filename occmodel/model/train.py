@@ -16,7 +16,11 @@
 - Learning rate: ``--lr`` is the rate for a global batch of ``LR_BASE_BATCH`` frames; the rate used is
   scaled linearly with the global batch (batch size x processes; Goyal et al. 2017), see ``scaled_lr``.
 - Adam + cosine annealing per step over all epochs; a checkpoint is written atomically after every
-  epoch (weights + JSON, and ``NAME.state.pt`` with the optimizer/scheduler for ``--resume``).
+  epoch (weights + JSON), and ``NAME.state.pt`` (``--resume``) after every epoch and every
+  ``save_every`` steps or ``STATE_EVERY_S`` seconds: weights, optimizer, scheduler, RNG, the epoch's
+  step and running sums, so a killed run resumes at the step it had reached and ends with the weights
+  an uninterrupted run would have. The state is written before the weights it goes with, and holds
+  them itself: a kill between the two files costs nothing.
 - CUDA: TF32 on for cuBLAS and cuDNN alike (``TrainConfig.tf32``; ``occmodel.runtime.precision``);
   under DDP the process group is ``cpu:gloo,cuda:nccl`` and every collective's tensor is on the
   training device.
@@ -55,6 +59,8 @@ from occmodel.sparse import nn as spnn
 LOG_EVERY = 20  # steps between host reads of the running loss (progress info; log lines off a terminal)
 LR_BASE_BATCH = 2  # --lr is the rate for this global batch (the default --batch-size on one process)
 MIN_INPUT_VOXELS = 8  # fewer than this cannot fill BatchNorm statistics; such frames are skipped in training
+STATE_EVERY_S = 300.0  # a killed run loses at most this much work (plus one step) by default
+STATE_FORMAT = 2  # 2: the state holds the weights, RNG and the epoch's step; 1 (no "format"): epoch ends only
 
 
 @dataclass
@@ -90,6 +96,7 @@ class TrainConfig:
     workers: int | None = None  # DataLoader worker processes; None: default_workers(device, world)
     scale_lr: bool = True  # scale --lr with the global batch (scaled_lr)
     tf32: bool = True  # CUDA: TF32 matmuls and convolutions (occmodel.runtime.precision)
+    save_every: int = 0  # also write the resume state every N steps (0: every STATE_EVERY_S seconds)
 
 
 def scaled_lr(lr: float, batch_size: int, world: int, scale: bool = True) -> float:
@@ -235,21 +242,23 @@ class AugmentedDataset(torch.utils.data.Dataset):
 
 class EpochBatches(torch.utils.data.Sampler):
     """``steps`` batches of ``batch_size`` keys (epoch, position, index) over a permutation of the
-    samples drawn from (seed, rank, epoch); ``set_epoch`` before each epoch."""
+    samples drawn from (seed, rank, epoch); ``set_epoch`` before each epoch (``start``: the first
+    step to yield, when a resumed run goes on mid-epoch: the order is the same, the steps before it
+    are not drawn again)."""
 
     def __init__(self, n: int, batch_size: int, steps: int, seed: int, rank: int):
         self.n, self.batch_size, self.steps, self.seed, self.rank = n, batch_size, steps, seed, rank
-        self.epoch = 0
+        self.epoch, self.start = 0, 0
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch, self.start = epoch, start
 
     def __len__(self) -> int:
-        return self.steps
+        return self.steps - self.start
 
     def __iter__(self):
         order = np.random.default_rng([self.seed, self.rank, self.epoch, 1 << 20]).permutation(self.n)
-        for step in range(self.steps):
+        for step in range(self.start, self.steps):
             lo = step * self.batch_size
             yield [(self.epoch, lo + j, int(order[lo + j])) for j in range(self.batch_size)]
 
@@ -363,6 +372,129 @@ def load_state(path: Path) -> dict:
     return st
 
 
+def _state(cfg: TrainConfig, model, opt, sched, epoch: int, step: int, sums, rng: torch.Tensor, elapsed: float,
+           steps_per_epoch: int, class_weights=None, summary: dict | None = None) -> dict:
+    """What ``--resume`` needs, as tensors and plain data only (loadable weights-only): ``epoch``
+    epochs done and ``step`` steps of the next; ``sums``: that epoch's running figures over all ranks."""
+    return {
+        "format": STATE_FORMAT, "epoch": epoch, "step": step, "steps_per_epoch": steps_per_epoch,
+        "batch_size": cfg.batch_size, "seed": cfg.seed, "model_config": model.cfg.to_dict(),
+        "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": rng.clone(),
+        "sums": None if sums is None else sums.detach().cpu().to(torch.float64),
+        "elapsed_s": float(elapsed),
+        "class_weights": None if class_weights is None else [float(w) for w in class_weights],
+        "summary": summary,
+    }
+
+
+def save_state(out: Path, st: dict) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a Python file: a full disk raises OSError here, not torch's own error
+            torch.save(st, f)
+
+    atomic.write_with(state_path(out), write, f"--out {out}")
+
+
+def _state_due(cfg: TrainConfig, done: int, world: int, last_save: float) -> bool:
+    """A mid-epoch state after ``done`` steps: every ``save_every`` steps, else every ``STATE_EVERY_S``
+    seconds on one process (under DDP the ranks must agree on the step, so only ``save_every`` there)."""
+    if cfg.save_every:
+        return done % cfg.save_every == 0
+    return world == 1 and time.perf_counter() - last_save > STATE_EVERY_S
+
+
+_FIT_HINT = "pass the model switches of the run that wrote it (--cameras, --sweeps, --enc-channels, ...)"
+
+
+def resume_state(cfg: TrainConfig, model: OccupancyNet) -> dict:
+    """The ``--resume`` state of ``cfg.out``, checked against ``model``'s configuration; the weights it
+    holds (or, from an older state, the checkpoint's) are loaded into ``model``."""
+    sp = state_path(cfg.out)
+    if not sp.is_file():
+        raise ValueError(f"--resume: no training state {sp} beside {cfg.out}; train without --resume first")
+    if ckpt.paths(cfg.out)[0].is_file() or ckpt.paths(cfg.out)[1].is_file():
+        try:
+            ckpt.load_weights(model, cfg.out)
+        except (ValueError, DataError) as e:  # e names the file and what differs
+            raise DataError(f"--resume: {e}; {_FIT_HINT}") from None
+    st = load_state(sp)
+    if "model" in st:
+        hard = ckpt.config_differences(*(
+            {k: c.get(k) for k in ckpt.SHAPE_KEYS} for c in (st.get("model_config") or {}, model.cfg.to_dict())))
+        try:
+            if hard:
+                raise ValueError("; ".join(hard))
+            model.load_state_dict(st["model"])
+        except (ValueError, RuntimeError, TypeError) as e:
+            raise DataError(f"--resume: training state {sp} does not fit this model ({str(e).splitlines()[0]}); "
+                            f"{_FIT_HINT}") from None
+    elif not ckpt.paths(cfg.out)[0].is_file():
+        raise DataError(f"--resume: {sp} is an older training state and its weights {ckpt.paths(cfg.out)[0]} are gone; "
+                        "train without --resume")
+    done = int(st["epoch"])
+    if done > cfg.epochs or (done == cfg.epochs and int(st.get("step", 0))):
+        raise ValueError(f"--resume: {cfg.out} is already trained for {done} epochs; pass --epochs >= {done}")
+    return st
+
+
+def _apply_state(st: dict, cfg: TrainConfig, model, opt, sched, steps_per_epoch: int):
+    """Optimizer, scheduler and RNG from the state; (epoch, step, elapsed seconds, that epoch's sums)."""
+    sp = state_path(cfg.out)
+    step = int(st.get("step", 0))
+    if step and (st.get("steps_per_epoch") != steps_per_epoch or st.get("batch_size") != cfg.batch_size
+                 or st.get("seed") != cfg.seed):
+        raise DataError(f"--resume: training state {sp} stopped mid-epoch with {st.get('steps_per_epoch')} steps per "
+                        f"epoch, batch size {st.get('batch_size')} and seed {st.get('seed')}; this run has "
+                        f"{steps_per_epoch}, {cfg.batch_size} and {cfg.seed}: resume with the same data, --batch-size, "
+                        "--limit-frames and --seed")
+    try:
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        if st.get("rng") is not None:
+            torch.set_rng_state(st["rng"])
+        sums = st.get("sums")
+        return int(st["epoch"]), step, float(st.get("elapsed_s", 0.0)), sums if step else None
+    except (ValueError, KeyError, TypeError, RuntimeError) as e:
+        raise DataError(f"--resume: training state {sp} does not fit this model and optimizer ({e}); "
+                        "delete it to train from scratch") from None
+
+
+def finished(cfg: TrainConfig, st: dict, model: OccupancyNet, console: Console | None) -> dict:
+    """A run that already did its ``cfg.epochs``: the checkpoint is made to match the state (a kill
+    may have come between the two files), nothing else is done; the summary says so."""
+    summary = dict(st.get("summary") or {})
+    if console is not None:
+        if "model" in st and not _checkpoint_matches(cfg.out, st):
+            ckpt.save(cfg.out, model, st.get("class_weights"), summary)
+            console.print(f"{cfg.out}: the checkpoint is rewritten from its training state (the last run ended "
+                          "between the two)")
+        console.print(f"{cfg.out} is already trained for {st['epoch']} of {cfg.epochs} epochs: nothing to do "
+                      f"(pass --epochs > {st['epoch']} to train on)")
+    if not summary:
+        try:
+            summary = dict(ckpt.read_config(cfg.out).get("training") or {})
+        except ValueError:
+            summary = {}
+    summary.setdefault("epochs_done", int(st["epoch"]))
+    summary.setdefault("duration_s", float(st.get("elapsed_s", 0.0)))
+    return {**summary, "already_done": True}
+
+
+def _checkpoint_matches(out: Path, st: dict) -> bool:
+    """The weights and config beside ``out`` are the ones the state was written with."""
+    from safetensors.torch import load_file
+
+    try:
+        meta = ckpt.read_config(out)
+        have = load_file(str(ckpt.paths(out)[0]))
+    except Exception:  # noqa: BLE001 - any damage: rewrite
+        return False
+    want = st["model"]
+    return ((meta.get("training") or {}).get("epochs_done") == (st.get("summary") or {}).get("epochs_done")
+            and set(have) == set(want) and all(torch.equal(have[k], want[k]) for k in want))
+
+
 def load_samples(cfg: TrainConfig, d: Dist, image_encoder, console: Console,
                  workers: int = 0) -> tuple[list[Sample], int, int]:
     """This rank's preprocessed frames, plus (frames skipped without GT, frames skipped as too sparse);
@@ -448,9 +580,17 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
     workers = default_workers(device, d.world) if cfg.workers is None else int(cfg.workers)
     if d.main:
         check_outputs(cfg.out)
+        for p in (*ckpt.paths(cfg.out), state_path(cfg.out)):
+            atomic.remove_stale(p)  # what a killed run was writing
     t_start = time.perf_counter()
     torch.manual_seed(cfg.seed)  # same initial weights on every rank (DDP also broadcasts them)
     model = OccupancyNet(cfg.model).to(device)
+    st = resume_state(cfg, model) if cfg.resume else None
+    if st is not None and int(st["epoch"]) >= cfg.epochs:  # finished: running the same command again is safe
+        summary = finished(cfg, st, model, console if d.main else None)
+        if d.world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+        return summary
 
     samples, no_gt, sparse = load_samples(cfg, d, model.image_encoder, console, workers)
     totals = _all_reduce(torch.tensor([len(samples), no_gt, sparse], dtype=torch.long), d)
@@ -477,28 +617,12 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total_steps) / max(total_steps, 1)))
     )
-    start_epoch, elapsed_before = 0, 0.0
-    if cfg.resume:
-        sp = state_path(cfg.out)
-        if not sp.is_file():
-            raise ValueError(f"--resume: no training state {sp} beside {cfg.out}; train without --resume first")
-        try:
-            ckpt.load_weights(model, cfg.out)
-        except (ValueError, DataError) as e:  # e names the file and what differs
-            raise DataError(f"--resume: {e}; pass the model switches of the run that wrote it "
-                            "(--cameras, --sweeps, --enc-channels, ...)") from None
-        st = load_state(sp)
-        try:
-            opt.load_state_dict(st["optimizer"])
-            sched.load_state_dict(st["scheduler"])
-            start_epoch, elapsed_before = int(st["epoch"]), float(st.get("elapsed_s", 0.0))
-        except (ValueError, KeyError, TypeError, RuntimeError) as e:
-            raise DataError(f"--resume: training state {sp} does not fit this model and optimizer ({e}); "
-                            "delete it to train from scratch") from None
-        if start_epoch >= cfg.epochs:
-            raise ValueError(f"--resume: {cfg.out} is already trained for {start_epoch} epochs; pass --epochs > {start_epoch}")
+    start_epoch, start_step, elapsed_before, acc_before = 0, 0, 0.0, None
+    if st is not None:
+        start_epoch, start_step, elapsed_before, acc_before = _apply_state(st, cfg, model, opt, sched, steps_per_epoch)
         if d.main:
-            console.print(f"resumed after epoch {start_epoch} of {cfg.epochs}")
+            where = f" at step {start_step} of {steps_per_epoch}" if start_step else ""
+            console.print(f"resumed after epoch {start_epoch} of {cfg.epochs}{where}")
 
     net = model
     if d.world > 1:
@@ -514,15 +638,27 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
     stopped_early = False
     with _progress(cfg.progress and d.main, console) as prog:
         task = prog.add_task("training", total=(cfg.epochs - start_epoch) * steps_per_epoch, info="")
+        prog.advance(task, start_step)
+        last_save = time.perf_counter()
         for epoch in range(start_epoch, cfg.epochs):
             model.train()
-            batches.set_epoch(epoch)
+            first = start_step if epoch == start_epoch else 0
+            batches.set_epoch(epoch, first)
             acc = torch.zeros(6, dtype=_acc_dtype(device), device=device)  # 5 step figures + steps
+            if first and acc_before is not None and d.main:  # the sums of all ranks so far, held once
+                acc += acc_before.to(device=device, dtype=acc.dtype)
             one = torch.ones(1, dtype=acc.dtype, device=device)
-            for step, hb in enumerate(loader):
+            rng_at_start = torch.get_rng_state()  # before the loader draws its seed: a resumed epoch draws the same
+            for step, hb in enumerate(loader, first):
                 x, t = to_device(hb, device)
                 acc += torch.cat([train_step(net, loss_fn, opt, sched, x, t, touch).to(acc.dtype), one])
                 prog.advance(task)
+                if step + 1 < steps_per_epoch and _state_due(cfg, step + 1, d.world, last_save):
+                    sums = _all_reduce(acc.clone(), d)  # a collective: due on every rank at the same step
+                    if d.main:
+                        save_state(cfg.out, _state(cfg, model, opt, sched, epoch, step + 1, sums, rng_at_start,
+                                                   elapsed_before + time.perf_counter() - t_train, steps_per_epoch))
+                    last_save = time.perf_counter()
                 if (step + 1) % LOG_EVERY == 0 or step + 1 == steps_per_epoch:
                     tot, _, tp, npred, ngt, n = acc.tolist()  # the one host read of the interval
                     info = (f"ep {epoch + 1}/{cfg.epochs} loss {tot / max(n, 1):.3f} "
@@ -558,10 +694,11 @@ def train(cfg: TrainConfig, console: Console | None = None) -> dict:
             stopped_early = bool(_all_reduce(stop, d, dist.ReduceOp.MAX if d.world > 1 else None).item())
             summary["stopped_early"] = stopped_early
             if d.main:
+                # the state first: it holds the weights too, so a kill before the checkpoint is written costs nothing
+                save_state(cfg.out, _state(cfg, model, opt, sched, epoch + 1, 0, None, torch.get_rng_state(),
+                                           elapsed, steps_per_epoch, weights, summary))
                 ckpt.save(cfg.out, model, weights, summary)
-                st = {"epoch": epoch + 1, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                      "elapsed_s": elapsed}
-                atomic.write_with(state_path(cfg.out), lambda tmp: torch.save(st, tmp))
+                last_save = time.perf_counter()
                 console.print(f"epoch {epoch + 1}/{cfg.epochs}: loss {loss:.4f} (semantic {history[-1]['sem_loss']:.4f}) "
                               f"train IoU {iou:.3f} lr {history[-1]['lr']:.2e} elapsed {elapsed / 60:.1f} min")
             if d.world > 1:

@@ -9,19 +9,27 @@ target. Every output gets the permissions a plain ``open()`` would give it (0666
 ``check_writable`` / ``ensure_dir`` are the preflight checks: they try what the write will do (create
 a file in the folder) instead of asking ``os.access``, which says yes to root on a read-only mount
 and no to nothing it should.
+
+A full disk (ENOSPC, a quota's EDQUOT, a file-size limit's EFBIG) while a file is written is one
+DataError naming the output (``disk_full``): the temporary file goes, the target stays as it was.
+A temporary's name carries its writer's pid, so that ``remove_stale`` can tidy the ones a killed
+process (SIGKILL runs no cleanup) left, and only those.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Callable, Iterator
 
 from occmodel.runtime.errors import DataError
 
-PARTIAL = ".partial"  # suffix of the temporary files; "<.name.XXXX.partial>" beside the target
+PARTIAL = ".partial"  # suffix of the temporary files; "<.name.PID.XXXX.partial>" beside the target
+FULL = (errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", errno.ENOSPC))  # the errors of "no room for this file"
 
 
 def umask() -> int:
@@ -32,6 +40,48 @@ def umask() -> int:
 
 def _why(e: OSError) -> str:
     return e.strerror or type(e).__name__
+
+
+def is_disk_full(e: BaseException) -> bool:
+    return isinstance(e, OSError) and e.errno in FULL
+
+
+def disk_full(shown: str, e: OSError) -> DataError:
+    """The one message of a write that found no room."""
+    what = "the file-size limit (ulimit -f) is reached" if e.errno == errno.EFBIG else "the disk is full"
+    return DataError(f"{shown}: cannot be written, {what} ({_why(e)}); free some space or choose another path "
+                     "(nothing was written there)")
+
+
+def pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's, alive
+        return True
+    return True
+
+
+def remove_stale(path: str | Path) -> int:
+    """Remove the temporaries of ``path`` whose writer is gone (a killed run's); returns how many."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    pat = re.compile(rf"^\.{re.escape(path.name)}\.(\d+)\..*{re.escape(PARTIAL)}$")
+    n = 0
+    try:
+        entries = list(folder.iterdir())
+    except OSError:
+        return 0
+    for p in entries:
+        m = pat.match(p.name)
+        if m and not pid_alive(int(m.group(1))):
+            with contextlib.suppress(OSError):
+                p.unlink()
+                n += 1
+    return n
 
 
 def _probe(folder: Path, shown: str) -> None:
@@ -97,18 +147,38 @@ def atomic_path(path: str | Path, shown: str | None = None) -> Iterator[Path]:
     shown = shown or str(path)
     folder = path.parent if str(path.parent) else Path(".")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=PARTIAL, dir=folder)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=PARTIAL, dir=folder)
     except OSError as e:
+        if is_disk_full(e):
+            raise disk_full(shown, e) from None
         raise DataError(f"{shown}: cannot write in {folder} ({_why(e)}); choose another path") from None
     os.close(fd)
     try:
         yield Path(tmp)
         os.chmod(tmp, 0o666 & ~umask())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        full = full_disk_cause(e)
+        if full is not None:
+            raise disk_full(shown, full) from None
         raise
+
+
+def full_disk_cause(e: BaseException) -> OSError | None:
+    """The ENOSPC/EFBIG/EDQUOT behind ``e`` (itself, or what a library wrapped: its cause or context),
+    or None."""
+    seen = 0
+    while e is not None and seen < 8:
+        if is_disk_full(e):
+            return e  # type: ignore[return-value]
+        text = str(e)
+        for code in FULL:  # a library's own error type carrying the OS message (safetensors, rerun)
+            if os.strerror(code) in text:
+                return OSError(code, os.strerror(code))
+        e, seen = e.__cause__ or e.__context__, seen + 1
+    return None
 
 
 def write_with(path: str | Path, write: Callable[[Path], object], shown: str | None = None) -> Path:

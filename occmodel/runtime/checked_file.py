@@ -40,3 +40,18 @@ def read(path: Path, magic: bytes, key: dict) -> tuple[dict, memoryview] | None:
         return header, body
     except (ValueError, TypeError, UnicodeDecodeError):
         return None
+
+
+def read_header(path: Path) -> dict | None:
+    """The JSON header of a checked file of any magic, read without the body (for listing caches);
+    None when it is not one."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+            n = int.from_bytes(head[8:16], "little")
+            if len(head) < 16 or n > 1 << 26:
+                return None
+            header = json.loads(f.read(n))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    return header if isinstance(header, dict) else None
