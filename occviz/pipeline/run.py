@@ -132,7 +132,7 @@ def record(ds, items: list[Item], sources=None, region: str = DEFAULT_REGION, *,
     ``summary``: the document, or a function of the run's stats (None: no document). ``wrap`` puts a
     filter in front of the sink. ``done``: results already made, by sample token (a ranking's), used
     instead of predicting those frames again."""
-    from occviz.sinks.rerun.sink import RerunSink, open_recording
+    from occviz.sinks.rerun.sink import RecordingFile, RerunSink, open_recording
     from occviz.system.outputs import atomic_output
 
     if not items:
@@ -157,7 +157,8 @@ def record(ds, items: list[Item], sources=None, region: str = DEFAULT_REGION, *,
     if save is None:
         return stream(RerunSink(open_recording(name, viewer_uri=viewer(), blueprint=blueprint)))
     with atomic_output(Path(save)) as tmp:
-        return stream(RerunSink(open_recording(name, save=tmp, blueprint=blueprint)))
+        rec = open_recording(name)
+        return stream(RerunSink(rec, RecordingFile(rec, tmp, blueprint)))
 
 
 def write_recording(ds, items: list[Item], path: str | Path, sources=None, region: str = DEFAULT_REGION, **kw) -> RecordStats:

@@ -67,8 +67,8 @@ def voxel_grid(v: Voxels) -> rr.VoxelGridMap:
 class RerunSink:
     """Streams frames to one Rerun recording: spawned viewer, web viewer, or an .rrd file."""
 
-    def __init__(self, recording: rr.RecordingStream):
-        self.rec = recording
+    def __init__(self, recording: rr.RecordingStream, file: "RecordingFile | None" = None):
+        self.rec, self.file = recording, file
         self.rec.log(names.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._optional: set[str] = set()  # paths of layers a frame may lack (boxes, arrows), logged last frame
         self._now: set[str] = set()
@@ -163,7 +163,28 @@ class RerunSink:
 
     def close(self) -> None:
         self.rec.flush()
+        if self.file is not None:
+            self.file.close()
         self.rec.disconnect()
+
+
+class RecordingFile:
+    """A recording's bytes written to ``path`` by this process when it is complete: a full disk is then an
+    OSError at the write that found no room, where Rerun's own file sink reports it only as a log line of
+    its writer thread and leaves the file short. The encoded recording is held in memory until then (about
+    the size of the .rrd); the stream is read once, since Rerun 0.47 closes a binary stream's footer at
+    each read."""
+
+    def __init__(self, rec: rr.RecordingStream, path: Path, blueprint=None):
+        self.stream = rr.binary_stream(recording=rec)  # before anything is logged
+        if blueprint is not None:
+            rr.send_blueprint(blueprint, make_active=False, make_default=True, recording=rec)
+        self.path = path
+
+    def close(self) -> None:
+        data = self.stream.read(flush=True) or b""
+        with open(self.path, "wb") as out:
+            out.write(data)
 
 
 def has_display() -> bool:
