@@ -160,7 +160,7 @@ def atomic_path(path: str | Path, shown: str | None = None) -> Iterator[Path]:
     except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        full = full_disk_cause(e)
+        full = None if isinstance(e, DataError) else full_disk_cause(e)  # a DataError names its output already
         if full is not None:
             raise disk_full(shown, full) from None
         raise
@@ -177,7 +177,7 @@ def full_disk_cause(e: BaseException) -> OSError | None:
         for code in FULL:  # a library's own error type carrying the OS message (safetensors, rerun)
             if os.strerror(code) in text:
                 return OSError(code, os.strerror(code))
-        e, seen = e.__cause__ or e.__context__, seen + 1
+        e, seen = e.__cause__ or (None if e.__suppress_context__ else e.__context__), seen + 1
     return None
 
 
