@@ -97,6 +97,32 @@ def show_listing(listing, json_out: Optional[Path]) -> None:
         write_json(listing.to_json(), json_out)
 
 
+@app.command("cache")
+@friendly
+def cache_cmd(clear: bool = typer.Option(False, "--clear", help="remove the table indexes and ground-truth rays (rebuilt when "
+                                         "needed); with --stale only what belongs to data that is gone"),
+              everything: bool = typer.Option(False, "--all", help="with --clear: the embedded dataset too"),
+              stale: bool = typer.Option(False, "--stale", help="with --clear: only entries of data that is gone, "
+                                         "killed runs' temporaries and older generators' datasets"),
+              json_out: Optional[Path] = JsonOut):
+    """What the user cache holds (table indexes, ground-truth rays, the embedded dataset): for which data, size, age."""
+    from occmodel.data.cache import default_dataroot
+    from occmodel.runtime import caches
+
+    if everything and stale:
+        raise DataError("--all and --stale: give one (what --clear removes)")
+    if (everything or stale) and not clear:
+        raise DataError("--all and --stale say what --clear removes; add --clear")
+    current = (default_dataroot(),)
+    if clear:
+        done = caches.clear(scope="all" if everything else "stale" if stale else "derived", current_datasets=current)
+        out.print(f"removed {done['removed']} entries ({caches.size_text(done['bytes'])}) from {caches.cache_root()}",
+                  highlight=False, soft_wrap=True)
+        return
+    check_json(json_out)
+    show_listing(caches.listing(current_datasets=current), json_out)
+
+
 @app.command("list")
 @friendly
 def list_scenes(dataroot: Optional[Path] = DataRoot, version: Optional[str] = Version, occ_root: Optional[Path] = OccRoot,

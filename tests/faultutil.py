@@ -29,10 +29,11 @@ runpy.run_module(program + ".cli", run_name="__main__")
 """
 
 
-def run_killed_at(suffix: str, nth: int, program: str, *args, timeout: float = 600) -> subprocess.CompletedProcess:
+def run_killed_at(suffix: str, nth: int, program: str, *args, timeout: float = 600,
+                  env: dict | None = None) -> subprocess.CompletedProcess:
     """``PROGRAM ARGS``, SIGKILLed just before its ``nth`` publication of a ``*suffix`` file."""
     return subprocess.run([sys.executable, "-c", _KILL_AT, suffix, str(nth), program, *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout, env=ENV)
+                          capture_output=True, text=True, timeout=timeout, env=env or ENV)
 
 
 def run_disk_limited(limit_bytes: int, program: str, *args, cwd=None, timeout: float = 600,

@@ -76,8 +76,9 @@ def _entry(kind: str, p: Path) -> Entry | None:
     if m:
         return Entry("temporary", p, "", "", st.st_size, st.st_mtime, not pid_alive(int(m.group(2))))
     header = checked_file.read_header(p) or {}
-    source = str(header.get("source") or "")
-    dataset = str(header.get("dataset") or source)
+    # files written before headers named their source: the labels file ("path") or table folder ("table_dir")
+    source = str(header.get("source") or header.get("path") or header.get("table_dir") or "")
+    dataset = str(header.get("dataset") or "")
     return Entry(kind, p, source, dataset, st.st_size, st.st_mtime, bool(source) and not os.path.exists(source))
 
 
@@ -178,9 +179,29 @@ def age(seconds: float) -> str:
     return f"{seconds:.0f} s"
 
 
-def listing(root: Path | None = None, current_datasets: tuple[Path, ...] = ()) -> list[dict]:
-    """One row per kind and dataset: what, for which data, how many files, size, age of the newest,
-    and whether the data is gone."""
+def listing(root: Path | None = None, current_datasets: tuple[Path, ...] = ()):
+    """A ``Listing`` (table and JSON): one row per kind and dataset: what, for which data, how many
+    files, size, age of the newest, and whether the data is gone."""
+    from occmodel.runtime.console import Column, Listing
+
+    root = root or cache_root()
+    rows = _rows(root, current_datasets)
+    total = sum(r["bytes"] for r in rows)
+    return Listing(f"cache {root}", [
+        Column("kind"), Column("dataset"), Column("files", right=True), Column("bytes", "size", size_text, right=True),
+        Column("age", "newest"), Column("stale", fmt=lambda v: "gone: pruned next" if v else "")],
+        rows, caption=f"{size_text(total)} in all; derived caches bounded by OCCVIZ_CACHE_MAX_GB "
+                      f"({max_bytes() / 1e9:g} GB)")
+
+
+def size_text(n: int) -> str:
+    for unit, k in (("GB", 1e9), ("MB", 1e6), ("KB", 1e3)):
+        if n >= k:
+            return f"{n / k:.1f} {unit}"
+    return f"{n} B"
+
+
+def _rows(root: Path, current_datasets: tuple[Path, ...]) -> list[dict]:
     groups: dict[tuple[str, str, bool], list[Entry]] = {}
     for e in entries(root, current_datasets):
         groups.setdefault((e.kind, e.dataset, e.stale), []).append(e)
