@@ -26,6 +26,7 @@ import threading
 import time
 from pathlib import Path
 
+from occmodel.runtime.atomic import pid_alive
 from occmodel.runtime.caches import cache_root
 from occmodel.runtime.errors import OutputExistsError
 from occmodel.data.synth import GENERATOR_VERSION, generate
@@ -69,20 +70,8 @@ def _remove_stale(root: Path) -> None:
     pat = re.compile(rf"^\.{re.escape(root.name)}\.(partial|preview)-(\d+)-")
     for p in root.parent.iterdir() if root.parent.is_dir() else ():
         m = pat.match(p.name)
-        if m and p.is_dir() and not _alive(int(m.group(2))):
+        if m and p.is_dir() and not pid_alive(int(m.group(2))):
             shutil.rmtree(p, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _install(tmp: Path, root: Path) -> Path:
