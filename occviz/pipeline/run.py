@@ -158,7 +158,8 @@ def record(ds, items: list[Item], sources=None, region: str = DEFAULT_REGION, *,
         return stream(RerunSink(open_recording(name, viewer_uri=viewer(), blueprint=blueprint)))
     with atomic_output(Path(save)) as tmp:
         rec = open_recording(name)
-        return stream(RerunSink(rec, RecordingFile(rec, tmp, blueprint)))
+        with RecordingFile(rec, tmp, blueprint) as file:
+            return stream(RerunSink(rec, file))
 
 
 def write_recording(ds, items: list[Item], path: str | Path, sources=None, region: str = DEFAULT_REGION, **kw) -> RecordStats:

@@ -186,6 +186,14 @@ class RecordingFile:
         with open(self.path, "wb") as out:
             out.write(data)
 
+    def __enter__(self) -> "RecordingFile":
+        return self
+
+    def __exit__(self, kind, value, tb) -> None:
+        if kind is not None:  # abandoned: what was encoded goes nowhere, without Rerun's warning about dropping it
+            with contextlib.suppress(Exception):
+                self.stream.read(flush=True)
+
 
 def has_display() -> bool:
     """Can a native viewer window open here? (Linux needs X11 or Wayland.)"""
