@@ -76,3 +76,17 @@ def test_running_a_finished_command_again_does_nothing_and_exits_0(small_dataset
     assert r.returncode == 0, r.stdout + r.stderr
     assert "already trained for 2 of 2 epochs: nothing to do" in r.stdout
     assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+
+
+def test_a_killed_predict_resumes_to_the_files_of_an_uninterrupted_one(small_dataset, tiny_checkpoint, tmp_path):
+    args = ("predict", "--data", small_dataset, "--checkpoint", tiny_checkpoint, "--split", "train", "--limit", 3)
+    whole = tmp_path / "whole"
+    assert run_cli("occmodel", *args, "--out", whole).returncode == 0
+    out = tmp_path / "killed"
+    r = run_killed_at(".npz", 2, "occmodel", *args, "--out", out)  # the second file written, not yet published
+    assert r.returncode == -signal.SIGKILL, r.stdout + r.stderr
+    assert len([p for p in out.iterdir() if p.suffix == ".npz"]) == 1
+    r = run_cli("occmodel", *args, "--out", out)
+    assert r.returncode == 0, r.stderr
+    published = {p.name: p.read_bytes() for p in out.iterdir() if not p.name.endswith(PARTIAL)}
+    assert published == {p.name: p.read_bytes() for p in whole.iterdir()}
