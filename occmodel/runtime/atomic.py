@@ -48,9 +48,12 @@ def is_disk_full(e: BaseException) -> bool:
 
 def disk_full(shown: str, e: OSError) -> DataError:
     """The one message of a write that found no room."""
-    what = "the file-size limit (ulimit -f) is reached" if e.errno == errno.EFBIG else "the disk is full"
-    return DataError(f"{shown}: cannot be written, {what} ({_why(e)}); free some space or choose another path "
-                     "(nothing was written there)")
+    if e.errno == errno.EFBIG:
+        what, do = "the file-size limit (ulimit -f) is reached", "raise the limit"
+    else:
+        what, do = "the disk is full", "free some space"
+    return DataError(f"{shown}: cannot be written, {what} ({_why(e)}); {do} or choose another path "
+                     "(nothing partial is left there)")
 
 
 def pid_alive(pid: int) -> bool:
