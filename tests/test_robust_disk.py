@@ -85,3 +85,21 @@ def test_a_cache_that_cannot_be_written_is_said_once_and_the_figures_are_the_sam
     assert not rays.is_dir() or list(rays.iterdir()) == []
     a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("clean", "full"))
     assert a["rayiou"] == b["rayiou"] and a["confusion"] == b["confusion"]
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full here (the device whose writes fail with ENOSPC)")
+def test_a_write_that_finds_the_disk_full_is_one_line_and_leaves_nothing(tmp_path):
+    from occmodel.runtime import atomic
+    from occmodel.runtime.errors import DataError
+
+    (tmp_path / "out.bin").write_bytes(b"before")
+
+    def write(_tmp):
+        with open("/dev/full", "wb") as f:  # the kernel's own ENOSPC
+            f.write(b"x")
+            f.flush()
+
+    with pytest.raises(DataError) as e:
+        atomic.write_with(tmp_path / "out.bin", write, "out.bin")
+    assert str(e.value).startswith("out.bin: cannot be written, the disk is full (No space left on device)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"] and (tmp_path / "out.bin").read_bytes() == b"before"
