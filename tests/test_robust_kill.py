@@ -49,6 +49,7 @@ def partials(folder: Path) -> list[str]:
 @pytest.mark.parametrize("suffix, nth, where", [
     (".state.pt", 2, "mid-epoch"),  # epoch 1's second state lies written but unpublished: resume after step 1
     (".safetensors", 1, "between epochs"),  # epoch 1's state published, its weights not
+    pytest.param(".json", 1, "between the weights and their config", marks=pytest.mark.slow),  # no config yet
     pytest.param(".json", 2, "at the end", marks=pytest.mark.slow),  # the last epoch's state and weights published, the config not
 ])
 def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(small_dataset, tmp_path, uninterrupted,
@@ -60,7 +61,8 @@ def test_a_killed_run_resumes_to_the_weights_of_an_uninterrupted_one(small_datas
     st = state(out)
     steps = st["steps_per_epoch"]
     assert steps >= 2
-    assert (st["epoch"], st["step"]) == {"mid-epoch": (0, 1), "between epochs": (1, 0), "at the end": (2, 0)}[where]
+    assert (st["epoch"], st["step"]) == {"mid-epoch": (0, 1), "between epochs": (1, 0),
+                                         "between the weights and their config": (1, 0), "at the end": (2, 0)}[where]
 
     r = run_cli("occmodel", *train_args(small_dataset, out, "--resume"))
     assert r.returncode == 0, r.stdout + r.stderr

@@ -413,7 +413,7 @@ def resume_state(cfg: TrainConfig, model: OccupancyNet) -> dict:
     sp = state_path(cfg.out)
     if not sp.is_file():
         raise ValueError(f"--resume: no training state {sp} beside {cfg.out}; train without --resume first")
-    if ckpt.paths(cfg.out)[0].is_file() or ckpt.paths(cfg.out)[1].is_file():
+    if all(p.is_file() for p in ckpt.paths(cfg.out)):  # a kill between the two files leaves one: the state has it
         try:
             ckpt.load_weights(model, cfg.out)
         except (ValueError, DataError) as e:  # e names the file and what differs
