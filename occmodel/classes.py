@@ -55,6 +55,16 @@ PALETTE = np.array(
 
 CLASS_INDEX = {name: i for i, name in enumerate(CLASS_NAMES)}
 
+# nuScenes box categories -> class names: the devkit's category_to_detection_name
+# (nuscenes/eval/detection/utils.py), whose names are Occ3D's; every other category is Occ3D's "others"
+DETECTION_NAMES = {
+    "movable_object.barrier": "barrier", "vehicle.bicycle": "bicycle", "vehicle.bus.bendy": "bus", "vehicle.bus.rigid": "bus",
+    "vehicle.car": "car", "vehicle.construction": "construction_vehicle", "vehicle.motorcycle": "motorcycle",
+    "human.pedestrian.adult": "pedestrian", "human.pedestrian.child": "pedestrian",
+    "human.pedestrian.construction_worker": "pedestrian", "human.pedestrian.police_officer": "pedestrian",
+    "movable_object.trafficcone": "traffic_cone", "vehicle.trailer": "trailer", "vehicle.truck": "truck",
+}
+
 
 # OpenOcc v2 (the CVPR 2024 occupancy-and-flow track): Occ3D's classes less "others", free = 16.
 OPENOCC_V2_NAMES: tuple[str, ...] = (

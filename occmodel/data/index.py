@@ -307,32 +307,17 @@ def cache_path(table_dir: Path) -> Path:
 
 def save(path: Path, index: TableIndex, stats: dict, table_dir: Path) -> None:
     """Write the index atomically: a temporary file in the same folder, renamed into place."""
-    arrays, body, offset = [], [], 0
-    for name, arr in index.parts().items():
-        arr = np.ascontiguousarray(arr)
-        pad = (-offset) % 64
-        body.append(b"\0" * pad)
-        offset += pad
-        arrays.append([name, arr.dtype.str, list(arr.shape), offset, arr.nbytes])
-        body.append(arr.tobytes())
-        offset += arr.nbytes
-    blob = b"".join(body)
-    checked_file.write(path, MAGIC, {"format": FORMAT, "tables": stats, "table_dir": str(table_dir.resolve()),
-                                     "arrays": arrays, "meta": index.meta}, blob)
+    checked_file.write_arrays(path, MAGIC, {"format": FORMAT, "tables": stats, "table_dir": str(table_dir.resolve()),
+                                            "meta": index.meta}, index.parts())
 
 
 def load(path: Path, stats: dict, table_dir: Path) -> TableIndex | None:
     """The cached index, or None when it is absent, for other tables, or damaged in any way."""
-    got = checked_file.read(path, MAGIC, {"format": FORMAT, "tables": stats, "table_dir": str(table_dir.resolve())})
+    got = checked_file.read_arrays(path, MAGIC, {"format": FORMAT, "tables": stats, "table_dir": str(table_dir.resolve())})
     if got is None:
         return None
-    header, body = got
+    header, parts = got
     try:
-        parts = {}
-        for name, dtype, shape, offset, nbytes in header["arrays"]:
-            if offset + nbytes > len(body):
-                return None
-            parts[name] = np.frombuffer(body[offset : offset + nbytes], dtype=np.dtype(dtype)).reshape(shape)
         return TableIndex.from_parts(header["meta"], parts)
     except (ValueError, KeyError, TypeError):
         return None

@@ -267,6 +267,23 @@ class NuScenes:
         row = int(rows[LIDAR_COL])
         return self._pose(row), self._extrinsic(row)
 
+    def calibration(self, sample_token: str) -> tuple[int, dict[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]]]:
+        """(the keyframe's LiDAR timestamp in µs, {camera channel: (cam_to_ego 4x4, K 3x3, (H, W))}) from the
+        tables alone (no sensor file is read), for the cameras the keyframe has: what a computation over
+        camera frusta in the ego frame needs."""
+        _, _, rows = self._keyframe_rows(sample_token)
+        cams = {}
+        for c, ch in enumerate(CAMERAS):
+            row = int(rows[c])
+            if row == NO_ROW:
+                continue
+            K = self.index.calib_K[self.index.sd_calib[row]]
+            if np.isnan(K).any():
+                continue
+            w, h = (int(v) for v in self.index.sd_wh[row])
+            cams[ch] = (self._extrinsic(row), np.array(K), (h, w) if w > 0 and h > 0 else DEFAULT_HW)
+        return int(self.index.sd_timestamp[int(rows[LIDAR_COL])]), cams
+
     def boxes(self, sample_token: str) -> list[Box]:
         """The keyframe's 3D boxes in its ego frame at the LiDAR timestamp (empty where the tables have
         none); a reference in its annotations that does not resolve is a DataError naming the row."""

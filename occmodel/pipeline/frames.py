@@ -49,6 +49,11 @@ def split_items(ds, split: str, limit: int | None = None) -> list[Item]:
     return items[:limit] if limit else items
 
 
+def dataset_items(ds) -> list[tuple[str, Item]]:
+    """Every keyframe of every scene of ``ds``, scene by scene: (scene name, item) pairs."""
+    return [(rec.name, it) for rec in ds.scenes for it in scene_items(ds, rec.token)]
+
+
 # --- what is scored per frame ----------------------------------------------------------------------
 @dataclass(frozen=True)
 class Scoring:

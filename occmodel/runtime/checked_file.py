@@ -40,3 +40,40 @@ def read(path: Path, magic: bytes, key: dict) -> tuple[dict, memoryview] | None:
         return header, body
     except (ValueError, TypeError, UnicodeDecodeError):
         return None
+
+
+def write_arrays(path: Path, magic: bytes, header: dict, parts: dict) -> None:
+    """``parts`` ({name: numpy array}) as one body, each array 64-byte aligned, its dtype, shape and place
+    listed in the header under ``arrays``; read back with :func:`read_arrays`."""
+    import numpy as np
+
+    arrays, body, offset = [], [], 0
+    for name, arr in parts.items():
+        arr = np.ascontiguousarray(arr)
+        pad = (-offset) % 64
+        body.append(b"\0" * pad)
+        offset += pad
+        arrays.append([name, arr.dtype.str, list(arr.shape), offset, arr.nbytes])
+        body.append(arr.tobytes())
+        offset += arr.nbytes
+    write(path, magic, {**header, "arrays": arrays}, b"".join(body))
+
+
+def read_arrays(path: Path, magic: bytes, key: dict) -> tuple[dict, dict] | None:
+    """(header, {name: read-only array viewing the file's bytes}) of a file :func:`write_arrays` wrote whose
+    header agrees with ``key``; None for anything else (see :func:`read`)."""
+    import numpy as np
+
+    got = read(path, magic, key)
+    if got is None:
+        return None
+    header, body = got
+    try:
+        parts = {}
+        for name, dtype, shape, offset, nbytes in header["arrays"]:
+            if offset + nbytes > len(body):
+                return None
+            parts[name] = np.frombuffer(body[offset : offset + nbytes], dtype=np.dtype(dtype)).reshape(shape)
+        return header, parts
+    except (ValueError, KeyError, TypeError):
+        return None

@@ -20,17 +20,9 @@ import cv2
 import numpy as np
 
 from occmodel import geometry
-from occmodel.classes import CLASS_INDEX, PALETTE
+from occmodel.classes import CLASS_INDEX, DETECTION_NAMES, PALETTE
 from occviz.layers.shapes import Arrows, Lines2D
 
-# the devkit's category_to_detection_name (nuscenes/eval/detection/utils.py), whose names are Occ3D's
-DETECTION_NAMES = {
-    "movable_object.barrier": "barrier", "vehicle.bicycle": "bicycle", "vehicle.bus.bendy": "bus", "vehicle.bus.rigid": "bus",
-    "vehicle.car": "car", "vehicle.construction": "construction_vehicle", "vehicle.motorcycle": "motorcycle",
-    "human.pedestrian.adult": "pedestrian", "human.pedestrian.child": "pedestrian",
-    "human.pedestrian.construction_worker": "pedestrian", "human.pedestrian.police_officer": "pedestrian",
-    "movable_object.trafficcone": "traffic_cone", "vehicle.trailer": "trailer", "vehicle.truck": "truck",
-}
 OTHERS_COLOR = np.array([170, 170, 170], np.uint8)  # "others" is black in the palette: invisible on a dark view
 INSTANCE_CHARS = 6  # of the instance token in a label: enough to tell a frame's objects apart
 MIN_DEPTH = 1.0  # box_in_image: a corner counts as visible beyond this depth (metres)
