@@ -258,6 +258,92 @@ def worst(
 
 @app.command()
 @friendly
+def find(
+    has: Optional[list[str]] = typer.Option(None, "--has", help="a class the keyframe holds (repeatable: all of them), e.g. bus"),
+    within: Optional[float] = typer.Option(None, "--within", help="only what lies within 20 or 40 m of the ego (a distance band edge)"),
+    in_view: bool = typer.Option(False, "--in-view", help="only what some camera sees (its centre projects into an image)"),
+    camera: Optional[str] = typer.Option(None, "--camera", help="only what this camera sees, e.g. CAM_FRONT (implies --in-view)"),
+    min_voxels: int = typer.Option(1, "--min-voxels", help="at least this many voxels of each --has class"),
+    outside_mask: bool = typer.Option(False, "--outside-mask", help="count voxels outside mask_camera (default: inside it)"),
+    box: Optional[list[str]] = typer.Option(None, "--box", help="a 3D box of this nuScenes category (vehicle.car), prefix (vehicle) "
+                                            "or Occ3D class (car); repeatable"),
+    scene_desc: Optional[str] = typer.Option(None, "--scene-desc", help="the scene description holds this text (case-insensitive), e.g. night"),
+    scene_name: Optional[str] = typer.Option(None, "--scene", help="only this scene (name or token)"),
+    split: Optional[str] = typer.Option(None, "--split", help="only this split: train or val"),
+    where: Optional[list[str]] = typer.Option(None, "--where", help="FIELD OP NUMBER [and ...]: voxels.<class>, boxes.<name>, and with "
+                                              "--pred/--checkpoint miou, iou, rayiou, <class>_iou (fractions), e.g. \"miou < 0.3\""),
+    limit: Optional[int] = typer.Option(None, "--limit", help="at most this many matches (the first, in the dataset's order)"),
+    dataroot: Optional[Path] = DataRoot,
+    version: Optional[str] = Version,
+    occ_root: Optional[Path] = OccRoot,
+    checkpoint: Optional[Path] = Checkpoint,
+    device: str = Device,
+    pred: Optional[list[Path]] = typer.Option(None, "--pred", help="predictions to score for --where's score fields (a folder, "
+                                              "either layout); the recording and pictures show them too"),
+    region: str = Region,
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the matches as JSON to this file ('-': stdout, instead of the table)"),
+    out_file: Optional[Path] = typer.Option(None, "--out", help="record the matches to this .rrd, in match order (rank timeline)"),
+    session_out: Optional[Path] = typer.Option(None, "--session", help="write a session file (sessions/*.toml) listing the matches"),
+    render_dir: Optional[Path] = typer.Option(None, "--render", help="draw a PNG per match into this folder (occviz render's pictures)"),
+):
+    """The keyframes that hold what you look for: classes by distance, camera and mask, 3D boxes, scene
+    descriptions, and with predictions their scores. Answered from a content index of the dataset (built once,
+    cached). Query options and fields: docs/find.md."""
+    from occmodel.pipeline.query import Query, check_values, parse_where
+    from occmodel.runtime.atomic import check_writable
+    from occmodel.runtime.console import count, print_table, write_json
+    from occviz.pipeline.dataset import open_dataset
+    from occviz.pipeline.find import find as run_find, find_json, find_listing, render_found, write_found
+
+    check_region(region)
+    q = check_values(Query(has=tuple(has or ()), within=within, in_view=in_view, camera=camera, min_voxels=min_voxels,
+                           outside_mask=outside_mask, box=tuple(box or ()), scene_desc=scene_desc, scene=scene_name, split=split,
+                           where=tuple(c for w in where or () for c in parse_where(w)), limit=limit))
+    check_json(json_out)
+    for path, opt, example in ((out_file, "--out", "found.rrd"), (session_out, "--session", "found.toml")):
+        if path is not None:
+            check_writable(path, f"{opt} {path}", example=example)
+    if render_dir is not None and render_dir.exists() and (not render_dir.is_dir() or any(render_dir.iterdir())):
+        raise DataError(f"--render {render_dir}: {'is a file' if not render_dir.is_dir() else 'the folder is not empty'}; give a new or empty folder")
+    if pred and checkpoint is not None:
+        raise DataError("--checkpoint and --pred: choose one (a model to run, or folders of predictions)")
+    ds = open_dataset(dataroot, version, occ_root)
+    sources = None
+    if pred or checkpoint is not None or q.needs_scores:
+        from occviz.pipeline.sources import open_sources
+
+        sources = open_sources(False, checkpoint, device, pred or (), ())
+        announce(sources, ds)
+    found = run_find(ds, q, sources, region)
+    to_stdout = json_out is not None and str(json_out) == "-"
+    if not to_stdout:
+        print_table(out, find_listing(found).table())
+    if json_out is not None:
+        write_json(find_json(found), json_out)
+    say = err if to_stdout else out
+    wanted = [p for p in (out_file, session_out, render_dir) if p is not None]
+    if not found.matches:
+        if wanted:
+            say.print(f"no keyframe matches: nothing written to {', '.join(map(str, wanted))}", soft_wrap=True, highlight=False, markup=False)
+        return
+    if out_file is not None:
+        stats = write_found(ds, found, out_file, sources, region)
+        say.print(f"wrote {count(stats.frames, 'keyframe')} to {out_file} (rank timeline: match order)", soft_wrap=True,
+                  highlight=False, markup=False)
+    if session_out is not None:
+        from occmodel.runtime.atomic import write_text
+        from occviz.sessions import matches_session
+
+        write_text(session_out, matches_session(session_out.stem, q.text(), [m.sample_token for m in found.matches], dataroot,
+                                                version, occ_root, tuple(pred or ()), checkpoint, model=sources is not None))
+        say.print(f"wrote {session_out} (occviz session {session_out})", soft_wrap=True, highlight=False, markup=False)
+    if render_dir is not None:
+        stats = render_found(ds, found, render_dir, sources, region)
+        say.print(f"wrote {count(stats.frames, 'picture')} to {render_dir}", soft_wrap=True, highlight=False, markup=False)
+
+
+@app.command()
+@friendly
 def session(
     path: Path = typer.Argument(..., help="a session file, e.g. sessions/demo.toml"),
     dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="override the session's data source with this nuScenes root"),

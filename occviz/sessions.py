@@ -4,9 +4,10 @@
     description = "..."                # optional
     [data]
     source = "embedded"                # or "folder", with dataroot (and optional version, occ_root)
-    [select]                           # exactly one of scenes / samples / worst
+    [select]                           # exactly one of scenes / samples / worst / find
     scenes = ["scene-0001"]            # names or tokens, or "first" / "all"
     samples = ["<sample token>", ...]  # these keyframes, in this order (the rank timeline)
+    find = "--has bus --within 20"     # the keyframes an `occviz find` query matches (docs/find.md)
     frames = 10                        # at most this many keyframes per scene (scenes only)
     worst = { split = "val", top = 8, by = "miou", night_only = true }   # by: miou | rayiou | mave | occscore | class:<name>
     [model]
@@ -101,6 +102,7 @@ class Session:
     scenes: tuple[str, ...] | str | None = None  # names/tokens, or "first" / "all"
     samples: tuple[str, ...] | None = None
     worst: Worst | None = None
+    find: str | None = None  # an occviz find query (its options as text)
     frames: int | None = None
     model: bool = True
     checkpoint: Path | None = None  # None = the bundled checkpoint
@@ -138,7 +140,7 @@ class Session:
 SCHEMA: dict[str, dict[str, type | tuple]] = {
     "": {"name": str, "description": str},
     "data": {"source": str, "dataroot": str, "version": str, "occ_root": str},
-    "select": {"scenes": (list, str), "samples": list, "frames": int, "worst": dict},
+    "select": {"scenes": (list, str), "samples": list, "frames": int, "worst": dict, "find": str},
     "select.worst": {"split": str, "top": int, "by": str, "night_only": bool},
     "model": {"enabled": bool, "checkpoint": str, "pred": (str, list), "pred_names": list, "device": str, "precision": str,
               "region": str},
@@ -202,9 +204,9 @@ def parse_session(text: str, path: str = "<session>") -> Session:
     kw["version"] = data.get("version")
     kw["occ_root"] = Path(data["occ_root"]) if "occ_root" in data else None
 
-    chosen = [k for k in ("scenes", "samples", "worst") if k in select]
+    chosen = [k for k in ("scenes", "samples", "worst", "find") if k in select]
     if len(chosen) != 1:
-        raise SessionError(f"{path}: [select] needs exactly one of scenes, samples, worst (found {', '.join(chosen) or 'none'})")
+        raise SessionError(f"{path}: [select] needs exactly one of scenes, samples, worst, find (found {', '.join(chosen) or 'none'})")
     if "scenes" in select:
         sc = select["scenes"]
         if isinstance(sc, str):
@@ -217,6 +219,14 @@ def parse_session(text: str, path: str = "<session>") -> Session:
     if "worst" in select:
         _check_keys(path, "select.worst", select["worst"])
         kw["worst"] = Worst(**select["worst"])
+    if "find" in select:
+        from occmodel.pipeline.query import parse_query
+
+        try:
+            parse_query(select["find"], "select.find")
+        except DataError as e:
+            raise SessionError(f"{path}: {e}") from None
+        kw["find"] = select["find"]
     if "frames" in select:
         kw["frames"] = select["frames"]
 
@@ -318,10 +328,13 @@ def _check(s: Session) -> None:
             raise SessionError(f"{p}: select.worst ranks frames by the model's IoU; it needs model.enabled = true")
         if s.frames is not None:
             raise SessionError(f"{p}: select.frames applies to scenes, not to worst (use worst.top)")
+    if s.find is not None and s.frames is not None:
+        raise SessionError(f"{p}: select.frames applies to scenes, not to find (use --limit N in the query)")
     if s.samples is not None and s.frames is not None and s.backend == "rerun":
         raise SessionError(f"{p}: select.frames does not apply to a list of samples recorded with rerun (each sample is one frame)")
     if s.backend == "viser" and s.render is None:
-        one = (isinstance(s.scenes, tuple) and len(s.scenes) == 1) or s.scenes == "first" or (s.samples is not None and len(s.samples) == 1)
+        one = (isinstance(s.scenes, tuple) and len(s.scenes) == 1) or s.scenes == "first" or (s.samples is not None and len(s.samples) == 1) \
+            or s.find is not None  # the page opens the first match's scene, the query in its find box
         if not one:
             raise SessionError(f"{p}: the viser backend shows one scene: select one scene (or 'first') or one sample, "
                                "or use view.backend = 'rerun' to record several")
@@ -360,6 +373,9 @@ def run_session(s: Session, out=None, block: bool = True):
             unknown = unknown_tokens(src, ds)
             out.print(f"{src.dir.describe()}" + (f"; {len(unknown)} sample tokens the dataset does not know (ignored)" if unknown else ""))
 
+    if s.find is not None:
+        s = replace(s, samples=session_matches(s, ds, predictor))
+
     if s.render is not None:
         return [render_session(s, ds, predictor, out)]
 
@@ -371,8 +387,11 @@ def run_session(s: Session, out=None, block: bool = True):
         else:
             scene, start = ds.resolve(None if s.scenes == "first" else s.scenes[0])
         stop = None if s.frames is None else start + s.frames
+        if s.find is not None:  # the whole scene of the first match, the query in the find box
+            start, stop = 0, None
         return serve_viser(ds, scene, start, stop, predictor, out, region=s.region, host=s.host, port=s.port,
-                           layers=s.layers, mask_mode=s.mask_mode, label=f"session {s.name}: ", block=block)
+                           layers=s.layers, mask_mode=s.mask_mode, label=f"session {s.name}: ", block=block,
+                           find=s.find, initial=ds.resolve(s.samples[0])[1] if s.find is not None else None)
 
     keep = layer_predicate(s.layers)
 
@@ -406,6 +425,47 @@ def run_session(s: Session, out=None, block: bool = True):
     if paths:
         out.print(f"open with: rerun {' '.join(map(str, paths))}")
     return paths
+
+
+def session_matches(s: Session, ds, sources) -> tuple[str, ...]:
+    """The sample tokens ``select.find`` matches, in the dataset's order (a SessionError when none does)."""
+    from occmodel.pipeline.query import parse_query
+    from occviz.pipeline.find import find
+
+    found = find(ds, parse_query(s.find, "select.find"), sources, s.region)
+    if not found.matches:
+        raise SessionError(f"{s.path}: select.find {s.find!r} matches none of the {found.searched} keyframes")
+    return tuple(m.sample_token for m in found.matches)
+
+
+def matches_session(name: str, query: str, tokens: list[str], dataroot: Path | None = None, version: str | None = None,
+                    occ_root: Path | None = None, pred: tuple[Path, ...] = (), checkpoint: Path | None = None,
+                    model: bool = True) -> str:
+    """A session file (TOML text) that records ``tokens`` (the matches of ``query``, in order) with Rerun, as
+    ``occviz find --session`` writes it; :func:`parse_session` reads it back."""
+    import json
+
+    def q(v) -> str:  # a TOML basic string: JSON's escapes are TOML's
+        return json.dumps(str(v))
+
+    lines = [f"# The keyframes `occviz find {query}` matched, as one recording in match order (the `rank` timeline).",
+             "# Run from the repository root:  occviz session FILE", f"name = {q(name)}", f"description = {q('find: ' + query)}", "",
+             "[data]"]
+    if dataroot is None:
+        lines.append('source = "embedded"')
+    else:
+        lines += ['source = "folder"', f"dataroot = {q(dataroot)}"]
+        lines += [f"version = {q(version)}"] if version else []
+        lines += [f"occ_root = {q(occ_root)}"] if occ_root else []
+    lines += ["", "[select]", "samples = [", *[f"    {q(t)}," for t in tokens], "]", "", "[model]"]
+    if pred:
+        lines.append("pred = [" + ", ".join(q(p) for p in pred) + "]")
+    elif not model:
+        lines.append("enabled = false")
+    else:
+        lines.append(f"checkpoint = {q(checkpoint) if checkpoint else q('bundled')}")
+    lines += ["", "[view]", 'backend = "rerun"', 'layers = ["all"]', "", "[output]", f"dir = {q(Path('recordings') / name)}", ""]
+    return "\n".join(lines)
 
 
 def render_session(s: Session, ds, sources, out) -> Path:

@@ -46,7 +46,7 @@ from occmodel.pipeline.frames import dataset_items
 from occmodel.runtime import checked_file
 from occmodel.runtime.errors import DataError
 
-FORMAT = 1  # bump whenever what the index holds or means changes: older cache files are then rebuilt
+FORMAT = 2  # bump whenever what the index holds or means changes: older cache files are then rebuilt
 MAGIC = b"OCCVCNT\x01"
 VIEWS: tuple[str, ...] = ("all", "any camera", *CAMERAS)
 VIEW_ALL, VIEW_ANY = 0, 1
@@ -73,6 +73,7 @@ class ContentIndex:
     categories: tuple[str, ...]
     scene_names: tuple[str, ...]
     scene_descriptions: tuple[str, ...]
+    scene_tokens: tuple[str, ...]
     sample_tokens: tuple[str, ...]
     scene: np.ndarray  # (K,) int32 position in scene_names
     frame: np.ndarray  # (K,) int32 keyframe index in its scene
@@ -89,6 +90,7 @@ class ContentIndex:
     def meta(self) -> dict:
         return {"labels": self.labels, "classes": list(self.classes), "categories": list(self.categories),
                 "scene_names": list(self.scene_names), "scene_descriptions": list(self.scene_descriptions),
+                "scene_tokens": list(self.scene_tokens),
                 "sample_tokens": list(self.sample_tokens)}
 
 
@@ -257,7 +259,7 @@ def build(ds, progress: Callable[[str], None] | None = _stderr, previous: Conten
                            minlength=K * (1 << len(CAMERAS)) * len(BANDS) * n_cat).reshape(K, 1 << len(CAMERAS), -1)
         boxes = np.einsum("vc,kcx->kvx", VIEW_OF_CODE, flat).reshape(K, len(VIEWS), len(BANDS), n_cat).astype(np.uint16)
     return ContentIndex(labels.key, tuple(labels.names[:free]), tuple(categories), scene_names,
-                        tuple(rec.description for rec in ds.scenes), tokens, scene, frame, timestamp, has_gt, label_stats,
+                        tuple(rec.description for rec in ds.scenes), tuple(rec.token for rec in ds.scenes), tokens, scene, frame, timestamp, has_gt, label_stats,
                         voxels, boxes, time.perf_counter() - t0)
 
 
@@ -289,7 +291,7 @@ def load(path: Path, key: dict) -> ContentIndex | None:
     try:
         m = header["meta"]
         return ContentIndex(m["labels"], tuple(m["classes"]), tuple(m["categories"]), tuple(m["scene_names"]),
-                            tuple(m["scene_descriptions"]), tuple(m["sample_tokens"]), **{k: parts[k] for k in ARRAYS})
+                            tuple(m["scene_descriptions"]), tuple(m["scene_tokens"]), tuple(m["sample_tokens"]), **{k: parts[k] for k in ARRAYS})
     except (KeyError, TypeError):
         return None
 

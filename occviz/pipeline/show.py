@@ -49,13 +49,14 @@ def viser_app(ds, scene: str, sources=None, *, region: str = DEFAULT_REGION, **k
 
 
 def serve_viser(ds, scene, start: int, stop: int | None, sources, out, *, region: str = DEFAULT_REGION, host: str = "127.0.0.1",
-                port: int = 8080, layers=None, mask_mode: str = "all", label: str | None = None, block: bool = True):
+                port: int = 8080, layers=None, mask_mode: str = "all", label: str | None = None, block: bool = True,
+                find: str | None = None, initial: int | None = None):
     """Serve the Viser page for ``scene`` (a SceneRecord) frames start..stop; with ``block`` until Ctrl-C.
-    Returns the ViserApp."""
+    ``find``: a query for the page's find box; ``initial``: the frame shown first. Returns the ViserApp."""
     from occviz.pipeline.run import check_coverage, scene_items
     check_coverage(sources, scene_items(ds, scene.token, start, stop), scene.name)  # before serving, not on the page
     app = viser_app(ds, scene.token, sources, start=start, stop=stop, region=region, host=host, port=port,
-                    show=layers, mask_mode=mask_mode)
+                    show=layers, mask_mode=mask_mode, find=find or "", initial=initial)
     url = app.serve()
     out.print(f"{label or ''}{scene.name}: keyframes {app.indices[0]}..{app.indices[-1]} at {url} (Ctrl-C stops)")
     if block:

@@ -53,7 +53,7 @@ class ViserApp:
 
     def __init__(self, ds, scene: str, predictor=None, *, describe: Callable[[list[int]], Iterator[tuple]], start: int = 0,
                  stop: int | None = None, host: str = "127.0.0.1", port: int = 8080, show: Iterable[str] | None = None,
-                 mask_mode: str = "all"):
+                 mask_mode: str = "all", find: str = "", initial: int | None = None):
         self.ds = ds
         self.scene = ds.scene(scene)
         self.tokens = ds.sample_tokens(self.scene.token)
@@ -76,6 +76,8 @@ class ViserApp:
         keep = layer_predicate(show) if show is not None else default.__contains__
         self.initially_shown = {layer for layer in self.layers if keep is None or keep(layer)}
         self.initial_mask_mode = mask_mode
+        self.initial_find = find or ""  # a query for the find box (occviz.sinks.viser.find), answered when the page opens
+        self.initial_frame = initial if initial in self.indices else self.indices[0]
         self.server: viser.ViserServer | None = None
         self.errors: list[str] = []  # exceptions raised while rendering (the GUI threads must not die)
         self.last_draw_s = float("nan")  # time of the last redraw, scene messages queued (inference excluded)
@@ -136,6 +138,7 @@ class ViserApp:
         self.nodes = LayerNodes(self.server.scene)
         self.channels = list(self.frame(self.indices[0]).layers.cameras)
         self._build_gui()
+        self.frame_slider.value = self.initial_frame
         self.refresh()
         for target, name in ((self._render_loop, "occviz-render"), (self._play_loop, "occviz-play")):
             t = threading.Thread(target=target, name=name, daemon=True)
@@ -220,6 +223,10 @@ class ViserApp:
                     for layer in self.layers:
                         if is_level(layer):
                             checkbox(layer)
+
+        from occviz.sinks.viser.find import FindPanel
+
+        self.find = FindPanel(self, self.initial_find)
 
         with gui.add_folder("Camera panel"):
             # which camera the panel shows large, with the overlay "camera image" picks
