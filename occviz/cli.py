@@ -270,8 +270,9 @@ def find(
     scene_desc: Optional[str] = typer.Option(None, "--scene-desc", help="the scene description holds this text (case-insensitive), e.g. night"),
     scene_name: Optional[str] = typer.Option(None, "--scene", help="only this scene (name or token)"),
     split: Optional[str] = typer.Option(None, "--split", help="only this split: train or val"),
-    where: Optional[list[str]] = typer.Option(None, "--where", help="FIELD OP NUMBER [and ...]: voxels.<class>, boxes.<name>, and with "
-                                              "--pred/--checkpoint miou, iou, rayiou, <class>_iou (fractions), e.g. \"miou < 0.3\""),
+    where: Optional[list[str]] = typer.Option(None, "--where", help="FIELD OP NUMBER [and ...]: voxels.<class>, boxes.<name>, and scores "
+                                              "of --pred or --checkpoint (default: the bundled model) miou, iou, rayiou, <class>_iou "
+                                              "(fractions), e.g. \"miou < 0.3\""),
     limit: Optional[int] = typer.Option(None, "--limit", help="at most this many matches (the first, in the dataset's order)"),
     dataroot: Optional[Path] = DataRoot,
     version: Optional[str] = Version,
@@ -549,6 +550,22 @@ def bench_tables(
     from occviz.bench.tables import bench_tables as run, format_tables_bench
 
     typer.echo(format_tables_bench(run(scale, out_dir, progress=lambda m: err.print(m, highlight=False))))
+
+
+@bench_app.command("content")
+@friendly
+def bench_content_cmd(
+    scale: float = typer.Option(1.0, "--scale", min=0.001, help="fraction of v1.0-trainval's size (1.0: 850 scenes, 34,000 keyframes)"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="write (or reuse) the tables and linked label files here and keep them (default: a temporary folder)"),
+    labels: Optional[Path] = typer.Option(None, "--labels", help="a dataroot whose gts/ label files are linked in turn (default: the embedded dataset)"),
+):
+    """The content index (occviz find) of a trainval-size dataset: built from every label file, then opened
+    from its cache and queried, each in its own process (wall time, CPU time, peak RSS)."""
+    from occmodel.bench.machine import describe, machine
+    from occviz.bench.content import bench_content, format_content_bench
+
+    r = bench_content(scale, out_dir, labels, progress=lambda m: err.print(m, highlight=False))
+    typer.echo(format_content_bench(r, describe(machine())))
 
 
 def main() -> None:

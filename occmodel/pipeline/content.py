@@ -32,7 +32,9 @@ from __future__ import annotations
 import hashlib
 import os
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -144,7 +146,7 @@ class _Rigs:
     """Per distinct calibration, each voxel's (camera code, band) folded into one bincount key; a few kept."""
 
     def __init__(self, keep: int = 8):
-        self.keep, self.cache = keep, {}
+        self.keep, self.cache, self.lock = keep, {}, threading.Lock()
         band = np.full(geometry.GRID_SHAPE, len(DISTANCE_BANDS), np.int32)
         for i, m in enumerate(distance_band_masks().values()):
             band[m] = i
@@ -153,14 +155,15 @@ class _Rigs:
     def key(self, cameras: dict) -> np.ndarray:
         sig = b"".join(np.asarray(cameras[ch][0]).tobytes() + np.asarray(cameras[ch][1]).tobytes()
                        + np.asarray(cameras[ch][2]).tobytes() + ch.encode() for ch in sorted(cameras))
-        got = self.cache.get(sig)
-        if got is None:
-            code = grid_camera_codes(cameras).astype(np.int32)
-            got = (code * len(BANDS) + self.band) * len(MASKS)
-            if len(self.cache) >= self.keep:
-                self.cache.pop(next(iter(self.cache)))
-            self.cache[sig] = got
-        return got
+        with self.lock:  # the two counting threads meet a new rig together at a scene's first keyframe
+            got = self.cache.get(sig)
+            if got is None:
+                code = grid_camera_codes(cameras).astype(np.int32)
+                got = (code * len(BANDS) + self.band) * len(MASKS)
+                if len(self.cache) >= self.keep:
+                    self.cache.pop(next(iter(self.cache)))
+                self.cache[sig] = got
+            return got
 
 
 def count_voxels(semantics: np.ndarray, mask_camera: np.ndarray, rig_key: np.ndarray, n_labels: int, free: int) -> np.ndarray:
@@ -227,37 +230,53 @@ def build(ds, progress: Callable[[str], None] | None = _stderr, previous: Conten
     categories: dict[str, int] = {c: i for i, c in enumerate(previous.categories)} if previous is not None else {}
     rigs = _Rigs()
     bar = _Progress(progress, K)
-    counted = 0
-    for k, (scene_name, it) in enumerate(items):
+
+    def one(k: int):
+        """What keyframe k holds: (timestamp, label file stats, voxel counts or None: kept or none, boxes)."""
+        scene_name, it = items[k]
         stamp, cameras = ds.calibration(it.sample_token)
-        timestamp[k] = stamp
         path = ds.occ.path(scene_name, it.sample_token)
-        label_stats[k] = _label_stat(path)
+        stat = _label_stat(path)
         j = old_row.get(it.sample_token)
-        if j is not None and tuple(previous.label_stats[j]) == tuple(label_stats[k]):
-            voxels[k], has_gt[k] = previous.voxels[j], previous.has_gt[j]
-        elif path is not None:
+        counts = None
+        if path is not None and (j is None or tuple(previous.label_stats[j]) != stat):
             gt = ds.occ.load(scene_name, it.sample_token)
-            voxels[k] = count_voxels(gt.semantics, gt.mask_camera, rigs.key(cameras), n_labels, free)
-            has_gt[k] = True
-            counted += 1
+            counts = count_voxels(gt.semantics, gt.mask_camera, rigs.key(cameras), n_labels, free)
         try:
             frame_boxes = ds.boxes(it.sample_token)
         except DataError:  # an annotation that does not resolve: the keyframe counts no boxes (the viewer says why)
             frame_boxes = []
+        placed = None
         if frame_boxes:
             centers = np.array([b.center for b in frame_boxes], np.float64).reshape(-1, 3)
-            cats = [categories.setdefault(b.category, len(categories)) for b in frame_boxes]
-            box_rows.append(np.stack([np.full(len(cats), k), np.array(cats), camera_codes(centers, cameras), band_of(centers)], 1))
-        bar.step(k + 1)
+            placed = ([b.category for b in frame_boxes], camera_codes(centers, cameras), band_of(centers))
+        return stamp, stat, counts, j, placed
+
+    box_k, box_cat, box_code, box_band = [], [], [], []
+    counted = 0
+    # Two threads: reading and inflating a label file, projecting and counting release the GIL.
+    with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as pool:
+        for k, (stamp, stat, counts, j, placed) in enumerate(pool.map(one, range(K))):
+            timestamp[k], label_stats[k] = stamp, stat
+            if counts is not None:
+                voxels[k], has_gt[k] = counts, True
+                counted += 1
+            elif j is not None and stat[0] >= 0:
+                voxels[k], has_gt[k] = previous.voxels[j], previous.has_gt[j]
+            if placed is not None:
+                names, code, band = placed
+                box_k.append(np.full(len(names), k))
+                box_cat.append(np.array([categories.setdefault(n, len(categories)) for n in names]))
+                box_code.append(code)
+                box_band.append(band)
+            bar.step(k + 1)
     bar.step(K, force=progress is not None and counted > 0 and K > 0 and time.perf_counter() - bar.t0 >= PROGRESS_EVERY_S)
     boxes = np.zeros((K, len(VIEWS), len(BANDS), len(categories)), np.uint16)
-    if box_rows:
-        rows = np.concatenate(box_rows).astype(np.int64)
-        n_cat = len(categories)
-        flat = np.bincount(((rows[:, 0] * (1 << len(CAMERAS)) + rows[:, 2]) * len(BANDS) + rows[:, 3]) * n_cat + rows[:, 1],
-                           minlength=K * (1 << len(CAMERAS)) * len(BANDS) * n_cat).reshape(K, 1 << len(CAMERAS), -1)
-        boxes = np.einsum("vc,kcx->kvx", VIEW_OF_CODE, flat).reshape(K, len(VIEWS), len(BANDS), n_cat).astype(np.uint16)
+    if box_k:
+        bk, bc, bcode, bb = (np.concatenate(a).astype(np.int64) for a in (box_k, box_cat, box_code, box_band))
+        for v in range(len(VIEWS)):
+            sel = VIEW_OF_CODE[v, bcode] == 1
+            np.add.at(boxes, (bk[sel], v, bb[sel], bc[sel]), 1)
     return ContentIndex(labels.key, tuple(labels.names[:free]), tuple(categories), scene_names,
                         tuple(rec.description for rec in ds.scenes), tuple(rec.token for rec in ds.scenes), tokens, scene, frame, timestamp, has_gt, label_stats,
                         voxels, boxes, time.perf_counter() - t0)
