@@ -228,3 +228,18 @@ def test_the_viser_find_box_lists_this_scene_s_matches_and_jumps_to_them(small_d
     finally:
         application.stop()
 
+
+
+def test_a_viser_session_with_a_find_query_opens_the_first_match_with_the_query_in_the_box(small_dataset, truth):
+    from occviz.sessions import parse_session, run_session
+
+    t, tr = truth
+    text = (f'[data]\nsource = "folder"\ndataroot = "{small_dataset}"\n[select]\nfind = "--has car --within 20 --limit 1"\n'
+            '[model]\nenabled = false\n[view]\nbackend = "viser"\nport = 0\n')
+    first = next((sc, i) for sc, i, tok in t.keyframes if tr.count(sc, tok, "car", within=20))
+    application = run_session(parse_session(text, "viser.toml"), block=False)
+    try:
+        assert application.scene.name == first[0] and application.frame_slider.value == first[1]
+        assert application.find.query.value == "--has car --within 20 --limit 1"
+    finally:
+        application.stop()
