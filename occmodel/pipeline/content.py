@@ -132,12 +132,10 @@ def grid_camera_codes(cameras: dict) -> np.ndarray:
         ego_to_cam = geometry.invert(cam_to_ego)
         M = np.asarray(K, np.float64) @ ego_to_cam[:3, :3]  # ego point -> (u*d, v*d, d) before the offset
         m = np.asarray(K, np.float64) @ ego_to_cam[:3, 3]
-        uvw = [M[r, 0] * axes[0][:, None, None] + M[r, 1] * axes[1][None, :, None] + M[r, 2] * axes[2][None, None, :] + m[r]
-               for r in range(3)]
-        depth = uvw[2]  # K's last row is (0, 0, 1): the third coordinate is the depth itself
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u, v = uvw[0] / depth, uvw[1] / depth
-        seen = (depth > MIN_DEPTH) & (u > 1) & (u < w - 1) & (v > 1) & (v < h - 1)
+        # (u*d, v*d, d) of every centre, the offset folded into the (x, y) plane before z is broadcast in
+        U, V, D = (((M[r, 0] * axes[0] + m[r])[:, None] + M[r, 1] * axes[1][None, :])[:, :, None] + M[r, 2] * axes[2] for r in range(3))
+        # K's last row is (0, 0, 1): D is the depth itself. 1 < u < w - 1 is d < U < (w - 1) d where d > 0: no division
+        seen = (D > MIN_DEPTH) & (U > D) & (U < (w - 1) * D) & (V > D) & (V < (h - 1) * D)
         code[seen] |= np.uint8(1 << c)
     return code.reshape(-1)
 
