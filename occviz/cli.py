@@ -270,7 +270,7 @@ def find(
     scene_desc: Optional[str] = typer.Option(None, "--scene-desc", help="the scene description holds this text (case-insensitive), e.g. night"),
     scene_name: Optional[str] = typer.Option(None, "--scene", help="only this scene (name or token)"),
     split: Optional[str] = typer.Option(None, "--split", help="only this split: train or val"),
-    where: Optional[list[str]] = typer.Option(None, "--where", help="FIELD OP NUMBER [and ...]: voxels.<class>, boxes.<name>, and scores "
+    where: Optional[list[str]] = typer.Option(None, "--where", help="FIELD OP NUMBER, terms joined by and: voxels.<class>, boxes.<name>, and scores "
                                               "of --pred or --checkpoint (default: the bundled model) miou, iou, rayiou, <class>_iou "
                                               "(fractions), e.g. \"miou < 0.3\""),
     limit: Optional[int] = typer.Option(None, "--limit", help="at most this many matches (the first, in the dataset's order)"),
