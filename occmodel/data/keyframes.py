@@ -43,6 +43,11 @@ def split_tokens(ds, split: str, limit: int | None = None, with_gt: bool = False
     return [it.sample_token for it in split_items(ds, split, limit) if not with_gt or ds.has_gt(it.sample_token)]
 
 
+def dataset_items(ds) -> list[tuple[str, Item]]:
+    """Every keyframe of every scene of ``ds``, scene by scene: (scene name, item) pairs."""
+    return [(rec.name, it) for rec in ds.scenes for it in scene_items(ds, rec.token)]
+
+
 def dataset_tokens(ds) -> set[str]:
     """Every keyframe's sample token, of every scene the dataset has."""
     return {it.sample_token for s in ds.scenes for it in scene_items(ds, s.token)}

@@ -24,7 +24,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 # which keyframes: decided once, below the pipeline (the ray cache and training ask the same question)
-from occmodel.data.keyframes import Item, dataset_tokens, scene_items, split_items  # noqa: F401 (the pipeline's items)
+from occmodel.data.keyframes import Item, dataset_items, dataset_tokens, scene_items, split_items  # noqa: F401 (the pipeline's items)
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.runtime.errors import DataError
 
