@@ -367,6 +367,37 @@ def render(
         out.print(text, soft_wrap=True, highlight=False, markup=False)
 
 
+@app.command()
+@friendly
+def audit(
+    split: Optional[str] = typer.Option(None, "--split", help="audit every keyframe of this split: train or val (default: val)"),
+    scene_name: Optional[str] = typer.Option(None, "--scene", help="audit one scene (name or token) instead of a split"),
+    check: Optional[list[str]] = typer.Option(None, "--check", help="only these checks (repeat it): missing, unsupported, "
+                                              "outside_box, trail, unobserved, mask_camera (default: all)"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write per keyframe and check the counts and flagged voxels "
+                                            "([x, y, z] indices) to this file ('-': stdout, instead of the table)"),
+    top: int = typer.Option(10, "--top", min=1, help="how many of the worst keyframes the table shows"),
+    dataroot: Optional[Path] = DataRoot,
+    version: Optional[str] = Version,
+    occ_root: Optional[Path] = OccRoot,
+):
+    """Check the ground truth against the sensors: labels missing where the LiDAR hit, labels with no return,
+    movable classes outside every box, trails, labels outside both masks, mask_camera against Occ3D's rule.
+    Prints the worst keyframes (docs/audit.md defines each check)."""
+    from occmodel.pipeline.audit import parse_checks
+    from occviz.pipeline.audit import run_audit
+    from occviz.pipeline.dataset import open_dataset
+
+    if split is not None and scene_name is not None:
+        raise DataError("--split and --scene: give one of them")
+    if split is not None and split not in ("train", "val"):
+        raise DataError(f"--split {split}: expected train or val")
+    checks = parse_checks(check)
+    check_json(json_out)
+    ds = open_dataset(dataroot, version, occ_root, scene=scene_name if scene_name is not None else False)
+    run_audit(ds, checks, split=split or "val", scene=scene_name, top=top, json_out=json_out, out=out, err=err)
+
+
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Viewer benchmarks.")
 app.add_typer(bench_app, name="bench")
 

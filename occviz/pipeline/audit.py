@@ -1,0 +1,48 @@
+"""``occviz audit``: a split or scene audited (``occmodel.pipeline.audit``) under a progress bar on stderr,
+the worst keyframes as a table, everything as JSON."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+from occmodel.pipeline import audit as audit_pipeline
+from occmodel.pipeline.frames import scene_items, split_items
+from occmodel.runtime.errors import DataError
+from occviz.pipeline.ranking import _progress
+
+
+def audit_targets(ds, split: str, scene: str | None) -> tuple[list, str]:
+    """The keyframes to audit and how to name them: one scene's, or a split's."""
+    if scene is not None:
+        rec = ds.scene(scene)
+        return scene_items(ds, rec.token), rec.name
+    items = split_items(ds, split)
+    if not items:
+        raise DataError(f"{ds.shown_root}: the {split} split has no keyframes; choose --split train or val, or --scene")
+    return items, f"{split} split"
+
+
+def audits_of(ds, items: list, checks: Sequence[str], label: str, progress: bool = True) -> list:
+    """Every keyframe of ``items`` audited, under a progress bar (stderr)."""
+    with _progress("audit", progress) as bar:
+        task = bar.add_task(label, total=len(items))
+        return list(audit_pipeline.audit_items(ds, items, checks, on_frame=lambda i, n: bar.update(task, completed=i)))
+
+
+def run_audit(ds, checks: Sequence[str], *, split: str, scene: str | None, top: int, json_out: Path | None, out, err) -> list:
+    """The command: audit, print the worst ``top`` keyframes (unless the JSON goes to stdout), write the JSON."""
+    from occmodel.runtime.console import print_table, write_json
+
+    items, what = audit_targets(ds, split, scene)
+    audits = audits_of(ds, items, checks, what)
+    if not audits:
+        raise DataError(f"{ds.shown_root}: no keyframe of the {what} has ground truth; nothing to audit")
+    to_stdout = json_out is not None and str(json_out) == "-"
+    if not to_stdout:
+        print_table(out, audit_pipeline.listing(audits, checks, top, what).table())
+    if json_out is not None:
+        write_json(audit_pipeline.audit_json(audits, checks, what), json_out, indent=None)
+        if not to_stdout:
+            out.print(f"wrote the audit of {len(audits)} keyframes to {json_out}", soft_wrap=True, highlight=False, markup=False)
+    return audits
