@@ -177,10 +177,12 @@ def scene_cloud(scene: list[Keyframe]) -> np.ndarray:
 
 
 def scene_hits(kf: Keyframe, cloud: np.ndarray) -> np.ndarray:
-    """(200,200,16) bool: voxels of ``kf``'s grid holding a point of the scene's ``cloud`` (global)."""
+    """(200,200,16) bool: voxels of ``kf``'s grid holding one of its own returns or a point of the scene's
+    ``cloud`` (global)."""
     hits = np.zeros(GRID_SHAPE, bool)
-    ijk, ok = geometry.points_to_voxels(geometry.transform_points(geometry.invert(kf.ego_to_global), cloud))
-    hits[ijk[ok, 0], ijk[ok, 1], ijk[ok, 2]] = True
+    for xyz in (kf.points, geometry.transform_points(geometry.invert(kf.ego_to_global), cloud)):
+        ijk, ok = geometry.points_to_voxels(xyz)
+        hits[ijk[ok, 0], ijk[ok, 1], ijk[ok, 2]] = True
     return hits
 
 
