@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from occmodel.runtime.errors import DataError
+from occmodel.eval.audit import CHECKS as AUDIT_CHECKS
 from occmodel.eval.regions import DEFAULT_REGION, REGION_HELP, REGIONS, region_error
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Look inside 3D semantic occupancy: sensors, model, errors.")
@@ -149,6 +150,7 @@ def scene(
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
     precision: str = Precision,
+    audit: bool = typer.Option(False, "--audit", help="also record the label audit's flagged voxels (audit/<check> layers; docs/audit.md)"),
 ):
     """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
     input, decoder levels, prediction, errors and IoU. --backend viser serves the browser inspection app."""
@@ -171,11 +173,13 @@ def scene(
 
     sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
+    checks = AUDIT_CHECKS if audit else None
     if backend == "viser":
-        serve_viser(ds, rec_scene, start, stop, sources, out, region=region, host=host, port=8080 if port is None else port)
+        serve_viser(ds, rec_scene, start, stop, sources, out, region=region, host=host, port=8080 if port is None else port,
+                    audit=checks)
     else:
         show_rerun(ds, rec_scene, start, stop, sources, out, save=save, web=web, host=host, port=9090 if port is None else port,
-                   region=region)
+                   region=region, audit=checks)
 
 
 @app.command()
@@ -194,6 +198,7 @@ def export(
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
     precision: str = Precision,
+    audit: bool = typer.Option(False, "--audit", help="also record the label audit's flagged voxels (audit/<check> layers; docs/audit.md)"),
 ):
     """Write one .rrd per scene with every layer (inference included)."""
     from occmodel.runtime.console import count, rate
@@ -205,7 +210,7 @@ def export(
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(predictor, ds)
-    for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames, region):
+    for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames, region, audit=AUDIT_CHECKS if audit else None):
         spent = sum(stats.seconds.values())  # reading, the model and scores, logging: the scene's time
         out.print(f"wrote {count(stats.frames, 'keyframe')} of {name} to {path} in {rate(stats.frames, spent)}{stats.note}",
                   soft_wrap=True, highlight=False, markup=False)
@@ -329,6 +334,7 @@ def render(
     pred_name: Optional[list[str]] = PredName,
     region: str = Region,
     precision: str = Precision,
+    audit: bool = typer.Option(False, "--audit", help="draw the label audit's flagged voxels over the 3D ground truth (docs/audit.md)"),
 ):
     """Draw pictures or a video on the CPU, with no display: the six cameras, 3D ground truth | prediction |
     errors, BEV and the frame's scores, with a JSON sidecar describing every panel's camera."""
@@ -357,9 +363,14 @@ def render(
     rec_scene, items = render_items(ds, token, frame, frames, kind)
     sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
+    audits = None
+    if audit:
+        from occviz.pipeline.audit import scene_audits
+
+        audits = scene_audits(ds, [rec_scene.token], AUDIT_CHECKS)
     t0 = time.perf_counter()
     stats = render_frames(ds, rec_scene.name, items, out_path, sources, size=wh, fps=fps, camera=spec, overlay=overlay,
-                          mask=mask, region=region)
+                          mask=mask, region=region, audits=audits)
     out.print(f"wrote {count(stats.frames, 'keyframe')} of {rec_scene.name} to {out_path} in "
               f"{rate(stats.frames, time.perf_counter() - t0)}{stats.note}", soft_wrap=True, highlight=False, markup=False)
     text = comparison_text(rec_scene.name, sources, stats)

@@ -21,6 +21,7 @@
     [view]
     backend = "viser"                  # or "rerun"
     layers = ["camera", "pred", "errors"]   # layer names, or the groups "errors", "levels", "all"
+    audit = ["missing", "unsupported"] # label-audit checks shown as audit/<check> layers (docs/audit.md)
     mask_mode = "all"                  # all | camera-visible | LiDAR-visible (pred, GT, errors)
     host = "127.0.0.1"
     port = 8080
@@ -111,6 +112,7 @@ class Session:
     region: str = DEFAULT_REGION
     backend: str = "viser"
     layers: tuple[str, ...] | None = None  # None = the backend's default
+    audit: tuple[str, ...] | None = None  # label-audit checks whose flagged voxels are shown (occmodel.eval.audit)
     mask_mode: str = "all"
     host: str = "127.0.0.1"
     port: int = 8080
@@ -142,7 +144,7 @@ SCHEMA: dict[str, dict[str, type | tuple]] = {
     "select.worst": {"split": str, "top": int, "by": str, "night_only": bool},
     "model": {"enabled": bool, "checkpoint": str, "pred": (str, list), "pred_names": list, "device": str, "precision": str,
               "region": str},
-    "view": {"backend": str, "layers": list, "mask_mode": str, "host": str, "port": int},
+    "view": {"backend": str, "layers": list, "audit": list, "mask_mode": str, "host": str, "port": int},
     "output": {"dir": str},
     "render": {"out": str, "view": str, "eye": list, "look_at": list, "fov": (int, float), "overlay": str, "mask": str,
                "size": str, "fps": (int, float)},
@@ -236,6 +238,12 @@ def parse_session(text: str, path: str = "<session>") -> Session:
 
     kw["backend"] = view.get("backend", "viser")
     kw["layers"] = _strings(path, "view.layers", view["layers"]) if "layers" in view else None
+    if "audit" in view:
+        from occmodel.eval.audit import CHECKS
+
+        kw["audit"] = _strings(path, "view.audit", view["audit"])
+        for check in kw["audit"]:
+            _one_of(path, "view.audit", check, CHECKS)
     for k in ("mask_mode", "host", "port"):
         if k in view:
             kw[k] = view[k]
@@ -372,7 +380,7 @@ def run_session(s: Session, out=None, block: bool = True):
             scene, start = ds.resolve(None if s.scenes == "first" else s.scenes[0])
         stop = None if s.frames is None else start + s.frames
         return serve_viser(ds, scene, start, stop, predictor, out, region=s.region, host=s.host, port=s.port,
-                           layers=s.layers, mask_mode=s.mask_mode, label=f"session {s.name}: ", block=block)
+                           layers=s.layers, mask_mode=s.mask_mode, label=f"session {s.name}: ", block=block, audit=s.audit)
 
     keep = layer_predicate(s.layers)
 
@@ -387,25 +395,36 @@ def run_session(s: Session, out=None, block: bool = True):
     ensure_dir(s.out_dir, f"{s.path}: output.dir {s.out_dir}")  # a file or read-only folder: one line
     if s.scenes is not None:
         names = [] if s.scenes == "all" else [ds.scenes[0].name] if s.scenes == "first" else list(s.scenes)
-        written = export_scenes(ds, names, s.out_dir, predictor, s.frames, s.region, wrap)
+        written = export_scenes(ds, names, s.out_dir, predictor, s.frames, s.region, wrap, audit=s.audit)
         paths = [p for _, p, _ in written]
     else:
+        from occviz.pipeline.audit import audit_wrap, scene_audits
+
         path = output_file(s.out_dir, s.name, source=f"{s.path}: session name")
         if s.samples is not None:
             frames = failures.listed_frames(ds, list(s.samples))
+            if s.audit:
+                wrap = audit_wrap(scene_audits(ds, _scenes_of(frames), s.audit), wrap)
             summary = f"# {s.name}\n\n{s.description}\n\n" + "\n".join(f"{r.rank}. {r.scene} frame {r.index} `{r.sample_token}`" for r in frames)
-            failures.write_ranked(ds, frames, summary, path, predictor, s.region, wrap)
+            failures.write_ranked(ds, frames, summary, path, predictor, s.region, wrap, audit=bool(s.audit))
         else:
             w = s.worst
             ranking = failures.rank_split(ds, w.split, predictor, w.by, w.night_only, s.region, keep=w.top)
             out.print(failures.ranking_table(ranking, w.top))
-            failures.write_worst(ds, ranking, w.top, path, predictor, s.region, wrap)
+            if s.audit:
+                wrap = audit_wrap(scene_audits(ds, _scenes_of(ranking.worst(w.top)), s.audit), wrap)
+            failures.write_worst(ds, ranking, w.top, path, predictor, s.region, wrap, audit=bool(s.audit))
         paths = [path]
     for p in paths:
         out.print(f"wrote {p}")
     if paths:
         out.print(f"open with: rerun {' '.join(map(str, paths))}")
     return paths
+
+
+def _scenes_of(frames) -> list[str]:
+    """The scenes of ranked frames, each once, in order of first appearance (what their audit covers)."""
+    return list(dict.fromkeys(f.scene for f in frames))
 
 
 def render_session(s: Session, ds, sources, out) -> Path:
@@ -431,8 +450,14 @@ def render_session(s: Session, ds, sources, out) -> Path:
     if kind == "png" and len(items) != 1:
         raise SessionError(f"{s.path}: render.out {r.out} is a .png (one keyframe) but the session selects {len(items)}; "
                            "give an .mp4 or a folder")
+    audits = None
+    if s.audit:
+        from occviz.pipeline.audit import scene_audits
+
+        audits = scene_audits(ds, list(dict.fromkeys(ds.resolve(it.sample_token)[0].token for it in items)), s.audit)
     stats = render(ds, s.name, items, r.out, sources, size=parse_size(r.size, even=kind == "mp4"), fps=r.fps,
-                   camera=camera_spec(r.view, r.eye, r.look_at, r.fov), overlay=r.overlay, mask=r.mask, region=s.region)
+                   camera=camera_spec(r.view, r.eye, r.look_at, r.fov), overlay=r.overlay, mask=r.mask, region=s.region,
+                   audits=audits)
     from occmodel.runtime.console import count
 
     out.print(f"wrote {count(stats.frames, 'keyframe')} to {r.out}")

@@ -27,6 +27,7 @@ CAMERA_OVERLAYS = ("pred", "errors")
 BOXES = "boxes"  # the keyframe's 3D boxes (with their velocity arrows and their wireframes on every camera)
 FLOW_GT, FLOW_PRED, FLOW_ERROR = "flow/gt", "flow/pred", "flow/error"
 FLOW_ARROWS = (FLOW_GT, FLOW_PRED)  # arrow layers; flow/error is a voxel layer
+AUDIT_ROOT = "audit"  # the label audit's flagged voxels, one layer per check (occmodel.eval.audit)
 
 
 def error(name: str) -> str:
@@ -44,6 +45,21 @@ def fn_stage(stage: str) -> str:
 
 def compare(name: str) -> str:
     return f"compare/{name}"
+
+
+def audit(check: str) -> str:
+    """The layer id of one audit check's flagged voxels: ``audit/<check>``."""
+    return f"{AUDIT_ROOT}/{check}"
+
+
+def is_audit(name: str) -> bool:
+    return name.startswith(AUDIT_ROOT + "/")
+
+
+def audit_layers() -> tuple[str, ...]:
+    from occmodel.eval.audit import CHECKS
+
+    return tuple(audit(c) for c in CHECKS)
 
 
 def bev(name: str) -> str:
@@ -89,7 +105,7 @@ COMPARE_LAYERS = tuple(compare(c) for c in COMPARE_SETS)
 DATA_LAYERS = ("camera", "lidar", "gt", "mask_camera", "mask_lidar", BOXES, FLOW_GT)
 MODEL_LAYERS = ("input", "pred", *(error(e) for e in ERROR_SETS), *RAY_LAYERS, FLOW_PRED, FLOW_ERROR)
 LAYER_NAMES = (*DATA_LAYERS, *MODEL_LAYERS)  # fixed names; levels/<k>/<set>, errors/fn/<stage> and compare/<set> besides
-LAYER_GROUPS = ("all", "errors", "levels", "compare", "flow")
+LAYER_GROUPS = ("all", "errors", "levels", "compare", "flow", AUDIT_ROOT)
 CAMERA_IMAGES = ("camera", *(overlay(o) for o in CAMERA_OVERLAYS))
 _LEVEL = re.compile(r"^levels/(\d+)/(generated|kept|pruned)$")
 _FN_STAGE = re.compile(r"^errors/fn/(not_generated|head_free|pruned/\d+)$")
@@ -118,7 +134,7 @@ def layer_names(decoder_depth: int | None, has_input: bool = True, compare: bool
 def known_layer(name: str) -> bool:
     """A name a session may list: a fixed layer, a decoder level set, a stage, a comparison set or a group."""
     return (name in LAYER_NAMES or name in LAYER_GROUPS or bool(_LEVEL.match(name)) or bool(_FN_STAGE.match(name))
-            or name in COMPARE_LAYERS)
+            or name in COMPARE_LAYERS or name in audit_layers())
 
 
 def is_level(name: str) -> bool:
@@ -142,6 +158,9 @@ LABELS = {
     "compare/both_wrong": "both wrong", "rays/tp": "rays: right (2 m)", "rays/early": "rays: surface early",
     "rays/late": "rays: surface late", "rays/wrong_class": "rays: wrong class", "rays/missed": "rays: missed",
     BOXES: "3D boxes", FLOW_GT: "flow: ground truth", FLOW_PRED: "flow: prediction", FLOW_ERROR: "flow: error (true positives)",
+    audit("missing"): "audit: LiDAR hit, labelled free", audit("unsupported"): "audit: label without a return",
+    audit("outside_box"): "audit: movable outside every box", audit("trail"): "audit: trail of a moving box",
+    audit("unobserved"): "audit: label outside both masks", audit("mask_camera"): "audit: mask_camera vs the rule",
 }
 
 
@@ -253,6 +272,9 @@ def camera_entity(channel: str, what: str) -> str:
 
 
 def voxel_path(layer: str) -> str:
+    """Where a voxel layer is logged: ``world/ego/occ/<layer>``; the audit's beside it, ``world/ego/audit/<check>``."""
+    if is_audit(layer):
+        return f"{EGO}/{layer}"
     return f"{OCC}/{layer}"
 
 
@@ -280,6 +302,7 @@ def _templates() -> tuple[str, ...]:
             *(points_path(r) for r in RAY_LAYERS),
             BOXES_PATH, BOX_VELOCITY_PATH, camera_entity(cam, BOXES), *(points_path(f) for f in FLOW_ARROWS), voxel_path(FLOW_ERROR),
             points_path(prefixed(FLOW_PRED, b)), voxel_path(prefixed(FLOW_ERROR, b)), bev("flow"),
+            *(voxel_path(a) for a in audit_layers()),
             bev("pred"), bev("gt"), *(metric(m) for m in METRICS), class_metric("<name>"), level_recall(k),
             rayiou_metric(), *(rayiou_metric(t) for t in RAYIOU_THRESHOLDS), *(metric(m) for m in FLOW_METRICS),
             *second, SUMMARY)
@@ -314,6 +337,8 @@ def node_name(layer: str) -> str:
         return "/lidar"
     if layer == BOXES:
         return "/boxes"
+    if is_audit(layer):
+        return "/" + layer
     if layer == "camera":
         return "/cam_front"
     if layer.startswith("camera/"):  # a nuScenes channel name (the reader knows only those six), not data

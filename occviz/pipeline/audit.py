@@ -46,3 +46,27 @@ def run_audit(ds, checks: Sequence[str], *, split: str, scene: str | None, top: 
         if not to_stdout:
             out.print(f"wrote the audit of {len(audits)} keyframes to {json_out}", soft_wrap=True, highlight=False, markup=False)
     return audits
+
+
+def scene_audits(ds, scene_tokens: Sequence[str], checks: Sequence[str], progress: bool = True) -> dict:
+    """sample token -> KeyframeAudit for every keyframe of the scenes (each audited whole: its checks look at
+    all its keyframes, whichever of them are shown)."""
+    items = [it for token in scene_tokens for it in scene_items(ds, token)]
+    return {a.sample_token: a for a in audits_of(ds, items, checks, "scenes to show", progress)}
+
+
+def audit_wrap(audits: dict, inner=None):
+    """A ``wrap`` for ``occviz.pipeline.run.record``: the audit's layers added to each frame, then ``inner``
+    (a session's filter) in front (so a session's layer list does not hide the audit it asks for)."""
+    from occviz.sinks.audited import AuditedSink
+
+    def wrap(sink):
+        audited = AuditedSink(sink, audits)
+        return inner(audited) if inner is not None else audited
+
+    return wrap
+
+
+def audit_options(ds, scene_tokens: Sequence[str], checks: Sequence[str], inner=None) -> dict:
+    """``record``'s options for recording ``scene_tokens`` with their audit: ``wrap`` and ``audit``."""
+    return {"wrap": audit_wrap(scene_audits(ds, scene_tokens, checks), inner), "audit": True}

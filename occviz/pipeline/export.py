@@ -14,9 +14,10 @@ from occviz.system.safe_paths import output_file
 
 
 def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, frames: int | None = None, region: str = DEFAULT_REGION,
-                  wrap=None, progress: bool = True) -> list[tuple[str, Path, RecordStats]]:
+                  wrap=None, progress: bool = True, audit=None) -> list[tuple[str, Path, RecordStats]]:
     """One .rrd per scene (``<out_dir>/<scene name>.rrd``, each written atomically), at most ``frames``
-    keyframes each. ``scenes``: names or tokens; empty = every scene."""
+    keyframes each. ``scenes``: names or tokens; empty = every scene. ``audit``: label-audit checks whose
+    flagged voxels each recording holds as layers."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise DataError(f"{out_dir}: is a file; --out takes a folder")
@@ -29,6 +30,12 @@ def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, fr
     for rec, items in plan:  # every folder covers every frame, or nothing is written
         check_coverage(predictor, items, rec.name)
     ensure_dir(out_dir)  # a read-only parent or folder: one line now, before any work
+    extra = {}
+    if audit:
+        from occviz.pipeline.audit import audit_options
+
+        extra = audit_options(ds, [rec.token for rec in records], audit, wrap)
+        wrap = extra.pop("wrap")
     written = []
     with _progress("export", progress) as bar:
         task = bar.add_task("", total=sum(len(items) for _, items in plan))
@@ -37,7 +44,7 @@ def export_scenes(ds, scenes: list[str], out_dir: str | Path, predictor=None, fr
             bar.update(task, description=rec.name)
             path = targets[rec.token]
             summary = (lambda st, name=rec.name: summarise(name, predictor, st)) if predictor else None
-            stats = write_recording(ds, items, path, predictor, region, name=rec.name, summary=summary, wrap=wrap,
+            stats = write_recording(ds, items, path, predictor, region, name=rec.name, summary=summary, wrap=wrap, **extra,
                                     on_frame=lambda i, n, base=done: bar.update(task, completed=base + i))
             done += len(items)
             written.append((rec.name, path, stats))

@@ -224,20 +224,22 @@ def ranked_items(frames: list[RankedFrame]) -> list[Item]:
 
 
 def write_ranked(ds, frames: list[RankedFrame], summary: str, path: str | Path, predictor, region: str = DEFAULT_REGION,
-                 wrap=None, progress: bool = True, done: dict[str, FrameResult] | None = None) -> RecordStats:
+                 wrap=None, progress: bool = True, done: dict[str, FrameResult] | None = None, audit: bool = False) -> RecordStats:
     """One .rrd of ``frames`` in rank order (the ``rank`` timeline), ``summary`` as its document.
-    ``done``: pipeline results already made for some of them (a ranking's), not predicted again."""
+    ``done``: pipeline results already made for some of them (a ranking's), not predicted again; ``audit``:
+    ``wrap`` adds the label audit's layers (the blueprint gets their view)."""
     if not frames:
         raise DataError(f"{path}: no frames to record")
     path = Path(path)
     with _progress("record", progress) as bar:
         task = bar.add_task(path.name, total=len(frames))
         return write_recording(ds, ranked_items(frames), path, predictor, region, name=path.stem, summary=summary,
-                               timeline="rank", wrap=wrap, on_frame=lambda i, n: bar.update(task, completed=i), done=done)
+                               timeline="rank", wrap=wrap, on_frame=lambda i, n: bar.update(task, completed=i), done=done,
+                               audit=audit)
 
 
 def write_worst(ds, ranking: Ranking, top: int, path: str | Path, predictor, region: str = DEFAULT_REGION, wrap=None,
-                progress: bool = True) -> RecordStats:
+                progress: bool = True, audit: bool = False) -> RecordStats:
     """One .rrd of the ``top`` worst frames of ``ranking``, its summary the ranking table."""
     if not ranking.frames:
         raise DataError(f"no {ranking.split} frame could be scored by {ranking.criterion.label}: nothing to record")
@@ -248,7 +250,7 @@ def write_worst(ds, ranking: Ranking, top: int, path: str | Path, predictor, reg
     if notes:  # what was ranked: which model or folder (a folder has no decoder levels)
         head, _, rest = summary.partition("\n\n")
         summary = "\n\n".join([head, "\n".join(notes), rest])
-    return write_ranked(ds, ranking.worst(top), summary, path, predictor, region, wrap, progress, done=ranking.kept)
+    return write_ranked(ds, ranking.worst(top), summary, path, predictor, region, wrap, progress, done=ranking.kept, audit=audit)
 
 
 def listed_frames(ds, sample_tokens: list[str]) -> list[RankedFrame]:

@@ -15,16 +15,17 @@ out = Console(soft_wrap=True)  # URLs and paths stay whole, copyable
 
 
 def record_to_file(ds, scene_token: str, path: Path, start: int = 0, stop: Optional[int] = None, predictor=None,
-                   region: str = DEFAULT_REGION):
-    return _record(ds, scene_token, start, stop, predictor, region, save=path)
+                   region: str = DEFAULT_REGION, **kw):
+    """``kw``: more of ``occviz.pipeline.run.record``'s options (``wrap``, ``audit``)."""
+    return _record(ds, scene_token, start, stop, predictor, region, save=path, **kw)
 
 
 def record_to_viewer(ds, scene_token: str, start: int = 0, stop: Optional[int] = None, predictor=None,
-                     region: str = DEFAULT_REGION):
+                     region: str = DEFAULT_REGION, **kw):
     from occviz.sinks.rerun.sink import spawn_viewer
     from occviz.system import children
 
-    stats = _record(ds, scene_token, start, stop, predictor, region, viewer=spawn_viewer)
+    stats = _record(ds, scene_token, start, stop, predictor, region, viewer=spawn_viewer, **kw)
     out.print("the viewer is open; close its window (or Ctrl-C) to end")
     with contextlib.suppress(KeyboardInterrupt):
         for proc in children.live():  # the viewer is our child: it ends with us, so we wait for it
@@ -57,7 +58,7 @@ def recording_path(ds, rec_scene) -> Path:
 
 
 def serve_web(ds, rec_scene, start: int, stop: Optional[int], host: str, port: int, predictor=None,
-              region: str = DEFAULT_REGION) -> None:
+              region: str = DEFAULT_REGION, **kw) -> None:
     """Write the recording under recordings/, then serve it with the web viewer bound to ``host``
     (the SDK's own web server listens on every interface; the rerun CLI lets us bind one)."""
     from occmodel.runtime.errors import DataError
@@ -67,7 +68,7 @@ def serve_web(ds, rec_scene, start: int, stop: Optional[int], host: str, port: i
     ports.require_free(host, port, f"--port {port}")  # before the recording is made, not after
     ports.require_free(host, port + 1, f"--port {port} + 1 (Rerun's gRPC port)")
     path = recording_path(ds, rec_scene)
-    record_to_file(ds, rec_scene.token, path, start, stop, predictor, region)
+    record_to_file(ds, rec_scene.token, path, start, stop, predictor, region, **kw)
     url = f"http://{host}:{port}/?url=rerun%2Bhttp%3A%2F%2F{host}%3A{port + 1}%2Fproxy"
     proc = children.spawn([rerun_executable(), "--serve-web", "--bind", host, "--web-viewer-port", str(port), "--port", str(port + 1), str(path)])
     ports.wait_listening(proc, host, [port, port + 1], "rerun --serve-web")

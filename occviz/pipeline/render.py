@@ -52,9 +52,10 @@ def render_items(ds, token: str | None, frame: int | None, frames: int | None, k
 
 def render(ds, title: str, items: list[Item], out: Path, sources=None, *, size=(1920, 1080), fps: float | None = None,
            camera=None, overlay: str = "lidar", mask: str = "none", region: str = DEFAULT_REGION,
-           progress: bool = True) -> RecordStats:
+           progress: bool = True, audits: dict | None = None) -> RecordStats:
     """Draw ``items`` into ``out`` (written atomically, with its JSON sidecar); ``title`` names them in
-    messages and the progress bar (a scene's name, a session's)."""
+    messages and the progress bar (a scene's name, a session's). ``audits``: sample token -> the label audit
+    of that keyframe, its flagged voxels drawn over the 3D ground truth."""
     from occviz.sinks.filtered import FilteredSink
     from occviz.sinks.render import CameraSpec, open_output
     from occviz.sinks.render.sink import RenderSink
@@ -67,6 +68,10 @@ def render(ds, title: str, items: list[Item], out: Path, sources=None, *, size=(
         pictures = sink = RenderSink(output, size, camera or CameraSpec(), overlay, count=len(items))
         if MASKS[mask] != "all":
             sink = FilteredSink(sink, None, MASKS[mask], load_gt=lambda L: ds.occ.load(L.scene_name, L.sample_token))
+        if audits:
+            from occviz.sinks.audited import AuditedSink
+
+            sink = AuditedSink(sink, audits)
         with Progress(TextColumn("[bold]render"), TextColumn(title), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, transient=True, disable=not progress) as bar:
             task = bar.add_task("", total=len(items))

@@ -112,26 +112,29 @@ def comparison_text(title: str, sources, stats: RecordStats) -> str | None:
     return summarise(title, sources, stats) if len(sources) == 2 else None
 
 
-def blueprint_for(sources, timeline: str | None = None):
+def blueprint_for(sources, timeline: str | None = None, audit: bool = False):
     from occviz.layers.frame import model_keys
     from occviz.sinks.rerun.blueprint import default_blueprint
 
     sources = source_list(sources)
     if not sources:
-        return default_blueprint(with_model=False, timeline=timeline)
+        return default_blueprint(with_model=False, timeline=timeline, audit=audit)
     first = sources[0]
     return default_blueprint(with_model=True, n_levels=first.decoder_depth, timeline=timeline,
-                             has_input=first.kind == "model", compare=model_keys(sources)[1] if len(sources) > 1 else None)
+                             has_input=first.kind == "model", compare=model_keys(sources)[1] if len(sources) > 1 else None,
+                             audit=audit)
 
 
 def record(ds, items: list[Item], sources=None, region: str = DEFAULT_REGION, *, name: str, save: str | Path | None = None,
            viewer: Callable[[], str] | None = None, summary: str | Callable[[RecordStats], str] | None = None,
-           timeline: str | None = None, wrap=None, on_frame=None, done: dict[str, FrameResult] | None = None) -> RecordStats:
+           timeline: str | None = None, wrap=None, on_frame=None, done: dict[str, FrameResult] | None = None,
+           audit: bool = False) -> RecordStats:
     """``items`` through the pipeline into one Rerun recording: a file at ``save`` (written atomically)
     or a viewer (``viewer()`` starts it and returns its URI, after the folders' coverage is checked).
     ``summary``: the document, or a function of the run's stats (None: no document). ``wrap`` puts a
     filter in front of the sink. ``done``: results already made, by sample token (a ranking's), used
-    instead of predicting those frames again."""
+    instead of predicting those frames again. ``audit``: the frames carry the label audit's layers (``wrap``
+    adds them), so the blueprint shows them."""
     from occviz.sinks.rerun.sink import RerunSink, open_recording
     from occviz.system.outputs import atomic_output
 
@@ -153,7 +156,7 @@ def record(ds, items: list[Item], sources=None, region: str = DEFAULT_REGION, *,
         sink.close()
         return stats
 
-    blueprint = blueprint_for(sources, timeline)
+    blueprint = blueprint_for(sources, timeline, audit)
     if save is None:
         return stream(RerunSink(open_recording(name, viewer_uri=viewer(), blueprint=blueprint)))
     with atomic_output(Path(save)) as tmp:

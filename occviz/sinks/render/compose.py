@@ -85,6 +85,7 @@ class RenderFrame:
     rayiou_b: float | None = None
     boxes: BoxSet | None = None  # drawn over the 3D panels and the BEV panels
     bev_flow: np.ndarray | None = None  # the ground truth's flow arrows over its BEV: a panel of its own
+    audit: Voxels | None = None  # the label audit's flagged voxels (AUDIT_COLORS), drawn over the 3D ground truth
 
 
 def parse_size(text: str | tuple, even: bool = False) -> tuple[int, int]:
@@ -249,6 +250,8 @@ def compose(
         f"3d/models/{b}/pred": (frame.pred_b, str(b), "no prediction"),
         "3d/compare": (frame.compare, f"{a} vs {b}", "no comparison (needs ground truth)"),
     }
+    if frame.audit is not None:
+        sets["3d/gt"] = (over(frame.gt, frame.audit), "ground truth + label audit", "no ground truth")
     for name in names3d:
         x, y, w, h = rects[name]
         vox, caption, missing = sets[name]
@@ -312,6 +315,7 @@ def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None
     "overlay/pred" or "overlay/errors" (what the six camera panels show; the image where a camera
     lacks that overlay)."""
     from occviz.layers.frame import ERROR_SETS, model_key, prefixed
+    from occviz.layers.names import AUDIT_ROOT
 
     def errors(key):
         parts = []
@@ -327,8 +331,8 @@ def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None
             parts[0] = Voxels(tp.indices[keep], tp.size, tp.colors[keep])
         return Voxels(np.concatenate([p.indices for p in parts]), parts[0].size, np.concatenate([p.colors for p in parts]))
 
-    def compare():
-        parts = [v for k, v in layers.voxels.items() if k.startswith("compare/")]
+    def joined(prefix: str):
+        parts = [v for k, v in layers.voxels.items() if k.startswith(prefix)]
         if not parts:
             return None
         return Voxels(np.concatenate([p.indices for p in parts]), parts[0].size, np.concatenate([p.colors for p in parts]))
@@ -349,11 +353,19 @@ def frame_from_layers(layers, camera_image: str = "camera", rayiou: float | None
         iou=s.get("metrics/iou"), miou=s.get("metrics/miou"), rayiou=rayiou, model=models[0] if models else None,
         model_b=kb, pred_b=layers.voxels.get(prefixed("pred", kb)) if kb else None,
         bev_pred_b=layers.images.get(prefixed("bev/pred", kb)) if kb else None,
-        compare=compare() if kb else None,
+        compare=joined("compare/") if kb else None,
         iou_b=s.get(prefixed("metrics/iou", kb)) if kb else None, miou_b=s.get(prefixed("metrics/miou", kb)) if kb else None,
         rayiou_b=s.get(prefixed("metrics/rayiou", kb)) if kb else None,
-        boxes=boxes, bev_flow=layers.images.get("bev/flow"),
+        boxes=boxes, bev_flow=layers.images.get("bev/flow"), audit=joined(AUDIT_ROOT + "/"),
     )
+
+
+def over(base: Voxels | None, top: Voxels) -> Voxels:
+    """``top``'s voxels in their colours, and ``base``'s where ``top`` has none (one colour per voxel)."""
+    if base is None or len(base) == 0:
+        return top
+    keep = ~_isin(base.indices, top.indices)
+    return Voxels(np.concatenate([base.indices[keep], top.indices]), base.size, np.concatenate([base.colors[keep], top.colors]))
 
 
 def _isin(a: np.ndarray, b: np.ndarray) -> np.ndarray:

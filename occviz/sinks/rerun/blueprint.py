@@ -34,21 +34,24 @@ def _cameras(name: str, layers: list[str], suffix: str = "") -> rrb.Grid:
 
 
 def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None = None, has_input: bool = True,
-                      compare: str | None = None) -> rrb.Blueprint:
+                      compare: str | None = None, audit: bool = False) -> rrb.Blueprint:
     """The six cameras with projected LiDAR on top (a 2x3 grid; tabs: the same grid with the prediction
     and the errors drawn over each image); below, 3D views (prediction | ground truth | errors with a
     model, LiDAR | ground truth without), IoU over time, and the decoder levels in a tab.
     ``timeline``: the one the time panel starts on (e.g. "rank" for a ranked failure recording).
     ``has_input``: the source has a fused input (a prediction folder has not); ``compare``: the second
-    source's layer key (its layers under models/<key>/), adding a comparison tab."""
+    source's layer key (its layers under models/<key>/), adding a comparison tab; ``audit``: a view of the
+    label audit's flagged voxels over the ground truth."""
     timeline = timeline or "frame"
     camera = _cameras("Cameras + LiDAR", ["image", "lidar", n.BOXES])
     # the frustums (the camera entities alone, not their images) in every 3D view, and the 3D boxes
     sensors = [n.LIDAR, *CAMERA_PATHS, n.BOXES_PATH, n.BOX_VELOCITY_PATH]
+    audited = [_view3d("Audit", [f"{n.EGO}/{n.AUDIT_ROOT}/**", n.LIDAR, *sensors[1:]])] if audit else []
     if not with_model:
         main = rrb.Horizontal(
             _view3d("LiDAR", sensors),
             _view3d("Ground truth", [n.voxel_path("gt"), n.points_path(n.FLOW_GT), *sensors[1:]]),
+            *audited,
         )
         return rrb.Blueprint(rrb.Vertical(camera, main, row_shares=[1, 1]), rrb.TimePanel(state="expanded", timeline=timeline), collapse_panels=False)
 
@@ -86,7 +89,7 @@ def default_blueprint(with_model: bool, n_levels: int = 0, timeline: str | None 
         series += [n.prefixed(n.metric("iou"), compare), n.prefixed(n.metric("miou"), compare)]
         cameras = rrb.Tabs(camera, *overlays, _cameras(f"Errors {compare} on images", [n.prefixed(n.overlay("errors"), compare)], f" errors {compare}"),
                            name="Camera")
-    tabs = rrb.Tabs(views3d, *why, flow, *compared, *inputs, *levels, name="3D")
+    tabs = rrb.Tabs(views3d, *why, flow, *compared, *inputs, *levels, *audited, name="3D")
     side = rrb.Vertical(
         rrb.Tabs(
             rrb.TimeSeriesView(name="IoU", origin=n.METRICS_ROOT, contents=series),

@@ -53,7 +53,7 @@ class ViserApp:
 
     def __init__(self, ds, scene: str, predictor=None, *, describe: Callable[[list[int]], Iterator[tuple]], start: int = 0,
                  stop: int | None = None, host: str = "127.0.0.1", port: int = 8080, show: Iterable[str] | None = None,
-                 mask_mode: str = "all"):
+                 mask_mode: str = "all", audit: bool = False):
         self.ds = ds
         self.scene = ds.scene(scene)
         self.tokens = ds.sample_tokens(self.scene.token)
@@ -69,12 +69,14 @@ class ViserApp:
         first = self.predictor
         self.layers = layer_names(first.decoder_depth if first is not None else None, has_input=first is not None and first.kind == "model",
                                   compare=len(self.sources) == 2)
+        if audit:  # the label audit's layers, shown when the page opens (they are what was asked for)
+            self.layers += list(vocab.audit_layers())
         if mask_mode not in MASK_MODES:
             raise ValueError(f"unknown mask mode {mask_mode!r}; expected one of: {', '.join(MASK_MODES)}")
         # Layers ticked when the page opens (names or the groups "errors", "levels"; None = a default set).
         default = {"camera", "pred", vocab.BOXES} if predictor is not None else {"camera", "gt", "lidar", vocab.BOXES}
         keep = layer_predicate(show) if show is not None else default.__contains__
-        self.initially_shown = {layer for layer in self.layers if keep is None or keep(layer)}
+        self.initially_shown = {layer for layer in self.layers if keep is None or keep(layer) or vocab.is_audit(layer)}
         self.initial_mask_mode = mask_mode
         self.server: viser.ViserServer | None = None
         self.errors: list[str] = []  # exceptions raised while rendering (the GUI threads must not die)
@@ -220,6 +222,12 @@ class ViserApp:
                     for layer in self.layers:
                         if is_level(layer):
                             checkbox(layer)
+
+        if any(vocab.is_audit(layer) for layer in self.layers):
+            with gui.add_folder("Label audit"):  # the ground truth checked against the sensors (docs/audit.md)
+                for layer in self.layers:
+                    if vocab.is_audit(layer):
+                        checkbox(layer)
 
         with gui.add_folder("Camera panel"):
             # which camera the panel shows large, with the overlay "camera image" picks
