@@ -1,0 +1,107 @@
+"""The label audit where it shows: `occviz scene --audit` records each check's flagged voxels at
+world/ego/audit/<check> (checked against labels outside both masks counted here from the files), pictures draw
+them over the 3D ground truth, and sessions take an audit list (an unknown check named in one line)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from occmodel.classes import FREE, PALETTE
+from occmodel.data.nuscenes import NuScenes
+from occviz.cli import app
+from occviz.layers.audit import AUDIT_COLORS
+from occviz.layers.names import entity_template
+from test_audit import copy_of, read, write
+
+
+@pytest.fixture
+def planted(small_dataset, tmp_path):
+    """A copy whose keyframe 1 of scene-0001 has 300 extra labels outside both masks: (root, tokens)."""
+    root = copy_of(small_dataset, tmp_path / "data")
+    tokens = NuScenes(root).sample_tokens("scene-0001")
+    arr = read(root, "scene-0001", tokens[1])
+    free_unseen = np.argwhere((arr["semantics"] == FREE) & (arr["mask_lidar"] == 0) & (arr["mask_camera"] == 0))
+    pick = free_unseen[np.random.default_rng(3).choice(len(free_unseen), 300, replace=False)]
+    arr["semantics"][tuple(pick.T)] = 15
+    write(root, "scene-0001", tokens[1], arr)
+    return root, tokens
+
+
+def test_scene_records_each_checks_voxels_under_world_ego_audit(planted, tmp_path):
+    from rrdutil import Recording
+
+    root, tokens = planted
+    rrd = tmp_path / "audited.rrd"
+    r = CliRunner().invoke(app, ["scene", "scene-0001", "--dataroot", str(root), "--no-model", "--audit", "--save", str(rrd)])
+    assert r.exit_code == 0, r.output
+    rec = Recording(rrd)
+    audit_paths = {p for p in rec.paths if p.startswith("world/ego/audit/")}
+    # no annotations in the synthetic tables: the box checks have nothing to show, the others a layer each
+    assert audit_paths == {f"world/ego/audit/{c}" for c in ("missing", "unsupported", "unobserved", "mask_camera")}
+    assert all(entity_template(p) is not None for p in rec.paths if not p.startswith("__"))  # __properties: rerun's own
+    rows = dict(rec.rows("world/ego/audit/unobserved", "VoxelGridMap:voxel_indices"))
+    colours = dict(rec.rows("world/ego/audit/unobserved", "VoxelGridMap:colors"))
+    for t, token in enumerate(tokens):
+        arr = read(root, "scene-0001", token)
+        want = np.argwhere((arr["semantics"] != FREE) & (arr["mask_lidar"] == 0) & (arr["mask_camera"] == 0))
+        got = np.asarray(rows[t]).reshape(-1, 3)
+        assert set(map(tuple, got.tolist())) == set(map(tuple, want.tolist()))
+        rgb = np.asarray(colours[t], np.uint32)  # rerun packs colours as 0xRRGGBBAA
+        assert np.all(rgb >> 8 == int.from_bytes(bytes(AUDIT_COLORS["unobserved"]), "big"))
+
+
+def test_render_draws_the_flagged_voxels_over_the_ground_truth(planted, tmp_path):
+    """The 3D ground-truth panel of an --audit picture equals the rasterizer's drawing of the ground truth with
+    the voxels `occviz audit --json` lists drawn on top in their check's colour."""
+    from occviz.sinks.render.camera import Camera
+    from occviz.sinks.render.raster import render_voxels
+
+    root, tokens = planted
+    token = tokens[1]
+    js = tmp_path / "audit.json"
+    r = CliRunner().invoke(app, ["audit", "--dataroot", str(root), "--scene", "scene-0001", "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    entry = next(k for k in json.loads(js.read_text())["keyframes"] if k["sample_token"] == token)
+    png = tmp_path / "f.png"
+    r = CliRunner().invoke(app, ["render", token, "--dataroot", str(root), "--no-model", "--audit", "--out", str(png),
+                                 "--size", "1280x720", "--view", "top"])
+    assert r.exit_code == 0, r.output
+    gt = read(root, "scene-0001", token)["semantics"]
+    flagged = [(tuple(v), AUDIT_COLORS[c]) for c, vs in entry["voxels"].items() for v in vs or []]
+    assert len(entry["voxels"]["unobserved"]) >= 300
+    over = {v for v, _ in flagged}
+    below = [(tuple(v), PALETTE[gt[tuple(v)]]) for v in np.argwhere(gt != FREE).tolist() if tuple(v) not in over]
+    ijk = np.array([v for v, _ in below + flagged], int)  # the class colours, the flagged voxels' colour drawn over them
+    colors = np.array([c for _, c in below + flagged], np.uint8)
+    side = json.loads(png.with_suffix(".json").read_text())
+    panel = next(p for p in side["frames"][0]["panels"] if p["name"] == "3d/gt")
+    x, y, w, h = panel["rect"]
+    cam = Camera(np.array(panel["K"]), np.array(panel["ego_from_camera"]), (w, h))
+    picture = cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)
+    drawn = picture[y:y + h, x:x + w]
+    expected = render_voxels(ijk, colors, cam, voxel_size=0.4)
+    painted = expected.any(axis=2)
+    caption = np.zeros_like(painted)
+    caption[: h // 8, : w // 2] = True  # the caption's corner
+    caption[[0, -1], :] = caption[:, [0, -1]] = True  # the thin frame between views
+    audit_rgb = np.array(list(AUDIT_COLORS.values()), int)
+    shows_audit = (np.abs(drawn[..., None, :].astype(int) - audit_rgb[None, None]).max(axis=3) <= 1).any(axis=2)
+    assert (shows_audit & ~caption).sum() > 200  # the audit is visible
+    same = (np.abs(drawn.astype(int) - expected.astype(int)).max(axis=2) <= 1) | caption | ~painted
+    bad = np.argwhere(~same)
+    assert same.all(), (len(bad), bad.min(0), bad.max(0))
+
+
+def test_a_session_takes_an_audit_list_and_names_an_unknown_check():
+    from occviz.sessions import SessionError, parse_session
+
+    base = '[select]\nscenes = ["scene-0001"]\n[view]\nbackend = "rerun"\n'
+    s = parse_session(base + 'audit = ["missing", "trail"]\n', "s.toml")
+    assert s.audit == ("missing", "trail")
+    with pytest.raises(SessionError, match=r"s.toml: view.audit = 'ghosts' is not one of missing, unsupported"):
+        parse_session(base + 'audit = ["missing", "ghosts"]\n', "s.toml")
