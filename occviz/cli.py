@@ -388,6 +388,7 @@ def audit(
     json_out: Optional[Path] = typer.Option(None, "--json", help="write per keyframe and check the counts and flagged voxels "
                                             "([x, y, z] indices) to this file ('-': stdout, instead of the table)"),
     top: int = typer.Option(10, "--top", min=1, help="how many of the worst keyframes the table shows"),
+    by: Optional[str] = typer.Option(None, "--by", help="rank by one check's count (default: all checks' total)"),
     dataroot: Optional[Path] = DataRoot,
     version: Optional[str] = Version,
     occ_root: Optional[Path] = OccRoot,
@@ -395,7 +396,7 @@ def audit(
     """Check the ground truth against the sensors: labels missing where the LiDAR hit, labels with no return,
     movable classes outside every box, trails, labels outside both masks, mask_camera against Occ3D's rule.
     Prints the worst keyframes (docs/audit.md defines each check)."""
-    from occmodel.pipeline.audit import parse_checks
+    from occmodel.pipeline.audit import check_by, parse_checks
     from occviz.pipeline.audit import run_audit
     from occviz.pipeline.dataset import open_dataset
 
@@ -404,9 +405,10 @@ def audit(
     if split is not None and split not in ("train", "val"):
         raise DataError(f"--split {split}: expected train or val")
     checks = parse_checks(check)
+    check_by(by, checks)
     check_json(json_out)
     ds = open_dataset(dataroot, version, occ_root, scene=scene_name if scene_name is not None else False)
-    run_audit(ds, checks, split=split or "val", scene=scene_name, top=top, json_out=json_out, out=out, err=err)
+    run_audit(ds, checks, split=split or "val", scene=scene_name, top=top, json_out=json_out, out=out, err=err, by=by)
 
 
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Viewer benchmarks.")

@@ -272,11 +272,13 @@ def test_audit_command_ranks_the_faulty_keyframe_first_and_writes_its_voxels(cop
     write(copy, scene, token, arr)
     out = tmp_path / "audit.json"
     r = CliRunner().invoke(app, ["audit", "--dataroot", str(copy), "--scene", scene, "--check", "unobserved",
-                                 "--check", "outside_box", "--json", str(out), "--top", "2"])
+                                 "--check", "outside_box", "--json", str(out), "--top", "2", "--by", "unobserved"])
     assert r.exit_code == 0, r.output
     doc = json.loads(out.read_text())
     assert doc["checks"] == ["outside_box", "unobserved"]
     assert doc["keyframes"][0]["sample_token"] == token  # worst first
+    counts = [k["counts"]["unobserved"] for k in doc["keyframes"]]
+    assert counts == sorted(counts, reverse=True) and doc["ranked_by"] == "unobserved"
     assert len(doc["keyframes"]) == len(tokens)
     first = doc["keyframes"][0]
     assert set(map(tuple, pick.tolist())) <= set(map(tuple, first["voxels"]["unobserved"]))
@@ -287,7 +289,8 @@ def test_audit_command_ranks_the_faulty_keyframe_first_and_writes_its_voxels(cop
 
 @pytest.mark.parametrize("args, says", [(["--check", "nonsense"], "--check nonsense: unknown check"),
                                         (["--split", "val", "--scene", "scene-0001"], "give one of them"),
-                                        (["--split", "test"], "--split test: expected train or val")])
+                                        (["--split", "test"], "--split test: expected train or val"),
+                                        (["--check", "missing", "--by", "trail"], "--by trail: rank by one of the checks run")])
 def test_bad_audit_options_are_one_line(small_dataset, args, says):
     from occviz.cli import app
 

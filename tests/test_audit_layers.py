@@ -105,3 +105,17 @@ def test_a_session_takes_an_audit_list_and_names_an_unknown_check():
     assert s.audit == ("missing", "trail")
     with pytest.raises(SessionError, match=r"s.toml: view.audit = 'ghosts' is not one of missing, unsupported"):
         parse_session(base + 'audit = ["missing", "ghosts"]\n', "s.toml")
+
+
+def test_audit_colours_are_apart_from_the_classes_errors_and_each_other():
+    import itertools
+
+    from occviz.layers.frame import ERROR_COLORS
+    from test_error_colours import CVD, ciede2000, seen
+
+    for check, rgb in AUDIT_COLORS.items():
+        for other in [*PALETTE, *ERROR_COLORS.values()]:
+            assert ciede2000(seen(rgb, "normal"), seen(other, "normal")) >= 20, (check, other)
+    for vision in CVD:
+        for (a, x), (b, y) in itertools.combinations(AUDIT_COLORS.items(), 2):
+            assert ciede2000(seen(x, vision), seen(y, vision)) >= 14, (vision, a, b)

@@ -42,19 +42,33 @@ def audit_items(ds, items: Sequence[Item], checks: Sequence[str] = A.CHECKS, swe
         yield from A.audit_scene(scene, checks)
 
 
-def ranked(audits: list[A.KeyframeAudit]) -> list[A.KeyframeAudit]:
-    """Worst first: most flagged voxels over the checks, then scene order."""
-    return sorted(audits, key=lambda a: -a.total())
+def check_by(by: str | None, checks: Sequence[str]) -> str | None:
+    """--by: one of the checks run (None: their total)."""
+    if by is not None and by not in checks:
+        raise DataError(f"--by {by}: rank by one of the checks run ({', '.join(checks)})")
+    return by
+
+
+def _score(a: A.KeyframeAudit, by: str | None) -> int:
+    if by is None:
+        return a.total()
+    r = a.results.get(by)
+    return -1 if r is None else r.count  # not available: after every keyframe that has the check
+
+
+def ranked(audits: list[A.KeyframeAudit], by: str | None = None) -> list[A.KeyframeAudit]:
+    """Worst first: most flagged voxels over the checks (``by``: of that check), then scene order."""
+    return sorted(audits, key=lambda a: -_score(a, by))
 
 
 def _count(r) -> int | None:
     return None if r is None else r.count
 
 
-def listing(audits: list[A.KeyframeAudit], checks: Sequence[str], top: int, what: str) -> Listing:
+def listing(audits: list[A.KeyframeAudit], checks: Sequence[str], top: int, what: str, by: str | None = None) -> Listing:
     """The ``top`` worst keyframes: rank, scene, frame, sample token, each check's count ('-': not available)."""
     rows = []
-    for rank, a in enumerate(ranked(audits)[:top], 1):
+    for rank, a in enumerate(ranked(audits, by)[:top], 1):
         row = {"rank": rank, "scene": a.scene_name, "frame": a.index, "sample_token": a.sample_token}
         row.update({c: _count(a.results.get(c)) for c in checks})
         row["total"] = a.total()
@@ -62,7 +76,8 @@ def listing(audits: list[A.KeyframeAudit], checks: Sequence[str], top: int, what
     fmt = lambda v: "-" if v is None else str(v)  # noqa: E731
     cols = [Column("rank", right=True), Column("scene"), Column("frame", right=True), Column("sample_token", "sample token")]
     cols += [Column(c, fmt=fmt, right=True) for c in checks] + [Column("total", right=True)]
-    return Listing(f"Label audit: {what}, worst {len(rows)} of {len(audits)} keyframes (flagged voxels)", cols, rows,
+    order = "flagged voxels" if by is None else f"by {by}"
+    return Listing(f"Label audit: {what}, worst {len(rows)} of {len(audits)} keyframes ({order})", cols, rows,
                    caption=caption(audits, checks))
 
 
@@ -80,11 +95,11 @@ def caption(audits: list[A.KeyframeAudit], checks: Sequence[str]) -> str:
     return "over all keyframes: " + ", ".join(parts)
 
 
-def audit_json(audits: list[A.KeyframeAudit], checks: Sequence[str], what: str) -> dict:
-    """Every keyframe (worst first) with each check's count and flagged voxels ([x, y, z] indices on the
+def audit_json(audits: list[A.KeyframeAudit], checks: Sequence[str], what: str, by: str | None = None) -> dict:
+    """Every keyframe (worst first, as ``ranked``) with each check's count and flagged voxels ([x, y, z] indices on the
     200x200x16 grid); a check without annotations to work on is ``null`` with a note."""
     frames = []
-    for a in ranked(audits):
+    for a in ranked(audits, by):
         entry = {"sample_token": a.sample_token, "scene": a.scene_name, "frame": a.index, "total": a.total(),
                  "counts": {c: _count(a.results.get(c)) for c in checks}, "voxels": {}, "not_available": {}}
         for c in checks:
@@ -97,5 +112,5 @@ def audit_json(audits: list[A.KeyframeAudit], checks: Sequence[str], what: str) 
                 if r.detail:
                     entry.setdefault("detail", {})[c] = dict(r.detail)
         frames.append(entry)
-    return {"what": what, "checks": list(checks), "thresholds": dict(A.THRESHOLDS), "keyframes_audited": len(audits),
+    return {"what": what, "checks": list(checks), "ranked_by": by or "total", "thresholds": dict(A.THRESHOLDS), "keyframes_audited": len(audits),
             "totals": totals(audits, checks), "keyframes": frames}

@@ -30,7 +30,8 @@ def audits_of(ds, items: list, checks: Sequence[str], label: str, progress: bool
         return list(audit_pipeline.audit_items(ds, items, checks, on_frame=lambda i, n: bar.update(task, completed=i)))
 
 
-def run_audit(ds, checks: Sequence[str], *, split: str, scene: str | None, top: int, json_out: Path | None, out, err) -> list:
+def run_audit(ds, checks: Sequence[str], *, split: str, scene: str | None, top: int, json_out: Path | None, out, err,
+              by: str | None = None) -> list:
     """The command: audit, print the worst ``top`` keyframes (unless the JSON goes to stdout), write the JSON."""
     from occmodel.runtime.console import print_table, write_json
 
@@ -40,9 +41,9 @@ def run_audit(ds, checks: Sequence[str], *, split: str, scene: str | None, top: 
         raise DataError(f"{ds.shown_root}: no keyframe of the {what} has ground truth; nothing to audit")
     to_stdout = json_out is not None and str(json_out) == "-"
     if not to_stdout:
-        print_table(out, audit_pipeline.listing(audits, checks, top, what).table())
+        print_table(out, audit_pipeline.listing(audits, checks, top, what, by).table())
     if json_out is not None:
-        write_json(audit_pipeline.audit_json(audits, checks, what), json_out, indent=None)
+        write_json(audit_pipeline.audit_json(audits, checks, what, by), json_out, indent=None)
         if not to_stdout:
             out.print(f"wrote the audit of {len(audits)} keyframes to {json_out}", soft_wrap=True, highlight=False, markup=False)
     return audits
