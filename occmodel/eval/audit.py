@@ -78,15 +78,17 @@ class Keyframe:
 
 @dataclass
 class Flagged:
-    """The voxels one check flagged on one keyframe: (N,3) int32 [x, y, z] indices; ``detail``: counts of
-    the kinds a check tells apart (mask_camera: which way the mask is wrong)."""
+    """The voxels one check flagged on one keyframe: (N,3) int32 [x, y, z] indices (None once dropped to
+    save memory: ``count`` stays); ``detail``: counts of the kinds a check tells apart (mask_camera: which
+    way the mask is wrong)."""
 
-    voxels: np.ndarray
+    voxels: np.ndarray | None
     detail: dict = field(default_factory=dict)
+    count: int = -1
 
-    @property
-    def count(self) -> int:
-        return len(self.voxels)
+    def __post_init__(self):
+        if self.count < 0:
+            self.count = len(self.voxels)
 
 
 @dataclass
@@ -100,6 +102,11 @@ class KeyframeAudit:
 
     def total(self) -> int:
         return sum(r.count for r in self.results.values() if r is not None)
+
+    def counts_only(self) -> "KeyframeAudit":
+        """The same audit without the voxel lists (what a ranking over many keyframes keeps)."""
+        results = {k: None if r is None else Flagged(None, r.detail, r.count) for k, r in self.results.items()}
+        return KeyframeAudit(self.sample_token, self.scene_name, self.index, results)
 
 
 def _flagged(vol: np.ndarray, **detail) -> Flagged:

@@ -95,22 +95,32 @@ def caption(audits: list[A.KeyframeAudit], checks: Sequence[str]) -> str:
     return "over all keyframes: " + ", ".join(parts)
 
 
-def audit_json(audits: list[A.KeyframeAudit], checks: Sequence[str], what: str, by: str | None = None) -> dict:
-    """Every keyframe (worst first, as ``ranked``) with each check's count and flagged voxels ([x, y, z] indices on the
-    200x200x16 grid); a check without annotations to work on is ``null`` with a note."""
-    frames = []
-    for a in ranked(audits, by):
-        entry = {"sample_token": a.sample_token, "scene": a.scene_name, "frame": a.index, "total": a.total(),
-                 "counts": {c: _count(a.results.get(c)) for c in checks}, "voxels": {}, "not_available": {}}
-        for c in checks:
-            r = a.results.get(c)
-            if r is None:
-                entry["not_available"][c] = A.NOT_AVAILABLE
-                entry["voxels"][c] = None
-            else:
-                entry["voxels"][c] = r.voxels.tolist()
-                if r.detail:
-                    entry.setdefault("detail", {})[c] = dict(r.detail)
-        frames.append(entry)
-    return {"what": what, "checks": list(checks), "ranked_by": by or "total", "thresholds": dict(A.THRESHOLDS), "keyframes_audited": len(audits),
-            "totals": totals(audits, checks), "keyframes": frames}
+def keyframe_json(a: A.KeyframeAudit, checks: Sequence[str]) -> dict:
+    """One keyframe's entry: each check's count and flagged voxels ([x, y, z] indices on the 200x200x16 grid); a
+    check without annotations to work on is ``null`` with a note."""
+    entry = {"sample_token": a.sample_token, "scene": a.scene_name, "frame": a.index, "total": a.total(),
+             "counts": {c: _count(a.results.get(c)) for c in checks}, "voxels": {}, "not_available": {}}
+    for c in checks:
+        r = a.results.get(c)
+        if r is None:
+            entry["not_available"][c] = A.NOT_AVAILABLE
+            entry["voxels"][c] = None
+        else:
+            entry["voxels"][c] = r.voxels.tolist()
+            if r.detail:
+                entry.setdefault("detail", {})[c] = dict(r.detail)
+    return entry
+
+
+def audit_json_chunks(audits: list[A.KeyframeAudit], checks: Sequence[str], what: str, by: str | None = None) -> Iterator[str]:
+    """The JSON document, a keyframe at a time (worst first, as ``ranked``): the head (what, checks, ranking,
+    thresholds, totals), then ``keyframes``. One keyframe's voxel lists are Python objects at a time, not a
+    split's (a voxel is 12 bytes in the audit's arrays and ten times that as a list of ints)."""
+    import json
+
+    head = {"what": what, "checks": list(checks), "ranked_by": by or "total", "thresholds": dict(A.THRESHOLDS),
+            "keyframes_audited": len(audits), "totals": totals(audits, checks)}
+    yield json.dumps(head)[:-1] + ', "keyframes": ['
+    for k, a in enumerate(ranked(audits, by)):
+        yield ("" if k == 0 else ", ") + json.dumps(keyframe_json(a, checks))
+    yield "]}\n"

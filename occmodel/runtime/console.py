@@ -100,11 +100,9 @@ def _clean(v):
     return v
 
 
-def write_json(doc: dict, target: str | Path, indent: int | None = 2) -> None:
-    """``doc`` as JSON to ``target``: '-' is stdout, anything else a file written atomically. ``indent`` None:
-    one line (documents of many small lists, such as voxel indices, where one number per line would
-    multiply the size by five)."""
-    text = json.dumps(doc, indent=indent) + "\n"
+def write_json(doc: dict, target: str | Path) -> None:
+    """``doc`` as JSON to ``target``: '-' is stdout, anything else a file written atomically."""
+    text = json.dumps(doc, indent=2) + "\n"
     if str(target) == "-":
         sys.stdout.write(text)
         sys.stdout.flush()

@@ -23,27 +23,49 @@ def audit_targets(ds, split: str, scene: str | None) -> tuple[list, str]:
     return items, f"{split} split"
 
 
-def audits_of(ds, items: list, checks: Sequence[str], label: str, progress: bool = True) -> list:
-    """Every keyframe of ``items`` audited, under a progress bar (stderr)."""
+def audits_of(ds, items: list, checks: Sequence[str], label: str, progress: bool = True, voxels: bool = True) -> list:
+    """Every keyframe of ``items`` audited, under a progress bar (stderr); without ``voxels`` only the counts
+    are kept."""
     with _progress("audit", progress) as bar:
         task = bar.add_task(label, total=len(items))
-        return list(audit_pipeline.audit_items(ds, items, checks, on_frame=lambda i, n: bar.update(task, completed=i)))
+        got = audit_pipeline.audit_items(ds, items, checks, on_frame=lambda i, n: bar.update(task, completed=i))
+        return [a if voxels else a.counts_only() for a in got]
+
+
+def write_audit_json(chunks, target: Path) -> None:
+    """The JSON's chunks to ``target``: '-' is stdout, anything else a file written atomically."""
+    import sys
+
+    from occmodel.runtime.atomic import write_with
+
+    if str(target) == "-":
+        for c in chunks:
+            sys.stdout.write(c)
+        sys.stdout.flush()
+        return
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", encoding="utf-8") as f:
+            for c in chunks:
+                f.write(c)
+
+    write_with(target, write)
 
 
 def run_audit(ds, checks: Sequence[str], *, split: str, scene: str | None, top: int, json_out: Path | None, out, err,
               by: str | None = None) -> list:
     """The command: audit, print the worst ``top`` keyframes (unless the JSON goes to stdout), write the JSON."""
-    from occmodel.runtime.console import print_table, write_json
+    from occmodel.runtime.console import print_table
 
     items, what = audit_targets(ds, split, scene)
-    audits = audits_of(ds, items, checks, what)
+    audits = audits_of(ds, items, checks, what, voxels=json_out is not None)
     if not audits:
         raise DataError(f"{ds.shown_root}: no keyframe of the {what} has ground truth; nothing to audit")
     to_stdout = json_out is not None and str(json_out) == "-"
     if not to_stdout:
         print_table(out, audit_pipeline.listing(audits, checks, top, what, by).table())
     if json_out is not None:
-        write_json(audit_pipeline.audit_json(audits, checks, what, by), json_out, indent=None)
+        write_audit_json(audit_pipeline.audit_json_chunks(audits, checks, what, by), json_out)
         if not to_stdout:
             out.print(f"wrote the audit of {len(audits)} keyframes to {json_out}", soft_wrap=True, highlight=False, markup=False)
     return audits
