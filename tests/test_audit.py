@@ -148,13 +148,29 @@ def ego_yaw(frame) -> float:
 
 
 # --- the planted faults ------------------------------------------------------------------------------
+def near_a_box(frame, reach: float) -> np.ndarray:
+    """(200,200,16) bool: voxel centres within ``reach`` metres of a box's footprint (any height)."""
+    c = centres()
+    out = np.zeros(SHAPE, bool)
+    for b in frame.boxes:
+        d = c[..., :2] - b.center[:2]
+        u = np.cos(b.yaw) * d[..., 0] + np.sin(b.yaw) * d[..., 1]
+        v = -np.sin(b.yaw) * d[..., 0] + np.cos(b.yaw) * d[..., 1]
+        out |= (np.abs(u) <= b.size[1] / 2 + reach) & (np.abs(v) <= b.size[0] / 2 + reach)
+    return out
+
+
 def test_missing_labels_where_the_lidar_hit_are_found(copy):
     ds, scene, tokens = first_scene(copy)
     token = tokens[1]
-    hits = keyframe_returns(ds.frame(token, with_image=False))
+    frame = ds.frame(token, with_image=False)
+    assert frame.boxes, "the synthetic tables annotate their traffic"
+    hits = keyframe_returns(frame)
     arr = read(copy, scene, token)
-    ahead = centres()[..., 0] > 5.0  # clear of the ego vehicle's own body
-    planted = (arr["semantics"] != FREE) & (hits >= 2) & ahead  # occupied, at least two returns of the keyframe itself
+    away = np.hypot(centres()[..., 0], centres()[..., 1]) > 5.0  # clear of the ego vehicle's own body
+    # occupied, at least two returns of the keyframe itself, and away from the boxes (whose moving objects'
+    # returns are not the static world)
+    planted = (arr["semantics"] != FREE) & (hits >= 2) & away & ~near_a_box(frame, 1.0)
     arr["semantics"][planted] = FREE
     write(copy, scene, token, arr)
     got = flagged(copy, scene, "missing")
@@ -250,8 +266,13 @@ def test_static_voxels_along_a_moving_box_path_are_a_trail(copy):
 
 
 # --- without annotations, and the command ------------------------------------------------------------
-def test_box_checks_are_not_available_without_annotations(small_dataset):
-    ds = NuScenes(small_dataset)
+def no_annotations(root: Path) -> Path:
+    (root / "v1.0-mini" / "sample_annotation.json").write_text("[]")
+    return root
+
+
+def test_box_checks_are_not_available_without_annotations(copy):
+    ds = NuScenes(no_annotations(copy))
     scene = ds.scenes[0].name
     audits = list(audit_items(ds, scene_items(ds, scene), ("outside_box", "trail", "unobserved")))
     assert len(audits) == len(ds.sample_tokens(scene))
@@ -263,7 +284,7 @@ def test_box_checks_are_not_available_without_annotations(small_dataset):
 def test_audit_command_ranks_the_faulty_keyframe_first_and_writes_its_voxels(copy, tmp_path):
     from occviz.cli import app
 
-    ds, scene, tokens = first_scene(copy)
+    ds, scene, tokens = first_scene(no_annotations(copy))
     token = tokens[1]
     arr = read(copy, scene, token)
     free_unseen = np.argwhere((arr["semantics"] == FREE) & (arr["mask_lidar"] == 0) & (arr["mask_camera"] == 0))

@@ -13,10 +13,11 @@ from typer.testing import CliRunner
 
 from occmodel.classes import FREE, PALETTE
 from occmodel.data.nuscenes import NuScenes
+from occmodel.eval.audit import CHECKS
 from occviz.cli import app
 from occviz.layers.audit import AUDIT_COLORS
 from occviz.layers.names import entity_template
-from test_audit import copy_of, read, write
+from test_audit import copy_of, no_annotations, read, write
 
 
 @pytest.fixture
@@ -41,8 +42,7 @@ def test_scene_records_each_checks_voxels_under_world_ego_audit(planted, tmp_pat
     assert r.exit_code == 0, r.output
     rec = Recording(rrd)
     audit_paths = {p for p in rec.paths if p.startswith("world/ego/audit/")}
-    # no annotations in the synthetic tables: the box checks have nothing to show, the others a layer each
-    assert audit_paths == {f"world/ego/audit/{c}" for c in ("missing", "unsupported", "unobserved", "mask_camera")}
+    assert audit_paths == {f"world/ego/audit/{c}" for c in CHECKS}  # the synthetic tables have boxes: every check runs
     assert all(entity_template(p) is not None for p in rec.paths if not p.startswith("__"))  # __properties: rerun's own
     rows = dict(rec.rows("world/ego/audit/unobserved", "VoxelGridMap:voxel_indices"))
     colours = dict(rec.rows("world/ego/audit/unobserved", "VoxelGridMap:colors"))
@@ -62,6 +62,7 @@ def test_render_draws_the_flagged_voxels_over_the_ground_truth(planted, tmp_path
     from occviz.sinks.render.raster import render_voxels
 
     root, tokens = planted
+    no_annotations(root)  # the boxes' wireframes would be drawn over the panel too
     token = tokens[1]
     js = tmp_path / "audit.json"
     r = CliRunner().invoke(app, ["audit", "--dataroot", str(root), "--scene", "scene-0001", "--json", str(js)])

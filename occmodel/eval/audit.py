@@ -8,7 +8,7 @@ Checks (docs/audit.md gives each one's definition, limits and thresholds):
   no boxes to remove moving objects by, so there the keyframe's own sweep alone counts.
 - ``unsupported``: occupied voxels inside the observed region (mask_lidar or mask_camera) with no return
   of the scene's sweeps (every keyframe's, carried into this one's ego frame) and no box of this keyframe
-  within ``SUPPORT`` voxels.
+  (grown by ``BOX_MARGIN``) within ``SUPPORT`` voxels.
 - ``outside_box``: voxels of a movable class outside every box grown by ``BOX_MARGIN``.
 - ``trail``: static-class voxels inside the volume a moving box swept over the scene's keyframes, less
   where the boxes are now (grown by ``BOX_MARGIN``) and less the box's bottom ``FLOOR`` (the ground).
@@ -195,7 +195,8 @@ def scene_hits(kf: Keyframe, cloud: np.ndarray) -> np.ndarray:
 
 def unsupported(kf: Keyframe, cloud: np.ndarray) -> Flagged:
     gt = kf.gt
-    support = dilate(scene_hits(kf, cloud) | B.volume(kf.boxes), SUPPORT)
+    # a box supports what lies within its margin too: the returns there were taken out as the moving object's
+    support = dilate(scene_hits(kf, cloud) | B.volume(kf.boxes, BOX_MARGIN), SUPPORT)
     observed = np.asarray(gt.mask_lidar, bool) | np.asarray(gt.mask_camera, bool)
     return _flagged((gt.semantics != FREE) & observed & ~support)
 
