@@ -15,6 +15,7 @@ from rich.markup import escape
 from occmodel.runtime import options as opt
 from occmodel.runtime.choices import Backend, Precision, Region, Split
 from occmodel.runtime.errors import DataError
+from occmodel.eval.audit import CHECKS as AUDIT_CHECKS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Look inside 3D semantic occupancy: sensors, model, errors.")
 err = Console(stderr=True)
@@ -160,6 +161,7 @@ def scene(
     pred_name: Optional[list[str]] = PredName,
     region: Region = RegionOption,
     precision: Precision = PrecisionOption,
+    audit: bool = typer.Option(False, "--audit", help="also record the label audit's flagged voxels (audit/<check> layers; docs/audit.md)"),
 ):
     """Stream a scene to Rerun: camera, projected LiDAR, point cloud, ground truth, and the model's
     input, decoder levels, prediction, errors and IoU. --backend viser serves the browser inspection app."""
@@ -181,9 +183,10 @@ def scene(
     announce(sources, ds)
     if backend == Backend.viser:
         serve_viser(ds, rec_scene, start, stop, sources, out, region=region, host=host, port=8080 if port is None else port)
+        serve_viser(ds, rec_scene, start, stop, sources, out, region=region, host=host, port=8080 if port is None else port,
     else:
         show_rerun(ds, rec_scene, start, stop, sources, out, save=save, web=web, host=host, port=9090 if port is None else port,
-                   region=region)
+                   region=region, audit=checks)
 
 
 @app.command()
@@ -200,6 +203,7 @@ def export(
     device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
+    checks = AUDIT_CHECKS if audit else None
     region: Region = RegionOption,
     precision: Precision = PrecisionOption,
 ):
@@ -212,7 +216,7 @@ def export(
     ds = open_dataset(dataroot, version, occ_root)
     predictor = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(predictor, ds)
-    for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames, region):
+    for name, path, stats in export_scenes(ds, scenes or [], out_dir, predictor, frames, region, audit=AUDIT_CHECKS if audit else None):
         spent = sum(stats.seconds.values())  # reading, the model and scores, logging: the scene's time
         out.print(f"wrote {count(stats.frames, 'keyframe')} of {name} to {path} in {rate(stats.frames, spent)}{stats.note}",
                   soft_wrap=True, highlight=False, markup=False)
@@ -422,6 +426,7 @@ def render(
     pred_name: Optional[list[str]] = PredName,
     region: Region = RegionOption,
     precision: Precision = PrecisionOption,
+    audit: bool = typer.Option(False, "--audit", help="draw the label audit's flagged voxels over the 3D ground truth (docs/audit.md)"),
 ):
     """Draw pictures or a video on the CPU, with no display: the six cameras, 3D ground truth | prediction |
     errors, BEV and the frame's scores, with a JSON sidecar describing every panel's camera."""
@@ -449,14 +454,52 @@ def render(
     rec_scene, items = render_items(ds, token, frame, frames, kind)
     sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
+    audits = None
+    if audit:
+        from occviz.pipeline.audit import scene_audits
+
+        audits = scene_audits(ds, [rec_scene.token], AUDIT_CHECKS)
     t0 = time.perf_counter()
     stats = render_frames(ds, rec_scene.name, items, out_path, sources, size=wh, fps=fps, camera=spec, overlay=overlay,
-                          mask=mask, region=region)
+                          mask=mask, region=region, audits=audits)
     out.print(f"wrote {count(stats.frames, 'keyframe')} of {rec_scene.name} to {out_path} in "
               f"{rate(stats.frames, time.perf_counter() - t0)}{stats.note}", soft_wrap=True, highlight=False, markup=False)
     text = comparison_text(rec_scene.name, sources, stats)
     if text:  # a comparison: the A, B and B − A summary a recording of these frames holds
         out.print(text, soft_wrap=True, highlight=False, markup=False)
+
+
+@app.command()
+@friendly
+def audit(
+    split: Optional[str] = typer.Option(None, "--split", help="audit every keyframe of this split: train or val (default: val)"),
+    scene_name: Optional[str] = typer.Option(None, "--scene", help="audit one scene (name or token) instead of a split"),
+    check: Optional[list[str]] = typer.Option(None, "--check", help="only these checks (repeat it): missing, unsupported, "
+                                              "outside_box, trail, unobserved, mask_camera (default: all)"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write per keyframe and check the counts and flagged voxels "
+                                            "([x, y, z] indices) to this file ('-': stdout, instead of the table)"),
+    top: int = typer.Option(10, "--top", min=1, help="how many of the worst keyframes the table shows"),
+    by: Optional[str] = typer.Option(None, "--by", help="rank by one check's count (default: all checks' total)"),
+    dataroot: Optional[Path] = DataRoot,
+    version: Optional[str] = Version,
+    occ_root: Optional[Path] = OccRoot,
+):
+    """Check the ground truth against the sensors: labels missing where the LiDAR hit, labels with no return,
+    movable classes outside every box, trails, labels outside both masks, mask_camera against Occ3D's rule.
+    Prints the worst keyframes (docs/audit.md defines each check)."""
+    from occmodel.pipeline.audit import check_by, parse_checks
+    from occviz.pipeline.audit import run_audit
+    from occviz.pipeline.dataset import open_dataset
+
+    if split is not None and scene_name is not None:
+        raise DataError("--split and --scene: give one of them")
+    if split is not None and split not in ("train", "val"):
+        raise DataError(f"--split {split}: expected train or val")
+    checks = parse_checks(check)
+    check_by(by, checks)
+    check_json(json_out)
+    ds = open_dataset(dataroot, version, occ_root, scene=scene_name if scene_name is not None else False)
+    run_audit(ds, checks, split=split or "val", scene=scene_name, top=top, json_out=json_out, out=out, err=err, by=by)
 
 
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Viewer benchmarks.")

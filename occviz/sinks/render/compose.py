@@ -86,6 +86,7 @@ class RenderFrame:
     rayiou_b: float | None = None
     boxes: BoxSet | None = None  # drawn over the 3D panels and the BEV panels
     bev_flow: np.ndarray | None = None  # the ground truth's flow arrows over its BEV: a panel of its own
+    audit: Voxels | None = None  # the label audit's flagged voxels (AUDIT_COLORS), drawn over the 3D ground truth
 
 
 def parse_size(text: str | tuple, even: bool = False) -> tuple[int, int]:
@@ -242,6 +243,8 @@ def compose(
     if b is not None:
         sets[panel(names.prefixed(names.PRED, b))] = (frame.pred_b, str(b), "no prediction")
         sets[panel(names.COMPARE)] = (frame.compare, f"{a} vs {b}", "no comparison (needs ground truth)")
+    if frame.audit is not None:
+        sets[panel(names.GT)] = (over(frame.gt, frame.audit), "ground truth + label audit", "no ground truth")
     for name in names3d:
         x, y, w, h = rects[name]
         vox, caption, missing = sets[name]
@@ -316,8 +319,8 @@ def frame_from_layers(layers, camera_image: str = names.CAMERA, rayiou: float | 
             parts[0] = Voxels(tp.indices[keep], tp.size, tp.colors[keep])
         return Voxels(np.concatenate([p.indices for p in parts]), parts[0].size, np.concatenate([p.colors for p in parts]))
 
-    def compare():
-        parts = [v for k, v in layers.voxels.items() if names.is_compare(k)]
+    def joined(is_part):
+        parts = [v for k, v in layers.voxels.items() if is_part(k)]
         if not parts:
             return None
         return Voxels(np.concatenate([p.indices for p in parts]), parts[0].size, np.concatenate([p.colors for p in parts]))
@@ -338,11 +341,19 @@ def frame_from_layers(layers, camera_image: str = names.CAMERA, rayiou: float | 
         iou=s.get(names.metric("iou")), miou=s.get(names.metric("miou")), rayiou=rayiou, model=models[0] if models else None,
         model_b=kb, pred_b=layers.voxels.get(names.prefixed(names.PRED, kb)) if kb else None,
         bev_pred_b=layers.images.get(names.prefixed(names.bev(names.PRED), kb)) if kb else None,
-        compare=compare() if kb else None,
+        compare=joined(names.is_compare) if kb else None,
         iou_b=s.get(names.prefixed(names.metric("iou"), kb)) if kb else None, miou_b=s.get(names.prefixed(names.metric("miou"), kb)) if kb else None,
         rayiou_b=s.get(names.prefixed(names.rayiou_metric(), kb)) if kb else None,
-        boxes=boxes, bev_flow=layers.images.get(names.bev("flow")),
+        boxes=boxes, bev_flow=layers.images.get(names.bev("flow")), audit=joined(names.is_audit),
     )
+
+
+def over(base: Voxels | None, top: Voxels) -> Voxels:
+    """``top``'s voxels in their colours, and ``base``'s where ``top`` has none (one colour per voxel)."""
+    if base is None or len(base) == 0:
+        return top
+    keep = ~_isin(base.indices, top.indices)
+    return Voxels(np.concatenate([base.indices[keep], top.indices]), base.size, np.concatenate([base.colors[keep], top.colors]))
 
 
 def _isin(a: np.ndarray, b: np.ndarray) -> np.ndarray:
