@@ -181,9 +181,10 @@ def scene(
 
     sources = open_sources(no_model, checkpoint, device, pred, pred_name, precision) or None
     announce(sources, ds)
+    checks = AUDIT_CHECKS if audit else None
     if backend == Backend.viser:
-        serve_viser(ds, rec_scene, start, stop, sources, out, region=region, host=host, port=8080 if port is None else port)
         serve_viser(ds, rec_scene, start, stop, sources, out, region=region, host=host, port=8080 if port is None else port,
+                    audit=checks)
     else:
         show_rerun(ds, rec_scene, start, stop, sources, out, save=save, web=web, host=host, port=9090 if port is None else port,
                    region=region, audit=checks)
@@ -203,9 +204,9 @@ def export(
     device: str = Device,
     pred: Optional[list[Path]] = Pred,
     pred_name: Optional[list[str]] = PredName,
-    checks = AUDIT_CHECKS if audit else None
     region: Region = RegionOption,
     precision: Precision = PrecisionOption,
+    audit: bool = typer.Option(False, "--audit", help="also record the label audit's flagged voxels (audit/<check> layers; docs/audit.md)"),
 ):
     """Write one .rrd per scene with every layer (inference included)."""
     from occmodel.runtime.console import count, rate
