@@ -280,19 +280,19 @@ def find(
                                             "or Occ3D class (car); repeatable"),
     scene_desc: Optional[str] = typer.Option(None, "--scene-desc", help="the scene description holds this text (case-insensitive), e.g. night"),
     scene_name: Optional[str] = typer.Option(None, "--scene", help="only this scene (name or token)"),
-    split: Optional[str] = typer.Option(None, "--split", help="only this split: train or val"),
+    split: Optional[Split] = opt.split(None, "only this split: train or val"),
     where: Optional[list[str]] = typer.Option(None, "--where", help="FIELD OP NUMBER, terms joined by and: voxels.<class>, boxes.<name>, and scores "
                                               "of --pred or --checkpoint (default: the bundled model) miou, iou, rayiou, <class>_iou "
                                               "(fractions), e.g. \"miou < 0.3\""),
     limit: Optional[int] = typer.Option(None, "--limit", help="at most this many matches (the first, in the dataset's order)"),
-    dataroot: Optional[Path] = DataRoot,
-    version: Optional[str] = Version,
-    occ_root: Optional[Path] = OccRoot,
+    dataroot: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
     checkpoint: Optional[Path] = Checkpoint,
     device: str = Device,
     pred: Optional[list[Path]] = typer.Option(None, "--pred", help="predictions to score for --where's score fields (a folder, "
                                               "either layout); the recording and pictures show them too"),
-    region: str = Region,
+    region: Region = RegionOption,
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the matches as JSON to this file ('-': stdout, instead of the table)"),
     out_file: Optional[Path] = typer.Option(None, "--out", help="record the matches to this .rrd, in match order (rank timeline)"),
     session_out: Optional[Path] = typer.Option(None, "--session", help="write a session file (sessions/*.toml) listing the matches"),
@@ -304,17 +304,16 @@ def find(
     from occmodel.pipeline.query import Query, check_values, parse_where
     from occmodel.runtime.atomic import check_writable
     from occmodel.runtime.console import count, print_table, write_json
-    from occviz.pipeline.dataset import open_dataset
+    from occmodel.data.dataroot import open_dataset
     from occviz.pipeline.find import find as run_find, find_json, find_listing, render_found, write_found
 
-    check_region(region)
     q = check_values(Query(has=tuple(has or ()), within=within, in_view=in_view, camera=camera, min_voxels=min_voxels,
                            outside_mask=outside_mask, box=tuple(box or ()), scene_desc=scene_desc, scene=scene_name, split=split,
                            where=tuple(c for w in where or () for c in parse_where(w)), limit=limit))
     check_json(json_out)
-    for path, opt, example in ((out_file, "--out", "found.rrd"), (session_out, "--session", "found.toml")):
+    for path, flag, example in ((out_file, "--out", "found.rrd"), (session_out, "--session", "found.toml")):
         if path is not None:
-            check_writable(path, f"{opt} {path}", example=example)
+            check_writable(path, f"{flag} {path}", example=example)
     if render_dir is not None and render_dir.exists() and (not render_dir.is_dir() or any(render_dir.iterdir())):
         raise DataError(f"--render {render_dir}: {'is a file' if not render_dir.is_dir() else 'the folder is not empty'}; give a new or empty folder")
     if pred and checkpoint is not None:
@@ -473,7 +472,7 @@ def render(
 @app.command()
 @friendly
 def audit(
-    split: Optional[str] = typer.Option(None, "--split", help="audit every keyframe of this split: train or val (default: val)"),
+    split: Optional[Split] = opt.split(None, "audit every keyframe of this split: train or val (default: val)"),
     scene_name: Optional[str] = typer.Option(None, "--scene", help="audit one scene (name or token) instead of a split"),
     check: Optional[list[str]] = typer.Option(None, "--check", help="only these checks (repeat it): missing, unsupported, "
                                               "outside_box, trail, unobserved, mask_camera (default: all)"),
@@ -481,26 +480,24 @@ def audit(
                                             "([x, y, z] indices) to this file ('-': stdout, instead of the table)"),
     top: int = typer.Option(10, "--top", min=1, help="how many of the worst keyframes the table shows"),
     by: Optional[str] = typer.Option(None, "--by", help="rank by one check's count (default: all checks' total)"),
-    dataroot: Optional[Path] = DataRoot,
-    version: Optional[str] = Version,
-    occ_root: Optional[Path] = OccRoot,
+    dataroot: Optional[Path] = opt.DataRoot,
+    version: Optional[str] = opt.Version,
+    occ_root: Optional[Path] = opt.OccRoot,
 ):
     """Check the ground truth against the sensors: labels missing where the LiDAR hit, labels with no return,
     movable classes outside every box, trails, labels outside both masks, mask_camera against Occ3D's rule.
     Prints the worst keyframes (docs/audit.md defines each check)."""
     from occmodel.pipeline.audit import check_by, parse_checks
     from occviz.pipeline.audit import run_audit
-    from occviz.pipeline.dataset import open_dataset
+    from occmodel.data.dataroot import open_dataset
 
     if split is not None and scene_name is not None:
         raise DataError("--split and --scene: give one of them")
-    if split is not None and split not in ("train", "val"):
-        raise DataError(f"--split {split}: expected train or val")
     checks = parse_checks(check)
     check_by(by, checks)
     check_json(json_out)
     ds = open_dataset(dataroot, version, occ_root, scene=scene_name if scene_name is not None else False)
-    run_audit(ds, checks, split=split or "val", scene=scene_name, top=top, json_out=json_out, out=out, err=err, by=by)
+    run_audit(ds, checks, split=str(split or Split.val), scene=scene_name, top=top, json_out=json_out, out=out, err=err, by=by)
 
 
 bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Viewer benchmarks.")

@@ -61,3 +61,10 @@ def scene_splits(ds) -> dict[str, str]:
         return {name: split for split in ("train", "val") for name in ds.split_scenes(split)}
     except DataError:  # no annotations.json and not v1.0-mini: the scenes have no split
         return {}
+
+
+def split_scene_names(ds, split: str | None) -> set[str] | None:
+    """The names of ``split``'s scenes (None for no split: every scene)."""
+    if split is None:
+        return None
+    return {name for name, sp in scene_splits(ds).items() if sp == split}

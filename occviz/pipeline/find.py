@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from occmodel.data.keyframes import split_scene_names
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.pipeline.content import open_content
 from occmodel.pipeline.frames import Item, Scoring, frame_results
@@ -69,7 +70,7 @@ def find(ds, q: Query, sources=None, region: str = DEFAULT_REGION, progress: boo
     t0 = time.perf_counter()
     index = open_content(ds, progress=_stderr if progress else None)
     t1 = time.perf_counter()
-    split_scenes = set(ds.split_scenes(q.split)) if q.split is not None else None
+    split_scenes = split_scene_names(ds, q.split)
     sel = select(index, q, split_scenes)
     t2 = time.perf_counter()
     rows = []

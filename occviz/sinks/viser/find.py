@@ -60,6 +60,7 @@ class FindPanel:
     def run(self, text: str) -> list[tuple[str, int]]:
         """Answer ``text``: fill the match list (and the status line) and return (label, frame index) per match
         in this scene. A bad query is said in the status line, in the words the command line would use."""
+        from occmodel.data.keyframes import split_scene_names
         from occmodel.pipeline.query import parse_query, select
 
         try:
@@ -68,7 +69,7 @@ class FindPanel:
                 raise DataError(f"find {text!r}: --where {', '.join(c.field for c in q.where if c.needs_scores)} are scores of a "
                                 "prediction of every keyframe; use occviz find --pred DIR (or --checkpoint) for them")
             index = self.index()
-            split = set(self.app.ds.split_scenes(q.split)) if q.split is not None else None
+            split = split_scene_names(self.app.ds, q.split)
             sel = select(index, q, split)
         except DataError as e:
             self.status.content = f"**error:** {e}"
