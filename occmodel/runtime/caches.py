@@ -82,9 +82,10 @@ def _entry(kind: str, p: Path) -> Entry | None:
     return Entry(kind, p, source, dataset, st.st_size, st.st_mtime, bool(source) and not os.path.exists(source))
 
 
-def entries(root: Path | None = None, current_datasets: tuple[Path, ...] = ()) -> list[Entry]:
+def entries(root: Path | None = None, current_datasets: tuple[Path, ...] = (), measure: bool = True) -> list[Entry]:
     """Everything in the cache, oldest first. A dataset folder not in ``current_datasets`` (another
-    generator version's) is stale."""
+    generator version's) is stale; folders are measured only with ``measure`` (a dataset is
+    thousands of files)."""
     root = root or cache_root()
     out: list[Entry] = []
     if not root.is_dir():
@@ -96,7 +97,8 @@ def entries(root: Path | None = None, current_datasets: tuple[Path, ...] = ()) -
         elif p.is_dir():
             temp = _TEMP.match(p.name) or re.match(r"^\.(.+)\.(?:partial|preview)-(\d+)-", p.name)
             stale = (not pid_alive(int(temp.group(2)))) if temp else bool(current) and str(p.resolve()) not in current
-            out.append(Entry("temporary" if temp else "dataset", p, "", p.name, _size(p), p.stat().st_mtime, stale))
+            out.append(Entry("temporary" if temp else "dataset", p, "", p.name, _size(p) if measure else 0,
+                             p.stat().st_mtime, stale))
     return sorted(out, key=lambda e: e.mtime)
 
 
@@ -118,7 +120,7 @@ def prune(root: Path | None = None, limit: int | None = None) -> dict:
     limit = max_bytes() if limit is None else limit
     removed = freed = 0
     kept: list[Entry] = []
-    for e in entries(root):
+    for e in entries(root, measure=False):
         if e.kind == "dataset":
             continue
         if e.stale:
