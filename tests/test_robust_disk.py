@@ -51,6 +51,15 @@ def test_a_picture_on_a_full_disk(small_dataset, tmp_path):
     unchanged_and_tidy(tmp_path, {})
 
 
+@pytest.mark.slow
+def test_a_video_on_a_full_disk(small_dataset, tmp_path):
+    (tmp_path / "v.mp4").write_bytes(b"an earlier video")
+    r = run_disk_limited(128 << 10, "occviz", "render", "--dataroot", small_dataset, "--no-model", "--frames", 2,
+                         "--size", "1280x720", "--out", "v.mp4", cwd=tmp_path)
+    one_line_exit_2(r, "v.mp4", FULL)  # the encoder is a child: killed by SIGXFSZ at the limit, said the same way
+    unchanged_and_tidy(tmp_path, {"v.mp4": b"an earlier video"})
+
+
 def test_predictions_on_a_full_disk(small_dataset, tiny_checkpoint, tmp_path):
     r = run_disk_limited(2 << 10, "occmodel", "predict", "--data", small_dataset, "--checkpoint", tiny_checkpoint,
                          "--split", "train", "--limit", 1, "--out", "preds", cwd=tmp_path)

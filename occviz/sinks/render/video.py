@@ -22,9 +22,11 @@ folder, inside it as ``frames.json`` (the folder moves as one piece).
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 from pathlib import Path
@@ -32,7 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from occmodel.runtime.atomic import PARTIAL, atomic_path, check_writable, umask, write_bytes
+from occmodel.runtime.atomic import PARTIAL, atomic_path, check_writable, disk_full, full_disk_cause, umask, write_bytes
 from occmodel.runtime.errors import DataError, OutputExistsError
 from occviz.system import children
 
@@ -101,7 +103,7 @@ class Mp4Writer:
         try:
             self._proc.stdin.write(np.ascontiguousarray(rgb).tobytes())
         except (BrokenPipeError, OSError):
-            raise DataError(f"{self.path}: the video encoder stopped: {self._stderr()}") from None
+            raise self._failure("stopped") from None
         self.count += 1
 
     def _stderr(self) -> str:
@@ -111,12 +113,23 @@ class Mp4Writer:
             return text[-1] if text else f"exit code {self._proc.poll()}"
         return "unknown error"
 
+    def _failure(self, what: str) -> DataError:
+        """The encoder's end as one line: a full disk (its message, or SIGXFSZ: killed at a file-size
+        limit) reads as every other writer's full disk."""
+        text = self._stderr()
+        if self._proc.poll() == -signal.SIGXFSZ:
+            return disk_full(str(self.path), OSError(errno.EFBIG, os.strerror(errno.EFBIG)))
+        full = full_disk_cause(OSError(text))
+        if full is not None:
+            return disk_full(str(self.path), full)
+        return DataError(f"{self.path}: the video encoder {what}: {text}")
+
     def _finish(self) -> None:
         """Close the encoder's input and wait for it to write the file (stopped if the wait is interrupted)."""
         self._proc.stdin.close()
         code = children.wait(self._proc)
         if code != 0:
-            raise DataError(f"{self.path}: the video encoder failed: {self._stderr()}")
+            raise self._failure("failed")
         if self.count == 0:
             raise DataError(f"{self.path}: no frames to write")
 
