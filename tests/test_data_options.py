@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli
+from conftest import ENV, refused_choice, run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 PREDS = "tests/data/small-preds"  # as tests/data/small-preds-eval.json was made: relative to the repository
@@ -59,3 +59,15 @@ def test_a_version_the_dataroot_lacks_is_one_line_on_both_command_lines(small_da
               run_cli("occviz", "list", "--dataroot", small_dataset, "--version", "v1.0-trainval")):
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and "v1.0-trainval" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("program,args,option,value,choices", [
+    ("occmodel", ["eval"], "--labels", "openocc", ("occ3d", "openocc-v2")),
+    ("occmodel", ["predict", "--out", "p"], "--format", "flat", ("occ3d", "per-scene")),
+    ("occmodel", ["eval"], "--region", "back", ("all", "front")),
+    ("occviz", ["worst", "--out", "w.rrd"], "--region", "back", ("all", "front")),
+], ids=["eval-labels", "predict-format", "eval-region", "worst-region"])
+def test_a_value_outside_an_option_s_choices_is_refused_before_any_work(program, args, option, value, choices, tmp_path):
+    env = {**ENV, "OCCVIZ_DATA_DIR": str(tmp_path / "data")}  # an empty cache: nothing may be generated
+    refused_choice(run_cli(program, *args, option, value, cwd=tmp_path, env=env), option, value, *choices)
+    assert list(tmp_path.iterdir()) == []

@@ -24,41 +24,14 @@ class Choice(str, Enum):
         return tuple(m.value for m in cls)
 
 
-class Precision(Choice):
-    """The model's arithmetic: fp32 (the trained numbers) or bf16 (weights and features in bfloat16)."""
-
-    fp32 = "fp32"
-    bf16 = "bf16"
+def _choice(name: str, *values: str) -> type[Choice]:
+    """A Choice whose members are named by their values (``-`` read as ``_``: ``Labels.openocc_v2``)."""
+    return Choice(name, {v.replace("-", "_"): v for v in values}, module=__name__, qualname=name)
 
 
-class Region(Choice):
-    """Which voxels a score counts (``occmodel.eval.regions``)."""
-
-    all = "all"
-    front = "front"
-
-
-class Labels(Choice):
-    """Label sets (``occmodel.data.labelsets``): Occ3D-nuScenes or OpenOcc v2."""
-
-    occ3d = "occ3d"
-    openocc_v2 = "openocc-v2"
-
-
-class Split(Choice):
-    train = "train"
-    val = "val"
-
-
-class Layout(Choice):
-    """A prediction folder's layout (``occmodel.predictions.folders``)."""
-
-    occ3d = "occ3d"  # <dir>/<sample_token>.npz
-    per_scene = "per-scene"  # <dir>/<scene>/<sample_token>/labels.npz
-
-
-class Backend(Choice):
-    """The viewer that shows a scene."""
-
-    rerun = "rerun"
-    viser = "viser"
+Precision = _choice("Precision", "fp32", "bf16")  # the model's arithmetic: the trained numbers, or bfloat16
+Region = _choice("Region", "all", "front")  # which voxels a score counts (occmodel.eval.regions)
+Labels = _choice("Labels", "occ3d", "openocc-v2")  # label sets (occmodel.data.labelsets)
+Split = _choice("Split", "train", "val")
+Layout = _choice("Layout", "occ3d", "per-scene")  # a prediction folder's layout (occmodel.predictions.folders)
+Backend = _choice("Backend", "rerun", "viser")  # the viewer that shows a scene
