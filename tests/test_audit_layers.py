@@ -120,3 +120,23 @@ def test_audit_colours_are_apart_from_the_classes_errors_and_each_other():
     for vision in CVD:
         for (a, x), (b, y) in itertools.combinations(AUDIT_COLORS.items(), 2):
             assert ciede2000(seen(x, vision), seen(y, vision)) >= 14, (vision, a, b)
+
+
+def test_a_rerun_session_with_an_audit_records_it_with_a_view(planted, tmp_path):
+    from rrdutil import Layout, Recording
+
+    from occviz.sessions import parse_session, run_session
+
+    root, tokens = planted
+    text = (f'[data]\nsource = "folder"\ndataroot = "{root}"\n[select]\nscenes = ["scene-0001"]\n[model]\nenabled = false\n'
+            f'[view]\nbackend = "rerun"\nlayers = ["gt"]\naudit = ["unobserved"]\n[output]\ndir = "{tmp_path / "out"}"\n')
+    [path] = run_session(parse_session(text, "audit.toml"))
+    rec = Recording(path)
+    assert {p for p in rec.paths if p.startswith("world/ego/audit/")} == {"world/ego/audit/unobserved"}  # the layer list does not hide it
+    rows = dict(rec.rows("world/ego/audit/unobserved", "VoxelGridMap:voxel_indices"))
+    arr = read(root, "scene-0001", tokens[1])
+    want = np.argwhere((arr["semantics"] != FREE) & (arr["mask_lidar"] == 0) & (arr["mask_camera"] == 0))
+    assert set(map(tuple, np.asarray(rows[1]).reshape(-1, 3).tolist())) == set(map(tuple, want.tolist()))
+    layout = Layout(path)
+    views = [layout.view(v) for v in layout.entities if v.startswith("view/")]
+    assert any(name == "Audit" and "world/ego/audit/**" in " ".join(contents) for name, _, contents in views)
