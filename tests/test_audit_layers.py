@@ -140,3 +140,25 @@ def test_a_rerun_session_with_an_audit_records_it_with_a_view(planted, tmp_path)
     layout = Layout(path)
     views = [layout.view(v) for v in layout.entities if v.startswith("view/")]
     assert any(name == "Audit" and "world/ego/audit/**" in " ".join(contents) for name, _, contents in views)
+
+
+def test_the_viser_page_shows_the_audit_with_a_checkbox_per_check(planted):
+    from occviz.pipeline.audit import scene_audits
+    from occviz.pipeline.show import viser_app
+    from occviz.sinks.viser.probe import ViserProbe
+
+    root, tokens = planted
+    ds = NuScenes(root)
+    audits = scene_audits(ds, ["scene-0001"], ("unobserved", "mask_camera"), progress=False)
+    app = viser_app(ds, "scene-0001", None, port=0, start=1, stop=2, audits=audits)
+    app.serve()
+    try:
+        with ViserProbe("127.0.0.1", app.server.get_port()) as probe:
+            arr = read(root, "scene-0001", tokens[1])
+            want = int(((arr["semantics"] != FREE) & (arr["mask_lidar"] == 0) & (arr["mask_camera"] == 0)).sum())
+            assert probe.wait_for(lambda p: (n := p.nodes.get("/audit/unobserved")) is not None and n.instances == want, 60)
+            labels = {g.label for g in probe.gui.values()}
+            assert {"audit: label outside both masks", "audit: mask_camera vs the rule"} <= labels
+            assert "audit: LiDAR hit, labelled free" not in labels  # a check not asked for has no checkbox
+    finally:
+        app.stop()

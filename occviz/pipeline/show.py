@@ -51,7 +51,11 @@ def viser_app(ds, scene: str, sources=None, *, region: str = DEFAULT_REGION, aud
     label audit's layers too)."""
     from occviz.sinks.viser import ViserApp
 
-    return ViserApp(ds, scene, sources, describe=viser_describe(ds, scene, sources, region, audits), audit=bool(audits), **kw)
+    from occviz.layers.names import audit as audit_layer
+
+    ran = next(iter(audits.values())).results if audits else {}  # a box check without annotations has no layer
+    return ViserApp(ds, scene, sources, describe=viser_describe(ds, scene, sources, region, audits),
+                    audit=[audit_layer(c) for c, r in ran.items() if r is not None], **kw)
 
 
 def serve_viser(ds, scene, start: int, stop: int | None, sources, out, *, region: str = DEFAULT_REGION, host: str = "127.0.0.1",

@@ -53,7 +53,7 @@ class ViserApp:
 
     def __init__(self, ds, scene: str, predictor=None, *, describe: Callable[[list[int]], Iterator[tuple]], start: int = 0,
                  stop: int | None = None, host: str = "127.0.0.1", port: int = 8080, show: Iterable[str] | None = None,
-                 mask_mode: str = "all", audit: bool = False):
+                 mask_mode: str = "all", audit: Iterable[str] = ()):
         self.ds = ds
         self.scene = ds.scene(scene)
         self.tokens = ds.sample_tokens(self.scene.token)
@@ -69,8 +69,7 @@ class ViserApp:
         first = self.predictor
         self.layers = layer_names(first.decoder_depth if first is not None else None, has_input=first is not None and first.kind == "model",
                                   compare=len(self.sources) == 2)
-        if audit:  # the label audit's layers, shown when the page opens (they are what was asked for)
-            self.layers += list(vocab.audit_layers())
+        self.layers += list(audit)  # the label audit's layers (audit/<check>), shown when the page opens: asked for
         if mask_mode not in MASK_MODES:
             raise ValueError(f"unknown mask mode {mask_mode!r}; expected one of: {', '.join(MASK_MODES)}")
         # Layers ticked when the page opens (names or the groups "errors", "levels"; None = a default set).
