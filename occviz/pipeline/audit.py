@@ -20,7 +20,7 @@ def audit_targets(ds, split: str, scene: str | None) -> tuple[list, str]:
     items = split_items(ds, split)
     if not items:
         raise DataError(f"{ds.shown_root}: the {split} split has no keyframes; choose --split train or val, or --scene")
-    return items, f"{split} split"
+    return items, f"the {split} split"
 
 
 def audits_of(ds, items: list, checks: Sequence[str], label: str, progress: bool = True, voxels: bool = True) -> list:
@@ -60,7 +60,7 @@ def run_audit(ds, checks: Sequence[str], *, split: str, scene: str | None, top: 
     items, what = audit_targets(ds, split, scene)
     audits = audits_of(ds, items, checks, what, voxels=json_out is not None)
     if not audits:
-        raise DataError(f"{ds.shown_root}: no keyframe of the {what} has ground truth; nothing to audit")
+        raise DataError(f"{ds.shown_root}: no keyframe of {what} has ground truth; nothing to audit")
     to_stdout = json_out is not None and str(json_out) == "-"
     if not to_stdout:
         print_table(out, audit_pipeline.listing(audits, checks, top, what, by).table())
