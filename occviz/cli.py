@@ -386,7 +386,7 @@ def audit(
     check: Optional[list[str]] = typer.Option(None, "--check", help="only these checks (repeat it): missing, unsupported, "
                                               "outside_box, trail, unobserved, mask_camera (default: all)"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="write per keyframe and check the counts and flagged voxels "
-                                            "([x, y, z] indices) to this file ('-': stdout, instead of the table)"),
+                                            "(x, y, z indices) to this file ('-': stdout, instead of the table)"),
     top: int = typer.Option(10, "--top", min=1, help="how many of the worst keyframes the table shows"),
     by: Optional[str] = typer.Option(None, "--by", help="rank by one check's count (default: all checks' total)"),
     dataroot: Optional[Path] = DataRoot,
