@@ -55,6 +55,7 @@ def test_scene_records_each_checks_voxels_under_world_ego_audit(planted, tmp_pat
         assert np.all(rgb >> 8 == int.from_bytes(bytes(AUDIT_COLORS["unobserved"]), "big"))
 
 
+@pytest.mark.slow  # audits a scene and draws or records it
 def test_render_draws_the_flagged_voxels_over_the_ground_truth(planted, tmp_path):
     """The 3D ground-truth panel of an --audit picture equals the rasterizer's drawing of the ground truth with
     the voxels `occviz audit --json` lists drawn on top in their check's colour."""
@@ -122,6 +123,7 @@ def test_audit_colours_are_apart_from_the_classes_errors_and_each_other():
             assert ciede2000(seen(x, vision), seen(y, vision)) >= 14, (vision, a, b)
 
 
+@pytest.mark.slow  # audits a scene and draws or records it
 def test_a_rerun_session_with_an_audit_records_it_with_a_view(planted, tmp_path):
     from rrdutil import Layout, Recording
 
