@@ -318,3 +318,13 @@ def test_bad_audit_options_are_one_line(small_dataset, args, says):
     r = CliRunner().invoke(app, ["audit", "--dataroot", str(small_dataset), *args])
     assert r.exit_code == 2
     assert says in r.output and "Traceback" not in r.output
+
+
+def test_openocc_ground_truth_is_refused_in_one_line(small_dataset, tmp_path):
+    from occviz.cli import app
+    from openocc_util import openocc_copy
+
+    root = openocc_copy(small_dataset, tmp_path / "openocc")
+    r = CliRunner().invoke(app, ["audit", "--dataroot", str(root), "--scene", "scene-0001"])
+    assert r.exit_code == 2
+    assert "OpenOcc v2 ground truth; the label audit checks Occ3D's labels" in r.output and "Traceback" not in r.output

@@ -23,6 +23,14 @@ def audit_targets(ds, split: str, scene: str | None) -> tuple[list, str]:
     return items, f"the {split} split"
 
 
+def check_label_set(ds) -> None:
+    """The audit reads Occ3D's labels and masks; another label set (OpenOcc v2: no masks, other ids) is one line."""
+    labels = getattr(ds.occ, "labels", None)
+    if labels is not None and labels.key != "occ3d":
+        raise DataError(f"{ds.shown_root}: holds {labels.title} ground truth; the label audit checks Occ3D's labels and "
+                        "visibility masks (gts/): audit a dataroot with Occ3D ground truth")
+
+
 def audits_of(ds, items: list, checks: Sequence[str], label: str, progress: bool = True, voxels: bool = True) -> list:
     """Every keyframe of ``items`` audited, under a progress bar (stderr); without ``voxels`` only the counts
     are kept."""
@@ -57,6 +65,7 @@ def run_audit(ds, checks: Sequence[str], *, split: str, scene: str | None, top: 
     """The command: audit, print the worst ``top`` keyframes (unless the JSON goes to stdout), write the JSON."""
     from occmodel.runtime.console import print_table
 
+    check_label_set(ds)
     items, what = audit_targets(ds, split, scene)
     audits = audits_of(ds, items, checks, what, voxels=json_out is not None)
     if not audits:
@@ -74,6 +83,7 @@ def run_audit(ds, checks: Sequence[str], *, split: str, scene: str | None, top: 
 def scene_audits(ds, scene_tokens: Sequence[str], checks: Sequence[str], progress: bool = True) -> dict:
     """sample token -> KeyframeAudit for every keyframe of the scenes (each audited whole: its checks look at
     all its keyframes, whichever of them are shown)."""
+    check_label_set(ds)
     items = [it for token in scene_tokens for it in scene_items(ds, token)]
     return {a.sample_token: a for a in audits_of(ds, items, checks, "scenes to show", progress)}
 
