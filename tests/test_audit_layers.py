@@ -55,6 +55,7 @@ def test_scene_records_each_checks_voxels_under_world_ego_audit(planted, tmp_pat
         assert np.all(rgb >> 8 == int.from_bytes(bytes(AUDIT_COLORS["unobserved"]), "big"))
 
 
+@pytest.mark.slow  # audits a scene and draws or records it
 def test_render_draws_the_flagged_voxels_over_the_ground_truth(planted, tmp_path):
     """The 3D ground-truth panel of an --audit picture equals the rasterizer's drawing of the ground truth with
     the voxels `occviz audit --json` lists drawn on top in their check's colour."""
@@ -120,3 +121,46 @@ def test_audit_colours_are_apart_from_the_classes_errors_and_each_other():
     for vision in CVD:
         for (a, x), (b, y) in itertools.combinations(AUDIT_COLORS.items(), 2):
             assert ciede2000(seen(x, vision), seen(y, vision)) >= 14, (vision, a, b)
+
+
+@pytest.mark.slow  # audits a scene and draws or records it
+def test_a_rerun_session_with_an_audit_records_it_with_a_view(planted, tmp_path):
+    from rrdutil import Layout, Recording
+
+    from occviz.sessions import parse_session, run_session
+
+    root, tokens = planted
+    text = (f'[data]\nsource = "folder"\ndataroot = "{root}"\n[select]\nscenes = ["scene-0001"]\n[model]\nenabled = false\n'
+            f'[view]\nbackend = "rerun"\nlayers = ["gt"]\naudit = ["unobserved"]\n[output]\ndir = "{tmp_path / "out"}"\n')
+    [path] = run_session(parse_session(text, "audit.toml"))
+    rec = Recording(path)
+    assert {p for p in rec.paths if p.startswith("world/ego/audit/")} == {"world/ego/audit/unobserved"}  # the layer list does not hide it
+    rows = dict(rec.rows("world/ego/audit/unobserved", "VoxelGridMap:voxel_indices"))
+    arr = read(root, "scene-0001", tokens[1])
+    want = np.argwhere((arr["semantics"] != FREE) & (arr["mask_lidar"] == 0) & (arr["mask_camera"] == 0))
+    assert set(map(tuple, np.asarray(rows[1]).reshape(-1, 3).tolist())) == set(map(tuple, want.tolist()))
+    layout = Layout(path)
+    views = [layout.view(v) for v in layout.entities if v.startswith("view/")]
+    assert any(name == "Audit" and "world/ego/audit/**" in " ".join(contents) for name, _, contents in views)
+
+
+def test_the_viser_page_shows_the_audit_with_a_checkbox_per_check(planted):
+    from occviz.pipeline.audit import scene_audits
+    from occviz.pipeline.show import viser_app
+    from occviz.sinks.viser.probe import ViserProbe
+
+    root, tokens = planted
+    ds = NuScenes(root)
+    audits = scene_audits(ds, ["scene-0001"], ("unobserved", "mask_camera"), progress=False)
+    app = viser_app(ds, "scene-0001", None, port=0, start=1, stop=2, audits=audits)
+    app.serve()
+    try:
+        with ViserProbe("127.0.0.1", app.server.get_port()) as probe:
+            arr = read(root, "scene-0001", tokens[1])
+            want = int(((arr["semantics"] != FREE) & (arr["mask_lidar"] == 0) & (arr["mask_camera"] == 0)).sum())
+            assert probe.wait_for(lambda p: (n := p.nodes.get("/audit/unobserved")) is not None and n.instances == want, 60)
+            labels = {g.label for g in probe.gui.values()}
+            assert {"audit: label outside both masks", "audit: mask_camera vs the rule"} <= labels
+            assert "audit: LiDAR hit, labelled free" not in labels  # a check not asked for has no checkbox
+    finally:
+        app.stop()
