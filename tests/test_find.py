@@ -145,12 +145,22 @@ def test_where_on_scores_of_a_prediction_folder(small_dataset, truth, tmp_path):
     (["--camera", "CAM_FRNT"], "did you mean CAM_FRONT?"),
     (["--within", 25], "use --within 20 or --within 40"),
     (["--scene", "scene-00001"], "unknown scene"),
-    (["--box", "car"], "no 3D boxes"),
     (["--split", "test"], "expected train or val"),
 ])
 def test_a_bad_query_is_one_line_naming_it_and_exit_2(small_dataset, args, says):
     text = find(small_dataset, *args, expect=2)
     assert says in text and "Traceback" not in text and len(text.strip().splitlines()) == 1, text
+
+
+def test_a_box_query_on_a_dataset_without_boxes_is_one_line(small_dataset, tmp_path):
+    out = tmp_path / "boxless"
+    shutil.copytree(small_dataset / "v1.0-mini", out / "v1.0-mini")
+    for name in ("gts", "samples", "sweeps", "annotations.json"):
+        (out / name).symlink_to(small_dataset / name)
+    for table in ("sample_annotation", "instance"):  # the tables as a dataset without annotations ships them
+        (out / "v1.0-mini" / f"{table}.json").write_text("[]")
+    text = find(out, "--box", "car", expect=2)
+    assert "no 3D boxes" in text and "Traceback" not in text and len(text.strip().splitlines()) == 1, text
 
 
 def test_an_unknown_box_name_gets_the_nearest(boxed):
