@@ -28,7 +28,11 @@ barrier, me, n, what, root = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), s
 (barrier / me).touch()
 while len(list(barrier.iterdir())) < n:
     time.sleep(0.001)
-if what == "index":
+if what == "dataset":  # the embedded dataset's own path, one scene of two keyframes instead of ten of twenty
+    from occmodel.data import cache
+    cache.DEFAULT_SCENES, cache.DEFAULT_FRAMES = 1, 2
+    cache.embedded_dataroot(progress=False)
+elif what == "index":
     from occmodel.data.index import open_index
     open_index(root / "v1.0-mini", "tables", cache=True)
 else:
@@ -64,6 +68,24 @@ def test_two_processes_building_one_cache_leave_one_whole_copy(small_dataset, tm
     build(what, small_dataset, tmp_path / "together", n=2)
     alone, together = files(tmp_path / "alone", kind), files(tmp_path / "together", kind)
     assert alone and together == alone  # same names, byte for byte; no temporary left beside them
+
+
+@pytest.mark.slow
+def test_two_processes_generating_the_embedded_dataset_leave_one_whole_copy(tmp_path):
+    def tree(root: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    for name, n in (("alone", 1), ("together", 2)):
+        env = {**cache_env(tmp_path / name), "OCCVIZ_DATA_DIR": str(tmp_path / name / "ds")}
+        barrier = tmp_path / f"{name}-barrier"
+        barrier.mkdir()
+        procs = [subprocess.Popen([sys.executable, "-c", _TOGETHER, barrier, str(i), str(n), "dataset", "-"], env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(n)]
+        for proc in procs:
+            assert proc.wait(timeout=600) == 0, proc.stderr.read()
+    alone, together = tree(tmp_path / "alone" / "ds"), tree(tmp_path / "together" / "ds")
+    assert alone and together == alone
+    assert sorted(p.name for p in (tmp_path / "together").iterdir()) == ["ds"], "a temporary folder is left"
 
 
 @pytest.mark.slow
