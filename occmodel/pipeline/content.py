@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat
 import sys
 import threading
 import time
@@ -48,7 +49,7 @@ from occmodel.pipeline.frames import dataset_items
 from occmodel.runtime import checked_file
 from occmodel.runtime.errors import DataError
 
-FORMAT = 2  # bump whenever what the index holds or means changes: older cache files are then rebuilt
+FORMAT = 3  # bump whenever what the index holds or means changes: older cache files are then rebuilt
 MAGIC = b"OCCVCNT\x01"
 VIEWS: tuple[str, ...] = ("all", "any camera", *CAMERAS)
 VIEW_ALL, VIEW_ANY = 0, 1
@@ -82,7 +83,7 @@ class ContentIndex:
     timestamp: np.ndarray  # (K,) int64 µs, the LiDAR keyframe's
     has_gt: np.ndarray  # (K,) bool
     label_stats: np.ndarray  # (K, 2) int64 label file size, mtime_ns (-1, -1: none)
-    voxels: np.ndarray  # (K, len(VIEWS), len(BANDS), len(MASKS), len(classes)) uint32
+    voxels: np.ndarray  # (K, len(VIEWS), len(BANDS), len(MASKS), len(classes)) uint16, uint32 where a count needs it
     boxes: np.ndarray  # (K, len(VIEWS), len(BANDS), len(categories)) uint16
     seconds: float = 0.0  # what building (or refreshing) it took in this process
 
@@ -177,6 +178,23 @@ def count_voxels(semantics: np.ndarray, mask_camera: np.ndarray, rig_key: np.nda
     return views[..., :free].astype(np.uint32)
 
 
+def label_stats(ds, items) -> np.ndarray:
+    """(K, 2) int64 size and mtime_ns of each keyframe's label file (-1, -1: none): one stat per keyframe of the
+    file where the layout puts it, the reader asked only where it is elsewhere (Occ3D's three-file folders)."""
+    base = str(ds.occ.gts)
+    out = np.full((len(items), 2), -1, np.int64)
+    for k, (scene, it) in enumerate(items):
+        try:
+            st = os.stat(os.path.join(base, scene, it.sample_token, "labels.npz"))
+            if stat.S_ISREG(st.st_mode):
+                out[k] = st.st_size, st.st_mtime_ns
+                continue
+        except OSError:
+            pass
+        out[k] = _label_stat(ds.occ.path(scene, it.sample_token))
+    return out
+
+
 def _label_stat(path: Path | None) -> tuple[int, int]:
     if path is None:
         return -1, -1
@@ -223,21 +241,20 @@ def build(ds, progress: Callable[[str], None] | None = _stderr, previous: Conten
     frame = np.array([it.index for _, it in items], np.int32).reshape(K)
     timestamp = np.zeros(K, np.int64)
     has_gt = np.zeros(K, bool)
-    label_stats = np.full((K, 2), -1, np.int64)
-    box_rows: list[np.ndarray] = []  # (keyframe, category, view code, band) per box
     categories: dict[str, int] = {c: i for i, c in enumerate(previous.categories)} if previous is not None else {}
     rigs = _Rigs()
     bar = _Progress(progress, K)
+    stats = label_stats(ds, items)
 
     def one(k: int):
-        """What keyframe k holds: (timestamp, label file stats, voxel counts or None: kept or none, boxes)."""
+        """What keyframe k holds: (timestamp, voxel counts or None (kept from ``previous``, or no labels), its row in
+        ``previous``, its boxes' (categories, camera codes, bands) or None)."""
         scene_name, it = items[k]
         stamp, cameras = ds.calibration(it.sample_token)
-        path = ds.occ.path(scene_name, it.sample_token)
-        stat = _label_stat(path)
+        mine = tuple(int(v) for v in stats[k])
         j = old_row.get(it.sample_token)
         counts = None
-        if path is not None and (j is None or tuple(previous.label_stats[j]) != stat):
+        if mine[0] >= 0 and (j is None or tuple(previous.label_stats[j]) != mine):
             gt = ds.occ.load(scene_name, it.sample_token)
             counts = count_voxels(gt.semantics, gt.mask_camera, rigs.key(cameras), n_labels, free)
         try:
@@ -248,18 +265,18 @@ def build(ds, progress: Callable[[str], None] | None = _stderr, previous: Conten
         if frame_boxes:
             centers = np.array([b.center for b in frame_boxes], np.float64).reshape(-1, 3)
             placed = ([b.category for b in frame_boxes], camera_codes(centers, cameras), band_of(centers))
-        return stamp, stat, counts, j, placed
+        return stamp, counts, j, placed
 
     box_k, box_cat, box_code, box_band = [], [], [], []
     counted = 0
     # Two threads: reading and inflating a label file, projecting and counting release the GIL.
     with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as pool:
-        for k, (stamp, stat, counts, j, placed) in enumerate(pool.map(one, range(K))):
-            timestamp[k], label_stats[k] = stamp, stat
+        for k, (stamp, counts, j, placed) in enumerate(pool.map(one, range(K))):
+            timestamp[k] = stamp
             if counts is not None:
                 voxels[k], has_gt[k] = counts, True
                 counted += 1
-            elif j is not None and stat[0] >= 0:
+            elif j is not None and stats[k, 0] >= 0:
                 voxels[k], has_gt[k] = previous.voxels[j], previous.has_gt[j]
             if placed is not None:
                 names, code, band = placed
@@ -275,8 +292,10 @@ def build(ds, progress: Callable[[str], None] | None = _stderr, previous: Conten
         for v in range(len(VIEWS)):
             sel = VIEW_OF_CODE[v, bcode] == 1
             np.add.at(boxes, (bk[sel], v, bb[sel], bc[sel]), 1)
+    if voxels.size and voxels.max() < np.iinfo(np.uint16).max:  # the usual case: half the bytes to read and check
+        voxels = voxels.astype(np.uint16)
     return ContentIndex(labels.key, tuple(labels.names[:free]), tuple(categories), scene_names,
-                        tuple(rec.description for rec in ds.scenes), tuple(rec.token for rec in ds.scenes), tokens, scene, frame, timestamp, has_gt, label_stats,
+                        tuple(rec.description for rec in ds.scenes), tuple(rec.token for rec in ds.scenes), tokens, scene, frame, timestamp, has_gt, stats,
                         voxels, boxes, time.perf_counter() - t0)
 
 
@@ -318,7 +337,7 @@ def _unchanged(ds, index: ContentIndex) -> bool:
     items = dataset_items(ds)
     if tuple(it.sample_token for _, it in items) != index.sample_tokens:
         return False
-    return all(tuple(index.label_stats[k]) == _label_stat(ds.occ.path(s, it.sample_token)) for k, (s, it) in enumerate(items))
+    return bool(np.array_equal(label_stats(ds, items), index.label_stats))
 
 
 def open_content(ds, progress: Callable[[str], None] | None = _stderr, cache: bool = True) -> ContentIndex:
