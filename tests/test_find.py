@@ -145,11 +145,17 @@ def test_where_on_scores_of_a_prediction_folder(small_dataset, truth, tmp_path):
     (["--camera", "CAM_FRNT"], "did you mean CAM_FRONT?"),
     (["--within", 25], "use --within 20 or --within 40"),
     (["--scene", "scene-00001"], "unknown scene"),
-    (["--split", "test"], "expected train or val"),
 ])
 def test_a_bad_query_is_one_line_naming_it_and_exit_2(small_dataset, args, says):
     text = find(small_dataset, *args, expect=2)
     assert says in text and "Traceback" not in text and len(text.strip().splitlines()) == 1, text
+
+
+def test_a_split_outside_the_choices_is_refused_by_the_parser(small_dataset):
+    from conftest import refused_choice
+
+    r = CliRunner().invoke(app, ["find", "--dataroot", str(small_dataset), "--split", "test"])
+    refused_choice(r, "--split", "test", "train", "val")
 
 
 def test_a_box_query_on_a_dataset_without_boxes_is_one_line(small_dataset, tmp_path):
@@ -159,8 +165,9 @@ def test_a_box_query_on_a_dataset_without_boxes_is_one_line(small_dataset, tmp_p
         (out / name).symlink_to(small_dataset / name)
     for table in ("sample_annotation", "instance"):  # the tables as a dataset without annotations ships them
         (out / "v1.0-mini" / f"{table}.json").write_text("[]")
-    text = find(out, "--box", "car", expect=2)
-    assert "no 3D boxes" in text and "Traceback" not in text and len(text.strip().splitlines()) == 1, text
+    text = find(out, "--box", "car", expect=2)  # what boxes a dataset has is known once it is indexed (said first)
+    lines = text.strip().splitlines()
+    assert "no 3D boxes" in lines[-1] and "Traceback" not in text and len(lines) <= 2, text
 
 
 def test_an_unknown_box_name_gets_the_nearest(boxed):

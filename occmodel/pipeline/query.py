@@ -185,9 +185,30 @@ def check_values(q: Query) -> Query:
         raise DataError(f"--limit {q.limit}: expected at least 1")
     if q.split is not None and q.split not in SPLITS:
         raise DataError(f"--split {q.split}: expected train or val")
+    _check_names(q)
     if q.camera is not None and not q.in_view:
         q = replace(q, in_view=True)
     return q
+
+
+def _check_names(q: Query) -> None:
+    """Class names and --where fields no label set knows, refused before the dataset is indexed (the
+    index checks them again against the dataset's own label set)."""
+    from occmodel.classes import CLASS_NAMES, FREE, OPENOCC_V2_FREE, OPENOCC_V2_NAMES
+
+    names = list(CLASS_NAMES[:FREE]) + [n for i, n in enumerate(OPENOCC_V2_NAMES) if i != OPENOCC_V2_FREE and n not in CLASS_NAMES]
+    for c in q.has:
+        if c not in names:
+            raise _nearest(c, names, "class", "--has")
+    for cond in q.where:
+        f = cond.field
+        if f.startswith("voxels."):
+            if f[len("voxels."):] not in names:
+                raise _nearest(f[len("voxels."):], names, "class", "--where voxels.")
+        elif not f.startswith("boxes.") and f not in SCORE_FIELDS and f not in {f"{c}_iou" for c in names}:
+            known = list(SCORE_FIELDS) + [f"{c}_iou" for c in names] + [f"voxels.{c}" for c in names]
+            raise _nearest(f, known, "field", "--where", "miou, iou, rayiou, <class>_iou, voxels.<class>, boxes.<category or class>; "
+                                                         f"classes: {', '.join(names)}")
 
 
 # --- against an index ---------------------------------------------------------------------------------
@@ -233,8 +254,13 @@ def check(q: Query, index) -> None:
             known = list(SCORE_FIELDS) + class_fields + [f"voxels.{c}" for c in index.classes]
             raise _nearest(f, known, "field", "--where", "miou, iou, rayiou, <class>_iou, voxels.<class>, boxes.<category or class>; "
                                                          f"classes: {', '.join(index.classes)}")
-    if q.scene is not None and q.scene not in index.scene_names and q.scene not in index.scene_tokens:
-        raise _nearest(q.scene, index.scene_names, "scene", "--scene")
+    check_scene(q, index.scene_names, index.scene_tokens)
+
+
+def check_scene(q: Query, names, tokens) -> None:
+    """``--scene`` names one of the scenes ``names`` / ``tokens``, or a DataError names the nearest."""
+    if q.scene is not None and q.scene not in names and q.scene not in tokens:
+        raise _nearest(q.scene, list(names), "scene", "--scene")
 
 
 def _region(q: Query):

@@ -20,7 +20,7 @@ from occmodel.data.keyframes import split_scene_names
 from occmodel.eval.regions import DEFAULT_REGION
 from occmodel.pipeline.content import open_content
 from occmodel.pipeline.frames import Item, Scoring, frame_results
-from occmodel.pipeline.query import Query, select
+from occmodel.pipeline.query import Query, check_scene, select
 from occmodel.runtime.errors import DataError
 from occviz.layers.frame import source_list
 from occviz.pipeline.ranking import RankedFrame, _progress
@@ -68,6 +68,7 @@ def find(ds, q: Query, sources=None, region: str = DEFAULT_REGION, progress: boo
     """The matches of ``q`` in ``ds``, in the dataset's order. ``sources``: what scores ``--where``'s score
     fields (the first source); they are needed only then."""
     t0 = time.perf_counter()
+    check_scene(q, [rec.name for rec in ds.scenes], [rec.token for rec in ds.scenes])  # before indexing: a typo costs no work
     index = open_content(ds, progress=_stderr if progress else None)
     t1 = time.perf_counter()
     split_scenes = split_scene_names(ds, q.split)
