@@ -11,7 +11,7 @@ import pytest
 from occmodel.classes import FREE
 from occmodel.data.nuscenes import NuScenes
 from occmodel.pipeline.evaluate import evaluate, split_tokens
-from conftest import run_cli
+from conftest import refused_choice, run_cli
 
 
 def gt_of(ds, tok):
@@ -166,8 +166,9 @@ def test_predict_refuses_an_out_that_is_a_file_or_holds_something_else(small_dat
     (tmp_path / "file").write_text("x")
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "notes.txt").write_text("x")
-    for out, fmt, what in ((tmp_path / "file", "occ3d", "is a file"), (tmp_path / "junk", "occ3d", "holds no predictions"),
-                           (tmp_path / "new", "bev", "expected one of occ3d, per-scene")):
+    for out, fmt, what in ((tmp_path / "file", "occ3d", "is a file"), (tmp_path / "junk", "occ3d", "holds no predictions")):
         r = run_cli("occmodel", "predict", "--data", small_dataset, "--out", out, "--format", fmt)
         assert r.returncode == 2 and what in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    refused_choice(run_cli("occmodel", "predict", "--data", small_dataset, "--out", tmp_path / "new", "--format", "bev"),
+                   "--format", "bev", "occ3d", "per-scene")
     assert not (tmp_path / "new").exists() and sorted(p.name for p in (tmp_path / "junk").iterdir()) == ["notes.txt"]

@@ -16,6 +16,7 @@ from occmodel.classes import FREE
 from occmodel.data.frame import Frame, OccupancyGT
 from occmodel.data.nuscenes import NuScenes
 from occmodel.eval.metrics import evaluation_mask, frame_metrics
+from conftest import refused_choice
 
 SHAPE = geometry.GRID_SHAPE
 
@@ -112,7 +113,7 @@ def test_the_viewer_scores_the_whole_grid_by_default(small_dataset, ahead_only, 
 
 
 @pytest.mark.parametrize("cli", ["occmodel", "occviz"])
-def test_an_unknown_region_is_one_line_naming_the_choices(cli, small_dataset, tmp_path):
+def test_an_unknown_region_is_refused_naming_the_choices(cli, small_dataset, tmp_path):
     if cli == "occmodel":
         from occmodel.cli import app
 
@@ -121,10 +122,7 @@ def test_an_unknown_region_is_one_line_naming_the_choices(cli, small_dataset, tm
         from occviz.cli import app
 
         args = ["export", "--out", str(tmp_path / "o"), "--dataroot", str(small_dataset), "--no-model", "--region", "back"]
-    r = CliRunner().invoke(app, args)
-    assert r.exit_code == 2 and "Traceback" not in r.output
-    lines = [ln for ln in r.output.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "--region all" in lines[0] and "--region front" in lines[0], r.output
+    refused_choice(CliRunner().invoke(app, args), "--region", "back", "all", "front")
     assert not (tmp_path / "o").exists()  # refused before anything was written
 
 

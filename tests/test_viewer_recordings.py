@@ -12,7 +12,7 @@ from occmodel.eval.metrics import evaluation_mask, frame_metrics
 from occviz.pipeline.ranking import Criterion
 from rrdutil import Recording
 from viewer_support import rank_rows, torch_threads
-from conftest import run_cli
+from conftest import refused_choice, run_cli
 
 FRAMES = 2  # keyframes exported per scene: enough for "one row per frame", cheap on 2 cores
 BASE = ["world/ego", "world/ego/cam_front", "world/ego/cam_front/image", "world/ego/cam_front/lidar", "world/ego/lidar",
@@ -177,7 +177,6 @@ def test_worst_and_export_bad_input_is_one_line(small_dataset, tiny_checkpoint, 
     a_file.write_text("x")
     cases = [
         (["worst", "--dataroot", small_dataset, "--by", "class:cars", "--out", tmp_path / "w.rrd", "--checkpoint", tiny_checkpoint], "unknown class"),
-        (["worst", "--dataroot", small_dataset, "--split", "test", "--out", tmp_path / "w.rrd", "--checkpoint", tiny_checkpoint], "unknown split"),
         (["export", "--dataroot", small_dataset, "--out", a_file, "--no-model"], "is a file"),
         (["export", "scene-9999", "--dataroot", small_dataset, "--out", tmp_path / "e", "--no-model"], "not a scene token"),
         (["export", "--dataroot", small_dataset, "--out", tmp_path / "e", "--checkpoint", tmp_path / "nope.safetensors"], "not found"),
@@ -187,6 +186,8 @@ def test_worst_and_export_bad_input_is_one_line(small_dataset, tiny_checkpoint, 
         assert r.returncode == 2, (args, r.stdout, r.stderr)
         assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    refused_choice(run_cli("occviz", "worst", "--dataroot", small_dataset, "--split", "test", "--out", tmp_path / "w.rrd",
+                           "--checkpoint", tiny_checkpoint), "--split", "test", "train", "val")
     assert not (tmp_path / "w.rrd").exists()
 
 
