@@ -36,6 +36,15 @@ class Prims:
     def subset(self, sel) -> "Prims":
         return Prims(*(getattr(self, f)[sel] for f in _FIELDS))
 
+    def aabb(self) -> tuple[np.ndarray, np.ndarray]:
+        """World axis-aligned bounds (lo, hi), each (N,3)."""
+        c, s = np.abs(np.cos(self.yaw)), np.abs(np.sin(self.yaw))
+        box = self.kind == BOX
+        ex = np.where(box, self.half[:, 0] * c + self.half[:, 1] * s, self.half[:, 0])
+        ey = np.where(box, self.half[:, 0] * s + self.half[:, 1] * c, self.half[:, 1])
+        ext = np.stack([ex, ey, self.half[:, 2]], axis=1)
+        return self.center - ext, self.center + ext
+
     def corners(self) -> np.ndarray:
         """(N,8,3) corners of each primitive's oriented bounding box (world frame)."""
         sx = np.array([-1, 1, 1, -1, -1, 1, 1, -1], dtype=np.float64)
