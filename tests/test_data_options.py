@@ -51,7 +51,7 @@ def test_without_occ_root_the_empty_split_says_to_pass_it_in_one_line(split_layo
     root, _ = split_layout
     r = run_cli("occmodel", "eval", "--data", root, "--split", "train", "--pred", PREDS, cwd=REPO)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1 and "no gts/: pass --occ-root" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "annotations.json: pass --occ-root" in r.stderr, r.stderr
 
 
 def test_a_version_the_dataroot_lacks_is_one_line_on_both_command_lines(small_dataset, tmp_path):

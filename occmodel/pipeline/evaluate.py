@@ -81,8 +81,9 @@ def evaluate(
         source = RelabelledSource(source)
     items = split_items(ds, split, limit)
     if not items:  # nothing to score is not a score of 0 frames
-        where = ("" if ds.occ.exists() else f"; {ds.occ.shown_root} holds no {label_set.folder}/: pass --occ-root "
-                 "where the ground truth lives")
+        where = ("" if ds.occ.exists() and (ds.occ.root / "annotations.json").is_file() else
+                 f"; {ds.occ.shown_root} holds no {label_set.folder}/ and annotations.json: pass --occ-root where the "
+                 "ground truth lives")
         raise DataError(f"{ds.shown_root}: the {split} split has no keyframes{where}")
     missing, unknown = [], []
     if source.kind == "directory":
