@@ -89,6 +89,14 @@ def flagged(root: Path, scene: str, check: str) -> dict[str, set | None]:
     return out
 
 
+def planted_are_found(copy: Path, scene: str, token: str, arr: dict, planted: np.ndarray, check: str) -> None:
+    """Write the keyframe's labels with ``planted`` (a grid mask, or (N, 3) voxel indices) in them; the audit's
+    ``check`` must find them."""
+    write(copy, scene, token, arr)
+    ijk = np.argwhere(planted) if planted.dtype == bool else planted
+    assert_found(set(map(tuple, ijk.tolist())), flagged(copy, scene, check)[token])
+
+
 def assert_found(planted: set, got: set) -> None:
     assert len(planted) >= 100, "the test must plant enough voxels to measure 95 % and 5 %"
     found = len(planted & got) / len(planted)
@@ -172,9 +180,7 @@ def test_missing_labels_where_the_lidar_hit_are_found(copy):
     # returns are not the static world)
     planted = (arr["semantics"] != FREE) & (hits >= 2) & away & ~near_a_box(frame, 1.0)
     arr["semantics"][planted] = FREE
-    write(copy, scene, token, arr)
-    got = flagged(copy, scene, "missing")
-    assert_found(set(map(tuple, np.argwhere(planted).tolist())), got[token])
+    planted_are_found(copy, scene, token, arr, planted, "missing")
 
 
 def test_labels_in_the_air_with_no_return_near_them_are_unsupported(copy):
@@ -194,9 +200,7 @@ def test_labels_in_the_air_with_no_return_near_them_are_unsupported(copy):
     planted = np.zeros(SHAPE, bool)
     planted[tuple(np.argwhere(air)[:400].T)] = True
     arr["semantics"][planted] = MANMADE
-    write(copy, scene, token, arr)
-    got = flagged(copy, scene, "unsupported")
-    assert_found(set(map(tuple, np.argwhere(planted).tolist())), got[token])
+    planted_are_found(copy, scene, token, arr, planted, "unsupported")
 
 
 def test_labels_outside_both_masks_are_found(copy):
@@ -208,9 +212,7 @@ def test_labels_outside_both_masks_are_found(copy):
     free_unseen = np.argwhere((arr["semantics"] == FREE) & ~lidar & ~cam)
     pick = free_unseen[np.random.default_rng(0).choice(len(free_unseen), 500, replace=False)]
     arr["semantics"][tuple(pick.T)] = MANMADE
-    write(copy, scene, token, arr)
-    got = flagged(copy, scene, "unobserved")
-    assert_found(set(map(tuple, pick.tolist())), got[token])
+    planted_are_found(copy, scene, token, arr, pick, "unobserved")
 
 
 def test_mask_camera_flipped_against_the_visibility_rule_is_found(copy):
@@ -221,9 +223,7 @@ def test_mask_camera_flipped_against_the_visibility_rule_is_found(copy):
     on, off = np.argwhere(arr["mask_camera"] > 0), np.argwhere(arr["mask_camera"] == 0)
     flips = np.concatenate([on[rng.choice(len(on), 200, replace=False)], off[rng.choice(len(off), 200, replace=False)]])
     arr["mask_camera"][tuple(flips.T)] ^= 1
-    write(copy, scene, token, arr)
-    got = flagged(copy, scene, "mask_camera")
-    assert_found(set(map(tuple, flips.tolist())), got[token])
+    planted_are_found(copy, scene, token, arr, flips, "mask_camera")
 
 
 def test_car_voxels_far_from_every_box_are_outside_box(copy):
@@ -310,7 +310,6 @@ def test_audit_command_ranks_the_faulty_keyframe_first_and_writes_its_voxels(cop
 
 @pytest.mark.parametrize("args, says", [(["--check", "nonsense"], "--check nonsense: unknown check"),
                                         (["--split", "val", "--scene", "scene-0001"], "give one of them"),
-                                        (["--split", "test"], "--split test: expected train or val"),
                                         (["--check", "missing", "--by", "trail"], "--by trail: rank by one of the checks run")])
 def test_bad_audit_options_are_one_line(small_dataset, args, says):
     from occviz.cli import app
@@ -318,6 +317,14 @@ def test_bad_audit_options_are_one_line(small_dataset, args, says):
     r = CliRunner().invoke(app, ["audit", "--dataroot", str(small_dataset), *args])
     assert r.exit_code == 2
     assert says in r.output and "Traceback" not in r.output
+
+
+def test_a_split_outside_the_choices_is_refused_by_the_parser(small_dataset):
+    from conftest import refused_choice
+    from occviz.cli import app
+
+    refused_choice(CliRunner().invoke(app, ["audit", "--dataroot", str(small_dataset), "--split", "test"]),
+                   "--split", "test", "train", "val")
 
 
 def test_openocc_ground_truth_is_refused_in_one_line(small_dataset, tmp_path):

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 
-import cv2
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -15,6 +14,7 @@ from occmodel.classes import FREE, PALETTE
 from occmodel.data.nuscenes import NuScenes
 from occmodel.eval.audit import CHECKS
 from occviz.cli import app
+from picture_util import panel_and_expected
 from occviz.layers.audit import AUDIT_COLORS
 from occviz.layers.names import entity_template
 from test_audit import copy_of, no_annotations, read, write
@@ -59,8 +59,6 @@ def test_scene_records_each_checks_voxels_under_world_ego_audit(planted, tmp_pat
 def test_render_draws_the_flagged_voxels_over_the_ground_truth(planted, tmp_path):
     """The 3D ground-truth panel of an --audit picture equals the rasterizer's drawing of the ground truth with
     the voxels `occviz audit --json` lists drawn on top in their check's colour."""
-    from occviz.sinks.render.camera import Camera
-    from occviz.sinks.render.raster import render_voxels
 
     root, tokens = planted
     no_annotations(root)  # the boxes' wireframes would be drawn over the panel too
@@ -80,13 +78,8 @@ def test_render_draws_the_flagged_voxels_over_the_ground_truth(planted, tmp_path
     below = [(tuple(v), PALETTE[gt[tuple(v)]]) for v in np.argwhere(gt != FREE).tolist() if tuple(v) not in over]
     ijk = np.array([v for v, _ in below + flagged], int)  # the class colours, the flagged voxels' colour drawn over them
     colors = np.array([c for _, c in below + flagged], np.uint8)
-    side = json.loads(png.with_suffix(".json").read_text())
-    panel = next(p for p in side["frames"][0]["panels"] if p["name"] == "3d/gt")
-    x, y, w, h = panel["rect"]
-    cam = Camera(np.array(panel["K"]), np.array(panel["ego_from_camera"]), (w, h))
-    picture = cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)
-    drawn = picture[y:y + h, x:x + w]
-    expected = render_voxels(ijk, colors, cam, voxel_size=0.4)
+    drawn, expected = panel_and_expected(png, "3d/gt", ijk, colors)
+    h, w = drawn.shape[:2]
     painted = expected.any(axis=2)
     caption = np.zeros_like(painted)
     caption[: h // 8, : w // 2] = True  # the caption's corner

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from conftest import DEVKIT_COUNTS
 from occmodel.classes import FREE
 from occviz.cli import app
+from picture_util import panel_and_expected
 
 PREDS = Path(__file__).parent / "data" / "small-preds"
 CAMS = {"cam_front_left", "cam_front", "cam_front_right", "cam_back_left", "cam_back", "cam_back_right"}
@@ -55,8 +56,6 @@ def test_errors_panel_shows_exactly_the_error_voxels(mp4, small_dataset, tmp_pat
     the files (mask_camera, occupancy and labels), with the viewer's error colours."""
     from occmodel.data.nuscenes import NuScenes
     from occviz.layers.frame import ERROR_COLORS
-    from occviz.sinks.render.camera import Camera
-    from occviz.sinks.render.raster import render_voxels
 
     ds = NuScenes(small_dataset)
     token = ds.sample_tokens("scene-0001")[0]
@@ -72,13 +71,8 @@ def test_errors_panel_shows_exactly_the_error_voxels(mp4, small_dataset, tmp_pat
             "wrong_class": occ_p & occ_g & (pred != gt) & mask}
     ijk = np.concatenate([np.argwhere(v) for v in sets.values()])
     colors = np.concatenate([np.repeat(ERROR_COLORS[k][None], v.sum(), 0) for k, v in sets.items()])
-    side = json.loads(png.with_suffix(".json").read_text())
-    panel = next(p for p in side["frames"][0]["panels"] if p["name"] == "3d/errors")
-    x, y, w, h = panel["rect"]
-    cam = Camera(np.array(panel["K"]), np.array(panel["ego_from_camera"]), (w, h))
-    picture = cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)
-    drawn = picture[y:y + h, x:x + w]
-    expected = render_voxels(ijk, colors, cam, voxel_size=0.4)
+    drawn, expected = panel_and_expected(png, "3d/errors", ijk, colors)
+    h, w = drawn.shape[:2]
     painted = expected.any(axis=2)
     assert painted.sum() > 1000
     # the caption covers a corner of the panel; everywhere else the panel is the drawing

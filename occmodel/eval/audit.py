@@ -243,7 +243,7 @@ def unobserved(kf: Keyframe) -> Flagged:
 
 def mask_camera(kf: Keyframe) -> Flagged:
     stored = np.asarray(kf.gt.mask_camera, bool)
-    rule = visibility.camera_mask_of_labels(kf.gt.semantics, kf.cameras).astype(bool)
+    rule = visibility.camera_mask(np.asarray(kf.gt.semantics) != FREE, kf.cameras).astype(bool)
     return _flagged(stored != rule, marked_not_visible=int(np.count_nonzero(stored & ~rule)),
                     visible_not_marked=int(np.count_nonzero(rule & ~stored)))
 
