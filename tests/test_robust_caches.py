@@ -169,8 +169,8 @@ def test_entries_of_vanished_data_are_pruned_and_the_total_is_bounded(small_data
     by_age = sorted(folder.iterdir(), key=lambda p: p.name)
     for i, p in enumerate(by_age):
         os.utime(p, (1_000_000 + i, 1_000_000 + i))
-    size = by_age[0].stat().st_size
-    monkeypatch.setenv("OCCVIZ_CACHE_MAX_GB", str((size * (len(by_age) - 1)) / 1e9))
+    sizes = [p.stat().st_size for p in by_age]  # files differ in size: the bound is what stays once the oldest goes
+    monkeypatch.setenv("OCCVIZ_CACHE_MAX_GB", str((sum(sizes) - sizes[0] + min(sizes) / 2) / 1e9))
     assert caches.prune()["removed"] == 1
     assert sorted(p.name for p in folder.iterdir()) == sorted(p.name for p in by_age[1:])
 
