@@ -395,7 +395,9 @@ def save_state(out: Path, st: dict) -> None:
         with open(tmp, "wb") as f:  # a Python file: a full disk raises OSError here, not torch's own error
             torch.save(st, f)
 
-    atomic.write_with(state_path(out), write, f"--out {out}")
+    path = state_path(out)
+    atomic.ensure_dir(path.parent, f"--out {out}")  # the first state comes before the weights, which made the folder
+    atomic.write_with(path, write, f"--out {out}")
 
 
 def _state_due(cfg: TrainConfig, done: int, world: int, last_save: float) -> bool:
