@@ -12,8 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from occmodel.classes import FREE
-from occmodel.geometry import GRID_SHAPE
-from occmodel.geometry import invert, make_transform, points_to_voxels, transform_points, yaw_quat
+from occmodel.geometry import invert, make_transform, transform_points, yaw_quat
 from occmodel.data import visibility
 from occmodel.data.synth import boxes, camera, labels, lidar
 from occmodel.data.synth.layout import build_world

@@ -8,7 +8,6 @@ bytes depend only on the seed, never on timing, order or the worker count.
 from __future__ import annotations
 
 import io
-import json
 import os
 import threading
 import zipfile
